@@ -1,0 +1,25 @@
+"""Registry of ``fbi-data`` subcommands; each stage module contributes ``register``."""
+
+from __future__ import annotations
+
+import importlib
+
+#: module paths whose ``register(subparsers)`` adds a subcommand, in help order
+COMMAND_MODULES = (
+    "fbi_data.trajectory.cli",  # validate
+    "fbi_data.sim.cli",  # rollout
+    "fbi_data.replay_cli",  # replay, inspect
+    "fbi_data.layouts.cli",  # layout
+    "fbi_data.objects.cli",  # objects
+)
+
+
+def register_all(subparsers) -> None:
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:  # stage not built yet
+                continue
+            raise
+        module.register(subparsers)

@@ -1,0 +1,44 @@
+"""The Shadow Hand of gymnasium-robotics (MJCF + STL meshes loaded from the installed package)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from fbi_data.hands.registry import HandModel, register_hand
+
+ROOT_BODY = "robot0:hand mount"
+
+
+def gymnasium_robotics_assets() -> Path:
+    """Folder ``envs/assets`` of the installed gymnasium-robotics package."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("gymnasium_robotics")
+    if spec is None or not spec.submodule_search_locations:
+        raise ModuleNotFoundError("gymnasium-robotics is not installed; it ships the Shadow Hand model")
+    return Path(list(spec.submodule_search_locations)[0]) / "envs" / "assets"
+
+
+def shadow_mjcf() -> str:
+    """MJCF of the Shadow Hand alone, in the gymnasium-robotics world (palm up), absolute paths."""
+    assets = gymnasium_robotics_assets()
+    hand = assets / "hand"
+    return f"""<mujoco model="shadow_hand">
+  <compiler angle="radian" coordinate="local" meshdir="{assets / 'stls' / 'hand'}" texturedir="{assets / 'textures'}"/>
+  <option timestep="0.002" iterations="20"/>
+  <include file="{hand / 'shared.xml'}"/>
+  <asset><include file="{hand / 'shared_asset.xml'}"/></asset>
+  <worldbody><include file="{hand / 'robot.xml'}"/></worldbody>
+</mujoco>"""
+
+
+def make_shadow() -> HandModel:
+    return HandModel(
+        name="shadow",
+        mjcf=shadow_mjcf(),
+        root_body=ROOT_BODY,
+        description="Shadow Dexterous Hand (gymnasium-robotics MJCF, 24 joints, 20 actuators)",
+    )
+
+
+register_hand("shadow", make_shadow)

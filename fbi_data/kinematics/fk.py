@@ -1,0 +1,101 @@
+"""Batched forward kinematics with pytorch-kinematics, built from the hand's MJCF.
+
+The chain is built from the hand's root body (pytorch-kinematics does not take free
+joints), so link poses come out relative to the root; the root's world pose comes
+from ``hand_root`` when the trajectory gives it, else from the model (the root is
+fixed to the world in every registry hand and in ``model_xml`` scenes).
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytorch_kinematics as pk
+import pytorch_kinematics.mjcf as pk_mjcf
+import torch
+
+from fbi_data.transforms import pose_to_matrix
+
+# pytorch-kinematics keys its joint-type table by mujoco enum members, which do not
+# compare equal to the numpy ints MjModel returns on current mujoco (NOTES §7).
+pk_mjcf.JOINT_TYPE_MAP = {
+    int(mujoco.mjtJoint.mjJNT_HINGE): "revolute",
+    int(mujoco.mjtJoint.mjJNT_SLIDE): "prismatic",
+}
+
+
+class HandKinematics:
+    """Forward kinematics of a hand's links.
+
+    xml/assets: MJCF holding the hand (a registry hand's own MJCF or a ``model_xml``
+    scene); root_body: the hand's root; link_names: bodies whose poses are returned;
+    joint_names: the columns of ``hand_qpos`` the caller will pass.
+    """
+
+    def __init__(
+        self,
+        xml: str,
+        root_body: str,
+        link_names: list[str],
+        joint_names: list[str],
+        assets: dict[str, bytes] | None = None,
+        device: str = "cpu",
+        dtype: torch.dtype = torch.float64,
+    ):
+        self.device = torch.device(device)
+        self.dtype = dtype
+        model = mujoco.MjModel.from_xml_string(xml, assets=assets or None)
+        for name in [root_body, *link_names]:
+            if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name) < 0:
+                raise ValueError(f"hand model has no body {name!r}")
+        self.chain = pk_mjcf.build_chain_from_mjcf(xml, body=root_body, assets=assets or None).to(
+            dtype=dtype, device=self.device
+        )
+        chain_joints = self.chain.get_joint_parameter_names()
+        missing = [j for j in chain_joints if j not in joint_names]
+        if missing:
+            raise ValueError(f"hand_qpos lacks joints of the kinematic chain: {', '.join(missing)}")
+        unknown = [j for j in joint_names if j not in chain_joints]
+        if unknown:
+            raise ValueError(f"joint names not in the hand below {root_body!r}: {', '.join(unknown)}")
+        # column of hand_qpos for each chain joint
+        self._qpos_cols = torch.tensor([joint_names.index(j) for j in chain_joints], device=self.device)
+        self.root_body = root_body
+        self.link_names = list(link_names)
+        data = mujoco.MjData(model)
+        mujoco.mj_kinematics(model, data)
+        rid = model.body(root_body).id
+        self.default_root_pose = np.concatenate([data.xpos[rid], data.xquat[rid]])
+
+    def link_poses(self, hand_qpos: np.ndarray | torch.Tensor, hand_root: np.ndarray | None = None) -> torch.Tensor:
+        """World transforms of the links, ``(T, L, 4, 4)``, m.
+
+        hand_qpos: (T, J) in the caller's ``joint_names`` order; hand_root: (T, 7) world
+        pose of the root body, or None for the model's placement.
+        """
+        q = torch.as_tensor(np.asarray(hand_qpos), dtype=self.dtype, device=self.device)
+        q = q[:, self._qpos_cols]
+        fk = self.chain.forward_kinematics(q)
+        root_rel = fk[self.root_body].get_matrix()  # (T, 4, 4): root in chain base frame
+        links = torch.stack([fk[n].get_matrix() for n in self.link_names], dim=1)  # (T, L, 4, 4)
+        rel = torch.linalg.solve(root_rel[:, None], links)  # link in root frame
+        root = hand_root if hand_root is not None else np.broadcast_to(self.default_root_pose, (q.shape[0], 7))
+        root_w = torch.as_tensor(pose_to_matrix(np.asarray(root)), dtype=self.dtype, device=self.device)
+        return root_w[:, None] @ rel
+
+
+def keypoints_world(
+    link_world: torch.Tensor, kp_link: np.ndarray, kp_pos_link: np.ndarray, kp_normal_link: np.ndarray
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Keypoints and their outward normals in the world frame.
+
+    link_world: (T, L, 4, 4) link transforms; kp_link: (K,) link index of each keypoint;
+    kp_pos_link / kp_normal_link: (K, 3) in the link frame. Returns (T, K, 3) m and (T, K, 3) unit.
+    """
+    idx = torch.as_tensor(np.asarray(kp_link), device=link_world.device, dtype=torch.long)
+    T = link_world[:, idx]  # (T, K, 4, 4)
+    p = torch.as_tensor(np.asarray(kp_pos_link), dtype=link_world.dtype, device=link_world.device)
+    n = torch.as_tensor(np.asarray(kp_normal_link), dtype=link_world.dtype, device=link_world.device)
+    kp = torch.einsum("tkij,kj->tki", T[..., :3, :3], p) + T[..., :3, 3]
+    nrm = torch.einsum("tkij,kj->tki", T[..., :3, :3], n)
+    return kp, nrm

@@ -1,0 +1,21 @@
+"""Object registry: procedural meshes, the envpool object meshes, and mesh files."""
+
+from fbi_data.objects.registry import (
+    ObjectAsset,
+    ObjectError,
+    PROCEDURAL_OBJECTS,
+    get_object,
+    list_objects,
+    procedural_object,
+)
+from fbi_data.objects.decompose import convex_decomposition
+
+__all__ = [
+    "ObjectAsset",
+    "ObjectError",
+    "PROCEDURAL_OBJECTS",
+    "get_object",
+    "list_objects",
+    "procedural_object",
+    "convex_decomposition",
+]

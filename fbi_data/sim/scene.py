@@ -1,0 +1,171 @@
+"""Scene builder: places a hand, an object and an optional table with MjSpec and compiles.
+
+The object is a free body named ``object`` whose body frame is the object frame
+of its mesh, so its qpos (position + w-x-y-z quaternion) is the ``object_pose``
+of the ``fbi-rl`` format.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from fbi_data.hands.registry import HandModel
+from fbi_data.objects.registry import ObjectAsset
+
+OBJECT_BODY = "object"
+TABLE_GEOM = "table"
+
+
+@dataclass
+class SceneConfig:
+    """Physical parameters of a scene.
+
+    object_pos: initial object position (m, world); default: above the Shadow palm
+        of the gymnasium-robotics world.
+    object_density: kg/m^3 (the paper's objects average 463).
+    friction: sliding, torsional, rolling coefficients of the object geoms.
+    table: add a ground plane at ``table_height``.
+    timestep: physics step (s).
+    """
+
+    object_pos: tuple[float, float, float] = (1.0, 0.87, 0.2)
+    object_quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    object_density: float = 463.0
+    friction: tuple[float, float, float] = (1.0, 0.005, 0.0001)
+    table: bool = True
+    table_height: float = 0.0
+    timestep: float = 0.002
+
+    def __post_init__(self):
+        if self.object_density <= 0:
+            raise ValueError(f"SceneConfig.object_density must be positive, got {self.object_density}")
+        if self.timestep <= 0:
+            raise ValueError(f"SceneConfig.timestep must be positive, got {self.timestep}")
+
+
+@dataclass
+class Scene:
+    """A compiled scene with the indices the simulator and replay need.
+
+    hand_qpos_adr: (J,) qpos addresses of the hand joints in ``hand.joint_names`` order.
+    object_qpos_adr: first of the 7 qpos entries of the object's free joint (None without object).
+    """
+
+    spec: mujoco.MjSpec
+    model: mujoco.MjModel
+    hand: HandModel
+    obj: ObjectAsset | None
+    config: SceneConfig
+    hand_qpos_adr: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    hand_dof_adr: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    object_qpos_adr: int | None = None
+    object_dof_adr: int | None = None
+
+    @property
+    def xml(self) -> str:
+        """Full MJCF of the scene (stored as ``model_xml`` in trajectory files)."""
+        return self.spec.to_xml()
+
+    def object_body_id(self) -> int:
+        return self.model.body(OBJECT_BODY).id
+
+
+def build_scene(hand: HandModel, obj: ObjectAsset | None, config: SceneConfig | None = None) -> Scene:
+    """Hand (as its MJCF places it) + free object + optional table, compiled."""
+    config = config or SceneConfig()
+    spec = hand.spec()
+    spec.option.timestep = config.timestep
+    world = spec.worldbody
+    if config.table:
+        world.add_geom(
+            name=TABLE_GEOM,
+            type=mujoco.mjtGeom.mjGEOM_PLANE,
+            size=[2.0, 2.0, 0.05],
+            pos=[0.0, 0.0, config.table_height],
+            rgba=[0.8, 0.8, 0.8, 1.0],
+        )
+    if obj is not None:
+        body = world.add_body(name=OBJECT_BODY, pos=list(config.object_pos), quat=list(config.object_quat))
+        body.add_freejoint(name="object:joint")
+        vis = spec.add_mesh(name="object_visual", uservert=obj.mesh.vertices.ravel().tolist(), userface=obj.mesh.faces.ravel().tolist())
+        body.add_geom(
+            name="object_visual",
+            type=mujoco.mjtGeom.mjGEOM_MESH,
+            meshname=vis.name,
+            contype=0,
+            conaffinity=0,
+            group=1,
+            density=0,
+            rgba=[0.9, 0.5, 0.2, 1.0],
+        )
+        for i, part in enumerate(obj.convex_parts):
+            m = spec.add_mesh(name=f"object_part{i}", uservert=part.vertices.ravel().tolist(), userface=part.faces.ravel().tolist())
+            body.add_geom(
+                name=f"object_col{i}",
+                type=mujoco.mjtGeom.mjGEOM_MESH,
+                meshname=m.name,
+                density=config.object_density,
+                friction=list(config.friction),
+                condim=4,
+                group=3,
+                rgba=[0.9, 0.5, 0.2, 0.0],
+            )
+    model = spec.compile()
+    return _index(Scene(spec=spec, model=model, hand=hand, obj=obj, config=config))
+
+
+def _index(scene: Scene) -> Scene:
+    m = scene.model
+    scene.hand_qpos_adr = np.array([m.jnt_qposadr[m.joint(n).id] for n in scene.hand.joint_names], dtype=int)
+    scene.hand_dof_adr = np.array([m.jnt_dofadr[m.joint(n).id] for n in scene.hand.joint_names], dtype=int)
+    if scene.obj is not None:
+        j = m.body(OBJECT_BODY).jntadr[0]
+        scene.object_qpos_adr = int(m.jnt_qposadr[j])
+        scene.object_dof_adr = int(m.jnt_dofadr[j])
+    return scene
+
+
+def _asset_dirs() -> list[Path]:
+    from fbi_data.hands.shadow import gymnasium_robotics_assets
+
+    dirs = []
+    try:
+        root = gymnasium_robotics_assets()
+        dirs += [root / "stls" / "hand", root / "textures"]
+    except ModuleNotFoundError:
+        pass
+    dirs.append(Path(__file__).resolve().parent.parent / "hands" / "assets")
+    return dirs
+
+
+def resolve_model_xml(xml: str) -> tuple[str, dict[str, bytes]]:
+    """A stored ``model_xml`` made compilable here: mesh and texture files missing at their
+    recorded absolute path (a file written on another machine) are looked up by name in the
+    installed hand assets and passed as MuJoCo assets. Returns ``(xml, assets)``."""
+    paths = set(re.findall(r'file="([^"]+)"', xml))
+    dirs = re.findall(r'(?:meshdir|texturedir)="([^"]*)"', xml)
+    if all(Path(p).is_file() or any((Path(d) / p).is_file() for d in dirs) for p in paths):
+        return xml, {}
+    fixed = re.sub(r'(meshdir|texturedir)="[^"]*"', "", xml)
+    assets = {}
+    for name in paths:
+        base = Path(name).name
+        for d in _asset_dirs():
+            if (d / base).exists():
+                assets[name] = (d / base).read_bytes()
+                break
+    return fixed, assets
+
+
+def compile_model_xml(xml: str, where: str = "model_xml") -> mujoco.MjModel:
+    """Compile a stored ``model_xml`` (see :func:`resolve_model_xml`); errors name ``where``."""
+    fixed, assets = resolve_model_xml(xml)
+    try:
+        return mujoco.MjModel.from_xml_string(fixed, assets=assets or None)
+    except ValueError as exc:
+        raise ValueError(f"{where}: MuJoCo cannot compile the stored model: {exc}") from None

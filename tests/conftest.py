@@ -1,0 +1,23 @@
+"""Session fixtures shared by the whole suite: small real data made once."""
+
+from __future__ import annotations
+
+import pytest
+
+from fbi_data.sim.rollout import RolloutConfig, rollout
+
+
+@pytest.fixture(scope="session")
+def rollout_file(tmp_path_factory):
+    """A small real MuJoCo rollout (Shadow + cube): 2 episodes x 40 frames, full state."""
+    path = tmp_path_factory.mktemp("rollout") / "shadow_cube.h5"
+    summary = rollout(RolloutConfig(object="cube", episodes=2, steps=40, seed=3), path, progress=False)
+    return path, summary
+
+
+@pytest.fixture(scope="session")
+def torus_rollout_file(tmp_path_factory):
+    """A small real MuJoCo rollout with a non-convex object (torus, coacd parts)."""
+    path = tmp_path_factory.mktemp("rollout") / "shadow_torus.h5"
+    summary = rollout(RolloutConfig(object="torus", episodes=1, steps=30, seed=5), path, progress=False)
+    return path, summary
