@@ -33,8 +33,16 @@ class LinkGeometry:
 
     @property
     def surface(self) -> trimesh.Trimesh | None:
-        """The mesh keypoints are projected on and cameras see: visual if any, else collision."""
+        """The mesh cameras see: visual if any, else collision."""
         return self.visual if self.visual is not None else self.collision
+
+    @property
+    def contact_surface(self) -> trimesh.Trimesh | None:
+        """The surface that touches in simulation, where keypoints belong: collision if any, else visual.
+
+        Replayed states come from MuJoCo's collision geometry; keypoints on a visual mesh that
+        lies millimetres inside or outside it would miss or invent contacts."""
+        return self.collision if self.collision is not None else self.visual
 
 
 @dataclass

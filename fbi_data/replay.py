@@ -1,0 +1,427 @@
+"""``replay``: an ``fbi-rl`` trajectory file -> a DP3-compatible Zarr dataset.
+
+It reads as the sequence of stages, each in its own module:
+
+1. read and validate the trajectory  (``fbi_data.trajectory``)
+2. forward kinematics of links and keypoints  (``fbi_data.kinematics``)
+3. dense contact + sparse link-wise + sensor-model readings  (``fbi_data.contact``)
+4. partial point clouds seen by the camera(s)  (``fbi_data.vision``)
+5. ground-truth point flow  (``fbi_data.vision``, from the same ray hits)
+6. the goal point cloud  (``fbi_data.vision``)
+7. robot state and actions  (from the file)
+
+and the store is written episode by episode (``fbi_data.dataset``).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from fbi_data.contact import ContactConfig, ContactMeshes, box_mesh, compute
+from fbi_data.contact.sensor_model import SensorModelConfig, apply_sensor_model
+from fbi_data.dataset import DatasetWriter
+from fbi_data.dataset.format import DatasetError
+from fbi_data.hands import HandModel, get_hand
+from fbi_data.kinematics import HandKinematics, keypoints_world
+from fbi_data.layouts.format import Layout, load_layout
+from fbi_data.layouts.sparse import SparseLayout, sparse_from_dense
+from fbi_data.objects import get_object
+from fbi_data.objects.registry import ObjectError
+from fbi_data.sim.scene import TABLE_GEOM, resolve_model_xml
+from fbi_data.trajectory import Episode, TrajectoryReader, validate_file
+from fbi_data.trajectory.io import file_sha256
+from fbi_data.transforms import matrix_to_pose
+from fbi_data.vision import CameraConfig, SceneMeshes, VisionConfig, render_point_clouds
+from fbi_data.vision.scene import SEGMENT_OBJECT, SEGMENT_STATIC
+
+#: default dense and sensor layouts per registry hand
+DEFAULT_LAYOUTS = {"shadow": "shadow_456", "allegro": "allegro_368", "mano": "mano_778"}
+DEFAULT_SENSOR_LAYOUTS = {"shadow": "shadow_sensor_148"}
+#: half thickness of the box standing in for the table plane in contact queries (m)
+TABLE_HALF_THICKNESS = 0.05
+
+
+class ReplayError(ValueError):
+    """Bad input found before any work; the message names file, episode and field."""
+
+
+@dataclass
+class ReplayConfig:
+    """Settings of one replay (defaults in one place; the CLI mirrors them).
+
+    traj: the ``fbi-rl`` file. out: the Zarr store to write.
+    hand: registry name or MJCF path overriding the file's ``hand``.
+    layout / sensor_layout: layout names or files (None: the hand's defaults; ``sensor_layout=""`` disables it).
+    cameras: depth cameras (default: one Azure-Kinect-like camera looking at the palm).
+    device: Warp/torch device for FK, contact and ray casts (``cpu`` or ``cuda``).
+    workers: episodes replayed in parallel processes (the store is the same as with one).
+    """
+
+    traj: Path
+    out: Path
+    hand: str | None = None
+    layout: str | None = None
+    sensor_layout: str | None = None
+    cameras: list[CameraConfig] = field(default_factory=lambda: [CameraConfig()])
+    vision: VisionConfig = field(default_factory=VisionConfig)
+    contact: ContactConfig = field(default_factory=ContactConfig)
+    sensor: SensorModelConfig = field(default_factory=SensorModelConfig)
+    device: str = "cpu"
+    workers: int = 1
+    resume: bool = False
+    overwrite: bool = False
+    zarr_format: int = 2
+    progress: bool = True
+
+    def __post_init__(self):
+        self.traj, self.out = Path(self.traj), Path(self.out)
+        if self.workers < 1:
+            raise ValueError(f"ReplayConfig.workers must be >= 1, got {self.workers}")
+        if self.zarr_format not in (2, 3):
+            raise ValueError(f"ReplayConfig.zarr_format must be 2 or 3, got {self.zarr_format}")
+        if self.resume and self.overwrite:
+            raise ValueError("ReplayConfig: resume and overwrite exclude each other")
+
+
+@dataclass
+class ReplayPlan:
+    """Everything checked before work starts (one per run, rebuilt in each worker)."""
+
+    cfg: ReplayConfig
+    hand: HandModel
+    hand_name: str
+    layout: Layout
+    sensor_layout: Layout | None
+    sparse: SparseLayout
+    episode_names: list[str]
+    control_hz: float
+    joint_names: list[str]
+    model_xml: str | None
+    table_height: float | None
+    link_names: list[str]  # hand links seen by the camera: segment 1 + i
+
+    def attrs(self) -> dict:
+        """Root attributes of the store (provenance; see docs/dataset-format.md)."""
+        c = self.cfg
+        return {
+            "hand": self.hand_name,
+            "layout_name": self.layout.name,
+            "layout_hash": self.layout.hash,
+            "sensor_layout_name": self.sensor_layout.name if self.sensor_layout else None,
+            "sensor_layout_hash": self.sensor_layout.hash if self.sensor_layout else None,
+            "link_names": list(self.sparse.link_names),
+            "keypoint_link": [int(i) for i in self.sparse.kp_to_link],
+            "segment_names": ["object"] + list(self.link_names),
+            "contact": asdict(c.contact),
+            "sensor_model": asdict(c.sensor),
+            "cameras": [cam.to_dict() for cam in c.cameras],
+            "vision": asdict(c.vision),
+            "num_points": c.vision.num_points,
+            "control_hz": self.control_hz,
+            "source_file": str(c.traj.resolve()),
+            "source_sha256": file_sha256(c.traj),
+        }
+
+
+def plan(cfg: ReplayConfig) -> ReplayPlan:
+    """Validate the whole input before any work; raises :class:`ReplayError` naming file, episode and field."""
+    report = validate_file(cfg.traj)
+    if not report.ok:
+        raise ReplayError(report.format())
+    with TrajectoryReader(cfg.traj) as r:
+        header = r.header
+        names = list(r.episode_names)
+        objects = {(str(r.raw_group(n).attrs["object"]), float(r.raw_group(n).attrs.get("object_scale", 1.0)), n) for n in names}
+    hand_name = cfg.hand or header.hand
+    try:
+        hand = get_hand(hand_name if hand_name in _registry_names() else str(_relative(cfg.traj, hand_name)))
+    except (KeyError, FileNotFoundError, ValueError) as exc:
+        raise ReplayError(f"{cfg.traj}: field 'hand': {exc.args[0] if exc.args else exc}") from None
+    unknown = [j for j in header.joint_names if j not in hand.joint_names]
+    if unknown:
+        raise ReplayError(f"{cfg.traj}: field 'joint_names': not joints of hand {hand_name!r}: {', '.join(unknown)}")
+    layout = _load_layout(cfg.layout or DEFAULT_LAYOUTS.get(hand.name), hand, "layout")
+    sensor_name = cfg.sensor_layout if cfg.sensor_layout is not None else DEFAULT_SENSOR_LAYOUTS.get(hand.name)
+    sensor_layout = _load_layout(sensor_name, hand, "sensor_layout") if sensor_name else None
+    for obj, scale, ep in sorted(objects):
+        try:
+            get_object(obj, scale=scale, base_dir=cfg.traj.parent)
+        except ObjectError as exc:
+            raise ReplayError(f"{cfg.traj}: episode '{ep}', field 'object': {exc}") from None
+    table = None
+    if header.model_xml is not None:
+        import mujoco
+
+        from fbi_data.sim.scene import compile_model_xml
+
+        m = compile_model_xml(header.model_xml, where=f"{cfg.traj}: field 'model_xml'")
+        missing = [n for n in [hand.root_body, *hand.link_names] if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n) < 0]
+        if missing:
+            raise ReplayError(f"{cfg.traj}: field 'model_xml': hand bodies missing from the model: {', '.join(missing[:5])}")
+        gid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, TABLE_GEOM)
+        if gid >= 0:
+            table = float(m.geom_pos[gid][2])
+    return ReplayPlan(
+        cfg=cfg,
+        hand=hand,
+        hand_name=hand_name,
+        layout=layout,
+        sensor_layout=sensor_layout,
+        sparse=sparse_from_dense(layout, hand),
+        episode_names=names,
+        control_hz=header.control_hz,
+        joint_names=list(header.joint_names),
+        model_xml=header.model_xml,
+        table_height=table,
+        link_names=[n for n in hand.link_names if hand.links[n].surface is not None],
+    )
+
+
+def _registry_names() -> list[str]:
+    from fbi_data.hands import list_hands
+
+    return list_hands()
+
+
+def _relative(traj: Path, path: str) -> Path:
+    p = Path(path)
+    return p if p.is_absolute() else traj.parent / p
+
+
+def _load_layout(name: str | None, hand: HandModel, fld: str) -> Layout:
+    if not name:
+        raise ReplayError(f"no default {fld} for hand {hand.name!r}; pass --{fld.replace('_', '-')}")
+    try:
+        layout = load_layout(name)
+    except (FileNotFoundError, KeyError, ValueError) as exc:
+        raise ReplayError(f"{fld} {name!r}: {exc.args[0] if exc.args else exc}") from None
+    if layout.hand != hand.name:
+        raise ReplayError(f"{fld} {layout.name!r} is for hand {layout.hand!r}, the trajectory is replayed on {hand.name!r}")
+    missing = [n for n in layout.link_names if n not in hand.link_names]
+    if missing:
+        raise ReplayError(f"{fld} {layout.name!r}: links not in hand {hand.name!r}: {', '.join(missing)}")
+    return layout
+
+
+class EpisodeReplayer:
+    """The per-process state of a replay: kinematics and layouts, built once."""
+
+    def __init__(self, p: ReplayPlan):
+        self.p = p
+        if p.model_xml is not None:
+            xml, assets = resolve_model_xml(p.model_xml)
+        else:
+            xml, assets = p.hand.mjcf, p.hand.assets
+        self.kin = HandKinematics(xml, p.hand.root_body, p.link_names, p.joint_names, assets, device=p.cfg.device)
+        index = {n: i for i, n in enumerate(p.link_names)}
+        lay = p.layout
+        kp_link = np.array([index[lay.link_names[i]] for i in lay.kp_link])
+        self.kp = (kp_link, lay.kp_pos_link, lay.kp_normal_link, lay.kp_area)
+        if p.sensor_layout is not None:
+            s = p.sensor_layout
+            self.sensor_kp = (np.array([index[s.link_names[i]] for i in s.kp_link]), s.kp_pos_link, s.kp_normal_link, s.kp_area)
+        self._links = [(p.hand.links[n].surface.vertices, p.hand.links[n].surface.faces) for n in p.link_names]
+        self._objects: dict[tuple[str, float], object] = {}
+
+    def _object(self, ep: Episode):
+        key = (ep.object, ep.object_scale)
+        if key not in self._objects:
+            self._objects[key] = get_object(ep.object, scale=ep.object_scale, base_dir=self.p.cfg.traj.parent)
+        return self._objects[key]
+
+    def replay(self, ep: Episode, index: int) -> dict[str, np.ndarray]:
+        """All dataset arrays of one episode (see docs/dataset-format.md)."""
+        p, cfg = self.p, self.p.cfg
+        T = ep.num_frames
+        obj = self._object(ep)
+        # 2. kinematics
+        link_world = self.kin.link_poses(ep.hand_qpos, ep.hand_root)  # (T, L, 4, 4)
+        kp_world, kp_normal = (x.cpu().numpy() for x in keypoints_world(link_world, *self.kp[:3]))
+        link_pose = matrix_to_pose(link_world.cpu().numpy())  # (T, L, 7)
+
+        # 3. contact on the object (and the table when the scene has one)
+        contact_objects = [(obj.mesh.vertices, obj.mesh.faces)]
+        poses = [ep.object_pose]
+        if p.table_height is not None:
+            contact_objects.append(box_mesh([2.0, 2.0, TABLE_HALF_THICKNESS]))
+            table_pose = np.array([0.0, 0.0, p.table_height - TABLE_HALF_THICKNESS, 1.0, 0.0, 0.0, 0.0])
+            poses.append(np.broadcast_to(table_pose, (T, 7)))
+        obj_poses = np.stack(poses, axis=1)
+        meshes = ContactMeshes.build(contact_objects, device=cfg.device)
+        dt = 1.0 / p.control_hz
+        layout = p.layout
+        res = compute(kp_world, kp_normal, obj_poses, meshes, cfg.contact, kp_link=layout.kp_link,
+                      num_links=len(layout.link_names), kp_area=layout.kp_area, dt=dt, device=cfg.device)
+        if res.overflow:
+            raise RuntimeError(f"episode '{ep.name}': contact buffer overflow ({res.contacts_dropped} contacts dropped)")
+        out = {
+            "tactile": res.binary.astype(np.uint8),
+            "tactile_force": res.force.astype(np.float32),
+            "tactile_link": p.sparse.reduce(res.binary).astype(np.uint8),
+            "keypoints": kp_world.astype(np.float32),
+        }
+        if p.sensor_layout is not None:
+            s_world, s_normal = (x.cpu().numpy() for x in keypoints_world(link_world, *self.sensor_kp[:3]))
+            s = p.sensor_layout
+            sres = compute(s_world, s_normal, obj_poses, meshes, cfg.contact, kp_link=s.kp_link,
+                           num_links=len(s.link_names), kp_area=s.kp_area, dt=dt, device=cfg.device)
+            out["sensor"] = _sensor_per_frame(sres.force, p.control_hz, replace(cfg.sensor, seed=cfg.sensor.seed + index))
+
+        # 4-6. point clouds, flow and goal cloud from Warp ray casts
+        bodies = [(obj.mesh.vertices, obj.mesh.faces), *self._links]
+        segments = [SEGMENT_OBJECT, *range(1, len(self._links) + 1)]
+        body_poses = [ep.object_pose[:, None], link_pose]
+        if p.table_height is not None:
+            bodies.append(box_mesh([2.0, 2.0, TABLE_HALF_THICKNESS]))
+            segments.append(SEGMENT_STATIC)
+            body_poses.append(np.broadcast_to(table_pose, (T, 1, 7)))
+        scene = SceneMeshes.build(bodies, segments, device=cfg.device)
+        vision = VisionConfig(**{**asdict(cfg.vision), "seed": cfg.vision.seed + index})
+        pc = render_point_clouds(np.concatenate(body_poses, axis=1), scene, cfg.cameras, vision,
+                                 goal_pose=ep.goal_pose, crop_points=kp_world, device=cfg.device)
+        out.update(point_cloud=pc.points, point_segment=pc.segment, point_flow=pc.flow, goal_point_cloud=pc.goal_points)
+
+        # 7. state and actions
+        out["state"] = ep.hand_qpos.astype(np.float32)
+        out["action"] = _actions(ep).astype(np.float32)
+        out["object_pose"] = ep.object_pose.astype(np.float32)
+        return out
+
+
+def _sensor_per_frame(force: np.ndarray, control_hz: float, cfg: SensorModelConfig) -> np.ndarray:
+    """Real-sensor readings (T, S) N as the controller sees them: at each frame, the latest
+    sample of the (slower) sensor, taken at or before the frame's time."""
+    readings = apply_sensor_model(force, control_hz, cfg)
+    t = np.arange(len(force)) / control_hz
+    sample = np.minimum(np.floor(t * cfg.rate_hz + 1e-9).astype(np.int64), len(readings.force) - 1)
+    return readings.force[sample].astype(np.float32)
+
+
+def _actions(ep: Episode) -> np.ndarray:
+    """The file's actions, or the next frame's joint positions (absolute targets) when it has none."""
+    if ep.actions is not None:
+        return ep.actions
+    return np.concatenate([ep.hand_qpos[1:], ep.hand_qpos[-1:]], axis=0)
+
+
+# --- workers -----------------------------------------------------------------------
+
+_WORKER: EpisodeReplayer | None = None
+
+
+def _worker_init(p: ReplayPlan) -> None:
+    global _WORKER
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(1)
+    _WORKER = EpisodeReplayer(p)
+
+
+def _worker_replay(item: tuple[int, str]) -> tuple[int, str, dict]:
+    index, name = item
+    with TrajectoryReader(_WORKER.p.cfg.traj) as r:
+        ep = r.load_episode(name)
+    return index, name, _WORKER.replay(ep, index)
+
+
+@dataclass
+class ReplaySummary:
+    out: Path
+    episodes: int
+    skipped: int
+    frames: int
+    seconds: float
+    contact_rate: dict[str, float]
+    peak_rss_mb: float
+
+    def format(self) -> str:
+        fps = self.frames / self.seconds if self.seconds > 0 else float("nan")
+        lines = [
+            f"wrote {self.out}: {self.episodes} episodes, {self.frames} frames in {self.seconds:.1f} s "
+            f"({fps:.1f} frames/s, peak memory {self.peak_rss_mb:.0f} MB)"
+            + (f"; {self.skipped} episodes already complete (resumed)" if self.skipped else ""),
+            "  contact rate per link group (fraction of frames with any keypoint in contact):",
+        ]
+        lines += [f"    {k:<10} {100 * v:5.1f} %" for k, v in self.contact_rate.items()]
+        return "\n".join(lines)
+
+
+#: link-name prefixes (after any "robot0:") of the groups in the summary
+LINK_GROUPS = (("th", "thumb"), ("ff", "index"), ("mf", "middle"), ("rf", "ring"), ("lf", "little"))
+
+
+def _link_group(name: str) -> str:
+    short = name.split(":")[-1].lower()
+    if "palm" in short or "metacarpal" in short:
+        return "palm"
+    return next((group for prefix, group in LINK_GROUPS if short.startswith(prefix)), short)
+
+
+def replay(cfg: ReplayConfig) -> ReplaySummary:
+    """Replay ``cfg.traj`` into ``cfg.out``; see the module docstring for the stages."""
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    p = plan(cfg)
+    try:
+        writer = DatasetWriter(cfg.out, p.attrs(), resume=cfg.resume, overwrite=cfg.overwrite, zarr_format=cfg.zarr_format)
+    except DatasetError as exc:
+        raise ReplayError(str(exc)) from None
+    done = writer.num_episodes
+    if done and list(writer.episode_names) != p.episode_names[:done]:
+        raise ReplayError(f"{cfg.out}: its episodes do not match the first {done} of {cfg.traj}; use --overwrite")
+    todo = list(enumerate(p.episode_names))[done:]
+    groups = [_link_group(n) for n in p.layout.link_names]
+    group_names = list(dict.fromkeys(groups))
+    contact_frames = {g: 0 for g in group_names}
+    frames = 0
+    bar = tqdm(total=len(todo), desc="replay", unit="ep", disable=not cfg.progress)
+
+    def consume(name: str, arrays: dict) -> None:
+        nonlocal frames
+        writer.write_episode(name, arrays)
+        T = len(arrays["state"])
+        frames += T
+        tact = arrays["tactile"]
+        for g in group_names:
+            cols = [i for i, gg in enumerate(groups) if gg == g]
+            kp_cols = np.isin(p.layout.kp_link, cols)
+            contact_frames[g] += int(np.sum(tact[:, kp_cols].any(axis=1)))
+        bar.update(1)
+        bar.set_postfix(frames=frames, fps=f"{frames / (time.perf_counter() - t0):.1f}")
+
+    try:
+        if cfg.workers == 1 or len(todo) <= 1:
+            rep = EpisodeReplayer(p)
+            with TrajectoryReader(cfg.traj) as r:
+                for index, name in todo:
+                    consume(name, rep.replay(r.load_episode(name), index))
+        else:
+            ctx = mp.get_context("spawn")  # Warp and torch are not fork-safe
+            with ctx.Pool(cfg.workers, initializer=_worker_init, initargs=(p,)) as pool:
+                for _, name, arrays in pool.imap(_worker_replay, todo):
+                    consume(name, arrays)
+        writer.finalize()
+    finally:
+        bar.close()
+    import resource
+
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    if cfg.workers > 1:
+        peak += resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
+    return ReplaySummary(
+        out=cfg.out,
+        episodes=len(todo),
+        skipped=done,
+        frames=frames,
+        seconds=time.perf_counter() - t0,
+        contact_rate={g: (contact_frames[g] / frames if frames else 0.0) for g in group_names},
+        peak_rss_mb=peak,
+    )

@@ -1,0 +1,112 @@
+"""``fbi-data replay`` and ``fbi-data inspect``."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import fields
+from pathlib import Path
+
+from fbi_data.cli import UserError
+
+
+def _camera_arg(text: str):
+    """``--camera`` value: a JSON object of CameraConfig fields, or a path to a JSON file holding one or a list."""
+    from fbi_data.vision import CameraConfig
+
+    try:
+        doc = json.loads(Path(text).read_text()) if Path(text).is_file() else json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise UserError(f"--camera: not JSON or a JSON file: {exc}") from None
+    docs = doc if isinstance(doc, list) else [doc]
+    names = {f.name for f in fields(CameraConfig)}
+    cams = []
+    for d in docs:
+        bad = sorted(set(d) - names)
+        if bad:
+            raise UserError(f"--camera: unknown field(s) {', '.join(bad)}; known: {', '.join(sorted(names))}")
+        cams.append(CameraConfig(**d))
+    return cams
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "replay",
+        help="replay an fbi-rl file into a Zarr dataset (contact, point clouds, flow)",
+        description="Replay trajectories: forward kinematics of the keypoint layout, Warp barrier contact at every "
+        "keypoint (dense, link-wise, real-sensor model), partial point clouds from depth camera(s) with "
+        "ground-truth flow, goal clouds; writes a DP3-compatible Zarr store episode by episode.",
+    )
+    p.add_argument("--traj", required=True, help="fbi-rl .h5 trajectory file")
+    p.add_argument("--out", required=True, help="output Zarr store (directory)")
+    hand = p.add_mutually_exclusive_group()
+    hand.add_argument("--hand", help="registry hand overriding the file's 'hand' attribute")
+    hand.add_argument("--hand-model", help="MJCF/URDF path of the hand overriding the file's 'hand'")
+    p.add_argument("--layout", help="keypoint layout name or JSON file (default: the hand's dense layout, shadow_456)")
+    p.add_argument("--sensor-layout", help="real-sensor layout (default for shadow: shadow_sensor_148; 'none' disables)")
+    p.add_argument("--camera", action="append", help="camera as JSON (CameraConfig fields) or a JSON file; repeat for several")
+    p.add_argument("--points", type=int, default=1024, help="points per cloud after farthest-point sampling (default 1024)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    p.add_argument("--workers", type=int, default=1, help="episodes replayed in parallel processes (default 1)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--resume", action="store_true", help="continue an interrupted replay into the same store")
+    mode.add_argument("--overwrite", action="store_true", help="delete an existing store and start again")
+    p.add_argument("--zarr-format", type=int, choices=(2, 3), default=2, help="Zarr format (default 2: zarr 2.x readers)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_replay)
+
+    q = sub.add_parser(
+        "inspect",
+        help="summarise a dataset, or draw one frame as a picture",
+        description="Print a summary of a replay dataset; with --png draw one frame: the point cloud, keypoints "
+        "coloured by contact force, and the tactile readings on a flat map of the layout.",
+    )
+    q.add_argument("dataset", help="Zarr store written by fbi-data replay")
+    q.add_argument("--episode", type=int, default=0, help="episode index (default 0)")
+    q.add_argument("--frame", type=int, help="frame within the episode (default: the frame with most contacts)")
+    q.add_argument("--png", help="write the picture of that frame here")
+    q.set_defaults(func=run_inspect)
+
+
+def run_replay(args) -> int:
+    from fbi_data.contact import ContactConfig  # noqa: F401  (fail early if Warp is missing)
+    from fbi_data.replay import ReplayConfig, ReplayError, replay
+    from fbi_data.vision import CameraConfig, VisionConfig
+
+    if not Path(args.traj).exists():
+        raise UserError(f"{args.traj}: trajectory file not found")
+    sensor = "" if (args.sensor_layout or "").lower() == "none" else args.sensor_layout
+    try:
+        cfg = ReplayConfig(
+            traj=args.traj,
+            out=args.out,
+            hand=args.hand_model or args.hand,
+            layout=args.layout,
+            sensor_layout=sensor,
+            cameras=[c for text in args.camera for c in _camera_arg(text)] if args.camera else [CameraConfig()],
+            vision=VisionConfig(num_points=args.points),
+            device=args.device,
+            workers=args.workers,
+            resume=args.resume,
+            overwrite=args.overwrite,
+            zarr_format=args.zarr_format,
+            progress=not args.quiet,
+        )
+        summary = replay(cfg)
+    except ReplayError as exc:
+        raise UserError(str(exc)) from None
+    print(summary.format())
+    return 0
+
+
+def run_inspect(args) -> int:
+    from fbi_data.dataset.format import DatasetError
+    from fbi_data.inspect import draw_frame, format_summary
+
+    try:
+        print(format_summary(args.dataset))
+        if args.png:
+            path, frame = draw_frame(args.dataset, args.episode, args.frame, args.png)
+            print(f"wrote {path} (episode {args.episode}, frame {frame})")
+    except DatasetError as exc:
+        raise UserError(str(exc)) from None
+    return 0

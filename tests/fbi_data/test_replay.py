@@ -1,0 +1,222 @@
+"""End-to-end replay: real rollout -> FK -> Warp contact -> ray-cast clouds -> Zarr store."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+import zarr
+
+from fbi_data.cli import main as cli_main
+from fbi_data.dataset import open_dataset
+from fbi_data.replay import ReplayError
+from fbi_data.sim.rollout import RolloutConfig, rollout
+from fbi_data.transforms import quat_to_matrix
+
+#: a small camera and cloud so the suite stays fast; the defaults are exercised by benchmarks
+CAMERA = json.dumps({"width": 160, "height": 144, "fx": 126.0, "fy": 126.0, "cx": 80.0, "cy": 72.0})
+POINTS = "256"
+
+
+def _replay_args(traj, out, *extra):
+    return ["replay", "--traj", str(traj), "--out", str(out), "--camera", CAMERA, "--points", POINTS, "--quiet", *extra]
+
+
+@pytest.fixture(scope="module")
+def small_traj(tmp_path_factory):
+    path = tmp_path_factory.mktemp("traj") / "small.h5"
+    rollout(RolloutConfig(object="cube", episodes=3, steps=16, seed=7), path, progress=False)
+    return path
+
+
+@pytest.fixture(scope="module")
+def reference_store(small_traj, tmp_path_factory):
+    out = tmp_path_factory.mktemp("store") / "ref.zarr"
+    assert cli_main(_replay_args(small_traj, out)) == 0
+    return out
+
+
+def test_store_has_every_key_with_documented_shapes(reference_store, small_traj):
+    ds = open_dataset(reference_store)
+    assert ds.complete and ds.num_episodes == 3 and ds.num_frames == 48
+    np.testing.assert_array_equal(ds.episode_ends, [16, 32, 48])
+    T = 48
+    expect = {
+        "point_cloud": ((T, 256, 3), np.float32),
+        "point_segment": ((T, 256), np.int16),
+        "point_flow": ((T, 256, 3), np.float32),
+        "keypoints": ((T, 456, 3), np.float32),
+        "tactile": ((T, 456), np.uint8),
+        "tactile_force": ((T, 456), np.float32),
+        "tactile_link": ((T, 24), np.uint8),
+        "sensor": ((T, 148), np.float32),
+        "state": ((T, 24), np.float32),
+        "action": ((T, 20), np.float32),
+        "goal_point_cloud": ((T, 256, 3), np.float32),
+        "object_pose": ((T, 7), np.float32),
+    }
+    for key, (shape, dtype) in expect.items():
+        arr = ds.get(key)
+        assert arr.shape == shape and arr.dtype == dtype, key
+    a = ds.attrs
+    assert a["layout_name"] == "shadow_456" and len(a["layout_hash"]) == 64
+    assert a["sensor_layout_name"] == "shadow_sensor_148"
+    assert a["source_file"].endswith("small.h5") and len(a["source_sha256"]) == 64
+    assert len(a["link_names"]) == 24 and len(a["keypoint_link"]) == 456
+    assert a["contact"]["binary_threshold"] == pytest.approx(0.1)
+
+
+def test_store_is_zarr_format_2_with_dp3_chunks_and_blosc(reference_store):
+    g = zarr.open_group(str(reference_store), mode="r")
+    assert g.metadata.zarr_format == 2
+    arr = g["data/point_cloud"]
+    assert arr.chunks[0] == 100 or arr.chunks[0] >= arr.shape[0]
+    comp = arr.metadata.compressor
+    assert comp.codec_id == "blosc" and comp.cname == "zstd" and comp.clevel == 3
+    assert g["meta/episode_ends"].dtype == np.int64
+
+
+def test_contact_labels_are_real_and_consistent(reference_store):
+    ds = open_dataset(reference_store)
+    tact, force = ds.get("tactile"), ds.get("tactile_force")
+    assert tact.any(), "a cube resting on the palm must touch some keypoints"
+    np.testing.assert_array_equal(tact.astype(bool), force > 0.1)
+    assert np.all(np.isfinite(force)) and force.min() >= 0
+    # the link-wise reading is the OR of the link's keypoints
+    link_of = np.asarray(ds.attrs["keypoint_link"])
+    link = ds.get("tactile_link").astype(bool)
+    for li in np.unique(link_of):
+        np.testing.assert_array_equal(link[:, li], tact[:, link_of == li].any(axis=1))
+    sensor = ds.get("sensor")
+    assert sensor.min() >= 0 and sensor.max() <= 5.0
+    np.testing.assert_allclose(sensor / 0.1, np.round(sensor / 0.1), atol=1e-3)  # 0.1 N resolution
+
+
+def test_point_flow_follows_the_object_exactly(reference_store):
+    ds = open_dataset(reference_store)
+    ep = ds.episode(0)
+    pose = ep["object_pose"].astype(np.float64)
+    for t in range(len(pose) - 1):
+        sel = ep["point_segment"][t] == 0
+        if not sel.any():
+            continue
+        p = ep["point_cloud"][t][sel].astype(np.float64)
+        body = (p - pose[t, :3]) @ quat_to_matrix(pose[t, 3:])  # into the object frame
+        nxt = body @ quat_to_matrix(pose[t + 1, 3:]).T + pose[t + 1, :3]
+        np.testing.assert_allclose(p + ep["point_flow"][t][sel], nxt, atol=2e-5)
+    np.testing.assert_array_equal(ep["point_flow"][-1], 0)
+    assert (ep["point_segment"] > 0).any() and (ep["point_segment"] == 0).any()
+
+
+def test_goal_cloud_is_the_object_at_the_goal_pose(reference_store, small_traj):
+    ds = open_dataset(reference_store)
+    with h5py.File(small_traj) as f:
+        goal = f["data/episode_00000/goal_pose"][()]
+    g = ds.episode(0)["goal_point_cloud"][0].astype(np.float64)
+    local = (g - goal[:3]) @ quat_to_matrix(goal[3:])
+    assert np.abs(local).max() <= 0.025 + 1e-5  # on the 5 cm cube around the goal
+    assert np.abs(local).max(axis=1).min() > 0.025 - 1e-4  # every point on the surface
+
+
+def test_rerun_refuses_then_overwrite_replaces(reference_store, small_traj, tmp_path, capsys):
+    out = tmp_path / "again.zarr"
+    assert cli_main(_replay_args(small_traj, out)) == 0
+    assert cli_main(_replay_args(small_traj, out)) == 1
+    assert "already exists" in capsys.readouterr().err
+    assert cli_main(_replay_args(small_traj, out, "--overwrite")) == 0
+    assert open_dataset(out).complete
+
+
+def _arrays(path):
+    ds = open_dataset(path)
+    return {k: ds.get(k) for k in ds.keys}, ds.episode_ends
+
+
+def test_killed_replay_resumes_without_loss(reference_store, small_traj, tmp_path):
+    out = tmp_path / "killed.zarr"
+    cmd = [sys.executable, "-m", "fbi_data.cli", *_replay_args(small_traj, out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    ends = []
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            ends = zarr.open_group(str(out), mode="r")["meta/episode_ends"][:]
+        except Exception:  # store not created yet
+            ends = []
+        if len(ends) >= 1:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, "replay finished before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    ds = open_dataset(out)
+    assert not ds.complete and 1 <= ds.num_episodes < 3
+    # a rerun without --resume refuses and changes nothing
+    assert subprocess.run(cmd, capture_output=True).returncode == 1
+    assert cli_main(_replay_args(small_traj, out, "--resume")) == 0
+    got, got_ends = _arrays(out)
+    want, want_ends = _arrays(reference_store)
+    np.testing.assert_array_equal(got_ends, want_ends)
+    for key in want:
+        np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+    assert open_dataset(out).complete
+
+
+def test_two_workers_write_the_same_dataset(reference_store, small_traj, tmp_path):
+    out = tmp_path / "workers.zarr"
+    assert cli_main(_replay_args(small_traj, out, "--workers", "2")) == 0
+    got, _ = _arrays(out)
+    want, _ = _arrays(reference_store)
+    for key in want:
+        np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+
+
+def _broken_copy(src, dst, fn):
+    dst.write_bytes(src.read_bytes())
+    with h5py.File(dst, "a") as f:
+        fn(f)
+    return dst
+
+
+@pytest.mark.parametrize(
+    "mutation,needle",
+    [
+        (lambda f: f["data/episode_00001"].attrs.__setitem__("object", "unicorn"), ["episode_00001", "object"]),
+        (lambda f: f["data/episode_00002/hand_qpos"].__setitem__((3, 1), np.inf), ["episode_00002", "hand_qpos"]),
+        (
+            lambda f: f.attrs.__setitem__(
+                "joint_names", np.array([n.replace("FFJ3", "QQJ3") for n in f.attrs["joint_names"]], dtype=h5py.string_dtype())
+            ),
+            ["joint_names", "QQJ3"],
+        ),
+    ],
+)
+def test_bad_input_fails_before_any_work(small_traj, tmp_path, capsys, mutation, needle):
+    bad = _broken_copy(small_traj, tmp_path / "bad.h5", mutation)
+    out = tmp_path / "never.zarr"
+    assert cli_main(_replay_args(bad, out)) == 1
+    err = capsys.readouterr().err
+    assert "bad.h5" in err and all(n in err for n in needle), err
+    assert "Traceback" not in err
+    assert not out.exists()
+
+
+def test_layout_for_another_hand_is_refused(small_traj, tmp_path):
+    from fbi_data.replay import ReplayConfig, plan
+
+    with pytest.raises(ReplayError, match="allegro|another hand|is for hand"):
+        plan(ReplayConfig(traj=small_traj, out=tmp_path / "x.zarr", layout="allegro_368"))
+
+
+def test_inspect_prints_summary_and_draws_a_frame(reference_store, tmp_path, capsys):
+    png = tmp_path / "frame.png"
+    assert cli_main(["inspect", str(reference_store), "--episode", "1", "--png", str(png)]) == 0
+    out = capsys.readouterr().out
+    assert "complete" in out and "episodes: 3" in out and "tactile" in out
+    assert png.stat().st_size > 20_000
