@@ -55,4 +55,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Re-import so that exception classes are those of fbi_data.cli, not of __main__.
+    from fbi_data.cli import main as _main
+
+    sys.exit(_main())

@@ -10,7 +10,6 @@ COMMAND_MODULES = (
     "fbi_data.sim.cli",  # rollout
     "fbi_data.replay_cli",  # replay, inspect
     "fbi_data.layouts.cli",  # layout
-    "fbi_data.objects.cli",  # objects
 )
 
 

@@ -5,8 +5,7 @@ from __future__ import annotations
 import json
 import time
 
-from fbi_data.sim.rollout import RolloutConfig, rollout
-from fbi_data.trajectory.validate import validate_file
+from fbi_data.sim.config import RolloutConfig
 
 
 def register(sub) -> None:
@@ -43,6 +42,9 @@ def run(args) -> int:
         control_hz=args.control_hz,
         table=not args.no_table,
     )
+    from fbi_data.sim.rollout import rollout
+    from fbi_data.trajectory.validate import validate_file
+
     t0 = time.perf_counter()
     summary = rollout(cfg, args.out, progress=not args.quiet)
     summary["seconds"] = time.perf_counter() - t0
