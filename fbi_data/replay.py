@@ -41,7 +41,7 @@ from fbi_data.vision import CameraConfig, SceneMeshes, VisionConfig, render_poin
 from fbi_data.vision.scene import SEGMENT_OBJECT, SEGMENT_STATIC
 
 #: default dense and sensor layouts per registry hand
-DEFAULT_LAYOUTS = {"shadow": "shadow_456", "allegro": "allegro_368", "mano": "mano_778"}
+DEFAULT_LAYOUTS = {"shadow": "shadow_456", "allegro": "allegro_558", "mano": "mano_468"}
 DEFAULT_SENSOR_LAYOUTS = {"shadow": "shadow_sensor_148"}
 #: half thickness of the box standing in for the table plane in contact queries (m)
 TABLE_HALF_THICKNESS = 0.05

@@ -125,7 +125,7 @@ def geom_trimesh(m: mujoco.MjModel, g: int) -> trimesh.Trimesh | None:
         fa, fn = m.mesh_faceadr[mid], m.mesh_facenum[mid]
         mesh = trimesh.Trimesh(m.mesh_vert[va : va + vn].copy(), m.mesh_face[fa : fa + fn].copy(), process=False)
     elif gtype == mujoco.mjtGeom.mjGEOM_CAPSULE:
-        mesh = trimesh.creation.capsule(height=2 * size[1], radius=size[0], count=[24, 12])
+        mesh = trimesh.creation.capsule(height=2 * size[1], radius=size[0], count=[48, 24])  # inner error < 0.03 mm
     elif gtype == mujoco.mjtGeom.mjGEOM_BOX:
         mesh = trimesh.creation.box(extents=2 * size[:3])
     elif gtype == mujoco.mjtGeom.mjGEOM_SPHERE:

@@ -211,7 +211,7 @@ def test_layout_for_another_hand_is_refused(small_traj, tmp_path):
     from fbi_data.replay import ReplayConfig, plan
 
     with pytest.raises(ReplayError, match="allegro|another hand|is for hand"):
-        plan(ReplayConfig(traj=small_traj, out=tmp_path / "x.zarr", layout="allegro_368"))
+        plan(ReplayConfig(traj=small_traj, out=tmp_path / "x.zarr", layout="allegro_558"))
 
 
 def test_inspect_prints_summary_and_draws_a_frame(reference_store, tmp_path, capsys):

@@ -1,0 +1,268 @@
+"""Dense contact at every hand keypoint against posed object meshes: the public entry point.
+
+``compute`` validates inputs, then runs :class:`ContactEngine` over frames in batches of
+``cfg.batch_frames``: each batch is one kernel launch over (frames, keypoints), with device
+buffers allocated once for the batch size and reused for every batch.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from fbi_data.contact.config import ContactConfig
+from fbi_data.contact.kernels import contact_kernel
+from fbi_data.contact.meshes import ContactMeshes
+from fbi_data.transforms import quat_to_matrix
+
+
+@dataclass
+class ContactResult:
+    """Per-frame, per-keypoint contact readings (T frames, K keypoints, L links).
+
+    Keypoints with no object surface within ``cfg.query_distance`` have ``object_id == -1``,
+    ``distance == +inf``, zero closest point, normal, force and slip.
+    """
+
+    distance: np.ndarray
+    """(T, K) float32 m: signed distance to the nearest object surface, negative inside."""
+    closest_point: np.ndarray
+    """(T, K, 3) float32 m: closest object surface point, world frame."""
+    contact_normal: np.ndarray
+    """(T, K, 3) float32: unit outward object normal at the closest point (from object towards an outside keypoint), world."""
+    object_id: np.ndarray
+    """(T, K) int32: index of the nearest object in ``meshes`` (-1: none within the query distance)."""
+    face: np.ndarray
+    """(T, K) int32: triangle of that object holding the closest point (-1: none)."""
+    force: np.ndarray
+    """(T, K) float32 N: barrier force of the keypoint's taxel, angle-gated."""
+    slip_speed: np.ndarray
+    """(T, K) float32 m/s: tangential speed of the keypoint relative to the object's surface point."""
+    binary: np.ndarray
+    """(T, K) uint8: force > ``cfg.binary_threshold``."""
+    link_binary: np.ndarray
+    """(T, L) uint8: any keypoint of the link is in binary contact."""
+    link_force: np.ndarray
+    """(T, L) float32 N: sum of the link's keypoint forces."""
+    contacts: np.ndarray
+    """(N, 2) int64: (frame, keypoint) of every binary contact, sorted; complete unless ``overflow``."""
+    overflow: bool
+    """True when some batch had more binary contacts than its capacity (``cfg.contact_capacity``; ``contacts`` is then incomplete)."""
+    contacts_dropped: int
+    """Number of binary contacts missing from ``contacts`` because of overflow (dense arrays are complete)."""
+
+
+class _Staged:
+    """A device array plus a host view of it (the array itself on CPU, a pinned mirror on CUDA)."""
+
+    def __init__(self, shape: tuple[int, ...], dtype, device: wp.Device):
+        self.dev = wp.empty(shape, dtype=dtype, device=device)  # every launch overwrites (or zeroes) what it reads
+        self.host = self.dev if device.is_cpu else wp.empty(shape, dtype=dtype, device="cpu", pinned=True)
+        self.np = self.host.numpy()  # a view: writes go to the host array
+
+    def upload(self) -> None:
+        if self.host is not self.dev:
+            wp.copy(self.dev, self.host)
+
+    def download(self) -> None:
+        if self.host is not self.dev:
+            wp.copy(self.host, self.dev)
+
+
+class ContactEngine:
+    """Buffers for ``batch_frames`` frames of K keypoints against ``meshes``, and the launch.
+
+    Use :func:`compute`; this class is public so that benchmarks can time :meth:`launch` alone.
+    """
+
+    def __init__(
+        self,
+        meshes: ContactMeshes,
+        cfg: ContactConfig,
+        num_keypoints: int,
+        kp_link: np.ndarray,
+        num_links: int,
+        kp_area: np.ndarray,
+        batch_frames: int,
+        device: str,
+    ):
+        self.device = wp.get_device(device)
+        if str(self.device) != meshes.device:
+            raise ValueError(f"compute: device {self.device} differs from the meshes' device {meshes.device}")
+        self.meshes, self.cfg = meshes, cfg
+        B, K, M, L = batch_frames, num_keypoints, meshes.num_objects, num_links
+        self.batch_frames, self.num_keypoints, self.num_links = B, K, L
+        dev = self.device
+        self.kp_link = wp.array(kp_link.astype(np.int32), dtype=wp.int32, device=dev)
+        self.kp_area = wp.array(kp_area.astype(np.float64), dtype=wp.float64, device=dev)
+        self.kp = _Staged((B + 1, K), wp.vec3d, dev)
+        self.kpn = _Staged((B, K), wp.vec3d, dev)
+        self.rot = _Staged((B + 1, M), wp.mat33d, dev)
+        self.pos = _Staged((B + 1, M), wp.vec3d, dev)
+        self.outputs = {
+            "distance": _Staged((B, K), wp.float32, dev),
+            "closest_point": _Staged((B, K), wp.vec3, dev),
+            "contact_normal": _Staged((B, K), wp.vec3, dev),
+            "object_id": _Staged((B, K), wp.int32, dev),
+            "face": _Staged((B, K), wp.int32, dev),
+            "force": _Staged((B, K), wp.float32, dev),
+            "slip_speed": _Staged((B, K), wp.float32, dev),
+            "binary": _Staged((B, K), wp.uint8, dev),
+            "link_binary": _Staged((B, L), wp.uint8, dev),
+            "link_force": _Staged((B, L), wp.float32, dev),
+        }
+        self.contact_capacity = B * K if cfg.contact_capacity is None else cfg.contact_capacity
+        self.contacts = _Staged((self.contact_capacity,), wp.vec2i, dev)
+        self.count = _Staged((1,), wp.int32, dev)
+        self.kernel = contact_kernel(cfg.angular_weighting, cfg.sign_method == "winding")
+
+    def stage(self, kp: np.ndarray, kpn: np.ndarray, rot: np.ndarray, pos: np.ndarray) -> int:
+        """Copy one batch to the device: ``kp (n+1, K, 3)``, ``kpn (n, K, 3)``, ``rot (n+1, M, 3, 3)``, ``pos (n+1, M, 3)``; row 0 of the n+1 arrays is the previous frame."""
+        n = len(kpn)
+        self.kp.np[: n + 1] = kp
+        self.kpn.np[:n] = kpn
+        self.rot.np[: n + 1] = rot
+        self.pos.np[: n + 1] = pos
+        for staged in (self.kp, self.kpn, self.rot, self.pos):
+            staged.upload()
+        return n
+
+    def launch(self, n: int, dt: float, frame_offset: int) -> None:
+        """Run the kernel on the first ``n`` staged frames (frame indices reported from ``frame_offset``)."""
+        cfg, out = self.cfg, self.outputs
+        out["link_binary"].dev.zero_()
+        out["link_force"].dev.zero_()
+        self.count.dev.zero_()
+        m = self.meshes
+        wp.launch(
+            self.kernel,
+            dim=(n, self.num_keypoints),
+            inputs=[
+                m.mesh_ids, m.verts64, m.tris, m.pseudonormals, m.face_offset, self.kp_link, self.kp_area,
+                cfg.query_distance, cfg.winding_accuracy, cfg.d_hat, cfg.d_ext, cfg.kappa,
+                math.cos(cfg.max_angle), 1.0 / dt, cfg.binary_threshold, frame_offset, self.contact_capacity,
+                self.kp.dev, self.kpn.dev, self.rot.dev, self.pos.dev,
+            ],
+            outputs=[
+                out["distance"].dev, out["closest_point"].dev, out["contact_normal"].dev, out["object_id"].dev,
+                out["face"].dev, out["force"].dev, out["slip_speed"].dev, out["binary"].dev,
+                out["link_binary"].dev, out["link_force"].dev, self.contacts.dev, self.count.dev,
+            ],
+            device=self.device,
+        )
+
+    def fetch(self, n: int, result: dict[str, np.ndarray], start: int) -> tuple[np.ndarray, int]:
+        """Copy the first ``n`` frames of the outputs into ``result[name][start:start+n]``; returns (contacts, dropped)."""
+        for staged in (*self.outputs.values(), self.count):
+            staged.download()
+        wp.synchronize_device(self.device)  # device-to-host copies are asynchronous on CUDA
+        for name, staged in self.outputs.items():
+            result[name][start : start + n] = staged.np[:n]
+        count = int(self.count.np[0])
+        kept = min(count, self.contact_capacity)
+        if kept:
+            self.contacts.download()
+            wp.synchronize_device(self.device)
+        return self.contacts.np[:kept].astype(np.int64), count - kept
+
+
+def _validate(kp_world, kp_normal_world, obj_poses, meshes, kp_link, num_links, kp_area, dt, cfg):
+    kp_world = np.asarray(kp_world, dtype=np.float64)
+    kp_normal_world = np.asarray(kp_normal_world, dtype=np.float64)
+    obj_poses = np.asarray(obj_poses, dtype=np.float64)
+    if kp_world.ndim != 3 or kp_world.shape[2] != 3 or kp_world.shape[0] < 1 or kp_world.shape[1] < 1:
+        raise ValueError(f"compute: kp_world must be (T, K, 3) with T, K >= 1, got {kp_world.shape}")
+    T, K, _ = kp_world.shape
+    if kp_normal_world.shape != kp_world.shape:
+        raise ValueError(f"compute: kp_normal_world must be {kp_world.shape} like kp_world, got {kp_normal_world.shape}")
+    M = meshes.num_objects
+    if obj_poses.ndim == 2 and M == 1:
+        obj_poses = obj_poses[:, None, :]
+    if obj_poses.shape != (T, M, 7):
+        raise ValueError(f"compute: obj_poses must be (T, M, 7) = ({T}, {M}, 7), got {obj_poses.shape}")
+    for name, arr in (("kp_world", kp_world), ("kp_normal_world", kp_normal_world), ("obj_poses", obj_poses)):
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"compute: {name} contains non-finite values")
+    if kp_link is None:
+        kp_link = np.zeros(K, dtype=np.int32)
+        num_links = 1 if num_links is None else num_links
+    kp_link = np.asarray(kp_link)
+    if kp_link.shape != (K,) or not np.issubdtype(kp_link.dtype, np.integer):
+        raise ValueError(f"compute: kp_link must be an integer array of shape ({K},), got {kp_link.shape} {kp_link.dtype}")
+    if num_links is None:
+        num_links = int(kp_link.max()) + 1
+    if kp_link.min() < 0 or kp_link.max() >= num_links:
+        raise ValueError(f"compute: kp_link values must lie in 0..num_links-1 = 0..{num_links - 1}")
+    kp_area = np.full(K, cfg.default_area) if kp_area is None else np.asarray(kp_area, dtype=np.float64)
+    if kp_area.shape != (K,) or not np.all(kp_area > 0):
+        raise ValueError(f"compute: kp_area must be ({K},) with positive m^2 values, got {kp_area.shape}")
+    if not (dt > 0 and math.isfinite(dt)):
+        raise ValueError(f"compute: dt must be a positive time step in s, got {dt!r}")
+    return kp_world, kp_normal_world, obj_poses, kp_link, int(num_links), kp_area
+
+
+def compute(
+    kp_world: np.ndarray,
+    kp_normal_world: np.ndarray,
+    obj_poses: np.ndarray,
+    meshes: ContactMeshes,
+    cfg: ContactConfig | None = None,
+    kp_link: np.ndarray | None = None,
+    num_links: int | None = None,
+    kp_area: np.ndarray | None = None,
+    dt: float = 1.0 / 25.0,
+    device: str | None = None,
+) -> ContactResult:
+    """Contact readings at every keypoint and frame.
+
+    Args:
+        kp_world: (T, K, 3) m keypoint positions, world frame.
+        kp_normal_world: (T, K, 3) unit outward normals of the hand surface at the keypoints, world.
+        obj_poses: (T, M, 7) world poses ``[x, y, z, qw, qx, qy, qz]`` of the M objects in ``meshes``.
+        meshes: object meshes from :meth:`ContactMeshes.build`, on ``device``.
+        cfg: model parameters (defaults: :class:`ContactConfig`).
+        kp_link: (K,) int link index of each keypoint (default: all 0, one link).
+        num_links: L, number of links (default: ``kp_link.max() + 1``).
+        kp_area: (K,) m^2 taxel areas (default: ``cfg.default_area``).
+        dt: s between consecutive frames (``1 / control_hz``), for slip speed.
+        device: Warp device; defaults to the meshes' device.
+    """
+    cfg = ContactConfig() if cfg is None else cfg
+    kp_world, kp_normal_world, obj_poses, kp_link, num_links, kp_area = _validate(
+        kp_world, kp_normal_world, obj_poses, meshes, kp_link, num_links, kp_area, dt, cfg
+    )
+    T, K, _ = kp_world.shape
+    rot_all = quat_to_matrix(obj_poses[..., 3:7])
+    pos_all = obj_poses[..., :3]
+    B = min(cfg.batch_frames, T)
+    engine = ContactEngine(meshes, cfg, K, kp_link, num_links, kp_area, B, device or meshes.device)
+
+    result = {
+        "distance": np.empty((T, K), np.float32),
+        "closest_point": np.empty((T, K, 3), np.float32),
+        "contact_normal": np.empty((T, K, 3), np.float32),
+        "object_id": np.empty((T, K), np.int32),
+        "face": np.empty((T, K), np.int32),
+        "force": np.empty((T, K), np.float32),
+        "slip_speed": np.empty((T, K), np.float32),
+        "binary": np.empty((T, K), np.uint8),
+        "link_binary": np.empty((T, num_links), np.uint8),
+        "link_force": np.empty((T, num_links), np.float32),
+    }
+    contacts, dropped = [], 0
+    for start in range(0, T, B):
+        stop = min(start + B, T)
+        # previous frame for slip; frame 0 pairs with frame 1 (the forward difference, same speed)
+        prev = start - 1 if start > 0 else min(1, T - 1)
+        rows = np.r_[prev, start:stop]
+        n = engine.stage(kp_world[rows], kp_normal_world[start:stop], rot_all[rows], pos_all[rows])
+        engine.launch(n, dt, start)
+        batch_contacts, batch_dropped = engine.fetch(n, result, start)
+        contacts.append(batch_contacts)
+        dropped += batch_dropped
+    contacts_all = np.concatenate(contacts) if contacts else np.zeros((0, 2), np.int64)
+    contacts_all = contacts_all[np.lexsort((contacts_all[:, 1], contacts_all[:, 0]))]
+    return ContactResult(**result, contacts=contacts_all, overflow=dropped > 0, contacts_dropped=dropped)

@@ -1,0 +1,197 @@
+"""Warp kernel of the dense-contact engine (private; the Python layer in ``engine.py`` launches it).
+
+One kernel per value of the compile-time flags, each in its own module so that it compiles once
+and is then loaded from Warp's kernel cache (no closure over runtime values).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import warp as wp
+
+from fbi_data.contact.barrier import barrier_gap_force_wp
+
+
+@wp.func
+def closest_point_triangle_wp(p: wp.vec3d, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d):
+    """Closest point to ``p`` on triangle ``abc`` in float64, and the feature holding it.
+
+    Ericson, Real-Time Collision Detection, 5.1.5. Feature: 0 interior, 1/2/3 vertex a/b/c,
+    4/5/6 edge ab/ac/bc (the index into the face's row of pseudonormals, see ``meshes.py``).
+    """
+    zero = wp.float64(0.0)
+    ab = b - a
+    ac = c - a
+    ap = p - a
+    d1 = wp.dot(ab, ap)
+    d2 = wp.dot(ac, ap)
+    if d1 <= zero and d2 <= zero:
+        return a, 1
+    bp = p - b
+    d3 = wp.dot(ab, bp)
+    d4 = wp.dot(ac, bp)
+    if d3 >= zero and d4 <= d3:
+        return b, 2
+    vc = d1 * d4 - d3 * d2
+    if vc <= zero and d1 >= zero and d3 <= zero:
+        return a + ab * (d1 / (d1 - d3)), 4
+    cp = p - c
+    d5 = wp.dot(ab, cp)
+    d6 = wp.dot(ac, cp)
+    if d6 >= zero and d5 <= d6:
+        return c, 3
+    vb = d5 * d2 - d1 * d6
+    if vb <= zero and d2 >= zero and d6 <= zero:
+        return a + ac * (d2 / (d2 - d6)), 5
+    va = d3 * d6 - d5 * d4
+    if va <= zero and (d4 - d3) >= zero and (d5 - d6) >= zero:
+        return b + (c - b) * ((d4 - d3) / ((d4 - d3) + (d5 - d6))), 6
+    denom = wp.float64(1.0) / (va + vb + vc)
+    return a + ab * (vb * denom) + ac * (vc * denom), 0
+
+
+@functools.cache
+def contact_kernel(angular_weighting: bool, winding_sign: bool) -> wp.Kernel:
+    """The per-(frame, keypoint) contact kernel, specialised on the angular weighting and the sign method.
+
+    ``winding_sign``: inside/outside from Warp's fast winding number (robust on imperfect meshes, about
+    4x slower on CPU); otherwise from the angle-weighted pseudonormal of the closest feature
+    (Baerentzen and Aanaes 2005; exact for closed, consistently wound meshes).
+    """
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def _contact(
+        # model
+        mesh_ids: wp.array(dtype=wp.uint64),
+        verts: wp.array(dtype=wp.vec3d),
+        tris: wp.array(dtype=wp.vec3i),
+        pseudonormals: wp.array2d(dtype=wp.vec3d),
+        face_offset: wp.array(dtype=wp.int32),
+        kp_link: wp.array(dtype=wp.int32),
+        kp_area: wp.array(dtype=wp.float64),
+        query_distance: wp.float32,
+        winding_accuracy: wp.float32,
+        d_hat: wp.float64,
+        d_ext: wp.float64,
+        kappa: wp.float64,
+        cos_max_angle: wp.float64,
+        inv_dt: wp.float64,
+        binary_threshold: wp.float64,
+        frame_offset: wp.int32,
+        contact_capacity: wp.int32,
+        # data in: row 0 of the (B + 1) arrays is the frame before the batch (for slip)
+        kp_in: wp.array2d(dtype=wp.vec3d),
+        kpn_in: wp.array2d(dtype=wp.vec3d),
+        rot_in: wp.array2d(dtype=wp.mat33d),
+        pos_in: wp.array2d(dtype=wp.vec3d),
+        # data out
+        distance_out: wp.array2d(dtype=wp.float32),
+        closest_out: wp.array2d(dtype=wp.vec3),
+        normal_out: wp.array2d(dtype=wp.vec3),
+        object_out: wp.array2d(dtype=wp.int32),
+        face_out: wp.array2d(dtype=wp.int32),
+        force_out: wp.array2d(dtype=wp.float32),
+        slip_out: wp.array2d(dtype=wp.float32),
+        binary_out: wp.array2d(dtype=wp.uint8),
+        link_binary_out: wp.array2d(dtype=wp.uint8),
+        link_force_out: wp.array2d(dtype=wp.float32),
+        contacts_out: wp.array(dtype=wp.vec2i),
+        count_out: wp.array(dtype=wp.int32),
+    ):
+        t, k = wp.tid()
+        p = kp_in[t + 1, k]
+
+        # nearest object surface within the query distance (culled by each BVH), refined in float64
+        best_d = wp.float64(1.0e30)
+        best_m = int(-1)  # noqa: UP018, RUF046 (a dynamic Warp variable, reassigned in the loop)
+        best_face = int(-1)  # noqa: UP018, RUF046
+        best_pl = wp.vec3d()
+        best_cp = wp.vec3d()
+        for m in range(mesh_ids.shape[0]):
+            pl = wp.transpose(rot_in[t + 1, m]) @ (p - pos_in[t + 1, m])
+            if wp.static(winding_sign):
+                q = wp.mesh_query_point_sign_winding_number(
+                    mesh_ids[m], wp.vec3(pl), query_distance, winding_accuracy, 0.5
+                )
+            else:
+                q = wp.mesh_query_point_no_sign(mesh_ids[m], wp.vec3(pl), query_distance)
+            if q.result:
+                face = face_offset[m] + q.face
+                tri = tris[face]
+                cp, feature = closest_point_triangle_wp(pl, verts[tri[0]], verts[tri[1]], verts[tri[2]])
+                d = wp.length(pl - cp)
+                if wp.static(winding_sign):
+                    if q.sign < 0.0:
+                        d = -d
+                else:
+                    if wp.dot(pl - cp, pseudonormals[face, feature]) < wp.float64(0.0):
+                        d = -d
+                if d < best_d:
+                    best_d = d
+                    best_m = m
+                    best_face = q.face
+                    best_pl = pl
+                    best_cp = cp
+
+        if best_m < 0:
+            distance_out[t, k] = wp.inf
+            closest_out[t, k] = wp.vec3()
+            normal_out[t, k] = wp.vec3()
+            object_out[t, k] = -1
+            face_out[t, k] = -1
+            force_out[t, k] = 0.0
+            slip_out[t, k] = 0.0
+            binary_out[t, k] = wp.uint8(0)
+            return
+
+        # outward object normal at the closest point: along the gap, or the face normal when touching
+        delta = best_pl - best_cp
+        gap = wp.length(delta)
+        n_local = wp.vec3d()
+        if gap > wp.float64(1.0e-12):
+            n_local = delta / gap
+            if best_d < wp.float64(0.0):
+                n_local = -n_local
+        else:
+            n_local = pseudonormals[face_offset[best_m] + best_face, 0]
+        rot = rot_in[t + 1, best_m]
+        pos = pos_in[t + 1, best_m]
+        n_world = rot @ n_local
+        cp_world = rot @ best_cp + pos
+
+        # only the contact-facing side of the hand senses
+        cos_angle = -wp.dot(kpn_in[t, k], n_world)
+        weight = wp.float64(0.0)
+        if cos_angle >= cos_max_angle:
+            if wp.static(angular_weighting):
+                weight = cos_angle
+            else:
+                weight = wp.float64(1.0)
+        force = kappa * kp_area[k] * barrier_gap_force_wp(best_d, d_hat, d_ext) * weight
+
+        # slip: keypoint velocity minus the velocity of the object's material point under it, tangential part
+        cp_prev = rot_in[t, best_m] @ best_cp + pos_in[t, best_m]
+        v_rel = ((p - kp_in[t, k]) - (cp_world - cp_prev)) * inv_dt
+        v_tan = v_rel - n_world * wp.dot(v_rel, n_world)
+
+        distance_out[t, k] = wp.float32(best_d)
+        closest_out[t, k] = wp.vec3(cp_world)
+        normal_out[t, k] = wp.vec3(n_world)
+        object_out[t, k] = best_m
+        face_out[t, k] = best_face
+        force_out[t, k] = wp.float32(force)
+        slip_out[t, k] = wp.float32(wp.length(v_tan))
+        if force > binary_threshold:
+            binary_out[t, k] = wp.uint8(1)
+            link = kp_link[k]
+            link_binary_out[t, link] = wp.uint8(1)  # every writer stores 1: a benign race
+            slot = wp.atomic_add(count_out, 0, 1)
+            if slot < contact_capacity:
+                contacts_out[slot] = wp.vec2i(t + frame_offset, k)
+        else:
+            binary_out[t, k] = wp.uint8(0)
+        if force > wp.float64(0.0):
+            wp.atomic_add(link_force_out, t, kp_link[k], wp.float32(force))
+
+    return _contact

@@ -1,0 +1,255 @@
+"""Keypoint layout files: the on-disk JSON format and the :class:`Layout` arrays replay uses.
+
+A layout file (``keypoint_layouts/<name>.json``, format described in ``docs/layouts.md``)::
+
+    {"format": "fbi-keypoint-layout", "version": 1, "name": ..., "hand": ...,
+     "units": {"length": "m", "area": "m^2"}, "min_spacing": m,
+     "regions": [{"id", "name", "link", "side", "u_axis", "v_axis", "u_range", "v_range"}],
+     "spec": {...generating spec...},
+     "keypoints": [{"id", "link", "pos", "normal", "area", "region", "uv"[, "face", "bary"]}],
+     "hash": "<sha256>"}
+
+``pos``/``normal`` are in the link (body) frame; ``uv`` are region-local 2D coordinates
+(m, origin at the region's lower-left corner). MANO keypoints carry ``face`` and ``bary``
+(barycentric coordinates on the MANO mesh) as well. The hash is the sha256 of the canonical
+JSON of ``{"hand", "keypoints"}`` and is what datasets record.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+FORMAT_NAME = "fbi-keypoint-layout"
+FORMAT_VERSION = 1
+#: positions are written rounded to this many decimals of a metre (0.1 um) so hashes are stable
+POS_DECIMALS = 7
+
+#: folder of the layouts shipped with the toolkit
+LAYOUT_DIR = Path(__file__).resolve().parents[2] / "keypoint_layouts"
+SPEC_DIR = LAYOUT_DIR / "specs"
+
+_KP_REQUIRED = ("id", "link", "pos", "normal", "area", "region", "uv")
+
+
+@dataclass
+class Layout:
+    """A keypoint layout as arrays (K keypoints on L links).
+
+    link_names: (L,) link (MuJoCo body / MANO joint) names; kp_link indexes it.
+    kp_link: (K,) int64 link index per keypoint.
+    kp_pos_link: (K, 3) m, keypoint position in its link frame.
+    kp_normal_link: (K, 3) unit outward surface normal in the link frame.
+    kp_area: (K,) m^2, surface area the keypoint stands for (taxel area).
+    kp_region: (K,) int64 region id (see ``regions``).
+    kp_uv: (K, 2) m, region-local coordinates, origin at the region's lower-left corner.
+    kp_id: (K,) int64 keypoint ids (unique; file order is the array order).
+    kp_face: (K,) int64 MANO face id, -1 for rigid-link hands.
+    kp_bary: (K, 3) barycentric coordinates on ``kp_face`` (zeros when kp_face is -1).
+    """
+
+    name: str
+    hand: str
+    link_names: list[str]
+    kp_link: np.ndarray
+    kp_pos_link: np.ndarray
+    kp_normal_link: np.ndarray
+    kp_area: np.ndarray
+    kp_region: np.ndarray
+    kp_uv: np.ndarray
+    kp_id: np.ndarray
+    kp_face: np.ndarray
+    kp_bary: np.ndarray
+    regions: list[dict] = field(default_factory=list)
+    min_spacing: float = 0.0
+    spec: dict = field(default_factory=dict)
+    path: Path | None = None
+
+    @property
+    def num_keypoints(self) -> int:
+        return len(self.kp_id)
+
+    @property
+    def hash(self) -> str:
+        """sha256 of the canonical JSON of hand + keypoints; identifies the layout in datasets."""
+        return layout_hash(self.hand, self.keypoint_records())
+
+    def keypoint_records(self) -> list[dict]:
+        """Keypoints as the JSON records of the file format (rounded as written)."""
+        recs = []
+        for i in range(self.num_keypoints):
+            rec = {
+                "id": int(self.kp_id[i]),
+                "link": self.link_names[int(self.kp_link[i])],
+                "pos": _round(self.kp_pos_link[i]),
+                "normal": _round(self.kp_normal_link[i]),
+                "area": float(np.format_float_scientific(self.kp_area[i], precision=6)),
+                "region": int(self.kp_region[i]),
+                "uv": _round(self.kp_uv[i]),
+            }
+            if self.kp_face[i] >= 0:
+                rec["face"] = int(self.kp_face[i])
+                rec["bary"] = [round(float(b), POS_DECIMALS) for b in self.kp_bary[i]]
+            recs.append(rec)
+        return recs
+
+    def to_json(self) -> dict:
+        kps = self.keypoint_records()
+        return {
+            "format": FORMAT_NAME,
+            "version": FORMAT_VERSION,
+            "name": self.name,
+            "hand": self.hand,
+            "units": {"length": "m", "area": "m^2"},
+            "min_spacing": self.min_spacing,
+            "num_keypoints": len(kps),
+            "regions": self.regions,
+            "spec": self.spec,
+            "keypoints": kps,
+            "hash": layout_hash(self.hand, kps),
+        }
+
+    def save(self, path: str | Path) -> Path:
+        """Write the layout file (one keypoint per line, so diffs stay reviewable)."""
+        path = Path(path)
+        doc = self.to_json()
+        kps = doc.pop("keypoints")
+        head = json.dumps(doc, indent=1)
+        lines = ",\n".join("  " + json.dumps(k, separators=(", ", ": ")) for k in kps)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(head[:-2] + ',\n "keypoints": [\n' + lines + "\n ]\n}\n")
+        tmp.replace(path)  # atomic: readers never see a half-written file
+        self.path = path
+        return path
+
+    def region_name(self, region_id: int) -> str:
+        for r in self.regions:
+            if r["id"] == region_id:
+                return r.get("name", str(region_id))
+        return str(region_id)
+
+
+def _round(v) -> list[float]:
+    return [round(float(x), POS_DECIMALS) for x in v]
+
+
+def canonical_json(obj) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+
+
+def layout_hash(hand: str, keypoints: list[dict]) -> str:
+    """sha256 hex digest of the canonical JSON of ``{"hand": hand, "keypoints": keypoints}``."""
+    return hashlib.sha256(canonical_json({"hand": hand, "keypoints": keypoints}).encode()).hexdigest()
+
+
+def list_layouts() -> list[str]:
+    """Names of the layouts shipped in ``keypoint_layouts/``."""
+    return sorted(p.stem for p in LAYOUT_DIR.glob("*.json"))
+
+
+def resolve_layout_path(name_or_path: str | Path) -> Path:
+    """A shipped layout name (``shadow_456``) or a path to a layout file."""
+    p = Path(name_or_path)
+    if p.suffix == ".json" and p.exists():
+        return p
+    shipped = LAYOUT_DIR / f"{name_or_path}.json"
+    if shipped.exists():
+        return shipped
+    if p.suffix == ".json":
+        raise FileNotFoundError(f"{p}: layout file not found")
+    raise KeyError(f"unknown layout {str(name_or_path)!r}; shipped layouts: {', '.join(list_layouts())}")
+
+
+def load_layout(name_or_path: str | Path, check_hash: bool = True) -> Layout:
+    """Load a layout by shipped name or file path into arrays; raises ValueError naming the file/field."""
+    path = resolve_layout_path(name_or_path)
+    try:
+        doc = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    layout = layout_from_json(doc, source=str(path))
+    layout.path = path
+    if check_hash and doc.get("hash") and doc["hash"] != layout.hash:
+        raise ValueError(f"{path}: field 'hash' does not match the keypoints (file edited by hand? run validate)")
+    return layout
+
+
+def layout_from_json(doc: dict, source: str = "<layout>") -> Layout:
+    """Parse and schema-check a layout document (see module docstring)."""
+    if not isinstance(doc, dict):
+        raise ValueError(f"{source}: top level must be an object")
+    if doc.get("format") != FORMAT_NAME:
+        raise ValueError(f"{source}: field 'format' must be {FORMAT_NAME!r}, got {doc.get('format')!r}")
+    if doc.get("version") != FORMAT_VERSION:
+        raise ValueError(f"{source}: field 'version' {doc.get('version')!r} is not supported (reader knows {FORMAT_VERSION})")
+    for key in ("name", "hand", "keypoints"):
+        if key not in doc:
+            raise ValueError(f"{source}: missing field {key!r}")
+    units = doc.get("units", {"length": "m", "area": "m^2"})
+    if units.get("length") != "m" or units.get("area") != "m^2":
+        raise ValueError(f"{source}: field 'units' must be {{'length': 'm', 'area': 'm^2'}}, got {units}")
+    kps = doc["keypoints"]
+    if not isinstance(kps, list) or not kps:
+        raise ValueError(f"{source}: field 'keypoints' must be a non-empty list")
+    link_names: list[str] = []
+    link_index: dict[str, int] = {}
+    cols: dict[str, list] = {k: [] for k in ("link", "pos", "normal", "area", "region", "uv", "id", "face", "bary")}
+    for i, kp in enumerate(kps):
+        where = f"{source}: keypoints[{i}]"
+        if not isinstance(kp, dict):
+            raise ValueError(f"{where} must be an object")
+        missing = [k for k in _KP_REQUIRED if k not in kp]
+        if missing:
+            raise ValueError(f"{where} misses field(s) {', '.join(missing)}")
+        for key, n in (("pos", 3), ("normal", 3), ("uv", 2)):
+            v = kp[key]
+            if not (isinstance(v, list) and len(v) == n and all(isinstance(x, (int, float)) for x in v)):
+                raise ValueError(f"{where}.{key} must be a list of {n} numbers, got {v!r}")
+        if not isinstance(kp["area"], (int, float)) or not kp["area"] > 0:
+            raise ValueError(f"{where}.area must be a positive number (m^2), got {kp['area']!r}")
+        for key in ("id", "region"):
+            if not isinstance(kp[key], int) or isinstance(kp[key], bool):
+                raise ValueError(f"{where}.{key} must be an integer, got {kp[key]!r}")
+        if not isinstance(kp["link"], str):
+            raise ValueError(f"{where}.link must be a string")
+        if kp["link"] not in link_index:
+            link_index[kp["link"]] = len(link_names)
+            link_names.append(kp["link"])
+        face = kp.get("face", -1)
+        bary = kp.get("bary", [0.0, 0.0, 0.0])
+        if "face" in kp and not (isinstance(bary, list) and len(bary) == 3 and abs(sum(bary) - 1.0) < 1e-5):
+            raise ValueError(f"{where}.bary must be 3 barycentric coordinates summing to 1, got {bary!r}")
+        cols["link"].append(link_index[kp["link"]])
+        for key in ("pos", "normal", "area", "region", "uv", "id"):
+            cols[key].append(kp[key])
+        cols["face"].append(face)
+        cols["bary"].append(bary)
+    ids = np.asarray(cols["id"], dtype=np.int64)
+    uniq, counts = np.unique(ids, return_counts=True)
+    if np.any(counts > 1):
+        raise ValueError(f"{source}: duplicate keypoint id(s) {uniq[counts > 1][:10].tolist()}")
+    normals = np.asarray(cols["normal"], dtype=np.float64)
+    bad = np.flatnonzero(np.abs(np.linalg.norm(normals, axis=1) - 1.0) > 1e-4)
+    if len(bad):
+        raise ValueError(f"{source}: keypoints[{int(bad[0])}].normal is not a unit vector")
+    return Layout(
+        name=str(doc["name"]),
+        hand=str(doc["hand"]),
+        link_names=link_names,
+        kp_link=np.asarray(cols["link"], dtype=np.int64),
+        kp_pos_link=np.asarray(cols["pos"], dtype=np.float64),
+        kp_normal_link=normals,
+        kp_area=np.asarray(cols["area"], dtype=np.float64),
+        kp_region=np.asarray(cols["region"], dtype=np.int64),
+        kp_uv=np.asarray(cols["uv"], dtype=np.float64),
+        kp_id=ids,
+        kp_face=np.asarray(cols["face"], dtype=np.int64),
+        kp_bary=np.asarray(cols["bary"], dtype=np.float64),
+        regions=list(doc.get("regions", [])),
+        min_spacing=float(doc.get("min_spacing", 0.0)),
+        spec=dict(doc.get("spec", {})),
+    )

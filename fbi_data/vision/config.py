@@ -1,0 +1,176 @@
+"""Typed configs of the virtual depth camera(s) and of the point-cloud stage.
+
+Camera axes follow OpenCV: x right, y down, z forward (the viewing direction).
+A camera pose is the camera frame expressed in the world frame (camera-to-world),
+in the toolkit's pose convention ``[x, y, z, qw, qx, qy, qz]``.
+
+Default intrinsics model an Azure Kinect depth camera. In NFOV unbinned mode it
+streams 640 x 576 px; per-unit factory calibrations report fx ~= fy ~= 504 px with
+the principal point near the image centre (320, 288). The real lens has strong
+radial distortion (that is how its datasheet reaches 75 x 65 deg); we model an
+ideal pinhole with these intrinsics, so the simulated field of view is
+2 atan(320 / 504) = 64.8 deg by 2 atan(288 / 504) = 59.5 deg. The default
+``CameraConfig()`` is the 2 x 2 binned NFOV mode (320 x 288 px, fx = fy = 252,
+cx = 160, cy = 144, range 0.5 to 5.46 m), a real Kinect mode and 4x fewer rays;
+``CameraConfig.azure_kinect_nfov_unbinned()`` gives the full 640 x 576 mode
+(range 0.5 to 3.86 m).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from fbi_data.transforms import matrix_to_pose, quat_normalize
+
+#: Default view: about 0.7 m from a point just above the Shadow palm in the
+#: gymnasium-robotics ``HandManipulate*`` world (hand mount at (1, 1.25, 0.15),
+#: palm facing +z), looking down from the fingertip side.
+DEFAULT_CAMERA_POSITION = (1.0, 0.55, 0.8)
+DEFAULT_CAMERA_TARGET = (1.0, 0.9, 0.2)
+
+
+def _vec3(value, name: str) -> tuple[float, float, float]:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"CameraConfig.{name}: expected 3 finite numbers, got {value!r}")
+    return tuple(float(x) for x in arr)
+
+
+@dataclass
+class CameraConfig:
+    """One pinhole depth camera.
+
+    width, height: image size (px). fx, fy, cx, cy: intrinsics (px); pixel (u, v)
+        has its centre at integer coordinates (OpenCV), ray = ((u-cx)/fx, (v-cy)/fy, 1).
+    position, look_at, up: world pose of the camera (m) when ``pose`` is None.
+    pose: camera-to-world pose (7,) ``[x, y, z, qw, qx, qy, qz]``, OpenCV axes;
+        overrides position / look_at / up.
+    near, far: valid z-depth range (m); surfaces nearer than ``near`` give no
+        point (as a ToF camera reports an invalid pixel), they do not see through.
+    depth_noise_std: std of Gaussian noise added to each z-depth (m), 0 = exact.
+    """
+
+    width: int = 320
+    height: int = 288
+    fx: float = 252.0
+    fy: float = 252.0
+    cx: float = 160.0
+    cy: float = 144.0
+    position: tuple[float, float, float] = DEFAULT_CAMERA_POSITION
+    look_at: tuple[float, float, float] = DEFAULT_CAMERA_TARGET
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    pose: tuple[float, ...] | None = None
+    near: float = 0.5
+    far: float = 5.46
+    depth_noise_std: float = 0.0
+    name: str = "kinect_nfov_binned"
+
+    def __post_init__(self):
+        for key in ("width", "height"):
+            if int(getattr(self, key)) <= 0:
+                raise ValueError(f"CameraConfig.{key}: must be a positive pixel count, got {getattr(self, key)}")
+            setattr(self, key, int(getattr(self, key)))
+        for key in ("fx", "fy"):
+            if not float(getattr(self, key)) > 0:
+                raise ValueError(f"CameraConfig.{key}: focal length must be > 0 px, got {getattr(self, key)}")
+        if not 0 <= self.near < self.far:
+            raise ValueError(f"CameraConfig.near/far: need 0 <= near < far, got near={self.near}, far={self.far}")
+        if self.depth_noise_std < 0:
+            raise ValueError(f"CameraConfig.depth_noise_std: must be >= 0 m, got {self.depth_noise_std}")
+        self.position = _vec3(self.position, "position")
+        self.look_at = _vec3(self.look_at, "look_at")
+        self.up = _vec3(self.up, "up")
+        if self.pose is not None:
+            pose = np.asarray(self.pose, dtype=np.float64)
+            if pose.shape != (7,) or not np.all(np.isfinite(pose)) or np.linalg.norm(pose[3:]) == 0:
+                raise ValueError(f"CameraConfig.pose: expected (7,) [x,y,z,qw,qx,qy,qz], got {self.pose!r}")
+            pose[3:] = quat_normalize(pose[3:])
+            self.pose = tuple(float(x) for x in pose)
+        else:
+            forward = np.subtract(self.look_at, self.position)
+            if np.linalg.norm(forward) == 0:
+                raise ValueError("CameraConfig.look_at: must differ from position")
+            if np.linalg.norm(np.cross(forward, self.up)) < 1e-9 * np.linalg.norm(forward):
+                raise ValueError("CameraConfig.up: must not be parallel to the viewing direction")
+
+    @classmethod
+    def azure_kinect_nfov_unbinned(cls, **overrides) -> "CameraConfig":
+        """The full-resolution Azure Kinect NFOV mode (640 x 576 px)."""
+        params = dict(width=640, height=576, fx=504.0, fy=504.0, cx=320.0, cy=288.0, far=3.86,
+                      name="kinect_nfov_unbinned")
+        params.update(overrides)
+        return cls(**params)
+
+    def cam_to_world(self) -> np.ndarray:
+        """Camera-to-world pose (7,) with OpenCV axes (z = viewing direction)."""
+        if self.pose is not None:
+            return np.asarray(self.pose, dtype=np.float64)
+        z = np.subtract(self.look_at, self.position)
+        z /= np.linalg.norm(z)
+        x = np.cross(z, self.up)
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        m = np.eye(4)
+        m[:3, :3] = np.stack([x, y, z], axis=1)
+        m[:3, 3] = self.position
+        return matrix_to_pose(m)
+
+    def to_dict(self) -> dict:
+        """JSON-ready description (stored in the dataset's ``cameras`` attribute)."""
+        out = asdict(self)
+        out["cam_to_world"] = [float(v) for v in self.cam_to_world()]
+        return out
+
+
+@dataclass
+class VisionConfig:
+    """The point-cloud stage.
+
+    num_points: N_p points per frame after farthest-point sampling (1024; 512 allowed).
+    goal_points: N_g surface points of the goal cloud.
+    crop_box_center, crop_box_size: a fixed world axis-aligned crop box (m);
+        used when no hand points are given to ``render_point_clouds``.
+    crop_margin: margin (m) added on every side of the box around the given
+        hand points (``crop_points``) when cropping around the hand.
+    max_candidates: cap on the visible points entering FPS; above it a seeded
+        random subset is taken first (FPS costs ~ candidates x num_points).
+        None = exact FPS over every visible point.
+    frames_per_batch: frames ray-cast per kernel launch (bounds memory).
+    seed: makes the FPS start points, depth noise and goal samples reproducible.
+    """
+
+    num_points: int = 1024
+    goal_points: int = 256
+    crop_box_center: tuple[float, float, float] | None = None
+    crop_box_size: tuple[float, float, float] | None = None
+    crop_margin: float = 0.05
+    max_candidates: int | None = None
+    frames_per_batch: int = 32
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.num_points <= 0:
+            raise ValueError(f"VisionConfig.num_points: must be > 0, got {self.num_points}")
+        if self.goal_points < 0:
+            raise ValueError(f"VisionConfig.goal_points: must be >= 0, got {self.goal_points}")
+        if (self.crop_box_center is None) != (self.crop_box_size is None):
+            raise ValueError("VisionConfig.crop_box_center/crop_box_size: give both or neither")
+        if self.crop_box_size is not None:
+            size = np.asarray(self.crop_box_size, dtype=np.float64)
+            if size.shape != (3,) or np.any(size <= 0):
+                raise ValueError(
+                    f"VisionConfig.crop_box_size: expected 3 positive lengths (m), got {self.crop_box_size}"
+                )
+            if np.asarray(self.crop_box_center).shape != (3,):
+                raise ValueError(f"VisionConfig.crop_box_center: expected 3 numbers (m), got {self.crop_box_center}")
+        if self.crop_margin < 0:
+            raise ValueError(f"VisionConfig.crop_margin: must be >= 0 m, got {self.crop_margin}")
+        if self.max_candidates is not None and self.max_candidates < self.num_points:
+            raise ValueError(
+                f"VisionConfig.max_candidates: must be >= num_points ({self.num_points}) or None, "
+                f"got {self.max_candidates}"
+            )
+        if self.frames_per_batch <= 0:
+            raise ValueError(f"VisionConfig.frames_per_batch: must be > 0, got {self.frames_per_batch}")

@@ -1,0 +1,214 @@
+"""Depth-camera ray casting with Warp: hidden-surface removal and per-point flow.
+
+Each pixel's ray is tested against every body's BVH (built once, in the body
+frame; the ray is moved into the body frame instead of refitting meshes), and
+the nearest hit wins. One launch covers a batch of frames for one camera.
+Because a hit is attached to a known body at body-frame point ``p_b``, its
+flow to the next frame is exact: ``pose_b(i+1) * p_b - pose_b(i) * p_b``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import warp as wp
+
+from fbi_data.transforms import pose_to_matrix, quat_normalize, transform_points
+from fbi_data.vision.config import CameraConfig
+from fbi_data.vision.scene import SceneMeshes
+
+#: Body index written for rays that give no point (miss, out of range, cropped).
+NO_HIT = -1
+
+
+@wp.func
+def _sphere_entry_t(origin: wp.vec3, direction: wp.vec3, sphere: wp.vec4) -> float:
+    """Ray parameter t where ``origin + t * direction`` enters ``sphere`` (centre, radius); 1e30 if it misses."""
+    oc = wp.vec3(sphere[0], sphere[1], sphere[2]) - origin
+    dd = wp.dot(direction, direction)
+    t_mid = wp.dot(oc, direction) / dd
+    miss2 = wp.dot(oc, oc) - t_mid * t_mid * dd
+    r2 = sphere[3] * sphere[3]
+    if miss2 > r2:
+        return 1.0e30
+    return t_mid - wp.sqrt((r2 - miss2) / dd)
+
+
+@wp.kernel
+def _cast_rays_kernel(
+    # scene
+    mesh_ids: wp.array(dtype=wp.uint64),
+    body_pose: wp.array2d(dtype=wp.transform),
+    body_sphere: wp.array2d(dtype=wp.vec4),
+    # camera
+    cam_to_world: wp.transform,
+    intrinsics: wp.vec4,
+    depth_range: wp.vec2,
+    noise_std: float,
+    seed: int,
+    image_size: wp.vec2i,
+    # per frame
+    rect_in: wp.array2d(dtype=wp.int32),
+    crop_lo_in: wp.array(dtype=wp.vec3),
+    crop_hi_in: wp.array(dtype=wp.vec3),
+    frame0: int,
+    ray_offset: int,
+    # out, (frames of the batch, rays)
+    point_out: wp.array2d(dtype=wp.vec3),
+    flow_out: wp.array2d(dtype=wp.vec3),
+    body_out: wp.array2d(dtype=wp.int32),
+):
+    i, k = wp.tid()
+    f = frame0 + i
+    col = ray_offset + k
+    w = rect_in[f, 2]
+    if k >= w * rect_in[f, 3]:
+        body_out[i, col] = NO_HIT
+        return
+    u = rect_in[f, 0] + k % w
+    v = rect_in[f, 1] + k // w
+    # Unnormalised direction with unit z in the camera frame: t is then the z-depth.
+    d_cam = wp.vec3((float(u) - intrinsics[2]) / intrinsics[0], (float(v) - intrinsics[3]) / intrinsics[1], 1.0)
+    origin = wp.transform_get_translation(cam_to_world)
+    direction = wp.transform_vector(cam_to_world, d_cam)
+
+    best_t = depth_range[1]
+    best_b = int(NO_HIT)
+    best_o = wp.vec3()
+    best_d = wp.vec3()
+    for b in range(mesh_ids.shape[0]):
+        # Bounding-sphere test first: most rays miss most bodies.
+        if _sphere_entry_t(origin, direction, body_sphere[f, b]) > best_t:
+            continue
+        inv = wp.transform_inverse(body_pose[f, b])
+        o_b = wp.transform_point(inv, origin)
+        d_b = wp.transform_vector(inv, direction)
+        hit = wp.mesh_query_ray(mesh_ids[b], o_b, d_b, best_t)
+        if hit.result and hit.t > 0.0 and hit.t < best_t:
+            best_t = hit.t
+            best_b = b
+            best_o = o_b
+            best_d = d_b
+
+    # A surface nearer than the minimum range blinds the pixel rather than being seen through.
+    if best_b == NO_HIT or best_t < depth_range[0]:
+        body_out[i, col] = NO_HIT
+        return
+    depth = best_t
+    if noise_std > 0.0:
+        rng = wp.rand_init(seed, (f * image_size[1] + v) * image_size[0] + u)
+        depth = depth + noise_std * wp.randn(rng)
+    p_body = best_o + depth * best_d
+    p_world = wp.transform_point(body_pose[f, best_b], p_body)
+    lo = crop_lo_in[f]
+    hi = crop_hi_in[f]
+    if p_world[0] < lo[0] or p_world[1] < lo[1] or p_world[2] < lo[2]:
+        body_out[i, col] = NO_HIT
+        return
+    if p_world[0] > hi[0] or p_world[1] > hi[1] or p_world[2] > hi[2]:
+        body_out[i, col] = NO_HIT
+        return
+    flow = wp.vec3()
+    if f + 1 < body_pose.shape[0]:
+        flow = wp.transform_point(body_pose[f + 1, best_b], p_body) - p_world
+    point_out[i, col] = p_world
+    flow_out[i, col] = flow
+    body_out[i, col] = best_b
+
+
+def poses_to_warp(poses: np.ndarray, device) -> wp.array:
+    """``poses (..., 7)`` [x, y, z, qw, qx, qy, qz] -> Warp transforms (Warp stores q as x, y, z, w)."""
+    poses = np.asarray(poses, dtype=np.float64)
+    quat = quat_normalize(poses[..., 3:7])
+    xyzw = np.concatenate([poses[..., :3], quat[..., 1:4], quat[..., 0:1]], axis=-1)
+    return wp.array(np.ascontiguousarray(xyzw, dtype=np.float32), dtype=wp.transform, device=device)
+
+
+def pixel_rects(cam: CameraConfig, box_lo: np.ndarray, box_hi: np.ndarray) -> np.ndarray:
+    """Pixel rectangles ``(T, 4) int32 [u0, v0, width, height]`` covering each frame's crop box.
+
+    Rays outside the rectangle cannot hit a point inside the box, so they are
+    never cast. The image of a box in front of the camera is the convex hull of
+    its projected corners; when a corner is behind the camera the whole image
+    is used.
+    """
+    box_lo = np.asarray(box_lo, dtype=np.float64)
+    box_hi = np.asarray(box_hi, dtype=np.float64)
+    num = box_lo.shape[0]
+    full = np.tile(np.array([0, 0, cam.width, cam.height], dtype=np.int32), (num, 1))
+    if not (np.all(np.isfinite(box_lo)) and np.all(np.isfinite(box_hi))):
+        return full
+    bits = np.array([[(c >> j) & 1 for j in range(3)] for c in range(8)], dtype=bool)  # (8, 3)
+    corners = np.where(bits[None], box_hi[:, None, :], box_lo[:, None, :])  # (T, 8, 3) world
+    world_to_cam = np.linalg.inv(pose_to_matrix(cam.cam_to_world()))
+    pc = corners @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
+    z = pc[..., 2]
+    in_front = np.all(z > 1e-6, axis=1)
+    z = np.where(z > 1e-6, z, 1.0)
+    u = cam.fx * pc[..., 0] / z + cam.cx
+    v = cam.fy * pc[..., 1] / z + cam.cy
+    u0 = np.clip(np.floor(u.min(1)), 0, cam.width).astype(np.int64)
+    u1 = np.clip(np.ceil(u.max(1)) + 1, 0, cam.width).astype(np.int64)
+    v0 = np.clip(np.floor(v.min(1)), 0, cam.height).astype(np.int64)
+    v1 = np.clip(np.ceil(v.max(1)) + 1, 0, cam.height).astype(np.int64)
+    rects = np.stack([u0, v0, u1 - u0, v1 - v0], axis=1).astype(np.int32)
+    return np.where(in_front[:, None], rects, full)
+
+
+class RayCaster:
+    """Casts every camera's rays for batches of frames of one episode.
+
+    Owns the per-episode device arrays (poses, rectangles, crop boxes); one
+    kernel launch per camera per batch. ``body_poses (T, B, 7)`` world.
+    """
+
+    def __init__(self, scene: SceneMeshes, cams: list[CameraConfig], body_poses: np.ndarray,
+                 box_lo: np.ndarray, box_hi: np.ndarray, seed: int):
+        self.scene = scene
+        self.cams = cams
+        self.device = scene.device
+        self.num_frames = body_poses.shape[0]
+        self.seed = int(seed)
+        self.body_pose = poses_to_warp(body_poses, self.device)
+        frames_bodies = body_poses.shape[:2]
+        centers = transform_points(body_poses, np.broadcast_to(scene.bound_center, frames_bodies + (3,))[:, :, None])
+        radii = np.broadcast_to(scene.bound_radius, frames_bodies)[..., None]
+        spheres = np.concatenate([centers[:, :, 0, :], radii], axis=-1)  # (T, B, 4) world centre + radius, m
+        self.body_sphere = wp.array(spheres.astype(np.float32), dtype=wp.vec4, device=self.device)
+        rects = [pixel_rects(c, box_lo, box_hi) for c in cams]
+        self.rays_per_camera = [int((r[:, 2] * r[:, 3]).max()) for r in rects]
+        self.rects = [wp.array(r, dtype=wp.int32, device=self.device) for r in rects]
+        self.crop_lo = wp.array(np.clip(box_lo, -1e30, 1e30).astype(np.float32), dtype=wp.vec3, device=self.device)
+        self.crop_hi = wp.array(np.clip(box_hi, -1e30, 1e30).astype(np.float32), dtype=wp.vec3, device=self.device)
+
+    def cast(self, frame0: int, num: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Rays of frames ``frame0 : frame0 + num`` of all cameras.
+
+        Returns torch views on the scene's device: ``point (num, R, 3) m world``,
+        ``flow (num, R, 3) m`` and ``body (num, R) int32`` (-1: no point).
+        """
+        total = max(sum(self.rays_per_camera), 1)
+        point = wp.empty((num, total), dtype=wp.vec3, device=self.device)
+        flow = wp.empty((num, total), dtype=wp.vec3, device=self.device)
+        body = wp.full((num, total), NO_HIT, dtype=wp.int32, device=self.device)
+        offset = 0
+        for c, cam in enumerate(self.cams):
+            if self.rays_per_camera[c] == 0:
+                continue
+            pose = cam.cam_to_world()
+            cam_tf = wp.transform(wp.vec3(*pose[:3]), wp.quat(pose[4], pose[5], pose[6], pose[3]))
+            wp.launch(
+                _cast_rays_kernel,
+                dim=(num, self.rays_per_camera[c]),
+                inputs=[
+                    self.scene.mesh_ids, self.body_pose, self.body_sphere, cam_tf,
+                    wp.vec4(cam.fx, cam.fy, cam.cx, cam.cy), wp.vec2(cam.near, cam.far),
+                    float(cam.depth_noise_std), self.seed + 1000 * c, wp.vec2i(cam.width, cam.height),
+                    self.rects[c], self.crop_lo, self.crop_hi, frame0, offset,
+                ],
+                outputs=[point, flow, body],
+                device=self.device,
+            )
+            offset += self.rays_per_camera[c]
+        wp.synchronize_device(self.device)
+        return wp.to_torch(point), wp.to_torch(flow), wp.to_torch(body)

@@ -1,0 +1,137 @@
+"""The point-cloud stage: ray cast, crop, farthest-point sample, flow and goal cloud."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import warp as wp
+
+from fbi_data.vision.config import CameraConfig, VisionConfig
+from fbi_data.vision.fps import farthest_point_sample
+from fbi_data.vision.goal import goal_point_cloud
+from fbi_data.vision.raycast import RayCaster
+from fbi_data.vision.scene import SceneMeshes
+
+
+@dataclass
+class PointCloudFrames:
+    """Per-frame partial point clouds of one episode (host numpy arrays).
+
+    points: (T, Np, 3) float32 m world, seen by the cameras, cropped, FPS-sampled.
+    segment: (T, Np) int16, segment id of the body each point lies on.
+    flow: (T, Np, 3) float32 m, motion of each point from frame i to i + 1 (last frame 0).
+    goal_points: (T, Ng, 3) float32 m world, object surface at the goal pose (0 without goal).
+    num_visible: (T,) int32, visible points inside the crop box before sampling;
+        rows with fewer than Np repeat points, rows with 0 are all zeros.
+    """
+
+    points: np.ndarray
+    segment: np.ndarray
+    flow: np.ndarray
+    goal_points: np.ndarray
+    num_visible: np.ndarray
+
+
+def _host(x) -> np.ndarray | None:
+    """Host float64 copy of an array-like or torch tensor (the kinematics may run on a GPU)."""
+    if x is None:
+        return None
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x, dtype=np.float64)
+
+
+def crop_boxes(num_frames: int, cfg: VisionConfig, crop_points: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """World AABB crop boxes ``(lo, hi)``, each ``(T, 3) m``.
+
+    Around ``crop_points (T, K, 3)`` plus ``cfg.crop_margin`` when given, else the
+    fixed ``cfg.crop_box_*``, else unbounded (no crop).
+    """
+    if crop_points is not None:
+        crop_points = np.asarray(crop_points, dtype=np.float64)
+        if crop_points.ndim != 3 or crop_points.shape[0] != num_frames or crop_points.shape[2] != 3:
+            raise ValueError(f"crop_points: shape {crop_points.shape}, expected ({num_frames}, K, 3)")
+        return crop_points.min(1) - cfg.crop_margin, crop_points.max(1) + cfg.crop_margin
+    if cfg.crop_box_center is not None:
+        half = 0.5 * np.asarray(cfg.crop_box_size, dtype=np.float64)
+        center = np.asarray(cfg.crop_box_center, dtype=np.float64)
+        return np.tile(center - half, (num_frames, 1)), np.tile(center + half, (num_frames, 1))
+    return np.full((num_frames, 3), -np.inf), np.full((num_frames, 3), np.inf)
+
+
+def render_point_clouds(body_poses: np.ndarray, scene: SceneMeshes, cams: list[CameraConfig] | None = None,
+                        cfg: VisionConfig | None = None, goal_pose: np.ndarray | None = None,
+                        object_mesh: tuple[np.ndarray, np.ndarray] | None = None,
+                        crop_points: np.ndarray | None = None, device=None) -> PointCloudFrames:
+    """Partial point clouds with ground-truth flow for one episode.
+
+    body_poses: (T, B, 7) world poses of the scene's B bodies (numpy or torch; same order as
+        ``SceneMeshes.build``). cams: cameras whose clouds are fused (default one
+        ``CameraConfig()``). goal_pose: (7,) or (T, 7) or None. object_mesh:
+        (vertices, faces) sampled for the goal cloud, default the scene's
+        segment-0 body. crop_points: (T, K, 3) hand points to crop around.
+    Deterministic for ``cfg.seed``: FPS starts at a seeded random visible point.
+    """
+    cfg = cfg or VisionConfig()
+    cams = list(cams) if cams is not None else [CameraConfig()]
+    if not cams:
+        raise ValueError("render_point_clouds: cams is empty")
+    if device is not None and wp.get_device(device) != scene.device:
+        raise ValueError(f"render_point_clouds: device {device} differs from the scene's device {scene.device}")
+    body_poses, crop_points, goal_pose = (_host(x) for x in (body_poses, crop_points, goal_pose))
+    if body_poses.ndim != 3 or body_poses.shape[1:] != (scene.num_bodies, 7):
+        raise ValueError(f"body_poses: shape {body_poses.shape}, expected (T, {scene.num_bodies}, 7)")
+    num_frames = body_poses.shape[0]
+    box_lo, box_hi = crop_boxes(num_frames, cfg, crop_points)
+    caster = RayCaster(scene, cams, body_poses, box_lo, box_hi, cfg.seed)
+    tdev = wp.device_to_torch(scene.device)
+    seg_lut = torch.as_tensor(scene.segment_ids, device=tdev)
+    start_u = torch.as_tensor(np.random.default_rng(cfg.seed).random(num_frames), device=tdev)
+    gen = torch.Generator().manual_seed(cfg.seed)  # host generator: the same draws on every device
+
+    n_p = cfg.num_points
+    points = np.zeros((num_frames, n_p, 3), np.float32)
+    flow = np.zeros((num_frames, n_p, 3), np.float32)
+    segment = np.zeros((num_frames, n_p), np.int16)
+    num_visible = np.zeros(num_frames, np.int32)
+    for frame0 in range(0, num_frames, cfg.frames_per_batch):
+        num = min(cfg.frames_per_batch, num_frames - frame0)
+        ray_point, ray_flow, ray_body = caster.cast(frame0, num)
+        # Pack each frame's hits to the front (stable: ray order kept) and drop the rest.
+        valid = ray_body >= 0
+        count = visible = valid.sum(1)
+        width = int(count.max())
+        order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :width]
+        if cfg.max_candidates is not None and width > cfg.max_candidates:
+            # Seeded random subset of each frame's hits, kept in ray order.
+            keys = torch.rand(num, width, generator=gen).to(tdev)
+            keys[torch.arange(width, device=tdev)[None, :] >= count[:, None]] = 2.0
+            keep = torch.sort(torch.argsort(keys, dim=1)[:, : cfg.max_candidates], dim=1).values
+            order = torch.gather(order, 1, keep)
+            count = count.clamp(max=cfg.max_candidates)
+            width = cfg.max_candidates
+        cand = torch.gather(ray_point, 1, order[..., None].expand(-1, -1, 3))
+        start = (start_u[frame0:frame0 + num] * count).long().clamp(max=max(width - 1, 0))
+        pick = farthest_point_sample(cand, n_p, count, start)
+        ray_idx = torch.gather(order, 1, pick) if width else torch.zeros_like(pick)
+        has = (count > 0)[:, None]
+        sl = slice(frame0, frame0 + num)
+        gather3 = ray_idx[..., None].expand(-1, -1, 3)
+        points[sl] = torch.where(has[..., None], torch.gather(ray_point, 1, gather3), 0.0).cpu().numpy()
+        flow[sl] = torch.where(has[..., None], torch.gather(ray_flow, 1, gather3), 0.0).cpu().numpy()
+        body = torch.gather(ray_body, 1, ray_idx).long().clamp(min=0)
+        segment[sl] = torch.where(has, seg_lut[body], 0).cpu().numpy()
+        num_visible[sl] = visible.cpu().numpy()
+
+    if goal_pose is None:
+        goal = np.zeros((num_frames, cfg.goal_points, 3), np.float32)
+    else:
+        if object_mesh is None:
+            objects = np.flatnonzero(scene.segment_ids == 0)
+            if len(objects) == 0:
+                raise ValueError("render_point_clouds: goal_pose given but no object_mesh and no segment-0 body")
+            object_mesh = (scene.vertices[objects[0]], scene.faces[objects[0]])
+        goal = goal_point_cloud(object_mesh[0], object_mesh[1], goal_pose, num_frames, cfg.goal_points, cfg.seed)
+    return PointCloudFrames(points, segment, flow, goal, num_visible)

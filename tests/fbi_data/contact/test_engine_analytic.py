@@ -1,0 +1,210 @@
+"""The engine on shapes with known answers: box, sphere and plane (table top), posed in the world."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import trimesh
+
+from fbi_data.contact import ContactConfig, ContactMeshes, box_mesh, compute
+from fbi_data.contact.barrier import barrier_force
+from fbi_data.transforms import quat_from_axis_angle, rotate_vectors, transform_points
+from tests.fbi_data.contact.conftest import DEVICES, random_pose
+
+CFG = ContactConfig()
+
+
+def _box_reference(p: np.ndarray, h: np.ndarray):
+    """Signed distance, closest point and outward normal of points ``p (N, 3)`` to a box of half extents ``h``."""
+    q = np.abs(p) - h
+    outside = np.any(q > 0, axis=1)
+    d = np.where(outside, np.linalg.norm(np.maximum(q, 0), axis=1), q.max(axis=1))
+    cp = np.clip(p, -h, h)
+    face = q.argmax(axis=1)
+    rows = np.flatnonzero(~outside)
+    cp[rows, face[rows]] = np.sign(p[rows, face[rows]]) * h[face[rows]]
+    n = np.zeros_like(p)
+    n[outside] = (p - cp)[outside] / np.linalg.norm((p - cp)[outside], axis=1, keepdims=True)
+    n[rows, face[rows]] = np.sign(p[rows, face[rows]])
+    # points whose nearest inside face is ambiguous have no unique answer
+    qs = np.sort(q, axis=1)
+    ok = outside | (qs[:, 2] - qs[:, 1] > 1e-5)
+    return d, cp, n, ok
+
+
+def _run_facing(points_world, normals_obj_world, poses, meshes, device, cfg=CFG):
+    """Keypoints whose hand normal faces the object (minus the expected outward normal): weight 1."""
+    return compute(points_world, -normals_obj_world, poses, meshes, cfg=cfg, dt=0.04, device=device)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_box_distance_sign_closest_point_normal_force(device):
+    rng = np.random.default_rng(2)
+    h = np.array([0.03, 0.02, 0.01])
+    meshes = ContactMeshes.build([box_mesh(h)], device=device)
+    T, K = 4, 400
+    poses = np.stack([random_pose(rng) for _ in range(T)])[:, None, :]
+    local = rng.uniform(-h - 0.0025, h + 0.0025, size=(T, K, 3))
+    d, cp, n, ok = _box_reference(local.reshape(-1, 3), h)
+    d, cp, n, ok = d.reshape(T, K), cp.reshape(T, K, 3), n.reshape(T, K, 3), ok.reshape(T, K)
+    kp = np.stack([transform_points(poses[t, 0], local[t]) for t in range(T)])
+    n_world = np.stack([rotate_vectors(poses[t, 0], n[t]) for t in range(T)])
+    cp_world = np.stack([transform_points(poses[t, 0], cp[t]) for t in range(T)])
+    res = _run_facing(kp, n_world, poses, meshes, device)
+
+    near = (np.abs(d) < CFG.query_distance - 1e-6) & ok
+    far = np.abs(d) > CFG.query_distance + 1e-6  # outside, or deeper inside than the query reaches (culled)
+    assert near.sum() > 300 and (d[near] < 0).sum() > 50 and far.sum() > 50
+    np.testing.assert_allclose(res.distance[near], d[near], atol=1e-6, rtol=0)
+    assert np.all(np.sign(res.distance[near & (np.abs(d) > 1e-6)]) == np.sign(d[near & (np.abs(d) > 1e-6)]))
+    np.testing.assert_allclose(res.closest_point[near], cp_world[near], atol=1e-6, rtol=0)
+    np.testing.assert_allclose(res.contact_normal[near], n_world[near], atol=1e-5, rtol=0)
+    force = barrier_force(d[near], CFG.d_hat, CFG.d_ext, CFG.kappa, CFG.default_area)
+    assert (force > 0.1).sum() > 50
+    np.testing.assert_allclose(res.force[near], force, rtol=1e-6, atol=1e-9)
+    assert np.all(res.object_id[near] == 0) and np.all(res.object_id[far] == -1)
+    assert np.all(np.isinf(res.distance[far])) and np.all(res.force[far] == 0)
+    np.testing.assert_array_equal(res.binary, (res.force > CFG.binary_threshold).astype(np.uint8))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_sphere_vertices_and_faces(device):
+    """Icosphere: radially outside a vertex the closest point is that vertex; along a face normal it is the face centroid."""
+    radius = 0.04
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=radius)
+    meshes = ContactMeshes.build([(sphere.vertices, sphere.faces)], device=device)
+    rng = np.random.default_rng(3)
+    vid = rng.choice(len(sphere.vertices), 100, replace=False)
+    fid = rng.choice(len(sphere.faces), 100, replace=False)
+    v = sphere.vertices[vid]
+    u = v / np.linalg.norm(v, axis=1, keepdims=True)
+    gap_v = rng.uniform(1e-5, 1.9e-3, 100)
+    centroid = sphere.triangles_center[fid]
+    fn = sphere.face_normals[fid]
+    gap_f = rng.uniform(-1.9e-3, 1.9e-3, 100)
+    local = np.concatenate([v + u * gap_v[:, None], centroid + fn * gap_f[:, None]])[None]
+    expect_d = np.concatenate([gap_v, gap_f])
+    expect_cp = np.concatenate([v, centroid])
+    expect_n = np.concatenate([u, fn])
+    pose = np.array([[[0.9, 1.2, 0.25, *quat_from_axis_angle(np.array([1.0, 2.0, 0.5]), 0.7)]]])
+    res = _run_facing(transform_points(pose[0, 0], local[0])[None], rotate_vectors(pose[0, 0], expect_n)[None], pose, meshes, device)
+    np.testing.assert_allclose(res.distance[0], expect_d, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(res.closest_point[0], transform_points(pose[0, 0], expect_cp), atol=1e-6, rtol=0)
+    np.testing.assert_allclose(res.contact_normal[0], rotate_vectors(pose[0, 0], expect_n), atol=1e-5, rtol=0)
+    np.testing.assert_allclose(
+        res.force[0], barrier_force(expect_d, CFG.d_hat, CFG.d_ext, CFG.kappa, CFG.default_area), rtol=1e-6, atol=1e-9
+    )
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_plane_table_and_object_ids(device):
+    """A table (box top face as the plane z = 0.1) and an object box: each keypoint reports the nearer one."""
+    table = box_mesh([0.5, 0.5, 0.05])
+    cube = box_mesh([0.02, 0.02, 0.02])
+    meshes = ContactMeshes.build([cube, table], device=device)
+    poses = np.array([[[0.0, 0.0, 0.12, 1, 0, 0, 0], [0.0, 0.0, 0.05, 1, 0, 0, 0]]])  # cube rests on the table top z = 0.1
+    kp = np.array(
+        [
+            [0.2, 0.1, 0.1004],  # above the table plane: d = 0.4 mm, table
+            [-0.3, 0.2, 0.0996],  # 0.4 mm inside the table
+            [0.0, 0.0, 0.1405],  # above the cube top: 0.5 mm, cube
+            [0.0205, 0.0, 0.12],  # beside the cube
+            [0.0, 0.3, 0.2],  # far from both
+        ]
+    )[None]
+    normals = np.tile([0.0, 0.0, -1.0], (1, 5, 1))
+    normals[0, 3] = [-1.0, 0.0, 0.0]
+    res = compute(kp, normals, poses, meshes, dt=0.04, device=device)
+    np.testing.assert_array_equal(res.object_id[0], [1, 1, 0, 0, -1])
+    np.testing.assert_allclose(res.distance[0, :4], [4e-4, -4e-4, 5e-4, 5e-4], atol=1e-6)
+    np.testing.assert_allclose(res.closest_point[0, :4], [[0.2, 0.1, 0.1], [-0.3, 0.2, 0.1], [0, 0, 0.14], [0.02, 0, 0.12]], atol=1e-6)
+    np.testing.assert_allclose(res.contact_normal[0, :4], [[0, 0, 1], [0, 0, 1], [0, 0, 1], [1, 0, 0]], atol=1e-6)
+    expected = barrier_force(np.array([4e-4, -4e-4, 5e-4, 5e-4]), CFG.d_hat, CFG.d_ext, CFG.kappa, CFG.default_area)
+    np.testing.assert_allclose(res.force[0, :4], expected, rtol=1e-6)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_angular_gate_and_weighting(device):
+    meshes = ContactMeshes.build([box_mesh([0.05, 0.05, 0.05])], device=device)
+    angles = np.radians([0.0, 30.0, 60.0, 74.0, 76.0, 120.0])
+    normals = np.stack([np.sin(angles), np.zeros_like(angles), -np.cos(angles)], axis=1)[None]
+    kp = np.tile([0.0, 0.0, 0.0502], (1, len(angles), 1))  # 0.2 mm above the top face
+    pose = np.array([[[0, 0, 0, 1, 0, 0, 0.0]]])
+    full = barrier_force(np.array(2e-4), CFG.d_hat, CFG.d_ext, CFG.kappa, CFG.default_area)
+    weighted = compute(kp, normals, pose, meshes, dt=0.04, device=device).force[0]
+    gate_only = compute(kp, normals, pose, meshes, cfg=ContactConfig(angular_weighting=False), dt=0.04, device=device).force[0]
+    gate = angles <= CFG.max_angle
+    np.testing.assert_allclose(weighted, np.where(gate, full * np.cos(angles), 0.0), rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(gate_only, np.where(gate, full, 0.0), rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_slip_speed_is_relative_tangential_velocity(device):
+    """Object slides +x at 0.1 m/s under keypoints that only move along the normal (or with it): slip 0.1 (or 0)."""
+    meshes = ContactMeshes.build([box_mesh([0.05, 0.05, 0.05])], device=device)
+    T, dt, v = 6, 0.04, 0.1
+    t = np.arange(T) * dt
+    poses = np.zeros((T, 1, 7))
+    poses[:, 0, 0] = v * t
+    poses[:, 0, 3] = 1.0
+    kp = np.zeros((T, 3, 3))
+    kp[:, 0] = [0.0, 0.0, 0.0502]  # fixed in the world
+    kp[:, 1] = np.stack([np.zeros(T), np.zeros(T), 0.0502 - 1e-4 * np.arange(T)], 1)  # pressing along the normal
+    kp[:, 2] = np.stack([v * t + 0.01, np.zeros(T), np.full(T, 0.0501)], 1)  # riding with the object
+    normals = np.tile([0.0, 0.0, -1.0], (T, 3, 1))
+    res = compute(kp, normals, poses, meshes, dt=dt, device=device)
+    np.testing.assert_allclose(res.slip_speed[:, 0], v, rtol=1e-5)  # includes frame 0 (forward difference)
+    np.testing.assert_allclose(res.slip_speed[:, 1], v, rtol=1e-5)
+    np.testing.assert_allclose(res.slip_speed[:, 2], 0.0, atol=1e-6)
+
+    # rotation: a point on the top face of a box spinning about z at w rad/s slides at w * r relative to a fixed keypoint
+    w, r = 2.0, 0.03
+    quats = quat_from_axis_angle(np.tile([0.0, 0.0, 1.0], (T, 1)), w * t)
+    poses_rot = np.concatenate([np.zeros((T, 3)), quats], axis=1)[:, None]
+    kp_rot = np.tile([r, 0.0, 0.0502], (T, 1, 1))
+    res_rot = compute(kp_rot, np.tile([0.0, 0.0, -1.0], (T, 1, 1)), poses_rot, meshes, dt=dt, device=device)
+    chord = 2 * r * math.sin(w * dt / 2) / dt  # finite-difference speed of the material point
+    np.testing.assert_allclose(res_rot.slip_speed[:, 0], chord, rtol=1e-5)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_batches_give_identical_results(device):
+    rng = np.random.default_rng(4)
+    meshes = ContactMeshes.build([box_mesh([0.03, 0.02, 0.01])], device=device)
+    T, K = 11, 64
+    poses = np.stack([random_pose(rng) for _ in range(T)])[:, None]
+    local = rng.uniform(-0.033, 0.033, size=(T, K, 3)) * [1.0, 0.7, 0.35]
+    kp = np.stack([transform_points(poses[t, 0], local[t]) for t in range(T)])
+    normals = rng.normal(size=(T, K, 3))
+    normals /= np.linalg.norm(normals, axis=2, keepdims=True)
+    link = rng.integers(0, 5, K)
+    one = compute(kp, normals, poses, meshes, kp_link=link, num_links=5, device=device)
+    many = compute(kp, normals, poses, meshes, cfg=ContactConfig(batch_frames=3), kp_link=link, num_links=5, device=device)
+    for name in ("distance", "closest_point", "contact_normal", "object_id", "face", "force", "slip_speed", "binary", "link_binary"):
+        np.testing.assert_array_equal(getattr(one, name), getattr(many, name), err_msg=name)
+    np.testing.assert_allclose(one.link_force, many.link_force, rtol=1e-6)
+    np.testing.assert_array_equal(one.contacts, many.contacts)
+    # link readings are consistent with the dense ones
+    expect_links = np.zeros((T, 5), np.uint8)
+    for k in range(K):
+        expect_links[:, link[k]] |= one.binary[:, k]
+    np.testing.assert_array_equal(one.link_binary, expect_links)
+    np.testing.assert_array_equal(one.contacts, np.argwhere(one.binary))
+    assert one.binary.sum() > 0
+
+
+def test_errors_name_the_field():
+    meshes = ContactMeshes.build([box_mesh([0.01, 0.01, 0.01])])
+    kp = np.zeros((2, 3, 3))
+    with pytest.raises(ValueError, match="obj_poses"):
+        compute(kp, kp, np.zeros((2, 2, 7)), meshes)
+    with pytest.raises(ValueError, match="kp_link"):
+        compute(kp, kp, np.tile([0, 0, 0, 1, 0, 0, 0.0], (2, 1, 1)), meshes, kp_link=np.array([0, 1, 5]), num_links=2)
+    with pytest.raises(ValueError, match="ContactConfig.d_ext"):
+        ContactConfig(d_ext=2e-3)
+    with pytest.raises(ValueError, match="ContactConfig.sign_method"):
+        ContactConfig(sign_method="rays")
+    with pytest.raises(ValueError, match=r"objects\[0\] faces"):
+        ContactMeshes.build([(np.zeros((8, 3)), np.array([[0, 1, 9]] * 4))])

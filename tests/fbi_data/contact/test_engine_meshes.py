@@ -1,0 +1,109 @@
+"""The engine on real object meshes (envpool torus and duck) against IPC Toolkit and trimesh."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from fbi_data.contact import ContactConfig, ContactMeshes, compute
+from fbi_data.transforms import transform_points
+from tests.fbi_data.contact.conftest import DEVICES, random_pose
+
+ipctk = pytest.importorskip("ipctk")
+
+
+def _nearest_squared_distance(mesh: trimesh.Trimesh, points: np.ndarray, bound: np.ndarray) -> np.ndarray:
+    """Exact min over triangles of ``ipctk.point_triangle_distance`` (m^2), for points whose distance is <= bound.
+
+    Only triangles whose bounding sphere comes within ``bound`` can hold the minimum, so ipctk runs on those.
+    """
+    tris = mesh.vertices[mesh.faces]
+    centre = tris.mean(axis=1)
+    radius = np.linalg.norm(tris - centre[:, None], axis=2).max(axis=1)
+    out = np.empty(len(points))
+    for i, p in enumerate(points):
+        cand = np.flatnonzero(np.linalg.norm(centre - p, axis=1) - radius <= bound[i] + 1e-9)
+        out[i] = min(ipctk.point_triangle_distance(p, *tris[f]) for f in cand)
+    return out
+
+
+def _points_around(mesh: trimesh.Trimesh, n: int, rng: np.random.Generator, reach: float) -> np.ndarray:
+    """Random points within ``reach`` (m) of the surface, both sides, in the object frame."""
+    surface, face = trimesh.sample.sample_surface(mesh, n, seed=int(rng.integers(1 << 31)))
+    offset = rng.uniform(-reach, reach, n)[:, None] * mesh.face_normals[face]
+    return surface + offset + rng.normal(scale=reach / 4, size=(n, 3))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("name", ["torus_mesh", "duck_mesh"])
+@pytest.mark.parametrize("sign_method", ["pseudonormal", "winding"])
+def test_squared_distance_and_sign_match_ipctk_and_trimesh(name, sign_method, device, request):
+    mesh: trimesh.Trimesh = request.getfixturevalue(name)
+    rng = np.random.default_rng(5)
+    cfg = ContactConfig(sign_method=sign_method)
+    local = _points_around(mesh, 300, rng, reach=0.0015)
+    pose = random_pose(rng)
+    meshes = ContactMeshes.build([(mesh.vertices, mesh.faces)], device=device)
+    kp = transform_points(pose, local)[None]
+    res = compute(kp, np.zeros_like(kp), pose[None, None], meshes, cfg=cfg, device=device)
+
+    found = res.object_id[0] == 0
+    nearest = _nearest_squared_distance(mesh, local, np.full(len(local), cfg.query_distance))
+    assert np.array_equal(found, nearest < cfg.query_distance**2) and found.sum() > 250
+    d = res.distance[0, found].astype(np.float64)
+    tris = mesh.vertices[mesh.faces]
+    ours = np.array([ipctk.point_triangle_distance(p, *tris[f]) for p, f in zip(local[found], res.face[0, found])])
+    np.testing.assert_allclose(d * d, ours, rtol=1e-6)  # our distance is the ipctk distance to our face
+    np.testing.assert_allclose(d * d, nearest[found], rtol=1e-6)  # and that face is the nearest one
+    inside = mesh.contains(local[found])
+    clear = np.abs(d) > 1e-5
+    np.testing.assert_array_equal((d < 0)[clear], inside[clear])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_matches_cpu_reference(device, torus_mesh):
+    """Parity: every device reproduces the float64 numpy/trimesh reference, so CPU and CUDA agree with each other."""
+    rng = np.random.default_rng(6)
+    T, K = 3, 200
+    poses = np.stack([random_pose(rng) for _ in range(T)])[:, None]
+    local = np.stack([_points_around(torus_mesh, K, rng, reach=0.0018) for _ in range(T)])
+    kp = np.stack([transform_points(poses[t, 0], local[t]) for t in range(T)])
+    normals = rng.normal(size=(T, K, 3))
+    normals /= np.linalg.norm(normals, axis=2, keepdims=True)
+    meshes_cpu = ContactMeshes.build([(torus_mesh.vertices, torus_mesh.faces)], device="cpu")
+    meshes_dev = ContactMeshes.build([(torus_mesh.vertices, torus_mesh.faces)], device=device)
+    ref = compute(kp, normals, poses, meshes_cpu, dt=0.04, device="cpu")
+    got = compute(kp, normals, poses, meshes_dev, dt=0.04, device=device)
+    np.testing.assert_array_equal(got.object_id, ref.object_id)
+    hit = ref.object_id >= 0
+    np.testing.assert_allclose(got.distance[hit], ref.distance[hit], atol=1e-7)
+    np.testing.assert_allclose(got.closest_point[hit], ref.closest_point[hit], atol=1e-7)
+    np.testing.assert_allclose(got.contact_normal[hit], ref.contact_normal[hit], atol=1e-5)
+    np.testing.assert_allclose(got.force, ref.force, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(got.slip_speed, ref.slip_speed, rtol=1e-5, atol=1e-7)
+    np.testing.assert_array_equal(got.binary, ref.binary)
+    np.testing.assert_array_equal(got.contacts, ref.contacts)
+    # and the reference itself is right: exact nearest distance from ipctk
+    nearest = _nearest_squared_distance(torus_mesh, local[hit], np.abs(ref.distance[hit]).astype(np.float64))
+    np.testing.assert_allclose(got.distance[hit].astype(np.float64) ** 2, nearest, rtol=1e-6)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_contact_list_overflow_is_flagged(device):
+    from fbi_data.contact import box_mesh
+
+    meshes = ContactMeshes.build([box_mesh([0.05, 0.05, 0.05])], device=device)
+    T, K = 5, 40
+    kp = np.zeros((T, K, 3))
+    kp[..., 0] = np.linspace(-0.04, 0.04, K)
+    kp[..., 2] = 0.0499  # all 0.1 mm inside the top face: all in binary contact
+    normals = np.tile([0.0, 0.0, -1.0], (T, K, 1))
+    poses = np.tile([0, 0, 0, 1, 0, 0, 0.0], (T, 1, 1))
+    ok = compute(kp, normals, poses, meshes, device=device)
+    assert not ok.overflow and ok.contacts_dropped == 0 and len(ok.contacts) == T * K
+    small = compute(kp, normals, poses, meshes, cfg=ContactConfig(contact_capacity=50, batch_frames=2), device=device)
+    assert small.overflow
+    assert small.contacts_dropped == (2 * K - 50) * 2 + (K - 50 if K > 50 else 0)
+    assert len(small.contacts) + small.contacts_dropped == T * K
+    np.testing.assert_array_equal(small.binary, ok.binary)  # dense readings are never truncated

@@ -1,0 +1,187 @@
+"""Ray-cast point clouds against analytic scenes: surfaces, occlusion, flow, segments, crop."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import trimesh
+
+from fbi_data.transforms import quat_from_axis_angle, quat_to_matrix, transform_points
+from fbi_data.vision import CameraConfig, RayCaster, SceneMeshes, VisionConfig, render_point_clouds
+
+
+def raw_hits(scene, cams, poses, box_lo=None, box_hi=None, seed=0):
+    """All rays of frame 0..T-1 as numpy: points (T, R, 3), flow (T, R, 3), body (T, R)."""
+    num = poses.shape[0]
+    lo = np.full((num, 3), -np.inf) if box_lo is None else np.tile(box_lo, (num, 1))
+    hi = np.full((num, 3), np.inf) if box_hi is None else np.tile(box_hi, (num, 1))
+    point, flow, body = RayCaster(scene, cams, poses, lo, hi, seed).cast(0, num)
+    return point.cpu().numpy(), flow.cpu().numpy(), body.cpu().numpy()
+
+
+def test_box_points_lie_on_the_visible_face_only(device, vis):
+    scene = SceneMeshes.build([vis.box_mesh((0.2, 0.2, 0.2))], [0], device=device)
+    out = render_point_clouds(vis.static_poses([[0, 0, 0]]), scene, [vis.down_camera()], VisionConfig(num_points=256),
+                              device=device)
+    pts = out.points[0]
+    assert out.num_visible[0] > 1000
+    np.testing.assert_allclose(pts[:, 2], 0.1, atol=1e-5)  # top face only, never the bottom (z = -0.1)
+    assert np.all(np.abs(pts[:, :2]) <= 0.1 + 1e-5)
+    assert np.all(out.segment == 0)
+
+
+def test_rotated_box_and_sphere_points_on_front_surface(device, vis):
+    """Every point is on the mesh (1e-5 m) on a face turned towards the camera."""
+    rot = quat_from_axis_angle([1.0, 1.0, 0.0], 0.7)
+    cases = ((vis.box_mesh((0.15, 0.1, 0.2)), rot), (vis.sphere_mesh(0.08), np.array([1.0, 0, 0, 0])))
+    for (verts, faces), quat in cases:
+        pose = np.concatenate([[0.02, -0.01, 0.0], quat])[None, None]
+        scene = SceneMeshes.build([(verts, faces)], [0], device=device)
+        cam = vis.down_camera(0.8)
+        out = render_point_clouds(pose, scene, [cam], VisionConfig(num_points=512), device=device)
+        world = trimesh.Trimesh(transform_points(pose[0, 0], verts), faces, process=False)
+        closest, dist, tri = trimesh.proximity.closest_point(world, out.points[0].astype(np.float64))
+        assert dist.max() < 1e-5
+        to_cam = np.asarray(cam.position) - out.points[0]
+        assert np.all(np.einsum("ij,ij->i", world.face_normals[tri], to_cam) > 0)
+
+
+def test_occluded_body_is_hidden_behind_the_near_one(device, vis):
+    """A small box at z 0.25..0.35 above a wide slab (top z = 0.1): the slab is shadowed."""
+    scene = SceneMeshes.build([vis.box_mesh((0.4, 0.4, 0.2)), vis.box_mesh((0.1, 0.1, 0.1))], [-1, 3], device=device)
+    poses = vis.static_poses([[0, 0, 0], [0, 0, 0.3]])
+    _, _, body = raw_hits(scene, [vis.down_camera()], poses)
+    point, _, _ = raw_hits(scene, [vis.down_camera()], poses)
+    rear = point[0][body[0] == 0]
+    front = point[0][body[0] == 1]
+    np.testing.assert_allclose(rear[:, 2], 0.1, atol=1e-5)
+    np.testing.assert_allclose(front[:, 2], 0.35, atol=1e-5)
+    shadow = 0.05 * (1.0 - 0.1) / (1.0 - 0.35)  # top face of the near box projected onto the slab
+    in_shadow = np.all(np.abs(rear[:, :2]) < shadow - 1e-3, axis=1)
+    assert not np.any(in_shadow)
+    ring = np.all(np.abs(rear[:, :2]) < shadow + 0.02, axis=1)
+    assert ring.sum() > 50  # the slab is seen right up to the shadow's edge
+    out = render_point_clouds(poses, scene, [vis.down_camera()], VisionConfig(num_points=256), device=device)
+    assert set(np.unique(out.segment)) == {-1, 3}
+    seg_of_height = np.where(np.isclose(out.points[0, :, 2], 0.35, atol=1e-5), 3, -1)
+    np.testing.assert_array_equal(out.segment[0], seg_of_height)
+
+
+def test_flow_of_translating_and_rotating_bodies_is_analytic(device, vis):
+    num = 5
+    verts, faces = vis.box_mesh((0.1, 0.08, 0.06))
+    scene = SceneMeshes.build([(verts, faces), vis.sphere_mesh(0.04)], [0, 1], device=device)
+    poses = vis.static_poses([[0.0, 0.0, 0.0], [0.12, 0.0, 0.02]], num)
+    poses[:, 1, :3] += np.arange(num)[:, None] * np.array([0.003, -0.002, 0.001])  # sphere translates
+    angles = 0.05 * np.arange(num)
+    poses[:, 0, 3:] = quat_from_axis_angle(np.array([0.3, 0.2, 1.0]), angles)  # box spins about its centre
+    out = render_point_clouds(poses, scene, [vis.down_camera(0.9)], VisionConfig(num_points=512), device=device)
+    rot = quat_to_matrix(poses[:, 0, 3:])
+    for i in range(num - 1):
+        p, f, s = out.points[i].astype(np.float64), out.flow[i], out.segment[i]
+        np.testing.assert_allclose(f[s == 1], np.tile([0.003, -0.002, 0.001], ((s == 1).sum(), 1)), atol=2e-6)
+        expected = p[s == 0] @ (rot[i + 1] @ rot[i].T).T - p[s == 0]
+        np.testing.assert_allclose(f[s == 0], expected, atol=2e-6)
+        assert (s == 0).sum() > 50 and (s == 1).sum() > 50
+    assert np.all(out.flow[-1] == 0)
+
+
+def test_crop_box_keeps_exactly_the_hits_inside(device, vis):
+    scene = SceneMeshes.build([vis.box_mesh((0.4, 0.4, 0.2)), vis.sphere_mesh(0.05)], [-1, 0], device=device)
+    poses = vis.static_poses([[0, 0, 0], [0.05, 0.02, 0.2]])
+    cam = vis.down_camera()
+    lo, hi = np.array([-0.03, -0.05, 0.05]), np.array([0.12, 0.1, 0.3])
+    point, _, body = raw_hits(scene, [cam], poses)
+    lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)  # the kernel compares in float32
+    inside = (body[0] >= 0) & np.all((point[0] >= lo32) & (point[0] <= hi32), axis=1)
+    cfg = VisionConfig(num_points=256, crop_box_center=tuple((lo + hi) / 2), crop_box_size=tuple(hi - lo))
+    out = render_point_clouds(poses, scene, [cam], cfg, device=device)
+    assert out.num_visible[0] == inside.sum() > 300  # pixel-rectangle culling loses no ray
+    assert np.all((out.points[0] >= lo - 1e-6) & (out.points[0] <= hi + 1e-6))
+    # Cropping around given hand points: the box is their AABB plus the margin.
+    hand = np.array([[[0.0, 0.0, 0.2], [0.08, 0.05, 0.25]]])
+    out = render_point_clouds(poses, scene, [cam], VisionConfig(num_points=128, crop_margin=0.02),
+                              crop_points=hand, device=device)
+    assert np.all(out.points[0] >= hand[0].min(0) - 0.02 - 1e-6)
+    assert np.all(out.points[0] <= hand[0].max(0) + 0.02 + 1e-6)
+
+
+def test_near_range_blinds_and_far_range_drops(device, vis):
+    scene = SceneMeshes.build([vis.box_mesh((0.1, 0.1, 0.1))], [0], device=device)
+    poses = vis.static_poses([[0, 0, 0]])
+    assert render_point_clouds(poses, scene, [vis.down_camera(1.0, far=0.8)], device=device).num_visible[0] == 0
+    # The top face is 0.25 m from a camera at 0.3 m: inside a 0.26 m minimum range, beyond 0.24 m.
+    blind = render_point_clouds(poses, scene, [replace(vis.down_camera(0.3), near=0.26)], device=device)
+    seen = render_point_clouds(poses, scene, [replace(vis.down_camera(0.3), near=0.24)], device=device)
+    assert blind.num_visible[0] == 0 and seen.num_visible[0] > 0
+    assert np.all(blind.points == 0)
+
+
+def test_two_cameras_fuse_both_sides(device, vis):
+    """Cameras above and below a thin slab see both faces."""
+    scene = SceneMeshes.build([vis.box_mesh((0.2, 0.2, 0.02))], [0], device=device)
+    up = CameraConfig(position=(0, 0, -1.0), look_at=(0, 0, 0), up=(0, 1, 0), near=0.05)
+    out = render_point_clouds(vis.static_poses([[0, 0, 0]]), scene, [vis.down_camera(), up],
+                              VisionConfig(num_points=512),
+                              device=device)
+    z = out.points[0, :, 2]
+    assert np.all(np.isclose(np.abs(z), 0.01, atol=1e-5))
+    assert (z > 0).sum() > 150 and (z < 0).sum() > 150
+
+
+def test_depth_noise_is_seeded(device, vis):
+    scene = SceneMeshes.build([vis.box_mesh((0.2, 0.2, 0.2))], [0], device=device)
+    cam = vis.down_camera(depth_noise_std=0.002)
+    poses = vis.static_poses([[0, 0, 0]])
+    a = render_point_clouds(poses, scene, [cam], VisionConfig(num_points=256, seed=3), device=device)
+    b = render_point_clouds(poses, scene, [cam], VisionConfig(num_points=256, seed=3), device=device)
+    np.testing.assert_array_equal(a.points, b.points)
+    dz = a.points[0, :, 2] - 0.1
+    assert 0.001 < dz.std() < 0.003  # noise along the ray is ~ along z here
+
+
+@pytest.mark.parametrize("other", ["cpu", "cuda"])
+def test_device_parity(device, other, vis):
+    """Same scene on two devices: the same rays hit, at the same places (1e-5 m)."""
+    if other not in vis.devices:
+        pytest.skip(f"device {other} not available")
+    meshes = [vis.box_mesh((0.4, 0.4, 0.1)), vis.sphere_mesh(0.05), vis.box_mesh((0.05, 0.08, 0.03))]
+    poses = vis.static_poses([[0, 0, 0], [0.0, 0.05, 0.15], [0.02, -0.03, 0.1]], 3)
+    poses[:, 2, :3] += np.arange(3)[:, None] * 0.01
+    results = []
+    for dev in (device, other):
+        scene = SceneMeshes.build(meshes, [-1, 0, 1], device=dev)
+        results.append(raw_hits(scene, [vis.down_camera()], poses))
+    (pa, fa, ba), (pb, fb, bb) = results
+    agree = ba == bb
+    assert agree.mean() > 0.999  # rays grazing an edge may flip
+    hit = agree & (ba >= 0)
+    np.testing.assert_allclose(pa[hit], pb[hit], atol=1e-5)
+    np.testing.assert_allclose(fa[hit], fb[hit], atol=1e-5)
+
+
+def test_bad_inputs_name_the_field(vis):
+    box = vis.box_mesh((0.1, 0.1, 0.1))
+    with pytest.raises(ValueError, match="segment_ids has shape"):
+        SceneMeshes.build([box, box], [0], device="cpu")
+    with pytest.raises(ValueError, match=r"bodies\[1\] faces index outside"):
+        SceneMeshes.build([box, (box[0], box[1] + 100)], [0, 1], device="cpu")
+    scene = SceneMeshes.build([box], [0], device="cpu")
+    with pytest.raises(ValueError, match=r"body_poses: shape \(2, 7\), expected \(T, 1, 7\)"):
+        render_point_clouds(np.zeros((2, 7)), scene)
+    with pytest.raises(ValueError, match=r"crop_points: shape"):
+        render_point_clouds(vis.static_poses([[0, 0, 0]], 2), scene, crop_points=np.zeros((3, 4, 3)))
+
+
+def test_torch_inputs_give_the_same_cloud(device, vis):
+    import torch
+
+    scene = SceneMeshes.build([vis.box_mesh((0.2, 0.2, 0.2))], [0], device=device)
+    poses = vis.static_poses([[0, 0, 0]], 2)
+    hand = np.array([[[0.0, 0.0, 0.1], [0.05, 0.05, 0.1]]] * 2)
+    a = render_point_clouds(poses, scene, [vis.down_camera()], VisionConfig(num_points=64), crop_points=hand)
+    b = render_point_clouds(torch.as_tensor(poses), scene, [vis.down_camera()], VisionConfig(num_points=64),
+                            crop_points=torch.as_tensor(hand))
+    np.testing.assert_array_equal(a.points, b.points)
