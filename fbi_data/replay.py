@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from fbi_data.contact import ContactConfig, ContactMeshes, box_mesh, compute
+from fbi_data.contact.link_contact import LinkContactConfig, link_contact, link_spheres
 from fbi_data.contact.sensor_model import SensorModelConfig, apply_sensor_model
 from fbi_data.dataset import DatasetWriter
 from fbi_data.dataset.format import DatasetError
@@ -33,7 +34,7 @@ from fbi_data.layouts.format import Layout, load_layout
 from fbi_data.layouts.sparse import SparseLayout, sparse_from_dense
 from fbi_data.objects import get_object
 from fbi_data.objects.registry import ObjectError
-from fbi_data.sim.scene import TABLE_GEOM, resolve_model_xml
+from fbi_data.sim.scene import TABLE_GEOM, compile_model_xml, resolve_model_xml
 from fbi_data.trajectory import Episode, TrajectoryReader, validate_file
 from fbi_data.trajectory.io import file_sha256
 from fbi_data.transforms import matrix_to_pose
@@ -71,6 +72,7 @@ class ReplayConfig:
     cameras: list[CameraConfig] = field(default_factory=lambda: [CameraConfig()])
     vision: VisionConfig = field(default_factory=VisionConfig)
     contact: ContactConfig = field(default_factory=ContactConfig)
+    link_contact: LinkContactConfig = field(default_factory=LinkContactConfig)
     sensor: SensorModelConfig = field(default_factory=SensorModelConfig)
     device: str = "cpu"
     workers: int = 1
@@ -119,6 +121,7 @@ class ReplayPlan:
             "keypoint_link": [int(i) for i in self.sparse.kp_to_link],
             "segment_names": ["object"] + list(self.link_names),
             "contact": asdict(c.contact),
+            "link_contact": asdict(c.link_contact),
             "sensor_model": asdict(c.sensor),
             "cameras": [cam.to_dict() for cam in c.cameras],
             "vision": asdict(c.vision),
@@ -157,8 +160,6 @@ def plan(cfg: ReplayConfig) -> ReplayPlan:
     table = None
     if header.model_xml is not None:
         import mujoco
-
-        from fbi_data.sim.scene import compile_model_xml
 
         m = compile_model_xml(header.model_xml, where=f"{cfg.traj}: field 'model_xml'")
         missing = [n for n in [hand.root_body, *hand.link_names] if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n) < 0]
@@ -227,6 +228,10 @@ class EpisodeReplayer:
             s = p.sensor_layout
             self.sensor_kp = (np.array([index[s.link_names[i]] for i in s.kp_link]), s.kp_pos_link, s.kp_normal_link, s.kp_area)
         self._links = [(p.hand.links[n].surface.vertices, p.hand.links[n].surface.faces) for n in p.link_names]
+        # link-level reading from each sparse link's own collision geometry
+        model = compile_model_xml(p.model_xml) if p.model_xml is not None else p.hand.model
+        self.spheres = link_spheres(model, p.sparse.link_names, p.cfg.link_contact)
+        self._sparse_cols = np.array([index[n] for n in p.sparse.link_names])
         self._objects: dict[tuple[str, float], object] = {}
 
     def _object(self, ep: Episode):
@@ -263,7 +268,7 @@ class EpisodeReplayer:
         out = {
             "tactile": res.binary.astype(np.uint8),
             "tactile_force": res.force.astype(np.float32),
-            "tactile_link": p.sparse.reduce(res.binary).astype(np.uint8),
+            "tactile_link": link_contact(link_world.cpu().numpy()[:, self._sparse_cols], self.spheres, obj_poses, meshes, cfg.link_contact)[1],
             "keypoints": kp_world.astype(np.float32),
         }
         if p.sensor_layout is not None:
