@@ -29,7 +29,9 @@ from fbi_data.contact.sensor_model import SensorModelConfig, apply_sensor_model
 from fbi_data.dataset import DatasetWriter
 from fbi_data.dataset.format import DatasetError
 from fbi_data.hands import HandModel, get_hand
+from fbi_data.hands.mano import ManoHand
 from fbi_data.kinematics import HandKinematics, keypoints_world
+from fbi_data.kinematics.mano_fk import ManoKinematics
 from fbi_data.layouts.format import Layout, load_layout
 from fbi_data.layouts.sparse import SparseLayout, sparse_from_dense
 from fbi_data.objects import get_object
@@ -217,9 +219,13 @@ class EpisodeReplayer:
         self.p = p
         if p.model_xml is not None:
             xml, assets = resolve_model_xml(p.model_xml)
-        else:
+        elif hasattr(p.hand, "mjcf"):
             xml, assets = p.hand.mjcf, p.hand.assets
-        self.kin = HandKinematics(xml, p.hand.root_body, p.link_names, p.joint_names, assets, device=p.cfg.device)
+        self.mano = isinstance(p.hand, ManoHand)
+        if self.mano:  # MANO uses its own forward function
+            self.kin = ManoKinematics(p.hand, p.joint_names, device=p.cfg.device)
+        else:
+            self.kin = HandKinematics(xml, p.hand.root_body, p.link_names, p.joint_names, assets, device=p.cfg.device)
         index = {n: i for i, n in enumerate(p.link_names)}
         lay = p.layout
         kp_link = np.array([index[lay.link_names[i]] for i in lay.kp_link])
@@ -229,8 +235,9 @@ class EpisodeReplayer:
             self.sensor_kp = (np.array([index[s.link_names[i]] for i in s.kp_link]), s.kp_pos_link, s.kp_normal_link, s.kp_area)
         self._links = [(p.hand.links[n].surface.vertices, p.hand.links[n].surface.faces) for n in p.link_names]
         # link-level reading from each sparse link's own collision geometry
-        model = compile_model_xml(p.model_xml) if p.model_xml is not None else p.hand.model
-        self.spheres = link_spheres(model, p.sparse.link_names, p.cfg.link_contact)
+        # (MANO has no collision geometry: its link reading is the OR of each link's keypoints)
+        model = compile_model_xml(p.model_xml) if p.model_xml is not None else getattr(p.hand, "model", None)
+        self.spheres = None if model is None else link_spheres(model, p.sparse.link_names, p.cfg.link_contact)
         self._sparse_cols = np.array([index[n] for n in p.sparse.link_names])
         self._objects: dict[tuple[str, float], object] = {}
 
@@ -240,6 +247,14 @@ class EpisodeReplayer:
             self._objects[key] = get_object(ep.object, scale=ep.object_scale, base_dir=self.p.cfg.traj.parent)
         return self._objects[key]
 
+    def _keypoints(self, link_world, layout: Layout, kp: tuple, ep: Episode) -> tuple[np.ndarray, np.ndarray]:
+        """kp_world (T, K, 3) m and outward normals of a layout, world frame."""
+        if self.mano:
+            out = self.kin.keypoints(layout, ep.hand_qpos, ep.hand_root)
+        else:
+            out = keypoints_world(link_world, *kp[:3])
+        return tuple(x.cpu().numpy() for x in out)
+
     def replay(self, ep: Episode, index: int) -> dict[str, np.ndarray]:
         """All dataset arrays of one episode (see docs/dataset-format.md)."""
         p, cfg = self.p, self.p.cfg
@@ -247,7 +262,7 @@ class EpisodeReplayer:
         obj = self._object(ep)
         # 2. kinematics
         link_world = self.kin.link_poses(ep.hand_qpos, ep.hand_root)  # (T, L, 4, 4)
-        kp_world, kp_normal = (x.cpu().numpy() for x in keypoints_world(link_world, *self.kp[:3]))
+        kp_world, kp_normal = self._keypoints(link_world, p.layout, self.kp, ep)
         link_pose = matrix_to_pose(link_world.cpu().numpy())  # (T, L, 7)
 
         # 3. contact on the object (and the table when the scene has one)
@@ -268,11 +283,15 @@ class EpisodeReplayer:
         out = {
             "tactile": res.binary.astype(np.uint8),
             "tactile_force": res.force.astype(np.float32),
-            "tactile_link": link_contact(link_world.cpu().numpy()[:, self._sparse_cols], self.spheres, obj_poses, meshes, cfg.link_contact)[1],
+            "tactile_link": (
+                p.sparse.reduce(res.binary).astype(np.uint8)
+                if self.spheres is None
+                else link_contact(link_world.cpu().numpy()[:, self._sparse_cols], self.spheres, obj_poses, meshes, cfg.link_contact)[1]
+            ),
             "keypoints": kp_world.astype(np.float32),
         }
         if p.sensor_layout is not None:
-            s_world, s_normal = (x.cpu().numpy() for x in keypoints_world(link_world, *self.sensor_kp[:3]))
+            s_world, s_normal = self._keypoints(link_world, p.sensor_layout, self.sensor_kp, ep)
             s = p.sensor_layout
             sres = compute(s_world, s_normal, obj_poses, meshes, cfg.contact, kp_link=s.kp_link,
                            num_links=len(s.link_names), kp_area=s.kp_area, dt=dt, device=cfg.device)
