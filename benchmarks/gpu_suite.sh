@@ -1,0 +1,15 @@
+#!/usr/bin/env bash
+# Everything that only a CUDA GPU can show, in one go: the device-parity tests of the Warp
+# kernels and the MANO forward function, then the contact, vision, replay and learner
+# benchmarks on cuda. Results go to ${OUT:-gpu_results}/ as text files.
+#   bash benchmarks/gpu_suite.sh            (from the repository root, toolkit importable)
+set -uo pipefail
+OUT=${OUT:-gpu_results}
+mkdir -p "$OUT"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
+python3 -m pytest -q -p no:cacheprovider tests/fbi_data/contact tests/fbi_data/vision tests/fbi_data/hands/test_mano.py \
+  -k "cuda or device or parity" 2>&1 | tail -25 > "$OUT/cuda_tests.txt"
+python3 benchmarks/contact_throughput.py --device cuda --frames 100000 > "$OUT/contact_bench.txt" 2>&1
+python3 benchmarks/vision_throughput.py --device cuda > "$OUT/vision_bench.txt" 2>&1
+python3 benchmarks/replay_throughput.py --device cuda --workers 1 --peer-frames 1 > "$OUT/replay_bench.txt" 2>&1
+tail -n 40 "$OUT"/*.txt
