@@ -103,6 +103,9 @@ def _mutate(path, fn):
         ("bad-model", lambda f: f.attrs.__setitem__("model_xml", "<mujoco><worldbody><geom type='nonsense'/></worldbody></mujoco>")),
         ("empty-episode", lambda f: (f["data/ep0"].__delitem__("hand_qpos"), f["data/ep0"].create_dataset("hand_qpos", data=np.zeros((0, 24))))),
         ("bad-value", lambda f: f["data/ep0"].attrs.__setitem__("object_scale", 0.0)),
+        ("duplicate-joint", lambda f: f.attrs.__setitem__("joint_names", np.array(["robot0:WRJ1"] * 24, dtype=h5py.string_dtype()))),
+        ("bad-dtype", lambda f: (f["data/ep0"].__delitem__("rewards"), f["data/ep0"].create_dataset("rewards", data=np.array(["x"] * 5, dtype=h5py.string_dtype())))),
+        ("not-a-group", lambda f: f["data"].create_dataset("stray", data=np.zeros(3))),
     ],
 )
 def test_each_validation_error_is_reported_with_episode_and_field(tmp_path, shadow_joints, kind, mutation):
