@@ -1,0 +1,116 @@
+"""``fbi-learn``: fit / eval / bench, a thin argparse layer over :mod:`fbi_learn`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+
+class _Parser(argparse.ArgumentParser):
+    """Bad arguments end with one line on stderr and exit status 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(2)
+
+
+def _positive_int(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}") from None
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}")
+    return v
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("fbi-toolkit")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="fbi-learn", description="Train, evaluate and benchmark Flow2Tactile and the shortcut policy.")
+    p.add_argument("--version", action="version", version=f"fbi-learn {_version()}")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    f = sub.add_parser("fit", help="train a model on an fbi-dataset store")
+    f.add_argument("--data", required=True, help="Zarr store written by fbi-data replay")
+    f.add_argument("--model", required=True, choices=["flow2tactile", "policy"])
+    f.add_argument("--config", help="JSON file with (partial) RunConfig fields, or a preset: paper, tiny")
+    f.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one config field, e.g. --set train.steps=500 (repeatable)")
+    f.add_argument("--out", required=True, help="run directory to create (or continue with --resume)")
+    f.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    f.add_argument("--episodes", type=_positive_int, help="use only the first N training episodes")
+    f.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    f.add_argument("--seed", type=int, help="random seed (default: config seed)")
+    f.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+    e = sub.add_parser("eval", help="held-out metrics of a run")
+    e.add_argument("run_dir")
+    e.add_argument("--data", help="store to evaluate on (default: the run's store, validation episodes)")
+    e.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    e.add_argument("--batch-size", type=_positive_int, default=64)
+    e.add_argument("--env", help="closed-loop evaluation in a registered environment (not available yet)")
+
+    b = sub.add_parser("bench", help="batch-1 latency per component and end to end")
+    b.add_argument("run_dir")
+    b.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    b.add_argument("--warmup", type=_positive_int, default=20)
+    b.add_argument("--iters", type=_positive_int, default=100)
+    b.add_argument("--make-untrained", action="store_true",
+                   help="first write untrained Shadow-sized runs into RUN_DIR (latency needs no data)")
+    b.add_argument("--config", default="paper", help="preset or JSON file for --make-untrained (default: paper)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``fbi-learn`` console script."""
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "fit":
+            from .config import make_config
+            from .train import fit
+
+            overrides = list(args.overrides)
+            if args.episodes is not None:
+                overrides.append(f"data.episodes={args.episodes}")
+            if args.resume:  # the run's own config; only train.* may be overridden
+                cfg = make_config(Path(args.out) / "config.json", overrides, model=args.model, seed=args.seed)
+            else:
+                cfg = make_config(args.config, overrides, model=args.model, seed=args.seed)
+            run = fit(args.data, args.out, cfg, resume=args.resume, device=args.device,
+                      progress=not args.no_progress)
+            print(f"run written to {run}")
+        elif args.command == "eval":
+            from .evaluate import evaluate
+
+            res = evaluate(args.run_dir, args.data, device=args.device, batch_size=args.batch_size, env=args.env)
+            print(f"{res['model']} on {res['n_windows']} held-out windows of {res['data']}")
+            if "flow_epe_mm" in res:
+                print(f"flow end-point error: {res['flow_epe_mm']:.3f} mm")
+            print(res["text"])
+            print(f"written: {args.run_dir}/eval.json, eval.csv, eval.png")
+        else:
+            from .bench import bench, make_untrained_runs
+
+            run_dir = make_untrained_runs(args.run_dir, args.config) if args.make_untrained else args.run_dir
+            res = bench(run_dir, device=args.device, warmup=args.warmup, iters=args.iters)
+            weights = ", untrained weights (timing only)" if res["untrained"] else ""
+            print(f"batch 1 on {res['device']} ({res['iters']} iters after {res['warmup']} warmup{weights})")
+            print(res["text"])
+    except (ValueError, FileNotFoundError) as e:
+        sys.stderr.write(f"fbi-learn {args.command}: error: {e}\n")
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,352 @@
+"""Typed run configuration for ``fbi-learn``: every default lives here.
+
+A run is described by one :class:`RunConfig` (nested dataclasses). It is built from
+defaults, then a JSON file (``--config``), then ``--set section.key=value`` overrides,
+validated in ``__post_init__`` with errors that name the field, and saved as
+``config.json`` beside the checkpoints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+MODELS = ("policy", "flow2tactile")
+OBJECTIVES = ("shortcut", "ddim")
+FUSIONS = ("transformer", "mlp", "add", "none")
+TACTILE_INPUTS = ("tactile", "tactile_force", "tactile_link", "none")
+TACTILE_LOSSES = ("bce", "mse")
+DEVICES = ("cpu", "cuda")
+
+
+def _positive(name: str, value: float) -> None:
+    if not value > 0:
+        raise ValueError(f"config field '{name}' must be > 0, got {value!r}")
+
+
+def _choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"config field '{name}' must be one of {list(choices)}, got {value!r}")
+
+
+@dataclass
+class DataConfig:
+    """Windows read from the store (see docs/dataset-format.md)."""
+
+    horizon: int = 16
+    """H: length of the predicted action sequence."""
+    n_action_steps: int = 8
+    """Actions executed per prediction (the slice [1, 1 + n_action_steps) of the horizon)."""
+    val_fraction: float = 0.2
+    """Share of episodes held out for validation / evaluation (at least one episode)."""
+    episodes: int | None = None
+    """Use only the first N training episodes (after the split): data-scale studies."""
+
+    def __post_init__(self) -> None:
+        _positive("data.horizon", self.horizon)
+        _positive("data.n_action_steps", self.n_action_steps)
+        if self.n_action_steps > self.horizon - 1:
+            raise ValueError("config field 'data.n_action_steps' must be <= data.horizon - 1")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError(f"config field 'data.val_fraction' must be in (0, 1), got {self.val_fraction}")
+        if self.episodes is not None:
+            _positive("data.episodes", self.episodes)
+
+
+@dataclass
+class GenerativeConfig:
+    """How the velocity / noise network is trained and sampled (shared by both models)."""
+
+    objective: str = "shortcut"
+    """``shortcut`` (Frans et al. 2024) or ``ddim`` (DP3-like epsilon diffusion baseline)."""
+    bootstrap_every: int = 8
+    """1 / (fraction of each batch given self-consistency targets)."""
+    log2_sections: int = 7
+    """Step sizes d = 1, 1/2, ..., 1/2**log2_sections (1/128 by default); FM uses the smallest."""
+    targets_from_ema: bool = True
+    """Build self-consistency targets with the EMA weights (as the reference code does)."""
+    target_clip: float = 4.0
+    """Clip of the bootstrapped velocity targets (reference code)."""
+    sample_steps: int = 1
+    """Shortcut inference steps (1 = one-step sampling with d = 1); a power of two."""
+    ddim_train_steps: int = 100
+    ddim_inference_steps: int = 10
+
+    def __post_init__(self) -> None:
+        _choice("gen.objective", self.objective, OBJECTIVES)
+        _positive("gen.bootstrap_every", self.bootstrap_every)
+        _positive("gen.log2_sections", self.log2_sections)
+        _positive("gen.sample_steps", self.sample_steps)
+        if self.sample_steps & (self.sample_steps - 1) or self.sample_steps > 2**self.log2_sections:
+            raise ValueError("config field 'gen.sample_steps' must be a power of two <= 2**gen.log2_sections")
+        _positive("gen.ddim_train_steps", self.ddim_train_steps)
+        _positive("gen.ddim_inference_steps", self.ddim_inference_steps)
+        if self.ddim_inference_steps > self.ddim_train_steps:
+            raise ValueError("config field 'gen.ddim_inference_steps' must be <= gen.ddim_train_steps")
+
+
+@dataclass
+class PolicyConfig:
+    """Visuotactile shortcut policy (paper §III-A/B). Defaults are Simple-DP3 sized."""
+
+    tactile: str = "tactile"
+    """Tactile input: dense binary ``tactile``, dense ``tactile_force``, sparse ``tactile_link``, or ``none``."""
+    fusion: str = "transformer"
+    """``transformer`` (ours), ``mlp``, ``add`` or ``none`` (no tactile)."""
+    state_hidden: tuple[int, ...] = (64, 64)
+    state_out: int = 64
+    point_hidden: tuple[int, ...] = (64, 128, 256)
+    visual_out: int = 128
+    tactile_hidden: tuple[int, ...] = (256, 128, 128)
+    tactile_out: int = 128
+    fusion_tokens: int = 4
+    """Visual and tactile features are split into this many tokens for cross-attention."""
+    fusion_heads: int = 4
+    unet_dims: tuple[int, ...] = (128, 256, 384)
+    kernel_size: int = 5
+    n_groups: int = 8
+    embed_dim: int = 128
+    """Width of the sinusoidal embeddings of t and d."""
+    flow2tactile_run: str | None = None
+    """A trained flow2tactile run dir: enables vision-only eval / bench (tactile predicted)."""
+
+    def __post_init__(self) -> None:
+        _choice("policy.tactile", self.tactile, TACTILE_INPUTS)
+        _choice("policy.fusion", self.fusion, FUSIONS)
+        if (self.tactile == "none") != (self.fusion == "none"):
+            raise ValueError("config fields 'policy.tactile' and 'policy.fusion' must both be 'none' or neither")
+        for name in ("state_out", "visual_out", "tactile_out", "fusion_tokens", "fusion_heads",
+                     "kernel_size", "n_groups", "embed_dim"):
+            _positive(f"policy.{name}", getattr(self, name))
+        if len(self.point_hidden) != 3:
+            raise ValueError("config field 'policy.point_hidden' must list 3 widths (3-layer per-point MLP)")
+        if len(self.state_hidden) != 2:
+            raise ValueError("config field 'policy.state_hidden' must list 2 widths (3-layer MLP)")
+        if len(self.tactile_hidden) != 3:
+            raise ValueError("config field 'policy.tactile_hidden' must list 3 widths (4-layer MLP)")
+        if self.visual_out % self.fusion_tokens or self.tactile_out % self.fusion_tokens:
+            raise ValueError("config fields 'policy.visual_out' and 'policy.tactile_out' must be divisible by policy.fusion_tokens")
+        if (self.visual_out // self.fusion_tokens) % self.fusion_heads:
+            raise ValueError("config field 'policy.fusion_heads' must divide policy.visual_out / policy.fusion_tokens")
+        if self.fusion == "add" and self.tactile_out != self.visual_out:
+            raise ValueError("config field 'policy.tactile_out' must equal policy.visual_out for fusion 'add'")
+        if not self.unet_dims or any(d % self.n_groups for d in self.unet_dims):
+            raise ValueError("config field 'policy.unet_dims' must be non-empty and divisible by policy.n_groups")
+
+
+@dataclass
+class Flow2TactileConfig:
+    """Flow2Tactile (paper §III-C): shortcut flow model + transformer search module."""
+
+    flow_knn: int = 16
+    """Neighbours in P(t) of each point of P(t-1) for the flow embedding."""
+    flow_width: int = 128
+    embed_dim: int = 64
+    search_knn: int = 16
+    """Points of the cloud gathered around each keypoint by the search module."""
+    search_dim: int = 64
+    search_heads: int = 4
+    search_layers: int = 1
+    """Self-attention layers across keypoints after the local cross-attention."""
+    search_radius: float = 0.02
+    """Length scale (m) dividing keypoint-to-point offsets in the search module."""
+    chamfer_weight: float = 1.0
+    """Weight of the paper's Chamfer loss CD(P(t), P(t-1) + f) on the flow-matching part."""
+    epe_weight: float = 1.0
+    """Weight of the supervised flow-matching loss on the dataset's GT flow (0 = paper's unsupervised CD only)."""
+    search_on_predicted: float = 0.5
+    """Share of each batch whose search input is the model's own one-step flow (detached) instead of
+    the GT flow, so the search learns on the flow it sees at inference."""
+    tactile_loss: str = "bce"
+    """``bce`` on logits (default) or the paper's ``mse`` on sigmoid outputs."""
+    tactile_weight: float = 1.0
+    threshold: float = 0.5
+    """Contact probability above which a keypoint counts as in contact."""
+
+    def __post_init__(self) -> None:
+        for name in ("flow_knn", "flow_width", "embed_dim", "search_knn", "search_dim",
+                     "search_heads", "search_layers", "search_radius", "tactile_weight"):
+            _positive(f"flow2tactile.{name}", getattr(self, name))
+        if self.search_dim % self.search_heads:
+            raise ValueError("config field 'flow2tactile.search_heads' must divide flow2tactile.search_dim")
+        if self.chamfer_weight < 0 or self.epe_weight < 0 or self.chamfer_weight + self.epe_weight == 0:
+            raise ValueError("config fields 'flow2tactile.chamfer_weight' / 'epe_weight' must be >= 0, not both 0")
+        if not 0.0 <= self.search_on_predicted <= 1.0:
+            raise ValueError("config field 'flow2tactile.search_on_predicted' must be in [0, 1]")
+        _choice("flow2tactile.tactile_loss", self.tactile_loss, TACTILE_LOSSES)
+        if not 0.0 < self.threshold < 1.0:
+            raise ValueError("config field 'flow2tactile.threshold' must be in (0, 1)")
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation schedule (step based, so resume is exact)."""
+
+    steps: int = 3000
+    batch_size: int = 64
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    warmup_steps: int = 100
+    grad_clip: float = 1.0
+    ema_decay: float = 0.999
+    """EMA decay, warmed up as min(decay, (1 + step) / (10 + step))."""
+    log_every: int = 10
+    val_every: int = 250
+    val_batches: int = 4
+    ckpt_every: int = 500
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "lr", "log_every", "val_every", "val_batches", "ckpt_every"):
+            _positive(f"train.{name}", getattr(self, name))
+        if self.warmup_steps < 0 or self.weight_decay < 0 or self.grad_clip < 0:
+            raise ValueError("config fields 'train.warmup_steps', 'weight_decay', 'grad_clip' must be >= 0")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"config field 'train.ema_decay' must be in [0, 1), got {self.ema_decay}")
+
+
+@dataclass
+class RunConfig:
+    """Everything one ``fbi-learn fit`` run needs besides the data path."""
+
+    model: str = "policy"
+    seed: int = 0
+    data: DataConfig = field(default_factory=DataConfig)
+    gen: GenerativeConfig = field(default_factory=GenerativeConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    flow2tactile: Flow2TactileConfig = field(default_factory=Flow2TactileConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def __post_init__(self) -> None:
+        _choice("model", self.model, MODELS)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "RunConfig":
+        return _build(cls, d, "")
+
+    @classmethod
+    def load(cls, path: str | Path) -> "RunConfig":
+        try:
+            d = json.loads(Path(path).read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"cannot read config {path}: {e}") from None
+        return cls.from_dict(d)
+
+
+def _coerce(tp: Any, value: Any, name: str) -> Any:
+    """Coerce a JSON value to the annotated field type (lists -> tuples, int -> float)."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ValueError(f"config field '{name}' must be an object")
+        return _build(tp, value, name + ".")
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"config field '{name}' must be a list")
+        return tuple(_coerce(args[0], v, name) for v in value)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        return _coerce(next(a for a in args if a is not type(None)), value, name)
+    if tp is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if tp in (int, float, str, bool) and not (isinstance(value, tp) and not (tp is int and isinstance(value, bool))):
+        raise ValueError(f"config field '{name}' must be {tp.__name__}, got {value!r}")
+    return value
+
+
+def _build(cls: Any, d: dict[str, Any], prefix: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise ValueError(f"unknown config field '{prefix}{unknown[0]}'")
+    kwargs = {k: _coerce(hints[k], v, prefix + k) for k, v in d.items()}
+    return cls(**kwargs)
+
+
+def apply_overrides(d: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Apply ``section.key=value`` strings to a config dict (values parsed as JSON, else text)."""
+    out = json.loads(json.dumps(d))
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set expects key=value, got {item!r}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        node = out
+        parts = key.split(".")
+        for p in parts[:-1]:
+            if not isinstance(node.get(p), dict):
+                raise ValueError(f"unknown config field '{key}'")
+            node = node[p]
+        if parts[-1] not in node:
+            raise ValueError(f"unknown config field '{key}'")
+        node[parts[-1]] = value
+    return out
+
+
+#: Built-in partial configs, usable as ``--config NAME``.
+PRESETS: dict[str, dict[str, Any]] = {
+    # DP3-sized networks (NOTES §5): point MLP 64-128-256 -> 64, state 64-64, U-Net 512/1024/2048.
+    "paper": {
+        "policy": {"point_hidden": [64, 128, 256], "visual_out": 64, "state_hidden": [64, 64], "state_out": 64,
+                   "tactile_hidden": [256, 128, 128], "tactile_out": 64, "fusion_tokens": 4, "fusion_heads": 4,
+                   "unet_dims": [512, 1024, 2048], "embed_dim": 128},
+        "flow2tactile": {"flow_width": 128, "search_dim": 64, "search_knn": 16, "flow_knn": 16},
+        "train": {"batch_size": 128, "lr": 1e-4, "steps": 50000, "val_every": 1000, "ckpt_every": 1000},
+    },
+    # Trains in seconds on a laptop CPU: smoke runs and tests.
+    "tiny": {
+        "policy": {"point_hidden": [16, 16, 32], "visual_out": 16, "state_hidden": [16, 16], "state_out": 16,
+                   "tactile_hidden": [16, 16, 16], "tactile_out": 16, "fusion_tokens": 2, "fusion_heads": 2,
+                   "unet_dims": [16, 32], "embed_dim": 16, "n_groups": 4},
+        "flow2tactile": {"flow_width": 16, "embed_dim": 16, "search_dim": 16, "search_heads": 2,
+                         "flow_knn": 8, "search_knn": 8},
+        "train": {"batch_size": 8, "lr": 1e-3, "warmup_steps": 5, "steps": 100, "log_every": 5,
+                  "val_every": 50, "ckpt_every": 50},
+    },
+}
+
+
+def make_config(config_file: str | Path | None = None, overrides: list[str] | None = None,
+                **top: Any) -> RunConfig:
+    """Defaults, then ``config_file`` (a JSON file, partial allowed, or a :data:`PRESETS` name),
+    then ``overrides``, then the non-None ``top`` keys (``model``, ``seed``)."""
+    d = RunConfig().to_dict()
+    if config_file is not None:
+        if str(config_file) in PRESETS:
+            file_d = PRESETS[str(config_file)]
+        else:
+            try:
+                file_d = json.loads(Path(config_file).read_text())
+            except (OSError, json.JSONDecodeError) as e:
+                raise ValueError(f"cannot read config {config_file}: {e}") from None
+        d = _merge(d, file_d, "")
+    d = apply_overrides(d, overrides or [])
+    for k, v in top.items():
+        if v is not None:
+            d[k] = v
+    return RunConfig.from_dict(d)
+
+
+def _merge(base: dict[str, Any], new: dict[str, Any], prefix: str) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in new.items():
+        if k not in base:
+            raise ValueError(f"unknown config field '{prefix}{k}'")
+        out[k] = _merge(base[k], v, f"{prefix}{k}.") if isinstance(base[k], dict) and isinstance(v, dict) else v
+    return out

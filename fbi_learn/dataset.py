@@ -1,0 +1,183 @@
+"""Windows over an ``fbi-dataset`` Zarr store (format 2 or 3) for training and evaluation.
+
+A window is anchored at frame t of an episode (t >= episode start + 1, so that t-1 and
+the flow f(t-1 -> t) = ``point_flow[t-1]`` exist) and holds:
+
+============== ================ ==========================================
+key            shape            meaning
+============== ================ ==========================================
+state          (2, J) rad       s(t-1), s(t)
+point_cloud    (2, Np, 3) m     P(t-1), P(t)
+flow           (Np, 3) m        GT flow of the points of P(t-1) to frame t
+keypoints      (K, 3) m         K(t)
+tactile        (2, K)           binary contact R(t-1), R(t) (float 0/1)
+tactile_force  (2, K) N         optional, continuous contact force
+tactile_link   (2, L)           optional, link-wise binary contact
+goal           (Ng, 3) m        goal cloud at frame t
+action         (H, A)           a(t-1) ... a(t+H-2), the last action repeated past the end
+frame          ()               global index of t
+============== ================ ==========================================
+
+Actions follow diffusion_policy / DP3 with 2 observation steps: the horizon starts at
+t-1 and the executed actions are ``action[1 : 1 + n_action_steps]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import zarr
+
+from .normalize import MinMaxNormalizer
+
+#: store key (under data/) -> window key
+_WINDOW_KEY = {
+    "state": "state",
+    "point_cloud": "point_cloud",
+    "point_flow": "flow",
+    "keypoints": "keypoints",
+    "tactile": "tactile",
+    "tactile_force": "tactile_force",
+    "tactile_link": "tactile_link",
+    "goal_point_cloud": "goal",
+    "action": "action",
+}
+
+
+def required_keys(model: str, tactile: str = "tactile") -> tuple[str, ...]:
+    """Store keys under ``data/`` that ``model`` needs (policy: plus its tactile input)."""
+    if model == "flow2tactile":
+        return ("point_cloud", "point_flow", "keypoints", "tactile")
+    keys = ("state", "action", "point_cloud", "goal_point_cloud")
+    return keys + ((tactile,) if tactile != "none" else ())
+
+
+@dataclass
+class ReplayStore:
+    """The complete episodes of a store, the needed arrays loaded into memory.
+
+    arrays: store key -> (T, ...) numpy array (T = ``episode_ends[-1]``).
+    episode_ends: (E,) exclusive cumulative ends.
+    """
+
+    path: str
+    arrays: dict[str, np.ndarray]
+    episode_ends: np.ndarray
+    attrs: dict
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.episode_ends)
+
+    def episode_range(self, e: int) -> tuple[int, int]:
+        start = 0 if e == 0 else int(self.episode_ends[e - 1])
+        return start, int(self.episode_ends[e])
+
+
+def open_store(path: str | Path, keys: tuple[str, ...]) -> ReplayStore:
+    """Open a store and load ``data/<key>`` for ``keys``; ValueError naming store and key."""
+    path = str(path)
+    if not Path(path).exists():
+        raise ValueError(f"dataset {path} does not exist")
+    try:
+        root = zarr.open_group(path, mode="r")
+    except Exception as e:  # zarr raises several types for a non-store folder
+        raise ValueError(f"dataset {path} is not a Zarr store: {e}") from None
+    attrs = dict(root.attrs)
+    version = attrs.get("format_version", 1)
+    if attrs.get("format", "fbi-dataset") != "fbi-dataset" or int(version) > 1:
+        raise ValueError(f"dataset {path}: unsupported format {attrs.get('format')!r} version {version}")
+    try:
+        ends = np.asarray(root["meta/episode_ends"][:], np.int64)
+    except KeyError:
+        raise ValueError(f"dataset {path} lacks required key 'meta/episode_ends'") from None
+    if ends.size == 0:
+        raise ValueError(f"dataset {path} holds no complete episode (meta/episode_ends is empty)")
+    if np.any(np.diff(ends) <= 0) or ends[0] <= 0:
+        raise ValueError(f"dataset {path}: 'meta/episode_ends' must be strictly increasing and positive")
+    n = int(ends[-1])
+    arrays = {}
+    for k in keys:
+        try:
+            arr = root[f"data/{k}"]
+        except KeyError:
+            raise ValueError(f"dataset {path} lacks required key 'data/{k}'") from None
+        if arr.shape[0] < n:
+            raise ValueError(f"dataset {path}: 'data/{k}' has {arr.shape[0]} frames, episode_ends needs {n}")
+        arrays[k] = np.asarray(arr[:n])
+    return ReplayStore(path, arrays, ends, attrs)
+
+
+def split_episodes(n_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Episode-wise split: (train ids, val ids), disjoint, sorted; at least one of each."""
+    if n_episodes < 2:
+        raise ValueError(f"need at least 2 episodes for a train/validation split, got {n_episodes}")
+    perm = np.random.default_rng(seed).permutation(n_episodes)
+    n_val = min(max(1, int(round(val_fraction * n_episodes))), n_episodes - 1)
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+class WindowDataset(torch.utils.data.Dataset):
+    """Two-frame windows of the given episodes (see the module docstring for keys)."""
+
+    def __init__(self, store: ReplayStore, episodes: np.ndarray, horizon: int):
+        self.store = store
+        self.horizon = horizon
+        self.episodes = np.asarray(episodes, np.int64)
+        frames, ends = [], []
+        for e in self.episodes:
+            start, end = store.episode_range(int(e))
+            frames.append(np.arange(start + 1, end))
+            ends.append(np.full(end - start - 1, end))
+        self.frames = np.concatenate(frames) if frames else np.zeros(0, np.int64)
+        self.ends = np.concatenate(ends) if ends else np.zeros(0, np.int64)
+        if len(self.frames) == 0:
+            raise ValueError(f"dataset {store.path}: the selected episodes hold no two-frame window")
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return {k: v[0] for k, v in self.batch(np.array([i])).items()}
+
+    def batch(self, idx: np.ndarray) -> dict[str, torch.Tensor]:
+        """Vectorised windows for dataset indices ``idx (B,)``: dict of (B, ...) float tensors."""
+        t = self.frames[idx]
+        a = self.store.arrays
+        out: dict[str, torch.Tensor] = {"frame": torch.from_numpy(t.copy())}
+        pair = np.stack([t - 1, t], axis=1)  # (B, 2)
+        for k, arr in a.items():
+            wk = _WINDOW_KEY[k]
+            if k in ("state", "point_cloud", "tactile", "tactile_force", "tactile_link"):
+                v = arr[pair]
+            elif k == "point_flow":
+                v = arr[t - 1]
+            elif k == "action":
+                steps = (t - 1)[:, None] + np.arange(self.horizon)[None]
+                v = arr[np.minimum(steps, (self.ends - 1)[idx][:, None])]
+            else:
+                v = arr[t]
+            out[wk] = torch.from_numpy(np.ascontiguousarray(v, np.float32))
+        return out
+
+
+def fit_normalizer(ds: WindowDataset) -> MinMaxNormalizer:
+    """Min/max statistics of the training episodes' frames for every loaded continuous key."""
+    norm = MinMaxNormalizer()
+    a = ds.store.arrays
+    frames = np.concatenate([np.arange(*ds.store.episode_range(int(e))) for e in ds.episodes])
+    for k in ("state", "action", "point_flow"):
+        if k in a:
+            norm.fit(k, a[k][frames])
+    if "tactile_force" in a:  # one scalar range over all keypoints (N)
+        norm.fit("tactile_force", a["tactile_force"][frames].reshape(-1, 1))
+    if "point_cloud" in a:
+        clouds = [a["point_cloud"][frames].reshape(-1, 3)]
+        if "goal_point_cloud" in a:  # all-zero goals mean "no goal": keep them out of the range
+            goals = a["goal_point_cloud"][frames]
+            clouds.append(goals[np.abs(goals).reshape(len(goals), -1).max(1) > 0].reshape(-1, 3))
+        norm.fit("point_cloud", np.concatenate(clouds))
+    return norm

@@ -1,0 +1,215 @@
+"""``fbi-learn eval``: held-out metrics of a run, written as JSON, CSV and a PNG beside it.
+
+Flow2Tactile runs: contact accuracy / precision / recall / F1 / IoU of the vision-only
+prediction (one-step flow, then search) against the search on GT flow (oracle), the
+PC->Tactile baseline, nearest neighbour (the tactile of the training frame whose
+keypoint configuration is closest) and all-zero, in one table.
+Policy runs: action MSE per horizon step (normalised units) for the visuotactile mode
+(dataset tactile) and, when ``policy.flow2tactile_run`` is set, the vision-only mode.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .dataset import WindowDataset, open_store, required_keys
+from .metrics import contact_metrics
+from .train import load_run, resolve_device
+
+#: The module a closed-loop environment registry will live in (added by a colleague).
+ENV_REGISTRY_MODULE = "fbi_sim.envs"
+
+
+def format_table(rows: list[dict[str, Any]], columns: list[str]) -> str:
+    """Fixed-width text table; floats with 4 significant digits."""
+    def cell(v: Any) -> str:
+        return f"{v:.4g}" if isinstance(v, float) else str(v)
+    cells = [[cell(r.get(c, "")) for c in columns] for r in rows]
+    widths = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(columns)]
+    line = lambda vals: "  ".join(v.ljust(w) for v, w in zip(vals, widths))  # noqa: E731
+    return "\n".join([line(columns), line(["-" * w for w in widths])] + [line(r) for r in cells])
+
+
+def _eval_windows(store_path: str, meta: dict[str, Any], keys: tuple[str, ...], horizon: int
+                  ) -> tuple[WindowDataset, bool]:
+    """Held-out windows: the run's validation episodes on its own store, else every episode."""
+    store = open_store(store_path, keys)
+    same = Path(store_path).resolve() == Path(meta["data"]).resolve()
+    eps = np.asarray(meta["val_episodes"]) if same else np.arange(store.n_episodes)
+    return WindowDataset(store, eps, horizon), same
+
+
+def nearest_neighbour_tactile(train_kp: torch.Tensor, train_tactile: torch.Tensor, query_kp: torch.Tensor,
+                              chunk: int = 4096) -> torch.Tensor:
+    """Tactile (B, K) of the training frame (N, K, 3) whose keypoints are nearest (L2) to each query (B, K, 3)."""
+    flat = train_kp.flatten(1)
+    best_d = torch.full((query_kp.shape[0],), float("inf"))
+    best_i = torch.zeros(query_kp.shape[0], dtype=torch.long)
+    q = query_kp.flatten(1)
+    for s in range(0, flat.shape[0], chunk):
+        d, i = torch.cdist(q, flat[s:s + chunk]).min(dim=1)
+        better = d < best_d
+        best_d = torch.where(better, d, best_d)
+        best_i = torch.where(better, i + s, best_i)
+    return train_tactile[best_i]
+
+
+def evaluate(run_dir: str | Path, data: str | Path | None = None, device: str = "cpu", batch_size: int = 64,
+             seed: int = 0, env: str | None = None, plot: bool = True) -> dict[str, Any]:
+    """Evaluate a run on held-out episodes; writes eval.json, eval.csv and eval.png into ``run_dir``."""
+    if env is not None:
+        closed_loop_unavailable(env)
+    run = Path(run_dir)
+    dev = resolve_device(device)
+    model, cfg, meta = load_run(run, dev)
+    data = str(data or meta["data"])
+    if cfg.model == "flow2tactile":
+        result = _eval_flow2tactile(model, cfg, meta, data, dev, batch_size, seed)
+    else:
+        result = _eval_policy(model, cfg, meta, data, dev, batch_size, seed)
+    (run / "eval.json").write_text(json.dumps({k: v for k, v in result.items() if not k.startswith("_")},
+                                              indent=1) + "\n")
+    with open(run / "eval.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=result["columns"])
+        w.writeheader()
+        w.writerows(result["table"])
+    if plot:
+        result["_plot"](run / "eval.png")
+    return result
+
+
+def closed_loop_unavailable(env: str) -> None:
+    """Closed-loop evaluation needs the environment registry; raise a clear error while it is missing."""
+    import importlib.util
+
+    if importlib.util.find_spec(ENV_REGISTRY_MODULE.split(".")[0]) is None:
+        raise ValueError(f"closed-loop evaluation (--env {env}) is not available: "
+                         f"the environment registry '{ENV_REGISTRY_MODULE}' is not installed")
+    raise ValueError(f"closed-loop evaluation (--env {env}) is not implemented in fbi_learn yet")
+
+
+@torch.no_grad()
+def _eval_flow2tactile(model, cfg, meta, data, dev, batch_size, seed) -> dict[str, Any]:
+    ds, same = _eval_windows(data, meta, required_keys("flow2tactile"), cfg.data.horizon)
+    train_store = ds.store if same else (open_store(meta["data"], ("keypoints", "tactile"))
+                                         if Path(meta["data"]).exists() else None)
+    gen = torch.Generator(device=dev).manual_seed(seed)
+    probs: dict[str, list[torch.Tensor]] = {"flow": [], "gt_flow": [], "pc": []}
+    gts, kps, epe = [], [], []
+    for s in range(0, len(ds), batch_size):
+        batch = ds.batch(np.arange(s, min(s + batch_size, len(ds))))
+        nb = model.preprocess(batch)
+        flow_n = model.predict_flow(nb, gen)
+        probs["flow"].append(torch.sigmoid(model.search_logits(nb, flow_n)).cpu())
+        probs["gt_flow"].append(torch.sigmoid(model.search_logits(nb, nb["flow"])).cpu())
+        probs["pc"].append(torch.sigmoid(model.pc_logits(nb)).cpu())
+        err = model.normalizer.unnormalize("point_flow", flow_n).cpu() - batch["flow"]
+        epe.append(err.norm(dim=-1).mean(dim=1))
+        gts.append(batch["tactile"][:, 1] > 0.5)
+        kps.append(batch["keypoints"])
+    gt, kp = torch.cat(gts), torch.cat(kps)
+    thr = cfg.flow2tactile.threshold
+    preds = {"Flow2Tactile (vision-only)": torch.cat(probs["flow"]) > thr,
+             "Flow2Tactile (GT flow, oracle)": torch.cat(probs["gt_flow"]) > thr,
+             "PC->Tactile": torch.cat(probs["pc"]) > thr}
+    if train_store is not None:
+        frames = np.concatenate([np.arange(*train_store.episode_range(e)) for e in meta["train_episodes"]])
+        preds["nearest neighbour"] = nearest_neighbour_tactile(
+            torch.from_numpy(train_store.arrays["keypoints"][frames]),
+            torch.from_numpy(train_store.arrays["tactile"][frames] > 0), kp)
+    preds["all-zero"] = torch.zeros_like(gt)
+    table = [{"method": name, **contact_metrics(p, gt)} for name, p in preds.items()]
+    columns = ["method", "accuracy", "precision", "recall", "f1", "iou", "contact_rate"]
+    vision = torch.cat(probs["flow"])
+
+    def plot(path: Path) -> None:
+        _plot_tactile(path, kp, gt, vision, thr)
+
+    return {"model": "flow2tactile", "data": data, "n_windows": len(ds), "episodes": ds.episodes.tolist(),
+            "flow_epe_mm": float(torch.cat(epe).mean() * 1e3), "table": table, "columns": columns,
+            "text": format_table(table, columns), "_plot": plot}
+
+
+@torch.no_grad()
+def _eval_policy(model, cfg, meta, data, dev, batch_size, seed) -> dict[str, Any]:
+    f2t = None
+    keys = required_keys("policy", cfg.policy.tactile)
+    if cfg.policy.flow2tactile_run and cfg.policy.tactile == "tactile":
+        f2t, _, _ = load_run(cfg.policy.flow2tactile_run, dev)
+        keys = tuple(dict.fromkeys(keys + required_keys("flow2tactile")))
+    ds, _ = _eval_windows(data, meta, keys, cfg.data.horizon)
+    gen = torch.Generator(device=dev).manual_seed(seed)
+    norm = model.normalizer
+    sq: dict[str, list[torch.Tensor]] = {"visuotactile": []} if cfg.policy.tactile != "none" else {"vision": []}
+    if f2t is not None:
+        sq["vision-only"] = []
+    for s in range(0, len(ds), batch_size):
+        batch = ds.batch(np.arange(s, min(s + batch_size, len(ds))))
+        gt = norm.normalize("action", batch["action"].to(dev))
+        for mode in sq:
+            tactile = None
+            if mode == "vision-only":
+                tactile = (f2t.predict_tactile(batch, gen) > f2t.cfg.threshold).float()
+            pred = model.predict_action(batch, gen, tactile=tactile)["action_pred"]
+            sq[mode].append((norm.normalize("action", pred) - gt).pow(2).mean(-1).cpu())  # (B, H)
+    per_step = {m: torch.cat(v).mean(0) for m, v in sq.items()}
+    n_exec = cfg.data.n_action_steps
+    table = [{"step": h, **{m: float(v[h]) for m, v in per_step.items()}} for h in range(cfg.data.horizon)]
+    columns = ["step", *per_step]
+    summary = {m: {"mse_all": float(v.mean()), "mse_executed": float(v[1:1 + n_exec].mean())}
+               for m, v in per_step.items()}
+
+    def plot(path: Path) -> None:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        for m, v in per_step.items():
+            ax.plot(v.numpy(), marker="o", label=m)
+        ax.axvspan(1, n_exec, color="0.9", label="executed")
+        ax.set_xlabel("horizon step")
+        ax.set_ylabel("action MSE (normalised)")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+
+    return {"model": "policy", "data": data, "n_windows": len(ds), "episodes": ds.episodes.tolist(),
+            "objective": cfg.gen.objective, "summary": summary, "table": table, "columns": columns,
+            "text": format_table(table, columns), "_plot": plot}
+
+
+def _plot_tactile(path: Path, kp: torch.Tensor, gt: torch.Tensor, prob: torch.Tensor, thr: float,
+                  n_frames: int = 4) -> None:
+    """GT contact (top) vs predicted contact probability (bottom) on the keypoints of a few frames."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    order = torch.argsort(gt.sum(1), descending=True)
+    frames = order[torch.linspace(0, len(order) // 2, n_frames).long()].tolist()
+    fig, axes = plt.subplots(2, n_frames, figsize=(3.2 * n_frames, 5.0), squeeze=False)
+    for j, f in enumerate(frames):
+        xyz = kp[f].numpy()
+        centred = xyz - xyz.mean(0)
+        axes_2d = np.linalg.svd(centred, full_matrices=False)[2][:2]  # the two main directions
+        uv = centred @ axes_2d.T
+        for i, (vals, title) in enumerate(((gt[f].float(), "ground truth"), (prob[f], "Flow2Tactile"))):
+            ax = axes[i, j]
+            sc = ax.scatter(uv[:, 0], uv[:, 1], c=vals.numpy(), cmap="viridis", vmin=0, vmax=1, s=18)
+            if i == 1:
+                hit = (prob[f] > thr).numpy()
+                ax.scatter(uv[hit, 0], uv[hit, 1], facecolors="none", edgecolors="r", s=40, linewidths=0.8)
+            ax.set_title(f"window {f}: {title}", fontsize=9)
+            ax.set_aspect("equal")
+            ax.set_xticks([])
+            ax.set_yticks([])
+    fig.colorbar(sc, ax=axes.ravel().tolist(), shrink=0.6, label="contact (red ring: predicted > threshold)")
+    fig.savefig(path, dpi=100, bbox_inches="tight")
+    plt.close(fig)

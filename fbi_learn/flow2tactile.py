@@ -1,0 +1,240 @@
+"""Flow2Tactile (paper §III-C): a shortcut flow model f(t-1 -> t) and a transformer search T_s(K(t), f).
+
+The flow model generates the motion of every point of P(t-1) conditioned on both clouds:
+a per-point network over a flow embedding (offsets from each point of P(t-1) to its k
+nearest points of P(t), max-pooled), a per-point feature and a global feature. Its
+flow-matching part is scored with the paper's Chamfer loss CD(P(t), P(t-1) + f) and,
+optionally, the supervised loss on the dataset's GT flow; the self-consistency part is
+the shortcut MSE. The search module gathers the k points nearest each keypoint and
+cross-attends from a per-keypoint query to them; it is trained with the tactile labels on
+the GT flow for part of each batch and on the model's own one-step flow (detached) for the
+rest (``search_on_predicted``), so it learns on the flow it meets at inference. The PC->Tactile baseline is the same module on the two raw clouds
+(points tagged by frame, no flow), trained jointly on the same batches.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from .config import Flow2TactileConfig, GenerativeConfig
+from .generative import Targets, alphas_cumprod, sample
+from .layers import TimeEmbedding, gather, knn, mlp
+from .metrics import contact_metrics
+from .normalize import MinMaxNormalizer
+
+
+def chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Symmetric Chamfer distance (B,): mean squared nearest distance a->b plus b->a."""
+    d = torch.cdist(a, b).pow(2)
+    return d.amin(2).mean(1) + d.amin(1).mean(1)
+
+
+class FlowNet(nn.Module):
+    """Per-point velocity network of the flow shortcut model: ``(B, Np, 3)`` in normalised flow units."""
+
+    def __init__(self, cfg: Flow2TactileConfig):
+        super().__init__()
+        w = cfg.flow_width
+        self.k = cfg.flow_knn
+        self.local = mlp([7, 64, w], last_act=True)
+        self.point = mlp([3, 64, w], last_act=True)
+        self.glob = mlp([5, 64, w], last_act=True)
+        self.time = TimeEmbedding(cfg.embed_dim)
+        self.head = mlp([3 + 3 * w + self.time.out_dim, w, w, 3])
+
+    def condition(self, p_m: torch.Tensor, point_scale: torch.Tensor, flow_scale: torch.Tensor) -> tuple:
+        """Features of ``p_m (B, 2, Np, 3)`` m (P(t-1), P(t)): (local (B,Np,w), point (B,Np,w), global (B,w))."""
+        p0, p1 = p_m[:, 0], p_m[:, 1]
+        off = gather(p1, knn(p0, p1, self.k)) - p0[:, :, None]  # (B, Np, k, 3) m
+        local_in = torch.cat([off * point_scale, (off * flow_scale).clamp(-4, 4),
+                              off.norm(dim=-1, keepdim=True) * point_scale.mean()], dim=-1)
+        local = self.local(local_in).amax(2)
+        pn = p_m * point_scale
+        pn = pn - pn.mean(dim=(1, 2), keepdim=True)
+        point = self.point(pn[:, 0])
+        tags = torch.zeros(*pn.shape[:3], 2, device=pn.device)
+        tags[:, 0, :, 0] = 1.0
+        tags[:, 1, :, 1] = 1.0
+        glob = self.glob(torch.cat([pn, tags], dim=-1).flatten(1, 2)).amax(1)
+        return local, point, glob
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, d: torch.Tensor, cond: tuple) -> torch.Tensor:
+        local, point, glob = cond
+        n = x.shape[1]
+        c = torch.cat([glob, self.time(t, d)], dim=-1)[:, None].expand(-1, n, -1)
+        return self.head(torch.cat([x, local, point, c], dim=-1))
+
+
+class TactileSearch(nn.Module):
+    """T_s: per-keypoint contact logits from the points near each keypoint.
+
+    Each keypoint gathers its ``search_knn`` nearest points; tokens embed the offset
+    (in units of ``search_radius``), its length and the point features (the flow, or a
+    frame tag for PC->Tactile). A learned per-keypoint query plus the max-pooled tokens
+    cross-attends to them, then ``search_layers`` self-attention layers mix keypoints.
+    """
+
+    def __init__(self, n_keypoints: int, feat_dim: int, cfg: Flow2TactileConfig):
+        super().__init__()
+        dm = cfg.search_dim
+        self.k, self.radius = cfg.search_knn, cfg.search_radius
+        self.query = nn.Parameter(torch.randn(n_keypoints, dm) * 0.02)
+        self.token = mlp([4 + feat_dim, dm, dm], last_act=True)
+        self.cross = nn.MultiheadAttention(dm, cfg.search_heads, batch_first=True)
+        self.norm1 = nn.LayerNorm(dm)
+        self.ffn = nn.Sequential(nn.Linear(dm, 2 * dm), nn.GELU(), nn.Linear(2 * dm, dm))
+        self.norm2 = nn.LayerNorm(dm)
+        self.mix = nn.ModuleList(
+            nn.TransformerEncoderLayer(dm, cfg.search_heads, 2 * dm, dropout=0.0, batch_first=True, norm_first=True)
+            for _ in range(cfg.search_layers))
+        self.head = nn.Linear(dm, 1)
+
+    def forward(self, keypoints: torch.Tensor, points: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
+        """keypoints (B, K, 3) m, points (B, N, 3) m, feats (B, N, F) -> logits (B, K)."""
+        b, k_kp, _ = keypoints.shape
+        idx = knn(keypoints, points, self.k)
+        rel = (gather(points, idx) - keypoints[:, :, None]) / self.radius
+        tok = self.token(torch.cat([rel, rel.norm(dim=-1, keepdim=True), gather(feats, idx)], dim=-1))
+        q = (self.query[None] + tok.amax(2)).reshape(b * k_kp, 1, -1)
+        kv = tok.reshape(b * k_kp, tok.shape[2], -1)
+        h = self.norm1(q + self.cross(q, kv, kv, need_weights=False)[0])
+        h = self.norm2(h + self.ffn(h)).view(b, k_kp, -1)
+        for layer in self.mix:
+            h = layer(h)
+        return self.head(h).squeeze(-1)
+
+
+class Flow2Tactile(nn.Module):
+    """Flow model + search module (+ the jointly trained PC->Tactile baseline).
+
+    dims: ``n_keypoints`` K, ``n_points`` Np.
+    """
+
+    def __init__(self, cfg: Flow2TactileConfig, gen: GenerativeConfig, dims: dict[str, int],
+                 normalizer: MinMaxNormalizer):
+        super().__init__()
+        self.cfg, self.gen, self.dims, self.normalizer = cfg, gen, dict(dims), normalizer
+        self.flow = FlowNet(cfg)
+        self.search = TactileSearch(dims["n_keypoints"], 3, cfg)
+        self.pc_search = TactileSearch(dims["n_keypoints"], 2, cfg)
+
+    # --- data -------------------------------------------------------------------------
+    def preprocess(self, batch: dict[str, torch.Tensor], device: torch.device | str | None = None) -> dict[str, Any]:
+        dev = device or next(self.parameters()).device
+        nb: dict[str, Any] = {"p_m": batch["point_cloud"].to(dev), "keypoints": batch["keypoints"].to(dev)}
+        if "flow" in batch:
+            nb["flow"] = self.normalizer.normalize("point_flow", batch["flow"].to(dev))
+        if "tactile" in batch:
+            nb["tactile"] = batch["tactile"][:, 1].to(dev)
+        return nb
+
+    def _scales(self, dev: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.normalizer.scale("point_cloud", dev), self.normalizer.scale("point_flow", dev)
+
+    # --- generative interface ---------------------------------------------------------
+    def target(self, nb: dict[str, Any]) -> torch.Tensor:
+        return nb["flow"]
+
+    def condition(self, nb: dict[str, Any]) -> tuple:
+        return self.flow.condition(nb["p_m"], *self._scales(nb["p_m"].device))
+
+    def velocity(self, x: torch.Tensor, t: torch.Tensor, d: torch.Tensor, cond: tuple) -> torch.Tensor:
+        return self.flow(x, t, d, cond)
+
+    # --- tactile ----------------------------------------------------------------------
+    def search_logits(self, nb: dict[str, Any], flow_n: torch.Tensor) -> torch.Tensor:
+        """Flow2Tactile logits (B, K) from a normalised flow of the points of P(t-1)."""
+        moved = nb["p_m"][:, 0] + self.normalizer.unnormalize("point_flow", flow_n)
+        return self.search(nb["keypoints"], moved, flow_n)
+
+    def pc_logits(self, nb: dict[str, Any]) -> torch.Tensor:
+        """PC->Tactile baseline logits (B, K) from the two raw clouds."""
+        p = nb["p_m"]
+        b, _, n, _ = p.shape
+        tags = torch.zeros(b, 2, n, 2, device=p.device)
+        tags[:, 0, :, 0] = 1.0
+        tags[:, 1, :, 1] = 1.0
+        return self.pc_search(nb["keypoints"], p.flatten(1, 2), tags.flatten(1, 2))
+
+    def _tactile_loss(self, logits: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
+        if self.cfg.tactile_loss == "bce":
+            return F.binary_cross_entropy_with_logits(logits, label)
+        return F.mse_loss(torch.sigmoid(logits), label)
+
+    # --- training / inference ---------------------------------------------------------
+    def _clean_estimate(self, targets: Targets, v: torch.Tensor) -> torch.Tensor:
+        tb = targets.t.view(-1, 1, 1)
+        if self.gen.objective == "ddim":
+            ab = alphas_cumprod(self.gen.ddim_train_steps, v.device)[
+                (targets.t * self.gen.ddim_train_steps).round().long()].view(-1, 1, 1)
+            return (targets.x_t - (1 - ab).sqrt() * v) / ab.sqrt()
+        return targets.x_t + (1 - tb) * v
+
+    def compute_loss(self, nb: dict[str, Any], targets: Targets) -> dict[str, torch.Tensor]:
+        """Flow: epe_weight * FM-MSE + chamfer_weight * CD on the FM rows + SC-MSE; tactile: search + PC baseline."""
+        cfg = self.cfg
+        cond = self.condition(nb)
+        v = self.velocity(targets.x_t, targets.t, targets.d, cond)
+        err = (v - targets.v_target).pow(2).flatten(1).mean(1)
+        k = targets.n_bootstrap
+        fm = slice(k, None)
+        flow_hat = self.normalizer.unnormalize("point_flow", self._clean_estimate(targets, v)[fm])
+        pn = self.normalizer.normalize("point_cloud", nb["p_m"][fm])
+        moved = self.normalizer.normalize("point_cloud", nb["p_m"][fm, 0] + flow_hat)
+        cd = chamfer(pn[:, 1], moved).mean()
+        out = {"loss_fm": err[fm].mean(), "loss_cd": cd}
+        loss = cfg.epe_weight * out["loss_fm"] + cfg.chamfer_weight * cd
+        if k:
+            out["loss_sc"] = err[:k].mean()
+            loss = loss + out["loss_sc"]
+        search_flow = nb["flow"]
+        n_pred = int(round(cfg.search_on_predicted * search_flow.shape[0]))
+        if n_pred:
+            with torch.no_grad():
+                pred = sample(self, tuple(c[-n_pred:].detach() for c in cond), search_flow[-n_pred:].shape,
+                              self.gen, device=v.device, x0=targets.x0[-n_pred:])
+            search_flow = torch.cat([search_flow[:-n_pred], pred])
+        out["loss_tactile"] = self._tactile_loss(self.search_logits(nb, search_flow), nb["tactile"])
+        out["loss_pc_tactile"] = self._tactile_loss(self.pc_logits(nb), nb["tactile"])
+        out["loss"] = loss + cfg.tactile_weight * (out["loss_tactile"] + out["loss_pc_tactile"])
+        return out
+
+    @torch.no_grad()
+    def predict_flow(self, nb: dict[str, Any], generator: torch.Generator | None = None,
+                     steps: int | None = None) -> torch.Tensor:
+        """Sampled flow (B, Np, 3) in normalised units (one step by default)."""
+        p = nb["p_m"]
+        return sample(self, self.condition(nb), (p.shape[0], p.shape[2], 3), self.gen, generator, p.device, steps)
+
+    @torch.no_grad()
+    def predict_tactile(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None,
+                        source: str = "flow") -> torch.Tensor:
+        """Contact probability (B, K): ``flow`` (vision-only, predicted flow), ``gt_flow`` or ``pc``."""
+        nb = self.preprocess(batch)
+        if source == "pc":
+            logits = self.pc_logits(nb)
+        elif source == "gt_flow":
+            logits = self.search_logits(nb, nb["flow"])
+        else:
+            logits = self.search_logits(nb, self.predict_flow(nb, generator))
+        return torch.sigmoid(logits)
+
+    @torch.no_grad()
+    def validate(self, batch: dict[str, torch.Tensor], generator: torch.Generator) -> dict[str, float]:
+        """Contact metrics of the vision-only prediction and the flow end-point error (mm)."""
+        nb = self.preprocess(batch)
+        flow_n = self.predict_flow(nb, generator)
+        prob = torch.sigmoid(self.search_logits(nb, flow_n))
+        m = contact_metrics(prob > self.cfg.threshold, nb["tactile"] > 0.5)
+        err = self.normalizer.unnormalize("point_flow", flow_n) - batch["flow"].to(flow_n.device)
+        return {"f1": m["f1"], "accuracy": m["accuracy"], "flow_epe_mm": float(err.norm(dim=-1).mean() * 1e3)}
+
+
+def flow2tactile_dims(store_arrays: dict[str, Any]) -> dict[str, int]:
+    """Network sizes from the loaded store arrays."""
+    return {"n_keypoints": int(store_arrays["keypoints"].shape[1]),
+            "n_points": int(store_arrays["point_cloud"].shape[1])}

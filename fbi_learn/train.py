@@ -1,0 +1,239 @@
+"""One trainer for every model and objective: ``fit`` writes a self-contained run directory.
+
+Run directory layout::
+
+    config.json       RunConfig (JSON)
+    normalizer.json   min/max statistics of the training split
+    meta.json         network dims, data path, train / val episodes
+    checkpoint.pt     state_dicts of model, EMA, optimiser, scheduler + step (for --resume)
+    model.pt          EMA weights (state_dict) used by eval and bench
+    log.csv           step, split, name, value
+    tb/               TensorBoard events
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from .config import RunConfig
+from .dataset import WindowDataset, fit_normalizer, open_store, required_keys, split_episodes
+from .flow2tactile import Flow2Tactile, flow2tactile_dims
+from .generative import make_targets
+from .normalize import MinMaxNormalizer
+from .policy import VisuotactilePolicy, policy_dims
+
+_SEED_STRIDE = 1_000_003
+
+
+def resolve_device(device: str) -> torch.device:
+    """``cpu`` or ``cuda``; ValueError when CUDA is asked for but absent."""
+    if device not in ("cpu", "cuda"):
+        raise ValueError(f"device must be 'cpu' or 'cuda', got {device!r}")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device 'cuda' requested but CUDA is not available on this machine")
+    return torch.device(device)
+
+
+def build_model(cfg: RunConfig, dims: dict[str, int], normalizer: MinMaxNormalizer) -> nn.Module:
+    """The network of ``cfg.model`` with the given dims (initialised from torch's global RNG)."""
+    if cfg.model == "flow2tactile":
+        return Flow2Tactile(cfg.flow2tactile, cfg.gen, dims, normalizer)
+    return VisuotactilePolicy(cfg.policy, cfg.gen, dims, normalizer)
+
+
+def model_dims(cfg: RunConfig, arrays: dict[str, np.ndarray]) -> dict[str, int]:
+    if cfg.model == "flow2tactile":
+        return flow2tactile_dims(arrays)
+    return policy_dims(arrays, cfg.policy, cfg.data.horizon, cfg.data.n_action_steps)
+
+
+def load_run(run_dir: str | Path, device: str | torch.device = "cpu", weights: str = "ema"
+             ) -> tuple[nn.Module, RunConfig, dict[str, Any]]:
+    """(model, config, meta) of a run directory; ``weights`` = ``ema`` (model.pt) or ``online``."""
+    run = Path(run_dir)
+    if not (run / "config.json").exists() or not (run / "model.pt").exists():
+        raise ValueError(f"{run} is not a finished fbi-learn run (config.json / model.pt missing)")
+    cfg = RunConfig.load(run / "config.json")
+    meta = json.loads((run / "meta.json").read_text())
+    norm = MinMaxNormalizer.load(run / "normalizer.json")
+    model = build_model(cfg, meta["dims"], norm)
+    if weights == "ema":
+        state = torch.load(run / "model.pt", map_location="cpu", weights_only=True)
+    else:
+        state = torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=True)["model"]
+    model.load_state_dict(state)
+    return model.to(device).eval(), cfg, meta
+
+
+def batch_indices(n: int, batch_size: int, seed: int, step: int) -> np.ndarray:
+    """Indices of the batch at ``step``: a slice of an endless stream of seeded epoch permutations."""
+    lo, hi = step * batch_size, (step + 1) * batch_size
+    perms = [np.random.default_rng(seed * _SEED_STRIDE + e).permutation(n) for e in range(lo // n, (hi - 1) // n + 1)]
+    stream = np.concatenate(perms)
+    return stream[lo - (lo // n) * n: hi - (lo // n) * n]
+
+
+def _generator(device: torch.device, seed: int) -> torch.Generator:
+    return torch.Generator(device=device).manual_seed(seed)
+
+
+@torch.no_grad()
+def _ema_update(ema: nn.Module, model: nn.Module, decay: float) -> None:
+    for pe, p in zip(ema.parameters(), model.parameters()):
+        pe.lerp_(p, 1.0 - decay)
+    for be, b in zip(ema.buffers(), model.buffers()):
+        be.copy_(b)
+
+
+class _Logger:
+    """Long-format CSV (step, split, name, value) plus TensorBoard scalars."""
+
+    def __init__(self, run: Path, resume: bool):
+        from torch.utils.tensorboard import SummaryWriter  # imported late: it is slow to load
+
+        path = run / "log.csv"
+        new = not (resume and path.exists())
+        self.file = open(path, "w" if new else "a", newline="")
+        self.csv = csv.writer(self.file)
+        if new:
+            self.csv.writerow(["step", "split", "name", "value"])
+        self.tb = SummaryWriter(str(run / "tb"))
+
+    def log(self, step: int, split: str, values: dict[str, float]) -> None:
+        for k, v in values.items():
+            self.csv.writerow([step, split, k, f"{v:.6g}"])
+            self.tb.add_scalar(f"{split}/{k}", v, step)
+        self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
+        self.tb.close()
+
+
+def fit(data: str | Path, out: str | Path, cfg: RunConfig, resume: bool = False, device: str = "cpu",
+        progress: bool = True) -> Path:
+    """Train ``cfg.model`` on the store ``data``; write (or continue, with ``resume``) the run ``out``.
+
+    Deterministic for ``cfg.seed`` on a given device: batches and noise are functions of
+    (seed, step), so a resumed run continues exactly where it stopped.
+    """
+    run = Path(out)
+    dev = resolve_device(device)
+    if resume:
+        if not (run / "checkpoint.pt").exists():
+            raise ValueError(f"--resume: {run} holds no checkpoint.pt")
+        stored = RunConfig.load(run / "config.json").to_dict()
+        changed = [k for k, v in cfg.to_dict().items() if k != "train" and v != stored[k]]
+        if changed:
+            raise ValueError(f"--resume: config section '{changed[0]}' differs from {run}/config.json; "
+                             "only train.* may change when resuming")
+    elif (run / "checkpoint.pt").exists():
+        raise ValueError(f"{run} already holds a run; pass --resume or choose another --out")
+    store = open_store(data, required_keys(cfg.model, cfg.policy.tactile))
+    train_eps, val_eps = split_episodes(store.n_episodes, cfg.data.val_fraction, cfg.seed)
+    if cfg.data.episodes is not None:
+        if cfg.data.episodes > len(train_eps):
+            raise ValueError(f"--episodes {cfg.data.episodes}: dataset {data} has only {len(train_eps)} training episodes")
+        train_eps = train_eps[: cfg.data.episodes]
+    train_ds = WindowDataset(store, train_eps, cfg.data.horizon)
+    val_ds = WindowDataset(store, val_eps, cfg.data.horizon)
+    norm = MinMaxNormalizer.load(run / "normalizer.json") if resume else fit_normalizer(train_ds)
+    dims = model_dims(cfg, store.arrays)
+    meta = {"dims": dims, "data": str(Path(data).resolve()), "train_episodes": train_eps.tolist(),
+            "val_episodes": val_eps.tolist(), "n_train_windows": len(train_ds), "n_val_windows": len(val_ds),
+            "shapes": {k: list(v.shape[1:]) for k, v in store.arrays.items()},
+            "layout_name": store.attrs.get("layout_name"), "link_names": store.attrs.get("link_names")}
+    torch.manual_seed(cfg.seed)
+    model = build_model(cfg, dims, norm).to(dev)
+    save_run_files(run, cfg, norm, meta)
+    ema = copy.deepcopy(model).requires_grad_(False)
+    tc = cfg.train
+    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(tc.warmup_steps, 1)))
+    start = 0
+    if resume:
+        ck = torch.load(run / "checkpoint.pt", map_location=dev, weights_only=True)
+        model.load_state_dict(ck["model"])
+        ema.load_state_dict(ck["ema"])
+        opt.load_state_dict(ck["optim"])
+        sched.load_state_dict(ck["sched"])
+        start = int(ck["step"])
+    logger = _Logger(run, resume)
+    val_idx = np.linspace(0, len(val_ds) - 1, min(len(val_ds), tc.val_batches * tc.batch_size)).astype(np.int64)
+    bar = tqdm(range(start, tc.steps), initial=start, total=tc.steps, disable=not progress, desc=f"fit {cfg.model}")
+    try:
+        for step in bar:
+            batch = train_ds.batch(batch_indices(len(train_ds), tc.batch_size, cfg.seed, step))
+            nb = model.preprocess(batch, dev)
+            gen = _generator(dev, cfg.seed * _SEED_STRIDE + step + (1 << 40))
+            targets = make_targets(ema if cfg.gen.targets_from_ema else model, nb, cfg.gen, gen)
+            losses = model.compute_loss(nb, targets)
+            opt.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            if tc.grad_clip > 0:
+                nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+            opt.step()
+            sched.step()
+            _ema_update(ema, model, min(tc.ema_decay, (1 + step) / (10 + step)))
+            done = step + 1
+            if done % tc.log_every == 0 or done == tc.steps:
+                vals = {k: float(v.detach()) for k, v in losses.items()}
+                vals["lr"] = sched.get_last_lr()[0]
+                logger.log(done, "train", vals)
+                bar.set_postfix(loss=f"{vals['loss']:.4f}")
+            if done % tc.val_every == 0 or done == tc.steps:
+                logger.log(done, "val", validate(ema, val_ds, val_idx, cfg, dev, tc.batch_size))
+            if done % tc.ckpt_every == 0 or done == tc.steps:
+                _save(run, model, ema, opt, sched, done)
+    finally:
+        logger.close()
+    return run
+
+
+@torch.no_grad()
+def validate(model: nn.Module, ds: WindowDataset, idx: np.ndarray, cfg: RunConfig, dev: torch.device,
+             batch_size: int) -> dict[str, float]:
+    """Mean loss terms and model metrics over fixed validation windows (fixed noise)."""
+    sums: dict[str, float] = {}
+    chunks = [idx[i:i + batch_size] for i in range(0, len(idx), batch_size)]
+    for i, chunk in enumerate(chunks):
+        batch = ds.batch(chunk)
+        nb = model.preprocess(batch, dev)
+        gen = _generator(dev, cfg.seed + i)
+        vals = {k: float(v) for k, v in model.compute_loss(nb, make_targets(model, nb, cfg.gen, gen)).items()}
+        vals.update(model.validate(batch, _generator(dev, cfg.seed + i)))
+        for k, v in vals.items():
+            sums[k] = sums.get(k, 0.0) + v / len(chunks)
+    return sums
+
+
+def save_run_files(run: Path, cfg: RunConfig, norm: MinMaxNormalizer, meta: dict[str, Any]) -> None:
+    """config.json, normalizer.json and meta.json of a run directory."""
+    run.mkdir(parents=True, exist_ok=True)
+    cfg.save(run / "config.json")
+    norm.save(run / "normalizer.json")
+    (run / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
+
+
+def save_model(run: str | Path, model: nn.Module, cfg: RunConfig, meta: dict[str, Any]) -> None:
+    """Write a loadable run directory (weights as a state_dict + JSON files) for ``model``."""
+    run = Path(run)
+    save_run_files(run, cfg, model.normalizer, meta)
+    torch.save(model.state_dict(), run / "model.pt")
+
+
+def _save(run: Path, model: nn.Module, ema: nn.Module, opt: torch.optim.Optimizer, sched: Any, step: int) -> None:
+    ck = {"model": model.state_dict(), "ema": ema.state_dict(), "optim": opt.state_dict(),
+          "sched": sched.state_dict(), "step": step}
+    torch.save(ck, run / "checkpoint.tmp")
+    (run / "checkpoint.tmp").replace(run / "checkpoint.pt")
+    torch.save(ema.state_dict(), run / "model.pt")

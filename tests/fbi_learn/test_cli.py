@@ -1,0 +1,73 @@
+import json
+
+import pytest
+import torch
+
+from fbi_learn.cli import main
+
+
+def _run(argv, capsys):
+    code = main(argv)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["fit", "--model", "policy", "--out", "x"], "--data"),
+    (["fit", "--data", "d", "--model", "vae", "--out", "x"], "invalid choice"),
+    (["fit", "--data", "d", "--model", "policy", "--out", "x", "--episodes", "0"], "positive integer"),
+    (["bench"], "run_dir"),
+    ([], "command"),
+])
+def test_bad_arguments_give_one_line_and_exit_2(argv, needle, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and needle in err and len(err.strip().splitlines()) == 1
+
+
+def test_errors_from_the_api_are_one_clear_line(tmp_path, tiny_store, capsys):
+    code, _, err = _run(["fit", "--data", str(tmp_path / "none.zarr"), "--model", "policy", "--out",
+                         str(tmp_path / "r")], capsys)
+    assert code == 2 and "none.zarr does not exist" in err and "Traceback" not in err
+    code, _, err = _run(["fit", "--data", str(tiny_store), "--model", "policy", "--out", str(tmp_path / "r"),
+                         "--set", "train.nope=1"], capsys)
+    assert code == 2 and "unknown config field 'train.nope'" in err
+    code, _, err = _run(["eval", str(tmp_path)], capsys)
+    assert code == 2 and "not a finished fbi-learn run" in err
+    code, _, err = _run(["fit", "--data", str(tiny_store), "--model", "policy", "--out", str(tmp_path / "r"),
+                         "--resume"], capsys)
+    assert code == 2 and "config.json" in err
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")
+def test_cuda_without_cuda_is_a_clear_error(tmp_path, tiny_store, capsys):
+    code, _, err = _run(["fit", "--data", str(tiny_store), "--model", "policy", "--out", str(tmp_path / "r"),
+                         "--device", "cuda"], capsys)
+    assert code == 2 and "CUDA is not available" in err
+
+
+def test_env_flag_is_reserved_and_says_not_available(policy_run, capsys):
+    code, _, err = _run(["eval", str(policy_run), "--env", "shadow-reorient"], capsys)
+    assert code == 2 and "not available" in err
+
+
+def test_fit_eval_bench_flow2tactile_through_the_cli(tiny_store, tmp_path, tiny_overrides, capsys):
+    run = tmp_path / "f2t"
+    sets = [a for o in tiny_overrides + ["train.steps=4"] for a in ("--set", o)]
+    code, out, _ = _run(["fit", "--data", str(tiny_store), "--model", "flow2tactile", "--out", str(run),
+                         "--no-progress", "--seed", "2", *sets], capsys)
+    assert code == 0 and (run / "model.pt").exists()
+    assert json.loads((run / "config.json").read_text())["seed"] == 2
+    code, out, _ = _run(["eval", str(run)], capsys)
+    assert code == 0
+    for row in ("Flow2Tactile (vision-only)", "Flow2Tactile (GT flow, oracle)", "PC->Tactile",
+                "nearest neighbour", "all-zero"):
+        assert row in out
+    table = json.loads((run / "eval.json").read_text())["table"]
+    zero = next(r for r in table if r["method"] == "all-zero")
+    assert zero["recall"] == 0.0 and zero["accuracy"] == pytest.approx(1 - zero["contact_rate"])
+    assert (run / "eval.csv").read_text().startswith("method,accuracy,precision,recall,f1,iou")
+    assert (run / "eval.png").stat().st_size > 10_000
+    code, out, _ = _run(["bench", str(run), "--warmup", "1", "--iters", "2"], capsys)
+    assert code == 0 and "flow (1-step shortcut)" in out and "tactile search" in out

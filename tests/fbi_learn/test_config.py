@@ -1,0 +1,45 @@
+import json
+
+import pytest
+
+from fbi_learn.config import RunConfig, apply_overrides, make_config
+
+
+def test_defaults_are_valid_and_round_trip_through_json(tmp_path):
+    cfg = RunConfig()
+    cfg.save(tmp_path / "c.json")
+    again = RunConfig.load(tmp_path / "c.json")
+    assert again == cfg
+    assert again.policy.unet_dims == (128, 256, 384)  # lists come back as tuples
+
+
+def test_overrides_and_file_are_applied_in_order(tmp_path):
+    (tmp_path / "f.json").write_text(json.dumps({"train": {"steps": 7, "lr": 0.01}, "policy": {"fusion": "mlp"}}))
+    cfg = make_config(tmp_path / "f.json", ["train.steps=9", "policy.unet_dims=[8,16]"], model="flow2tactile")
+    assert (cfg.train.steps, cfg.train.lr, cfg.policy.fusion) == (9, 0.01, "mlp")
+    assert cfg.policy.unet_dims == (8, 16) and cfg.model == "flow2tactile"
+
+
+@pytest.mark.parametrize("override, field", [
+    (["train.stepz=3"], "train.stepz"),
+    (["train.steps=-1"], "train.steps"),
+    (["policy.fusion=concat"], "policy.fusion"),
+    (["gen.objective=ddpm"], "gen.objective"),
+    (["gen.sample_steps=3"], "gen.sample_steps"),
+    (["train.steps=abc"], "train.steps"),
+    (["policy.tactile=none"], "policy.tactile"),
+])
+def test_bad_fields_are_named(override, field):
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+        make_config(None, override)
+
+
+def test_set_needs_key_value():
+    with pytest.raises(ValueError, match="key=value"):
+        apply_overrides(RunConfig().to_dict(), ["train.steps"])
+
+
+@pytest.mark.parametrize("preset", ["paper", "tiny"])
+def test_presets_are_valid(preset):
+    cfg = make_config(preset)
+    assert cfg.policy.unet_dims == ((512, 1024, 2048) if preset == "paper" else (16, 32))

@@ -1,0 +1,117 @@
+import pytest
+import torch
+
+from fbi_learn.config import GenerativeConfig, make_config
+from fbi_learn.generative import alphas_cumprod, ddim_timesteps, make_targets, sample
+from fbi_learn.train import build_model, model_dims
+
+
+def _model(tiny_batch, overrides, model="policy"):
+    store, _, norm, _ = tiny_batch
+    cfg = make_config(None, overrides, model=model)
+    torch.manual_seed(0)
+    return build_model(cfg, model_dims(cfg, store.arrays), norm), cfg
+
+
+@pytest.mark.parametrize("tactile, fusion", [
+    ("tactile", "transformer"), ("tactile", "mlp"), ("tactile", "add"), ("none", "none"),
+    ("tactile_link", "transformer"), ("tactile_force", "transformer")])
+def test_policy_variants_predict_action_sequences(tiny_batch, tiny_overrides, tactile, fusion):
+    model, cfg = _model(tiny_batch, tiny_overrides + [f"policy.tactile={tactile}", f"policy.fusion={fusion}"])
+    batch = tiny_batch[3]
+    out = model.predict_action(batch, torch.Generator().manual_seed(0))
+    assert out["action_pred"].shape == (6, 16, 6) and out["action"].shape == (6, 8, 6)
+    assert torch.isfinite(out["action_pred"]).all()
+    nb = model.preprocess(batch)
+    losses = model.compute_loss(nb, make_targets(model, nb, cfg.gen, torch.Generator().manual_seed(1)))
+    assert losses["loss"].ndim == 0 and torch.isfinite(losses["loss"])
+
+
+@pytest.mark.parametrize("variant", [[], ["flow2tactile.tactile_loss=mse", "gen.objective=ddim"],
+                                     ["flow2tactile.epe_weight=0", "flow2tactile.search_on_predicted=0"]])
+def test_flow2tactile_shapes(tiny_batch, tiny_overrides, variant):
+    model, cfg = _model(tiny_batch, tiny_overrides + variant, "flow2tactile")
+    batch = tiny_batch[3]
+    nb = model.preprocess(batch)
+    flow = model.predict_flow(nb, torch.Generator().manual_seed(0))
+    assert flow.shape == (6, 96, 3)
+    for source in ("flow", "gt_flow", "pc"):
+        p = model.predict_tactile(batch, torch.Generator().manual_seed(0), source=source)
+        assert p.shape == (6, 24) and ((p >= 0) & (p <= 1)).all()
+    nb = model.preprocess(tiny_batch[1].batch(torch.arange(16).numpy()))  # 16 // 8 = 2 self-consistency rows
+    losses = model.compute_loss(nb, make_targets(model, nb, cfg.gen, torch.Generator().manual_seed(1)))
+    expected = {"loss", "loss_fm", "loss_cd", "loss_tactile", "loss_pc_tactile"}
+    assert expected | ({"loss_sc"} if cfg.gen.objective == "shortcut" else set()) <= set(losses)
+    assert all(torch.isfinite(v) for v in losses.values())
+
+
+def test_shortcut_targets_mix_self_consistency_and_flow_matching(tiny_batch, tiny_overrides):
+    model, cfg = _model(tiny_batch, tiny_overrides)
+    nb = model.preprocess(tiny_batch[1].batch(torch.arange(32).numpy()))
+    tg = make_targets(model, nb, cfg.gen, torch.Generator().manual_seed(0))
+    assert tg.n_bootstrap == 32 // 8
+    fm, sc = slice(tg.n_bootstrap, None), slice(0, tg.n_bootstrap)
+    assert torch.all(tg.d[fm] == 1 / 128)
+    torch.testing.assert_close(tg.v_target[fm], tg.x1[fm] - (1 - 1e-5) * tg.x0[fm])
+    log2 = -torch.log2(tg.d[sc])
+    assert torch.all(log2 == log2.round()) and log2.min() >= 0 and log2.max() <= 6  # d in {1 .. 1/64}
+    assert torch.all(tg.t[sc] + tg.d[sc] <= 1.0)  # two half steps stay inside [0, 1]
+    # x_t lies on the straight path between noise and data
+    tb = tg.t.view(-1, 1, 1)
+    torch.testing.assert_close(tg.x_t, (1 - (1 - 1e-5) * tb) * tg.x0 + tb * tg.x1)
+    # pure: the same generator seed gives the same targets
+    again = make_targets(model, nb, cfg.gen, torch.Generator().manual_seed(0))
+    assert torch.equal(again.v_target, tg.v_target) and torch.equal(again.t, tg.t)
+
+
+def test_ddim_targets_and_schedule(tiny_batch, tiny_overrides):
+    model, cfg = _model(tiny_batch, tiny_overrides + ["gen.objective=ddim"])
+    nb = model.preprocess(tiny_batch[3])
+    tg = make_targets(model, nb, cfg.gen, torch.Generator().manual_seed(0))
+    assert tg.n_bootstrap == 0 and torch.equal(tg.v_target, tg.x0) and torch.all(tg.d == 0)
+    ab = alphas_cumprod(100)
+    assert ab.shape == (100,) and torch.all(ab[1:] < ab[:-1]) and ab[0] > 0.99 and ab[-1] < 1e-3
+    assert ddim_timesteps(cfg.gen) == [90, 80, 70, 60, 50, 40, 30, 20, 10, 0]
+
+
+class _Counting(torch.nn.Module):
+    """A velocity field v = x1* - x0 known in closed form, counting its calls."""
+
+    def __init__(self, x1):
+        super().__init__()
+        self.x1, self.calls = x1, 0
+
+    def velocity(self, x, t, d, cond):
+        self.calls += 1
+        return (self.x1 - x) / (1 - t).clamp_min(1e-6).view(-1, 1, 1)
+
+
+def test_one_step_sampling_follows_a_straight_flow_exactly():
+    x1 = torch.randn(3, 4, 2)
+    m = _Counting(x1)
+    out = sample(m, None, x1.shape, GenerativeConfig(), torch.Generator().manual_seed(0))
+    assert m.calls == 1
+    torch.testing.assert_close(out, x1)
+    m.calls = 0
+    sample(m, None, x1.shape, GenerativeConfig(objective="ddim"), torch.Generator().manual_seed(0))
+    assert m.calls == 10
+
+
+@pytest.mark.parametrize("device", ["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
+def test_one_step_sampling_is_deterministic_for_a_seed(tiny_batch, tiny_overrides, device):
+    model, _ = _model(tiny_batch, tiny_overrides)
+    model.to(device)
+
+    def gen(seed):
+        return torch.Generator(device=device).manual_seed(seed)
+
+    a = model.predict_action(tiny_batch[3], gen(5))["action_pred"]
+    b = model.predict_action(tiny_batch[3], gen(5))["action_pred"]
+    c = model.predict_action(tiny_batch[3], gen(6))["action_pred"]
+    assert a.device.type == device and torch.equal(a, b) and not torch.equal(a, c)
+
+
+def test_horizon_must_fit_the_unet(tiny_batch, tiny_overrides):
+    with pytest.raises(ValueError, match="data.horizon"):
+        _model(tiny_batch, tiny_overrides + ["policy.unet_dims=[16,32,64]", "data.horizon=10",
+                                                 "data.n_action_steps=4"])

@@ -1,0 +1,45 @@
+"""fbi_learn on a tiny dataset made by the real pipeline: rollout -> fbi-data replay -> fit / eval."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from fbi_data.replay import ReplayConfig, replay
+from fbi_data.sim.rollout import RolloutConfig, rollout
+from fbi_data.vision import CameraConfig, VisionConfig
+from fbi_learn.evaluate import evaluate
+from fbi_learn.train import load_run
+
+
+@pytest.fixture(scope="module")
+def replayed_store(tmp_path_factory):
+    root = tmp_path_factory.mktemp("replayed")
+    traj = root / "rl.h5"
+    rollout(RolloutConfig(object="cube", episodes=6, steps=24, seed=21), traj, progress=False)
+    cam = CameraConfig(width=160, height=144, fx=126.0, fy=126.0, cx=80.0, cy=72.0)
+    out = root / "data.zarr"
+    replay(ReplayConfig(traj=traj, out=out, cameras=[cam], vision=VisionConfig(num_points=96, goal_points=32), progress=False))
+    return out
+
+
+def _losses(run):
+    rows = list(csv.DictReader(open(run / "log.csv")))
+    return [float(r["value"]) for r in rows if r["split"] == "train" and r["name"] == "loss"]
+
+
+@pytest.mark.parametrize("model", ["flow2tactile", "policy"])
+def test_fit_and_eval_on_a_replayed_store(replayed_store, tmp_path, fit_tiny, model):
+    run = fit_tiny(replayed_store, tmp_path / model, model, 40)
+    losses = _losses(run)
+    assert np.isfinite(losses).all() and min(losses[-3:]) < losses[0]
+    report = evaluate(run, replayed_store, device="cpu")
+    text = json.dumps(report, default=str)
+    assert ("f1" in text) if model == "flow2tactile" else ("mse" in text)
+    # the saved run reloads to the same weights
+    a, _, _ = load_run(run)
+    b, _, _ = load_run(run)
+    for (ka, va), (kb, vb) in zip(a.state_dict().items(), b.state_dict().items()):
+        assert ka == kb and torch.equal(va, vb)

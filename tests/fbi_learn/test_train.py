@@ -1,0 +1,96 @@
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from fbi_learn.config import make_config
+from fbi_learn.generative import make_targets
+from fbi_learn.train import batch_indices, build_model, load_run, model_dims, save_model
+
+
+def _train_losses(run):
+    rows = list(csv.DictReader(open(run / "log.csv")))
+    return [float(r["value"]) for r in rows if r["split"] == "train" and r["name"] == "loss"]
+
+
+@pytest.mark.parametrize("fixture", ["policy_run", "f2t_run"])
+def test_loss_decreases_over_a_few_dozen_steps(request, fixture, tiny_batch):
+    run = request.getfixturevalue(fixture)
+    assert len(_train_losses(run)) == 8  # 40 steps, logged every 5
+    trained, cfg, meta = load_run(run, weights="online")
+    torch.manual_seed(cfg.seed)  # fit initialises from this seed: the weights at step 0
+    initial = build_model(cfg, meta["dims"], trained.normalizer)
+    batch = tiny_batch[1].batch(np.arange(0, 150, 2))  # fixed windows, fixed noise
+
+    def loss(model):
+        nb = model.preprocess(batch)
+        return float(np.mean([model.compute_loss(nb, make_targets(model, nb, cfg.gen, torch.Generator().manual_seed(s)))
+                              ["loss"] for s in range(3)]))
+
+    with torch.no_grad():
+        assert loss(trained) < 0.9 * loss(initial)  # fixed windows and noise: the drop is real
+
+
+def test_run_dir_holds_json_config_state_dicts_and_logs(policy_run):
+    for name in ("config.json", "normalizer.json", "meta.json", "checkpoint.pt", "model.pt", "log.csv"):
+        assert (policy_run / name).is_file(), name
+    assert list((policy_run / "tb").iterdir())  # TensorBoard events
+    state = torch.load(policy_run / "model.pt", weights_only=True)
+    assert all(isinstance(v, torch.Tensor) for v in state.values())
+    meta = json.loads((policy_run / "meta.json").read_text())
+    assert not set(meta["train_episodes"]) & set(meta["val_episodes"])
+    rows = list(csv.DictReader(open(policy_run / "log.csv")))
+    assert any(r["split"] == "val" and r["name"] == "action_mse" for r in rows)
+
+
+def test_save_load_gives_identical_predictions(tiny_batch, tiny_overrides, tmp_path):
+    store, _, norm, batch = tiny_batch
+    for model_name in ("policy", "flow2tactile"):
+        cfg = make_config(None, tiny_overrides, model=model_name)
+        torch.manual_seed(1)
+        model = build_model(cfg, model_dims(cfg, store.arrays), norm).eval()
+        meta = {"dims": model.dims, "data": str(store.path), "train_episodes": [], "val_episodes": []}
+        save_model(tmp_path / model_name, model, cfg, meta)
+        loaded, cfg2, _ = load_run(tmp_path / model_name)
+        assert cfg2 == cfg
+        if model_name == "policy":
+            a = model.predict_action(batch, torch.Generator().manual_seed(3))["action_pred"]
+            b = loaded.predict_action(batch, torch.Generator().manual_seed(3))["action_pred"]
+        else:
+            a = model.predict_tactile(batch, torch.Generator().manual_seed(3))
+            b = loaded.predict_tactile(batch, torch.Generator().manual_seed(3))
+        assert torch.equal(a, b)
+
+
+def test_resume_continues_exactly_and_same_seed_is_deterministic(tiny_store, tmp_path, fit_tiny):
+    from fbi_learn.train import fit
+
+    extra = ["train.ckpt_every=6"]
+    full = fit_tiny(tiny_store, tmp_path / "full", "policy", 12, extra)
+    half = fit_tiny(tiny_store, tmp_path / "half", "policy", 6, extra)
+    cfg = make_config(half / "config.json", ["train.steps=12"])
+    fit(tiny_store, half, cfg, resume=True, progress=False)
+    a = torch.load(full / "model.pt", weights_only=True)
+    b = torch.load(half / "model.pt", weights_only=True)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(ValueError, match="already holds a run"):
+        fit(tiny_store, full, cfg, progress=False)
+    with pytest.raises(ValueError, match="section 'policy'"):
+        fit(tiny_store, half, make_config(half / "config.json", ["policy.fusion=mlp"]), resume=True, progress=False)
+
+
+def test_episodes_limit_and_batch_stream():
+    idx = np.concatenate([batch_indices(10, 4, seed=0, step=s) for s in range(5)])
+    assert len(idx) == 20
+    assert sorted(idx[:10]) == list(range(10)) and sorted(idx[10:20]) == list(range(10))  # epoch permutations
+    assert np.array_equal(batch_indices(10, 4, 0, 3), batch_indices(10, 4, 0, 3))
+
+
+def test_episodes_flag_limits_training_episodes(tiny_store, tmp_path, fit_tiny):
+    run = fit_tiny(tiny_store, tmp_path / "two", "policy", 2, ["data.episodes=2"])
+    meta = json.loads((run / "meta.json").read_text())
+    assert len(meta["train_episodes"]) == 2 and meta["n_train_windows"] == 2 * 29
+    with pytest.raises(ValueError, match="only 6 training episodes"):
+        fit_tiny(tiny_store, tmp_path / "many", "policy", 2, ["data.episodes=50"])
