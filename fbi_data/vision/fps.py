@@ -66,10 +66,11 @@ def _fps_torch(points: torch.Tensor, num_samples: int, count: torch.Tensor, star
     idx = torch.zeros(num_frames, num_samples, dtype=torch.long, device=device)
     # Coordinates first (3, T, M): the per-pick distance update then streams
     # three contiguous planes, about 20x faster than reducing over a last axis of 3.
-    coords = points.permute(2, 0, 1).contiguous()
-    diff = torch.empty_like(coords)
     # Slots past a frame's count get -1 so they never win the argmax; valid ones start at +inf.
     valid = torch.arange(num_cand, device=device)[None, :] < count[:, None]
+    # Those slots may hold garbage (torch.minimum propagates NaN, which then wins every argmax).
+    coords = torch.where(valid[..., None], points, 0.0).permute(2, 0, 1).contiguous()
+    diff = torch.empty_like(coords)
     min_d2 = torch.where(valid, torch.inf, -1.0).to(points.dtype)
     rows = torch.arange(num_frames, device=device)
     cur = start.to(torch.long)

@@ -92,3 +92,18 @@ def test_max_candidates_subsamples_before_fps(device, vis):
     assert not np.array_equal(capped.points, exact.points)
     # still spread over the whole face: FPS over a random subset
     assert np.all(np.abs(capped.points[0, :, :2]).max(0) > 0.13)
+
+
+@pytest.mark.parametrize("method", ["torch", "warp"])
+def test_garbage_past_the_count_is_never_picked(method):
+    """Ray buffers hold uninitialised memory (NaN on CUDA) past each frame's hit count; a NaN
+    distance would win every argmax (torch.minimum propagates NaN)."""
+    import warp as wp
+
+    wp.init()
+    pts = torch.rand(2, 50, 3, generator=torch.Generator().manual_seed(0))
+    pts[:, 30:] = float("nan")
+    count = torch.tensor([30, 20])
+    idx = farthest_point_sample(pts, 16, count, torch.zeros(2, dtype=torch.long), method=method)
+    assert (idx[0] < 30).all() and (idx[1] < 20).all()
+    assert len(set(idx[0].tolist())) == 16
