@@ -343,8 +343,10 @@ def _worker_init(p: ReplayPlan) -> None:
     global _WORKER
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
+    import warp as wp
 
     torch.set_num_threads(1)
+    wp.config.quiet = True  # one line per kernel module and worker is noise under a progress bar
     _WORKER = EpisodeReplayer(p)
 
 

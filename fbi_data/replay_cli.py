@@ -67,8 +67,15 @@ def register(sub) -> None:
     q.set_defaults(func=run_inspect)
 
 
+def _quiet_warp() -> None:
+    """Warp prints a line per kernel module it loads; the progress bar says enough."""
+    import warp as wp
+
+    wp.config.quiet = True
+
+
 def run_replay(args) -> int:
-    from fbi_data.contact import ContactConfig  # noqa: F401  (fail early if Warp is missing)
+    _quiet_warp()
     from fbi_data.replay import ReplayConfig, ReplayError, replay
     from fbi_data.vision import CameraConfig, VisionConfig
 

@@ -1,0 +1,182 @@
+"""Closed-loop evaluation of learned policies: success rate over seeds, as in the paper.
+
+A policy sees ``obs_fn(env) -> dict`` (pluggable, so the learner can build
+observations exactly as replay builds its dataset frames: point clouds, tactile)
+and returns an action chunk ``(H, A)`` in the env's action space (for the in-hand
+tasks: absolute joint targets normalised to [-1, 1]). The first
+``execute_steps`` actions of each chunk run before the policy is asked again.
+Each executed action is smoothed as the paper does on hardware:
+
+1. exponential moving average over consecutive actions,
+   ``a_s(t) = ema * a(t) + (1 - ema) * a_s(t-1)`` (``ema = 1``: off);
+2. interpolation of the commanded joint target from the current actuated joint
+   pose toward the target, ``ctrl = q + interp * (target - q)`` (``interp = 1``: off).
+
+Protocol: ``episodes`` episodes for each seed in ``seeds``; per-seed success
+rates, then their mean and standard deviation; optionally per object variant
+(zero-shot objects: :func:`zero_shot_objects`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+import numpy as np
+
+from fbi_data.envs.registry import make_env
+
+#: ``obs_fn(env) -> dict`` of observation arrays for the policy
+ObsFn = Callable[[object], dict]
+
+
+class ChunkPolicy(Protocol):
+    """``policy(obs: dict) -> (H, A)`` (or ``(A,)``) actions; an optional ``reset(seed)``
+    is called at the start of every episode (policies with observation history)."""
+
+    def __call__(self, obs: dict) -> np.ndarray: ...
+
+
+@dataclass
+class SmoothingConfig:
+    """ema: weight of the newest action in the moving average (1 = off).
+    interp: fraction of the way from the current actuated pose to the target (1 = off).
+    execute_steps: actions run from each chunk before re-planning."""
+
+    ema: float = 0.5
+    interp: float = 1.0
+    execute_steps: int = 8
+
+    def __post_init__(self):
+        for name in ("ema", "interp"):
+            v = getattr(self, name)
+            if not 0 < v <= 1:
+                raise ValueError(f"SmoothingConfig.{name} must be in (0, 1], got {v}")
+        if self.execute_steps < 1:
+            raise ValueError(f"SmoothingConfig.execute_steps must be >= 1, got {self.execute_steps}")
+
+
+@dataclass
+class ObjectVariant:
+    """An object for evaluation: registry spec and scale, with a label for tables."""
+
+    label: str
+    object: str = "cube"
+    scale: float = 1.0
+
+
+def zero_shot_objects() -> list[ObjectVariant]:
+    """The paper's generalisation set on the cube: scaled 0.75x to 1.1x, and chamfered cubes."""
+    scaled = [ObjectVariant(f"cube x{s:g}", "cube", s) for s in (0.75, 0.8, 0.9, 1.1)]
+    chamfered = [ObjectVariant(f"chamfered cube {c * 1000:g} mm", f"chamfered_cube(chamfer={c})") for c in (0.004, 0.008, 0.012)]
+    return scaled + chamfered
+
+
+def privileged_observation(env) -> dict:
+    """Default ``obs_fn``: the env's state vector and the robot state.
+
+    ``obs`` (O,) float32 is the vector PPO sees; ``state`` (J,) rad the hand joint
+    positions (the dataset's ``state``); ``object_pose``/``goal_pose`` (7,) m + wxyz.
+    """
+    return {"obs": env.observation(), "state": env.hand_qpos.astype(np.float32),
+            "object_pose": env.object_pose, "goal_pose": env.goal_pose.copy()}
+
+
+class ActionSmoother:
+    """Turns a stream of chunks into smoothed per-step env actions."""
+
+    def __init__(self, cfg: SmoothingConfig):
+        self.cfg = cfg
+        self.queue: list[np.ndarray] = []
+        self.prev: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self.queue, self.prev = [], None
+
+    def needs_chunk(self) -> bool:
+        return not self.queue
+
+    def push(self, chunk: np.ndarray) -> None:
+        chunk = np.atleast_2d(np.asarray(chunk, dtype=np.float64))
+        self.queue = list(chunk[: self.cfg.execute_steps])
+
+    def next_action(self, env) -> np.ndarray:
+        """The next action to send: EMA-smoothed, then interpolated from the current pose."""
+        a = np.clip(self.queue.pop(0), -1.0, 1.0)
+        a = a if self.prev is None else self.cfg.ema * a + (1 - self.cfg.ema) * self.prev
+        self.prev = a
+        if self.cfg.interp < 1.0:
+            q = env.data.actuator_length.copy()  # actuated joint pose (ctrl units) at the last physics step
+            target = env.action_to_ctrl(a)
+            a = env.ctrl_to_action(q + self.cfg.interp * (target - q))
+        return a
+
+
+def run_episode(env, policy: ChunkPolicy, seed: int, obs_fn: ObsFn = privileged_observation,
+                smoothing: SmoothingConfig | None = None) -> dict:
+    """One closed-loop episode; returns the env's final info (``is_success``, thresholds...)."""
+    smoother = ActionSmoother(smoothing or SmoothingConfig())
+    env.reset(seed=seed)
+    if hasattr(policy, "reset"):
+        policy.reset(seed=seed)
+    done, info = False, {}
+    while not done:
+        if smoother.needs_chunk():
+            smoother.push(policy(obs_fn(env)))
+        _, _, term, trunc, info = env.step(smoother.next_action(env))
+        done = term or trunc
+    return info
+
+
+def evaluate(policy_fn: ChunkPolicy, env_name: str, episodes: int = 20, seeds=(0, 1, 2),
+             objects: list[ObjectVariant] | None = None, obs_fn: ObsFn = privileged_observation,
+             smoothing: SmoothingConfig | None = None, env_options: dict | None = None) -> dict:
+    """Success rate of ``policy_fn`` in ``env_name``: ``episodes`` per seed, mean and std over seeds.
+
+    objects: variants to evaluate (None: the env's default object). Returns
+    ``{"env", "episodes", "seeds", "success_mean", "success_std", "objects": {label: {...}}}``
+    where each object entry has ``per_seed`` rates, ``success_mean``/``success_std`` and the
+    same for every report threshold (``success@0.2_mean``...); the top level averages the objects.
+    """
+    if episodes < 1 or not seeds:
+        raise ValueError("evaluate: episodes must be >= 1 and seeds non-empty")
+    options = dict(env_options or {})
+    variants = objects if objects is not None else [None]
+    per_object = {}
+    for var in variants:
+        opts = dict(options)
+        if var is not None:
+            opts.update(object=var.object, object_scale=var.scale)
+        env = make_env(env_name, **opts)
+        label = var.label if var is not None else getattr(getattr(env, "config", None), "object", env_name)
+        rows = []  # (seed, episode) -> info
+        for s in seeds:
+            rows.append([run_episode(env, policy_fn, 100_000 * int(s) + i, obs_fn, smoothing) for i in range(episodes)])
+        keys = ["is_success"] + sorted(k for k in rows[0][0] if k.startswith("success@"))
+        entry = {}
+        for k in keys:
+            rates = np.array([np.mean([info[k] for info in seed_rows]) for seed_rows in rows])
+            name = "success" if k == "is_success" else k
+            entry[f"{name}_mean"], entry[f"{name}_std"] = float(rates.mean()), float(rates.std())
+            if k == "is_success":
+                entry["per_seed"] = rates.tolist()
+        entry["dropped"] = float(np.mean([info.get("dropped", False) for r in rows for info in r]))
+        per_object[label] = entry
+    first = next(iter(per_object.values()))
+    out = {"env": env_name, "episodes": episodes, "seeds": list(seeds), "objects": per_object}
+    for k in first:
+        if k.endswith("_mean") or k.endswith("_std"):
+            out[k] = float(np.mean([e[k] for e in per_object.values()]))
+    return out
+
+
+def format_table(result: dict) -> str:
+    """Markdown table of an :func:`evaluate` result, one row per object."""
+    thr = [k[: -len("_mean")] for k in next(iter(result["objects"].values())) if k.startswith("success@") and k.endswith("_mean")]
+    head = "| object | success | " + " | ".join(thr) + " | dropped |"
+    lines = [head, "|" + "---|" * (len(thr) + 3)]
+    for label, e in result["objects"].items():
+        cells = [f"{e['success_mean'] * 100:.1f} ± {e['success_std'] * 100:.1f} %"]
+        cells += [f"{e[t + '_mean'] * 100:.1f} ± {e[t + '_std'] * 100:.1f} %" for t in thr]
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {e['dropped'] * 100:.0f} % |")
+    return "\n".join(lines)

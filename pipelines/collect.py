@@ -1,0 +1,149 @@
+"""Roll out a trained PPO agent and write its episodes as an ``fbi-rl`` file.
+
+    python pipelines/collect.py --checkpoint pipelines/checkpoints/inhand-reorient \\
+        --episodes 50 --only-success --out rl.h5
+    fbi-data replay rl.h5 ...        # consumes the file directly
+
+Every episode carries the full MuJoCo state (qpos/qvel/ctrl) of ``model_xml``
+(the env's :class:`~fbi_data.sim.scene.Scene`), the policy actions, ``goal_pose``
+and ``hand_qpos`` in ``hand.joint_names`` order. Frame t holds the state before
+action t; the last frame is the terminal state and repeats the last action.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from fbi_data.envs import make_env  # noqa: E402
+from fbi_data.envs.inhand import InHandEnv  # noqa: E402
+from fbi_data.trajectory import Episode, TrajectoryHeader, TrajectoryWriter  # noqa: E402
+
+#: policy(obs (O,) float32) -> action (A,) in [-1, 1]
+Policy = Callable[[np.ndarray], np.ndarray]
+
+
+def record_episode(env: InHandEnv, policy: Policy, seed: int, name: str) -> tuple[Episode, dict]:
+    """Run one episode of ``policy`` in ``env`` and record it with its full state."""
+    obs, info = env.reset(seed=seed)
+    d = env.data
+    rec = {k: [] for k in ("qpos", "qvel", "ctrl", "actions", "rewards", "success")}
+    action = np.zeros(env.action_space.shape)
+    done = False
+    while not done:
+        action = np.asarray(policy(obs), dtype=np.float64)
+        ctrl = env.action_to_ctrl(action)
+        rec["qpos"].append(d.qpos.copy())
+        rec["qvel"].append(d.qvel.copy())
+        rec["ctrl"].append(ctrl)
+        rec["actions"].append(action)
+        obs, reward, term, trunc, info = env.step(action)
+        rec["rewards"].append(reward)
+        rec["success"].append(info["error"] <= env.config.success_threshold)
+        done = term or trunc
+    # terminal state, holding the last target
+    rec["qpos"].append(d.qpos.copy())
+    rec["qvel"].append(d.qvel.copy())
+    rec["ctrl"].append(d.ctrl.copy())
+    rec["actions"].append(action)
+    rec["rewards"].append(0.0)
+    rec["success"].append(rec["success"][-1])
+    qpos = np.asarray(rec["qpos"])
+    oq = env.scene.object_qpos_adr
+    cfg = env.config
+    ep = Episode(
+        name=name,
+        object=cfg.object,
+        object_scale=cfg.object_scale,
+        success=bool(info["is_success"]),
+        hand_qpos=qpos[:, env.hand_qpos_adr],
+        object_pose=qpos[:, oq : oq + 7],
+        actions=np.asarray(rec["actions"], dtype=np.float32),
+        goal_pose=env.goal_pose.copy(),
+        qpos=qpos,
+        qvel=np.asarray(rec["qvel"]),
+        ctrl=np.asarray(rec["ctrl"]),
+        rewards=np.asarray(rec["rewards"], dtype=np.float32),
+        step_success=np.asarray(rec["success"], dtype=bool),
+    )
+    stats = {k: v for k, v in info.items() if k.startswith("success@") or k in ("min_error", "error", "dropped")}
+    ep.extra_attrs.update(seed=int(seed), min_error=float(info["min_error"]), final_error=float(info["error"]),
+                          dropped=bool(info["dropped"]), object_mass=env.object_mass)
+    return ep, stats
+
+
+def collect(policy: Policy, env_name: str, out: str | Path, episodes: int, env_options: dict | None = None,
+            only_success: bool = False, seed: int = 0, max_attempts: int | None = None, progress: bool = True,
+            generator: str = "pipelines/collect.py") -> dict:
+    """Write ``episodes`` episodes (successful ones only with ``only_success``) to ``out``.
+
+    Seeds run ``seed, seed+1, ...`` up to ``max_attempts`` (default 10 x episodes) tries.
+    Returns a summary: attempts, kept, success rates over all attempts.
+    """
+    env = make_env(env_name, **(env_options or {}))
+    if not isinstance(env, InHandEnv):
+        raise ValueError(f"collect: {env_name!r} is not an in-hand environment on a toolkit scene")
+    max_attempts = max_attempts or 10 * episodes
+    header = TrajectoryHeader(hand=env.config.hand, control_hz=env.config.control_hz,
+                              joint_names=list(env.scene.hand.joint_names), model_xml=env.scene.xml)
+    kept, attempts, all_stats = 0, 0, []
+    bar = tqdm(total=episodes, desc="collect", unit="ep", disable=not progress)
+    with TrajectoryWriter(out, header) as w:
+        while kept < episodes and attempts < max_attempts:
+            ep, st = record_episode(env, policy, seed + attempts, f"episode_{kept:05d}")
+            attempts += 1
+            all_stats.append(st)
+            if only_success and not ep.success:
+                continue
+            ep.extra_attrs.update(generator=generator, env=env_name, env_options=json.dumps(env.options()))
+            w.write_episode(ep)
+            kept += 1
+            bar.update(1)
+    bar.close()
+    if only_success and kept < episodes:
+        print(f"collect: only {kept}/{episodes} successful episodes in {attempts} attempts", file=sys.stderr)
+    keys = [k for k in all_stats[0] if k.startswith("success@")]
+    return {"file": str(out), "episodes": kept, "attempts": attempts,
+            **{k: float(np.mean([s[k] for s in all_stats])) for k in keys},
+            "dropped": float(np.mean([s["dropped"] for s in all_stats]))}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description="Collect PPO episodes into an fbi-rl file.")
+    p.add_argument("--checkpoint", required=True, help="PPO run or checkpoint directory (config.json + agent.pt)")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--out", required=True, help="output .h5")
+    p.add_argument("--only-success", action="store_true", help="keep successful episodes only")
+    p.add_argument("--env", default=None, help="environment (default: the checkpoint's)")
+    p.add_argument("--env-options", type=json.loads, default=None, help="JSON env options (default: the checkpoint's)")
+    p.add_argument("--seed", type=int, default=100_000, help="first episode seed (away from training seeds)")
+    p.add_argument("--max-attempts", type=int, default=None)
+    p.add_argument("--stochastic", action="store_true", help="sample the policy's Gaussian (default: its mean)")
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    if a.episodes < 1:
+        p.exit(2, "collect: error: --episodes must be >= 1\n")
+    from pipelines.ppo_train import load_agent
+
+    try:
+        agent, cfg = load_agent(a.checkpoint)
+    except FileNotFoundError as exc:
+        p.exit(1, f"collect: error: {exc}\n")
+    env_name = a.env or cfg["args"]["env"]
+    options = a.env_options if a.env_options is not None else cfg["args"]["env_options"]
+    rng = np.random.default_rng(a.seed) if a.stochastic else None
+    summary = collect(lambda o: agent.act(o[None], rng)[0], env_name, a.out, a.episodes, options, a.only_success,
+                      a.seed, a.max_attempts, progress=not a.no_progress)
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

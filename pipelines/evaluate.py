@@ -1,0 +1,161 @@
+"""Success rates of a PPO checkpoint against the scripted generator and random actions.
+
+    python pipelines/evaluate.py --checkpoint pipelines/checkpoints/inhand-reorient --episodes 20
+
+Every policy runs through :func:`fbi_data.envs.closed_loop.evaluate` (3 seeds x
+``--episodes``, mean and std over seeds) in the checkpoint's environment; the
+table also gives the environment's own speed (env steps/s on one core, random actions).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from fbi_data.envs import make_env  # noqa: E402
+from fbi_data.envs.closed_loop import SmoothingConfig, evaluate  # noqa: E402
+from fbi_data.sim.rollout import RolloutConfig, ScriptedPolicy  # noqa: E402
+
+#: no smoothing, one action per call: the policy acts exactly as it was trained
+RAW = SmoothingConfig(ema=1.0, interp=1.0, execute_steps=1)
+
+
+class PPOPolicy:
+    """A PPO :class:`~pipelines.ppo_train.Agent` as a chunk policy (chunk of one action);
+    ``stochastic`` samples the Gaussian with a generator reseeded per episode."""
+
+    def __init__(self, agent, stochastic: bool = False):
+        self.agent, self.stochastic = agent, stochastic
+        self.rng = np.random.default_rng(0)
+
+    def reset(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        return self.agent.act(obs["obs"][None], self.rng if self.stochastic else None)
+
+
+class RandomPolicy:
+    """Uniform actions in [-1, 1], reseeded per episode."""
+
+    def __init__(self, act_dim: int):
+        self.act_dim, self.rng = act_dim, np.random.default_rng(0)
+
+    def reset(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        return self.rng.uniform(-1, 1, size=(1, self.act_dim))
+
+
+class ScriptedChunkPolicy:
+    """``fbi-data rollout``'s sum-of-sinusoids :class:`ScriptedPolicy`, as env actions."""
+
+    def __init__(self, env):
+        self.env, self.cfg = env, RolloutConfig()
+        m = env.model
+        self.wrist = np.array(["WRJ" in m.actuator(i).name for i in range(m.nu)])
+        self.reset(0)
+
+    def reset(self, seed: int) -> None:
+        self.policy = ScriptedPolicy(self.env.model.actuator_ctrlrange.copy(), self.cfg, np.random.default_rng(seed), self.wrist)
+        self.t = 0
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        ctrl = self.policy(self.t / self.cfg.control_hz)
+        self.t += 1
+        return self.env.ctrl_to_action(ctrl)[None]
+
+
+def env_steps_per_second(env_name: str, steps: int = 500, env_options: dict | None = None) -> float:
+    """Env steps/s of one env on one core (random actions, resets included)."""
+    env = make_env(env_name, **(env_options or {}))
+    rng = np.random.default_rng(0)
+    env.reset(seed=0)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, env.action_space.shape))
+        if term or trunc:
+            env.reset()
+    return steps / (time.perf_counter() - t0)
+
+
+def physics_control_rate(env_name: str, steps: int = 500, env_options: dict | None = None) -> float:
+    """Upper bound on env steps/s: bare ``mj_step`` calls of the same model per control period."""
+    import mujoco
+
+    env = make_env(env_name, **(env_options or {}))
+    env.reset(seed=0)
+    substeps = env.config.substeps if hasattr(env.config, "substeps") else env.config.frame_skip
+    t0 = time.perf_counter()
+    for _ in range(steps * substeps):
+        mujoco.mj_step(env.model, env.data)
+    return steps / (time.perf_counter() - t0)
+
+
+def compare(checkpoint: str | None, env_name: str, episodes: int, seeds=(0, 1, 2), env_options: dict | None = None,
+            baselines: bool = True) -> dict:
+    """{policy name: evaluate() result} for PPO (if given), scripted and random (``baselines``)."""
+    env = make_env(env_name, **(env_options or {}))
+    policies = {}
+    if checkpoint:
+        from pipelines.ppo_train import load_agent
+
+        agent = load_agent(checkpoint)[0]
+        policies["PPO (mean action)"] = PPOPolicy(agent)
+        policies["PPO (sampled)"] = PPOPolicy(agent, stochastic=True)
+    if baselines:
+        policies["scripted (fbi-data rollout)"] = ScriptedChunkPolicy(env)
+        policies["random"] = RandomPolicy(env.action_space.shape[0])
+    return {name: evaluate(p, env_name, episodes, seeds, smoothing=RAW, env_options=env_options) for name, p in policies.items()}
+
+
+def format_comparison(results: dict) -> str:
+    first = next(iter(results.values()))
+    thr = sorted(k[: -len("_mean")] for k in first if k.startswith("success@") and k.endswith("_mean"))
+    lines = ["| policy | " + " | ".join(thr) + " | dropped |", "|" + "---|" * (len(thr) + 2)]
+    for name, r in results.items():
+        e = next(iter(r["objects"].values()))
+        cells = [f"{e[t + '_mean'] * 100:.1f} ± {e[t + '_std'] * 100:.1f} %" for t in thr]
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {e['dropped'] * 100:.0f} % |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", default=None, help="PPO checkpoint directory (omit: baselines only)")
+    p.add_argument("--env", default=None, help="environment (default: the checkpoint's)")
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--json", default=None, help="also write the results here")
+    p.add_argument("--no-baselines", action="store_true", help="evaluate the checkpoint only")
+    a = p.parse_args(argv)
+    options = {}
+    env_name = a.env
+    if a.checkpoint:
+        cfg = json.loads((Path(a.checkpoint) / "config.json").read_text())
+        env_name = env_name or cfg["args"]["env"]
+        options = cfg["args"]["env_options"]
+    if env_name is None:
+        p.exit(2, "evaluate: error: give --checkpoint or --env\n")
+    if a.no_baselines and not a.checkpoint:
+        p.exit(2, "evaluate: error: --no-baselines needs --checkpoint\n")
+    results = compare(a.checkpoint, env_name, a.episodes, tuple(a.seeds), options, baselines=not a.no_baselines)
+    sps = env_steps_per_second(env_name, env_options=options)
+    bare = physics_control_rate(env_name, env_options=options)
+    print(f"{env_name}: {len(a.seeds)} seeds x {a.episodes} episodes; env {sps:.0f} steps/s on one core "
+          f"(bare mj_step of the same model: {bare:.0f} control periods/s, env/bare = {sps / bare:.2f})")
+    print(format_comparison(results))
+    if a.json:
+        Path(a.json).write_text(json.dumps({"results": results, "env_steps_per_s": sps, "bare_physics_per_s": bare}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,54 @@
+"""collect.py writes fbi-rl files that validate and replay in their own model_xml."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from fbi_data.sim.scene import compile_model_xml
+from fbi_data.trajectory import read_trajectory, validate_file
+from pipelines.collect import collect, main
+from pipelines.ppo_train import load_agent
+
+ZERO = lambda obs: np.zeros(20)  # noqa: E731
+
+
+def test_collect_from_checkpoint_writes_a_valid_file(tiny_run, tmp_path):
+    run_dir, _ = tiny_run
+    out = tmp_path / "rl.h5"
+    assert main(["--checkpoint", str(run_dir), "--episodes", "2", "--out", str(out), "--no-progress"]) == 0
+    report = validate_file(out)
+    assert report.ok, report.format()
+    header, eps = read_trajectory(out)
+    agent, _ = load_agent(run_dir)
+    assert len(eps) == 2 and header.model_xml and header.control_hz == 25
+    for ep in eps:
+        assert ep.num_frames == 9  # 8 steps + the terminal state
+        assert ep.qpos.shape[1] == 31 and ep.ctrl.shape[1] == 20 and ep.goal_pose.shape == (7,)
+        assert np.all(np.abs(ep.actions) <= 1)
+
+
+def test_recorded_states_replay_in_model_xml(tmp_path):
+    out = tmp_path / "rl.h5"
+    collect(ZERO, "inhand-push", out, episodes=1, env_options={"max_steps": 5}, progress=False)
+    header, (ep,) = read_trajectory(out)
+    m = compile_model_xml(header.model_xml)
+    d = mujoco.MjData(m)
+    adr = [m.jnt_qposadr[m.joint(n).id] for n in header.joint_names]
+    np.testing.assert_array_equal(ep.hand_qpos, ep.qpos[:, adr])
+    for t in range(ep.num_frames - 1):  # state t + ctrl t for 20 x 2 ms gives state t+1
+        d.qpos[:], d.qvel[:], d.ctrl[:] = ep.qpos[t], ep.qvel[t], ep.ctrl[t]
+        for _ in range(20):
+            mujoco.mj_step(m, d)
+        np.testing.assert_allclose(d.qpos, ep.qpos[t + 1], atol=1e-4)
+
+
+def test_only_success_keeps_successful_episodes(tmp_path):
+    solved = {"max_steps": 4, "goal_angle": (0.0, 0.0)}  # goal = start: success on the first step
+    s = collect(ZERO, "inhand-reorient", tmp_path / "a.h5", 2, solved, only_success=True, progress=False)
+    assert s["episodes"] == 2 and s["attempts"] == 2
+    _, eps = read_trajectory(tmp_path / "a.h5")
+    assert all(ep.success for ep in eps) and all(ep.step_success[-1] for ep in eps)
+    s = collect(ZERO, "inhand-reorient", tmp_path / "b.h5", 2, {"max_steps": 4}, only_success=True,
+                max_attempts=2, progress=False)
+    assert s["episodes"] == 0 and s["attempts"] == 2 and s["success@0.1"] == 0.0

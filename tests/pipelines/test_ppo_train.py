@@ -1,0 +1,71 @@
+"""PPO trainer: finite losses, logs, checkpoints that round trip, resume."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from pipelines.ppo_train import RunningMeanStd, load_agent, parse_args, save_agent, train
+from tests.pipelines.conftest import tiny_args
+
+
+def test_training_runs_and_losses_are_finite(tiny_run):
+    run_dir, stats = tiny_run
+    assert stats["global_step"] == 64 and stats["iteration"] == 2
+    for k in ("pg_loss", "v_loss", "approx_kl"):
+        assert np.isfinite(stats[k]), k
+    rows = list(csv.DictReader((run_dir / "progress.csv").open()))
+    assert [int(r["iteration"]) for r in rows] == [1, 2]
+    assert any(p.name.startswith("events.out.tfevents") for p in run_dir.iterdir())
+    cfg = json.loads((run_dir / "config.json").read_text())
+    assert cfg["args"]["env"] == "inhand-reorient" and cfg["obs_dim"] > 0
+
+
+def test_checkpoint_round_trip(tiny_run, tmp_path):
+    run_dir, _ = tiny_run
+    agent, cfg = load_agent(run_dir)
+    obs = np.random.default_rng(0).normal(size=(5, cfg["obs_dim"])).astype(np.float32)
+    assert agent.obs_rms.count.item() > 1  # statistics travel with the weights
+    save_agent(tmp_path, agent, tiny_args(tmp_path), cfg["obs_dim"], cfg["act_dim"])
+    again, _ = load_agent(tmp_path)
+    np.testing.assert_array_equal(agent.act(obs), again.act(obs))
+    a = agent.act(obs)
+    assert a.shape == (5, cfg["act_dim"]) and np.all(np.abs(a) <= 1)
+    s1, s2 = agent.act(obs, np.random.default_rng(3)), agent.act(obs, np.random.default_rng(3))
+    np.testing.assert_array_equal(s1, s2)  # sampled actions are reproducible for a seed
+    assert not np.allclose(s1, a) and np.all(np.abs(s1) <= 1)
+    with pytest.raises(FileNotFoundError, match="not a PPO checkpoint"):
+        load_agent(tmp_path / "nowhere")
+
+
+def test_resume_continues_the_run(tmp_path):
+    run_dir = tmp_path / "run"
+    train(tiny_args(run_dir, total_steps=32))
+    before = torch.load(run_dir / "agent.pt", weights_only=True)
+    args, resume = parse_args(["--resume", str(run_dir), "--total-steps", "64"])
+    assert resume and args.total_steps == 64 and args.num_steps == 16
+    stats = train(args, resume=True)
+    assert stats["iteration"] == 2 and stats["global_step"] == 64
+    rows = list(csv.DictReader((run_dir / "progress.csv").open()))
+    assert [int(r["iteration"]) for r in rows] == [1, 2]
+    after = torch.load(run_dir / "agent.pt", weights_only=True)
+    assert not torch.equal(before["actor.0.weight"], after["actor.0.weight"])
+
+
+def test_running_mean_std_matches_numpy():
+    rms = RunningMeanStd((3,))
+    x = np.random.default_rng(0).normal(2.0, 3.0, size=(400, 3))
+    for chunk in np.split(x, 4):
+        rms.update(torch.as_tensor(chunk))
+    np.testing.assert_allclose(rms.mean.numpy(), x.mean(0), rtol=1e-3)
+    np.testing.assert_allclose(rms.var.numpy(), x.var(0), rtol=1e-3)
+
+
+def test_bad_flags_exit_with_one_line(capsys):
+    with pytest.raises(SystemExit):
+        parse_args(["--num-envs", "0"])
+    assert "Args.num_envs" in capsys.readouterr().err
