@@ -151,22 +151,32 @@ def plan(cfg: ReplayConfig) -> ReplayPlan:
     unknown = [j for j in header.joint_names if j not in hand.joint_names]
     if unknown:
         raise ReplayError(f"{cfg.traj}: field 'joint_names': not joints of hand {hand_name!r}: {', '.join(unknown)}")
-    layout = _load_layout(cfg.layout or DEFAULT_LAYOUTS.get(hand.name), hand, "layout")
-    sensor_name = cfg.sensor_layout if cfg.sensor_layout is not None else DEFAULT_SENSOR_LAYOUTS.get(hand.name)
-    sensor_layout = _load_layout(sensor_name, hand, "sensor_layout") if sensor_name else None
     for obj, scale, ep in sorted(objects):
         try:
             get_object(obj, scale=scale, base_dir=cfg.traj.parent)
         except ObjectError as exc:
             raise ReplayError(f"{cfg.traj}: episode '{ep}', field 'object': {exc}") from None
+    try:
+        return make_plan(cfg, hand, hand_name, list(header.joint_names), header.control_hz, header.model_xml, names)
+    except ReplayError as exc:
+        raise ReplayError(f"{cfg.traj}: {exc}") from None
+
+
+def make_plan(cfg: ReplayConfig, hand, hand_name: str, joint_names: list[str], control_hz: float,
+              model_xml: str | None, episode_names: list[str]) -> ReplayPlan:
+    """The plan for a hand and scene known without a file (also used by closed-loop evaluation,
+    which observes a live environment exactly as replay observes a trajectory)."""
+    layout = _load_layout(cfg.layout or DEFAULT_LAYOUTS.get(hand.name), hand, "layout")
+    sensor_name = cfg.sensor_layout if cfg.sensor_layout is not None else DEFAULT_SENSOR_LAYOUTS.get(hand.name)
+    sensor_layout = _load_layout(sensor_name, hand, "sensor_layout") if sensor_name else None
     table = None
-    if header.model_xml is not None:
+    if model_xml is not None:
         import mujoco
 
-        m = compile_model_xml(header.model_xml, where=f"{cfg.traj}: field 'model_xml'")
+        m = compile_model_xml(model_xml, where="field 'model_xml'")
         missing = [n for n in [hand.root_body, *hand.link_names] if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n) < 0]
         if missing:
-            raise ReplayError(f"{cfg.traj}: field 'model_xml': hand bodies missing from the model: {', '.join(missing[:5])}")
+            raise ReplayError(f"field 'model_xml': hand bodies missing from the model: {', '.join(missing[:5])}")
         gid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, TABLE_GEOM)
         if gid >= 0:
             table = float(m.geom_pos[gid][2])
@@ -177,10 +187,10 @@ def plan(cfg: ReplayConfig) -> ReplayPlan:
         layout=layout,
         sensor_layout=sensor_layout,
         sparse=sparse_from_dense(layout, hand),
-        episode_names=names,
-        control_hz=header.control_hz,
-        joint_names=list(header.joint_names),
-        model_xml=header.model_xml,
+        episode_names=list(episode_names),
+        control_hz=control_hz,
+        joint_names=list(joint_names),
+        model_xml=model_xml,
         table_height=table,
         link_names=[n for n in hand.link_names if hand.links[n].surface is not None],
     )

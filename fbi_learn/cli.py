@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -58,7 +59,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--data", help="store to evaluate on (default: the run's store, validation episodes)")
     e.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     e.add_argument("--batch-size", type=_positive_int, default=64)
-    e.add_argument("--env", help="closed-loop evaluation in a registered environment (not available yet)")
+    e.add_argument("--env", help="closed-loop success rate in an environment (inhand-reorient, inhand-push, ...): "
+                   "observations made as replay makes them, 3 seeds x --episodes")
+    e.add_argument("--episodes", type=_positive_int, default=20, help="closed-loop episodes per seed (default 20)")
+    e.add_argument("--zero-shot", action="store_true", help="closed loop on the unseen objects (scaled and chamfered cubes)")
 
     b = sub.add_parser("bench", help="batch-1 latency per component and end to end")
     b.add_argument("run_dir")
@@ -92,7 +96,22 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "eval":
             from .evaluate import evaluate
 
-            res = evaluate(args.run_dir, args.data, device=args.device, batch_size=args.batch_size, env=args.env)
+            if args.env:
+                from fbi_data.envs.closed_loop import format_table
+
+                from .closed_loop import closed_loop
+
+                try:
+                    results = closed_loop(args.run_dir, args.env, episodes=args.episodes, device=args.device,
+                                          zero_shot=args.zero_shot)
+                except KeyError as exc:
+                    raise ValueError(exc.args[0]) from None
+                for mode, res in results.items():
+                    print(f"{mode}: success over {len(res['seeds'])} seeds x {res['episodes']} episodes in {args.env}")
+                    print(format_table(res))
+                (Path(args.run_dir) / f"closed_loop_{args.env}.json").write_text(json.dumps(results, indent=1) + "\n")
+                return 0
+            res = evaluate(args.run_dir, args.data, device=args.device, batch_size=args.batch_size)
             print(f"{res['model']} on {res['n_windows']} held-out windows of {res['data']}")
             if "flow_epe_mm" in res:
                 print(f"flow end-point error: {res['flow_epe_mm']:.3f} mm")

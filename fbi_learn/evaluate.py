@@ -22,9 +22,6 @@ from .dataset import WindowDataset, open_store, required_keys
 from .metrics import contact_metrics
 from .train import load_run, resolve_device
 
-#: The module a closed-loop environment registry will live in (added by a colleague).
-ENV_REGISTRY_MODULE = "fbi_sim.envs"
-
 
 def format_table(rows: list[dict[str, Any]], columns: list[str]) -> str:
     """Fixed-width text table; floats with 4 significant digits."""
@@ -64,7 +61,7 @@ def evaluate(run_dir: str | Path, data: str | Path | None = None, device: str = 
              seed: int = 0, env: str | None = None, plot: bool = True) -> dict[str, Any]:
     """Evaluate a run on held-out episodes; writes eval.json, eval.csv and eval.png into ``run_dir``."""
     if env is not None:
-        closed_loop_unavailable(env)
+        raise ValueError("closed-loop evaluation runs through fbi_learn.closed_loop.closed_loop (fbi-learn eval --env)")
     run = Path(run_dir)
     dev = resolve_device(device)
     model, cfg, meta = load_run(run, dev)
@@ -82,16 +79,6 @@ def evaluate(run_dir: str | Path, data: str | Path | None = None, device: str = 
     if plot:
         result["_plot"](run / "eval.png")
     return result
-
-
-def closed_loop_unavailable(env: str) -> None:
-    """Closed-loop evaluation needs the environment registry; raise a clear error while it is missing."""
-    import importlib.util
-
-    if importlib.util.find_spec(ENV_REGISTRY_MODULE.split(".")[0]) is None:
-        raise ValueError(f"closed-loop evaluation (--env {env}) is not available: "
-                         f"the environment registry '{ENV_REGISTRY_MODULE}' is not installed")
-    raise ValueError(f"closed-loop evaluation (--env {env}) is not implemented in fbi_learn yet")
 
 
 @torch.no_grad()

@@ -116,7 +116,11 @@ def run_episode(env, policy: ChunkPolicy, seed: int, obs_fn: ObsFn = privileged_
                 smoothing: SmoothingConfig | None = None) -> dict:
     """One closed-loop episode; returns the env's final info (``is_success``, thresholds...)."""
     smoother = ActionSmoother(smoothing or SmoothingConfig())
+    # observers with history (two observation frames) see every state, not only those at re-planning
+    observe_step = getattr(obs_fn, "observe_step", None)
     env.reset(seed=seed)
+    if observe_step:
+        observe_step(env)
     if hasattr(policy, "reset"):
         policy.reset(seed=seed)
     done, info = False, {}
@@ -124,6 +128,8 @@ def run_episode(env, policy: ChunkPolicy, seed: int, obs_fn: ObsFn = privileged_
         if smoother.needs_chunk():
             smoother.push(policy(obs_fn(env)))
         _, _, term, trunc, info = env.step(smoother.next_action(env))
+        if observe_step:
+            observe_step(env)
         done = term or trunc
     return info
 

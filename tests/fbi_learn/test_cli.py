@@ -47,9 +47,9 @@ def test_cuda_without_cuda_is_a_clear_error(tmp_path, tiny_store, capsys):
     assert code == 2 and "CUDA is not available" in err
 
 
-def test_env_flag_is_reserved_and_says_not_available(policy_run, capsys):
+def test_unknown_env_is_a_clear_error(policy_run, capsys):
     code, _, err = _run(["eval", str(policy_run), "--env", "shadow-reorient"], capsys)
-    assert code == 2 and "not available" in err
+    assert code == 2 and "unknown environment 'shadow-reorient'" in err
 
 
 def test_fit_eval_bench_flow2tactile_through_the_cli(tiny_store, tmp_path, tiny_overrides, capsys):

@@ -43,3 +43,30 @@ def test_fit_and_eval_on_a_replayed_store(replayed_store, tmp_path, fit_tiny, mo
     b, _, _ = load_run(run)
     for (ka, va), (kb, vb) in zip(a.state_dict().items(), b.state_dict().items()):
         assert ka == kb and torch.equal(va, vb)
+
+
+def test_closed_loop_observes_like_replay_and_reports_success(replayed_store, tmp_path, fit_tiny):
+    from fbi_data.dataset import open_dataset
+    from fbi_data.envs import make_env
+    from fbi_learn.closed_loop import FBIPolicy, ReplayObserver, closed_loop
+
+    ds = open_dataset(replayed_store)
+    obs_fn = ReplayObserver(dict(ds.attrs))
+    env = make_env("inhand-push")
+    env.reset(seed=0)
+    obs_fn.observe_step(env)
+    env.step(env.action_space.sample() * 0)
+    obs_fn.observe_step(env)
+    obs = obs_fn(env)
+    K = ds.get("keypoints").shape[1]
+    assert obs["point_cloud"].shape == (2, 96, 3) and obs["state"].shape == (2, 24)
+    assert obs["tactile"].shape == (2, K) and obs["goal"].shape == (32, 3) and obs["keypoints"].shape == (K, 3)
+    # the goal cloud is the object at the env's goal pose
+    assert np.linalg.norm(obs["goal"].mean(0) - env.goal_pose[:3]) < 0.01
+
+    run = fit_tiny(replayed_store, tmp_path / "policy", "policy", 10)
+    chunk = FBIPolicy(run, "visuotactile")(obs)
+    assert chunk.shape == (8, 20) and np.all(np.isfinite(chunk))
+    res = closed_loop(run, "inhand-push", episodes=1, seeds=(0,))
+    r = res["visuotactile"]
+    assert 0.0 <= r["success_mean"] <= 1.0 and r["seeds"] == [0]

@@ -1,0 +1,153 @@
+"""Closed-loop evaluation of a trained FBI policy in an ``fbi_data`` environment.
+
+Observations are made exactly as replay makes dataset frames: the environment's last two
+states (t-1, t) become a two-frame episode that :class:`fbi_data.replay.EpisodeReplayer`
+turns into point clouds (same cameras, crop, FPS), keypoints and contact readings (same
+layout, contact model) with the settings stored in the training dataset's attributes.
+Vision-only runs take their tactile from the linked Flow2Tactile run; visuotactile runs take
+the contact engine's readings (the simulated sensor).
+"""
+
+from __future__ import annotations
+
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fbi_data.contact import ContactConfig
+from fbi_data.contact.link_contact import LinkContactConfig
+from fbi_data.contact.sensor_model import SensorModelConfig
+from fbi_data.dataset import open_dataset
+from fbi_data.replay import EpisodeReplayer, ReplayConfig, make_plan
+from fbi_data.trajectory import Episode
+from fbi_data.vision import CameraConfig, VisionConfig
+from fbi_learn.train import load_run
+
+#: dataset key -> window key of the policy's batch
+_WINDOW = {"point_flow": "flow", "goal_point_cloud": "goal"}
+
+
+def _dataclass_from(cls, doc: dict):
+    names = {f.name for f in fields(cls)}
+    return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in doc.items() if k in names})
+
+
+class ReplayObserver:
+    """``obs_fn(env)`` of :func:`fbi_data.envs.closed_loop.evaluate` that observes like replay.
+
+    ``observe_step(env)`` is called after every reset and step, so the observation at t holds
+    the state of t-1 too (the policy's two observation frames).
+    """
+
+    def __init__(self, store_attrs: dict, device: str = "cpu"):
+        self.attrs = store_attrs
+        self.device = device
+        self._replayer: EpisodeReplayer | None = None
+        self._history: list[tuple[np.ndarray, np.ndarray]] = []
+        self._count = 0
+
+    def _build(self, env) -> EpisodeReplayer:
+        a = self.attrs
+        cfg = ReplayConfig(
+            traj=Path("closed-loop"),
+            out=Path("closed-loop.zarr"),
+            layout=a["layout_name"],
+            sensor_layout=a.get("sensor_layout_name") or "",
+            cameras=[_dataclass_from(CameraConfig, c) for c in a["cameras"]],
+            vision=_dataclass_from(VisionConfig, a["vision"]),
+            contact=_dataclass_from(ContactConfig, a["contact"]),
+            link_contact=_dataclass_from(LinkContactConfig, a.get("link_contact", {})),
+            sensor=_dataclass_from(SensorModelConfig, a.get("sensor_model", {})),
+            device=self.device,
+            progress=False,
+        )
+        hand = env.scene.hand
+        plan = make_plan(cfg, hand, hand.name, list(hand.joint_names), float(a["control_hz"]), env.scene.xml, [])
+        return EpisodeReplayer(plan)
+
+    def observe_step(self, env) -> None:
+        if self._replayer is None:
+            self._replayer = self._build(env)
+        if env.data.time == 0 or not self._history:  # a reset
+            self._history = []
+        self._history = (self._history + [(env.hand_qpos.copy(), env.object_pose.copy())])[-2:]
+
+    def __call__(self, env) -> dict[str, np.ndarray]:
+        prev, cur = (self._history[0], self._history[-1]) if self._history else ((env.hand_qpos, env.object_pose),) * 2
+        ep = Episode(
+            name="live",
+            object=env.config.object,
+            object_scale=env.config.object_scale,
+            hand_qpos=np.stack([prev[0], cur[0]]),
+            object_pose=np.stack([prev[1], cur[1]]),
+            goal_pose=env.goal_pose.copy(),
+        )
+        arrays = self._replayer.replay(ep, index=self._count)
+        self._count += 1
+        obs = {}
+        for k, v in arrays.items():
+            if k in ("action", "object_pose"):  # not observations
+                continue
+            wk = _WINDOW.get(k, k)
+            if k in ("state", "point_cloud", "tactile", "tactile_force", "tactile_link"):
+                obs[wk] = v  # (2, ...): frames t-1, t
+            elif k == "point_flow":
+                obs[wk] = v[0]  # f(t-1 -> t)
+            else:
+                obs[wk] = v[-1]
+        return obs
+
+
+class FBIPolicy:
+    """A trained policy run as ``policy(obs) -> (n_action_steps, A)`` env actions."""
+
+    def __init__(self, run_dir: str | Path, mode: str, device: str = "cpu", seed: int = 0):
+        self.model, self.cfg, self.meta = load_run(run_dir, device)
+        self.model.eval()
+        self.device = torch.device(device)
+        self.f2t = None
+        if mode == "vision-only":
+            if not self.cfg.policy.flow2tactile_run:
+                raise ValueError(f"{run_dir}: vision-only mode needs a policy trained with policy.flow2tactile_run set")
+            self.f2t, _, _ = load_run(self.cfg.policy.flow2tactile_run, device)
+            self.f2t.eval()
+        self.seed = seed
+        self.gen = torch.Generator(device=self.device).manual_seed(seed)
+
+    def reset(self, seed: int) -> None:
+        self.gen.manual_seed(self.seed * 1000 + seed)
+
+    @torch.no_grad()
+    def __call__(self, obs: dict) -> np.ndarray:
+        batch = {k: torch.as_tensor(np.asarray(v, np.float32), device=self.device)[None] for k, v in obs.items()}
+        tactile = None
+        if self.f2t is not None:
+            tactile = (self.f2t.predict_tactile(batch, self.gen) > self.f2t.cfg.threshold).float()
+        return self.model.predict_action(batch, self.gen, tactile=tactile)["action"][0].cpu().numpy()
+
+
+def closed_loop(run_dir: str | Path, env_name: str, episodes: int = 20, seeds=(0, 1, 2), device: str = "cpu",
+                zero_shot: bool = False, env_options: dict | None = None) -> dict:
+    """Success rates of a policy run in ``env_name`` in both modes (vision-only when it has a
+    linked Flow2Tactile run, visuotactile otherwise too), mean and std over ``seeds``."""
+    from fbi_data.envs.closed_loop import evaluate, zero_shot_objects
+
+    _, cfg, meta = load_run(run_dir, device)
+    if cfg.policy is None or "dims" not in meta:
+        raise ValueError(f"{run_dir}: closed-loop evaluation needs a policy run")
+    attrs = dict(open_dataset(meta["data"]).attrs)
+    modes = ["visuotactile"] + (["vision-only"] if cfg.policy.flow2tactile_run else [])
+    results = {}
+    for mode in modes:
+        results[mode] = evaluate(
+            FBIPolicy(run_dir, mode, device),
+            env_name,
+            episodes=episodes,
+            seeds=tuple(seeds),
+            objects=zero_shot_objects() if zero_shot else None,
+            obs_fn=ReplayObserver(attrs, device),
+            env_options=env_options,
+        )
+    return results
