@@ -165,12 +165,15 @@ class Flow2TactileConfig:
     tactile_loss: str = "bce"
     """``bce`` on logits (default) or the paper's ``mse`` on sigmoid outputs."""
     tactile_weight: float = 1.0
+    pos_weight: float = 1.0
+    """BCE weight of in-contact keypoints: contact is rare in replayed data (2 to 5 % of keypoint
+    frames), and an unweighted loss lets small models settle on all-zero."""
     threshold: float = 0.5
     """Contact probability above which a keypoint counts as in contact."""
 
     def __post_init__(self) -> None:
         for name in ("flow_knn", "flow_width", "embed_dim", "search_knn", "search_dim",
-                     "search_heads", "search_layers", "search_radius", "tactile_weight"):
+                     "search_heads", "search_layers", "search_radius", "tactile_weight", "pos_weight"):
             _positive(f"flow2tactile.{name}", getattr(self, name))
         if self.search_dim % self.search_heads:
             raise ValueError("config field 'flow2tactile.search_heads' must divide flow2tactile.search_dim")

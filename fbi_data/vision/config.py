@@ -137,7 +137,8 @@ class VisionConfig:
     max_candidates: cap on the visible points entering FPS; above it a seeded
         random subset is taken first (FPS costs ~ candidates x num_points).
         None = exact FPS over every visible point.
-    frames_per_batch: frames ray-cast per kernel launch (bounds memory).
+    frames_per_batch: frames ray-cast per kernel launch (bounds memory); None: 32 on the CPU,
+        256 on CUDA, where one FPS pass serves the whole batch and launches are the cost.
     seed: makes the FPS start points, depth noise and goal samples reproducible.
     """
 
@@ -147,7 +148,7 @@ class VisionConfig:
     crop_box_size: tuple[float, float, float] | None = None
     crop_margin: float = 0.05
     max_candidates: int | None = None
-    frames_per_batch: int = 32
+    frames_per_batch: int | None = None
     seed: int = 0
 
     def __post_init__(self):
@@ -172,5 +173,5 @@ class VisionConfig:
                 f"VisionConfig.max_candidates: must be >= num_points ({self.num_points}) or None, "
                 f"got {self.max_candidates}"
             )
-        if self.frames_per_batch <= 0:
+        if self.frames_per_batch is not None and self.frames_per_batch <= 0:
             raise ValueError(f"VisionConfig.frames_per_batch: must be > 0, got {self.frames_per_batch}")

@@ -96,8 +96,9 @@ def render_point_clouds(body_poses: np.ndarray, scene: SceneMeshes, cams: list[C
     flow = np.zeros((num_frames, n_p, 3), np.float32)
     segment = np.zeros((num_frames, n_p), np.int16)
     num_visible = np.zeros(num_frames, np.int32)
-    for frame0 in range(0, num_frames, cfg.frames_per_batch):
-        num = min(cfg.frames_per_batch, num_frames - frame0)
+    per_batch = cfg.frames_per_batch or (256 if scene.device.is_cuda else 32)
+    for frame0 in range(0, num_frames, per_batch):
+        num = min(per_batch, num_frames - frame0)
         ray_point, ray_flow, ray_body = caster.cast(frame0, num)
         # Pack each frame's hits to the front (stable: ray order kept) and drop the rest.
         valid = ray_body >= 0
