@@ -39,12 +39,14 @@ class ChainConfig:
     batch_size: int = 8
     train_steps: int = 0
     """PPO steps to train first (0: load ``checkpoint``)"""
+    eval_episodes: int = 5
+    """closed-loop episodes per seed (3 seeds; the paper's protocol is 20)"""
 
 
 CONFIGS = {
     "small": ChainConfig(),
     # what the paper-scale run needs: a GPU, about a day for the learners
-    "large": ChainConfig(episodes=1000, points=1024, fit_steps=100_000, batch_size=128),
+    "large": ChainConfig(episodes=1000, points=1024, fit_steps=100_000, batch_size=128, eval_episodes=20),
 }
 
 
@@ -93,15 +95,17 @@ def run_chain(cfg: ChainConfig, work: Path, device: str = "cpu", times: dict | N
     runs = {}
     for model in ("flow2tactile", "policy"):
         runs[model] = work / f"run_{model}"
+        # the policy links the Flow2Tactile run, so eval covers vision-only and visuotactile
+        link = ["--set", f"policy.flow2tactile_run={runs['flow2tactile']}"] if model == "policy" else []
         times[f"fit {model}"] = _run(
             f"fit {model}",
             [py, "-m", "fbi_learn.cli", "fit", "--data", str(store), "--model", model, "--out", str(runs[model]),
-             "--set", f"train.steps={cfg.fit_steps}", "--set", f"train.batch_size={cfg.batch_size}",
+             "--set", f"train.steps={cfg.fit_steps}", "--set", f"train.batch_size={cfg.batch_size}", *link,
              "--device", device, "--no-progress"],
             needs="fbi_learn.cli")
     # fbi-learn eval prints the closed-loop table (mean +- std over 3 seeds) itself
     times["eval"] = _run("eval", [py, "-m", "fbi_learn.cli", "eval", str(runs["policy"]), "--env", cfg.env,
-                                  "--device", device], needs="fbi_learn.cli")
+                                  "--episodes", str(cfg.eval_episodes), "--device", device], needs="fbi_learn.cli")
     return {"config": asdict(cfg), "times_s": times}
 
 
