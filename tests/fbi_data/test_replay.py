@@ -70,6 +70,7 @@ def test_store_has_every_key_with_documented_shapes(reference_store, small_traj)
     assert a["source_file"].endswith("small.h5") and len(a["source_sha256"]) == 64
     assert len(a["link_names"]) == 24 and len(a["keypoint_link"]) == 456
     assert a["contact"]["binary_threshold"] == pytest.approx(0.1)
+    assert a["segment_names"][0] == "object" and ds.get("point_segment").max() < len(a["segment_names"])
 
 
 def test_store_is_zarr_format_2_with_dp3_chunks_and_blosc(reference_store):
