@@ -97,7 +97,11 @@ def main(argv: list[str] | None = None) -> int:
             from .evaluate import evaluate
 
             if args.env:
+                import warp as wp
+
                 from fbi_data.envs.closed_loop import format_table
+
+                wp.config.quiet = True  # no line per kernel module under the results table
 
                 from .closed_loop import closed_loop
 
