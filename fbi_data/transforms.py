@@ -9,9 +9,6 @@ from __future__ import annotations
 
 import numpy as np
 
-IDENTITY_POSE = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
-
-
 def quat_normalize(q: np.ndarray) -> np.ndarray:
     """Unit quaternion(s) ``(..., 4)`` w-x-y-z; raises on a zero quaternion."""
     n = np.linalg.norm(q, axis=-1, keepdims=True)

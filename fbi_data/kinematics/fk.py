@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
-import pytorch_kinematics as pk
 import pytorch_kinematics.mjcf as pk_mjcf
 import torch
 

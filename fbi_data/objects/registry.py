@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import importlib.util
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -40,7 +40,6 @@ class ObjectAsset:
     convex_parts: list[trimesh.Trimesh]
     source: str
     parts_from_cache: bool = False
-    info: dict = field(default_factory=dict)
 
     @property
     def extent(self) -> float:

@@ -71,9 +71,6 @@ class Scene:
         """Full MJCF of the scene (stored as ``model_xml`` in trajectory files)."""
         return self.spec.to_xml()
 
-    def object_body_id(self) -> int:
-        return self.model.body(OBJECT_BODY).id
-
 
 def build_scene(hand: HandModel, obj: ObjectAsset | None, config: SceneConfig | None = None) -> Scene:
     """Hand (as its MJCF places it) + free object + optional table, compiled."""

@@ -111,10 +111,6 @@ class TrajectoryReader:
         for name in self.episode_names:
             yield self.load_episode(name)
 
-    def resolve_object_path(self, obj: str) -> Path:
-        """An episode's ``object`` as a path relative to this file."""
-        return (self.path.parent / obj).resolve()
-
 
 class TrajectoryWriter:
     """Streaming writer: header at open, then one ``write_episode`` per episode."""
