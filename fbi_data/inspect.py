@@ -75,12 +75,12 @@ def draw_frame(path: str | Path, episode: int, frame: int | None, png: str | Pat
     contact = ep["tactile"][frame].astype(bool)
     vmax = max(float(ep["tactile_force"].max()), 1e-3)
 
-    fig = plt.figure(figsize=(15, 5.2))
+    fig = plt.figure(figsize=(17, 6))
     seg_colors = np.where(seg[:, None] == 0, [[0.95, 0.55, 0.15]], np.where(seg[:, None] > 0, [[0.55, 0.6, 0.7]], [[0.8, 0.8, 0.8]]))
     centre = kp.mean(axis=0)
     span = 0.6 * float(np.ptp(kp, axis=0).max() + 0.04)
     for i, (elev, azim, title) in enumerate([(60, -60, "scene (object orange, hand grey)"), (15, 30, "side view")]):
-        ax = fig.add_subplot(1, 3, i + 1, projection="3d")
+        ax = fig.add_axes([0.0 + 0.31 * i, 0.02, 0.34, 0.88], projection="3d")
         ax.scatter(*pts.T, s=2, c=seg_colors, alpha=0.5, depthshade=False)
         ax.scatter(*kp[~contact].T, s=3, c="0.2", alpha=0.25, depthshade=False)
         sc = ax.scatter(*kp[contact].T, s=18, c=force[contact], cmap="inferno_r", vmin=0, vmax=vmax, depthshade=False)
@@ -92,8 +92,8 @@ def draw_frame(path: str | Path, episode: int, frame: int | None, png: str | Pat
         ax.set_xlabel("x (m)", fontsize=8)
         ax.set_ylabel("y (m)", fontsize=8)
         ax.tick_params(labelsize=6)
-    fig.colorbar(sc, ax=fig.axes[0], shrink=0.6, pad=0.1, label="keypoint force (N)")
-    ax = fig.add_subplot(1, 3, 3)
+    fig.colorbar(sc, cax=fig.add_axes([0.63, 0.2, 0.008, 0.55]), label="keypoint force (N)")
+    ax = fig.add_axes([0.68, 0.06, 0.26, 0.8])
     try:
         layout = load_layout(ds.attrs["layout_name"])
         flat = _flat_layout(layout) if layout.hash == ds.attrs.get("layout_hash") else None
@@ -107,10 +107,10 @@ def draw_frame(path: str | Path, episode: int, frame: int | None, png: str | Pat
     ax.set_aspect("equal")
     ax.set_axis_off()
     ax.set_title(f"tactile map: {int(contact.sum())} of {len(force)} keypoints in contact", fontsize=10)
-    fig.colorbar(im, ax=ax, shrink=0.6, label="force (N)")
+    fig.colorbar(im, cax=fig.add_axes([0.955, 0.2, 0.008, 0.55]), label="force (N)")
     fig.suptitle(f"{Path(path).name}  episode {episode}  frame {frame}/{T - 1}", fontsize=11)
     png = Path(png)
     png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png, dpi=110, bbox_inches="tight")
+    fig.savefig(png, dpi=100)
     plt.close(fig)
     return png, frame
