@@ -24,6 +24,7 @@ import numpy as np
 import warp as wp
 
 from fbi_data.contact.meshes import ContactMeshes
+from fbi_data.transforms import matrix_to_pose, quat_to_matrix
 
 
 @dataclass(frozen=True)
@@ -77,8 +78,6 @@ def _box_surface_grid(half: np.ndarray, spacing: float) -> np.ndarray:
 
 def link_spheres(model: mujoco.MjModel, link_names: list[str], cfg: LinkContactConfig | None = None) -> LinkSpheres:
     """Spheres of the collision geoms (contype or conaffinity set) of ``link_names`` in ``model``."""
-    from fbi_data.transforms import quat_to_matrix
-
     cfg = cfg or LinkContactConfig()
     spacing = cfg.sphere_spacing
 
@@ -117,21 +116,38 @@ def link_spheres(model: mujoco.MjModel, link_names: list[str], cfg: LinkContactC
 def _sphere_distance_kernel(
     mesh_ids: wp.array(dtype=wp.uint64),
     obj_pose: wp.array2d(dtype=wp.transform),
-    centre_world: wp.array2d(dtype=wp.vec3),
+    link_pose: wp.array2d(dtype=wp.transform),
+    centre_link: wp.array(dtype=wp.vec3),
+    sphere_link: wp.array(dtype=wp.int32),
     radius: wp.array(dtype=float),
+    pair_frame: wp.array(dtype=wp.int32),
+    pair_sphere: wp.array(dtype=wp.int32),
     tolerance: float,
-    distance_out: wp.array2d(dtype=float),
+    link_distance_out: wp.array2d(dtype=float),
 ):
-    t, s = wp.tid()
-    best = float(1.0e30)
+    i = wp.tid()
+    t = pair_frame[i]
+    s = pair_sphere[i]
+    l = sphere_link[s]
+    centre = wp.transform_point(link_pose[t, l], centre_link[s])
     for m in range(mesh_ids.shape[0]):
-        inv = wp.transform_inverse(obj_pose[t, m])
-        p = wp.transform_point(inv, centre_world[t, s])
+        p = wp.transform_point(wp.transform_inverse(obj_pose[t, m]), centre)
         q = wp.mesh_query_point_sign_winding_number(mesh_ids[m], p, radius[s] + tolerance)
         if q.result:
             c = wp.mesh_eval_position(mesh_ids[m], q.face, q.u, q.v)
-            best = wp.min(best, wp.length(p - c) * q.sign - radius[s])
-    distance_out[t, s] = best
+            wp.atomic_min(link_distance_out, t, l, wp.length(p - c) * q.sign - radius[s])
+
+
+def _bounding_spheres(points: np.ndarray, radius: np.ndarray, group: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Centre (n, 3) and radius (n,) of a sphere holding every ball of each group."""
+    centre = np.zeros((n, 3))
+    rad = np.zeros(n)
+    for g in range(n):
+        sel = group == g
+        if sel.any():
+            centre[g] = points[sel].mean(axis=0)
+            rad[g] = np.max(np.linalg.norm(points[sel] - centre[g], axis=1) + radius[sel])
+    return centre, rad
 
 
 def link_contact(
@@ -149,31 +165,40 @@ def link_contact(
     cfg = cfg or LinkContactConfig()
     device = meshes.device
     link_world = np.asarray(link_world, dtype=np.float64)
-    T = link_world.shape[0]
-    L = len(spheres.link_names)
-    tf = link_world[:, spheres.link]  # (T, S, 4, 4)
-    centre = np.einsum("tsij,sj->tsi", tf[..., :3, :3], spheres.centre) + tf[..., :3, 3]
     poses = np.asarray(obj_poses, dtype=np.float64)
-    xform = np.concatenate([poses[..., :3], poses[..., 4:7], poses[..., 3:4]], axis=-1).astype(np.float32)  # Warp: x, y, z, w
-    out = wp.empty((T, len(spheres.radius)), dtype=float, device=device)
-    wp.launch(
-        _sphere_distance_kernel,
-        dim=(T, len(spheres.radius)),
-        inputs=[
-            meshes.mesh_ids,
-            wp.array(xform, dtype=wp.transform, device=device),
-            wp.array(centre.astype(np.float32), dtype=wp.vec3, device=device),
-            wp.array(spheres.radius.astype(np.float32), dtype=float, device=device),
-            float(cfg.tolerance),
-        ],
-        outputs=[out],
-        device=device,
-    )
-    d = out.numpy()
-    dist = np.full((T, L), np.inf, dtype=np.float32)
-    for li in range(L):
-        sel = spheres.link == li
-        if sel.any():
-            dist[:, li] = d[:, sel].min(axis=1)
+    T, L = link_world.shape[0], len(spheres.link_names)
+    # Cull (frame, link) pairs whose bounding spheres cannot touch any object's: most links are
+    # far from the object most of the time, and only the near ones reach the kernel.
+    lc, lr = _bounding_spheres(spheres.centre, spheres.radius, spheres.link, L)
+    lc_world = np.einsum("tlij,lj->tli", link_world[..., :3, :3], lc) + link_world[..., :3, 3]  # (T, L, 3)
+    near = np.zeros((T, L), dtype=bool)
+    for m, v in enumerate(meshes.vertices):
+        oc = 0.5 * (v.min(axis=0) + v.max(axis=0))
+        orad = float(np.max(np.linalg.norm(v - oc, axis=1)))
+        oc_world = np.einsum("tij,j->ti", quat_to_matrix(poses[:, m, 3:7]), oc) + poses[:, m, :3]  # (T, 3)
+        near |= np.linalg.norm(lc_world - oc_world[:, None], axis=-1) <= lr + orad + cfg.tolerance
+    pair_frame, pair_sphere = np.nonzero(near[:, spheres.link])  # active (frame, sphere) pairs
+    out = wp.full((T, L), 1.0e30, dtype=float, device=device)
+    if len(pair_frame):
+        to_warp = lambda pose: np.concatenate([pose[..., :3], pose[..., 4:7], pose[..., 3:4]], axis=-1).astype(np.float32)  # noqa: E731  (Warp: x, y, z, w)
+        link_pose = to_warp(matrix_to_pose(link_world))
+        wp.launch(
+            _sphere_distance_kernel,
+            dim=len(pair_frame),
+            inputs=[
+                meshes.mesh_ids,
+                wp.array(to_warp(poses), dtype=wp.transform, device=device),
+                wp.array(link_pose, dtype=wp.transform, device=device),
+                wp.array(spheres.centre.astype(np.float32), dtype=wp.vec3, device=device),
+                wp.array(spheres.link.astype(np.int32), dtype=wp.int32, device=device),
+                wp.array(spheres.radius.astype(np.float32), dtype=float, device=device),
+                wp.array(pair_frame.astype(np.int32), dtype=wp.int32, device=device),
+                wp.array(pair_sphere.astype(np.int32), dtype=wp.int32, device=device),
+                float(cfg.tolerance),
+            ],
+            outputs=[out],
+            device=device,
+        )
+    dist = out.numpy()
     dist[dist > 1e29] = np.inf
     return dist, (dist <= cfg.tolerance).astype(np.uint8)
