@@ -239,10 +239,10 @@ class EpisodeReplayer:
         index = {n: i for i, n in enumerate(p.link_names)}
         lay = p.layout
         kp_link = np.array([index[lay.link_names[i]] for i in lay.kp_link])
-        self.kp = (kp_link, lay.kp_pos_link, lay.kp_normal_link, lay.kp_area)
+        self.kp = (kp_link, lay.kp_pos_link, lay.kp_normal_link)
         if p.sensor_layout is not None:
             s = p.sensor_layout
-            self.sensor_kp = (np.array([index[s.link_names[i]] for i in s.kp_link]), s.kp_pos_link, s.kp_normal_link, s.kp_area)
+            self.sensor_kp = (np.array([index[s.link_names[i]] for i in s.kp_link]), s.kp_pos_link, s.kp_normal_link)
         self._links = [(p.hand.links[n].surface.vertices, p.hand.links[n].surface.faces) for n in p.link_names]
         # link-level reading from each sparse link's own collision geometry
         # (MANO has no collision geometry: its link reading is the OR of each link's keypoints)
@@ -250,6 +250,7 @@ class EpisodeReplayer:
         self.spheres = None if model is None else link_spheres(model, p.sparse.link_names, p.cfg.link_contact)
         self._sparse_cols = np.array([index[n] for n in p.sparse.link_names])
         self._objects: dict[tuple[str, float], object] = {}
+        self._table = box_mesh([2.0, 2.0, TABLE_HALF_THICKNESS])  # stands in for the table plane
 
     def _object(self, ep: Episode):
         key = (ep.object, ep.object_scale)
@@ -262,7 +263,7 @@ class EpisodeReplayer:
         if self.mano:
             out = self.kin.keypoints(layout, ep.hand_qpos, ep.hand_root)
         else:
-            out = keypoints_world(link_world, *kp[:3])
+            out = keypoints_world(link_world, *kp)
         return tuple(x.cpu().numpy() for x in out)
 
     def replay(self, ep: Episode, index: int) -> dict[str, np.ndarray]:
@@ -277,12 +278,12 @@ class EpisodeReplayer:
 
         # 3. contact on the object (and the table when the scene has one)
         contact_objects = [(obj.mesh.vertices, obj.mesh.faces)]
-        poses = [ep.object_pose]
+        poses = [ep.object_pose[:, None]]  # (T, 1, 7) per body
         if p.table_height is not None:
-            contact_objects.append(box_mesh([2.0, 2.0, TABLE_HALF_THICKNESS]))
             table_pose = np.array([0.0, 0.0, p.table_height - TABLE_HALF_THICKNESS, 1.0, 0.0, 0.0, 0.0])
-            poses.append(np.broadcast_to(table_pose, (T, 7)))
-        obj_poses = np.stack(poses, axis=1)
+            contact_objects.append(self._table)
+            poses.append(np.broadcast_to(table_pose, (T, 1, 7)))
+        obj_poses = np.concatenate(poses, axis=1)
         meshes = ContactMeshes.build(contact_objects, device=cfg.device)
         dt = 1.0 / p.control_hz
         layout = p.layout
@@ -312,9 +313,9 @@ class EpisodeReplayer:
         segments = [SEGMENT_OBJECT, *range(1, len(self._links) + 1)]
         body_poses = [ep.object_pose[:, None], link_pose]
         if p.table_height is not None:
-            bodies.append(box_mesh([2.0, 2.0, TABLE_HALF_THICKNESS]))
+            bodies.append(self._table)
             segments.append(SEGMENT_STATIC)
-            body_poses.append(np.broadcast_to(table_pose, (T, 1, 7)))
+            body_poses.append(poses[1])
         scene = SceneMeshes.build(bodies, segments, device=cfg.device)
         vision = VisionConfig(**{**asdict(cfg.vision), "seed": cfg.vision.seed + index})
         pc = render_point_clouds(np.concatenate(body_poses, axis=1), scene, cfg.cameras, vision,

@@ -88,6 +88,14 @@ def quat_angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return 2.0 * np.arccos(np.clip(dot, -1.0, 1.0))
 
 
+def pose_to_xyzw(pose: np.ndarray) -> np.ndarray:
+    """Poses ``(..., 7)`` reordered as Warp's transforms store them: x, y, z, qx, qy, qz, qw
+    (quaternion normalised), float32."""
+    pose = np.asarray(pose, dtype=np.float64)
+    q = quat_normalize(pose[..., 3:7])
+    return np.ascontiguousarray(np.concatenate([pose[..., :3], q[..., 1:4], q[..., 0:1]], axis=-1), dtype=np.float32)
+
+
 def pose_to_matrix(pose: np.ndarray) -> np.ndarray:
     """Homogeneous transforms ``(..., 4, 4)`` from poses ``(..., 7)``."""
     pose = np.asarray(pose, dtype=np.float64)

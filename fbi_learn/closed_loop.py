@@ -23,11 +23,8 @@ from fbi_data.dataset import open_dataset
 from fbi_data.replay import EpisodeReplayer, ReplayConfig, make_plan
 from fbi_data.trajectory import Episode
 from fbi_data.vision import CameraConfig, VisionConfig
+from fbi_learn.dataset import _WINDOW_KEY, PAIR_KEYS
 from fbi_learn.train import load_run
-
-#: dataset key -> window key of the policy's batch
-_WINDOW = {"point_flow": "flow", "goal_point_cloud": "goal"}
-
 
 def _dataclass_from(cls, doc: dict):
     names = {f.name for f in fields(cls)}
@@ -86,17 +83,12 @@ class ReplayObserver:
         )
         arrays = self._replayer.replay(ep, index=self._count)
         self._count += 1
+        # the window of frame t = 1 of this two-frame episode, as fbi_learn.dataset builds it
         obs = {}
         for k, v in arrays.items():
-            if k in ("action", "object_pose"):  # not observations
+            if k not in _WINDOW_KEY or k == "action":  # actions (and the object pose) are not observations
                 continue
-            wk = _WINDOW.get(k, k)
-            if k in ("state", "point_cloud", "tactile", "tactile_force", "tactile_link"):
-                obs[wk] = v  # (2, ...): frames t-1, t
-            elif k == "point_flow":
-                obs[wk] = v[0]  # f(t-1 -> t)
-            else:
-                obs[wk] = v[-1]
+            obs[_WINDOW_KEY[k]] = v if k in PAIR_KEYS else v[0] if k == "point_flow" else v[-1]
         return obs
 
 

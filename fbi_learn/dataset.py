@@ -47,6 +47,10 @@ _WINDOW_KEY = {
 }
 
 
+#: keys a window holds at both observation frames (t-1, t)
+PAIR_KEYS = ("state", "point_cloud", "tactile", "tactile_force", "tactile_link")
+
+
 def required_keys(model: str, tactile: str = "tactile") -> tuple[str, ...]:
     """Store keys under ``data/`` that ``model`` needs (policy: plus its tactile input)."""
     if model == "flow2tactile":
@@ -151,7 +155,7 @@ class WindowDataset(torch.utils.data.Dataset):
         pair = np.stack([t - 1, t], axis=1)  # (B, 2)
         for k, arr in a.items():
             wk = _WINDOW_KEY[k]
-            if k in ("state", "point_cloud", "tactile", "tactile_force", "tactile_link"):
+            if k in PAIR_KEYS:
                 v = arr[pair]
             elif k == "point_flow":
                 v = arr[t - 1]

@@ -24,7 +24,7 @@ import numpy as np
 import warp as wp
 
 from fbi_data.contact.meshes import ContactMeshes
-from fbi_data.transforms import matrix_to_pose, quat_to_matrix
+from fbi_data.transforms import matrix_to_pose, pose_to_xyzw, quat_to_matrix
 
 
 @dataclass(frozen=True)
@@ -180,15 +180,13 @@ def link_contact(
     pair_frame, pair_sphere = np.nonzero(near[:, spheres.link])  # active (frame, sphere) pairs
     out = wp.full((T, L), 1.0e30, dtype=float, device=device)
     if len(pair_frame):
-        to_warp = lambda pose: np.concatenate([pose[..., :3], pose[..., 4:7], pose[..., 3:4]], axis=-1).astype(np.float32)  # noqa: E731  (Warp: x, y, z, w)
-        link_pose = to_warp(matrix_to_pose(link_world))
         wp.launch(
             _sphere_distance_kernel,
             dim=len(pair_frame),
             inputs=[
                 meshes.mesh_ids,
-                wp.array(to_warp(poses), dtype=wp.transform, device=device),
-                wp.array(link_pose, dtype=wp.transform, device=device),
+                wp.array(pose_to_xyzw(poses), dtype=wp.transform, device=device),
+                wp.array(pose_to_xyzw(matrix_to_pose(link_world)), dtype=wp.transform, device=device),
                 wp.array(spheres.centre.astype(np.float32), dtype=wp.vec3, device=device),
                 wp.array(spheres.link.astype(np.int32), dtype=wp.int32, device=device),
                 wp.array(spheres.radius.astype(np.float32), dtype=float, device=device),

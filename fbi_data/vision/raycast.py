@@ -13,7 +13,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from fbi_data.transforms import pose_to_matrix, quat_normalize, transform_points
+from fbi_data.transforms import pose_to_matrix, pose_to_xyzw, transform_points
 from fbi_data.vision.config import CameraConfig
 from fbi_data.vision.scene import SceneMeshes
 
@@ -118,10 +118,7 @@ def _cast_rays_kernel(
 
 def poses_to_warp(poses: np.ndarray, device) -> wp.array:
     """``poses (..., 7)`` [x, y, z, qw, qx, qy, qz] -> Warp transforms (Warp stores q as x, y, z, w)."""
-    poses = np.asarray(poses, dtype=np.float64)
-    quat = quat_normalize(poses[..., 3:7])
-    xyzw = np.concatenate([poses[..., :3], quat[..., 1:4], quat[..., 0:1]], axis=-1)
-    return wp.array(np.ascontiguousarray(xyzw, dtype=np.float32), dtype=wp.transform, device=device)
+    return wp.array(pose_to_xyzw(poses), dtype=wp.transform, device=device)
 
 
 def pixel_rects(cam: CameraConfig, box_lo: np.ndarray, box_hi: np.ndarray) -> np.ndarray:
