@@ -16,7 +16,12 @@ MuJoCo's native ``tactile`` sensor is not measured: it needs the taxels as a mes
 the sensing body and only reports geoms already in MuJoCo contact, so it does not apply to replayed
 keypoint frames without building a different model (noted in the table).
 
-    python benchmarks/contact_throughput.py --device cpu --frames 2000
+    python benchmarks/contact_throughput.py --device cpu --frames 2000 --workers 2
+    python benchmarks/contact_throughput.py --traj examples/shadow_torus.h5   # replayed frames
+
+``--traj FILE`` replaces the stand-in by realistic replayed frames: the Shadow 456 keypoints of every
+frame of an fbi-rl file, from replay's own forward kinematics, against the episode's object mesh
+(frames repeated up to ``--frames``).
     python benchmarks/contact_throughput.py --device cuda --frames 200000
 """
 
@@ -24,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import glob
+import multiprocessing as mp
 import os
 import platform
 import subprocess
@@ -98,6 +104,31 @@ def make_hand(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Generator)
     return np.concatenate(pts), np.concatenate(nrm), np.concatenate(link).astype(np.int32)
 
 
+def replayed_frames(traj: str, frames: int):
+    """Shadow 456 keypoints of the frames of ``traj`` as replay computes them: object mesh, keypoints
+    (T, K, 3) m, normals, object poses (T, 1, 7), keypoint link index, number of links, a description."""
+    from pathlib import Path
+
+    from fbi_data.replay import EpisodeReplayer, ReplayConfig, plan
+    from fbi_data.trajectory import TrajectoryReader
+
+    p = plan(ReplayConfig(traj=Path(traj), out=Path(traj).with_suffix(".unused.zarr")))
+    rep = EpisodeReplayer(p)
+    kp, kn, poses, obj = [], [], [], None
+    with TrajectoryReader(p.cfg.traj) as reader:
+        for name in reader.episode_names:
+            ep = reader.load_episode(name)
+            obj = obj or rep._object(ep)
+            a, b = rep._keypoints(rep.kin.link_poses(ep.hand_qpos, ep.hand_root), p.layout, rep.kp, ep)
+            kp.append(a)
+            kn.append(b)
+            poses.append(ep.object_pose[:, None])
+    idx = np.arange(frames) % sum(len(x) for x in kp)
+    desc = f"{obj.name} of {Path(traj).name} ({len(kp)} episodes, {p.layout.name})"
+    return (obj.mesh.vertices, obj.mesh.faces, np.concatenate(kp)[idx], np.concatenate(kn)[idx],
+            np.concatenate(poses)[idx], p.layout.kp_link.astype(np.int32), len(p.layout.link_names), desc)
+
+
 def make_frames(kp_obj, n_obj, frames: int, rng: np.random.Generator):
     """World keypoints (T, K, 3), normals (T, K, 3), object poses (T, 1, 7) for a slowly moving grasp."""
     t = np.arange(frames)
@@ -109,6 +140,24 @@ def make_frames(kp_obj, n_obj, frames: int, rng: np.random.Generator):
     n_world = np.einsum("tij,kj->tki", rot, n_obj)
     poses = np.concatenate([pos, quat], axis=1)[:, None, :]
     return kp_world, n_world, poses
+
+
+_WORKER: dict = {}
+
+
+def _worker_init(vertices, faces, kp_world, n_world, poses, kwargs) -> None:
+    """One engine process (as ``fbi-data replay --workers N`` runs them): its own Warp meshes, warmed up."""
+    wp.config.quiet = True
+    wp.init()
+    meshes = ContactMeshes.build([(vertices, faces)], device="cpu")
+    _WORKER.update(meshes=meshes, kp=kp_world, n=n_world, poses=poses, kwargs=kwargs)
+    compute(kp_world[:2], n_world[:2], poses[:2], meshes, **kwargs)
+
+
+def _worker_compute(frames: tuple[int, int]) -> int:
+    a, b = frames
+    w = _WORKER
+    return int(compute(w["kp"][a:b], w["n"][a:b], w["poses"][a:b], w["meshes"], **w["kwargs"]).binary.sum())
 
 
 def timed(fn, repeat: int = 3) -> tuple[float, float]:
@@ -127,7 +176,10 @@ def main() -> None:
     parser.add_argument("--device", default="cpu", help="Warp device for the engine (cpu, cuda, cuda:0)")
     parser.add_argument("--frames", type=int, default=2000, help="frames per measurement (K = 456 keypoints each)")
     parser.add_argument("--object", default="torusmedium", help="envpool object name (torusmedium, duck, ...)")
+    parser.add_argument("--traj", default=None, help="an fbi-rl file: time replayed Shadow 456 frames instead of the stand-in")
     parser.add_argument("--trimesh-points", type=int, default=2000, help="queries timed for trimesh (extrapolated)")
+    parser.add_argument("--workers", type=int, default=2,
+                        help="CPU only: also time the engine in this many processes, each on its share of the frames")
     parser.add_argument("--quick", action="store_true", help="small run (200 frames) for a smoke test")
     args = parser.parse_args()
     if args.frames < 2:
@@ -137,24 +189,43 @@ def main() -> None:
     wp.init()
     rng = np.random.default_rng(0)
 
-    vertices, faces, obj_desc = load_object(args.object)
-    kp_obj, n_obj, kp_link = make_hand(vertices, faces, rng)
-    kp_world, n_world, poses = make_frames(kp_obj, n_obj, frames, rng)
+    if args.traj:
+        vertices, faces, kp_world, n_world, poses, kp_link, num_links, obj_desc = replayed_frames(args.traj, frames)
+    else:
+        vertices, faces, obj_desc = load_object(args.object)
+        kp_obj, n_obj, kp_link = make_hand(vertices, faces, rng)
+        kp_world, n_world, poses = make_frames(kp_obj, n_obj, frames, rng)
+        num_links = NUM_FINGER_LINKS + 1
     T, K = kp_world.shape[:2]
     Q = T * K
     cfg = ContactConfig(batch_frames=min(frames, 65536 if args.device.startswith("cuda") else 4096))
     meshes = ContactMeshes.build([(vertices, faces)], device=args.device)
-    kwargs = {"kp_link": kp_link, "num_links": NUM_FINGER_LINKS + 1, "dt": 1.0 / 25.0, "cfg": cfg}
+    kwargs = {"kp_link": kp_link, "num_links": num_links, "dt": 1.0 / 25.0, "cfg": cfg}
 
     res = compute(kp_world, n_world, poses, meshes, **kwargs)  # warm-up (compiles / loads the kernel)
     t_engine = timed(lambda: compute(kp_world, n_world, poses, meshes, **kwargs))
 
+    t_workers = None
+    if args.device == "cpu" and args.workers > 1:
+        bounds = np.linspace(0, T, args.workers + 1).astype(int)
+        chunks = list(zip(bounds[:-1], bounds[1:]))
+        init = (vertices, faces, kp_world, n_world, poses, kwargs)
+        with mp.get_context("spawn").Pool(args.workers, initializer=_worker_init, initargs=init) as pool:
+            pool.map(_worker_compute, [(0, 2)] * args.workers)
+            t0 = time.perf_counter()
+            assert sum(pool.map(_worker_compute, chunks, chunksize=1)) == int(res.binary.sum())
+            wall = time.perf_counter() - t0
+            for _ in range(2):
+                t0 = time.perf_counter()
+                pool.map(_worker_compute, chunks, chunksize=1)
+                wall = min(wall, time.perf_counter() - t0)
+        t_workers = (wall, float("nan"))  # CPU time is spent in the worker processes
+
     # kernel alone on one staged batch (all its frames in one launch)
     B = cfg.batch_frames
-    engine = ContactEngine(meshes, cfg, K, kp_link, NUM_FINGER_LINKS + 1, np.full(K, cfg.default_area), B, args.device)
+    engine = ContactEngine(meshes, cfg, K, kp_link, num_links, np.full(K, cfg.default_area), B, args.device)
     rot_all = quat_to_matrix(poses[..., 3:7])
-    rows = np.r_[1, 0 : B]
-    engine.stage(kp_world[rows], n_world[:B], rot_all[rows], poses[rows, :, :3])
+    engine.stage(kp_world, n_world, rot_all, poses[..., :3], 1, 0, B)
 
     def kernel_only():
         engine.launch(B, 1.0 / 25.0, 0)
@@ -210,6 +281,8 @@ def main() -> None:
           f"max {agree.max():.2e} m")
     rows_out = [
         ("Warp engine, compute() end to end", t_engine),
+        *([(f"Warp engine, compute() in {args.workers} processes (as replay --workers {args.workers})", t_workers)]
+          if t_workers is not None else []),
         ("Warp engine, kernel only (1 launch/batch)", t_kernel),
         (f"bare Warp BVH query, {cfg.query_distance * 1e3:.0f} mm, no sign (reference)", t_bare),
         *([("Open3D compute_signed_distance", t_o3d)] if t_o3d is not None else []),
@@ -221,7 +294,10 @@ def main() -> None:
     print("|---|---:|---:|---:|---:|---:|---:|")
     for name, (wall, cpu_s) in rows_out:
         print(f"| {name} | {wall:.4g} | {Q / wall:.3g} | {T / wall:.3g} | {cpu_s:.4g} | "
-              f"{wall / t_engine[0]:.1f}x | {cpu_s / t_engine[1]:.1f}x |")
+              f"{wall / t_engine[0]:.2f}x | {cpu_s / t_engine[1]:.1f}x |")
+    if t_workers is not None:
+        print(f"\nAll cores on both sides: Open3D (all threads) / Warp engine in {args.workers} processes = "
+              + (f"{t_o3d[0] / t_workers[0]:.1f}x (wall)" if t_o3d is not None else "n/a (no Open3D)"))
     print("| MuJoCo native `tactile` sensor | - | - | - | - | - | not applicable to replayed keypoints (see docstring) |")
 
 

@@ -119,22 +119,31 @@ class ContactEngine:
         self.count = _Staged((1,), wp.int32, dev)
         self.kernel = contact_kernel(cfg.angular_weighting, cfg.sign_method == "winding")
 
-    def stage(self, kp: np.ndarray, kpn: np.ndarray, rot: np.ndarray, pos: np.ndarray) -> int:
-        """Copy one batch to the device: ``kp (n+1, K, 3)``, ``kpn (n, K, 3)``, ``rot (n+1, M, 3, 3)``, ``pos (n+1, M, 3)``; row 0 of the n+1 arrays is the previous frame."""
-        n = len(kpn)
-        self.kp.np[: n + 1] = kp
-        self.kpn.np[:n] = kpn
-        self.rot.np[: n + 1] = rot
-        self.pos.np[: n + 1] = pos
+    def stage(self, kp: np.ndarray, kpn: np.ndarray, rot: np.ndarray, pos: np.ndarray, prev: int, start: int, stop: int) -> int:
+        """Copy frames ``start:stop`` to the device, after frame ``prev`` (for slip): ``kp (T, K, 3)``,
+        ``kpn (T, K, 3)``, ``rot (T, M, 3, 3)``, ``pos (T, M, 3)``; returns the number of frames staged."""
+        n = stop - start
+        for staged, arr in ((self.kp, kp), (self.rot, rot), (self.pos, pos)):
+            staged.np[0] = arr[prev]
+            staged.np[1 : n + 1] = arr[start:stop]
+        self.kpn.np[:n] = kpn[start:stop]
         for staged in (self.kp, self.kpn, self.rot, self.pos):
             staged.upload()
         return n
 
-    def launch(self, n: int, dt: float, frame_offset: int) -> None:
-        """Run the kernel on the first ``n`` staged frames (frame indices reported from ``frame_offset``)."""
-        cfg, out = self.cfg, self.outputs
-        out["link_binary"].dev.zero_()
-        out["link_force"].dev.zero_()
+    def launch(self, n: int, dt: float, frame_offset: int, into: dict[str, np.ndarray] | None = None) -> None:
+        """Run the kernel on the first ``n`` staged frames (frame indices reported from ``frame_offset``).
+
+        ``into`` (CPU only): host arrays of ``n`` frames per output that the kernel writes directly,
+        instead of the staged outputs (saves the copies of :meth:`fetch`)."""
+        cfg = self.cfg
+        if into is None:
+            out = {name: staged.dev for name, staged in self.outputs.items()}
+        else:
+            out = {name: wp.array(into[name], dtype=self.outputs[name].dev.dtype, device=self.device, copy=False)
+                   for name in self.outputs}
+        out["link_binary"].zero_()
+        out["link_force"].zero_()
         self.count.dev.zero_()
         m = self.meshes
         wp.launch(
@@ -147,19 +156,20 @@ class ContactEngine:
                 self.kp.dev, self.kpn.dev, self.rot.dev, self.pos.dev,
             ],
             outputs=[
-                out["distance"].dev, out["closest_point"].dev, out["contact_normal"].dev, out["object_id"].dev,
-                out["face"].dev, out["force"].dev, out["slip_speed"].dev, out["binary"].dev,
-                out["link_binary"].dev, out["link_force"].dev, self.contacts.dev, self.count.dev,
+                out["distance"], out["closest_point"], out["contact_normal"], out["object_id"],
+                out["face"], out["force"], out["slip_speed"], out["binary"],
+                out["link_binary"], out["link_force"], self.contacts.dev, self.count.dev,
             ],
             device=self.device,
         )
 
-    def fetch(self, n: int, result: dict[str, np.ndarray], start: int) -> tuple[np.ndarray, int]:
-        """Copy the first ``n`` frames of the outputs into ``result[name][start:start+n]``; returns (contacts, dropped)."""
-        for staged in (*self.outputs.values(), self.count):
+    def fetch(self, n: int, result: dict[str, np.ndarray] | None, start: int) -> tuple[np.ndarray, int]:
+        """Copy the first ``n`` frames of the outputs into ``result[name][start:start+n]`` (``None``: the
+        launch wrote them there itself); returns (contacts, dropped)."""
+        for staged in (*(self.outputs.values() if result is not None else ()), self.count):
             staged.download()
         wp.synchronize_device(self.device)  # device-to-host copies are asynchronous on CUDA
-        for name, staged in self.outputs.items():
+        for name, staged in (self.outputs.items() if result is not None else ()):
             result[name][start : start + n] = staged.np[:n]
         count = int(self.count.np[0])
         kept = min(count, self.contact_capacity)
@@ -257,10 +267,11 @@ def compute(
         stop = min(start + B, T)
         # previous frame for slip; frame 0 pairs with frame 1 (the forward difference, same speed)
         prev = start - 1 if start > 0 else min(1, T - 1)
-        rows = np.r_[prev, start:stop]
-        n = engine.stage(kp_world[rows], kp_normal_world[start:stop], rot_all[rows], pos_all[rows])
-        engine.launch(n, dt, start)
-        batch_contacts, batch_dropped = engine.fetch(n, result, start)
+        n = engine.stage(kp_world, kp_normal_world, rot_all, pos_all, prev, start, stop)
+        # on the CPU the kernel writes straight into the result (no device copy to make)
+        direct = engine.device.is_cpu
+        engine.launch(n, dt, start, into={k: v[start:stop] for k, v in result.items()} if direct else None)
+        batch_contacts, batch_dropped = engine.fetch(n, None if direct else result, start)
         contacts.append(batch_contacts)
         dropped += batch_dropped
     contacts_all = np.concatenate(contacts) if contacts else np.zeros((0, 2), np.int64)

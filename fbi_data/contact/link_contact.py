@@ -9,10 +9,18 @@ it. Every collision geom of a link is represented by spheres in the link frame:
 * box: points (spheres of radius 0) on a grid over its six faces, edges included;
 * mesh: its vertices as spheres of radius 0.
 
-A link's distance to the objects is the smallest over its spheres of
-``|centre - closest object point| * sign - radius`` (negative when penetrating, inside/outside
-by the winding number), and the link touches when that distance is at most ``tolerance``.
-Queries are culled by the object BVH at ``radius + tolerance``, so far links cost little.
+A link's distance to the objects is the smaller of two one-sided measures:
+
+* over its spheres, ``|centre - closest object point| * sign - radius`` (negative when
+  penetrating, inside/outside by the winding number), queried by the object BVH within
+  ``radius + tolerance`` so far spheres cost little; exact for a face or edge of the object
+  touching the link, up to the sampling of the link;
+* over the object's vertices and points along its edges (``edge_spacing`` apart), the analytic
+  signed distance to each primitive geom of the link (sphere, capsule, cylinder, box): exact for
+  a corner of the object pressing into a link face between the sampled points (a cube's corner
+  in the palm), and, up to the edge sampling, for an edge of the object across a link face.
+
+The link touches when that distance is at most ``tolerance``.
 """
 
 from __future__ import annotations
@@ -31,31 +39,51 @@ from fbi_data.transforms import matrix_to_pose, pose_to_xyzw, quat_to_matrix
 class LinkContactConfig:
     """tolerance: a link touches when its collision shape is within this of an object (m).
     sphere_spacing: spacing of the spheres along capsule and cylinder axes (m).
-    box_spacing: spacing of the points on box faces (m)."""
+    box_spacing: spacing of the points on box faces (m).
+    edge_spacing: spacing of the points along the object's mesh edges (m).
+    max_depth: deepest penetration of a link sphere into an object that the BVH query sees (m);
+        replayed MuJoCo states penetrate by up to a few millimetres."""
 
-    tolerance: float = 7.0e-5
-    sphere_spacing: float = 1.0e-3
+    tolerance: float = 5.0e-6
+    sphere_spacing: float = 0.5e-3
     box_spacing: float = 1.0e-3
+    edge_spacing: float = 0.5e-3
+    max_depth: float = 5.0e-3
 
     def __post_init__(self):
         if not self.tolerance >= 0:
             raise ValueError(f"LinkContactConfig.tolerance must be >= 0 m, got {self.tolerance}")
-        for name in ("sphere_spacing", "box_spacing"):
+        for name in ("sphere_spacing", "box_spacing", "edge_spacing", "max_depth"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"LinkContactConfig.{name} must be > 0 m, got {getattr(self, name)}")
 
 
+#: analytic primitives of the vertex test (``_primitive_sdf``'s ``kind``)
+PRIMITIVE_KIND = {
+    int(mujoco.mjtGeom.mjGEOM_SPHERE): 0,
+    int(mujoco.mjtGeom.mjGEOM_CAPSULE): 1,
+    int(mujoco.mjtGeom.mjGEOM_CYLINDER): 2,
+    int(mujoco.mjtGeom.mjGEOM_BOX): 3,
+}
+
+
 @dataclass
 class LinkSpheres:
-    """Spheres covering the collision geometry of L links, in their link frames.
+    """Spheres covering the collision geometry of L links, and the links' primitive geoms.
 
     centre: (S, 3) m link frame; radius: (S,) m; link: (S,) int index into ``link_names``.
+    prim_kind: (G,) int (``PRIMITIVE_KIND``); prim_size: (G, 3) m as MuJoCo's ``geom_size``;
+    prim_pose: (G, 7) geom pose in its link frame (position m, quaternion w-x-y-z); prim_link: (G,) int.
     """
 
     link_names: list[str]
     centre: np.ndarray
     radius: np.ndarray
     link: np.ndarray
+    prim_kind: np.ndarray
+    prim_size: np.ndarray
+    prim_pose: np.ndarray
+    prim_link: np.ndarray
 
 
 def _axis_samples(half_length: float, spacing: float) -> np.ndarray:
@@ -81,7 +109,7 @@ def link_spheres(model: mujoco.MjModel, link_names: list[str], cfg: LinkContactC
     cfg = cfg or LinkContactConfig()
     spacing = cfg.sphere_spacing
 
-    centres, radii, links = [], [], []
+    centres, radii, links, prims = [], [], [], []
     for li, name in enumerate(link_names):
         b = model.body(name).id
         for g in range(model.body_geomadr[b], model.body_geomadr[b] + model.body_geomnum[b]):
@@ -103,18 +131,24 @@ def link_spheres(model: mujoco.MjModel, link_names: list[str], cfg: LinkContactC
                 r = np.zeros(len(local))
             else:
                 continue
+            if t in PRIMITIVE_KIND:
+                prims.append((PRIMITIVE_KIND[t], size[:3], np.r_[model.geom_pos[g], model.geom_quat[g]], li))
             rot = quat_to_matrix(model.geom_quat[g])
             centres.append(local @ rot.T + model.geom_pos[g])
             radii.append(r)
             links.append(np.full(len(local), li))
     if not centres:
         raise ValueError("link_spheres: the links have no collision geoms")
-    return LinkSpheres(list(link_names), np.concatenate(centres), np.concatenate(radii), np.concatenate(links))
+    kind, size, pose, plink = zip(*prims) if prims else ((), np.zeros((0, 3)), np.zeros((0, 7)), ())
+    return LinkSpheres(list(link_names), np.concatenate(centres), np.concatenate(radii), np.concatenate(links),
+                       np.array(kind, np.int32), np.reshape(size, (-1, 3)), np.reshape(pose, (-1, 7)), np.array(plink, np.int32))
 
 
 @wp.kernel
 def _sphere_distance_kernel(
     mesh_ids: wp.array(dtype=wp.uint64),
+    mesh_lower: wp.array(dtype=wp.vec3),
+    mesh_upper: wp.array(dtype=wp.vec3),
     obj_pose: wp.array2d(dtype=wp.transform),
     link_pose: wp.array2d(dtype=wp.transform),
     centre_link: wp.array(dtype=wp.vec3),
@@ -123,6 +157,7 @@ def _sphere_distance_kernel(
     pair_frame: wp.array(dtype=wp.int32),
     pair_sphere: wp.array(dtype=wp.int32),
     tolerance: float,
+    max_depth: float,
     link_distance_out: wp.array2d(dtype=float),
 ):
     i = wp.tid()
@@ -132,10 +167,91 @@ def _sphere_distance_kernel(
     centre = wp.transform_point(link_pose[t, l], centre_link[s])
     for m in range(mesh_ids.shape[0]):
         p = wp.transform_point(wp.transform_inverse(obj_pose[t, m]), centre)
-        q = wp.mesh_query_point_sign_winding_number(mesh_ids[m], p, radius[s] + tolerance)
+        gap = wp.max(wp.max(mesh_lower[m] - p, p - mesh_upper[m]), wp.vec3(0.0))
+        if wp.length(gap) > radius[s] + tolerance:  # beyond the object's bounding box
+            continue
+        # a centre inside the object lies up to max_depth from its surface
+        q = wp.mesh_query_point_sign_winding_number(mesh_ids[m], p, radius[s] + wp.max(tolerance, max_depth))
         if q.result:
-            c = wp.mesh_eval_position(mesh_ids[m], q.face, q.u, q.v)
-            wp.atomic_min(link_distance_out, t, l, wp.length(p - c) * q.sign - radius[s])
+            d = wp.length(p - wp.mesh_eval_position(mesh_ids[m], q.face, q.u, q.v)) * q.sign - radius[s]
+            if d <= tolerance:
+                wp.atomic_min(link_distance_out, t, l, d)
+
+
+@wp.func
+def _primitive_sdf(kind: int, size: wp.vec3, p: wp.vec3) -> float:
+    """Signed distance (m) from ``p`` (geom frame) to a sphere, z-capsule, z-cylinder or box."""
+    if kind == 0:
+        return wp.length(p) - size[0]
+    if kind == 1:
+        return wp.length(p - wp.vec3(0.0, 0.0, wp.clamp(p[2], -size[1], size[1]))) - size[0]
+    if kind == 2:
+        dr = wp.length(wp.vec2(p[0], p[1])) - size[0]
+        dz = wp.abs(p[2]) - size[1]
+        return wp.min(wp.max(dr, dz), 0.0) + wp.length(wp.vec2(wp.max(dr, 0.0), wp.max(dz, 0.0)))
+    q = wp.vec3(wp.abs(p[0]) - size[0], wp.abs(p[1]) - size[1], wp.abs(p[2]) - size[2])
+    outside = wp.vec3(wp.max(q[0], 0.0), wp.max(q[1], 0.0), wp.max(q[2], 0.0))
+    return wp.length(outside) + wp.min(wp.max(q[0], wp.max(q[1], q[2])), 0.0)
+
+
+@wp.kernel
+def _vertex_distance_kernel(
+    obj_pose: wp.array2d(dtype=wp.transform),
+    link_pose: wp.array2d(dtype=wp.transform),
+    sample_bvh: wp.array(dtype=wp.uint64),
+    sample: wp.array(dtype=wp.vec3),
+    sample_offset: wp.array(dtype=wp.int32),
+    prim_pose: wp.array(dtype=wp.transform),
+    prim_kind: wp.array(dtype=wp.int32),
+    prim_size: wp.array(dtype=wp.vec3),
+    prim_extent: wp.array(dtype=wp.vec3),
+    prim_link: wp.array(dtype=wp.int32),
+    pair_frame: wp.array(dtype=wp.int32),
+    pair_prim: wp.array(dtype=wp.int32),
+    tolerance: float,
+    link_distance_out: wp.array2d(dtype=float),
+):
+    i = wp.tid()
+    t = pair_frame[i]
+    g = pair_prim[i]
+    l = prim_link[g]
+    geom = link_pose[t, l] * prim_pose[g]
+    for m in range(sample_bvh.shape[0]):
+        obj_from_geom = wp.transform_inverse(obj_pose[t, m]) * geom
+        c = wp.transform_get_translation(obj_from_geom)
+        # the geom's box in the object frame: only the object's samples inside it can touch the geom
+        r = wp.quat_to_matrix(wp.transform_get_rotation(obj_from_geom))
+        e = prim_extent[g]
+        reach = wp.vec3(tolerance)
+        for a in range(3):
+            reach[a] += wp.abs(r[a, 0]) * e[0] + wp.abs(r[a, 1]) * e[1] + wp.abs(r[a, 2]) * e[2]
+        geom_from_obj = wp.transform_inverse(obj_from_geom)
+        query = wp.bvh_query_aabb(sample_bvh[m], c - reach, c + reach)
+        j = int(0)
+        while wp.bvh_query_next(query, j):
+            d = _primitive_sdf(prim_kind[g], prim_size[g], wp.transform_point(geom_from_obj, sample[sample_offset[m] + j]))
+            if d <= tolerance:
+                wp.atomic_min(link_distance_out, t, l, d)
+
+
+def surface_samples(vertices: np.ndarray, faces: np.ndarray, spacing: float) -> np.ndarray:
+    """The vertices ``(V, 3)`` of a mesh and points along each of its edges at most ``spacing`` apart."""
+    edges = np.unique(np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+    a, b = vertices[edges[:, 0]], vertices[edges[:, 1]]
+    n = np.ceil(np.linalg.norm(b - a, axis=1) / spacing).astype(int)  # segments per edge
+    e = np.repeat(np.arange(len(edges)), np.maximum(n - 1, 0))
+    if not len(e):
+        return vertices
+    k = np.arange(len(e)) - np.repeat(np.cumsum(n - 1) - (n - 1), np.maximum(n - 1, 0)) + 1  # 1 .. n-1 per edge
+    w = (k / n[e])[:, None]
+    return np.concatenate([vertices, a[e] * (1 - w) + b[e] * w])
+
+
+def primitive_extent(kind: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """Half-sizes (G, 3) m of each primitive's box in its geom frame (``kind`` as ``PRIMITIVE_KIND``)."""
+    r, h = size[:, :1], size[:, 1:2]
+    return np.select([kind[:, None] == 0, kind[:, None] == 1, kind[:, None] == 2],
+                     [np.repeat(r, 3, 1), np.hstack([r, r, h + r]), np.hstack([r, r, h])], size)
 
 
 def _bounding_spheres(points: np.ndarray, radius: np.ndarray, group: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -160,7 +276,7 @@ def link_contact(
     """Per-link distance to the objects and binary contact.
 
     link_world: (T, L, 4, 4) world transforms of ``spheres.link_names``; obj_poses: (T, M, 7).
-    Returns ``distance (T, L) m`` (+inf beyond ``radius + tolerance``) and ``touch (T, L) uint8``.
+    Returns ``distance (T, L) m`` (+inf beyond ``tolerance``) and ``touch (T, L) uint8``.
     """
     cfg = cfg or LinkContactConfig()
     device = meshes.device
@@ -179,19 +295,50 @@ def link_contact(
         near |= np.linalg.norm(lc_world - oc_world[:, None], axis=-1) <= lr + orad + cfg.tolerance
     pair_frame, pair_sphere = np.nonzero(near[:, spheres.link])  # active (frame, sphere) pairs
     out = wp.full((T, L), 1.0e30, dtype=float, device=device)
+    obj_pose = wp.array(pose_to_xyzw(poses), dtype=wp.transform, device=device)
+    link_pose = wp.array(pose_to_xyzw(matrix_to_pose(link_world)), dtype=wp.transform, device=device)
     if len(pair_frame):
         wp.launch(
             _sphere_distance_kernel,
             dim=len(pair_frame),
             inputs=[
                 meshes.mesh_ids,
-                wp.array(pose_to_xyzw(poses), dtype=wp.transform, device=device),
-                wp.array(pose_to_xyzw(matrix_to_pose(link_world)), dtype=wp.transform, device=device),
+                wp.array(np.array([v.min(axis=0) for v in meshes.vertices], np.float32), dtype=wp.vec3, device=device),
+                wp.array(np.array([v.max(axis=0) for v in meshes.vertices], np.float32), dtype=wp.vec3, device=device),
+                obj_pose,
+                link_pose,
                 wp.array(spheres.centre.astype(np.float32), dtype=wp.vec3, device=device),
                 wp.array(spheres.link.astype(np.int32), dtype=wp.int32, device=device),
                 wp.array(spheres.radius.astype(np.float32), dtype=float, device=device),
                 wp.array(pair_frame.astype(np.int32), dtype=wp.int32, device=device),
                 wp.array(pair_sphere.astype(np.int32), dtype=wp.int32, device=device),
+                float(cfg.tolerance),
+                float(cfg.max_depth),
+            ],
+            outputs=[out],
+            device=device,
+        )
+    prim_frame, prim_index = np.nonzero(near[:, spheres.prim_link])  # active (frame, primitive) pairs
+    if len(prim_frame):
+        samples = [surface_samples(v, f, cfg.edge_spacing).astype(np.float32) for v, f in zip(meshes.vertices, meshes.faces)]
+        sample_arrays = [wp.array(x, dtype=wp.vec3, device=device) for x in samples]
+        bvhs = [wp.Bvh(a, a) for a in sample_arrays]  # zero-size boxes: one per sample point
+        wp.launch(
+            _vertex_distance_kernel,
+            dim=len(prim_frame),
+            inputs=[
+                obj_pose,
+                link_pose,
+                wp.array(np.array([b.id for b in bvhs], dtype=np.uint64), dtype=wp.uint64, device=device),
+                wp.array(np.concatenate(samples), dtype=wp.vec3, device=device),
+                wp.array(np.cumsum([0] + [len(x) for x in samples[:-1]]).astype(np.int32), dtype=wp.int32, device=device),
+                wp.array(pose_to_xyzw(spheres.prim_pose), dtype=wp.transform, device=device),
+                wp.array(spheres.prim_kind, dtype=wp.int32, device=device),
+                wp.array(spheres.prim_size.astype(np.float32), dtype=wp.vec3, device=device),
+                wp.array(primitive_extent(spheres.prim_kind, spheres.prim_size).astype(np.float32), dtype=wp.vec3, device=device),
+                wp.array(spheres.prim_link, dtype=wp.int32, device=device),
+                wp.array(prim_frame.astype(np.int32), dtype=wp.int32, device=device),
+                wp.array(prim_index.astype(np.int32), dtype=wp.int32, device=device),
                 float(cfg.tolerance),
             ],
             outputs=[out],

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from fbi_data.contact import ContactMeshes, box_mesh
-from fbi_data.contact.link_contact import LinkContactConfig, link_contact, link_spheres
+from fbi_data.contact.link_contact import LinkContactConfig, link_contact, link_spheres, surface_samples
+from fbi_data.transforms import matrix_to_pose
 from fbi_data.replay import EpisodeReplayer, ReplayConfig, plan
 from fbi_data.sim.scene import compile_model_xml
 from fbi_data.trajectory import TrajectoryReader
@@ -56,6 +57,66 @@ def test_distance_to_a_plane_object_is_exact(two_links, gap):
         assert touch[0, li] == 1
 
 
+def _tilted_cube(corner_z: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A 10 mm cube standing on one corner, the corner at (x, y) = (0.3, 0.2) mm and height ``corner_z``:
+    mesh (vertices, faces) in its own frame and its pose (1, 1, 7)."""
+    v, f = box_mesh([0.01, 0.01, 0.01])
+    v = v - v.min(axis=0)  # the cube spans [0, 10 mm]^3, a corner at the origin
+    # rotate the body diagonal onto +z so the corner at the origin points down
+    a = np.array([1.0, 1.0, 1.0]) / np.sqrt(3)
+    axis = np.cross(a, [0, 0, 1.0])
+    angle = np.arccos(a[2])
+    k = axis / np.linalg.norm(axis)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    R = np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+    M = np.eye(4)
+    M[:3, :3], M[:3, 3] = R, [0.0003, 0.0002, corner_z]
+    return v, f, matrix_to_pose(M)[None, None]
+
+
+@pytest.mark.parametrize("depth", [0.0001, 0.0004])
+def test_object_corner_between_box_samples_is_found(two_links, depth):
+    """A cube's corner pressing into the top face of the box link off the sampling grid: its
+    penetration is the analytic box distance of the corner, whatever the grid spacing."""
+    _, sp = two_links
+    v, f, pose = _tilted_cube(0.01 - depth)
+    links = np.stack([np.eye(4), np.eye(4)], 0)[None]
+    # the box link turned so its 10 mm half-size axis (y) points up: its top face is at z = 10 mm
+    links[0, 1, :3, :3] = [[1, 0, 0], [0, 0, -1], [0, 1, 0]]
+    links[0, 0, :3, 3] = [0.0, 0.0, -1.0]  # the capsule far away
+    meshes = ContactMeshes.build([(v, f)])
+    coarse = LinkContactConfig(box_spacing=0.004, tolerance=0.0)
+    dist, touch = link_contact(links, sp, pose, meshes, coarse)
+    assert dist[0, 1] == pytest.approx(-depth, abs=1e-6)
+    assert touch[0, 1] == 1 and touch[0, 0] == 0
+
+
+def test_deep_box_penetration_is_measured(two_links):
+    """Box face points 3 mm inside a slab (beyond radius + tolerance) still count."""
+    _, sp = two_links
+    slab = ContactMeshes.build([box_mesh([0.2, 0.2, 0.01])])
+    links = np.stack([np.eye(4), np.eye(4)], 0)[None]
+    links[0, 0, :3, 3] = [0.0, 0.0, 1.0]
+    # box bottom at z = -0.02; slab top at -0.017
+    pose = np.array([[[0.0, 0.1, -0.017 - 0.01, 1, 0, 0, 0]]])
+    dist, touch = link_contact(links, sp, pose, slab)
+    assert dist[0, 1] == pytest.approx(-0.003, abs=2e-5) and touch[0, 1] == 1
+
+
+def test_surface_samples_cover_every_edge():
+    v, f = box_mesh([0.01, 0.02, 0.03])
+    pts = surface_samples(v, f, 0.001)
+    assert len(pts) > len(v)
+    edges = np.unique(np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+    for a, b in edges:
+        # the samples on edge ab are spaced <= 1 mm, endpoints included
+        ab = v[b] - v[a]
+        s = (pts - v[a]) @ ab / (ab @ ab)
+        on = (s >= -1e-9) & (s <= 1 + 1e-9) & (np.linalg.norm(pts - v[a] - s[:, None] * ab, axis=1) < 1e-9)
+        gaps = np.diff(np.sort(s[on])) * np.linalg.norm(ab)
+        assert gaps.max() <= 0.001 + 1e-12
+
+
 def _agreement(traj: Path) -> tuple[float, float]:
     p = plan(ReplayConfig(traj=traj, out=traj.with_suffix(".unused.zarr")))
     rep = EpisodeReplayer(p)
@@ -86,15 +147,9 @@ def _agreement(traj: Path) -> tuple[float, float]:
     return tp / (tp + fp), tp / (tp + fn)
 
 
-def test_link_contact_agrees_with_mujoco_on_the_cube_rollout():
-    """600 rollout frames (examples/shadow_cube.h5): measured precision 0.957, recall 0.971."""
-    precision, recall = _agreement(EXAMPLES / "shadow_cube.h5")
+@pytest.mark.parametrize("example", ["shadow_cube.h5", "shadow_torus.h5"])
+def test_link_contact_agrees_with_mujoco_on_the_example_rollouts(example):
+    """Every frame of the example rollouts, default config. Measured: cube (600 frames) precision
+    0.987, recall 0.997; torus (400 frames) precision 0.966, recall 1.000."""
+    precision, recall = _agreement(EXAMPLES / example)
     assert precision >= 0.95 and recall >= 0.95, (precision, recall)
-
-
-def test_link_contact_agrees_with_mujoco_on_the_torus_rollout():
-    """400 frames (examples/shadow_torus.h5): recall 1.000, precision 0.934. MuJoCo collides with
-    the torus's coacd parts, which bulge beyond the true surface we test against, so near-misses
-    of the true torus count as MuJoCo contacts."""
-    precision, recall = _agreement(EXAMPLES / "shadow_torus.h5")
-    assert recall >= 0.95 and precision >= 0.9, (precision, recall)
