@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from fbi_data.contact import ContactConfig, ContactMeshes, box_mesh, compute
-from fbi_data.contact.link_contact import LinkContactConfig, link_contact, link_spheres
+from fbi_data.contact.link_contact import LinkContactConfig, ObjectSamples, link_contact, link_spheres
 from fbi_data.contact.sensor_model import SensorModelConfig, apply_sensor_model
 from fbi_data.dataset import DatasetWriter
 from fbi_data.dataset.format import DatasetError
@@ -250,6 +250,7 @@ class EpisodeReplayer:
         self.spheres = None if model is None else link_spheres(model, p.sparse.link_names, p.cfg.link_contact)
         self._sparse_cols = np.array([index[n] for n in p.sparse.link_names])
         self._objects: dict[tuple[str, float], object] = {}
+        self._object_samples: dict[tuple[str, float], ObjectSamples] = {}
         self._table = box_mesh([2.0, 2.0, TABLE_HALF_THICKNESS])  # stands in for the table plane
 
     def _object(self, ep: Episode):
@@ -257,6 +258,13 @@ class EpisodeReplayer:
         if key not in self._objects:
             self._objects[key] = get_object(ep.object, scale=ep.object_scale, base_dir=self.p.cfg.traj.parent)
         return self._objects[key]
+
+    def _samples(self, ep: Episode, meshes: ContactMeshes) -> ObjectSamples:
+        """The link-contact vertex test's samples of this episode's objects, built once per object."""
+        key = (ep.object, ep.object_scale)
+        if key not in self._object_samples:
+            self._object_samples[key] = ObjectSamples.build(meshes, self.p.cfg.link_contact.edge_spacing)
+        return self._object_samples[key]
 
     def _keypoints(self, link_world, layout: Layout, kp: tuple, ep: Episode) -> tuple[np.ndarray, np.ndarray]:
         """kp_world (T, K, 3) m and outward normals of a layout, world frame."""
@@ -297,7 +305,8 @@ class EpisodeReplayer:
             "tactile_link": (
                 p.sparse.reduce(res.binary).astype(np.uint8)
                 if self.spheres is None
-                else link_contact(link_world.cpu().numpy()[:, self._sparse_cols], self.spheres, obj_poses, meshes, cfg.link_contact)[1]
+                else link_contact(link_world.cpu().numpy()[:, self._sparse_cols], self.spheres, obj_poses, meshes,
+                                  cfg.link_contact, self._samples(ep, meshes))[1]
             ),
             "keypoints": kp_world.astype(np.float32),
         }

@@ -247,6 +247,31 @@ def surface_samples(vertices: np.ndarray, faces: np.ndarray, spacing: float) -> 
     return np.concatenate([vertices, a[e] * (1 - w) + b[e] * w])
 
 
+@dataclass
+class ObjectSamples:
+    """The vertex test's points of M objects (:func:`surface_samples`, object frames) and a BVH per object.
+
+    points: (N,) vec3 m, object m's from ``offset[m]``; bvh_ids: (M,) uint64 ids of ``bvhs``."""
+
+    points: wp.array
+    offset: wp.array
+    bvhs: list
+    bvh_ids: wp.array
+
+    @classmethod
+    def build(cls, meshes: ContactMeshes, spacing: float) -> ObjectSamples:
+        device = meshes.device
+        per_object = [surface_samples(v, f, spacing).astype(np.float32) for v, f in zip(meshes.vertices, meshes.faces)]
+        arrays = [wp.array(x, dtype=wp.vec3, device=device) for x in per_object]
+        bvhs = [wp.Bvh(a, a) for a in arrays]  # zero-size boxes: one per sample point
+        return cls(
+            points=wp.array(np.concatenate(per_object), dtype=wp.vec3, device=device),
+            offset=wp.array(np.cumsum([0] + [len(x) for x in per_object[:-1]]).astype(np.int32), dtype=wp.int32, device=device),
+            bvhs=bvhs,
+            bvh_ids=wp.array(np.array([b.id for b in bvhs], dtype=np.uint64), dtype=wp.uint64, device=device),
+        )
+
+
 def primitive_extent(kind: np.ndarray, size: np.ndarray) -> np.ndarray:
     """Half-sizes (G, 3) m of each primitive's box in its geom frame (``kind`` as ``PRIMITIVE_KIND``)."""
     r, h = size[:, :1], size[:, 1:2]
@@ -272,10 +297,13 @@ def link_contact(
     obj_poses: np.ndarray,
     meshes: ContactMeshes,
     cfg: LinkContactConfig | None = None,
+    samples: ObjectSamples | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-link distance to the objects and binary contact.
 
     link_world: (T, L, 4, 4) world transforms of ``spheres.link_names``; obj_poses: (T, M, 7).
+    samples: the objects' :class:`ObjectSamples` (built from ``meshes`` when not given; pass them
+    to reuse them across calls with the same objects).
     Returns ``distance (T, L) m`` (+inf beyond ``tolerance``) and ``touch (T, L) uint8``.
     """
     cfg = cfg or LinkContactConfig()
@@ -320,18 +348,17 @@ def link_contact(
         )
     prim_frame, prim_index = np.nonzero(near[:, spheres.prim_link])  # active (frame, primitive) pairs
     if len(prim_frame):
-        samples = [surface_samples(v, f, cfg.edge_spacing).astype(np.float32) for v, f in zip(meshes.vertices, meshes.faces)]
-        sample_arrays = [wp.array(x, dtype=wp.vec3, device=device) for x in samples]
-        bvhs = [wp.Bvh(a, a) for a in sample_arrays]  # zero-size boxes: one per sample point
+        if samples is None:
+            samples = ObjectSamples.build(meshes, cfg.edge_spacing)
         wp.launch(
             _vertex_distance_kernel,
             dim=len(prim_frame),
             inputs=[
                 obj_pose,
                 link_pose,
-                wp.array(np.array([b.id for b in bvhs], dtype=np.uint64), dtype=wp.uint64, device=device),
-                wp.array(np.concatenate(samples), dtype=wp.vec3, device=device),
-                wp.array(np.cumsum([0] + [len(x) for x in samples[:-1]]).astype(np.int32), dtype=wp.int32, device=device),
+                samples.bvh_ids,
+                samples.points,
+                samples.offset,
                 wp.array(pose_to_xyzw(spheres.prim_pose), dtype=wp.transform, device=device),
                 wp.array(spheres.prim_kind, dtype=wp.int32, device=device),
                 wp.array(spheres.prim_size.astype(np.float32), dtype=wp.vec3, device=device),

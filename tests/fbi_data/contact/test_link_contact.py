@@ -5,6 +5,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
+import warp as wp
 
 from fbi_data.contact import ContactMeshes, box_mesh
 from fbi_data.contact.link_contact import LinkContactConfig, link_contact, link_spheres, surface_samples
@@ -153,3 +154,25 @@ def test_link_contact_agrees_with_mujoco_on_the_example_rollouts(example):
     0.987, recall 0.997; torus (400 frames) precision 0.966, recall 1.000."""
     precision, recall = _agreement(EXAMPLES / example)
     assert precision >= 0.95 and recall >= 0.95, (precision, recall)
+
+
+@pytest.mark.skipif(not wp.is_cuda_available(), reason="needs a CUDA device")
+def test_link_contact_on_cuda_equals_cpu():
+    """Both tests (spheres against the BVH, object samples against the primitives) on CUDA give the
+    CPU's distances on the torus rollout's first episode."""
+    traj = EXAMPLES / "shadow_torus.h5"
+    p = plan(ReplayConfig(traj=traj, out=traj.with_suffix(".unused.zarr")))
+    rep = EpisodeReplayer(p)
+    with TrajectoryReader(traj) as r:
+        ep = r.load_episode(r.episode_names[0])
+    o = rep._object(ep)
+    links = rep.kin.link_poses(ep.hand_qpos).numpy()[:, rep._sparse_cols]
+    out = {}
+    for device in ("cpu", "cuda"):
+        meshes = ContactMeshes.build([(o.mesh.vertices, o.mesh.faces)], device=device)
+        out[device] = link_contact(links, rep.spheres, ep.object_pose[:, None], meshes, LinkContactConfig(tolerance=1e-3))
+    np.testing.assert_array_equal(np.isfinite(out["cpu"][0]), np.isfinite(out["cuda"][0]))
+    finite = np.isfinite(out["cpu"][0])
+    assert finite.sum() > 50
+    np.testing.assert_allclose(out["cuda"][0][finite], out["cpu"][0][finite], atol=1e-7)
+    np.testing.assert_array_equal(out["cuda"][1], out["cpu"][1])
