@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import glob
+import itertools
 import multiprocessing as mp
 import os
 import platform
@@ -208,7 +209,7 @@ def main() -> None:
     t_workers = None
     if args.device == "cpu" and args.workers > 1:
         bounds = np.linspace(0, T, args.workers + 1).astype(int)
-        chunks = list(zip(bounds[:-1], bounds[1:]))
+        chunks = list(itertools.pairwise(bounds))
         init = (vertices, faces, kp_world, n_world, poses, kwargs)
         with mp.get_context("spawn").Pool(args.workers, initializer=_worker_init, initargs=init) as pool:
             pool.map(_worker_compute, [(0, 2)] * args.workers)

@@ -24,7 +24,12 @@ from pathlib import Path
 import numpy as np
 
 from fbi_data.contact import ContactConfig, ContactMeshes, box_mesh, compute
-from fbi_data.contact.link_contact import LinkContactConfig, ObjectSamples, link_contact, link_spheres
+from fbi_data.contact.link_contact import (
+    LinkContactConfig,
+    ObjectSamples,
+    link_contact,
+    link_spheres,
+)
 from fbi_data.contact.sensor_model import SensorModelConfig, apply_sensor_model
 from fbi_data.dataset import DatasetWriter
 from fbi_data.dataset.format import DatasetError
@@ -222,6 +227,16 @@ def _load_layout(name: str | None, hand: HandModel, fld: str) -> Layout:
     return layout
 
 
+@dataclass
+class _SceneStructures:
+    """Per-object Warp structures of a replayer: contact meshes (object, table), the link-contact
+    vertex test's samples of them, and the camera scene (object, hand links, table)."""
+
+    contact_meshes: ContactMeshes
+    samples: ObjectSamples
+    scene: SceneMeshes
+
+
 class EpisodeReplayer:
     """The per-process state of a replay: kinematics and layouts, built once."""
 
@@ -250,7 +265,7 @@ class EpisodeReplayer:
         self.spheres = None if model is None else link_spheres(model, p.sparse.link_names, p.cfg.link_contact)
         self._sparse_cols = np.array([index[n] for n in p.sparse.link_names])
         self._objects: dict[tuple[str, float], object] = {}
-        self._object_samples: dict[tuple[str, float], ObjectSamples] = {}
+        self._structures: dict[tuple[str, float], _SceneStructures] = {}
         self._table = box_mesh([2.0, 2.0, TABLE_HALF_THICKNESS])  # stands in for the table plane
 
     def _object(self, ep: Episode):
@@ -259,12 +274,25 @@ class EpisodeReplayer:
             self._objects[key] = get_object(ep.object, scale=ep.object_scale, base_dir=self.p.cfg.traj.parent)
         return self._objects[key]
 
-    def _samples(self, ep: Episode, meshes: ContactMeshes) -> ObjectSamples:
-        """The link-contact vertex test's samples of this episode's objects, built once per object."""
+    def _scene_structures(self, ep: Episode) -> _SceneStructures:
+        """The Warp structures of this episode's scene, built once per object: the hand, table and
+        cameras do not change between episodes."""
         key = (ep.object, ep.object_scale)
-        if key not in self._object_samples:
-            self._object_samples[key] = ObjectSamples.build(meshes, self.p.cfg.link_contact.edge_spacing)
-        return self._object_samples[key]
+        if key not in self._structures:
+            p, device = self.p, self.p.cfg.device
+            obj = self._object(ep)
+            contact_objects = [(obj.mesh.vertices, obj.mesh.faces)]
+            bodies = [(obj.mesh.vertices, obj.mesh.faces), *self._links]
+            segments = [SEGMENT_OBJECT, *range(1, len(self._links) + 1)]
+            if p.table_height is not None:
+                contact_objects.append(self._table)
+                bodies.append(self._table)
+                segments.append(SEGMENT_STATIC)
+            meshes = ContactMeshes.build(contact_objects, device=device)
+            self._structures[key] = _SceneStructures(
+                meshes, ObjectSamples.build(meshes, p.cfg.link_contact.edge_spacing),
+                SceneMeshes.build(bodies, segments, device=device))
+        return self._structures[key]
 
     def _keypoints(self, link_world, layout: Layout, kp: tuple, ep: Episode) -> tuple[np.ndarray, np.ndarray]:
         """kp_world (T, K, 3) m and outward normals of a layout, world frame."""
@@ -278,21 +306,19 @@ class EpisodeReplayer:
         """All dataset arrays of one episode (see docs/dataset-format.md)."""
         p, cfg = self.p, self.p.cfg
         T = ep.num_frames
-        obj = self._object(ep)
         # 2. kinematics
         link_world = self.kin.link_poses(ep.hand_qpos, ep.hand_root)  # (T, L, 4, 4)
         kp_world, kp_normal = self._keypoints(link_world, p.layout, self.kp, ep)
         link_pose = matrix_to_pose(link_world.cpu().numpy())  # (T, L, 7)
 
         # 3. contact on the object (and the table when the scene has one)
-        contact_objects = [(obj.mesh.vertices, obj.mesh.faces)]
+        structures = self._scene_structures(ep)
+        meshes = structures.contact_meshes
         poses = [ep.object_pose[:, None]]  # (T, 1, 7) per body
         if p.table_height is not None:
             table_pose = np.array([0.0, 0.0, p.table_height - TABLE_HALF_THICKNESS, 1.0, 0.0, 0.0, 0.0])
-            contact_objects.append(self._table)
             poses.append(np.broadcast_to(table_pose, (T, 1, 7)))
         obj_poses = np.concatenate(poses, axis=1)
-        meshes = ContactMeshes.build(contact_objects, device=cfg.device)
         dt = 1.0 / p.control_hz
         layout = p.layout
         res = compute(kp_world, kp_normal, obj_poses, meshes, cfg.contact, kp_link=layout.kp_link,
@@ -306,7 +332,7 @@ class EpisodeReplayer:
                 p.sparse.reduce(res.binary).astype(np.uint8)
                 if self.spheres is None
                 else link_contact(link_world.cpu().numpy()[:, self._sparse_cols], self.spheres, obj_poses, meshes,
-                                  cfg.link_contact, self._samples(ep, meshes))[1]
+                                  cfg.link_contact, structures.samples)[1]
             ),
             "keypoints": kp_world.astype(np.float32),
         }
@@ -318,14 +344,10 @@ class EpisodeReplayer:
             out["sensor"] = _sensor_per_frame(sres.force, p.control_hz, replace(cfg.sensor, seed=cfg.sensor.seed + index))
 
         # 4-6. point clouds, flow and goal cloud from Warp ray casts
-        bodies = [(obj.mesh.vertices, obj.mesh.faces), *self._links]
-        segments = [SEGMENT_OBJECT, *range(1, len(self._links) + 1)]
         body_poses = [ep.object_pose[:, None], link_pose]
         if p.table_height is not None:
-            bodies.append(self._table)
-            segments.append(SEGMENT_STATIC)
             body_poses.append(poses[1])
-        scene = SceneMeshes.build(bodies, segments, device=cfg.device)
+        scene = structures.scene
         vision = VisionConfig(**{**asdict(cfg.vision), "seed": cfg.vision.seed + index})
         pc = render_point_clouds(np.concatenate(body_poses, axis=1), scene, cfg.cameras, vision,
                                  goal_pose=ep.goal_pose, crop_points=kp_world, device=cfg.device)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+
 def quat_normalize(q: np.ndarray) -> np.ndarray:
     """Unit quaternion(s) ``(..., 4)`` w-x-y-z; raises on a zero quaternion."""
     n = np.linalg.norm(q, axis=-1, keepdims=True)
@@ -52,24 +53,31 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
 
 
 def matrix_to_quat(m: np.ndarray) -> np.ndarray:
-    """w-x-y-z quaternions ``(..., 4)`` with w >= 0 from rotation matrices ``(..., 3, 3)``."""
+    """w-x-y-z quaternions ``(..., 4)`` with w >= 0 from rotation matrices ``(..., 3, 3)``.
+
+    Shepperd's method: of the four formulas, each frame uses the one whose divisor is largest
+    (trace > 0 first, else the largest diagonal element), so none divides by a small number."""
     m = np.asarray(m, dtype=np.float64)
-    flat = m.reshape(-1, 3, 3)
-    out = np.empty((flat.shape[0], 4))
-    for i, r in enumerate(flat):
-        t = np.trace(r)
-        if t > 0:
-            s = np.sqrt(t + 1.0) * 2
-            out[i] = [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
-        elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-            s = np.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2]) * 2
-            out[i] = [(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s]
-        elif r[1, 1] > r[2, 2]:
-            s = np.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2]) * 2
-            out[i] = [(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s]
-        else:
-            s = np.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1]) * 2
-            out[i] = [(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s]
+    r = m.reshape(-1, 3, 3)
+    r00, r01, r02 = r[:, 0, 0], r[:, 0, 1], r[:, 0, 2]
+    r10, r11, r12 = r[:, 1, 0], r[:, 1, 1], r[:, 1, 2]
+    r20, r21, r22 = r[:, 2, 0], r[:, 2, 1], r[:, 2, 2]
+    trace = r00 + r11 + r22
+    use_w = trace > 0
+    use_x = ~use_w & (r00 > r11) & (r00 > r22)
+    use_y = ~use_w & ~use_x & (r11 > r22)
+    with np.errstate(invalid="ignore", divide="ignore"):  # the formulas not chosen may be NaN
+        sw = np.sqrt(trace + 1.0) * 2
+        sx = np.sqrt(1.0 + r00 - r11 - r22) * 2
+        sy = np.sqrt(1.0 + r11 - r00 - r22) * 2
+        sz = np.sqrt(1.0 + r22 - r00 - r11) * 2
+        candidates = [
+            np.stack([0.25 * sw, (r21 - r12) / sw, (r02 - r20) / sw, (r10 - r01) / sw], -1),
+            np.stack([(r21 - r12) / sx, 0.25 * sx, (r01 + r10) / sx, (r02 + r20) / sx], -1),
+            np.stack([(r02 - r20) / sy, (r01 + r10) / sy, 0.25 * sy, (r12 + r21) / sy], -1),
+            np.stack([(r10 - r01) / sz, (r02 + r20) / sz, (r12 + r21) / sz, 0.25 * sz], -1),
+        ]
+    out = np.select([use_w[:, None], use_x[:, None], use_y[:, None]], candidates[:3], candidates[3])
     out *= np.where(out[:, :1] < 0, -1.0, 1.0)
     return quat_normalize(out).reshape(m.shape[:-2] + (4,))
 

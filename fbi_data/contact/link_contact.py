@@ -71,7 +71,8 @@ PRIMITIVE_KIND = {
 class LinkSpheres:
     """Spheres covering the collision geometry of L links, and the links' primitive geoms.
 
-    centre: (S, 3) m link frame; radius: (S,) m; link: (S,) int index into ``link_names``.
+    centre: (S, 3) m link frame; radius: (S,) m; link: (S,) int index into ``link_names``, grouped
+    (non-decreasing: the spheres of each link are contiguous).
     prim_kind: (G,) int (``PRIMITIVE_KIND``); prim_size: (G, 3) m as MuJoCo's ``geom_size``;
     prim_pose: (G, 7) geom pose in its link frame (position m, quaternion w-x-y-z); prim_link: (G,) int.
     """
@@ -154,15 +155,20 @@ def _sphere_distance_kernel(
     centre_link: wp.array(dtype=wp.vec3),
     sphere_link: wp.array(dtype=wp.int32),
     radius: wp.array(dtype=float),
+    chunk_start: wp.array(dtype=wp.int32),
+    chunk_size: wp.array(dtype=wp.int32),
     pair_frame: wp.array(dtype=wp.int32),
-    pair_sphere: wp.array(dtype=wp.int32),
+    pair_chunk: wp.array(dtype=wp.int32),
     tolerance: float,
     max_depth: float,
     link_distance_out: wp.array2d(dtype=float),
 ):
-    i = wp.tid()
+    i, j = wp.tid()
+    c = pair_chunk[i]
+    if j >= chunk_size[c]:
+        return
     t = pair_frame[i]
-    s = pair_sphere[i]
+    s = chunk_start[c] + j
     l = sphere_link[s]
     centre = wp.transform_point(link_pose[t, l], centre_link[s])
     for m in range(mesh_ids.shape[0]):
@@ -227,7 +233,7 @@ def _vertex_distance_kernel(
             reach[a] += wp.abs(r[a, 0]) * e[0] + wp.abs(r[a, 1]) * e[1] + wp.abs(r[a, 2]) * e[2]
         geom_from_obj = wp.transform_inverse(obj_from_geom)
         query = wp.bvh_query_aabb(sample_bvh[m], c - reach, c + reach)
-        j = int(0)
+        j = int(0)  # noqa: UP018, RUF046 (a dynamic Warp variable, written by the query)
         while wp.bvh_query_next(query, j):
             d = _primitive_sdf(prim_kind[g], prim_size[g], wp.transform_point(geom_from_obj, sample[sample_offset[m] + j]))
             if d <= tolerance:
@@ -279,6 +285,20 @@ def primitive_extent(kind: np.ndarray, size: np.ndarray) -> np.ndarray:
                      [np.repeat(r, 3, 1), np.hstack([r, r, h + r]), np.hstack([r, r, h])], size)
 
 
+#: spheres per chunk: the sphere test launches over (frame, chunk) pairs of near links
+SPHERE_CHUNK = 256
+
+
+def _sphere_chunks(link: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Runs of at most ``SPHERE_CHUNK`` spheres of one link (``link`` sorted): start (C,), size (C,), link (C,)."""
+    starts = np.flatnonzero(np.r_[True, link[1:] != link[:-1]])
+    ends = np.r_[starts[1:], len(link)]
+    chunk_start = np.concatenate([np.arange(a, b, SPHERE_CHUNK) for a, b in zip(starts, ends)])
+    run_end = ends[np.searchsorted(starts, chunk_start, side="right") - 1]
+    size = np.minimum(chunk_start + SPHERE_CHUNK, run_end) - chunk_start
+    return chunk_start.astype(np.int32), size.astype(np.int32), link[chunk_start]
+
+
 def _bounding_spheres(points: np.ndarray, radius: np.ndarray, group: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Centre (n, 3) and radius (n,) of a sphere holding every ball of each group."""
     centre = np.zeros((n, 3))
@@ -321,14 +341,15 @@ def link_contact(
         orad = float(np.max(np.linalg.norm(v - oc, axis=1)))
         oc_world = np.einsum("tij,j->ti", quat_to_matrix(poses[:, m, 3:7]), oc) + poses[:, m, :3]  # (T, 3)
         near |= np.linalg.norm(lc_world - oc_world[:, None], axis=-1) <= lr + orad + cfg.tolerance
-    pair_frame, pair_sphere = np.nonzero(near[:, spheres.link])  # active (frame, sphere) pairs
+    start, size, chunk_link = _sphere_chunks(spheres.link)
+    pair_frame, pair_chunk = np.nonzero(near[:, chunk_link])  # active (frame, chunk of spheres) pairs
     out = wp.full((T, L), 1.0e30, dtype=float, device=device)
     obj_pose = wp.array(pose_to_xyzw(poses), dtype=wp.transform, device=device)
     link_pose = wp.array(pose_to_xyzw(matrix_to_pose(link_world)), dtype=wp.transform, device=device)
     if len(pair_frame):
         wp.launch(
             _sphere_distance_kernel,
-            dim=len(pair_frame),
+            dim=(len(pair_frame), SPHERE_CHUNK),
             inputs=[
                 meshes.mesh_ids,
                 wp.array(np.array([v.min(axis=0) for v in meshes.vertices], np.float32), dtype=wp.vec3, device=device),
@@ -338,8 +359,10 @@ def link_contact(
                 wp.array(spheres.centre.astype(np.float32), dtype=wp.vec3, device=device),
                 wp.array(spheres.link.astype(np.int32), dtype=wp.int32, device=device),
                 wp.array(spheres.radius.astype(np.float32), dtype=float, device=device),
+                wp.array(start, dtype=wp.int32, device=device),
+                wp.array(size, dtype=wp.int32, device=device),
                 wp.array(pair_frame.astype(np.int32), dtype=wp.int32, device=device),
-                wp.array(pair_sphere.astype(np.int32), dtype=wp.int32, device=device),
+                wp.array(pair_chunk.astype(np.int32), dtype=wp.int32, device=device),
                 float(cfg.tolerance),
                 float(cfg.max_depth),
             ],

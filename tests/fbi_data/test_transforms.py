@@ -38,6 +38,15 @@ def test_matrix_quat_round_trip_with_positive_w():
     np.testing.assert_allclose(np.abs(np.sum(back * q, axis=1)), 1.0, atol=1e-10)
 
 
+@pytest.mark.parametrize("axis", [[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0]])
+def test_matrix_to_quat_at_half_turns(axis):
+    """Half turns have trace -1: each diagonal branch of Shepperd's method, and its sign, is exercised."""
+    q = tf.quat_from_axis_angle(axis, np.pi)
+    back = tf.matrix_to_quat(tf.quat_to_matrix(q)[None])[0]
+    np.testing.assert_allclose(tf.quat_to_matrix(back), tf.quat_to_matrix(q), atol=1e-12)
+    assert abs(abs(back @ q) - 1.0) < 1e-12
+
+
 def test_axis_angle_is_right_handed_and_in_radians():
     q = tf.quat_from_axis_angle([0, 0, 1], np.pi / 2)
     # +90 deg about z maps x to y
