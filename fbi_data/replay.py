@@ -16,12 +16,12 @@ and the store is written episode by episode (``fbi_data.dataset``).
 from __future__ import annotations
 
 import multiprocessing as mp
-import os
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from fbi_data.contact import ContactConfig, ContactMeshes, box_mesh, compute
 from fbi_data.contact.link_contact import (
@@ -383,11 +383,9 @@ _WORKER: EpisodeReplayer | None = None
 
 def _worker_init(p: ReplayPlan) -> None:
     global _WORKER
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    import torch
     import warp as wp
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(1)  # one process per core
     wp.config.quiet = True  # one line per kernel module and worker is noise under a progress bar
     _WORKER = EpisodeReplayer(p)
 
@@ -468,9 +466,15 @@ def replay(cfg: ReplayConfig) -> ReplaySummary:
     try:
         if cfg.workers == 1 or len(todo) <= 1:
             rep = EpisodeReplayer(p)
-            with TrajectoryReader(cfg.traj) as r:
-                for index, name in todo:
-                    consume(name, rep.replay(r.load_episode(name), index))
+            threads = torch.get_num_threads()
+            # as in the workers: torch's ops here are small, and intra-op threads only contend
+            torch.set_num_threads(1)
+            try:
+                with TrajectoryReader(cfg.traj) as r:
+                    for index, name in todo:
+                        consume(name, rep.replay(r.load_episode(name), index))
+            finally:
+                torch.set_num_threads(threads)
         else:
             ctx = mp.get_context("spawn")  # Warp and torch are not fork-safe
             with ctx.Pool(cfg.workers, initializer=_worker_init, initargs=(p,)) as pool:

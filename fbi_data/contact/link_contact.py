@@ -46,7 +46,7 @@ class LinkContactConfig:
 
     tolerance: float = 5.0e-6
     sphere_spacing: float = 0.5e-3
-    box_spacing: float = 1.0e-3
+    box_spacing: float = 2.0e-3
     edge_spacing: float = 0.5e-3
     max_depth: float = 5.0e-3
 
@@ -331,16 +331,16 @@ def link_contact(
     link_world = np.asarray(link_world, dtype=np.float64)
     poses = np.asarray(obj_poses, dtype=np.float64)
     T, L = link_world.shape[0], len(spheres.link_names)
-    # Cull (frame, link) pairs whose bounding spheres cannot touch any object's: most links are
-    # far from the object most of the time, and only the near ones reach the kernel.
+    # Cull (frame, link) pairs whose bounding sphere cannot touch any object's box (in the object
+    # frame): most links are far from the object most of the time, and a table is a thin slab.
     lc, lr = _bounding_spheres(spheres.centre, spheres.radius, spheres.link, L)
     lc_world = np.einsum("tlij,lj->tli", link_world[..., :3, :3], lc) + link_world[..., :3, 3]  # (T, L, 3)
     near = np.zeros((T, L), dtype=bool)
     for m, v in enumerate(meshes.vertices):
-        oc = 0.5 * (v.min(axis=0) + v.max(axis=0))
-        orad = float(np.max(np.linalg.norm(v - oc, axis=1)))
-        oc_world = np.einsum("tij,j->ti", quat_to_matrix(poses[:, m, 3:7]), oc) + poses[:, m, :3]  # (T, 3)
-        near |= np.linalg.norm(lc_world - oc_world[:, None], axis=-1) <= lr + orad + cfg.tolerance
+        rot = quat_to_matrix(poses[:, m, 3:7])  # (T, 3, 3) object to world
+        lc_obj = np.einsum("tji,tlj->tli", rot, lc_world - poses[:, None, m, :3])  # (T, L, 3) object frame
+        gap = np.maximum(np.maximum(v.min(axis=0) - lc_obj, lc_obj - v.max(axis=0)), 0.0)
+        near |= np.linalg.norm(gap, axis=-1) <= lr + cfg.tolerance
     start, size, chunk_link = _sphere_chunks(spheres.link)
     pair_frame, pair_chunk = np.nonzero(near[:, chunk_link])  # active (frame, chunk of spheres) pairs
     out = wp.full((T, L), 1.0e30, dtype=float, device=device)

@@ -1,4 +1,9 @@
-"""Farthest-point sampling batched over frames: a Warp kernel (CPU) and a torch loop (GPU)."""
+"""Farthest-point sampling batched over frames: a Warp kernel (CPU) and a torch loop (GPU).
+
+Both are exact FPS and give the same picks. The Warp kernel sorts each frame's candidates into
+a coarse grid and skips, for each pick, every cell that lies farther from it than the cell's
+current farthest distance (no point there can get closer), a few times fewer distance
+updates than the plain loop once the picks have spread out."""
 
 from __future__ import annotations
 
@@ -6,16 +11,32 @@ import torch
 import warp as wp
 
 
+#: target candidates per grid cell of the Warp FPS (cells per axis = round((n / this) ** (1/3)))
+POINTS_PER_CELL = 48
+#: m subtracted from a cell's box distance before it is used to skip the cell, far above the
+#: float32 round-off of world coordinates, so a skip never hides an update
+SKIP_MARGIN = 1.0e-6
+
+
 @wp.kernel
-def _fps_kernel(
+def _fps_grid_kernel(
     points: wp.array2d(dtype=wp.vec3),
+    original: wp.array2d(dtype=wp.int32),
     count_in: wp.array(dtype=wp.int32),
     start_in: wp.array(dtype=wp.int32),
+    cell_start: wp.array2d(dtype=wp.int32),
+    cell_lo: wp.array2d(dtype=wp.vec3),
+    cell_hi: wp.array2d(dtype=wp.vec3),
     num_samples: int,
     min_d2: wp.array2d(dtype=wp.float32),
+    cell_list: wp.array2d(dtype=wp.int32),
+    cell_max: wp.array2d(dtype=wp.float32),
+    cell_arg: wp.array2d(dtype=wp.int32),
     idx_out: wp.array2d(dtype=wp.int32),
 ):
-    # One thread per frame, one fused pass over the candidates per pick.
+    # One thread per frame. Candidates are sorted by grid cell (ties in original order); each cell
+    # keeps the max of its points' distances to the picks. A pick only updates the cells whose box
+    # lies nearer than that max: farther cells cannot change, which is what makes it exact.
     f = wp.tid()
     n = count_in[f]
     if n == 0:
@@ -24,20 +45,44 @@ def _fps_kernel(
         return
     for i in range(n):
         min_d2[f, i] = 3.0e38
+    # the non-empty cells, in cell order (depth clouds are surfaces: most cells of the grid are empty)
+    num_cells = int(0)  # noqa: UP018, RUF046 (a dynamic Warp variable)
+    for c in range(cell_list.shape[1]):
+        if cell_start[f, c + 1] > cell_start[f, c]:
+            cell_list[f, num_cells] = c
+            cell_max[f, num_cells] = 3.0e38
+            cell_arg[f, num_cells] = cell_start[f, c]
+            num_cells += 1
     cur = start_in[f]
     k = wp.min(num_samples, n)
     for j in range(k):
-        idx_out[f, j] = cur
+        idx_out[f, j] = original[f, cur]
         p = points[f, cur]
+        for q in range(num_cells):
+            c = cell_list[f, q]
+            gap = wp.max(wp.max(cell_lo[f, c] - p, p - cell_hi[f, c]), wp.vec3(0.0))
+            reach = wp.length(gap) - SKIP_MARGIN
+            if reach > 0.0 and reach * reach >= cell_max[f, q]:
+                continue
+            best = float(-1.0)
+            best_i = int(0)  # noqa: UP018, RUF046
+            for i in range(cell_start[f, c], cell_start[f, c + 1]):
+                m = wp.min(min_d2[f, i], wp.length_sq(points[f, i] - p))
+                min_d2[f, i] = m
+                if m > best:
+                    best = m
+                    best_i = i
+            cell_max[f, q] = best
+            cell_arg[f, q] = best_i
+        # the farthest point overall; equal distances go to the first in the original order
         best = float(-1.0)
-        best_i = int(0)
-        for i in range(n):
-            m = wp.min(min_d2[f, i], wp.length_sq(points[f, i] - p))
-            min_d2[f, i] = m
-            if m > best:
-                best = m
-                best_i = i
-        cur = best_i
+        best_o = int(2147483647)  # noqa: UP018, RUF046
+        for q in range(num_cells):
+            o = original[f, cell_arg[f, q]]
+            if cell_max[f, q] > best or (cell_max[f, q] == best and o < best_o):
+                best = cell_max[f, q]
+                best_o = o
+                cur = cell_arg[f, q]
     for j in range(k, num_samples):
         idx_out[f, j] = idx_out[f, j % n]
 
@@ -46,14 +91,42 @@ def _fps_warp(points: torch.Tensor, num_samples: int, count: torch.Tensor, start
     device = wp.device_from_torch(points.device)
     if points.is_cuda:  # the inputs come from torch's stream, the kernel runs on Warp's
         torch.cuda.current_stream(points.device).synchronize()
-    pts = wp.from_torch(points.detach().to(torch.float32).contiguous(), dtype=wp.vec3)
+    points = points.detach().to(torch.float32)
     num_frames, num_cand = points.shape[:2]
+    # a grid over each frame's valid points; cells per axis from the largest count
+    per_axis = int(min(16, max(1, round((int(count.max()) / POINTS_PER_CELL) ** (1 / 3)))))
+    num_cells = per_axis**3
+    valid = torch.arange(num_cand, device=points.device)[None, :] < count[:, None]
+    lo = torch.where(valid[..., None], points, torch.inf).amin(1, keepdim=True)
+    hi = torch.where(valid[..., None], points, -torch.inf).amax(1, keepdim=True)
+    ijk = ((points - lo) / (hi - lo).clamp(min=1e-9) * per_axis).long().clamp(0, per_axis - 1)
+    cell = torch.where(valid, (ijk[..., 0] * per_axis + ijk[..., 1]) * per_axis + ijk[..., 2], num_cells)
+    order = torch.argsort(cell, dim=1, stable=True)  # sorted position -> original index
+    cell_sorted = torch.gather(cell, 1, order)
+    sorted_pts = torch.gather(points, 1, order[..., None].expand(-1, -1, 3)).contiguous()
+    sizes = torch.zeros(num_frames, num_cells + 1, dtype=torch.long, device=points.device).scatter_add_(
+        1, cell_sorted, torch.ones_like(cell_sorted))
+    cell_start = torch.cat([torch.zeros_like(sizes[:, :1]), sizes.cumsum(1)], 1)[:, : num_cells + 1]
+    index3 = cell_sorted[..., None].expand(-1, -1, 3)
+    cell_lo = torch.full((num_frames, num_cells + 1, 3), torch.inf, device=points.device).scatter_reduce(
+        1, index3, sorted_pts, "amin", include_self=True)[:, :num_cells]
+    cell_hi = torch.full((num_frames, num_cells + 1, 3), -torch.inf, device=points.device).scatter_reduce(
+        1, index3, sorted_pts, "amax", include_self=True)[:, :num_cells]
+    start_pos = torch.argsort(order, dim=1).gather(1, start[:, None].long()).squeeze(1)
+
+    def w(t, dtype):
+        return wp.from_torch(t.contiguous(), dtype=dtype)
+
     min_d2 = wp.empty((num_frames, max(num_cand, 1)), dtype=wp.float32, device=device)
+    cell_list = wp.empty((num_frames, num_cells), dtype=wp.int32, device=device)
+    cell_max = wp.empty((num_frames, num_cells), dtype=wp.float32, device=device)
+    cell_arg = wp.empty((num_frames, num_cells), dtype=wp.int32, device=device)
     idx = wp.empty((num_frames, num_samples), dtype=wp.int32, device=device)
     wp.launch(
-        _fps_kernel, dim=num_frames,
-        inputs=[pts, wp.from_torch(count.to(torch.int32).contiguous()),
-                wp.from_torch(start.to(torch.int32).contiguous()), num_samples, min_d2],
+        _fps_grid_kernel, dim=num_frames,
+        inputs=[w(sorted_pts, wp.vec3), w(order.to(torch.int32), wp.int32), w(count.to(torch.int32), wp.int32),
+                w(start_pos.to(torch.int32), wp.int32), w(cell_start.to(torch.int32), wp.int32),
+                w(cell_lo, wp.vec3), w(cell_hi, wp.vec3), num_samples, min_d2, cell_list, cell_max, cell_arg],
         outputs=[idx], device=device,
     )
     wp.synchronize_device(device)

@@ -151,7 +151,7 @@ def _agreement(traj: Path) -> tuple[float, float]:
 @pytest.mark.parametrize("example", ["shadow_cube.h5", "shadow_torus.h5"])
 def test_link_contact_agrees_with_mujoco_on_the_example_rollouts(example):
     """Every frame of the example rollouts, default config. Measured: cube (600 frames) precision
-    0.987, recall 0.997; torus (400 frames) precision 0.966, recall 1.000."""
+    0.987, recall 0.996; torus (400 frames) precision 0.966, recall 1.000."""
     precision, recall = _agreement(EXAMPLES / example)
     assert precision >= 0.95 and recall >= 0.95, (precision, recall)
 
