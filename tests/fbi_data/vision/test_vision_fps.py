@@ -107,3 +107,19 @@ def test_garbage_past_the_count_is_never_picked(method):
     idx = farthest_point_sample(pts, 16, count, torch.zeros(2, dtype=torch.long), method=method)
     assert (idx[0] < 30).all() and (idx[1] < 20).all()
     assert len(set(idx[0].tolist())) == 16
+
+
+def test_grid_fps_is_exact_on_surfaces_with_duplicates_and_ties():
+    """The Warp kernel skips grid cells; on surface-like clouds (most cells empty), with duplicated
+    points and a lattice full of equal distances, it must pick exactly what the plain loop picks."""
+    g = torch.Generator().manual_seed(3)
+    sphere = torch.randn(6, 700, 3, generator=g)
+    sphere = sphere / sphere.norm(dim=-1, keepdim=True) * 0.03
+    lattice = torch.stack(torch.meshgrid(*(torch.arange(9.0),) * 2, indexing="ij"), -1).reshape(-1, 2) * 0.004
+    plane = torch.cat([lattice, torch.full((81, 1), -0.04)], 1).expand(6, -1, -1)
+    pts = torch.cat([sphere, plane, sphere[:, :50]], 1) + torch.tensor([0.4, -0.1, 0.6])
+    count = torch.tensor([831, 831, 600, 100, 5, 1])
+    start = (torch.rand(6, generator=g) * count).long()
+    a = farthest_point_sample(pts, 512, count, start, method="warp")
+    b = farthest_point_sample(pts, 512, count, start, method="torch")
+    assert torch.equal(a, b)
