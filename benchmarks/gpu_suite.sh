@@ -10,6 +10,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | 
 python3 -m pytest -q -p no:cacheprovider tests/fbi_data/contact tests/fbi_data/vision tests/fbi_data/hands/test_mano.py \
   -k "cuda or device or parity" 2>&1 | tail -25 > "$OUT/cuda_tests.txt"
 python3 benchmarks/contact_throughput.py --device cuda --frames 100000 > "$OUT/contact_bench.txt" 2>&1
+python3 benchmarks/contact_throughput.py --device cuda --frames 200000 --traj examples/shadow_torus.h5 > "$OUT/contact_bench_replayed.txt" 2>&1
 python3 benchmarks/vision_throughput.py --device cuda > "$OUT/vision_bench.txt" 2>&1
 python3 benchmarks/replay_throughput.py --device cuda --workers 1 --peer-frames 1 > "$OUT/replay_bench.txt" 2>&1
 tail -n 40 "$OUT"/*.txt
