@@ -2,12 +2,17 @@
 
     python pipelines/ppo_train.py --env inhand-reorient --total-steps 2000000 --run-dir runs/reorient
     python pipelines/ppo_train.py --resume runs/reorient          # continue a run
+    python pipelines/ppo_train.py --env inhand-push --backend warp --device cuda --num-envs 4096 \
+        --num-steps 16 --minibatch-size 16384 --run-dir runs/push_gpu   # MuJoCo Warp worlds on a GPU
 
 A run directory holds ``config.json`` (these arguments + the env options),
 ``agent.pt`` (state_dict of :class:`Agent`, observation statistics included),
 ``train_state.pt`` (optimiser, step counters: for ``--resume``), ``progress.csv``
 and TensorBoard events. Clipped-surrogate PPO with GAE, running observation
 normalisation, return-based reward scaling, bootstrapping on time-limit truncation.
+The loop runs on torch tensors on ``--device``: ``--backend cpu`` steps Gymnasium envs
+(CPU MuJoCo) behind :class:`GymTensorEnv`, ``--backend warp`` all worlds at once in
+:class:`~fbi_data.envs.inhand_warp.InHandWarpEnv` (MuJoCo Warp, same model).
 """
 
 from __future__ import annotations
@@ -44,8 +49,14 @@ class Args:
     total_steps: int = 1_000_000
     """environment steps (all envs together)"""
     num_envs: int = 16
+    backend: str = "cpu"
+    """cpu: Gymnasium envs on CPU MuJoCo (see --vector); warp: one batched MuJoCo Warp env on --device"""
     vector: str = "sync"
-    """sync: all envs in this process; async: one process per env"""
+    """backend cpu: sync = all envs in this process; async = one process per env"""
+    device: str = "cpu"
+    """torch device of the agent and rollout buffers (and of the physics with --backend warp)"""
+    warp_bank_size: int = 1024
+    """backend warp: settled start states made at construction (resets draw from them)"""
     num_steps: int = 128
     """steps per env per rollout"""
     lr: float = 3e-4
@@ -73,6 +84,8 @@ class Args:
                 raise ValueError(f"Args.{name} must be >= 1, got {getattr(self, name)}")
         if self.vector not in ("sync", "async"):
             raise ValueError(f"Args.vector must be 'sync' or 'async', got {self.vector!r}")
+        if self.backend not in ("cpu", "warp"):
+            raise ValueError(f"Args.backend must be 'cpu' or 'warp', got {self.backend!r}")
 
     @property
     def batch_size(self) -> int:
@@ -159,12 +172,54 @@ def load_agent(path: str | Path) -> tuple[Agent, dict]:
     return agent, cfg
 
 
-def make_vector_env(args: Args) -> gym.vector.VectorEnv:
+class GymTensorEnv:
+    """A Gymnasium vector env behind the batched env's tensor interface (that of
+    :class:`~fbi_data.envs.inhand_warp.InHandWarpEnv`): ``step(action (N, A)) -> obs (N, O),
+    reward (N,), terminated (N,), truncated (N,), info`` on ``device``, where ``info`` holds the
+    pre-autoreset ``final_obs (N, O)``, ``is_success (N,)`` and ``dropped (N,)``."""
+
+    def __init__(self, envs: gym.vector.VectorEnv, device: torch.device):
+        self.envs, self.device = envs, device
+        self.num_envs = envs.num_envs
+        self.obs_dim, self.act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
+
+    def _tensor(self, x: np.ndarray, dtype=torch.float32) -> torch.Tensor:
+        return torch.as_tensor(x, dtype=dtype, device=self.device)
+
+    def reset(self, seed: int) -> tuple[torch.Tensor, dict]:
+        """All envs reset with seeds ``seed + i``; ``(obs (N, O), info)``."""
+        obs, info = self.envs.reset(seed=seed)
+        return self._tensor(obs), info
+
+    def step(self, action: torch.Tensor):
+        """One step of every env (see the class docstring)."""
+        obs, reward, term, trunc, infos = self.envs.step(action.cpu().numpy())
+        done = term | trunc
+        final, success, dropped = obs.copy(), np.zeros(self.num_envs, bool), np.zeros(self.num_envs, bool)
+        for i in np.flatnonzero(done):
+            final[i] = infos["final_obs"][i]
+            success[i], dropped[i] = infos["final_info"]["is_success"][i], infos["final_info"]["dropped"][i]
+        info = {"final_obs": self._tensor(final), "is_success": self._tensor(success, torch.bool),
+                "dropped": self._tensor(dropped, torch.bool)}
+        return (self._tensor(obs), self._tensor(reward, torch.float64), self._tensor(term, torch.bool),
+                self._tensor(trunc, torch.bool), info)
+
+    def close(self) -> None:
+        self.envs.close()
+
+
+def make_vector_env(args: Args):
+    """``args.num_envs`` envs of ``args.env`` behind one tensor interface (see :class:`GymTensorEnv`)."""
+    if args.backend == "warp":
+        from fbi_data.envs.inhand_warp import WarpConfig, make_warp_env
+
+        warp = WarpConfig(num_envs=args.num_envs, device=args.device, seed=args.seed, bank_size=args.warp_bank_size)
+        return make_warp_env(args.env, warp, **args.env_options)
     fns = [lambda: make_env(args.env, **args.env_options) for _ in range(args.num_envs)]
     cls = gym.vector.SyncVectorEnv if args.vector == "sync" else gym.vector.AsyncVectorEnv
     # SAME_STEP autoreset: the step that ends an episode returns the reset obs, the
     # final obs in infos["final_obs"] (needed to bootstrap truncated episodes)
-    return cls(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    return GymTensorEnv(cls(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP), torch.device(args.device))
 
 
 def train(args: Args, resume: bool = False) -> dict:
@@ -174,15 +229,16 @@ def train(args: Args, resume: bool = False) -> dict:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
+    device = torch.device(args.device)
     envs = make_vector_env(args)
-    obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
-    agent = Agent(obs_dim, act_dim, args.hidden, args.init_log_std)
+    obs_dim, act_dim = envs.obs_dim, envs.act_dim
+    agent = Agent(obs_dim, act_dim, args.hidden, args.init_log_std).to(device)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.lr, eps=1e-5)
-    ret_rms = RunningMeanStd(())  # reward scaling by the std of discounted returns
+    ret_rms = RunningMeanStd(()).to(device)  # reward scaling by the std of discounted returns
     state = {"global_step": 0, "iteration": 0, "wall_s": 0.0}
     if resume:
-        agent.load_state_dict(torch.load(run_dir / "agent.pt", weights_only=True))
-        ts = torch.load(run_dir / "train_state.pt", weights_only=False)
+        agent.load_state_dict(torch.load(run_dir / "agent.pt", map_location=device, weights_only=True))
+        ts = torch.load(run_dir / "train_state.pt", map_location=device, weights_only=False)
         optimizer.load_state_dict(ts["optimizer"])
         ret_rms.load_state_dict(ts["ret_rms"])
         state = ts["state"]
@@ -200,13 +256,12 @@ def train(args: Args, resume: bool = False) -> dict:
 
     # rollout storage, (num_steps, num_envs, ...)
     S, N = args.num_steps, args.num_envs
-    obs_buf = torch.zeros((S, N, obs_dim))
-    act_buf = torch.zeros((S, N, act_dim))
-    logp_buf, rew_buf, done_buf, val_buf = (torch.zeros((S, N)) for _ in range(4))
+    obs_buf = torch.zeros((S, N, obs_dim), device=device)
+    act_buf = torch.zeros((S, N, act_dim), device=device)
+    logp_buf, rew_buf, done_buf, val_buf = (torch.zeros((S, N), device=device) for _ in range(4))
 
     next_obs, _ = envs.reset(seed=args.seed + 1000 * state["iteration"])
-    next_obs = torch.as_tensor(next_obs, dtype=torch.float32)
-    disc_ret, ep_ret = np.zeros(N), np.zeros(N)
+    disc_ret, ep_ret = torch.zeros(N, dtype=torch.float64, device=device), torch.zeros(N, dtype=torch.float64, device=device)
     num_iters = max(1, args.total_steps // args.batch_size)
     bar = tqdm(total=num_iters * args.batch_size, initial=state["global_step"], unit="step", desc=args.env,
                disable=not args.progress, dynamic_ncols=True)
@@ -227,36 +282,33 @@ def train(args: Args, resume: bool = False) -> dict:
                 logp_buf[step] = dist.log_prob(action).sum(-1)
                 val_buf[step] = agent.value(next_obs)
             act_buf[step] = action
-            obs, reward, term, trunc, infos = envs.step(action.clamp(-1, 1).numpy())
-            reward = reward.astype(np.float64)
+            obs, reward, term, trunc, info = envs.step(action.clamp(-1, 1))
+            reward = reward.double()
             ep_ret += reward
             # bootstrap time-limit truncation with the value of the final observation
-            if np.any(trunc & ~term):
-                final = torch.as_tensor(np.stack([o if o is not None else np.zeros(obs_dim, np.float32)
-                                                  for o in infos["final_obs"]]), dtype=torch.float32)
+            boot = trunc & ~term
+            if boot.any():
                 with torch.no_grad():
-                    fv = agent.value(final).numpy() * np.sqrt(ret_rms.var.item() + 1e-8)
-                reward = np.where(trunc & ~term, reward + args.gamma * fv, reward)
+                    fv = agent.value(info["final_obs"]).double() * torch.sqrt(ret_rms.var + 1e-8)
+                reward = torch.where(boot, reward + args.gamma * fv, reward)
             done = term | trunc
             disc_ret = disc_ret * args.gamma + reward
-            ret_rms.update(torch.as_tensor(disc_ret))
+            ret_rms.update(disc_ret)
             disc_ret[done] = 0.0
-            rew_buf[step] = torch.as_tensor(reward / np.sqrt(ret_rms.var.item() + 1e-8), dtype=torch.float32)
-            done_buf[step] = torch.as_tensor(done, dtype=torch.float32)
-            if np.any(done):
-                fi = infos["final_info"]
-                for i in np.flatnonzero(done):
-                    ep_stats.append((float(fi["is_success"][i]), ep_ret[i], float(fi["dropped"][i])))
+            rew_buf[step] = (reward / torch.sqrt(ret_rms.var + 1e-8)).float()
+            done_buf[step] = done.float()
+            if done.any():
+                ep_stats.append(torch.stack([info["is_success"][done].double(), ep_ret[done], info["dropped"][done].double()], 1))
                 ep_ret[done] = 0.0
-            next_obs = torch.as_tensor(obs, dtype=torch.float32)
+            next_obs = obs
             agent.obs_rms.update(next_obs)
         state["global_step"] += args.batch_size
 
         # 2. generalised advantage estimation
         with torch.no_grad():
             next_value = agent.value(next_obs)
-            adv = torch.zeros((S, N))
-            last_gae = torch.zeros(N)
+            adv = torch.zeros((S, N), device=device)
+            last_gae = torch.zeros(N, device=device)
             for t in reversed(range(S)):
                 nonterminal = 1.0 - done_buf[t]
                 nv = next_value if t == S - 1 else val_buf[t + 1]
@@ -270,7 +322,7 @@ def train(args: Args, resume: bool = False) -> dict:
         b_logp, b_adv, b_ret, b_val = logp_buf.reshape(-1), adv.reshape(-1), returns.reshape(-1), val_buf.reshape(-1)
         clipfracs, approx_kl = [], torch.tensor(0.0)
         for _ in range(args.update_epochs):
-            perm = torch.randperm(args.batch_size)
+            perm = torch.randperm(args.batch_size, device=device)
             for start in range(0, args.batch_size, args.minibatch_size):
                 mb = perm[start : start + args.minibatch_size]
                 dist = agent.dist(b_obs[mb])
@@ -298,7 +350,7 @@ def train(args: Args, resume: bool = False) -> dict:
         state["iteration"] += 1
         dt = time.time() - t0
         state["wall_s"] += dt
-        ep = np.array(ep_stats) if ep_stats else np.full((0, 3), np.nan)
+        ep = torch.cat(ep_stats).cpu().numpy() if ep_stats else np.full((0, 3), np.nan)
         last = {
             "iteration": state["iteration"], "global_step": state["global_step"], "wall_s": round(state["wall_s"], 1),
             "sps": round(args.batch_size / dt, 1), "episodes": len(ep),

@@ -69,3 +69,18 @@ def test_bad_flags_exit_with_one_line(capsys):
     with pytest.raises(SystemExit):
         parse_args(["--num-envs", "0"])
     assert "Args.num_envs" in capsys.readouterr().err
+
+
+def test_warp_backend_trains_and_saves_a_cpu_loadable_agent(tmp_path):
+    """PPO on the batched MuJoCo Warp env (Warp's CPU device, 4 worlds); the checkpoint is the
+    same format the CPU tools load."""
+    pytest.importorskip("mujoco_warp")
+    args = tiny_args(tmp_path / "run", env="inhand-push", backend="warp", num_envs=4, num_steps=8, total_steps=64,
+                      warp_bank_size=4)
+    stats = train(args)
+    assert stats["global_step"] == 64 and stats["episodes"] > 0  # max_steps 8: every world ended once
+    assert np.isfinite(stats["pg_loss"]) and np.isfinite(stats["v_loss"])
+    agent, cfg = load_agent(tmp_path / "run")
+    assert cfg["args"]["backend"] == "warp" and agent.act(np.zeros((1, cfg["obs_dim"]), np.float32)).shape == (1, cfg["act_dim"])
+    with pytest.raises(SystemExit):
+        parse_args(["--backend", "jax"])
