@@ -68,7 +68,7 @@ def _random_batch(shapes: dict[str, list[int]], norm: MinMaxNormalizer, gen: tor
     if "tactile_force" in keys:
         b["tactile_force"] = torch.rand(1, 2, *shapes["tactile_force"], generator=gen)
     if "keypoints" in keys:
-        b["keypoints"] = uniform(shapes["keypoints"], "point_cloud")
+        b["keypoints"] = uniform([2, *shapes["keypoints"]], "point_cloud")
     return b
 
 
@@ -117,7 +117,7 @@ def _pipeline(f2t: Flow2Tactile | None, policy: Any, gen_cfg: GenerativeConfig, 
         if vision_only:
             nb = f2t.preprocess(inp)
             flow = sample(f2t, f2t.condition(nb), noise_flow.shape, f2t.gen, x0=noise_flow)
-            tactile = (torch.sigmoid(f2t.search_logits(nb, flow)) > f2t.cfg.threshold).float()
+            tactile = (torch.sigmoid(f2t.search_logits(nb, flow)) > f2t.thresholds["flow"]).float()
         p = policy.preprocess(inp, tactile=tactile)
         x = sample(policy, policy.condition(p), shape, gen_cfg, x0=noise_act)
         return policy.normalizer.unnormalize("action", x)
@@ -182,7 +182,7 @@ def bench(run_dir: str | Path, device: str = "cpu", warmup: int = 10, iters: int
         nb = f2t.preprocess(on_dev)
         flow_n = f2t.predict_flow(nb)
         add("flow (1-step shortcut)", lambda: f2t.predict_flow(nb), f2t_note)
-        add("tactile search", lambda: torch.sigmoid(f2t.search_logits(nb, flow_n)) > f2t.cfg.threshold, f2t_note)
+        add("tactile search", lambda: torch.sigmoid(f2t.search_logits(nb, flow_n)) > f2t.thresholds["flow"], f2t_note)
         add("Flow2Tactile end to end", lambda: f2t.predict_tactile(raw).cpu(), f2t_note)
     if policy is not None:
         shortcut = dataclasses.replace(policy.gen, objective="shortcut", sample_steps=1)

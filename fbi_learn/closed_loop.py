@@ -116,7 +116,7 @@ class FBIPolicy:
         batch = {k: torch.as_tensor(np.asarray(v, np.float32), device=self.device)[None] for k, v in obs.items()}
         tactile = None
         if self.f2t is not None:
-            tactile = (self.f2t.predict_tactile(batch, self.gen) > self.f2t.cfg.threshold).float()
+            tactile = (self.f2t.predict_tactile(batch, self.gen) > self.f2t.thresholds["flow"]).float()
         return self.model.predict_action(batch, self.gen, tactile=tactile)["action"][0].cpu().numpy()
 
 

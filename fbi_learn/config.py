@@ -168,12 +168,29 @@ class Flow2TactileConfig:
     pos_weight: float = 1.0
     """BCE weight of in-contact keypoints: contact is rare in replayed data (2 to 5 % of keypoint
     frames), and an unweighted loss lets small models settle on all-zero."""
+    keypoint_motion: bool = True
+    """Give both search modules the keypoints' motion K(t) - K(t-1) (known from the joint states),
+    and Flow2Tactile's tokens each gathered point's flow relative to it (False: paper's T_s(K(t), f))."""
+    search_global: bool = False
+    """Add to each keypoint's query a max-pooled feature of the whole searched cloud and the keypoint's
+    place (offset from the keypoints' centroid): most contacts are hidden from the camera, so the
+    points nearest a keypoint in contact are rarely the object's; its pose must come from further away."""
+    search_current_cloud: bool = False
+    """Flow2Tactile's search also gathers from the raw P(t) (tagged, no flow), not only from
+    P(t-1) + f: the exact current geometry that PC->Tactile sees, plus the flow."""
     threshold: float = 0.5
-    """Contact probability above which a keypoint counts as in contact."""
+    """Contact probability above which a keypoint counts as in contact (runs without calibration)."""
+    calibrate: bool = True
+    """At the end of ``fit``, choose each prediction's threshold to maximise contact F1 on the training
+    episodes (written to calibration.json; eval and vision-only use it). False: ``threshold`` everywhere."""
+    calibration_windows: int = 1000
+    """At most this many training windows (evenly spaced) choose the thresholds: inference over all of
+    them would cost as much as a long validation."""
 
     def __post_init__(self) -> None:
         for name in ("flow_knn", "flow_width", "embed_dim", "search_knn", "search_dim",
-                     "search_heads", "search_layers", "search_radius", "tactile_weight", "pos_weight"):
+                     "search_heads", "search_layers", "search_radius", "tactile_weight", "pos_weight",
+                     "calibration_windows"):
             _positive(f"flow2tactile.{name}", getattr(self, name))
         if self.search_dim % self.search_heads:
             raise ValueError("config field 'flow2tactile.search_heads' must divide flow2tactile.search_dim")

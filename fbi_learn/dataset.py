@@ -9,7 +9,7 @@ key            shape            meaning
 state          (2, J) rad       s(t-1), s(t)
 point_cloud    (2, Np, 3) m     P(t-1), P(t)
 flow           (Np, 3) m        GT flow of the points of P(t-1) to frame t
-keypoints      (K, 3) m         K(t)
+keypoints      (2, K, 3) m      K(t-1), K(t) (known from the joint states)
 tactile        (2, K)           binary contact R(t-1), R(t) (float 0/1)
 tactile_force  (2, K) N         optional, continuous contact force
 tactile_link   (2, L)           optional, link-wise binary contact
@@ -48,7 +48,7 @@ _WINDOW_KEY = {
 
 
 #: keys a window holds at both observation frames (t-1, t)
-PAIR_KEYS = ("state", "point_cloud", "tactile", "tactile_force", "tactile_link")
+PAIR_KEYS = ("state", "point_cloud", "keypoints", "tactile", "tactile_force", "tactile_link")
 
 
 def required_keys(model: str, tactile: str = "tactile") -> tuple[str, ...]:

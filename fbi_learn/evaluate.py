@@ -3,7 +3,9 @@
 Flow2Tactile runs: contact accuracy / precision / recall / F1 / IoU of the vision-only
 prediction (one-step flow, then search) against the search on GT flow (oracle), the
 PC->Tactile baseline, nearest neighbour (the tactile of the training frame whose
-keypoint configuration is closest) and all-zero, in one table.
+keypoint configuration is closest) and all-zero, in one table; the learned ones at the
+fixed threshold and, when the run was calibrated, at their thresholds chosen on the
+training episodes.
 Policy runs: action MSE per horizon step (normalised units) for the visuotactile mode
 (dataset tactile) and, when ``policy.flow2tactile_run`` is set, the vision-only mode.
 """
@@ -19,6 +21,7 @@ import numpy as np
 import torch
 
 from .dataset import WindowDataset, open_store, required_keys
+from .flow2tactile import contact_probabilities
 from .metrics import contact_metrics
 from .train import load_run, resolve_device
 
@@ -87,39 +90,31 @@ def _eval_flow2tactile(model, cfg, meta, data, dev, batch_size, seed) -> dict[st
     train_store = ds.store if same else (open_store(meta["data"], ("keypoints", "tactile"))
                                          if Path(meta["data"]).exists() else None)
     gen = torch.Generator(device=dev).manual_seed(seed)
-    probs: dict[str, list[torch.Tensor]] = {"flow": [], "gt_flow": [], "pc": []}
-    gts, kps, epe = [], [], []
-    for s in range(0, len(ds), batch_size):
-        batch = ds.batch(np.arange(s, min(s + batch_size, len(ds))))
-        nb = model.preprocess(batch)
-        flow_n = model.predict_flow(nb, gen)
-        probs["flow"].append(torch.sigmoid(model.search_logits(nb, flow_n)).cpu())
-        probs["gt_flow"].append(torch.sigmoid(model.search_logits(nb, nb["flow"])).cpu())
-        probs["pc"].append(torch.sigmoid(model.pc_logits(nb)).cpu())
-        err = model.normalizer.unnormalize("point_flow", flow_n).cpu() - batch["flow"]
-        epe.append(err.norm(dim=-1).mean(dim=1))
-        gts.append(batch["tactile"][:, 1] > 0.5)
-        kps.append(batch["keypoints"])
-    gt, kp = torch.cat(gts), torch.cat(kps)
-    thr = cfg.flow2tactile.threshold
-    preds = {"Flow2Tactile (vision-only)": torch.cat(probs["flow"]) > thr,
-             "Flow2Tactile (GT flow, oracle)": torch.cat(probs["gt_flow"]) > thr,
-             "PC->Tactile": torch.cat(probs["pc"]) > thr}
+    probs = contact_probabilities(model, ds, batch_size, gen)
+    gt, kp = probs["gt"], probs["keypoints"]
+    fixed = cfg.flow2tactile.threshold
+    names = {"flow": "Flow2Tactile (vision-only)", "gt_flow": "Flow2Tactile (GT flow, oracle)", "pc": "PC->Tactile"}
+    preds, thresholds = {}, {}
+    for src, name in names.items():
+        preds[name], thresholds[name] = probs[src] > fixed, fixed
+        if model.calibrated:  # thresholds chosen on the training episodes
+            cal_name = f"{name}, calibrated"
+            preds[cal_name], thresholds[cal_name] = probs[src] > model.thresholds[src], model.thresholds[src]
     if train_store is not None:
         frames = np.concatenate([np.arange(*train_store.episode_range(e)) for e in meta["train_episodes"]])
         preds["nearest neighbour"] = nearest_neighbour_tactile(
             torch.from_numpy(train_store.arrays["keypoints"][frames]),
             torch.from_numpy(train_store.arrays["tactile"][frames] > 0), kp)
     preds["all-zero"] = torch.zeros_like(gt)
-    table = [{"method": name, **contact_metrics(p, gt)} for name, p in preds.items()]
-    columns = ["method", "accuracy", "precision", "recall", "f1", "iou", "contact_rate"]
-    vision = torch.cat(probs["flow"])
+    table = [{"method": name, "threshold": thresholds.get(name, ""), **contact_metrics(p, gt)}
+             for name, p in preds.items()]
+    columns = ["method", "threshold", "accuracy", "precision", "recall", "f1", "iou", "contact_rate"]
 
     def plot(path: Path) -> None:
-        _plot_tactile(path, kp, gt, vision, thr)
+        _plot_tactile(path, kp, gt, probs["flow"], model.thresholds["flow"])
 
     return {"model": "flow2tactile", "data": data, "n_windows": len(ds), "episodes": ds.episodes.tolist(),
-            "flow_epe_mm": float(torch.cat(epe).mean() * 1e3), "table": table, "columns": columns,
+            "flow_epe_mm": float(probs["epe"].mean() * 1e3), "table": table, "columns": columns,
             "text": format_table(table, columns), "_plot": plot}
 
 
@@ -142,7 +137,7 @@ def _eval_policy(model, cfg, meta, data, dev, batch_size, seed) -> dict[str, Any
         for mode in sq:
             tactile = None
             if mode == "vision-only":
-                tactile = (f2t.predict_tactile(batch, gen) > f2t.cfg.threshold).float()
+                tactile = (f2t.predict_tactile(batch, gen) > f2t.thresholds["flow"]).float()
             pred = model.predict_action(batch, gen, tactile=tactile)["action_pred"]
             sq[mode].append((norm.normalize("action", pred) - gt).pow(2).mean(-1).cpu())  # (B, H)
     per_step = {m: torch.cat(v).mean(0) for m, v in sq.items()}

@@ -8,14 +8,19 @@ optionally, the supervised loss on the dataset's GT flow; the self-consistency p
 the shortcut MSE. The search module gathers the k points nearest each keypoint and
 cross-attends from a per-keypoint query to them; it is trained with the tactile labels on
 the GT flow for part of each batch and on the model's own one-step flow (detached) for the
-rest (``search_on_predicted``), so it learns on the flow it meets at inference. The PC->Tactile baseline is the same module on the two raw clouds
-(points tagged by frame, no flow), trained jointly on the same batches.
+rest (``search_on_predicted``), so it learns on the flow it meets at inference. With
+``keypoint_motion`` every token also carries the keypoint's own motion K(t) - K(t-1)
+(known from the joint states) and, for Flow2Tactile, the gathered point's flow relative to
+it: points of the keypoint's own link move with it, other bodies generally do not. The
+PC->Tactile baseline is the same module on the two raw clouds (points tagged by frame, no
+flow, so only the keypoint motion), trained jointly on the same batches.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -23,8 +28,11 @@ from torch.nn import functional as F
 from .config import Flow2TactileConfig, GenerativeConfig
 from .generative import Targets, alphas_cumprod, sample
 from .layers import TimeEmbedding, gather, knn, mlp
-from .metrics import contact_metrics
+from .metrics import best_f1_threshold, contact_metrics
 from .normalize import MinMaxNormalizer
+
+#: contact prediction sources: vision-only (predicted flow), search on GT flow (oracle), PC->Tactile
+SOURCES = ("flow", "gt_flow", "pc")
 
 
 def chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -74,16 +82,23 @@ class TactileSearch(nn.Module):
 
     Each keypoint gathers its ``search_knn`` nearest points; tokens embed the offset
     (in units of ``search_radius``), its length and the point features (the flow, or a
-    frame tag for PC->Tactile). A learned per-keypoint query plus the max-pooled tokens
-    cross-attends to them, then ``search_layers`` self-attention layers mix keypoints.
+    frame tag for PC->Tactile), plus, with ``motion_dim`` > 0, the keypoint's motion and
+    (``point_motion``) each point's motion relative to it. A learned per-keypoint query
+    plus the max-pooled tokens (plus, with ``search_global``, a max-pooled feature of the
+    whole cloud and the keypoint's offset from the keypoints' centroid) cross-attends to
+    them, then ``search_layers`` self-attention layers mix keypoints.
     """
 
-    def __init__(self, n_keypoints: int, feat_dim: int, cfg: Flow2TactileConfig):
+    def __init__(self, n_keypoints: int, feat_dim: int, cfg: Flow2TactileConfig, point_motion: bool):
         super().__init__()
         dm = cfg.search_dim
         self.k, self.radius = cfg.search_knn, cfg.search_radius
+        self.point_motion = point_motion and cfg.keypoint_motion
+        motion_dim = 3 * (int(cfg.keypoint_motion) + int(self.point_motion))
         self.query = nn.Parameter(torch.randn(n_keypoints, dm) * 0.02)
-        self.token = mlp([4 + feat_dim, dm, dm], last_act=True)
+        self.token = mlp([4 + feat_dim + motion_dim, dm, dm], last_act=True)
+        self.scene = mlp([3 + feat_dim, dm, dm], last_act=True) if cfg.search_global else None
+        self.place = mlp([3, dm, dm]) if cfg.search_global else None
         self.cross = nn.MultiheadAttention(dm, cfg.search_heads, batch_first=True)
         self.norm1 = nn.LayerNorm(dm)
         self.ffn = nn.Sequential(nn.Linear(dm, 2 * dm), nn.GELU(), nn.Linear(2 * dm, dm))
@@ -93,13 +108,28 @@ class TactileSearch(nn.Module):
             for _ in range(cfg.search_layers))
         self.head = nn.Linear(dm, 1)
 
-    def forward(self, keypoints: torch.Tensor, points: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
-        """keypoints (B, K, 3) m, points (B, N, 3) m, feats (B, N, F) -> logits (B, K)."""
+    def forward(self, keypoints: torch.Tensor, points: torch.Tensor, feats: torch.Tensor,
+                kp_motion: torch.Tensor | None = None, motion: torch.Tensor | None = None) -> torch.Tensor:
+        """keypoints (B, K, 3) m, points (B, N, 3) m, feats (B, N, F) -> logits (B, K).
+
+        ``kp_motion`` (B, K, 3) and ``motion`` (B, N, 3), in normalised flow units, are the
+        keypoints' and the points' motion (t-1 -> t); used when the module was built for them.
+        """
         b, k_kp, _ = keypoints.shape
         idx = knn(keypoints, points, self.k)
         rel = (gather(points, idx) - keypoints[:, :, None]) / self.radius
-        tok = self.token(torch.cat([rel, rel.norm(dim=-1, keepdim=True), gather(feats, idx)], dim=-1))
-        q = (self.query[None] + tok.amax(2)).reshape(b * k_kp, 1, -1)
+        parts = [rel, rel.norm(dim=-1, keepdim=True), gather(feats, idx)]
+        if kp_motion is not None:
+            parts.append(kp_motion[:, :, None].expand(-1, -1, self.k, -1))
+            if self.point_motion:
+                parts.append((gather(motion, idx) - kp_motion[:, :, None]).clamp(-4, 4))
+        tok = self.token(torch.cat(parts, dim=-1))
+        q = self.query[None] + tok.amax(2)
+        if self.scene is not None:  # contacts are mostly occluded: the object's pose, from the whole cloud
+            centre = keypoints.mean(1, keepdim=True)
+            q = q + self.scene(torch.cat([(points - centre) / self.radius, feats], -1)).amax(1, keepdim=True)
+            q = q + self.place((keypoints - centre) / self.radius)
+        q = q.reshape(b * k_kp, 1, -1)
         kv = tok.reshape(b * k_kp, tok.shape[2], -1)
         h = self.norm1(q + self.cross(q, kv, kv, need_weights=False)[0])
         h = self.norm2(h + self.ffn(h)).view(b, k_kp, -1)
@@ -119,13 +149,19 @@ class Flow2Tactile(nn.Module):
         super().__init__()
         self.cfg, self.gen, self.dims, self.normalizer = cfg, gen, dict(dims), normalizer
         self.flow = FlowNet(cfg)
-        self.search = TactileSearch(dims["n_keypoints"], 3, cfg)
-        self.pc_search = TactileSearch(dims["n_keypoints"], 2, cfg)
+        self.search = TactileSearch(dims["n_keypoints"], 3 + int(cfg.search_current_cloud), cfg, point_motion=True)
+        self.pc_search = TactileSearch(dims["n_keypoints"], 2, cfg, point_motion=False)
+        #: decision threshold per prediction source; load_run replaces them by the run's calibration
+        self.thresholds = {src: cfg.threshold for src in SOURCES}
+        self.calibrated = False
 
     # --- data -------------------------------------------------------------------------
     def preprocess(self, batch: dict[str, torch.Tensor], device: torch.device | str | None = None) -> dict[str, Any]:
         dev = device or next(self.parameters()).device
-        nb: dict[str, Any] = {"p_m": batch["point_cloud"].to(dev), "keypoints": batch["keypoints"].to(dev)}
+        kp = batch["keypoints"].to(dev)  # (B, 2, K, 3): K(t-1), K(t)
+        nb: dict[str, Any] = {"p_m": batch["point_cloud"].to(dev), "keypoints": kp[:, 1]}
+        if self.cfg.keypoint_motion:
+            nb["kp_motion"] = ((kp[:, 1] - kp[:, 0]) * self.normalizer.scale("point_flow", dev)).clamp(-4, 4)
         if "flow" in batch:
             nb["flow"] = self.normalizer.normalize("point_flow", batch["flow"].to(dev))
         if "tactile" in batch:
@@ -148,8 +184,15 @@ class Flow2Tactile(nn.Module):
     # --- tactile ----------------------------------------------------------------------
     def search_logits(self, nb: dict[str, Any], flow_n: torch.Tensor) -> torch.Tensor:
         """Flow2Tactile logits (B, K) from a normalised flow of the points of P(t-1)."""
-        moved = nb["p_m"][:, 0] + self.normalizer.unnormalize("point_flow", flow_n)
-        return self.search(nb["keypoints"], moved, flow_n)
+        flow_m = self.normalizer.unnormalize("point_flow", flow_n)
+        moved = nb["p_m"][:, 0] + flow_m
+        motion = flow_m * self.normalizer.scale("point_flow", flow_m.device)  # same units as kp_motion
+        feats = flow_n
+        if self.cfg.search_current_cloud:  # plus the raw P(t), tagged: exact geometry, motion unknown (0)
+            p1 = nb["p_m"][:, 1]
+            feats = torch.cat([F.pad(flow_n, (0, 1)), F.pad(torch.zeros_like(p1), (0, 1), value=1.0)], 1)
+            moved, motion = torch.cat([moved, p1], 1), torch.cat([motion, torch.zeros_like(p1)], 1)
+        return self.search(nb["keypoints"], moved, feats, nb.get("kp_motion"), motion)
 
     def pc_logits(self, nb: dict[str, Any]) -> torch.Tensor:
         """PC->Tactile baseline logits (B, K) from the two raw clouds."""
@@ -158,7 +201,7 @@ class Flow2Tactile(nn.Module):
         tags = torch.zeros(b, 2, n, 2, device=p.device)
         tags[:, 0, :, 0] = 1.0
         tags[:, 1, :, 1] = 1.0
-        return self.pc_search(nb["keypoints"], p.flatten(1, 2), tags.flatten(1, 2))
+        return self.pc_search(nb["keypoints"], p.flatten(1, 2), tags.flatten(1, 2), nb.get("kp_motion"))
 
     def _tactile_loss(self, logits: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
         if self.cfg.tactile_loss == "bce":
@@ -230,9 +273,44 @@ class Flow2Tactile(nn.Module):
         nb = self.preprocess(batch)
         flow_n = self.predict_flow(nb, generator)
         prob = torch.sigmoid(self.search_logits(nb, flow_n))
-        m = contact_metrics(prob > self.cfg.threshold, nb["tactile"] > 0.5)
+        m = contact_metrics(prob > self.thresholds["flow"], nb["tactile"] > 0.5)
         err = self.normalizer.unnormalize("point_flow", flow_n) - batch["flow"].to(flow_n.device)
         return {"f1": m["f1"], "accuracy": m["accuracy"], "flow_epe_mm": float(err.norm(dim=-1).mean() * 1e3)}
+
+
+@torch.no_grad()
+def contact_probabilities(model: Flow2Tactile, ds: Any, batch_size: int = 64,
+                          generator: torch.Generator | None = None,
+                          idx: np.ndarray | None = None) -> dict[str, torch.Tensor]:
+    """The windows ``idx`` (default: all) of ``ds`` (a WindowDataset): contact probabilities (N, K) per
+    :data:`SOURCES`, ``gt`` (N, K) bool, ``keypoints`` K(t) (N, K, 3) and the flow end-point error ``epe`` (N,) m,
+    on the CPU."""
+    idx = np.arange(len(ds)) if idx is None else np.asarray(idx)
+    out: dict[str, list[torch.Tensor]] = {k: [] for k in (*SOURCES, "gt", "keypoints", "epe")}
+    for s in range(0, len(idx), batch_size):
+        batch = ds.batch(idx[s:s + batch_size])
+        nb = model.preprocess(batch)
+        flow_n = model.predict_flow(nb, generator)
+        out["flow"].append(torch.sigmoid(model.search_logits(nb, flow_n)).cpu())
+        out["gt_flow"].append(torch.sigmoid(model.search_logits(nb, nb["flow"])).cpu())
+        out["pc"].append(torch.sigmoid(model.pc_logits(nb)).cpu())
+        err = model.normalizer.unnormalize("point_flow", flow_n).cpu() - batch["flow"]
+        out["epe"].append(err.norm(dim=-1).mean(dim=1))
+        out["gt"].append(batch["tactile"][:, 1] > 0.5)
+        out["keypoints"].append(batch["keypoints"][:, 1])
+    return {k: torch.cat(v) for k, v in out.items()}
+
+
+def calibrate_thresholds(model: Flow2Tactile, ds: Any, batch_size: int = 64,
+                         generator: torch.Generator | None = None) -> dict[str, dict[str, float]]:
+    """Per source, the threshold that maximises contact F1 on at most ``cfg.calibration_windows``
+    evenly spaced windows of ``ds`` (training episodes: the held-out ones must not choose it) and
+    that F1: ``{"threshold": {source: ...}, "f1": {source: ...}}``."""
+    n = min(len(ds), model.cfg.calibration_windows)
+    idx = np.unique(np.linspace(0, len(ds) - 1, n).round().astype(np.int64))
+    probs = contact_probabilities(model, ds, batch_size, generator, idx)
+    best = {src: best_f1_threshold(probs[src], probs["gt"], model.cfg.threshold) for src in SOURCES}
+    return {"threshold": {s: b[0] for s, b in best.items()}, "f1": {s: b[1] for s, b in best.items()}}
 
 
 def flow2tactile_dims(store_arrays: dict[str, Any]) -> dict[str, int]:

@@ -7,6 +7,7 @@ Run directory layout::
     meta.json         network dims, data path, train / val episodes
     checkpoint.pt     state_dicts of model, EMA, optimiser, scheduler + step (for --resume)
     model.pt          EMA weights (state_dict) used by eval and bench
+    calibration.json  Flow2Tactile (``flow2tactile.calibrate``): contact thresholds chosen on the training episodes
     log.csv           step, split, name, value
     tb/               TensorBoard events
 """
@@ -26,7 +27,7 @@ from tqdm import tqdm
 
 from .config import RunConfig
 from .dataset import WindowDataset, fit_normalizer, open_store, required_keys, split_episodes
-from .flow2tactile import Flow2Tactile, flow2tactile_dims
+from .flow2tactile import Flow2Tactile, calibrate_thresholds, flow2tactile_dims
 from .generative import make_targets
 from .normalize import MinMaxNormalizer
 from .policy import VisuotactilePolicy, policy_dims
@@ -71,6 +72,9 @@ def load_run(run_dir: str | Path, device: str | torch.device = "cpu", weights: s
     else:
         state = torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=True)["model"]
     model.load_state_dict(state)
+    if cfg.model == "flow2tactile" and (run / "calibration.json").exists():
+        model.thresholds.update(json.loads((run / "calibration.json").read_text())["threshold"])
+        model.calibrated = True
     return model.to(device).eval(), cfg, meta
 
 
@@ -194,6 +198,12 @@ def fit(data: str | Path, out: str | Path, cfg: RunConfig, resume: bool = False,
                 logger.log(done, "val", validate(ema, val_ds, val_idx, cfg, dev, tc.batch_size))
             if done % tc.ckpt_every == 0 or done == tc.steps:
                 _save(run, model, ema, opt, sched, done)
+        if cfg.model == "flow2tactile" and cfg.flow2tactile.calibrate:
+            cal = calibrate_thresholds(ema.eval(), train_ds, tc.batch_size, _generator(dev, cfg.seed))
+            cal["episodes"] = train_eps.tolist()
+            (run / "calibration.json").write_text(json.dumps(cal, indent=1) + "\n")
+            logger.log(tc.steps, "calibration", {f"{name}_{src}": v for name in ("threshold", "f1")
+                                                 for src, v in cal[name].items()})
     finally:
         logger.close()
     return run

@@ -67,7 +67,7 @@ def test_fit_eval_bench_flow2tactile_through_the_cli(tiny_store, tmp_path, tiny_
     table = json.loads((run / "eval.json").read_text())["table"]
     zero = next(r for r in table if r["method"] == "all-zero")
     assert zero["recall"] == 0.0 and zero["accuracy"] == pytest.approx(1 - zero["contact_rate"])
-    assert (run / "eval.csv").read_text().startswith("method,accuracy,precision,recall,f1,iou")
+    assert (run / "eval.csv").read_text().startswith("method,threshold,accuracy,precision,recall,f1,iou")
     assert (run / "eval.png").stat().st_size > 10_000
     code, out, _ = _run(["bench", str(run), "--warmup", "1", "--iters", "2"], capsys)
     assert code == 0 and "flow (1-step shortcut)" in out and "tactile search" in out

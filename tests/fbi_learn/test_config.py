@@ -28,6 +28,7 @@ def test_overrides_and_file_are_applied_in_order(tmp_path):
     (["gen.sample_steps=3"], "gen.sample_steps"),
     (["train.steps=abc"], "train.steps"),
     (["policy.tactile=none"], "policy.tactile"),
+    (["flow2tactile.calibration_windows=0"], "flow2tactile.calibration_windows"),
 ])
 def test_bad_fields_are_named(override, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):

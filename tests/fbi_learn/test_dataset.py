@@ -20,7 +20,9 @@ def test_windows_pair_consecutive_frames_of_one_episode(tiny_store):
     np.testing.assert_array_equal(b["point_cloud"][:, 0].numpy(), a["point_cloud"][t - 1])
     np.testing.assert_array_equal(b["point_cloud"][:, 1].numpy(), a["point_cloud"][t])
     np.testing.assert_array_equal(b["flow"].numpy(), a["point_flow"][t - 1])  # f(t-1 -> t)
-    np.testing.assert_array_equal(b["keypoints"].numpy(), a["keypoints"][t])
+    np.testing.assert_array_equal(b["keypoints"][:, 0].numpy(), a["keypoints"][t - 1])  # K(t-1): joint state
+    np.testing.assert_array_equal(b["keypoints"][:, 1].numpy(), a["keypoints"][t])
+    assert not torch.equal(b["keypoints"][:, 0], b["keypoints"][:, 1])  # the fingers move in the tiny store
     np.testing.assert_array_equal(b["tactile"][:, 1].numpy(), a["tactile"][t])
     assert b["state"].shape == (58, 2, 6) and b["action"].shape == (58, 16, 6) and b["goal"].shape == (58, 16, 3)
 

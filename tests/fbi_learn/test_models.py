@@ -28,7 +28,9 @@ def test_policy_variants_predict_action_sequences(tiny_batch, tiny_overrides, ta
 
 
 @pytest.mark.parametrize("variant", [[], ["flow2tactile.tactile_loss=mse", "gen.objective=ddim"],
-                                     ["flow2tactile.epe_weight=0", "flow2tactile.search_on_predicted=0"]])
+                                     ["flow2tactile.epe_weight=0", "flow2tactile.search_on_predicted=0"],
+                                     ["flow2tactile.keypoint_motion=false"], ["flow2tactile.search_current_cloud=true"],
+                                     ["flow2tactile.search_global=true"]])
 def test_flow2tactile_shapes(tiny_batch, tiny_overrides, variant):
     model, cfg = _model(tiny_batch, tiny_overrides + variant, "flow2tactile")
     batch = tiny_batch[3]
@@ -43,6 +45,53 @@ def test_flow2tactile_shapes(tiny_batch, tiny_overrides, variant):
     expected = {"loss", "loss_fm", "loss_cd", "loss_tactile", "loss_pc_tactile"}
     assert expected | ({"loss_sc"} if cfg.gen.objective == "shortcut" else set()) <= set(losses)
     assert all(torch.isfinite(v) for v in losses.values())
+
+
+@pytest.mark.parametrize("motion", [True, False])
+def test_search_sees_the_keypoint_motion_only_when_enabled(tiny_batch, tiny_overrides, motion):
+    model, _ = _model(tiny_batch, tiny_overrides + [f"flow2tactile.keypoint_motion={str(motion).lower()}"],
+                      "flow2tactile")
+    batch = tiny_batch[3]
+    moved = dict(batch, keypoints=batch["keypoints"].clone())
+    moved["keypoints"][:, 0] -= 0.004  # same K(t), other K(t-1): only the keypoint motion differs
+    for logits in (lambda nb: model.search_logits(nb, nb["flow"]), model.pc_logits):
+        a, b = logits(model.preprocess(batch)), logits(model.preprocess(moved))
+        assert torch.equal(a, b) != motion
+
+
+def test_flow2tactile_tokens_get_the_flow_relative_to_the_keypoint_motion(tiny_batch, tiny_overrides):
+    model, _ = _model(tiny_batch, tiny_overrides, "flow2tactile")
+    nb = model.preprocess(tiny_batch[3])
+    seen = {}
+    model.search.token.register_forward_hook(lambda m, inp, out: seen.update(x=inp[0]))
+    model.search_logits(nb, nb["flow"])
+    # a point that moves exactly like its keypoint has zero relative motion
+    flow_n = model.normalizer.normalize("point_flow", torch.zeros_like(nb["flow"]))
+    nb["kp_motion"] = torch.zeros_like(nb["kp_motion"])
+    model.search_logits(nb, flow_n)
+    assert seen["x"].shape[-1] == 4 + 3 + 3 + 3
+    assert torch.allclose(seen["x"][..., -3:], torch.zeros(()), atol=1e-6)
+
+
+@pytest.mark.parametrize("current", [True, False])
+def test_search_sees_the_raw_current_cloud_only_when_enabled(tiny_batch, tiny_overrides, current):
+    model, _ = _model(tiny_batch, tiny_overrides + [f"flow2tactile.search_current_cloud={str(current).lower()}"],
+                      "flow2tactile")
+    batch = tiny_batch[3]
+    shifted = dict(batch, point_cloud=batch["point_cloud"].clone())
+    shifted["point_cloud"][:, 1] += 0.003  # P(t) only: same P(t-1) and flow
+    a, b = (model.search_logits(nb, nb["flow"]) for nb in map(model.preprocess, (batch, shifted)))
+    assert torch.equal(a, b) != current
+
+
+@pytest.mark.parametrize("glob", [True, False])
+def test_search_sees_points_beyond_its_neighbours_only_with_the_global_feature(tiny_batch, tiny_overrides, glob):
+    model, _ = _model(tiny_batch, tiny_overrides + [f"flow2tactile.search_global={str(glob).lower()}"], "flow2tactile")
+    batch = tiny_batch[3]
+    extra = batch["point_cloud"][:, :, :1] + 10.0  # one more point in both frames, 10 m away: nobody's neighbour
+    far = dict(batch, point_cloud=torch.cat([batch["point_cloud"], extra], 2))
+    a, b = model.pc_logits(model.preprocess(batch)), model.pc_logits(model.preprocess(far))
+    assert torch.equal(a, b) != glob
 
 
 def test_shortcut_targets_mix_self_consistency_and_flow_matching(tiny_batch, tiny_overrides):

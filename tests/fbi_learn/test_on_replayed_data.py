@@ -60,7 +60,7 @@ def test_closed_loop_observes_like_replay_and_reports_success(replayed_store, tm
     obs = obs_fn(env)
     K = ds.get("keypoints").shape[1]
     assert obs["point_cloud"].shape == (2, 96, 3) and obs["state"].shape == (2, 24)
-    assert obs["tactile"].shape == (2, K) and obs["goal"].shape == (32, 3) and obs["keypoints"].shape == (K, 3)
+    assert obs["tactile"].shape == (2, K) and obs["goal"].shape == (32, 3) and obs["keypoints"].shape == (2, K, 3)
     # the goal cloud is the object at the env's goal pose
     assert np.linalg.norm(obs["goal"].mean(0) - env.goal_pose[:3]) < 0.01
 

@@ -7,6 +7,7 @@ import torch
 
 from fbi_learn.bench import bench
 from fbi_learn.evaluate import evaluate
+from fbi_learn.train import load_run
 
 
 def test_policy_eval_reports_mse_per_horizon_step_in_both_modes(policy_run):
@@ -27,6 +28,14 @@ def test_flow2tactile_eval_table(f2t_run):
     for r in res["table"]:
         assert 0 <= r["accuracy"] <= 1 and 0 <= r["f1"] <= 1 and r["iou"] <= r["f1"] + 1e-9
     assert res["flow_epe_mm"] > 0 and res["n_windows"] == 2 * 29  # the two held-out episodes
+    # thresholds chosen on the training episodes, applied on the held-out ones
+    cal = json.loads((f2t_run / "calibration.json").read_text())
+    assert cal["episodes"] == json.loads((f2t_run / "meta.json").read_text())["train_episodes"]
+    rows = {r["method"]: r for r in res["table"]}
+    for src, name in (("flow", "Flow2Tactile (vision-only)"), ("pc", "PC->Tactile")):
+        assert 0 < cal["threshold"][src] < 1 and rows[f"{name}, calibrated"]["threshold"] == cal["threshold"][src]
+        assert rows[name]["threshold"] == 0.5
+    assert load_run(f2t_run)[0].thresholds == cal["threshold"]
 
 
 def test_bench_times_every_component_and_compares_one_step_with_ddim(policy_run):
@@ -64,7 +73,7 @@ def test_flow2tactile_fits_and_evaluates_on_device(tiny_store, tmp_path, tiny_ov
 
     cfg = make_config(None, tiny_overrides + ["train.steps=3", "train.val_every=3"], model="flow2tactile")
     run = fit(tiny_store, tmp_path / "f2t", cfg, device=device, progress=False)
-    assert len(evaluate(run, device=device, plot=False)["table"]) == 5
+    assert len(evaluate(run, device=device, plot=False)["table"]) == 3 * 2 + 2  # learned x (fixed, calibrated), NN, zero
 
 
 def test_untrained_shadow_sized_runs_for_latency(tmp_path, capsys):
