@@ -19,6 +19,8 @@ from fbi_data.vision.scene import SceneMeshes
 
 #: Body index written for rays that give no point (miss, out of range, cropped).
 NO_HIT = -1
+#: Side (px) of the image tiles over which the bodies a ray may hit are listed.
+TILE_PX = 16
 
 
 @wp.func
@@ -34,12 +36,32 @@ def _sphere_entry_t(origin: wp.vec3, direction: wp.vec3, sphere: wp.vec4) -> flo
     return t_mid - wp.sqrt((r2 - miss2) / dd)
 
 
+@wp.func
+def _box_span(origin: wp.vec3, direction: wp.vec3, lo: wp.vec3, hi: wp.vec3) -> wp.vec2:
+    """Ray parameters (t_enter, t_exit) of ``origin + t * direction`` in the box [lo, hi], t >= 0;
+    t_enter > t_exit when the ray misses it."""
+    t0 = float(0.0)
+    t1 = float(1.0e30)
+    for a in range(3):
+        if wp.abs(direction[a]) < 1.0e-12:
+            if origin[a] < lo[a] or origin[a] > hi[a]:
+                return wp.vec2(1.0e30, -1.0e30)
+        else:
+            inv = 1.0 / direction[a]
+            ta = (lo[a] - origin[a]) * inv
+            tb = (hi[a] - origin[a]) * inv
+            t0 = wp.max(t0, wp.min(ta, tb))
+            t1 = wp.min(t1, wp.max(ta, tb))
+    return wp.vec2(t0, t1)
+
+
 @wp.kernel
 def _cast_rays_kernel(
     # scene
     mesh_ids: wp.array(dtype=wp.uint64),
     body_pose: wp.array2d(dtype=wp.transform),
     body_sphere: wp.array2d(dtype=wp.vec4),
+    tile_mask: wp.array3d(dtype=wp.int64),
     # camera
     cam_to_world: wp.transform,
     intrinsics: wp.vec4,
@@ -72,11 +94,24 @@ def _cast_rays_kernel(
     origin = wp.transform_get_translation(cam_to_world)
     direction = wp.transform_vector(cam_to_world, d_cam)
 
-    best_t = depth_range[1]
+    # A hit beyond the crop box is cropped anyway: stop looking past the box's far side (plus ten
+    # noise deviations, so noisy depths that fall back inside are still found), and skip rays that
+    # miss the box, before any body is tested.
+    lo = crop_lo_in[f]
+    hi = crop_hi_in[f]
+    span = _box_span(origin, direction, lo, hi)
+    if span[0] > span[1]:
+        body_out[i, col] = NO_HIT
+        return
+    best_t = wp.min(depth_range[1], span[1] + 10.0 * noise_std + 1.0e-6)
     best_b = int(NO_HIT)
     best_o = wp.vec3()
     best_d = wp.vec3()
+    # bodies whose image can cover this pixel's tile (bit b: body b; all bits past 63 bodies)
+    mask = tile_mask[f, v // TILE_PX, u // TILE_PX]
     for b in range(mesh_ids.shape[0]):
+        if b < 63 and ((mask >> wp.int64(b)) & wp.int64(1)) == wp.int64(0):
+            continue
         # Bounding-sphere test first: most rays miss most bodies.
         if _sphere_entry_t(origin, direction, body_sphere[f, b]) > best_t:
             continue
@@ -100,8 +135,6 @@ def _cast_rays_kernel(
         depth = depth + noise_std * wp.randn(rng)
     p_body = best_o + depth * best_d
     p_world = wp.transform_point(body_pose[f, best_b], p_body)
-    lo = crop_lo_in[f]
-    hi = crop_hi_in[f]
     if p_world[0] < lo[0] or p_world[1] < lo[1] or p_world[2] < lo[2]:
         body_out[i, col] = NO_HIT
         return
@@ -114,6 +147,37 @@ def _cast_rays_kernel(
     point_out[i, col] = p_world
     flow_out[i, col] = flow
     body_out[i, col] = best_b
+
+
+def body_tile_masks(cam: CameraConfig, centers: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """Per frame and ``TILE_PX``-pixel image tile, the bodies whose bounding sphere can project
+    into it: ``(T, tiles_v, tiles_u) int64`` with bit b set for body b (all bits from body 63 on).
+
+    centers (T, B, 3) m world, radii (T, B) m. The image of a sphere lies within the projections
+    of its bounding box's corners (nearest and farthest depth); a sphere reaching behind the camera
+    covers the whole image.
+    """
+    T, B = radii.shape
+    world_to_cam = np.linalg.inv(pose_to_matrix(cam.cam_to_world()))
+    c = centers @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]  # (T, B, 3) camera frame
+    x, y, z, r = c[..., 0], c[..., 1], c[..., 2], radii
+    front = z - r > 1e-6
+    z0, z1 = np.where(front, z - r, 1.0), np.where(front, z + r, 1.0)
+    u = np.stack([cam.fx * (x + sx * r) / zz + cam.cx for sx in (-1, 1) for zz in (z0, z1)])
+    v = np.stack([cam.fy * (y + sy * r) / zz + cam.cy for sy in (-1, 1) for zz in (z0, z1)])
+    tiles_u, tiles_v = -(-cam.width // TILE_PX), -(-cam.height // TILE_PX)
+    # tile index ranges, one pixel of slack; whole image where the sphere is not in front
+    tu0 = np.where(front, np.floor(u.min(0) - 1) // TILE_PX, 0).clip(0, tiles_u)
+    tu1 = np.where(front, np.floor(u.max(0) + 1) // TILE_PX, tiles_u).clip(-1, tiles_u - 1)
+    tv0 = np.where(front, np.floor(v.min(0) - 1) // TILE_PX, 0).clip(0, tiles_v)
+    tv1 = np.where(front, np.floor(v.max(0) + 1) // TILE_PX, tiles_v).clip(-1, tiles_v - 1)
+    ju, jv = np.arange(tiles_u), np.arange(tiles_v)
+    in_u = (ju >= tu0[..., None]) & (ju <= tu1[..., None])  # (T, B, tiles_u)
+    in_v = (jv >= tv0[..., None]) & (jv <= tv1[..., None])  # (T, B, tiles_v)
+    bits = np.left_shift(np.int64(1), np.minimum(np.arange(B), 63).astype(np.int64))
+    bits[63:] = -1  # from body 63 on no bit is free: every tile tests every body
+    cover = in_v[:, :, :, None] & in_u[:, :, None, :]  # (T, B, tiles_v, tiles_u)
+    return np.bitwise_or.reduce(np.where(cover, bits[None, :, None, None], np.int64(0)), axis=1)
 
 
 def poses_to_warp(poses: np.ndarray, device) -> wp.array:
@@ -172,6 +236,8 @@ class RayCaster:
         radii = np.broadcast_to(scene.bound_radius, frames_bodies)[..., None]
         spheres = np.concatenate([centers[:, :, 0, :], radii], axis=-1)  # (T, B, 4) world centre + radius, m
         self.body_sphere = wp.array(spheres.astype(np.float32), dtype=wp.vec4, device=self.device)
+        self.tile_masks = [wp.array(body_tile_masks(c, centers[:, :, 0, :], radii[..., 0]), dtype=wp.int64, device=self.device)
+                           for c in cams]
         rects = [pixel_rects(c, box_lo, box_hi) for c in cams]
         self.rays_per_camera = [int((r[:, 2] * r[:, 3]).max()) for r in rects]
         self.rects = [wp.array(r, dtype=wp.int32, device=self.device) for r in rects]
@@ -198,7 +264,7 @@ class RayCaster:
                 _cast_rays_kernel,
                 dim=(num, self.rays_per_camera[c]),
                 inputs=[
-                    self.scene.mesh_ids, self.body_pose, self.body_sphere, cam_tf,
+                    self.scene.mesh_ids, self.body_pose, self.body_sphere, self.tile_masks[c], cam_tf,
                     wp.vec4(cam.fx, cam.fy, cam.cx, cam.cy), wp.vec2(cam.near, cam.far),
                     float(cam.depth_noise_std), self.seed + 1000 * c, wp.vec2i(cam.width, cam.height),
                     self.rects[c], self.crop_lo, self.crop_hi, frame0, offset,

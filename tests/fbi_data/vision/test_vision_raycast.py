@@ -185,3 +185,35 @@ def test_torch_inputs_give_the_same_cloud(device, vis):
     b = render_point_clouds(torch.as_tensor(poses), scene, [vis.down_camera()], VisionConfig(num_points=64),
                             crop_points=torch.as_tensor(hand))
     np.testing.assert_array_equal(a.points, b.points)
+
+
+def test_tile_masks_never_drop_a_body_a_ray_can_hit():
+    """Every pixel whose ray enters a body's bounding sphere lies in a tile listing that body,
+    including spheres partly outside the image and one reaching behind the camera."""
+    from fbi_data.transforms import pose_to_matrix
+    from fbi_data.vision.raycast import TILE_PX, body_tile_masks
+
+    cam = CameraConfig()
+    to_world = pose_to_matrix(cam.cam_to_world())
+    rng = np.random.default_rng(0)
+    # sphere centres in the camera frame: in view, at the image border, around the camera
+    local = np.concatenate([rng.uniform([-0.3, -0.3, 0.4], [0.3, 0.3, 1.2], (40, 3)),
+                            [[0.55, 0.0, 0.6], [0.0, 0.0, 0.02], [0.0, -0.5, 0.5]]])
+    radii = np.concatenate([rng.uniform(0.005, 0.08, 40), [0.05, 0.1, 0.08]])
+    centers = local @ to_world[:3, :3].T + to_world[:3, 3]
+    masks = body_tile_masks(cam, centers[None], radii[None])[0]
+    u, v = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
+    d = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones(u.shape)], -1).reshape(-1, 3)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    seen, tiles = 0, masks[v.ravel() // TILE_PX, u.ravel() // TILE_PX]
+    for b, (c, r) in enumerate(zip(local, radii)):
+        t = d @ c  # closest approach along each unit ray, camera at the origin
+        hit = (np.linalg.norm(c) <= r) | ((t > 0) & (np.sum(c**2) - t**2 <= r**2))
+        seen += hit.any()
+        listed = (tiles >> b) & 1
+        assert np.all(listed[hit] == 1), f"body {b}: a pixel that sees it is in a tile without it"
+    assert seen >= 30
+    # the sphere around the camera is in every tile; a small one in view in a few
+    assert np.all((masks >> 41) & 1)
+    small = int(np.argmin(np.where(np.abs(local[:40, :2]).max(1) < 0.1, radii[:40], 1.0)))
+    assert ((masks >> small) & 1).sum() < masks.size / 4
