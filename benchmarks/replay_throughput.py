@@ -7,7 +7,10 @@ Rows measured in the same run:
     (``trimesh.proximity.signed_distance`` at the keypoints, ``trimesh`` ray casts for the depth
     image), timed on a few frames and extrapolated per frame.
 
-    python benchmarks/replay_throughput.py [--device cpu|cuda] [--episodes 4] [--steps 100] [--workers 2] [--quick]
+    python benchmarks/replay_throughput.py [--device cpu|cuda] [--episodes 40] [--steps 100] [--workers 2] [--quick]
+
+40 episodes by default: worker processes take about 3 s to start (imports), which a run of a few
+hundred frames would mostly measure.
 """
 
 from __future__ import annotations
@@ -91,7 +94,7 @@ def naive_peer(traj: Path, frames: int) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--episodes", type=int, default=4)
+    ap.add_argument("--episodes", type=int, default=40)
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--peer-frames", type=int, default=3)
@@ -105,8 +108,10 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="fbi-bench-"))
     traj = tmp / "bench.h5"
     rollout(RolloutConfig(object="cube", episodes=args.episodes, steps=args.steps, seed=0), traj, progress=False)
-    # warm-up: compile / load kernels once so the table measures steady state
-    run_replay(traj, tmp / "warm.zarr", args.device, 1)
+    # warm-up on a short rollout: compile / load kernels once so the table measures steady state
+    warm = tmp / "warm.h5"
+    rollout(RolloutConfig(object="cube", episodes=1, steps=args.steps, seed=1), warm, progress=False)
+    run_replay(warm, tmp / "warm.zarr", args.device, 1)
     rows = []
     for workers in sorted({1, args.workers}):
         r = run_replay(traj, tmp / f"w{workers}.zarr", args.device, workers)
