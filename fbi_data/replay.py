@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import time
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -477,9 +479,21 @@ def replay(cfg: ReplayConfig) -> ReplaySummary:
                 torch.set_num_threads(threads)
         else:
             ctx = mp.get_context("spawn")  # Warp and torch are not fork-safe
-            with ctx.Pool(cfg.workers, initializer=_worker_init, initargs=(p,)) as pool:
-                for _, name, arrays in pool.imap(_worker_replay, todo):
+            # an executor, not a Pool: a worker that dies (killed, out of memory) breaks it and raises
+            # here, where a Pool would wait for its lost episode forever
+            pool = ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_worker_init, initargs=(p,))
+            try:
+                for _, name, arrays in pool.map(_worker_replay, todo):
                     consume(name, arrays)
+            except BrokenProcessPool:
+                # the surviving workers would keep the executor (and this process) waiting on them
+                pool.shutdown(wait=False, cancel_futures=True)
+                for child in mp.active_children():
+                    child.terminate()
+                raise ReplayError(
+                    f"{cfg.out}: a replay worker process died (killed or out of memory) after {frames} frames; "
+                    "the complete episodes are kept: rerun with --resume (or fewer --workers)") from None
+            pool.shutdown()
         writer.finalize()
     finally:
         bar.close()

@@ -181,6 +181,46 @@ def test_two_workers_write_the_same_dataset(reference_store, small_traj, tmp_pat
         np.testing.assert_array_equal(got[key], want[key], err_msg=key)
 
 
+def _spawned_workers(pid: int) -> list[int]:
+    """PIDs of the multiprocessing spawn workers among the children of ``pid`` (Linux /proc)."""
+    from pathlib import Path
+
+    kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    return [int(k) for k in kids if b"spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes()]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="finds the workers through /proc")
+def test_a_dead_worker_fails_the_run_with_a_clear_error(reference_store, small_traj, tmp_path):
+    """SIGKILL of one of two workers: the replay exits 1 naming the store and --resume (it does not
+    hang on the lost episode), and --resume completes the same dataset."""
+    out = tmp_path / "dead_worker.zarr"
+    cmd = [sys.executable, "-m", "fbi_data.cli", *_replay_args(small_traj, out, "--workers", "2")]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    workers = []
+    while time.time() < deadline and proc.poll() is None and len(workers) < 2:
+        time.sleep(0.2)
+        workers = _spawned_workers(proc.pid)
+    assert len(workers) == 2, "the two workers never started"
+    import os
+
+    os.kill(workers[0], signal.SIGKILL)
+    try:
+        _, err = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        pytest.fail("replay hung after a worker died")
+    assert proc.returncode == 1
+    assert "worker process died" in err.decode() and "--resume" in err.decode() and str(out) in err.decode()
+    assert not open_dataset(out).complete
+    assert cli_main(_replay_args(small_traj, out, "--resume")) == 0
+    got, got_ends = _arrays(out)
+    want, want_ends = _arrays(reference_store)
+    np.testing.assert_array_equal(got_ends, want_ends)
+    for key in want:
+        np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+
+
 def _broken_copy(src, dst, fn):
     dst.write_bytes(src.read_bytes())
     with h5py.File(dst, "a") as f:
