@@ -13,8 +13,9 @@ A link's distance to the objects is the smaller of two one-sided measures:
 
 * over its spheres, ``|centre - closest object point| * sign - radius`` (negative when
   penetrating, inside/outside by the winding number), queried by the object BVH within
-  ``radius + tolerance`` so far spheres cost little; exact for a face or edge of the object
-  touching the link, up to the sampling of the link;
+  ``radius + max(tolerance, max_depth)`` (a centre inside the object lies up to ``max_depth``
+  from its surface) after a cull by the object's box, so far spheres cost little; exact for a
+  face or edge of the object touching the link, up to the sampling of the link;
 * over the object's vertices and points along its edges (``edge_spacing`` apart), the analytic
   signed distance to each primitive geom of the link (sphere, capsule, cylinder, box): exact for
   a corner of the object pressing into a link face between the sampled points (a cube's corner
