@@ -220,7 +220,7 @@ def main() -> None:
                 t0 = time.perf_counter()
                 pool.map(_worker_compute, chunks, chunksize=1)
                 wall = min(wall, time.perf_counter() - t0)
-        t_workers = (wall, float("nan"))  # CPU time is spent in the worker processes
+        t_workers = (wall, float("nan"))  # CPU time is spent in the worker processes: not reported
 
     # kernel alone on one staged batch (all its frames in one launch)
     B = cfg.batch_frames
@@ -294,8 +294,9 @@ def main() -> None:
     print("\n| method | wall (s) | queries/s (wall) | frames/s (wall) | CPU (s) | time / engine (wall) | time / engine (CPU) |")
     print("|---|---:|---:|---:|---:|---:|---:|")
     for name, (wall, cpu_s) in rows_out:
-        print(f"| {name} | {wall:.4g} | {Q / wall:.3g} | {T / wall:.3g} | {cpu_s:.4g} | "
-              f"{wall / t_engine[0]:.2f}x | {cpu_s / t_engine[1]:.1f}x |")
+        cpu_time, cpu_ratio = ("-", "-") if np.isnan(cpu_s) else (f"{cpu_s:.4g}", f"{cpu_s / t_engine[1]:.1f}x")
+        print(f"| {name} | {wall:.4g} | {Q / wall:.3g} | {T / wall:.3g} | {cpu_time} | "
+              f"{wall / t_engine[0]:.2f}x | {cpu_ratio} |")
     if t_workers is not None:
         print(f"\nAll cores on both sides: Open3D (all threads) / Warp engine in {args.workers} processes = "
               + (f"{t_o3d[0] / t_workers[0]:.1f}x (wall)" if t_o3d is not None else "n/a (no Open3D)"))
