@@ -235,7 +235,7 @@ class _SceneStructures:
     vertex test's samples of them, and the camera scene (object, hand links, table)."""
 
     contact_meshes: ContactMeshes
-    samples: ObjectSamples
+    samples: ObjectSamples | None  # None when the hand has no collision geometry (MANO)
     scene: SceneMeshes
 
 
@@ -291,9 +291,8 @@ class EpisodeReplayer:
                 bodies.append(self._table)
                 segments.append(SEGMENT_STATIC)
             meshes = ContactMeshes.build(contact_objects, device=device)
-            self._structures[key] = _SceneStructures(
-                meshes, ObjectSamples.build(meshes, p.cfg.link_contact.edge_spacing),
-                SceneMeshes.build(bodies, segments, device=device))
+            samples = None if self.spheres is None else ObjectSamples.build(meshes, p.cfg.link_contact.edge_spacing)
+            self._structures[key] = _SceneStructures(meshes, samples, SceneMeshes.build(bodies, segments, device=device))
         return self._structures[key]
 
     def _keypoints(self, link_world, layout: Layout, kp: tuple, ep: Episode) -> tuple[np.ndarray, np.ndarray]:
@@ -487,13 +486,14 @@ def replay(cfg: ReplayConfig) -> ReplaySummary:
                     consume(name, arrays)
             except BrokenProcessPool:
                 # the surviving workers would keep the executor (and this process) waiting on them
-                pool.shutdown(wait=False, cancel_futures=True)
                 for child in mp.active_children():
                     child.terminate()
                 raise ReplayError(
                     f"{cfg.out}: a replay worker process died (killed or out of memory) after {frames} frames; "
                     "the complete episodes are kept: rerun with --resume (or fewer --workers)") from None
-            pool.shutdown()
+            finally:
+                # also on any other error (a bad episode, Ctrl-C): no queued episode starts
+                pool.shutdown(cancel_futures=True)
         writer.finalize()
     finally:
         bar.close()
