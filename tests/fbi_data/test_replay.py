@@ -142,6 +142,15 @@ def _arrays(path):
     return {k: ds.get(k) for k in ds.keys}, ds.episode_ends
 
 
+def _assert_same_store(path, reference):
+    """Same episode ends and, key by key, the same arrays as the uninterrupted reference store."""
+    got, got_ends = _arrays(path)
+    want, want_ends = _arrays(reference)
+    np.testing.assert_array_equal(got_ends, want_ends)
+    for key in want:
+        np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+
+
 def test_killed_replay_resumes_without_loss(reference_store, small_traj, tmp_path):
     out = tmp_path / "killed.zarr"
     cmd = [sys.executable, "-m", "fbi_data.cli", *_replay_args(small_traj, out)]
@@ -164,11 +173,7 @@ def test_killed_replay_resumes_without_loss(reference_store, small_traj, tmp_pat
     # a rerun without --resume refuses and changes nothing
     assert subprocess.run(cmd, capture_output=True).returncode == 1
     assert cli_main(_replay_args(small_traj, out, "--resume")) == 0
-    got, got_ends = _arrays(out)
-    want, want_ends = _arrays(reference_store)
-    np.testing.assert_array_equal(got_ends, want_ends)
-    for key in want:
-        np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+    _assert_same_store(out, reference_store)
     assert open_dataset(out).complete
 
 
@@ -214,11 +219,7 @@ def test_a_dead_worker_fails_the_run_with_a_clear_error(reference_store, small_t
     assert "worker process died" in err.decode() and "--resume" in err.decode() and str(out) in err.decode()
     assert not open_dataset(out).complete
     assert cli_main(_replay_args(small_traj, out, "--resume")) == 0
-    got, got_ends = _arrays(out)
-    want, want_ends = _arrays(reference_store)
-    np.testing.assert_array_equal(got_ends, want_ends)
-    for key in want:
-        np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+    _assert_same_store(out, reference_store)
 
 
 def _broken_copy(src, dst, fn):
