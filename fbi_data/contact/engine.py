@@ -98,10 +98,12 @@ class ContactEngine:
         dev = self.device
         self.kp_link = wp.array(kp_link.astype(np.int32), dtype=wp.int32, device=dev)
         self.kp_area = wp.array(kp_area.astype(np.float64), dtype=wp.float64, device=dev)
-        self.kp = _Staged((B + 1, K), wp.vec3d, dev)
-        self.kpn = _Staged((B, K), wp.vec3d, dev)
-        self.rot = _Staged((B + 1, M), wp.mat33d, dev)
-        self.pos = _Staged((B + 1, M), wp.vec3d, dev)
+        # inputs: on CUDA staged batches (row 0: the frame before the batch, for slip); on the CPU the
+        # kernel reads the caller's arrays in place (see stage)
+        self._staged_inputs = None if dev.is_cpu else tuple(
+            _Staged((B + 1, n), dtype, dev) for n, dtype in ((K, wp.vec3d), (K, wp.vec3d), (M, wp.mat33d), (M, wp.vec3d))
+        )
+        self._inputs: tuple | None = None
         self.outputs = {
             "distance": _Staged((B, K), wp.float32, dev),
             "closest_point": _Staged((B, K), wp.vec3, dev),
@@ -120,23 +122,35 @@ class ContactEngine:
         self.kernel = contact_kernel(cfg.angular_weighting, cfg.sign_method == "winding")
 
     def stage(self, kp: np.ndarray, kpn: np.ndarray, rot: np.ndarray, pos: np.ndarray, prev: int, start: int, stop: int) -> int:
-        """Copy frames ``start:stop`` to the device, after frame ``prev`` (for slip): ``kp (T, K, 3)``,
-        ``kpn (T, K, 3)``, ``rot (T, M, 3, 3)``, ``pos (T, M, 3)``; returns the number of frames staged."""
+        """Make frames ``start:stop`` the kernel's input, after frame ``prev`` (for slip): ``kp (T, K, 3)``,
+        ``kpn (T, K, 3)``, ``rot (T, M, 3, 3)``, ``pos (T, M, 3)``, float64; returns the number of frames.
+
+        On CUDA the frames are copied to the device; on the CPU the kernel reads the arrays in place
+        (C-contiguous float64 ones without a copy), so they must stay alive until :meth:`launch`."""
         n = stop - start
-        for staged, arr in ((self.kp, kp), (self.rot, rot), (self.pos, pos)):
+        if self._staged_inputs is None:
+            arrays = tuple(
+                wp.array(np.ascontiguousarray(a, dtype=np.float64), dtype=dtype, device=self.device, copy=False)
+                for a, dtype in ((kp, wp.vec3d), (kpn, wp.vec3d), (rot, wp.mat33d), (pos, wp.vec3d))
+            )
+            self._inputs = (*arrays, start, prev)
+            return n
+        for staged, arr in zip(self._staged_inputs, (kp, kpn, rot, pos), strict=True):
             staged.np[0] = arr[prev]
             staged.np[1 : n + 1] = arr[start:stop]
-        self.kpn.np[:n] = kpn[start:stop]
-        for staged in (self.kp, self.kpn, self.rot, self.pos):
             staged.upload()
+        self._inputs = (*(staged.dev for staged in self._staged_inputs), 1, 0)
         return n
 
     def launch(self, n: int, dt: float, frame_offset: int, into: dict[str, np.ndarray] | None = None) -> None:
-        """Run the kernel on the first ``n`` staged frames (frame indices reported from ``frame_offset``).
+        """Run the kernel on the ``n`` staged frames (frame indices reported from ``frame_offset``).
 
         ``into`` (CPU only): host arrays of ``n`` frames per output that the kernel writes directly,
         instead of the staged outputs (saves the copies of :meth:`fetch`)."""
         cfg = self.cfg
+        if self._inputs is None:
+            raise RuntimeError("ContactEngine.launch: call stage() first")
+        kp, kpn, rot, pos, row0, prev_row = self._inputs
         if into is None:
             out = {name: staged.dev for name, staged in self.outputs.items()}
         else:
@@ -153,7 +167,7 @@ class ContactEngine:
                 m.mesh_ids, m.verts64, m.tris, m.pseudonormals, m.face_offset, self.kp_link, self.kp_area,
                 cfg.query_distance, cfg.winding_accuracy, cfg.d_hat, cfg.d_ext, cfg.kappa,
                 math.cos(cfg.max_angle), 1.0 / dt, cfg.binary_threshold, frame_offset, self.contact_capacity,
-                self.kp.dev, self.kpn.dev, self.rot.dev, self.pos.dev,
+                row0, prev_row, kp, kpn, rot, pos,
             ],
             outputs=[
                 out["distance"], out["closest_point"], out["contact_normal"], out["object_id"],

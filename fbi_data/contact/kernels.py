@@ -80,7 +80,10 @@ def contact_kernel(angular_weighting: bool, winding_sign: bool) -> wp.Kernel:
         binary_threshold: wp.float64,
         frame_offset: wp.int32,
         contact_capacity: wp.int32,
-        # data in: row 0 of the (B + 1) arrays is the frame before the batch (for slip)
+        # data in: local frame t is row ``row0 + t``; its previous frame (for slip) is the row before,
+        # or row ``prev_row`` for t = 0
+        row0: wp.int32,
+        prev_row: wp.int32,
         kp_in: wp.array2d(dtype=wp.vec3d),
         kpn_in: wp.array2d(dtype=wp.vec3d),
         rot_in: wp.array2d(dtype=wp.mat33d),
@@ -100,7 +103,11 @@ def contact_kernel(angular_weighting: bool, winding_sign: bool) -> wp.Kernel:
         count_out: wp.array(dtype=wp.int32),
     ):
         t, k = wp.tid()
-        p = kp_in[t + 1, k]
+        row = row0 + t
+        prev = row - 1
+        if t == 0:
+            prev = prev_row
+        p = kp_in[row, k]
 
         # nearest object surface within the query distance (culled by each BVH), refined in float64
         best_d = wp.float64(1.0e30)
@@ -109,7 +116,7 @@ def contact_kernel(angular_weighting: bool, winding_sign: bool) -> wp.Kernel:
         best_pl = wp.vec3d()
         best_cp = wp.vec3d()
         for m in range(mesh_ids.shape[0]):
-            pl = wp.transpose(rot_in[t + 1, m]) @ (p - pos_in[t + 1, m])
+            pl = wp.transpose(rot_in[row, m]) @ (p - pos_in[row, m])
             if wp.static(winding_sign):
                 q = wp.mesh_query_point_sign_winding_number(
                     mesh_ids[m], wp.vec3(pl), query_distance, winding_accuracy, 0.5
@@ -155,13 +162,13 @@ def contact_kernel(angular_weighting: bool, winding_sign: bool) -> wp.Kernel:
                 n_local = -n_local
         else:
             n_local = pseudonormals[face_offset[best_m] + best_face, 0]
-        rot = rot_in[t + 1, best_m]
-        pos = pos_in[t + 1, best_m]
+        rot = rot_in[row, best_m]
+        pos = pos_in[row, best_m]
         n_world = rot @ n_local
         cp_world = rot @ best_cp + pos
 
         # only the contact-facing side of the hand senses
-        cos_angle = -wp.dot(kpn_in[t, k], n_world)
+        cos_angle = -wp.dot(kpn_in[row, k], n_world)
         weight = wp.float64(0.0)
         if cos_angle >= cos_max_angle:
             if wp.static(angular_weighting):
@@ -171,8 +178,8 @@ def contact_kernel(angular_weighting: bool, winding_sign: bool) -> wp.Kernel:
         force = kappa * kp_area[k] * barrier_gap_force_wp(best_d, d_hat, d_ext) * weight
 
         # slip: keypoint velocity minus the velocity of the object's material point under it, tangential part
-        cp_prev = rot_in[t, best_m] @ best_cp + pos_in[t, best_m]
-        v_rel = ((p - kp_in[t, k]) - (cp_world - cp_prev)) * inv_dt
+        cp_prev = rot_in[prev, best_m] @ best_cp + pos_in[prev, best_m]
+        v_rel = ((p - kp_in[prev, k]) - (cp_world - cp_prev)) * inv_dt
         v_tan = v_rel - n_world * wp.dot(v_rel, n_world)
 
         distance_out[t, k] = wp.float32(best_d)
