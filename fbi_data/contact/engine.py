@@ -76,6 +76,8 @@ class ContactEngine:
     """Buffers for ``batch_frames`` frames of K keypoints against ``meshes``, and the launch.
 
     Use :func:`compute`; this class is public so that benchmarks can time :meth:`launch` alone.
+    ``per_frame``: the kernel's thread layout (see :func:`~fbi_data.contact.kernels.contact_kernel`);
+    default one thread per frame on the CPU, one per (frame, keypoint) on CUDA.
     """
 
     def __init__(
@@ -88,6 +90,7 @@ class ContactEngine:
         kp_area: np.ndarray,
         batch_frames: int,
         device: str,
+        per_frame: bool | None = None,
     ):
         self.device = wp.get_device(device)
         if str(self.device) != meshes.device:
@@ -119,7 +122,8 @@ class ContactEngine:
         self.contact_capacity = B * K if cfg.contact_capacity is None else cfg.contact_capacity
         self.contacts = _Staged((self.contact_capacity,), wp.vec2i, dev)
         self.count = _Staged((1,), wp.int32, dev)
-        self.kernel = contact_kernel(cfg.angular_weighting, cfg.sign_method == "winding")
+        self.per_frame = self.device.is_cpu if per_frame is None else per_frame
+        self.kernel = contact_kernel(cfg.angular_weighting, cfg.sign_method == "winding", self.per_frame)
 
     def stage(self, kp: np.ndarray, kpn: np.ndarray, rot: np.ndarray, pos: np.ndarray, prev: int, start: int, stop: int) -> int:
         """Make frames ``start:stop`` the kernel's input, after frame ``prev`` (for slip): ``kp (T, K, 3)``,
@@ -162,7 +166,7 @@ class ContactEngine:
         m = self.meshes
         wp.launch(
             self.kernel,
-            dim=(n, self.num_keypoints),
+            dim=(n,) if self.per_frame else (n, self.num_keypoints),
             inputs=[
                 m.mesh_ids, m.verts64, m.tris, m.pseudonormals, m.face_offset, self.kp_link, self.kp_area,
                 cfg.query_distance, cfg.winding_accuracy, cfg.d_hat, cfg.d_ext, cfg.kappa,

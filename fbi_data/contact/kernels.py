@@ -52,8 +52,12 @@ def closest_point_triangle_wp(p: wp.vec3d, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d
 
 
 @functools.cache
-def contact_kernel(angular_weighting: bool, winding_sign: bool) -> wp.Kernel:
-    """The per-(frame, keypoint) contact kernel, specialised on the angular weighting and the sign method.
+def contact_kernel(angular_weighting: bool, winding_sign: bool, per_frame: bool) -> wp.Kernel:
+    """The contact kernel, specialised on the angular weighting, the sign method and the thread layout.
+
+    ``per_frame``: one thread per frame looping over its keypoints (launch dim ``(n,)``; on the CPU,
+    where a launch runs its threads in sequence, this is 1.5x faster); otherwise one thread per
+    (frame, keypoint) (launch dim ``(n, K)``, for CUDA).
 
     ``winding_sign``: inside/outside from Warp's fast winding number (robust on imperfect meshes, about
     4x slower on CPU); otherwise from the angle-weighted pseudonormal of the closest feature
@@ -102,103 +106,110 @@ def contact_kernel(angular_weighting: bool, winding_sign: bool) -> wp.Kernel:
         contacts_out: wp.array(dtype=wp.vec2i),
         count_out: wp.array(dtype=wp.int32),
     ):
-        t, k = wp.tid()
-        row = row0 + t
-        prev = row - 1
-        if t == 0:
-            prev = prev_row
-        p = kp_in[row, k]
+        if wp.static(per_frame):
+            t = wp.tid()
+            k_begin = int(0)  # noqa: RUF046 (a dynamic Warp variable)
+            k_end = kp_in.shape[1]
+        else:
+            t, k_begin = wp.tid()
+            k_end = k_begin + 1
+        for k in range(k_begin, k_end):
+            row = row0 + t
+            prev = row - 1
+            if t == 0:
+                prev = prev_row
+            p = kp_in[row, k]
 
-        # nearest object surface within the query distance (culled by each BVH), refined in float64
-        best_d = wp.float64(1.0e30)
-        best_m = int(-1)  # noqa: UP018, RUF046 (a dynamic Warp variable, reassigned in the loop)
-        best_face = int(-1)  # noqa: UP018, RUF046
-        best_pl = wp.vec3d()
-        best_cp = wp.vec3d()
-        for m in range(mesh_ids.shape[0]):
-            pl = wp.transpose(rot_in[row, m]) @ (p - pos_in[row, m])
-            if wp.static(winding_sign):
-                q = wp.mesh_query_point_sign_winding_number(
-                    mesh_ids[m], wp.vec3(pl), query_distance, winding_accuracy, 0.5
-                )
-            else:
-                q = wp.mesh_query_point_no_sign(mesh_ids[m], wp.vec3(pl), query_distance)
-            if q.result:
-                face = face_offset[m] + q.face
-                tri = tris[face]
-                cp, feature = closest_point_triangle_wp(pl, verts[tri[0]], verts[tri[1]], verts[tri[2]])
-                d = wp.length(pl - cp)
+            # nearest object surface within the query distance (culled by each BVH), refined in float64
+            best_d = wp.float64(1.0e30)
+            best_m = int(-1)  # noqa: UP018, RUF046 (a dynamic Warp variable, reassigned in the loop)
+            best_face = int(-1)  # noqa: UP018, RUF046
+            best_pl = wp.vec3d()
+            best_cp = wp.vec3d()
+            for m in range(mesh_ids.shape[0]):
+                pl = wp.transpose(rot_in[row, m]) @ (p - pos_in[row, m])
                 if wp.static(winding_sign):
-                    if q.sign < 0.0:
-                        d = -d
+                    q = wp.mesh_query_point_sign_winding_number(
+                        mesh_ids[m], wp.vec3(pl), query_distance, winding_accuracy, 0.5
+                    )
                 else:
-                    if wp.dot(pl - cp, pseudonormals[face, feature]) < wp.float64(0.0):
-                        d = -d
-                if d < best_d:
-                    best_d = d
-                    best_m = m
-                    best_face = q.face
-                    best_pl = pl
-                    best_cp = cp
+                    q = wp.mesh_query_point_no_sign(mesh_ids[m], wp.vec3(pl), query_distance)
+                if q.result:
+                    face = face_offset[m] + q.face
+                    tri = tris[face]
+                    cp, feature = closest_point_triangle_wp(pl, verts[tri[0]], verts[tri[1]], verts[tri[2]])
+                    d = wp.length(pl - cp)
+                    if wp.static(winding_sign):
+                        if q.sign < 0.0:
+                            d = -d
+                    else:
+                        if wp.dot(pl - cp, pseudonormals[face, feature]) < wp.float64(0.0):
+                            d = -d
+                    if d < best_d:
+                        best_d = d
+                        best_m = m
+                        best_face = q.face
+                        best_pl = pl
+                        best_cp = cp
 
-        if best_m < 0:
-            distance_out[t, k] = wp.inf
-            closest_out[t, k] = wp.vec3()
-            normal_out[t, k] = wp.vec3()
-            object_out[t, k] = -1
-            face_out[t, k] = -1
-            force_out[t, k] = 0.0
-            slip_out[t, k] = 0.0
-            binary_out[t, k] = wp.uint8(0)
-            return
+            if best_m < 0:
+                distance_out[t, k] = wp.inf
+                closest_out[t, k] = wp.vec3()
+                normal_out[t, k] = wp.vec3()
+                object_out[t, k] = -1
+                face_out[t, k] = -1
+                force_out[t, k] = 0.0
+                slip_out[t, k] = 0.0
+                binary_out[t, k] = wp.uint8(0)
+                continue
 
-        # outward object normal at the closest point: along the gap, or the face normal when touching
-        delta = best_pl - best_cp
-        gap = wp.length(delta)
-        n_local = wp.vec3d()
-        if gap > wp.float64(1.0e-12):
-            n_local = delta / gap
-            if best_d < wp.float64(0.0):
-                n_local = -n_local
-        else:
-            n_local = pseudonormals[face_offset[best_m] + best_face, 0]
-        rot = rot_in[row, best_m]
-        pos = pos_in[row, best_m]
-        n_world = rot @ n_local
-        cp_world = rot @ best_cp + pos
-
-        # only the contact-facing side of the hand senses
-        cos_angle = -wp.dot(kpn_in[row, k], n_world)
-        weight = wp.float64(0.0)
-        if cos_angle >= cos_max_angle:
-            if wp.static(angular_weighting):
-                weight = cos_angle
+            # outward object normal at the closest point: along the gap, or the face normal when touching
+            delta = best_pl - best_cp
+            gap = wp.length(delta)
+            n_local = wp.vec3d()
+            if gap > wp.float64(1.0e-12):
+                n_local = delta / gap
+                if best_d < wp.float64(0.0):
+                    n_local = -n_local
             else:
-                weight = wp.float64(1.0)
-        force = kappa * kp_area[k] * barrier_gap_force_wp(best_d, d_hat, d_ext) * weight
+                n_local = pseudonormals[face_offset[best_m] + best_face, 0]
+            rot = rot_in[row, best_m]
+            pos = pos_in[row, best_m]
+            n_world = rot @ n_local
+            cp_world = rot @ best_cp + pos
 
-        # slip: keypoint velocity minus the velocity of the object's material point under it, tangential part
-        cp_prev = rot_in[prev, best_m] @ best_cp + pos_in[prev, best_m]
-        v_rel = ((p - kp_in[prev, k]) - (cp_world - cp_prev)) * inv_dt
-        v_tan = v_rel - n_world * wp.dot(v_rel, n_world)
+            # only the contact-facing side of the hand senses
+            cos_angle = -wp.dot(kpn_in[row, k], n_world)
+            weight = wp.float64(0.0)
+            if cos_angle >= cos_max_angle:
+                if wp.static(angular_weighting):
+                    weight = cos_angle
+                else:
+                    weight = wp.float64(1.0)
+            force = kappa * kp_area[k] * barrier_gap_force_wp(best_d, d_hat, d_ext) * weight
 
-        distance_out[t, k] = wp.float32(best_d)
-        closest_out[t, k] = wp.vec3(cp_world)
-        normal_out[t, k] = wp.vec3(n_world)
-        object_out[t, k] = best_m
-        face_out[t, k] = best_face
-        force_out[t, k] = wp.float32(force)
-        slip_out[t, k] = wp.float32(wp.length(v_tan))
-        if force > binary_threshold:
-            binary_out[t, k] = wp.uint8(1)
-            link = kp_link[k]
-            link_binary_out[t, link] = wp.uint8(1)  # every writer stores 1: a benign race
-            slot = wp.atomic_add(count_out, 0, 1)
-            if slot < contact_capacity:
-                contacts_out[slot] = wp.vec2i(t + frame_offset, k)
-        else:
-            binary_out[t, k] = wp.uint8(0)
-        if force > wp.float64(0.0):
-            wp.atomic_add(link_force_out, t, kp_link[k], wp.float32(force))
+            # slip: keypoint velocity minus the velocity of the object's material point under it, tangential part
+            cp_prev = rot_in[prev, best_m] @ best_cp + pos_in[prev, best_m]
+            v_rel = ((p - kp_in[prev, k]) - (cp_world - cp_prev)) * inv_dt
+            v_tan = v_rel - n_world * wp.dot(v_rel, n_world)
+
+            distance_out[t, k] = wp.float32(best_d)
+            closest_out[t, k] = wp.vec3(cp_world)
+            normal_out[t, k] = wp.vec3(n_world)
+            object_out[t, k] = best_m
+            face_out[t, k] = best_face
+            force_out[t, k] = wp.float32(force)
+            slip_out[t, k] = wp.float32(wp.length(v_tan))
+            if force > binary_threshold:
+                binary_out[t, k] = wp.uint8(1)
+                link = kp_link[k]
+                link_binary_out[t, link] = wp.uint8(1)  # every writer stores 1: a benign race
+                slot = wp.atomic_add(count_out, 0, 1)
+                if slot < contact_capacity:
+                    contacts_out[slot] = wp.vec2i(t + frame_offset, k)
+            else:
+                binary_out[t, k] = wp.uint8(0)
+            if force > wp.float64(0.0):
+                wp.atomic_add(link_force_out, t, kp_link[k], wp.float32(force))
 
     return _contact

@@ -107,3 +107,32 @@ def test_contact_list_overflow_is_flagged(device):
     assert small.contacts_dropped == (2 * K - 50) * 2 + (K - 50 if K > 50 else 0)
     assert len(small.contacts) + small.contacts_dropped == T * K
     np.testing.assert_array_equal(small.binary, ok.binary)  # dense readings are never truncated
+
+
+def test_thread_layouts_agree(torus_mesh):
+    """The CPU's one-thread-per-frame kernel and CUDA's one-thread-per-(frame, keypoint) kernel, both run
+    on the CPU, write identical outputs (the CUDA-vs-CPU parity runs only where a GPU is)."""
+    from fbi_data.contact import ContactEngine
+    from fbi_data.transforms import quat_to_matrix
+
+    rng = np.random.default_rng(8)
+    T, K = 6, 150
+    poses = np.stack([random_pose(rng) for _ in range(T)])[:, None]
+    local = np.stack([_points_around(torus_mesh, K, rng, reach=0.0018) for _ in range(T)])
+    kp = np.stack([transform_points(poses[t, 0], local[t]) for t in range(T)])
+    normals = rng.normal(size=(T, K, 3))
+    normals /= np.linalg.norm(normals, axis=2, keepdims=True)
+    meshes = ContactMeshes.build([(torus_mesh.vertices, torus_mesh.faces)], device="cpu")
+    link = rng.integers(0, 4, size=K)
+    out = {}
+    for per_frame in (True, False):
+        engine = ContactEngine(meshes, ContactConfig(), K, link, 4, np.full(K, 1e-5), T, "cpu", per_frame=per_frame)
+        engine.stage(kp, normals, quat_to_matrix(poses[..., 3:7]), np.ascontiguousarray(poses[..., :3]), 1, 0, T)
+        engine.launch(T, 0.04, 0)
+        contacts, dropped = engine.fetch(T, None, 0)
+        out[per_frame] = {name: staged.np.copy() for name, staged in engine.outputs.items()}
+        out[per_frame]["contacts"] = contacts[np.lexsort((contacts[:, 1], contacts[:, 0]))]
+        assert dropped == 0
+    assert (out[True]["object_id"] >= 0).mean() > 0.3 and len(out[True]["contacts"]) > 0
+    for name, value in out[True].items():
+        np.testing.assert_array_equal(out[False][name], value, err_msg=name)
