@@ -75,6 +75,11 @@ class Scene:
 def build_scene(hand: HandModel, obj: ObjectAsset | None, config: SceneConfig | None = None) -> Scene:
     """Hand (as its MJCF places it) + free object + optional table, compiled."""
     config = config or SceneConfig()
+    if not hasattr(hand, "spec"):
+        raise ValueError(
+            f"hand {hand.name!r} has no MuJoCo model (MANO is a skinned mesh, not an MJCF): simulate with an "
+            "MJCF hand (shadow, allegro); MANO trajectories come from files and replay with --hand mano"
+        )
     spec = hand.spec()
     spec.option.timestep = config.timestep
     world = spec.worldbody

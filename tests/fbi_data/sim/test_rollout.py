@@ -69,3 +69,10 @@ def test_config_errors_name_the_field():
         RolloutConfig(episodes=0)
     with pytest.raises(ValueError, match="control_hz"):
         RolloutConfig(control_hz=33.0)
+
+
+def test_rollout_of_a_hand_without_mjcf_is_refused(tmp_path):
+    out = tmp_path / "mano.h5"
+    with pytest.raises(ValueError, match="'mano' has no MuJoCo model"):
+        rollout(RolloutConfig(hand="mano", episodes=1, steps=5), out, progress=False)
+    assert not out.exists()
