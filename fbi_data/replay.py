@@ -16,6 +16,8 @@ and the store is written episode by episode (``fbi_data.dataset``).
 from __future__ import annotations
 
 import multiprocessing as mp
+import pickle
+import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -382,9 +384,12 @@ def _actions(ep: Episode) -> np.ndarray:
 _WORKER: EpisodeReplayer | None = None
 
 
-def _worker_init(p: ReplayPlan) -> None:
+def _worker_init(plan_file: str) -> None:
     global _WORKER
     import warp as wp
+
+    with open(plan_file, "rb") as f:
+        p: ReplayPlan = pickle.load(f)
 
     torch.set_num_threads(1)  # one process per core
     wp.config.quiet = True  # one line per kernel module and worker is noise under a progress bar
@@ -478,22 +483,28 @@ def replay(cfg: ReplayConfig) -> ReplaySummary:
                 torch.set_num_threads(threads)
         else:
             ctx = mp.get_context("spawn")  # Warp and torch are not fork-safe
-            # an executor, not a Pool: a worker that dies (killed, out of memory) breaks it and raises
-            # here, where a Pool would wait for its lost episode forever
-            pool = ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_worker_init, initargs=(p,))
-            try:
-                for _, name, arrays in pool.map(_worker_replay, todo):
-                    consume(name, arrays)
-            except BrokenProcessPool:
-                # the surviving workers would keep the executor (and this process) waiting on them
-                for child in mp.active_children():
-                    child.terminate()
-                raise ReplayError(
-                    f"{cfg.out}: a replay worker process died (killed or out of memory) after {frames} frames; "
-                    "the complete episodes are kept: rerun with --resume (or fewer --workers)") from None
-            finally:
-                # also on any other error (a bad episode, Ctrl-C): no queued episode starts
-                pool.shutdown(cancel_futures=True)
+            with tempfile.TemporaryDirectory(prefix="fbi-replay-") as tmp:
+                # the plan (meshes, layouts: ~10 MB pickled) goes by file: passed inline, each worker's
+                # start would block this process until that worker had imported torch and Warp, so the
+                # workers would start one after another
+                plan_file = Path(tmp) / "plan.pickle"
+                plan_file.write_bytes(pickle.dumps(p, protocol=pickle.HIGHEST_PROTOCOL))
+                # an executor, not a Pool: a worker that dies (killed, out of memory) breaks it and raises
+                # here, where a Pool would wait for its lost episode forever
+                pool = ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_worker_init, initargs=(str(plan_file),))
+                try:
+                    for _, name, arrays in pool.map(_worker_replay, todo):
+                        consume(name, arrays)
+                except BrokenProcessPool:
+                    # the surviving workers would keep the executor (and this process) waiting on them
+                    for child in mp.active_children():
+                        child.terminate()
+                    raise ReplayError(
+                        f"{cfg.out}: a replay worker process died (killed or out of memory) after {frames} frames; "
+                        "the complete episodes are kept: rerun with --resume (or fewer --workers)") from None
+                finally:
+                    # also on any other error (a bad episode, Ctrl-C): no queued episode starts
+                    pool.shutdown(cancel_futures=True)
         writer.finalize()
     finally:
         bar.close()
