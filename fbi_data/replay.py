@@ -450,6 +450,8 @@ def replay(cfg: ReplayConfig) -> ReplaySummary:
     if done and list(writer.episode_names) != p.episode_names[:done]:
         raise ReplayError(f"{cfg.out}: its episodes do not match the first {done} of {cfg.traj}; use --overwrite")
     todo = list(enumerate(p.episode_names))[done:]
+    with TrajectoryReader(cfg.traj) as r:
+        writer.reserve(sum(r.raw_group(name)["hand_qpos"].shape[0] for _, name in todo), len(todo))
     groups = [_link_group(n) for n in p.layout.link_names]
     group_names = list(dict.fromkeys(groups))
     contact_frames = {g: 0 for g in group_names}

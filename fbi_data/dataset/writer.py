@@ -104,6 +104,7 @@ class DatasetWriter:
         self.arrays: dict[str, zarr.Array] = {}
         self.episode_names: list[str] = []
         self.num_frames = 0
+        self._reserved = (0, 0)
         self.root.attrs.update({**attrs, "episode_names": [], "complete": False})
 
     def _open_for_resume(self, attrs: dict) -> None:
@@ -142,6 +143,7 @@ class DatasetWriter:
             )
         self.episode_names = names[:count]
         self.num_frames = int(ends[count - 1]) if count else 0
+        self._reserved = (0, 0)
         # Drop the interrupted episode: garbage frames and any uncommitted end. With no
         # committed episode the arrays (perhaps only some keys) are made again by the next write.
         if count == 0:
@@ -186,10 +188,12 @@ class DatasetWriter:
                 )
         start, stop = self.num_frames, self.num_frames + num
         for key, arr in self.arrays.items():
-            arr.resize((stop,) + arr.shape[1:])
+            if arr.shape[0] < stop:
+                arr.resize((max(stop, self._reserved[0]),) + arr.shape[1:])
             arr[start:stop] = arrays[key].astype(arr.dtype, copy=False)
         self.root.attrs["episode_names"] = self.episode_names + [name]
-        self.ends.resize((self.num_episodes + 1,))
+        if self.ends.shape[0] <= self.num_episodes:
+            self.ends.resize((max(self.num_episodes + 1, self._reserved[1]),))
         self.ends[self.num_episodes] = stop  # commit point
         self.episode_names.append(name)
         self.num_frames = stop
@@ -211,8 +215,20 @@ class DatasetWriter:
                     f"{self.path}: episode {name!r}: data/{key} is {value.dtype}, the store has {arr.dtype}"
                 )
 
+    def reserve(self, frames: int, episodes: int) -> None:
+        """Size the arrays for ``frames`` more frames in ``episodes`` more episodes at their next growth,
+        instead of one resize per array and episode (a metadata write each). The commit protocol is
+        unchanged: until :meth:`finalize` trims them, frames past ``episode_ends[-1]`` and ends past
+        the committed ones are the fill value, which readers skip."""
+        self._reserved = (self.num_frames + int(frames), self.num_episodes + int(episodes))
+
     def finalize(self) -> None:
-        """Mark the store complete."""
+        """Trim what :meth:`reserve` left unused, then mark the store complete."""
+        for arr in self.arrays.values():
+            if arr.shape[0] != self.num_frames:
+                arr.resize((self.num_frames,) + arr.shape[1:])
+        if self.ends.shape[0] != self.num_episodes:
+            self.ends.resize((self.num_episodes,))
         self.root.attrs["complete"] = True
 
     def __enter__(self) -> "DatasetWriter":

@@ -239,3 +239,28 @@ def test_writer_memory_does_not_grow_with_episodes(tmp_path):
     tracemalloc.stop()
     assert peaks[-1] < 1.5 * peaks[2] + 1e6
     assert max(peaks) < 3 * episode["point_cloud"].nbytes  # about one episode, never the 30 written
+
+
+def test_reserved_store_reads_committed_episodes_then_trims(tmp_path):
+    """reserve() sizes the arrays once; a store cut off before finalize shows only committed episodes,
+    resumes like any other, and finalize trims the unused reservation."""
+    path = tmp_path / "ds.zarr"
+    writer = DatasetWriter(path, ATTRS)
+    writer.reserve(sum(LENGTHS) + 55, len(LENGTHS) + 2)  # more than will come
+    for i in range(2):
+        writer.write_episode(f"ep{i}", make_episode(i, LENGTHS[i]))
+    root = zarr.open_group(str(path), mode="r")
+    assert root["data/point_cloud"].shape[0] == sum(LENGTHS) + 55  # one resize, not one per episode
+    reader = open_dataset(path)  # "killed" here
+    assert reader.episode_names == ["ep0", "ep1"] and reader.num_frames == 200 and not reader.complete
+    _resume_and_finish(path)
+    assert_store_equals(path)
+    assert zarr.open_group(str(path), mode="r")["meta/episode_ends"].shape == (3,)
+
+    whole = tmp_path / "whole.zarr"
+    with DatasetWriter(whole, ATTRS) as w:
+        w.reserve(sum(LENGTHS), len(LENGTHS))
+        for i, length in enumerate(LENGTHS):
+            w.write_episode(f"ep{i}", make_episode(i, length))
+    assert_store_equals(whole)
+    assert zarr.open_group(str(whole), mode="r")["data/state"].shape == (sum(LENGTHS), 4)
