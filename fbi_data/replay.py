@@ -234,11 +234,13 @@ def _load_layout(name: str | None, hand: HandModel, fld: str) -> Layout:
 @dataclass
 class _SceneStructures:
     """Per-object Warp structures of a replayer: contact meshes (object, table), the link-contact
-    vertex test's samples of them, and the camera scene (object, hand links, table)."""
+    vertex test's samples of them, the camera scene (object, hand links, table), and the contact
+    parameters for this object (the winding-number sign when its mesh is not closed)."""
 
     contact_meshes: ContactMeshes
     samples: ObjectSamples | None  # None when the hand has no collision geometry (MANO)
     scene: SceneMeshes
+    contact: ContactConfig
 
 
 class EpisodeReplayer:
@@ -294,7 +296,10 @@ class EpisodeReplayer:
                 segments.append(SEGMENT_STATIC)
             meshes = ContactMeshes.build(contact_objects, device=device)
             samples = None if self.spheres is None else ObjectSamples.build(meshes, p.cfg.link_contact.edge_spacing)
-            self._structures[key] = _SceneStructures(meshes, samples, SceneMeshes.build(bodies, segments, device=device))
+            # the pseudonormal inside test needs a closed surface; the winding number tolerates small holes
+            contact = p.cfg.contact if obj.closed else replace(p.cfg.contact, sign_method="winding")
+            self._structures[key] = _SceneStructures(meshes, samples, SceneMeshes.build(bodies, segments, device=device),
+                                                     contact)
         return self._structures[key]
 
     def _keypoints(self, link_world, layout: Layout, kp: tuple, ep: Episode) -> tuple[np.ndarray, np.ndarray]:
@@ -324,7 +329,7 @@ class EpisodeReplayer:
         obj_poses = np.concatenate(poses, axis=1)
         dt = 1.0 / p.control_hz
         layout = p.layout
-        res = compute(kp_world, kp_normal, obj_poses, meshes, cfg.contact, kp_link=layout.kp_link,
+        res = compute(kp_world, kp_normal, obj_poses, meshes, structures.contact, kp_link=layout.kp_link,
                       num_links=len(layout.link_names), kp_area=layout.kp_area, dt=dt, device=cfg.device)
         if res.overflow:
             raise RuntimeError(f"episode '{ep.name}': contact buffer overflow ({res.contacts_dropped} contacts dropped)")
@@ -342,7 +347,7 @@ class EpisodeReplayer:
         if p.sensor_layout is not None:
             s_world, s_normal = self._keypoints(link_world, p.sensor_layout, self.sensor_kp, ep)
             s = p.sensor_layout
-            sres = compute(s_world, s_normal, obj_poses, meshes, cfg.contact, kp_link=s.kp_link,
+            sres = compute(s_world, s_normal, obj_poses, meshes, structures.contact, kp_link=s.kp_link,
                            num_links=len(s.link_names), kp_area=s.kp_area, dt=dt, device=cfg.device)
             out["sensor"] = _sensor_per_frame(sres.force, p.control_hz, replace(cfg.sensor, seed=cfg.sensor.seed + index))
 

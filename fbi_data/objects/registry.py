@@ -31,8 +31,10 @@ class ObjectError(ValueError):
 class ObjectAsset:
     """A manipulable object.
 
-    mesh: watertight surface in the object frame, m.
+    mesh: surface in the object frame, m; watertight unless ``closed`` is False.
     convex_parts: convex pieces covering ``mesh`` for MuJoCo collision.
+    closed: False for a nearly closed mesh (a few open or non-manifold edges that trimesh could not
+        repair, e.g. envpool's bowl): contact then takes inside/outside from the winding number.
     """
 
     name: str
@@ -40,6 +42,7 @@ class ObjectAsset:
     convex_parts: list[trimesh.Trimesh]
     source: str
     parts_from_cache: bool = False
+    closed: bool = True
 
     @property
     def extent(self) -> float:
@@ -157,8 +160,20 @@ def _parse_spec(spec: str) -> tuple[str, dict[str, float]] | None:
     return m.group("name"), params
 
 
+#: Largest fraction of a mesh's edges that may be open or non-manifold after repair: a nearly
+#: closed mesh (small holes, faces touching along an edge) still has a robust winding number.
+MAX_OPEN_EDGE_FRACTION = 0.02
+
+
+def _open_edge_fraction(mesh: trimesh.Trimesh) -> float:
+    """Fraction of unique edges not shared by exactly two faces."""
+    _, counts = np.unique(mesh.edges_sorted, axis=0, return_counts=True)
+    return float(np.mean(counts != 2))
+
+
 def check_mesh(mesh: trimesh.Trimesh, name: str) -> trimesh.Trimesh:
-    """Repair what trimesh can (merge vertices, fix normals, fill holes); refuse the rest."""
+    """Repair what trimesh can (merge vertices, fix normals, fill holes); accept a nearly closed
+    mesh (``mesh.is_watertight`` stays False: see :class:`ObjectAsset`); refuse the rest."""
     if len(mesh.faces) == 0:
         raise ObjectError(f"object {name!r}: mesh has no faces")
     if not mesh.is_watertight:
@@ -169,10 +184,14 @@ def check_mesh(mesh: trimesh.Trimesh, name: str) -> trimesh.Trimesh:
         trimesh.repair.fill_holes(mesh)
         trimesh.repair.fix_normals(mesh)
         if not mesh.is_watertight:
-            raise ObjectError(
-                f"object {name!r}: mesh is not watertight and trimesh cannot repair it; "
-                "signed distance needs a closed surface"
-            )
+            open_fraction = _open_edge_fraction(mesh)
+            if not mesh.is_winding_consistent or open_fraction > MAX_OPEN_EDGE_FRACTION:
+                raise ObjectError(
+                    f"object {name!r}: mesh is not watertight and trimesh cannot repair it "
+                    f"({open_fraction:.1%} of its edges are open or non-manifold, at most "
+                    f"{MAX_OPEN_EDGE_FRACTION:.0%} allowed, winding consistent: {mesh.is_winding_consistent}); "
+                    "signed distance needs a (nearly) closed surface"
+                )
     if mesh.volume < 0:
         mesh.invert()
     extent = float(np.max(mesh.extents))
@@ -220,7 +239,8 @@ def get_object(spec: str, scale: float = 1.0, base_dir: str | Path | None = None
     mesh = check_mesh(mesh, spec)
     if parts is None:
         parts, from_cache = convex_decomposition(mesh)
-    return ObjectAsset(name=spec, mesh=mesh, convex_parts=parts, source=source, parts_from_cache=from_cache)
+    return ObjectAsset(name=spec, mesh=mesh, convex_parts=parts, source=source, parts_from_cache=from_cache,
+                       closed=bool(mesh.is_watertight))
 
 
 def object_known(spec: str, base_dir: str | Path | None = None) -> bool:

@@ -136,3 +136,24 @@ def test_thread_layouts_agree(torus_mesh):
     assert (out[True]["object_id"] >= 0).mean() > 0.3 and len(out[True]["contacts"]) > 0
     for name, value in out[True].items():
         np.testing.assert_array_equal(out[False][name], value, err_msg=name)
+
+
+def test_winding_sign_on_a_nearly_closed_mesh():
+    """A sphere with a hole (as envpool's bowl or phone meshes have, see ObjectAsset.closed): the
+    winding-number sign, which replay uses for such objects, still tells inside from outside."""
+    ball = trimesh.creation.icosphere(subdivisions=4, radius=0.02)
+    fan = np.flatnonzero(np.any(ball.faces == 0, axis=1))  # the triangles around vertex 0 go
+    ball.update_faces(np.setdiff1d(np.arange(len(ball.faces)), fan))
+    ball.remove_unreferenced_vertices()
+    assert not ball.is_watertight
+    rng = np.random.default_rng(9)
+    dirs = rng.normal(size=(400, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    depth = rng.choice([-0.001, 0.001], size=400)  # 1 mm inside or outside
+    kp = (dirs * (0.02 + depth)[:, None])[None]
+    meshes = ContactMeshes.build([(ball.vertices, ball.faces)], device="cpu")
+    res = compute(kp, -dirs[None], np.array([[[0, 0, 0, 1, 0, 0, 0.0]]]), meshes,
+                  cfg=ContactConfig(sign_method="winding"), dt=0.04)
+    hit = res.object_id[0] >= 0
+    assert hit.mean() > 0.95
+    np.testing.assert_array_equal(res.distance[0][hit] < 0, depth[hit] < 0)

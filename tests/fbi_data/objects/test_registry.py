@@ -7,6 +7,7 @@ import trimesh
 from fbi_data.hands import get_hand
 from fbi_data.objects import PROCEDURAL_OBJECTS, ObjectError, get_object, list_objects, procedural_object
 from fbi_data.objects.decompose import convex_decomposition
+from fbi_data.objects.registry import check_mesh
 from fbi_data.sim.scene import build_scene
 
 
@@ -45,6 +46,20 @@ def test_envpool_objects_load_with_their_convex_parts():
     assert 0.05 < duck.extent < 0.15
 
 
+def test_every_registry_object_loads():
+    """Every name list_objects() offers gives a usable object; envpool's nearly closed meshes (bowl,
+    camera, ...: a few holes or non-manifold edges trimesh cannot repair) load with closed=False."""
+    names = list_objects()
+    if "bowl" not in names:
+        pytest.skip("envpool-assets-mujoco-large is not installed")
+    for name in names:
+        obj = get_object(name)
+        assert obj.closed == obj.mesh.is_watertight, name
+        assert obj.mesh.volume > 0 and obj.convex_parts, name
+    bowl = get_object("bowl")
+    assert not bowl.closed and bowl.mesh.is_winding_consistent
+
+
 def test_mesh_file_path_relative_to_base_dir(tmp_path):
     trimesh.creation.icosphere(radius=0.02).export(tmp_path / "ball.stl")
     obj = get_object("ball.stl", base_dir=tmp_path)
@@ -66,6 +81,19 @@ def test_open_mesh_is_repaired_or_refused(tmp_path):
     plane.export(tmp_path / "sheet.stl")
     with pytest.raises(ObjectError, match="watertight"):
         get_object(str(tmp_path / "sheet.stl"))
+    # a sphere with a hole trimesh cannot fill (a 5-triangle fan gone, 0.4 % of its edges open): accepted, not closed
+    ball = trimesh.creation.icosphere(subdivisions=4, radius=0.02)
+    fan = np.flatnonzero(np.any(ball.faces == 0, axis=1))
+    ball.update_faces(np.setdiff1d(np.arange(len(ball.faces)), fan))
+    ball.remove_unreferenced_vertices()
+    kept = check_mesh(ball, "holed_ball")  # (get_object would also run coacd on it: minutes)
+    assert not kept.is_watertight and kept.volume == pytest.approx(4 / 3 * np.pi * 0.02**3, rel=0.02)
+    # a tube without its caps (a third of its edges open) is refused
+    cyl = trimesh.creation.cylinder(radius=0.02, height=0.05, sections=32)
+    tube = trimesh.Trimesh(cyl.vertices, cyl.faces[np.abs(cyl.face_normals[:, 2]) < 0.5])
+    tube.export(tmp_path / "tube.stl")
+    with pytest.raises(ObjectError, match="open or non-manifold"):
+        get_object(str(tmp_path / "tube.stl"))
 
 
 def test_unknown_object_error_lists_names():
