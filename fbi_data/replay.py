@@ -73,6 +73,11 @@ class ReplayConfig:
     cameras: depth cameras (default: one Azure-Kinect-like camera looking at the palm).
     device: Warp/torch device for FK, contact and ray casts (``cpu`` or ``cuda``).
     workers: episodes replayed in parallel processes (the store is the same as with one).
+    contact_geometry: the object surface contact is measured against. ``"collision"`` (default): its
+        convex collision parts, the surface MuJoCo simulated (envpool's shipped parts enclose their
+        visual meshes by a median 0.4 to 3 mm, so on the visual mesh the hand would hover out of
+        reach of the barrier while the physics has it pressing). ``"visual"``: the visual mesh (the
+        camera always sees the visual mesh).
     """
 
     traj: Path
@@ -91,9 +96,12 @@ class ReplayConfig:
     overwrite: bool = False
     zarr_format: int = 2
     progress: bool = True
+    contact_geometry: str = "collision"
 
     def __post_init__(self):
         self.traj, self.out = Path(self.traj), Path(self.out)
+        if self.contact_geometry not in ("collision", "visual"):
+            raise ValueError(f"ReplayConfig.contact_geometry must be 'collision' or 'visual', got {self.contact_geometry!r}")
         if self.workers < 1:
             raise ValueError(f"ReplayConfig.workers must be >= 1, got {self.workers}")
         if self.zarr_format not in (2, 3):
@@ -132,6 +140,7 @@ class ReplayPlan:
             "keypoint_link": [int(i) for i in self.sparse.kp_to_link],
             "segment_names": ["object"] + list(self.link_names),
             "contact": asdict(c.contact),
+            "contact_geometry": c.contact_geometry,
             "link_contact": asdict(c.link_contact),
             "sensor_model": asdict(c.sensor),
             "cameras": [cam.to_dict() for cam in c.cameras],
@@ -241,6 +250,7 @@ class _SceneStructures:
     samples: ObjectSamples | None  # None when the hand has no collision geometry (MANO)
     scene: SceneMeshes
     contact: ContactConfig
+    object_surfaces: int  # contact meshes of the object (its convex parts, or 1), before the table
 
 
 class EpisodeReplayer:
@@ -287,7 +297,8 @@ class EpisodeReplayer:
         if key not in self._structures:
             p, device = self.p, self.p.cfg.device
             obj = self._object(ep)
-            contact_objects = [(obj.mesh.vertices, obj.mesh.faces)]
+            surfaces = obj.convex_parts if p.cfg.contact_geometry == "collision" else [obj.mesh]
+            contact_objects = [(s.vertices, s.faces) for s in surfaces]
             bodies = [(obj.mesh.vertices, obj.mesh.faces), *self._links]
             segments = [SEGMENT_OBJECT, *range(1, len(self._links) + 1)]
             if p.table_height is not None:
@@ -296,10 +307,12 @@ class EpisodeReplayer:
                 segments.append(SEGMENT_STATIC)
             meshes = ContactMeshes.build(contact_objects, device=device)
             samples = None if self.spheres is None else ObjectSamples.build(meshes, p.cfg.link_contact.edge_spacing)
-            # the pseudonormal inside test needs a closed surface; the winding number tolerates small holes
-            contact = p.cfg.contact if obj.closed else replace(p.cfg.contact, sign_method="winding")
+            # the pseudonormal inside test needs a closed surface (convex parts are); the winding number
+            # tolerates the small holes of a nearly closed visual mesh
+            closed = p.cfg.contact_geometry == "collision" or obj.closed
+            contact = p.cfg.contact if closed else replace(p.cfg.contact, sign_method="winding")
             self._structures[key] = _SceneStructures(meshes, samples, SceneMeshes.build(bodies, segments, device=device),
-                                                     contact)
+                                                     contact, len(surfaces))
         return self._structures[key]
 
     def _keypoints(self, link_world, layout: Layout, kp: tuple, ep: Episode) -> tuple[np.ndarray, np.ndarray]:
@@ -322,7 +335,7 @@ class EpisodeReplayer:
         # 3. contact on the object (and the table when the scene has one)
         structures = self._scene_structures(ep)
         meshes = structures.contact_meshes
-        poses = [ep.object_pose[:, None]]  # (T, 1, 7) per body
+        poses = [np.repeat(ep.object_pose[:, None], structures.object_surfaces, axis=1)]  # (T, n, 7)
         if p.table_height is not None:
             table_pose = np.array([0.0, 0.0, p.table_height - TABLE_HALF_THICKNESS, 1.0, 0.0, 0.0, 0.0])
             poses.append(np.broadcast_to(table_pose, (T, 1, 7)))

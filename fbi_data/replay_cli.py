@@ -51,6 +51,9 @@ def register(sub) -> None:
     mode.add_argument("--resume", action="store_true", help="continue an interrupted replay into the same store")
     mode.add_argument("--overwrite", action="store_true", help="delete an existing store and start again")
     p.add_argument("--zarr-format", type=int, choices=(2, 3), default=2, help="Zarr format (default 2: zarr 2.x readers)")
+    p.add_argument("--contact-geometry", choices=("collision", "visual"), default="collision",
+                   help="object surface for contact: its convex collision parts, as MuJoCo simulated them "
+                        "(default), or the visual mesh")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run_replay)
 
@@ -97,6 +100,7 @@ def run_replay(args) -> int:
             overwrite=args.overwrite,
             zarr_format=args.zarr_format,
             progress=not args.quiet,
+            contact_geometry=args.contact_geometry,
         )
         summary = replay(cfg)
     except ReplayError as exc:

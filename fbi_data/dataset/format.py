@@ -24,6 +24,7 @@ PROVENANCE_KEYS = (
     "link_names",
     "keypoint_link",
     "contact",
+    "contact_geometry",
     "cameras",
     "num_points",
     "control_hz",

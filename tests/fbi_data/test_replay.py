@@ -265,3 +265,24 @@ def test_inspect_prints_summary_and_draws_a_frame(reference_store, tmp_path, cap
     out = capsys.readouterr().out
     assert "complete" in out and "episodes: 3" in out and "tactile" in out
     assert png.stat().st_size > 20_000
+
+
+def test_contact_on_the_simulated_collision_parts(tmp_path):
+    """envpool's bowl: MuJoCo simulates its convex parts, which enclose the visual mesh by millimetres.
+    Contact on the parts (the default) finds the touches MuJoCo made; on the visual mesh the hand
+    hovers out of the barrier's reach. The geometry is recorded in the store's provenance."""
+    from fbi_data.objects import list_objects
+
+    if "bowl" not in list_objects():
+        pytest.skip("envpool-assets-mujoco-large is not installed")
+    traj = tmp_path / "bowl.h5"
+    summary = rollout(RolloutConfig(object="bowl", episodes=1, steps=30, seed=1), traj, progress=False)
+    assert summary["contact_fraction"] > 0.9  # MuJoCo: hand and bowl touch in (almost) every frame
+    rates = {}
+    for geometry in ("collision", "visual"):
+        out = tmp_path / f"{geometry}.zarr"
+        assert cli_main(_replay_args(traj, out, "--contact-geometry", geometry)) == 0
+        ds = open_dataset(out)
+        assert ds.attrs["contact_geometry"] == geometry
+        rates[geometry] = float(ds.get("tactile").any(axis=1).mean())
+    assert rates["collision"] > 0.2 and rates["collision"] > 3 * rates["visual"], rates
