@@ -131,8 +131,10 @@ def _agreement(traj: Path) -> tuple[float, float]:
             ep = r.load_episode(name)
             o = rep._object(ep)
             links = rep.kin.link_poses(ep.hand_qpos).numpy()[:, rep._sparse_cols]
-            meshes = ContactMeshes.build([(o.mesh.vertices, o.mesh.faces)])
-            ours = link_contact(links, rep.spheres, ep.object_pose[:, None], meshes)[1].astype(bool)
+            # as replay measures contact by default: on the convex collision parts MuJoCo simulated
+            meshes = ContactMeshes.build([(part.vertices, part.faces) for part in o.convex_parts])
+            poses = np.repeat(ep.object_pose[:, None], len(o.convex_parts), axis=1)
+            ours = link_contact(links, rep.spheres, poses, meshes)[1].astype(bool)
             for t in range(ep.num_frames):
                 d.qpos[:] = ep.qpos[t]
                 mujoco.mj_forward(m, d)
@@ -151,8 +153,22 @@ def _agreement(traj: Path) -> tuple[float, float]:
 @pytest.mark.parametrize("example", ["shadow_cube.h5", "shadow_torus.h5"])
 def test_link_contact_agrees_with_mujoco_on_the_example_rollouts(example):
     """Every frame of the example rollouts, default config. Measured: cube (600 frames) precision
-    0.987, recall 0.996; torus (400 frames) precision 0.966, recall 1.000."""
+    0.987, recall 0.996; torus (400 frames, its 10 coacd parts) precision 0.972, recall 1.000."""
     precision, recall = _agreement(EXAMPLES / example)
+    assert precision >= 0.95 and recall >= 0.95, (precision, recall)
+
+
+def test_link_contact_agrees_with_mujoco_on_an_envpool_object(tmp_path):
+    """The duck, whose shipped convex parts enclose its visual mesh by a median 1.5 mm. Measured
+    (3 x 60 frames): on the parts precision 0.967, recall 0.991; on the visual mesh recall 0.002."""
+    from fbi_data.objects import list_objects
+    from fbi_data.sim.rollout import RolloutConfig, rollout
+
+    if "duck" not in list_objects():
+        pytest.skip("envpool-assets-mujoco-large is not installed")
+    traj = tmp_path / "duck.h5"
+    rollout(RolloutConfig(object="duck", episodes=3, steps=60, seed=2), traj, progress=False)
+    precision, recall = _agreement(traj)
     assert precision >= 0.95 and recall >= 0.95, (precision, recall)
 
 
