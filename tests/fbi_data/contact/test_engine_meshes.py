@@ -110,9 +110,13 @@ def test_contact_list_overflow_is_flagged(device):
 
 
 def test_thread_layouts_agree(torus_mesh):
-    """The CPU's one-thread-per-frame kernel and CUDA's one-thread-per-(frame, keypoint) kernel, both run
-    on the CPU, write identical outputs (the CUDA-vs-CPU parity runs only where a GPU is)."""
+    """The CPU's one-thread-per-frame kernel reading frames in place, and CUDA's one-thread-per-(frame,
+    keypoint) kernel in place and from staged batches, all run on the CPU, write identical outputs
+    (the CUDA-vs-CPU parity runs only where a GPU is)."""
+    import warp as wp
+
     from fbi_data.contact import ContactEngine
+    from fbi_data.contact.engine import _Staged
     from fbi_data.transforms import quat_to_matrix
 
     rng = np.random.default_rng(8)
@@ -125,17 +129,23 @@ def test_thread_layouts_agree(torus_mesh):
     meshes = ContactMeshes.build([(torus_mesh.vertices, torus_mesh.faces)], device="cpu")
     link = rng.integers(0, 4, size=K)
     out = {}
-    for per_frame in (True, False):
+    # (CPU layout, in place), (CUDA layout, in place), (CUDA layout, staged as on CUDA: row 0 the previous frame)
+    for variant, per_frame, staged in (("cpu", True, False), ("cuda-layout", False, False), ("cuda-staged", False, True)):
         engine = ContactEngine(meshes, ContactConfig(), K, link, 4, np.full(K, 1e-5), T, "cpu", per_frame=per_frame)
+        if staged:
+            engine._staged_inputs = tuple(_Staged((T + 1, n), dtype, engine.device) for n, dtype in
+                                          ((K, wp.vec3d), (K, wp.vec3d), (1, wp.mat33d), (1, wp.vec3d)))
         engine.stage(kp, normals, quat_to_matrix(poses[..., 3:7]), np.ascontiguousarray(poses[..., :3]), 1, 0, T)
         engine.launch(T, 0.04, 0)
         contacts, dropped = engine.fetch(T, None, 0)
-        out[per_frame] = {name: staged.np.copy() for name, staged in engine.outputs.items()}
-        out[per_frame]["contacts"] = contacts[np.lexsort((contacts[:, 1], contacts[:, 0]))]
+        out[variant] = {name: buf.np.copy() for name, buf in engine.outputs.items()}
+        out[variant]["contacts"] = contacts[np.lexsort((contacts[:, 1], contacts[:, 0]))]
         assert dropped == 0
-    assert (out[True]["object_id"] >= 0).mean() > 0.3 and len(out[True]["contacts"]) > 0
-    for name, value in out[True].items():
-        np.testing.assert_array_equal(out[False][name], value, err_msg=name)
+    assert (out["cpu"]["object_id"] >= 0).mean() > 0.3 and len(out["cpu"]["contacts"]) > 0
+    assert np.any(out["cpu"]["slip_speed"] > 0)  # the previous-frame rows are read
+    for variant in ("cuda-layout", "cuda-staged"):
+        for name, value in out["cpu"].items():
+            np.testing.assert_array_equal(out[variant][name], value, err_msg=f"{variant}: {name}")
 
 
 def test_winding_sign_on_a_nearly_closed_mesh():
