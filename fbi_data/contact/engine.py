@@ -264,7 +264,7 @@ def compute(
     )
     T, K, _ = kp_world.shape
     rot_all = quat_to_matrix(obj_poses[..., 3:7])
-    pos_all = obj_poses[..., :3]
+    pos_all = np.ascontiguousarray(obj_poses[..., :3])  # contiguous once: the CPU stage reads it in place
     B = min(cfg.batch_frames, T)
     engine = ContactEngine(meshes, cfg, K, kp_link, num_links, kp_area, B, device or meshes.device)
 

@@ -113,11 +113,11 @@ def contact_kernel(angular_weighting: bool, winding_sign: bool, per_frame: bool)
         else:
             t, k_begin = wp.tid()
             k_end = k_begin + 1
+        row = row0 + t
+        prev = row - 1
+        if t == 0:
+            prev = prev_row
         for k in range(k_begin, k_end):
-            row = row0 + t
-            prev = row - 1
-            if t == 0:
-                prev = prev_row
             p = kp_in[row, k]
 
             # nearest object surface within the query distance (culled by each BVH), refined in float64

@@ -70,6 +70,7 @@ class DatasetWriter:
         self.path = Path(path)
         self.zarr_format = int(zarr_format)
         self.chunk_frames = int(chunk_frames)
+        self._reserved = (0, 0)  # (frames, episodes) the arrays grow to at once: see reserve()
         compressor(self.zarr_format)  # validates zarr_format
         if resume and overwrite:
             raise DatasetError(f"{self.path}: give resume or overwrite, not both")
@@ -104,7 +105,6 @@ class DatasetWriter:
         self.arrays: dict[str, zarr.Array] = {}
         self.episode_names: list[str] = []
         self.num_frames = 0
-        self._reserved = (0, 0)
         self.root.attrs.update({**attrs, "episode_names": [], "complete": False})
 
     def _open_for_resume(self, attrs: dict) -> None:
@@ -143,7 +143,6 @@ class DatasetWriter:
             )
         self.episode_names = names[:count]
         self.num_frames = int(ends[count - 1]) if count else 0
-        self._reserved = (0, 0)
         # Drop the interrupted episode: garbage frames and any uncommitted end. With no
         # committed episode the arrays (perhaps only some keys) are made again by the next write.
         if count == 0:
