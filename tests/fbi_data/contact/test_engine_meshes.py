@@ -61,16 +61,21 @@ def test_squared_distance_and_sign_match_ipctk_and_trimesh(name, sign_method, de
     np.testing.assert_array_equal((d < 0)[clear], inside[clear])
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_matches_cpu_reference(device, torus_mesh):
-    """Parity: every device reproduces the float64 numpy/trimesh reference, so CPU and CUDA agree with each other."""
-    rng = np.random.default_rng(6)
-    T, K = 3, 200
+def _posed_frames(mesh: trimesh.Trimesh, T: int, K: int, rng: np.random.Generator):
+    """T random object poses (T, 1, 7), K points within 1.8 mm of the surface per frame in the object
+    frame (T, K, 3) and in the world, and random unit keypoint normals (T, K, 3)."""
     poses = np.stack([random_pose(rng) for _ in range(T)])[:, None]
-    local = np.stack([_points_around(torus_mesh, K, rng, reach=0.0018) for _ in range(T)])
+    local = np.stack([_points_around(mesh, K, rng, reach=0.0018) for _ in range(T)])
     kp = np.stack([transform_points(poses[t, 0], local[t]) for t in range(T)])
     normals = rng.normal(size=(T, K, 3))
     normals /= np.linalg.norm(normals, axis=2, keepdims=True)
+    return poses, local, kp, normals
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_matches_cpu_reference(device, torus_mesh):
+    """Parity: every device reproduces the float64 numpy/trimesh reference, so CPU and CUDA agree with each other."""
+    poses, local, kp, normals = _posed_frames(torus_mesh, 3, 200, np.random.default_rng(6))
     meshes_cpu = ContactMeshes.build([(torus_mesh.vertices, torus_mesh.faces)], device="cpu")
     meshes_dev = ContactMeshes.build([(torus_mesh.vertices, torus_mesh.faces)], device=device)
     ref = compute(kp, normals, poses, meshes_cpu, dt=0.04, device="cpu")
@@ -121,11 +126,7 @@ def test_thread_layouts_agree(torus_mesh):
 
     rng = np.random.default_rng(8)
     T, K = 6, 150
-    poses = np.stack([random_pose(rng) for _ in range(T)])[:, None]
-    local = np.stack([_points_around(torus_mesh, K, rng, reach=0.0018) for _ in range(T)])
-    kp = np.stack([transform_points(poses[t, 0], local[t]) for t in range(T)])
-    normals = rng.normal(size=(T, K, 3))
-    normals /= np.linalg.norm(normals, axis=2, keepdims=True)
+    poses, _, kp, normals = _posed_frames(torus_mesh, T, K, rng)
     meshes = ContactMeshes.build([(torus_mesh.vertices, torus_mesh.faces)], device="cpu")
     link = rng.integers(0, 4, size=K)
     out = {}
