@@ -156,15 +156,14 @@ def test_killed_replay_resumes_without_loss(reference_store, small_traj, tmp_pat
     cmd = [sys.executable, "-m", "fbi_data.cli", *_replay_args(small_traj, out)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 300
-    ends = []
     while time.time() < deadline and proc.poll() is None:
-        try:
-            ends = zarr.open_group(str(out), mode="r")["meta/episode_ends"][:]
-        except Exception:  # store not created yet
-            ends = []
-        if len(ends) >= 1:
+        try:  # the first end written commits episode 0 (ends sized but not yet written read as 0)
+            committed = bool(zarr.open_group(str(out), mode="r")["meta/episode_ends"][0] > 0)
+        except Exception:  # store or ends not created yet
+            committed = False
+        if committed:
             break
-        time.sleep(0.2)
+        time.sleep(0.02)  # an episode of this file replays in a few tenths of a second: kill soon after
     assert proc.poll() is None, "replay finished before it could be killed"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
