@@ -45,7 +45,8 @@ from fbi_data.layouts.format import Layout, load_layout
 from fbi_data.layouts.sparse import SparseLayout, sparse_from_dense
 from fbi_data.objects import get_object
 from fbi_data.objects.registry import ObjectError
-from fbi_data.sim.scene import TABLE_GEOM, compile_model_xml, resolve_model_xml
+from fbi_data.sim.collision_geometry import body_collision_meshes
+from fbi_data.sim.scene import OBJECT_BODY, TABLE_GEOM, compile_model_xml, resolve_model_xml
 from fbi_data.trajectory import Episode, TrajectoryReader, validate_file
 from fbi_data.trajectory.io import file_sha256
 from fbi_data.transforms import matrix_to_pose
@@ -126,6 +127,15 @@ class ReplayPlan:
     model_xml: str | None
     table_height: float | None
     link_names: list[str]  # hand links seen by the camera: segment 1 + i
+    # collision surface of the object body in model_xml, body frame: [(V (n, 3) m, F (m, 3))]
+    model_object_parts: list[tuple[np.ndarray, np.ndarray]] | None = None
+
+    @property
+    def contact_parts(self) -> str:
+        """Where the object's contact surface comes from: ``model_xml``, ``registry`` or ``visual``."""
+        if self.cfg.contact_geometry == "visual":
+            return "visual"
+        return "model_xml" if self.model_object_parts is not None else "registry"
 
     def attrs(self) -> dict:
         """Root attributes of the store (provenance; see docs/dataset-format.md)."""
@@ -141,6 +151,7 @@ class ReplayPlan:
             "segment_names": ["object"] + list(self.link_names),
             "contact": asdict(c.contact),
             "contact_geometry": c.contact_geometry,
+            "contact_parts": self.contact_parts,
             "link_contact": asdict(c.link_contact),
             "sensor_model": asdict(c.sensor),
             "cameras": [cam.to_dict() for cam in c.cameras],
@@ -187,7 +198,7 @@ def make_plan(cfg: ReplayConfig, hand, hand_name: str, joint_names: list[str], c
     layout = _load_layout(cfg.layout or DEFAULT_LAYOUTS.get(hand.name), hand, "layout")
     sensor_name = cfg.sensor_layout if cfg.sensor_layout is not None else DEFAULT_SENSOR_LAYOUTS.get(hand.name)
     sensor_layout = _load_layout(sensor_name, hand, "sensor_layout") if sensor_name else None
-    table = None
+    table, parts = None, None
     if model_xml is not None:
         import mujoco
 
@@ -198,6 +209,12 @@ def make_plan(cfg: ReplayConfig, hand, hand_name: str, joint_names: list[str], c
         gid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, TABLE_GEOM)
         if gid >= 0:
             table = float(m.geom_pos[gid][2])
+        if cfg.contact_geometry == "collision":
+            try:
+                meshes = body_collision_meshes(m, OBJECT_BODY)
+            except ValueError as exc:
+                raise ReplayError(f"field 'model_xml': body {OBJECT_BODY!r}: {exc}") from None
+            parts = None if meshes is None else [(np.asarray(x.vertices), np.asarray(x.faces)) for x in meshes]
     return ReplayPlan(
         cfg=cfg,
         hand=hand,
@@ -211,6 +228,7 @@ def make_plan(cfg: ReplayConfig, hand, hand_name: str, joint_names: list[str], c
         model_xml=model_xml,
         table_height=table,
         link_names=[n for n in hand.link_names if hand.links[n].surface is not None],
+        model_object_parts=parts,
     )
 
 
@@ -290,6 +308,15 @@ class EpisodeReplayer:
             self._objects[key] = get_object(ep.object, scale=ep.object_scale, base_dir=self.p.cfg.traj.parent)
         return self._objects[key]
 
+    def object_contact_surfaces(self, ep: Episode) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The object surfaces contact is measured on, object frame: [(V (n, 3) m, F (m, 3))]; see
+        :attr:`ReplayPlan.contact_parts`."""
+        if self.p.contact_parts == "model_xml":  # the surface the file's physics simulated
+            return list(self.p.model_object_parts)
+        obj = self._object(ep)
+        surfaces = obj.convex_parts if self.p.contact_parts == "registry" else [obj.mesh]
+        return [(s.vertices, s.faces) for s in surfaces]
+
     def _scene_structures(self, ep: Episode) -> _SceneStructures:
         """The Warp structures of this episode's scene, built once per object: the hand, table and
         cameras do not change between episodes."""
@@ -297,8 +324,8 @@ class EpisodeReplayer:
         if key not in self._structures:
             p, device = self.p, self.p.cfg.device
             obj = self._object(ep)
-            surfaces = obj.convex_parts if p.cfg.contact_geometry == "collision" else [obj.mesh]
-            contact_objects = [(s.vertices, s.faces) for s in surfaces]
+            contact_objects = self.object_contact_surfaces(ep)
+            num_surfaces = len(contact_objects)
             bodies = [(obj.mesh.vertices, obj.mesh.faces), *self._links]
             segments = [SEGMENT_OBJECT, *range(1, len(self._links) + 1)]
             if p.table_height is not None:
@@ -312,7 +339,7 @@ class EpisodeReplayer:
             closed = p.cfg.contact_geometry == "collision" or obj.closed
             contact = p.cfg.contact if closed else replace(p.cfg.contact, sign_method="winding")
             self._structures[key] = _SceneStructures(meshes, samples, SceneMeshes.build(bodies, segments, device=device),
-                                                     contact, len(surfaces))
+                                                     contact, num_surfaces)
         return self._structures[key]
 
     def _keypoints(self, link_world, layout: Layout, kp: tuple, ep: Episode) -> tuple[np.ndarray, np.ndarray]:

@@ -72,6 +72,9 @@ class Args:
     target_kl: float = 0.05
     hidden: int = 256
     init_log_std: float = -0.5
+    init_from: str = ""
+    """warm start: a PPO checkpoint directory whose agent (weights, observation statistics,
+    action std) this run starts from, with a fresh optimiser (e.g. a curriculum stage)"""
     save_every: int = 20
     """iterations between checkpoints"""
     threads: int = 1
@@ -225,6 +228,9 @@ def make_vector_env(args: Args):
 def train(args: Args, resume: bool = False) -> dict:
     """Run PPO; returns the last logged statistics."""
     run_dir = Path(args.run_dir)
+    if resume and not (run_dir / "train_state.pt").exists():
+        raise FileNotFoundError(f"--resume {run_dir}: no train_state.pt there (a shipped checkpoint keeps only "
+                                f"the agent: start a new run with --init-from {run_dir})")
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -242,6 +248,14 @@ def train(args: Args, resume: bool = False) -> dict:
         optimizer.load_state_dict(ts["optimizer"])
         ret_rms.load_state_dict(ts["ret_rms"])
         state = ts["state"]
+    elif args.init_from:
+        init, init_cfg = load_agent(args.init_from)
+        if (init_cfg["obs_dim"], init_cfg["act_dim"]) != (obs_dim, act_dim):
+            raise ValueError(f"--init-from {args.init_from}: agent of {init_cfg['obs_dim']} observations and "
+                             f"{init_cfg['act_dim']} actions, env {args.env} has {obs_dim} and {act_dim}")
+        if init_cfg["args"]["hidden"] != args.hidden:
+            raise ValueError(f"--init-from {args.init_from}: hidden {init_cfg['args']['hidden']}, this run {args.hidden}")
+        agent.load_state_dict(init.state_dict())
 
     from torch.utils.tensorboard import SummaryWriter
 
@@ -410,4 +424,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[Args, bool]:
 
 if __name__ == "__main__":
     a, resume = parse_args()
-    print(json.dumps(train(a, resume=resume)))
+    try:
+        print(json.dumps(train(a, resume=resume)))
+    except (FileNotFoundError, ValueError) as exc:
+        sys.exit(f"ppo_train: error: {exc}")

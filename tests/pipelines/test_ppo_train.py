@@ -56,6 +56,28 @@ def test_resume_continues_the_run(tmp_path):
     assert not torch.equal(before["actor.0.weight"], after["actor.0.weight"])
 
 
+def test_init_from_starts_from_another_runs_agent(tiny_run, tmp_path):
+    """A warm start carries the weights and observation statistics, not the counters; a checkpoint
+    without train_state.pt (as shipped) refuses --resume and names --init-from."""
+    src, _ = tiny_run
+    init, _ = load_agent(src)
+    run_dir = tmp_path / "stage2"
+    stats = train(tiny_args(run_dir, total_steps=32, init_from=str(src), lr=0.0))
+    assert stats["iteration"] == 1 and stats["global_step"] == 32
+    after, _ = load_agent(run_dir)
+    # lr 0: the policy is the source's; the observation statistics continued from the source's
+    torch.testing.assert_close(after.actor[0].weight, init.actor[0].weight)
+    assert after.obs_rms.count.item() > init.obs_rms.count.item()
+    shipped = tmp_path / "shipped"
+    shipped.mkdir()
+    for name in ("agent.pt", "config.json"):
+        (shipped / name).write_bytes((src / name).read_bytes())
+    with pytest.raises(FileNotFoundError, match="no train_state.pt.*--init-from"):
+        train(tiny_args(shipped), resume=True)
+    with pytest.raises(ValueError, match="hidden 32, this run 64"):
+        train(tiny_args(tmp_path / "wide", init_from=str(src), hidden=64))
+
+
 def test_running_mean_std_matches_numpy():
     rms = RunningMeanStd((3,))
     x = np.random.default_rng(0).normal(2.0, 3.0, size=(400, 3))

@@ -118,7 +118,9 @@ def test_surface_samples_cover_every_edge():
         assert gaps.max() <= 0.001 + 1e-12
 
 
-def _agreement(traj: Path) -> tuple[float, float]:
+def _agreement(traj: Path, surfaces_of=None) -> tuple[float, float]:
+    """Link contact precision and recall against MuJoCo's contact list, on replay's contact surfaces
+    or on ``surfaces_of(replayer, episode)``."""
     p = plan(ReplayConfig(traj=traj, out=traj.with_suffix(".unused.zarr")))
     rep = EpisodeReplayer(p)
     m = compile_model_xml(p.model_xml)
@@ -129,11 +131,11 @@ def _agreement(traj: Path) -> tuple[float, float]:
     with TrajectoryReader(traj) as r:
         for name in r.episode_names:
             ep = r.load_episode(name)
-            o = rep._object(ep)
             links = rep.kin.link_poses(ep.hand_qpos).numpy()[:, rep._sparse_cols]
-            # as replay measures contact by default: on the convex collision parts MuJoCo simulated
-            meshes = ContactMeshes.build([(part.vertices, part.faces) for part in o.convex_parts])
-            poses = np.repeat(ep.object_pose[:, None], len(o.convex_parts), axis=1)
+            # as replay measures contact by default: on the collision surface MuJoCo simulated
+            surfaces = rep.object_contact_surfaces(ep) if surfaces_of is None else surfaces_of(rep, ep)
+            meshes = ContactMeshes.build(surfaces)
+            poses = np.repeat(ep.object_pose[:, None], len(surfaces), axis=1)
             ours = link_contact(links, rep.spheres, poses, meshes)[1].astype(bool)
             for t in range(ep.num_frames):
                 d.qpos[:] = ep.qpos[t]
@@ -147,7 +149,7 @@ def _agreement(traj: Path) -> tuple[float, float]:
                 tp += np.sum(mj & ours[t])
                 fp += np.sum(~mj & ours[t])
                 fn += np.sum(mj & ~ours[t])
-    return tp / (tp + fp), tp / (tp + fn)
+    return tp / max(tp + fp, 1), tp / max(tp + fn, 1)
 
 
 @pytest.mark.parametrize("example", ["shadow_cube.h5", "shadow_torus.h5"])
@@ -170,6 +172,34 @@ def test_link_contact_agrees_with_mujoco_on_an_envpool_object(tmp_path):
     rollout(RolloutConfig(object="duck", episodes=3, steps=60, seed=2), traj, progress=False)
     precision, recall = _agreement(traj)
     assert precision >= 0.95 and recall >= 0.95, (precision, recall)
+
+
+def test_contact_surface_comes_from_the_files_model(tmp_path):
+    """A rollout simulated with a 6 cm cube whose file names the registry's 5 cm ``cube``: replay
+    takes the object's collision geoms from ``model_xml`` (what MuJoCo simulated), and agrees with
+    MuJoCo; the registry's parts, 5 mm inside the simulated faces, miss the touches. Measured
+    (2 x 40 frames): precision 0.987, recall 0.967; on the registry's parts no touch at all."""
+    import h5py
+
+    from fbi_data.sim.rollout import RolloutConfig, rollout
+
+    traj = tmp_path / "cube6.h5"
+    rollout(RolloutConfig(object="cube(size=0.06)", episodes=2, steps=40, seed=3), traj, progress=False)
+    with h5py.File(traj, "r+") as f:
+        for ep in f["data"].values():
+            ep.attrs["object"] = "cube"
+    p = plan(ReplayConfig(traj=traj, out=tmp_path / "unused.zarr"))
+    assert p.contact_parts == "model_xml" and p.attrs()["contact_parts"] == "model_xml"
+    (v, _), = p.model_object_parts
+    np.testing.assert_allclose(np.abs(v), 0.03, atol=1e-9)
+    precision, recall = _agreement(traj)
+    assert precision >= 0.95 and recall >= 0.95, (precision, recall)
+
+    def registry_parts(rep, ep):
+        return [(x.vertices, x.faces) for x in rep._object(ep).convex_parts]
+
+    _, recall_registry = _agreement(traj, registry_parts)
+    assert recall_registry < 0.5, recall_registry
 
 
 @pytest.mark.skipif(not wp.is_cuda_available(), reason="needs a CUDA device")
