@@ -12,8 +12,6 @@ import mujoco
 import numpy as np
 import trimesh
 
-from fbi_data.transforms import quat_to_matrix
-
 #: icosphere subdivisions for spheres and ellipsoids: 4 gives 2,562 vertices and faces at most
 #: 0.12 % of the radius inside the sphere (0.04 mm on a 3 cm sphere), far under the barrier's d_hat
 SPHERE_SUBDIVISIONS = 4
@@ -48,18 +46,29 @@ def _primitive(model: mujoco.MjModel, g: int) -> trimesh.Trimesh:
 
 
 def body_collision_meshes(model: mujoco.MjModel, body: str) -> list[trimesh.Trimesh] | None:
-    """Closed meshes of the collision geoms of ``body`` (contype or conaffinity set), each in the
-    body frame (m): the surface MuJoCo simulates for it. ``None`` when the model has no such body
-    or the body has no collision geom."""
+    """Closed meshes of the collision geoms (contype or conaffinity set) of ``body`` and of the
+    bodies welded to it (children without joints), each in ``body``'s frame (m): the surface MuJoCo
+    simulates for it. ``None`` when the model has no such body or it has no collision geom."""
     bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body)
     if bid < 0:
         return None
-    geoms = [g for g in np.flatnonzero(model.geom_bodyid == bid)
-             if model.geom_contype[g] != 0 or model.geom_conaffinity[g] != 0]
+    subtree = np.zeros(model.nbody, bool)  # bid and its descendants (parents come before children)
+    subtree[bid] = True
+    for b in range(bid + 1, model.nbody):
+        subtree[b] = subtree[model.body_parentid[b]]
+    same_weld = model.body_weldid == model.body_weldid[bid]
+    welded = (subtree & same_weld)[model.geom_bodyid]
+    collides = (model.geom_contype != 0) | (model.geom_conaffinity != 0)
+    geoms = np.flatnonzero(welded & collides)
+    if len(geoms) == 0:
+        return None
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)  # geom poses relative to the body: the same at any qpos
+    body_rot, body_pos = data.xmat[bid].reshape(3, 3), data.xpos[bid]
     meshes = []
     for g in geoms:
         m = _primitive(model, int(g))
-        rot = quat_to_matrix(np.asarray(model.geom_quat[g], dtype=np.float64))
-        m.vertices = m.vertices @ rot.T + model.geom_pos[g]
+        world = m.vertices @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g]
+        m.vertices = (world - body_pos) @ body_rot
         meshes.append(m)
-    return meshes or None
+    return meshes
