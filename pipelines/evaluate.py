@@ -19,7 +19,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from fbi_data.envs import make_env  # noqa: E402
-from fbi_data.envs.closed_loop import SmoothingConfig, evaluate  # noqa: E402
+from fbi_data.envs.closed_loop import SmoothingConfig, evaluate, format_table, zero_shot_objects  # noqa: E402
 from fbi_data.sim.rollout import RolloutConfig, ScriptedPolicy  # noqa: E402
 
 #: no smoothing, one action per call: the policy acts exactly as it was trained
@@ -100,8 +100,9 @@ def physics_control_rate(env_name: str, steps: int = 500, env_options: dict | No
 
 
 def compare(checkpoint: str | None, env_name: str, episodes: int, seeds=(0, 1, 2), env_options: dict | None = None,
-            baselines: bool = True) -> dict:
-    """{policy name: evaluate() result} for PPO (if given), scripted and random (``baselines``)."""
+            baselines: bool = True, objects=None) -> dict:
+    """{policy name: evaluate() result} for PPO (if given), scripted and random (``baselines``),
+    on the env's object or on each of ``objects`` (:class:`ObjectVariant` list)."""
     env = make_env(env_name, **(env_options or {}))
     policies = {}
     if checkpoint:
@@ -113,7 +114,8 @@ def compare(checkpoint: str | None, env_name: str, episodes: int, seeds=(0, 1, 2
     if baselines:
         policies["scripted (fbi-data rollout)"] = ScriptedChunkPolicy(env)
         policies["random"] = RandomPolicy(env.action_space.shape[0])
-    return {name: evaluate(p, env_name, episodes, seeds, smoothing=RAW, env_options=env_options) for name, p in policies.items()}
+    return {name: evaluate(p, env_name, episodes, seeds, smoothing=RAW, env_options=env_options, objects=objects)
+            for name, p in policies.items()}
 
 
 def format_comparison(results: dict) -> str:
@@ -135,6 +137,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--json", default=None, help="also write the results here")
     p.add_argument("--no-baselines", action="store_true", help="evaluate the checkpoint only")
+    p.add_argument("--zero-shot", action="store_true",
+                   help="also run the PPO agent on the zero-shot objects (scaled and chamfered cubes), one table each")
+    p.add_argument("--env-options", type=json.loads, default={},
+                   help='JSON env options over the checkpoint\'s, e.g. \'{"goal_angle": [0.3, 1.5708]}\'')
     a = p.parse_args(argv)
     options = {}
     env_name = a.env
@@ -142,16 +148,24 @@ def main(argv: list[str] | None = None) -> int:
         cfg = json.loads((Path(a.checkpoint) / "config.json").read_text())
         env_name = env_name or cfg["args"]["env"]
         options = cfg["args"]["env_options"]
+    options = {**options, **a.env_options}
     if env_name is None:
         p.exit(2, "evaluate: error: give --checkpoint or --env\n")
-    if a.no_baselines and not a.checkpoint:
-        p.exit(2, "evaluate: error: --no-baselines needs --checkpoint\n")
+    if (a.no_baselines or a.zero_shot) and not a.checkpoint:
+        p.exit(2, "evaluate: error: --no-baselines and --zero-shot need --checkpoint\n")
     results = compare(a.checkpoint, env_name, a.episodes, tuple(a.seeds), options, baselines=not a.no_baselines)
     sps = env_steps_per_second(env_name, env_options=options)
     bare = physics_control_rate(env_name, env_options=options)
     print(f"{env_name}: {len(a.seeds)} seeds x {a.episodes} episodes; env {sps:.0f} steps/s on one core "
           f"(bare mj_step of the same model: {bare:.0f} control periods/s, env/bare = {sps / bare:.2f})")
     print(format_comparison(results))
+    if a.zero_shot:
+        shots = compare(a.checkpoint, env_name, a.episodes, tuple(a.seeds), options, baselines=False,
+                        objects=zero_shot_objects())
+        for name, res in shots.items():
+            print(f"\n{name}, zero-shot objects ({len(a.seeds)} seeds x {a.episodes} episodes each):")
+            print(format_table(res))
+        results.update({f"{name}, zero-shot": res for name, res in shots.items()})
     if a.json:
         Path(a.json).write_text(json.dumps({"results": results, "env_steps_per_s": sps, "bare_physics_per_s": bare}, indent=2))
     return 0
