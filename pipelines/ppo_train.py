@@ -2,6 +2,7 @@
 
     python pipelines/ppo_train.py --env inhand-reorient --total-steps 2000000 --run-dir runs/reorient
     python pipelines/ppo_train.py --resume runs/reorient          # continue a run
+    python pipelines/ppo_train.py --env inhand-reorient --init-from runs/reorient --run-dir runs/stage2  # warm start
     python pipelines/ppo_train.py --env inhand-push --backend warp --device cuda --num-envs 4096 \
         --num-steps 16 --minibatch-size 16384 --run-dir runs/push_gpu   # MuJoCo Warp worlds on a GPU
 
@@ -93,6 +94,10 @@ class Args:
     @property
     def batch_size(self) -> int:
         return self.num_envs * self.num_steps
+
+
+class SetupError(ValueError):
+    """A run that cannot start (missing train state, an incompatible warm start)."""
 
 
 class RunningMeanStd(nn.Module):
@@ -229,7 +234,7 @@ def train(args: Args, resume: bool = False) -> dict:
     """Run PPO; returns the last logged statistics."""
     run_dir = Path(args.run_dir)
     if resume and not (run_dir / "train_state.pt").exists():
-        raise FileNotFoundError(f"--resume {run_dir}: no train_state.pt there (a shipped checkpoint keeps only "
+        raise SetupError(f"--resume {run_dir}: no train_state.pt there (a shipped checkpoint keeps only "
                                 f"the agent: start a new run with --init-from {run_dir})")
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(args.threads)
@@ -251,10 +256,10 @@ def train(args: Args, resume: bool = False) -> dict:
     elif args.init_from:
         init, init_cfg = load_agent(args.init_from)
         if (init_cfg["obs_dim"], init_cfg["act_dim"]) != (obs_dim, act_dim):
-            raise ValueError(f"--init-from {args.init_from}: agent of {init_cfg['obs_dim']} observations and "
+            raise SetupError(f"--init-from {args.init_from}: agent of {init_cfg['obs_dim']} observations and "
                              f"{init_cfg['act_dim']} actions, env {args.env} has {obs_dim} and {act_dim}")
         if init_cfg["args"]["hidden"] != args.hidden:
-            raise ValueError(f"--init-from {args.init_from}: hidden {init_cfg['args']['hidden']}, this run {args.hidden}")
+            raise SetupError(f"--init-from {args.init_from}: hidden {init_cfg['args']['hidden']}, this run {args.hidden}")
         agent.load_state_dict(init.state_dict())
 
     from torch.utils.tensorboard import SummaryWriter
@@ -426,5 +431,5 @@ if __name__ == "__main__":
     a, resume = parse_args()
     try:
         print(json.dumps(train(a, resume=resume)))
-    except (FileNotFoundError, ValueError) as exc:
+    except (SetupError, FileNotFoundError) as exc:  # FileNotFoundError: load_agent's "not a PPO checkpoint"
         sys.exit(f"ppo_train: error: {exc}")

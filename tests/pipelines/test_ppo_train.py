@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from pipelines.ppo_train import RunningMeanStd, load_agent, parse_args, save_agent, train
+from pipelines.ppo_train import RunningMeanStd, SetupError, load_agent, parse_args, save_agent, train
 from tests.pipelines.conftest import tiny_args
 
 
@@ -72,9 +72,9 @@ def test_init_from_starts_from_another_runs_agent(tiny_run, tmp_path):
     shipped.mkdir()
     for name in ("agent.pt", "config.json"):
         (shipped / name).write_bytes((src / name).read_bytes())
-    with pytest.raises(FileNotFoundError, match="no train_state.pt.*--init-from"):
+    with pytest.raises(SetupError, match="no train_state.pt.*--init-from"):
         train(tiny_args(shipped), resume=True)
-    with pytest.raises(ValueError, match="hidden 32, this run 64"):
+    with pytest.raises(SetupError, match="hidden 32, this run 64"):
         train(tiny_args(tmp_path / "wide", init_from=str(src), hidden=64))
 
 
