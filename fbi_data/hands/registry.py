@@ -115,8 +115,15 @@ def _is_descendant(m: mujoco.MjModel, body: int, ancestor: int) -> bool:
     return ancestor == 0
 
 
-def geom_trimesh(m: mujoco.MjModel, g: int) -> trimesh.Trimesh | None:
-    """Mesh of geom ``g`` in its body's frame (primitives tessellated), or None for planes."""
+def geom_trimesh(m: mujoco.MjModel, g: int, sphere_subdivisions: int = 3, sections: int = 24,
+                 capsule_count: tuple[int, int] = (48, 24)) -> trimesh.Trimesh | None:
+    """Mesh of geom ``g`` in its body's frame, or None for planes (and other open geoms).
+
+    Primitives are tessellated: spheres and ellipsoids as icospheres of ``sphere_subdivisions``,
+    cylinders with ``sections`` segments around, capsules with trimesh's ``count=capsule_count``
+    (the default's inner error is below 0.03 mm; trimesh's capsule is not closed for every count,
+    e.g. (128, 64)).
+    """
     gtype = m.geom_type[g]
     size = m.geom_size[g]
     if gtype == mujoco.mjtGeom.mjGEOM_MESH:
@@ -125,15 +132,15 @@ def geom_trimesh(m: mujoco.MjModel, g: int) -> trimesh.Trimesh | None:
         fa, fn = m.mesh_faceadr[mid], m.mesh_facenum[mid]
         mesh = trimesh.Trimesh(m.mesh_vert[va : va + vn].copy(), m.mesh_face[fa : fa + fn].copy(), process=False)
     elif gtype == mujoco.mjtGeom.mjGEOM_CAPSULE:
-        mesh = trimesh.creation.capsule(height=2 * size[1], radius=size[0], count=[48, 24])  # inner error < 0.03 mm
+        mesh = trimesh.creation.capsule(height=2 * size[1], radius=size[0], count=list(capsule_count))
     elif gtype == mujoco.mjtGeom.mjGEOM_BOX:
         mesh = trimesh.creation.box(extents=2 * size[:3])
     elif gtype == mujoco.mjtGeom.mjGEOM_SPHERE:
-        mesh = trimesh.creation.icosphere(subdivisions=3, radius=size[0])
+        mesh = trimesh.creation.icosphere(subdivisions=sphere_subdivisions, radius=size[0])
     elif gtype == mujoco.mjtGeom.mjGEOM_CYLINDER:
-        mesh = trimesh.creation.cylinder(radius=size[0], height=2 * size[1], sections=24)
+        mesh = trimesh.creation.cylinder(radius=size[0], height=2 * size[1], sections=sections)
     elif gtype == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
-        mesh = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+        mesh = trimesh.creation.icosphere(subdivisions=sphere_subdivisions, radius=1.0)
         mesh.apply_scale(size[:3])
     else:
         return None

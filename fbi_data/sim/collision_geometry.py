@@ -12,37 +12,16 @@ import mujoco
 import numpy as np
 import trimesh
 
+from fbi_data.hands.registry import geom_trimesh
+
 #: icosphere subdivisions for spheres and ellipsoids: 4 gives 2,562 vertices and faces at most
 #: 0.12 % of the radius inside the sphere (0.04 mm on a 3 cm sphere), far under the barrier's d_hat
+#: (the hand links' meshes use geom_trimesh's coarser defaults)
 SPHERE_SUBDIVISIONS = 4
-#: segments around cylinders and capsules (error 1 - cos(pi / 64) = 0.12 % of the radius)
+#: segments around cylinders (error 1 - cos(pi / 64) = 0.12 % of the radius)
 ROUND_SECTIONS = 64
-
-_T = mujoco.mjtGeom
-
-
-def _primitive(model: mujoco.MjModel, g: int) -> trimesh.Trimesh:
-    """Geom ``g`` as a mesh in its own frame (MuJoCo's sizes: half-extents, radius, half-length)."""
-    kind, size = int(model.geom_type[g]), model.geom_size[g]
-    if kind == _T.mjGEOM_BOX:
-        return trimesh.creation.box(extents=2 * size)
-    if kind == _T.mjGEOM_SPHERE:
-        return trimesh.creation.icosphere(subdivisions=SPHERE_SUBDIVISIONS, radius=size[0])
-    if kind == _T.mjGEOM_ELLIPSOID:
-        m = trimesh.creation.icosphere(subdivisions=SPHERE_SUBDIVISIONS, radius=1.0)
-        m.apply_scale(size[:3])
-        return m
-    if kind == _T.mjGEOM_CAPSULE:
-        return trimesh.creation.capsule(height=2 * size[1], radius=size[0], count=[ROUND_SECTIONS, ROUND_SECTIONS])
-    if kind == _T.mjGEOM_CYLINDER:
-        return trimesh.creation.cylinder(radius=size[0], height=2 * size[1], sections=ROUND_SECTIONS)
-    if kind == _T.mjGEOM_MESH:
-        # MuJoCo collides a mesh geom as its convex hull; its vertices are in the geom frame
-        mid = int(model.geom_dataid[g])
-        v0, nv = int(model.mesh_vertadr[mid]), int(model.mesh_vertnum[mid])
-        return trimesh.Trimesh(np.asarray(model.mesh_vert[v0 : v0 + nv], dtype=np.float64)).convex_hull
-    name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or f"#{g}"
-    raise ValueError(f"geom {name!r}: type {_T(kind).name} has no closed surface to measure contact on")
+#: trimesh's capsule tessellation: 0.15 % of the radius at most, and closed
+CAPSULE_COUNT = (64, 64)
 
 
 def body_collision_meshes(model: mujoco.MjModel, body: str) -> list[trimesh.Trimesh] | None:
@@ -63,12 +42,19 @@ def body_collision_meshes(model: mujoco.MjModel, body: str) -> list[trimesh.Trim
     if len(geoms) == 0:
         return None
     data = mujoco.MjData(model)
-    mujoco.mj_kinematics(model, data)  # geom poses relative to the body: the same at any qpos
+    mujoco.mj_kinematics(model, data)  # welded bodies' poses relative to ``body``: the same at any qpos
     body_rot, body_pos = data.xmat[bid].reshape(3, 3), data.xpos[bid]
     meshes = []
     for g in geoms:
-        m = _primitive(model, int(g))
-        world = m.vertices @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g]
+        m = geom_trimesh(model, int(g), SPHERE_SUBDIVISIONS, ROUND_SECTIONS, CAPSULE_COUNT)  # in the geom's body frame
+        if m is None:
+            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or f"#{g}"
+            raise ValueError(f"geom {name!r}: type {mujoco.mjtGeom(int(model.geom_type[g])).name} has no closed "
+                             "surface to measure contact on")
+        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
+            m = m.convex_hull  # MuJoCo collides a mesh geom as its convex hull
+        b = model.geom_bodyid[g]
+        world = m.vertices @ data.xmat[b].reshape(3, 3).T + data.xpos[b]
         m.vertices = (world - body_pos) @ body_rot
         meshes.append(m)
     return meshes
