@@ -148,7 +148,7 @@ _WORKER: dict = {}
 
 def _worker_init(vertices, faces, kp_world, n_world, poses, kwargs) -> None:
     """One engine process (as ``fbi-data replay --workers N`` runs them): its own Warp meshes, warmed up."""
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     wp.init()
     meshes = ContactMeshes.build([(vertices, faces)], device="cpu")
     _WORKER.update(meshes=meshes, kp=kp_world, n=n_world, poses=poses, kwargs=kwargs)
@@ -186,7 +186,7 @@ def main() -> None:
     if args.frames < 2:
         parser.error("--frames must be >= 2")
     frames = 200 if args.quick else args.frames
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     wp.init()
     rng = np.random.default_rng(0)
 

@@ -170,7 +170,7 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     args = parser.parse_args()
     num = args.frames or (8 if args.quick else 64)
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     wp.init()
 
     bodies, segments, poses, hand = hand_scene(num)

@@ -437,7 +437,7 @@ def _worker_init(plan_file: str) -> None:
         p: ReplayPlan = pickle.load(f)
 
     torch.set_num_threads(1)  # one process per core
-    wp.config.quiet = True  # one line per kernel module and worker is noise under a progress bar
+    wp.config.log_level = wp.LOG_WARNING  # one line per kernel module and worker is noise under a progress bar
     _WORKER = EpisodeReplayer(p)
 
 

@@ -74,7 +74,7 @@ def _quiet_warp() -> None:
     """Warp prints a line per kernel module it loads; the progress bar says enough."""
     import warp as wp
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
 
 
 def run_replay(args) -> int:

@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
 
                 from fbi_data.envs.closed_loop import format_table
 
-                wp.config.quiet = True  # no line per kernel module under the results table
+                wp.config.log_level = wp.LOG_WARNING  # no line per kernel module under the results table
 
                 from .closed_loop import closed_loop
 

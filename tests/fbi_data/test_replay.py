@@ -176,9 +176,11 @@ def test_killed_replay_resumes_without_loss(reference_store, small_traj, tmp_pat
     assert open_dataset(out).complete
 
 
-def test_two_workers_write_the_same_dataset(reference_store, small_traj, tmp_path):
+def test_two_workers_write_the_same_dataset(reference_store, small_traj, tmp_path, capfd):
     out = tmp_path / "workers.zarr"
     assert cli_main(_replay_args(small_traj, out, "--workers", "2")) == 0
+    printed = "".join(capfd.readouterr())
+    assert "load on device" not in printed  # the workers' Warp prints no line per kernel module
     got, _ = _arrays(out)
     want, _ = _arrays(reference_store)
     for key in want:

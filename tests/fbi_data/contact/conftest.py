@@ -10,7 +10,7 @@ import pytest
 import trimesh
 import warp as wp
 
-wp.config.quiet = True
+wp.config.log_level = wp.LOG_WARNING
 wp.init()
 
 DEVICES = ["cpu"] + (["cuda"] if wp.is_cuda_available() else [])
