@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import trimesh
 
 from fbi_data.contact import ContactConfig, ContactMeshes, box_mesh, compute
 from fbi_data.contact.link_contact import (
@@ -45,7 +46,7 @@ from fbi_data.layouts.format import Layout, load_layout
 from fbi_data.layouts.sparse import SparseLayout, sparse_from_dense
 from fbi_data.objects import get_object
 from fbi_data.objects.registry import ObjectError
-from fbi_data.sim.collision_geometry import body_collision_meshes
+from fbi_data.sim.body_geometry import body_collision_meshes, body_visual_meshes
 from fbi_data.sim.scene import OBJECT_BODY, TABLE_GEOM, compile_model_xml, resolve_model_xml
 from fbi_data.trajectory import Episode, TrajectoryReader, validate_file
 from fbi_data.trajectory.io import file_sha256
@@ -78,7 +79,8 @@ class ReplayConfig:
         convex collision parts, the surface MuJoCo simulated (envpool's shipped parts enclose their
         visual meshes by a median 0.4 to 3 mm, so on the visual mesh the hand would hover out of
         reach of the barrier while the physics has it pressing). ``"visual"``: the visual mesh (the
-        camera always sees the visual mesh).
+        camera always sees the visual mesh). With ``model_xml`` both come from that model's body
+        ``object`` (its collision geoms, its drawn geoms) and the episodes' object names are labels.
     """
 
     traj: Path
@@ -127,8 +129,10 @@ class ReplayPlan:
     model_xml: str | None
     table_height: float | None
     link_names: list[str]  # hand links seen by the camera: segment 1 + i
-    # collision surface of the object body in model_xml, body frame: [(V (n, 3) m, F (m, 3))]
-    model_object_parts: list[tuple[np.ndarray, np.ndarray]] | None = None
+    # surfaces of the object body in model_xml, body frame: [(V (n, 3) m, F (m, 3))], None without
+    # model_xml or when the body has no such geom (see fbi_data.sim.body_geometry)
+    model_object_parts: list[tuple[np.ndarray, np.ndarray]] | None = None  # collision geoms
+    model_object_visual: list[tuple[np.ndarray, np.ndarray]] | None = None  # drawn geoms
 
     @property
     def contact_parts(self) -> str:
@@ -136,6 +140,18 @@ class ReplayPlan:
         if self.cfg.contact_geometry == "visual":
             return "visual"
         return "model_xml" if self.model_object_parts is not None else "registry"
+
+    @property
+    def object_geometry(self) -> str:
+        """Where the surface the cameras see (and the goal cloud) comes from: ``model_xml`` (its
+        drawn geoms, else its collision geoms) or ``registry`` (the episode's object name)."""
+        return "model_xml" if (self.model_object_visual or self.model_object_parts) is not None else "registry"
+
+    @property
+    def needs_registry_object(self) -> bool:
+        """Whether the episodes' ``object`` names must resolve in the registry; when the model
+        defines every surface replay uses, the names are labels."""
+        return self.object_geometry == "registry" or self.contact_parts == "registry"
 
     def attrs(self) -> dict:
         """Root attributes of the store (provenance; see docs/dataset-format.md)."""
@@ -152,6 +168,7 @@ class ReplayPlan:
             "contact": asdict(c.contact),
             "contact_geometry": c.contact_geometry,
             "contact_parts": self.contact_parts,
+            "object_geometry": self.object_geometry,
             "link_contact": asdict(c.link_contact),
             "sensor_model": asdict(c.sensor),
             "cameras": [cam.to_dict() for cam in c.cameras],
@@ -180,15 +197,17 @@ def plan(cfg: ReplayConfig) -> ReplayPlan:
     unknown = [j for j in header.joint_names if j not in hand.joint_names]
     if unknown:
         raise ReplayError(f"{cfg.traj}: field 'joint_names': not joints of hand {hand_name!r}: {', '.join(unknown)}")
-    for obj, scale, ep in sorted(objects):
-        try:
-            get_object(obj, scale=scale, base_dir=cfg.traj.parent)
-        except ObjectError as exc:
-            raise ReplayError(f"{cfg.traj}: episode '{ep}', field 'object': {exc}") from None
     try:
-        return make_plan(cfg, hand, hand_name, list(header.joint_names), header.control_hz, header.model_xml, names)
+        p = make_plan(cfg, hand, hand_name, list(header.joint_names), header.control_hz, header.model_xml, names)
     except ReplayError as exc:
         raise ReplayError(f"{cfg.traj}: {exc}") from None
+    if p.needs_registry_object:
+        for obj, scale, ep in sorted(objects):
+            try:
+                get_object(obj, scale=scale, base_dir=cfg.traj.parent)
+            except ObjectError as exc:
+                raise ReplayError(f"{cfg.traj}: episode '{ep}', field 'object': {exc}") from None
+    return p
 
 
 def make_plan(cfg: ReplayConfig, hand, hand_name: str, joint_names: list[str], control_hz: float,
@@ -198,7 +217,7 @@ def make_plan(cfg: ReplayConfig, hand, hand_name: str, joint_names: list[str], c
     layout = _load_layout(cfg.layout or DEFAULT_LAYOUTS.get(hand.name), hand, "layout")
     sensor_name = cfg.sensor_layout if cfg.sensor_layout is not None else DEFAULT_SENSOR_LAYOUTS.get(hand.name)
     sensor_layout = _load_layout(sensor_name, hand, "sensor_layout") if sensor_name else None
-    table, parts = None, None
+    table, parts, visual = None, None, None
     if model_xml is not None:
         import mujoco
 
@@ -209,12 +228,10 @@ def make_plan(cfg: ReplayConfig, hand, hand_name: str, joint_names: list[str], c
         gid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, TABLE_GEOM)
         if gid >= 0:
             table = float(m.geom_pos[gid][2])
-        if cfg.contact_geometry == "collision":
-            try:
-                meshes = body_collision_meshes(m, OBJECT_BODY)
-            except ValueError as exc:
-                raise ReplayError(f"field 'model_xml': body {OBJECT_BODY!r}: {exc}") from None
-            parts = None if meshes is None else [(np.asarray(x.vertices), np.asarray(x.faces)) for x in meshes]
+        try:
+            parts, visual = (_vf(f(m, OBJECT_BODY)) for f in (body_collision_meshes, body_visual_meshes))
+        except ValueError as exc:
+            raise ReplayError(f"field 'model_xml': body {OBJECT_BODY!r}: {exc}") from None
     return ReplayPlan(
         cfg=cfg,
         hand=hand,
@@ -229,7 +246,12 @@ def make_plan(cfg: ReplayConfig, hand, hand_name: str, joint_names: list[str], c
         table_height=table,
         link_names=[n for n in hand.link_names if hand.links[n].surface is not None],
         model_object_parts=parts,
+        model_object_visual=visual,
     )
+
+
+def _vf(meshes) -> list[tuple[np.ndarray, np.ndarray]] | None:
+    return None if meshes is None else [(np.asarray(x.vertices), np.asarray(x.faces)) for x in meshes]
 
 
 def _registry_names() -> list[str]:
@@ -313,9 +335,26 @@ class EpisodeReplayer:
         :attr:`ReplayPlan.contact_parts`."""
         if self.p.contact_parts == "model_xml":  # the surface the file's physics simulated
             return list(self.p.model_object_parts)
+        if self.p.contact_parts == "visual" and self.p.object_geometry == "model_xml":
+            return self._model_visual_parts()
         obj = self._object(ep)
         surfaces = obj.convex_parts if self.p.contact_parts == "registry" else [obj.mesh]
         return [(s.vertices, s.faces) for s in surfaces]
+
+    def object_visual_surface(self, ep: Episode) -> tuple[np.ndarray, np.ndarray, bool]:
+        """The object surface the cameras see, object frame: (V (n, 3) m, F (m, 3), closed); see
+        :attr:`ReplayPlan.object_geometry`."""
+        if self.p.object_geometry == "registry":
+            obj = self._object(ep)
+            return obj.mesh.vertices, obj.mesh.faces, bool(obj.closed)
+        parts = self._model_visual_parts()
+        mesh = trimesh.util.concatenate([trimesh.Trimesh(v, f, process=False) for v, f in parts])
+        closed = all(trimesh.Trimesh(v, f, process=True).is_watertight for v, f in parts)
+        return np.asarray(mesh.vertices), np.asarray(mesh.faces), closed
+
+    def _model_visual_parts(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        # a body with only undrawn collision geoms is still seen by a real depth camera
+        return list(self.p.model_object_visual or self.p.model_object_parts)
 
     def _scene_structures(self, ep: Episode) -> _SceneStructures:
         """The Warp structures of this episode's scene, built once per object: the hand, table and
@@ -323,10 +362,10 @@ class EpisodeReplayer:
         key = (ep.object, ep.object_scale)
         if key not in self._structures:
             p, device = self.p, self.p.cfg.device
-            obj = self._object(ep)
+            vis_v, vis_f, vis_closed = self.object_visual_surface(ep)
             contact_objects = self.object_contact_surfaces(ep)
             num_surfaces = len(contact_objects)
-            bodies = [(obj.mesh.vertices, obj.mesh.faces), *self._links]
+            bodies = [(vis_v, vis_f), *self._links]
             segments = [SEGMENT_OBJECT, *range(1, len(self._links) + 1)]
             if p.table_height is not None:
                 contact_objects.append(self._table)
@@ -336,7 +375,7 @@ class EpisodeReplayer:
             samples = None if self.spheres is None else ObjectSamples.build(meshes, p.cfg.link_contact.edge_spacing)
             # the pseudonormal inside test needs a closed surface (convex parts are); the winding number
             # tolerates the small holes of a nearly closed visual mesh
-            closed = p.cfg.contact_geometry == "collision" or obj.closed
+            closed = p.cfg.contact_geometry == "collision" or vis_closed
             contact = p.cfg.contact if closed else replace(p.cfg.contact, sign_method="winding")
             self._structures[key] = _SceneStructures(meshes, samples, SceneMeshes.build(bodies, segments, device=device),
                                                      contact, num_surfaces)

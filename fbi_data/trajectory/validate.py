@@ -112,15 +112,21 @@ def _validate_open(h5: h5py.File, path: Path, report: ValidationReport, check_mo
                 "joint_names",
                 f"not joints of hand {_attr(a, 'hand')!r}: {', '.join(unknown[:8])}" + (" ..." if len(unknown) > 8 else ""),
             )
-    model_nq = None
+    model_nq, model_object = None, False
     if "model_xml" in a and check_model:
-        from fbi_data.sim.scene import compile_model_xml
+        from fbi_data.sim.body_geometry import body_collision_meshes
+        from fbi_data.sim.scene import OBJECT_BODY, compile_model_xml
 
         try:
             m = compile_model_xml(str(_attr(a, "model_xml")))
             model_nq = (m.nq, m.nv, m.nu)
         except ValueError as exc:
             report.add("bad-model", "model_xml", str(exc))
+        else:
+            try:  # a model that defines the object's geometry makes the episodes' object names labels
+                model_object = body_collision_meshes(m, OBJECT_BODY) is not None
+            except ValueError as exc:
+                report.add("bad-model", "model_xml", f"body {OBJECT_BODY!r}: {exc}")
 
     if "data" not in h5 or not isinstance(h5["data"], h5py.Group):
         report.add("missing-group", "/data", "group of episodes is missing")
@@ -138,7 +144,7 @@ def _validate_open(h5: h5py.File, path: Path, report: ValidationReport, check_mo
         if not isinstance(g, h5py.Group):
             report.add("not-a-group", "-", "entry under /data is not a group", name)
             continue
-        T = _validate_episode(g, name, J, model_nq, path, report, optional_counts, objects)
+        T = _validate_episode(g, name, J, model_nq, path, report, optional_counts, objects, model_object)
         if T is not None:
             frames.append(T)
         if "success" in g.attrs:
@@ -171,7 +177,7 @@ def _hand_joints(hand: str, path: Path, report: ValidationReport) -> set[str] | 
         return None
 
 
-def _validate_episode(g, name, J, model_dims, path, report, optional_counts, objects) -> int | None:
+def _validate_episode(g, name, J, model_dims, path, report, optional_counts, objects, model_object) -> int | None:
     from fbi_data.objects.registry import object_known
 
     if "object" not in g.attrs:
@@ -179,7 +185,7 @@ def _validate_episode(g, name, J, model_dims, path, report, optional_counts, obj
     else:
         obj = str(_attr(g.attrs, "object"))
         objects[obj] = objects.get(obj, 0) + 1
-        if not object_known(obj, base_dir=path.parent):
+        if not model_object and not object_known(obj, base_dir=path.parent):
             report.add("unknown-object", "object", f"{obj!r} is neither a registry object nor a mesh file", name)
     if "object_scale" in g.attrs:
         s = float(g.attrs["object_scale"])

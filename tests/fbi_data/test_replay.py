@@ -230,10 +230,20 @@ def _broken_copy(src, dst, fn):
     return dst
 
 
+def _unknown_object_without_model(f):
+    """Without ``model_xml`` (and the MuJoCo state that needs it) an object name must resolve."""
+    del f.attrs["model_xml"]
+    for ep in f["data"].values():
+        for key in ("qpos", "qvel", "ctrl"):
+            if key in ep:
+                del ep[key]
+    f["data/episode_00001"].attrs["object"] = "unicorn"
+
+
 @pytest.mark.parametrize(
     "mutation,needle",
     [
-        (lambda f: f["data/episode_00001"].attrs.__setitem__("object", "unicorn"), ["episode_00001", "object"]),
+        (_unknown_object_without_model, ["episode_00001", "object", "unicorn"]),
         (lambda f: f["data/episode_00002/hand_qpos"].__setitem__((3, 1), np.inf), ["episode_00002", "hand_qpos"]),
         (
             lambda f: f.attrs.__setitem__(
@@ -287,3 +297,31 @@ def test_contact_on_the_simulated_collision_parts(tmp_path):
         assert ds.attrs["contact_geometry"] == geometry
         rates[geometry] = float(ds.get("tactile").any(axis=1).mean())
     assert rates["collision"] > 0.2 and rates["collision"] > 3 * rates["visual"], rates
+
+
+def test_the_files_model_defines_the_object_the_camera_sees(tmp_path):
+    """A rollout simulated with a 6 cm cube under a name the registry does not know: with
+    ``model_xml`` the name is a label; contact and clouds (observed and goal) come from the model's
+    object body, so every object point lies on the 6 cm cube, not on any registry object."""
+    traj = tmp_path / "block.h5"
+    rollout(RolloutConfig(object="cube(size=0.06)", episodes=1, steps=12, seed=5), traj, progress=False)
+    with h5py.File(traj, "r+") as f:
+        f["data/episode_00000"].attrs["object"] = "lab_block_7"
+    from fbi_data.trajectory import validate_file
+
+    assert validate_file(traj).ok
+    out = tmp_path / "block.zarr"
+    assert cli_main(_replay_args(traj, out)) == 0
+    ds = open_dataset(out)
+    assert ds.attrs["object_geometry"] == "model_xml" and ds.attrs["contact_parts"] == "model_xml"
+    ep = ds.episode(0)
+    pose = ep["object_pose"].astype(np.float64)
+    sel = ep["point_segment"] == 0
+    assert sel.sum() > 100
+    local = np.concatenate([(ep["point_cloud"][t][sel[t]] - pose[t, :3]) @ quat_to_matrix(pose[t, 3:])
+                            for t in range(len(pose))])
+    np.testing.assert_allclose(np.abs(local).max(axis=1), 0.03, atol=1e-5)  # on a face of the 6 cm cube
+    with h5py.File(traj) as f:
+        goal = f["data/episode_00000/goal_pose"][()]
+    g = (ep["goal_point_cloud"][0].astype(np.float64) - goal[:3]) @ quat_to_matrix(goal[3:])
+    np.testing.assert_allclose(np.abs(g).max(axis=1), 0.03, atol=1e-5)

@@ -1,4 +1,4 @@
-"""The simulated collision surface of a body, read from a compiled MuJoCo model."""
+"""The surfaces of a body (simulated and drawn), read from a compiled MuJoCo model."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 
 from fbi_data.hands import get_hand
 from fbi_data.objects import get_object
-from fbi_data.sim.collision_geometry import body_collision_meshes
+from fbi_data.sim.body_geometry import body_collision_meshes, body_visual_meshes
 from fbi_data.sim.scene import OBJECT_BODY, SceneConfig, build_scene
 
 # posed primitives of one body; the visual-only geom (contype = conaffinity = 0) is not collision
@@ -90,3 +90,48 @@ def test_a_plane_on_the_object_is_refused_by_name():
     xml = '<mujoco><worldbody><body name="object"><geom name="floor" type="plane" size="1 1 1"/></body></worldbody></mujoco>'
     with pytest.raises(ValueError, match="'floor'.*PLANE"):
         body_collision_meshes(mujoco.MjModel.from_xml_string(xml), OBJECT_BODY)
+
+
+@pytest.mark.parametrize("task, half_extent", [("block", [0.025] * 3), ("egg", [0.03, 0.03, 0.04]),
+                                               ("pen", [0.008, 0.008, 0.108])])
+def test_gymnasium_robotics_objects_are_seen_as_they_collide(task, half_extent):
+    """gymnasium-robotics' manipulation objects: a drawn, colliding primitive with a drawn but
+    non-colliding ``object_hidden`` copy inside it (block, egg), which a camera never sees."""
+    from fbi_data.hands.shadow import gymnasium_robotics_assets
+
+    model = mujoco.MjModel.from_xml_path(str(gymnasium_robotics_assets() / "hand" / f"manipulate_{task}.xml"))
+    (collision,) = body_collision_meshes(model, OBJECT_BODY)
+    (visual,) = body_visual_meshes(model, OBJECT_BODY)
+    for mesh in (collision, visual):  # round geoms' tessellation lies within 0.15 % of the radius
+        np.testing.assert_allclose(mesh.bounds, [[-h for h in half_extent], half_extent], atol=2e-5)
+    assert visual.volume == pytest.approx(collision.volume, rel=1e-9)
+
+
+DRAWN = """<mujoco><asset><material name="glass" rgba="1 1 1 0"/><material name="paint" rgba="1 0 0 1"/></asset>
+<worldbody><body name="object" pos="0 0 0.1"><freejoint/>
+  <geom name="shell" type="box" size="0.02 0.02 0.02" group="3"/>
+  <geom name="skin" type="box" size="0.02 0.02 0.02" contype="0" conaffinity="0" group="1"/>
+  <geom name="skin_again" type="box" size="0.02 0.02 0.02" contype="0" conaffinity="0" group="2" material="paint"/>
+  <geom name="core" type="sphere" size="0.01" contype="0" conaffinity="0"/>
+  <geom name="knob" type="sphere" size="0.01" pos="0.03 0 0" contype="0" conaffinity="0"/>
+  <geom name="ghost" type="sphere" size="0.01" pos="0 0.03 0" rgba="1 1 1 0"/>
+  <geom name="window" type="sphere" size="0.01" pos="0 -0.03 0" material="glass"/>
+  <geom name="tinted" type="sphere" size="0.01" pos="0 0 0.03" material="glass" rgba="0 0 1 1"/>
+  <geom name="sensor" type="sphere" size="0.01" pos="0 0 -0.03" group="4"/>
+</body></worldbody></mujoco>"""
+
+
+def test_drawn_geoms_follow_mujoco_visibility():
+    """Drawn: groups 0 to 2 with non-zero opacity (a geom's own rgba, when set, before its
+    material's). Of two coinciding drawn geoms one stays; a drawn geom inside another is hidden."""
+    model = mujoco.MjModel.from_xml_string(DRAWN)
+    visual = body_visual_meshes(model, OBJECT_BODY)
+    centres = sorted(tuple(np.round(m.bounds.mean(0), 6) + 0.0) for m in visual)
+    # skin (box), knob (+x), tinted (+z): not the group-3 shell, the coinciding skin_again, the
+    # core inside the skin, the transparent ghost and window, the group-4 sensor
+    assert centres == sorted([(0.0, 0.0, 0.0), (0.03, 0.0, 0.0), (0.0, 0.0, 0.03)])
+    boxes = [m for m in visual if len(m.vertices) == 8]
+    assert len(boxes) == 1
+    # the collision surface is every geom that collides, drawn or not
+    # the collision surface is every geom that collides, drawn or not: shell, ghost, window, tinted, sensor
+    assert len(body_collision_meshes(model, OBJECT_BODY)) == 5
