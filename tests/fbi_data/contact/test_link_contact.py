@@ -202,6 +202,59 @@ def test_contact_surface_comes_from_the_files_model(tmp_path):
     assert recall_registry < 0.5, recall_registry
 
 
+def _gymnasium_robotics_rollout(task: str, path: Path, episodes: int = 2, steps: int = 40) -> Path:
+    """Random-walk actuator targets in gymnasium-robotics' own ``manipulate_<task>.xml`` (its world,
+    its object body), written as an ``fbi-rl`` file with the model (includes resolved by MuJoCo)
+    and an object name the registry does not know."""
+    import tempfile
+
+    from fbi_data.hands import get_hand
+    from fbi_data.hands.shadow import gymnasium_robotics_assets
+    from fbi_data.trajectory.format import Episode, TrajectoryHeader
+    from fbi_data.trajectory.io import write_trajectory
+
+    m = mujoco.MjModel.from_xml_path(str(gymnasium_robotics_assets() / "hand" / f"manipulate_{task}.xml"))
+    d = mujoco.MjData(m)
+    with tempfile.TemporaryDirectory() as tmp:
+        mujoco.mj_saveLastXML(str(Path(tmp) / "model.xml"), m)
+        xml = (Path(tmp) / "model.xml").read_text()
+    joints = list(get_hand("shadow").joint_names)
+    hand_adr = [m.jnt_qposadr[m.joint(n).id] for n in joints]
+    obj_adr = m.jnt_qposadr[m.joint("object:joint").id]
+    lo, hi = m.actuator_ctrlrange.T
+    rng = np.random.default_rng(0)
+    eps = []
+    for e in range(episodes):
+        mujoco.mj_resetData(m, d)
+        mujoco.mj_forward(m, d)
+        ctrl, qpos = (lo + hi) / 2, []
+        for _ in range(steps):
+            qpos.append(d.qpos.copy())
+            ctrl = np.clip(ctrl + rng.normal(0, 0.05, m.nu) * (hi - lo), lo, hi)
+            d.ctrl[:] = ctrl
+            for _ in range(20):  # 25 Hz at gymnasium-robotics' 2 ms step
+                mujoco.mj_step(m, d)
+        qpos = np.array(qpos)
+        eps.append(Episode(name=f"episode_{e:05d}", object=f"gym_{task}", hand_qpos=qpos[:, hand_adr],
+                           object_pose=qpos[:, obj_adr:obj_adr + 7], qpos=qpos))
+    header = TrajectoryHeader(hand="shadow", control_hz=1.0 / (20 * m.opt.timestep), joint_names=joints, model_xml=xml)
+    return write_trajectory(path, header, eps)
+
+
+@pytest.mark.parametrize("task, least", [("block", 0.95), ("egg", 0.9)])
+def test_link_contact_agrees_with_mujoco_in_gymnasium_robotics_own_scene(task, least, tmp_path):
+    """A trajectory simulated in gymnasium-robotics' MJCF, not the toolkit's scene: its object body
+    (box or ellipsoid, plus a hidden inner copy) defines contact and camera; the episode's object
+    name is a label. Measured (2 x 40 frames): block precision 0.986 to 0.992, recall 0.995 or
+    more; egg precision 1.000, recall 0.948 to 0.963 (the ellipsoid's curved face against the
+    links' sphere cover misses a few grazing touches)."""
+    traj = _gymnasium_robotics_rollout(task, tmp_path / f"{task}.h5")
+    p = plan(ReplayConfig(traj=traj, out=tmp_path / "unused.zarr"))
+    assert (p.contact_parts, p.object_geometry, p.needs_registry_object) == ("model_xml", "model_xml", False)
+    precision, recall = _agreement(traj)
+    assert precision >= least and recall >= least, (precision, recall)
+
+
 @pytest.mark.skipif(not wp.is_cuda_available(), reason="needs a CUDA device")
 def test_link_contact_on_cuda_equals_cpu():
     """Both tests (spheres against the BVH, object samples against the primitives) on CUDA give the
