@@ -47,7 +47,12 @@ from fbi_data.layouts.sparse import SparseLayout, sparse_from_dense
 from fbi_data.objects import get_object
 from fbi_data.objects.registry import ObjectError
 from fbi_data.sim.body_geometry import body_collision_meshes, body_visual_meshes
-from fbi_data.sim.scene import OBJECT_BODY, TABLE_GEOM, compile_model_xml, resolve_model_xml
+from fbi_data.sim.scene import (
+    OBJECT_BODY,
+    TABLE_GEOM,
+    compile_model_xml,
+    resolve_model_xml,
+)
 from fbi_data.trajectory import Episode, TrajectoryReader, validate_file
 from fbi_data.trajectory.io import file_sha256
 from fbi_data.transforms import matrix_to_pose

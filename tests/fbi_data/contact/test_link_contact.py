@@ -8,11 +8,16 @@ import pytest
 import warp as wp
 
 from fbi_data.contact import ContactMeshes, box_mesh
-from fbi_data.contact.link_contact import LinkContactConfig, link_contact, link_spheres, surface_samples
-from fbi_data.transforms import matrix_to_pose
+from fbi_data.contact.link_contact import (
+    LinkContactConfig,
+    link_contact,
+    link_spheres,
+    surface_samples,
+)
 from fbi_data.replay import EpisodeReplayer, ReplayConfig, plan
 from fbi_data.sim.scene import compile_model_xml
 from fbi_data.trajectory import TrajectoryReader
+from fbi_data.transforms import matrix_to_pose
 
 EXAMPLES = Path(__file__).resolve().parents[3] / "examples"
 
