@@ -118,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
             res = evaluate(args.run_dir, args.data, device=args.device, batch_size=args.batch_size)
             print(f"{res['model']} on {res['n_windows']} held-out windows of {res['data']}")
             if "flow_epe_mm" in res:
-                print(f"flow end-point error: {res['flow_epe_mm']:.3f} mm")
+                print(f"flow end-point error: {res['flow_epe_mm']:.3f} mm "
+                      f"(predicting no motion: {res['flow_zero_epe_mm']:.3f} mm)")
             print(res["text"])
             print(f"written: {args.run_dir}/eval.json, eval.csv, eval.png")
         else:

@@ -114,7 +114,8 @@ def _eval_flow2tactile(model, cfg, meta, data, dev, batch_size, seed) -> dict[st
         _plot_tactile(path, kp, gt, probs["flow"], model.thresholds["flow"])
 
     return {"model": "flow2tactile", "data": data, "n_windows": len(ds), "episodes": ds.episodes.tolist(),
-            "flow_epe_mm": float(probs["epe"].mean() * 1e3), "table": table, "columns": columns,
+            "flow_epe_mm": float(probs["epe"].mean() * 1e3), "flow_zero_epe_mm": float(probs["epe_zero"].mean() * 1e3),
+            "table": table, "columns": columns,
             "text": format_table(table, columns), "_plot": plot}
 
 

@@ -283,10 +283,10 @@ def contact_probabilities(model: Flow2Tactile, ds: Any, batch_size: int = 64,
                           generator: torch.Generator | None = None,
                           idx: np.ndarray | None = None) -> dict[str, torch.Tensor]:
     """The windows ``idx`` (default: all) of ``ds`` (a WindowDataset): contact probabilities (N, K) per
-    :data:`SOURCES`, ``gt`` (N, K) bool, ``keypoints`` K(t) (N, K, 3) and the flow end-point error ``epe`` (N,) m,
-    on the CPU."""
+    :data:`SOURCES`, ``gt`` (N, K) bool, ``keypoints`` K(t) (N, K, 3), the flow end-point error ``epe`` (N,) m
+    and, for reference, that of predicting no motion, ``epe_zero`` (N,) m, on the CPU."""
     idx = np.arange(len(ds)) if idx is None else np.asarray(idx)
-    out: dict[str, list[torch.Tensor]] = {k: [] for k in (*SOURCES, "gt", "keypoints", "epe")}
+    out: dict[str, list[torch.Tensor]] = {k: [] for k in (*SOURCES, "gt", "keypoints", "epe", "epe_zero")}
     for s in range(0, len(idx), batch_size):
         batch = ds.batch(idx[s:s + batch_size])
         nb = model.preprocess(batch)
@@ -296,6 +296,7 @@ def contact_probabilities(model: Flow2Tactile, ds: Any, batch_size: int = 64,
         out["pc"].append(torch.sigmoid(model.pc_logits(nb)).cpu())
         err = model.normalizer.unnormalize("point_flow", flow_n).cpu() - batch["flow"]
         out["epe"].append(err.norm(dim=-1).mean(dim=1))
+        out["epe_zero"].append(batch["flow"].norm(dim=-1).mean(dim=1))
         out["gt"].append(batch["tactile"][:, 1] > 0.5)
         out["keypoints"].append(batch["keypoints"][:, 1])
     return {k: torch.cat(v) for k, v in out.items()}

@@ -28,6 +28,7 @@ def test_flow2tactile_eval_table(f2t_run):
     for r in res["table"]:
         assert 0 <= r["accuracy"] <= 1 and 0 <= r["f1"] <= 1 and r["iou"] <= r["f1"] + 1e-9
     assert res["flow_epe_mm"] > 0 and res["n_windows"] == 2 * 29  # the two held-out episodes
+    assert res["flow_zero_epe_mm"] > 0  # the scene moves: no-motion is a reference, not a zero
     # thresholds chosen on the training episodes, applied on the held-out ones
     cal = json.loads((f2t_run / "calibration.json").read_text())
     assert cal["episodes"] == json.loads((f2t_run / "meta.json").read_text())["train_episodes"]
