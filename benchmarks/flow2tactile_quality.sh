@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
 # Flow2Tactile quality on held-out episodes of a replayed dataset (issue #6): makes (or takes) a
-# store of scripted Shadow Hand + cube rollouts, fits Flow2Tactile (with the jointly trained
+# store of scripted Shadow Hand + cube rollouts (or, with --ppo CHECKPOINT, of a PPO agent's
+# demonstrations run to the end of each episode), fits Flow2Tactile (with the jointly trained
 # PC->Tactile baseline), then prints `fbi-learn eval`'s table: vision-only Flow2Tactile, the
 # GT-flow oracle and PC->Tactile at the fixed threshold and at the thresholds chosen on the
 # training episodes, nearest neighbour and all-zero. About 6 minutes on an H100 with the defaults.
 #   bash benchmarks/flow2tactile_quality.sh OUT_DIR [--device cuda|cpu] [--data STORE.zarr]
-#        [--episodes 40] [--steps 1200] [--seed 0] [--config PRESET_OR_JSON] [--set KEY=VALUE ...]
+#        [--ppo pipelines/checkpoints/inhand-reorient] [--episodes 40] [--steps 1200] [--seed 0]
+#        [--config PRESET_OR_JSON] [--set KEY=VALUE ...]
 # From the repository root, toolkit importable. CPU smoke run (tens of minutes on 2 cores):
 #   bash benchmarks/flow2tactile_quality.sh /tmp/f2t_cpu --device cpu --config tiny --steps 400 \
 #        --set train.batch_size=8
@@ -16,12 +18,13 @@ if [[ $# -lt 1 || $1 == -* ]]; then
 fi
 OUT=$1
 shift
-DEVICE=cuda DATA="" EPISODES=40 STEPS=1200 SEED=0
+DEVICE=cuda DATA="" PPO="" EPISODES=40 STEPS=1200 SEED=0
 FIT_ARGS=()
 while [[ $# -gt 0 ]]; do
   case $1 in
     --device) DEVICE=$2; shift 2 ;;
     --data) DATA=$2; shift 2 ;;
+    --ppo) PPO=$2; shift 2 ;;
     --episodes) EPISODES=$2; shift 2 ;;
     --steps) STEPS=$2; shift 2 ;;
     --seed) SEED=$2; shift 2 ;;
@@ -35,8 +38,13 @@ t0=$SECONDS
 if [[ -z $DATA ]]; then
   DATA=$OUT/replay.zarr
   if [[ ! -e $DATA/meta/episode_ends ]]; then
-    # the store of the measurements so far: 100-frame scripted episodes, seed 100
-    python3 -m fbi_data.cli rollout --episodes "$EPISODES" --steps 100 --seed 100 --out "$OUT/rl.h5" --quiet
+    if [[ -n $PPO ]]; then  # the agent's episodes to their 100th step (they end at a drop only)
+      python3 "$(dirname "$0")/../pipelines/collect.py" --checkpoint "$PPO" --episodes "$EPISODES" --out "$OUT/rl.h5" --no-progress \
+        --env-options "$(python3 -c 'import json, sys; o = json.load(open(sys.argv[1]))["args"]["env_options"]
+o["terminate_on_success"] = False; print(json.dumps(o))' "$PPO/config.json")"
+    else  # the store of the first measurements: 100-frame scripted episodes, seed 100
+      python3 -m fbi_data.cli rollout --episodes "$EPISODES" --steps 100 --seed 100 --out "$OUT/rl.h5" --quiet
+    fi
     python3 -m fbi_data.cli replay --traj "$OUT/rl.h5" --out "$DATA" --device "$DEVICE" --overwrite --quiet \
       2>&1 | { grep -v '^Module ' || true; } | tee "$OUT/replay.txt"
   fi
