@@ -234,7 +234,8 @@ def make_plan(cfg: ReplayConfig, hand, hand_name: str, joint_names: list[str], c
         if gid >= 0:
             table = float(m.geom_pos[gid][2])
         try:
-            parts, visual = (_vf(f(m, OBJECT_BODY)) for f in (body_collision_meshes, body_visual_meshes))
+            parts = _vf(body_collision_meshes(m, OBJECT_BODY))
+            visual = _vf(body_visual_meshes(m, OBJECT_BODY))
         except ValueError as exc:
             raise ReplayError(f"field 'model_xml': body {OBJECT_BODY!r}: {exc}") from None
     return ReplayPlan(

@@ -115,6 +115,12 @@ def _is_descendant(m: mujoco.MjModel, body: int, ancestor: int) -> bool:
     return ancestor == 0
 
 
+#: geom types :func:`geom_trimesh` meshes (the others, planes and height fields, have no closed surface)
+MESHABLE_GEOM_TYPES = frozenset(int(t) for t in (mujoco.mjtGeom.mjGEOM_MESH, mujoco.mjtGeom.mjGEOM_CAPSULE,
+                                                  mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_SPHERE,
+                                                  mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_ELLIPSOID))
+
+
 def geom_trimesh(m: mujoco.MjModel, g: int, sphere_subdivisions: int = 3, sections: int = 24,
                  capsule_count: tuple[int, int] = (48, 24)) -> trimesh.Trimesh | None:
     """Mesh of geom ``g`` in its body's frame, or None for planes (and other open geoms).
@@ -125,6 +131,8 @@ def geom_trimesh(m: mujoco.MjModel, g: int, sphere_subdivisions: int = 3, sectio
     e.g. (128, 64)).
     """
     gtype = m.geom_type[g]
+    if int(gtype) not in MESHABLE_GEOM_TYPES:
+        return None
     size = m.geom_size[g]
     if gtype == mujoco.mjtGeom.mjGEOM_MESH:
         mid = m.geom_dataid[g]
@@ -139,11 +147,9 @@ def geom_trimesh(m: mujoco.MjModel, g: int, sphere_subdivisions: int = 3, sectio
         mesh = trimesh.creation.icosphere(subdivisions=sphere_subdivisions, radius=size[0])
     elif gtype == mujoco.mjtGeom.mjGEOM_CYLINDER:
         mesh = trimesh.creation.cylinder(radius=size[0], height=2 * size[1], sections=sections)
-    elif gtype == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
+    else:  # ellipsoid
         mesh = trimesh.creation.icosphere(subdivisions=sphere_subdivisions, radius=1.0)
         mesh.apply_scale(size[:3])
-    else:
-        return None
     from fbi_data.transforms import pose_to_matrix
 
     mesh.apply_transform(pose_to_matrix(np.concatenate([m.geom_pos[g], m.geom_quat[g]])))

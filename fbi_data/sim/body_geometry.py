@@ -20,7 +20,7 @@ import mujoco
 import numpy as np
 import trimesh
 
-from fbi_data.hands.registry import geom_trimesh
+from fbi_data.hands.registry import MESHABLE_GEOM_TYPES, geom_trimesh
 
 #: icosphere subdivisions for spheres and ellipsoids: 4 gives 2,562 vertices and faces at most
 #: 0.12 % of the radius inside the sphere (0.04 mm on a 3 cm sphere), far under the barrier's d_hat
@@ -36,26 +36,35 @@ VISIBLE_GROUPS = (0, 1, 2)
 _DEFAULT_RGBA = np.array([0.5, 0.5, 0.5, 1.0], dtype=np.float32)
 
 
-def body_collision_meshes(model: mujoco.MjModel, body: str) -> list[trimesh.Trimesh] | None:
-    """Closed meshes of the collision geoms of ``body`` (and the bodies welded to it), each in
-    ``body``'s frame (m): the surface MuJoCo simulates for it. ``None`` when the model has no such
-    body or it has no collision geom."""
-    geoms = _welded_geoms(model, body)
-    if geoms is None:
+def body_collision_geoms(model: mujoco.MjModel, body: str) -> np.ndarray | None:
+    """Ids of the collision geoms (contype or conaffinity set) of ``body`` and the bodies welded to
+    it, without building any mesh; ``None`` when the model has no such body or it has none. Raises
+    ValueError naming a geom that has no closed surface (a plane)."""
+    found = _welded_geoms(model, body)
+    if found is None:
         return None
-    collides = (model.geom_contype[geoms] != 0) | (model.geom_conaffinity[geoms] != 0)
-    meshes = _meshes(model, body, geoms[collides], hull=True)
-    return meshes or None
+    _, geoms = found
+    geoms = geoms[(model.geom_contype[geoms] != 0) | (model.geom_conaffinity[geoms] != 0)]
+    return _closed(model, geoms) if len(geoms) else None
+
+
+def body_collision_meshes(model: mujoco.MjModel, body: str) -> list[trimesh.Trimesh] | None:
+    """Closed meshes of :func:`body_collision_geoms`, each in ``body``'s frame (m): the surface
+    MuJoCo simulates for it. ``None`` when there is no such geom."""
+    geoms = body_collision_geoms(model, body)
+    return None if geoms is None else _meshes(model, model.body(body).id, geoms, hull=True)
 
 
 def body_visual_meshes(model: mujoco.MjModel, body: str) -> list[trimesh.Trimesh] | None:
     """Meshes of the geoms of ``body`` (and the bodies welded to it) that a camera sees, each in
     ``body``'s frame (m). ``None`` when the model has no such body or nothing of it is drawn."""
-    geoms = _welded_geoms(model, body)
-    if geoms is None:
+    found = _welded_geoms(model, body)
+    if found is None:
         return None
-    drawn = [g for g in geoms if model.geom_group[g] in VISIBLE_GROUPS and _alpha(model, g) > 0]
-    meshes = _meshes(model, body, np.array(drawn, dtype=int), hull=False)
+    bid, geoms = found
+    drawn = _closed(model, np.array([g for g in geoms if model.geom_group[g] in VISIBLE_GROUPS
+                                     and _alpha(model, g) > 0], dtype=int))
+    meshes = _meshes(model, bid, drawn, hull=False)
     convex = [m.is_convex for m in meshes]
     inside = {(i, j) for i, a in enumerate(meshes) for j, b in enumerate(meshes)
               if i != j and convex[j] and _inside_convex(a, b)}
@@ -65,8 +74,8 @@ def body_visual_meshes(model: mujoco.MjModel, body: str) -> list[trimesh.Trimesh
     return seen or None
 
 
-def _welded_geoms(model: mujoco.MjModel, body: str) -> np.ndarray | None:
-    """Geom ids of ``body`` and of its descendants welded to it, or None without the body."""
+def _welded_geoms(model: mujoco.MjModel, body: str) -> tuple[int, np.ndarray] | None:
+    """``body``'s id and the geom ids of it and of its descendants welded to it, or None without the body."""
     bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body)
     if bid < 0:
         return None
@@ -75,7 +84,17 @@ def _welded_geoms(model: mujoco.MjModel, body: str) -> np.ndarray | None:
     for b in range(bid + 1, model.nbody):
         subtree[b] = subtree[model.body_parentid[b]]
     same_weld = model.body_weldid == model.body_weldid[bid]
-    return np.flatnonzero((subtree & same_weld)[model.geom_bodyid])
+    return bid, np.flatnonzero((subtree & same_weld)[model.geom_bodyid])
+
+
+def _closed(model: mujoco.MjModel, geoms: np.ndarray) -> np.ndarray:
+    """``geoms``, or ValueError naming the first that :func:`geom_trimesh` cannot close (a plane)."""
+    for g in geoms:
+        if int(model.geom_type[g]) not in MESHABLE_GEOM_TYPES:
+            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or f"#{g}"
+            raise ValueError(f"geom {name!r}: type {mujoco.mjtGeom(int(model.geom_type[g])).name} has no closed "
+                             "surface to measure contact on or render")
+    return geoms
 
 
 def _alpha(model: mujoco.MjModel, g: int) -> float:
@@ -86,21 +105,16 @@ def _alpha(model: mujoco.MjModel, g: int) -> float:
     return float(model.geom_rgba[g][3])
 
 
-def _meshes(model: mujoco.MjModel, body: str, geoms: np.ndarray, hull: bool) -> list[trimesh.Trimesh]:
-    """Meshes of ``geoms`` in ``body``'s frame; mesh geoms as their convex hull when ``hull``."""
+def _meshes(model: mujoco.MjModel, bid: int, geoms: np.ndarray, hull: bool) -> list[trimesh.Trimesh]:
+    """Meshes of ``geoms`` in body ``bid``'s frame; mesh geoms as their convex hull when ``hull``."""
     if len(geoms) == 0:
         return []
-    bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body)
     data = mujoco.MjData(model)
-    mujoco.mj_kinematics(model, data)  # welded bodies' poses relative to ``body``: the same at any qpos
+    mujoco.mj_kinematics(model, data)  # welded bodies' poses relative to ``bid``: the same at any qpos
     body_rot, body_pos = data.xmat[bid].reshape(3, 3), data.xpos[bid]
     meshes = []
     for g in geoms:
         m = geom_trimesh(model, int(g), SPHERE_SUBDIVISIONS, ROUND_SECTIONS, CAPSULE_COUNT)  # in the geom's body frame
-        if m is None:
-            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or f"#{g}"
-            raise ValueError(f"geom {name!r}: type {mujoco.mjtGeom(int(model.geom_type[g])).name} has no closed "
-                             "surface to measure contact on or render")
         if hull and model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
             m = m.convex_hull  # MuJoCo collides a mesh geom as its convex hull
         b = model.geom_bodyid[g]

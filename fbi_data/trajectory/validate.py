@@ -114,7 +114,7 @@ def _validate_open(h5: h5py.File, path: Path, report: ValidationReport, check_mo
             )
     model_nq, model_object = None, False
     if "model_xml" in a and check_model:
-        from fbi_data.sim.body_geometry import body_collision_meshes
+        from fbi_data.sim.body_geometry import body_collision_geoms
         from fbi_data.sim.scene import OBJECT_BODY, compile_model_xml
 
         try:
@@ -124,7 +124,7 @@ def _validate_open(h5: h5py.File, path: Path, report: ValidationReport, check_mo
             report.add("bad-model", "model_xml", str(exc))
         else:
             try:  # a model that defines the object's geometry makes the episodes' object names labels
-                model_object = body_collision_meshes(m, OBJECT_BODY) is not None
+                model_object = body_collision_geoms(m, OBJECT_BODY) is not None
             except ValueError as exc:
                 report.add("bad-model", "model_xml", f"body {OBJECT_BODY!r}: {exc}")
 

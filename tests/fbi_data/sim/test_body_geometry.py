@@ -132,6 +132,5 @@ def test_drawn_geoms_follow_mujoco_visibility():
     assert centres == sorted([(0.0, 0.0, 0.0), (0.03, 0.0, 0.0), (0.0, 0.0, 0.03)])
     boxes = [m for m in visual if len(m.vertices) == 8]
     assert len(boxes) == 1
-    # the collision surface is every geom that collides, drawn or not
     # the collision surface is every geom that collides, drawn or not: shell, ghost, window, tinted, sensor
     assert len(body_collision_meshes(model, OBJECT_BODY)) == 5
