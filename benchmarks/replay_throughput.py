@@ -7,7 +7,12 @@ Rows measured in the same run:
     (``trimesh.proximity.signed_distance`` at the keypoints, ``trimesh`` ray casts for the depth
     image), timed on a few frames and extrapolated per frame.
 
-    python benchmarks/replay_throughput.py [--device cpu|cuda] [--episodes 40] [--steps 100] [--workers 2] [--quick]
+    python benchmarks/replay_throughput.py [--device cpu|cuda] [--episodes 40] [--steps 100] [--workers 2 [N ...]]
+                                           [--traj FILE] [--quick]
+
+``--workers`` takes several counts (one row each, 1 is always measured): on a GPU host the workers
+share the device, and the counts show how far more processes overlap its host-side work.
+``--traj`` replays a given ``fbi-rl`` file (e.g. PPO demonstrations) instead of a fresh scripted rollout.
 
 40 episodes by default: worker processes take about 3 s to start (imports), which a run of a few
 hundred frames would mostly measure.
@@ -44,11 +49,13 @@ def machine() -> str:
     return f"{cpu} ({os.cpu_count()} cores)" + (f", GPU {gpu}" if gpu else "")
 
 
-def run_replay(traj: Path, out: Path, device: str, workers: int) -> dict:
+def run_replay(traj: Path, out: Path, device: str, workers: int, fps_method: str = "auto") -> dict:
     from fbi_data.replay import ReplayConfig, replay
+    from fbi_data.vision import VisionConfig
 
     t0 = time.perf_counter()
-    s = replay(ReplayConfig(traj=traj, out=out, device=device, workers=workers, overwrite=True, progress=False))
+    s = replay(ReplayConfig(traj=traj, out=out, device=device, workers=workers, overwrite=True, progress=False,
+                            vision=VisionConfig(fps_method=fps_method)))
     return {"frames": s.frames, "seconds": time.perf_counter() - t0, "peak_mb": s.peak_rss_mb}
 
 
@@ -96,7 +103,9 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--episodes", type=int, default=40)
     ap.add_argument("--steps", type=int, default=100)
-    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--workers", type=int, nargs="+", default=[2])
+    ap.add_argument("--fps-method", default="auto", help="VisionConfig.fps_method (same picks, other speed)")
+    ap.add_argument("--traj", type=Path, help="replay this file instead of a fresh cube rollout")
     ap.add_argument("--peer-frames", type=int, default=3)
     ap.add_argument("--quick", action="store_true", help="2 episodes x 30 frames")
     ap.add_argument("--json", help="also write the results here")
@@ -106,22 +115,26 @@ def main() -> None:
     from fbi_data.sim.rollout import RolloutConfig, rollout
 
     tmp = Path(tempfile.mkdtemp(prefix="fbi-bench-"))
-    traj = tmp / "bench.h5"
-    rollout(RolloutConfig(object="cube", episodes=args.episodes, steps=args.steps, seed=0), traj, progress=False)
+    traj = args.traj
+    if traj is None:
+        traj = tmp / "bench.h5"
+        rollout(RolloutConfig(object="cube", episodes=args.episodes, steps=args.steps, seed=0), traj, progress=False)
     # warm-up on a short rollout: compile / load kernels once so the table measures steady state
     warm = tmp / "warm.h5"
     rollout(RolloutConfig(object="cube", episodes=1, steps=args.steps, seed=1), warm, progress=False)
-    run_replay(warm, tmp / "warm.zarr", args.device, 1)
+    run_replay(warm, tmp / "warm.zarr", args.device, 1, args.fps_method)
     rows = []
-    for workers in sorted({1, args.workers}):
-        r = run_replay(traj, tmp / f"w{workers}.zarr", args.device, workers)
-        rows.append((f"fbi-data replay ({args.device}, {workers} worker{'s' if workers > 1 else ''})", r["frames"] / r["seconds"], r["peak_mb"]))
+    for workers in sorted({1, *args.workers}):
+        r = run_replay(traj, tmp / f"w{workers}.zarr", args.device, workers, args.fps_method)
+        fps_note = "" if args.fps_method == "auto" else f", FPS {args.fps_method}"
+        rows.append((f"fbi-data replay ({args.device}, {workers} worker{'s' if workers > 1 else ''}{fps_note})", r["frames"] / r["seconds"], r["peak_mb"], r["frames"]))
     peer = naive_peer(traj, args.peer_frames)
-    rows.append(("naive trimesh pipeline (cpu, 1 process)", 1.0 / peer, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
-    print(f"\nreplay throughput, Shadow 456 keypoints + 148 taxels, 1024 points, {args.episodes} x {args.steps} frames")
+    rows.append(("naive trimesh pipeline (cpu, 1 process)", 1.0 / peer, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, args.peer_frames))
+    source = str(args.traj) if args.traj else f"{args.episodes} x {args.steps}-frame cube rollout"
+    print(f"\nreplay throughput, Shadow 456 keypoints + 148 taxels, 1024 points, {rows[0][3]} frames ({source})")
     print(f"machine: {machine()}\n")
     print(f"{'pipeline':<46} {'frames/s':>10} {'vs trimesh':>11} {'peak MB':>9}")
-    for name, fps, mb in rows:
+    for name, fps, mb, _ in rows:
         print(f"{name:<46} {fps:>10.1f} {fps * peer:>10.1f}x {mb:>9.0f}")
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": machine(), "rows": rows}, indent=2))

@@ -15,6 +15,7 @@ and the store is written episode by episode (``fbi_data.dataset``).
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import pickle
 import tempfile
@@ -105,6 +106,10 @@ class ReplayConfig:
     zarr_format: int = 2
     progress: bool = True
     contact_geometry: str = "collision"
+    write_frames: int = 1000
+    """Finished episodes are written to the store in groups of at least this many frames (one write
+    per array for the group: a chunk two episodes share is compressed once). A run killed between
+    writes loses at most that much work, never the store's consistency; 1 writes every episode."""
 
     def __post_init__(self):
         self.traj, self.out = Path(self.traj), Path(self.out)
@@ -112,6 +117,8 @@ class ReplayConfig:
             raise ValueError(f"ReplayConfig.contact_geometry must be 'collision' or 'visual', got {self.contact_geometry!r}")
         if self.workers < 1:
             raise ValueError(f"ReplayConfig.workers must be >= 1, got {self.workers}")
+        if self.write_frames < 1:
+            raise ValueError(f"ReplayConfig.write_frames must be >= 1, got {self.write_frames}")
         if self.zarr_format not in (2, 3):
             raise ValueError(f"ReplayConfig.zarr_format must be 2 or 3, got {self.zarr_format}")
         if self.resume and self.overwrite:
@@ -546,11 +553,18 @@ def replay(cfg: ReplayConfig) -> ReplaySummary:
     group_names = list(dict.fromkeys(groups))
     contact_frames = {g: 0 for g in group_names}
     frames = 0
+    pending: list[tuple[str, dict]] = []  # finished episodes not yet written
     bar = tqdm(total=len(todo), desc="replay", unit="ep", disable=not cfg.progress)
+
+    def flush() -> None:
+        group = list(pending)
+        pending.clear()  # before the write: a failed write is not retried on the way out
+        if group:
+            writer.write_episodes(group)
 
     def consume(name: str, arrays: dict) -> None:
         nonlocal frames
-        writer.write_episode(name, arrays)
+        pending.append((name, arrays))
         T = len(arrays["state"])
         frames += T
         tact = arrays["tactile"]
@@ -558,6 +572,8 @@ def replay(cfg: ReplayConfig) -> ReplaySummary:
             cols = [i for i, gg in enumerate(groups) if gg == g]
             kp_cols = np.isin(p.layout.kp_link, cols)
             contact_frames[g] += int(np.sum(tact[:, kp_cols].any(axis=1)))
+        if sum(len(a["state"]) for _, a in pending) >= cfg.write_frames:
+            flush()
         bar.update(1)
         bar.set_postfix(frames=frames, fps=f"{frames / (time.perf_counter() - t0):.1f}")
 
@@ -597,8 +613,16 @@ def replay(cfg: ReplayConfig) -> ReplaySummary:
                 finally:
                     # also on any other error (a bad episode, Ctrl-C): no queued episode starts
                     pool.shutdown(cancel_futures=True)
+        flush()
         writer.finalize()
+    except BaseException:
+        # the episodes finished before the failure are complete: keep them for --resume; the
+        # failure itself is what the caller needs to see, not a second one from this write
+        with contextlib.suppress(Exception):
+            flush()
+        raise
     finally:
+        writer.close()
         bar.close()
     import resource
 

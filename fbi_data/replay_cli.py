@@ -54,6 +54,9 @@ def register(sub) -> None:
     p.add_argument("--contact-geometry", choices=("collision", "visual"), default="collision",
                    help="object surface for contact: its convex collision parts, as MuJoCo simulated them "
                         "(default), or the visual mesh")
+    p.add_argument("--write-frames", type=int, default=1000,
+                   help="write finished episodes in groups of at least this many frames (default 1000; 1: every "
+                        "episode at once; a killed run loses at most one group's work)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run_replay)
 
@@ -101,6 +104,7 @@ def run_replay(args) -> int:
             zarr_format=args.zarr_format,
             progress=not args.quiet,
             contact_geometry=args.contact_geometry,
+            write_frames=args.write_frames,
         )
         summary = replay(cfg)
     except ReplayError as exc:

@@ -1,10 +1,10 @@
-"""Streaming writer of ``fbi-dataset`` Zarr stores, one episode at a time, resumable.
+"""Streaming writer of ``fbi-dataset`` Zarr stores, an episode or a group of episodes at a time, resumable.
 
-Commit protocol (what makes a killed run recoverable):
+Commit protocol (what makes a killed run recoverable), per group:
 
-1. every ``data/*`` array is resized and the episode's frames written;
-2. the ``episode_names`` attribute gets the new name;
-3. ``meta/episode_ends`` gets the new end: this is the commit point.
+1. every ``data/*`` array is resized and the group's frames written;
+2. the ``episode_names`` attribute gets the new names;
+3. ``meta/episode_ends`` gets the new ends: this is the commit point.
 
 A store killed anywhere in 1-3 therefore holds the previous episodes intact,
 ``episode_ends`` lists exactly the committed ones (an entry whose value was
@@ -15,7 +15,9 @@ names the committed episodes. Resuming truncates the garbage.
 
 from __future__ import annotations
 
+import os
 import shutil
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -71,6 +73,7 @@ class DatasetWriter:
         self.zarr_format = int(zarr_format)
         self.chunk_frames = int(chunk_frames)
         self._reserved = (0, 0)  # (frames, episodes) the arrays grow to at once: see reserve()
+        self._pool: ThreadPoolExecutor | None = None  # writes the arrays in parallel (write_episodes)
         compressor(self.zarr_format)  # validates zarr_format
         if resume and overwrite:
             raise DatasetError(f"{self.path}: give resume or overwrite, not both")
@@ -168,33 +171,62 @@ class DatasetWriter:
         The first episode of a new store fixes the keys, trailing shapes and
         dtypes; later episodes must match them (values are cast to the stored dtype).
         """
-        if name in self.episode_names:
-            raise DatasetError(f"{self.path}: episode {name!r} is already in the store")
-        arrays = {key: np.asarray(value) for key, value in arrays.items()}
-        if not arrays:
-            raise DatasetError(f"{self.path}: episode {name!r} has no arrays")
-        lengths = {key: (value.shape[0] if value.ndim else None) for key, value in arrays.items()}
-        num = next(iter(lengths.values()))
-        if num is None or num == 0 or any(n != num for n in lengths.values()):
-            raise DatasetError(f"{self.path}: episode {name!r}: arrays need one common length T > 0, got {lengths}")
-        if self.arrays:
-            self._check_keys(name, arrays)
-        else:
-            for key, value in arrays.items():
-                self.arrays[key] = self.data.create_array(
-                    key, shape=(0,) + value.shape[1:], chunks=(self.chunk_frames,) + value.shape[1:],
-                    dtype=value.dtype, fill_value=0, compressors=compressor(self.zarr_format),
-                )
-        start, stop = self.num_frames, self.num_frames + num
-        for key, arr in self.arrays.items():
+        self.write_episodes([(name, arrays)])
+
+    def write_episodes(self, episodes: list[tuple[str, dict[str, np.ndarray]]]) -> None:
+        """Append several episodes at once, as :meth:`write_episode` would one after another.
+
+        Faster than one call per episode: each array gets one write spanning all the episodes, so a
+        chunk that two episodes share is compressed once instead of written, read back and written
+        again, and the arrays are written in parallel threads (the compressor releases the GIL). The
+        commit protocol is the same, applied to the whole group: a run killed during the call keeps
+        the episodes committed before it and none of the group.
+        """
+        checked, names = [], []
+        for name, arrays in episodes:
+            if name in self.episode_names or name in names:
+                raise DatasetError(f"{self.path}: episode {name!r} is already in the store")
+            arrays = {key: np.asarray(value) for key, value in arrays.items()}
+            if not arrays:
+                raise DatasetError(f"{self.path}: episode {name!r} has no arrays")
+            lengths = {key: (value.shape[0] if value.ndim else None) for key, value in arrays.items()}
+            num = next(iter(lengths.values()))
+            if num is None or num == 0 or any(n != num for n in lengths.values()):
+                raise DatasetError(f"{self.path}: episode {name!r}: arrays need one common length T > 0, got {lengths}")
+            if self.arrays:
+                self._check_keys(name, arrays)
+            else:
+                for key, value in arrays.items():
+                    self.arrays[key] = self.data.create_array(
+                        key, shape=(0,) + value.shape[1:], chunks=(self.chunk_frames,) + value.shape[1:],
+                        dtype=value.dtype, fill_value=0, compressors=compressor(self.zarr_format),
+                    )
+            checked.append((num, arrays))
+            names.append(name)
+        if not checked:
+            return
+        start = self.num_frames
+        ends = start + np.cumsum([num for num, _ in checked])
+        stop = int(ends[-1])
+        for arr in self.arrays.values():
             if arr.shape[0] < stop:
                 arr.resize((max(stop, self._reserved[0]),) + arr.shape[1:])
-            arr[start:stop] = arrays[key].astype(arr.dtype, copy=False)
-        self.root.attrs["episode_names"] = self.episode_names + [name]
-        if self.ends.shape[0] <= self.num_episodes:
-            self.ends.resize((max(self.num_episodes + 1, self._reserved[1]),))
-        self.ends[self.num_episodes] = stop  # commit point
-        self.episode_names.append(name)
+
+        def write(item: tuple[str, zarr.Array]) -> None:
+            key, arr = item
+            parts = [arrays[key] for _, arrays in checked]
+            value = parts[0] if len(parts) == 1 else np.concatenate(parts)
+            arr[start:stop] = value.astype(arr.dtype, copy=False)
+
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(min(len(self.arrays), os.cpu_count() or 1), thread_name_prefix="fbi-writer")
+        list(self._pool.map(write, self.arrays.items()))
+        self.root.attrs["episode_names"] = self.episode_names + names
+        first = self.num_episodes
+        if self.ends.shape[0] < first + len(names):
+            self.ends.resize((max(first + len(names), self._reserved[1]),))
+        self.ends[first : first + len(names)] = ends  # commit point
+        self.episode_names.extend(names)
         self.num_frames = stop
 
     def _check_keys(self, name: str, arrays: dict[str, np.ndarray]) -> None:
@@ -229,6 +261,13 @@ class DatasetWriter:
         if self.ends.shape[0] != self.num_episodes:
             self.ends.resize((self.num_episodes,))
         self.root.attrs["complete"] = True
+        self.close()
+
+    def close(self) -> None:
+        """Stop the writer's threads (:meth:`finalize` does; call it when giving up on a store)."""
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
 
     def __enter__(self) -> "DatasetWriter":
         return self
@@ -236,3 +275,5 @@ class DatasetWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is None:
             self.finalize()
+        else:
+            self.close()

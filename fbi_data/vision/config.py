@@ -139,6 +139,8 @@ class VisionConfig:
         None = exact FPS over every visible point.
     frames_per_batch: frames ray-cast per kernel launch (bounds memory); None: 32 on the CPU,
         256 on CUDA, where one FPS pass serves the whole batch and launches are the cost.
+    fps_method: ``farthest_point_sample``'s method (``auto``, ``warp``, ``block``, ``torch``); all
+        pick the same points, so it changes speed only.
     seed: makes the FPS start points, depth noise and goal samples reproducible.
     """
 
@@ -149,6 +151,7 @@ class VisionConfig:
     crop_margin: float = 0.05
     max_candidates: int | None = None
     frames_per_batch: int | None = None
+    fps_method: str = "auto"
     seed: int = 0
 
     def __post_init__(self):
@@ -175,3 +178,5 @@ class VisionConfig:
             )
         if self.frames_per_batch is not None and self.frames_per_batch <= 0:
             raise ValueError(f"VisionConfig.frames_per_batch: must be > 0, got {self.frames_per_batch}")
+        if self.fps_method not in ("auto", "warp", "block", "torch"):
+            raise ValueError(f"VisionConfig.fps_method: must be 'auto', 'warp', 'block' or 'torch', got {self.fps_method!r}")

@@ -1,9 +1,12 @@
-"""Farthest-point sampling batched over frames: a Warp kernel (CPU) and a torch loop (GPU).
+"""Farthest-point sampling batched over frames: two Warp kernels and a torch loop.
 
-Both are exact FPS and give the same picks. The Warp kernel sorts each frame's candidates into
-a coarse grid and skips, for each pick, every cell that lies farther from it than the cell's
-current farthest distance (no point there can get closer), a few times fewer distance
-updates than the plain loop once the picks have spread out."""
+All are exact FPS and give the same picks. The grid kernel (one thread per frame, best on the
+CPU) sorts each frame's candidates into a coarse grid and skips, for each pick, every cell that
+lies farther from it than the cell's current farthest distance (no point there can get closer),
+a few times fewer distance updates than the plain loop once the picks have spread out. The block
+kernel (one thread block per frame, for CUDA) splits each frame's candidates over the block's
+threads and finds each pick with two block reductions, one launch for all picks; the torch loop
+launches a few kernels per pick."""
 
 from __future__ import annotations
 
@@ -87,6 +90,76 @@ def _fps_grid_kernel(
         idx_out[f, j] = idx_out[f, j % n]
 
 
+#: threads per frame of the block kernel
+BLOCK_DIM = 256
+#: int32 above every candidate index: the lanes without the maximum propose it
+_NO_INDEX = wp.constant(2147483647)
+
+
+@wp.kernel
+def _fps_block_kernel(
+    points: wp.array2d(dtype=wp.vec3),
+    count_in: wp.array(dtype=wp.int32),
+    start_in: wp.array(dtype=wp.int32),
+    num_samples: int,
+    min_d2: wp.array2d(dtype=wp.float32),
+    idx_out: wp.array2d(dtype=wp.int32),
+):
+    # One block per frame; lane l owns candidates l, l + B, l + 2B, ... (coalesced reads). Each pick
+    # is the first candidate, in index order, of those at the largest distance: the block's max,
+    # then the smallest index among the lanes holding it (each lane keeps its own first).
+    f, lane = wp.tid()
+    n = count_in[f]
+    stride = wp.block_dim()
+    if n == 0:
+        if lane == 0:
+            for j in range(num_samples):
+                idx_out[f, j] = 0
+        return
+    for i in range(lane, n, stride):
+        min_d2[f, i] = 3.0e38
+    cur = start_in[f]
+    k = wp.min(num_samples, n)
+    for j in range(k):
+        if lane == 0:
+            idx_out[f, j] = cur
+        p = points[f, cur]
+        best = float(-1.0)
+        best_i = int(_NO_INDEX)
+        for i in range(lane, n, stride):
+            m = wp.min(min_d2[f, i], wp.length_sq(points[f, i] - p))
+            min_d2[f, i] = m
+            if m > best:
+                best = m
+                best_i = i
+        top = wp.tile_max(wp.tile(best))[0]
+        proposal = int(_NO_INDEX)
+        if best == top:
+            proposal = best_i
+        cur = wp.tile_min(wp.tile(proposal))[0]
+    if lane == 0:  # lane 0 wrote every pick: it alone pads, reading its own writes
+        for j in range(k, num_samples):
+            idx_out[f, j] = idx_out[f, j % n]
+
+
+def _fps_block(points: torch.Tensor, num_samples: int, count: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
+    device = wp.device_from_torch(points.device)
+    if points.is_cuda:  # the inputs come from torch's stream, the kernel runs on Warp's
+        torch.cuda.current_stream(points.device).synchronize()
+    num_frames, num_cand = points.shape[:2]
+    min_d2 = wp.empty((num_frames, num_cand), dtype=wp.float32, device=device)
+    idx = wp.empty((num_frames, num_samples), dtype=wp.int32, device=device)
+    wp.launch_tiled(
+        _fps_block_kernel, dim=[num_frames],
+        inputs=[wp.from_torch(points.detach().to(torch.float32).contiguous(), dtype=wp.vec3),
+                wp.from_torch(count.to(torch.int32).contiguous(), dtype=wp.int32),
+                wp.from_torch(start.to(torch.int32).contiguous(), dtype=wp.int32), num_samples, min_d2],
+        outputs=[idx], block_dim=BLOCK_DIM, device=device,
+    )
+    wp.synchronize_device(device)
+    return wp.to_torch(idx).long()
+
+
 def _fps_warp(points: torch.Tensor, num_samples: int, count: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
     device = wp.device_from_torch(points.device)
     if points.is_cuda:  # the inputs come from torch's stream, the kernel runs on Warp's
@@ -168,10 +241,11 @@ def farthest_point_sample(points: torch.Tensor, num_samples: int, count: torch.T
     points than ``num_samples`` is padded by cycling through its picks
     (pick j = pick j mod count). A frame without any valid point returns 0s.
 
-    method: ``"warp"`` (a fused Warp kernel, one thread per frame: best on CPU),
-    ``"torch"`` (vectorised over frames and points, one step per pick: best on
-    GPU) or ``"auto"`` (warp on CPU, torch on CUDA). Both pick the first of
-    equal distances, so they agree.
+    method: ``"warp"`` (the grid kernel, one thread per frame: best on CPU),
+    ``"block"`` (one thread block per frame: for CUDA; on the CPU its lanes run one
+    after another unless ``wp.config.enable_cpu_blocks``), ``"torch"`` (vectorised over
+    frames and points, a few launches per pick) or ``"auto"`` (warp on CPU, torch on
+    CUDA). All pick the first of equal distances, so they agree.
     """
     num_frames, num_cand = points.shape[:2]
     if count is None:
@@ -186,4 +260,6 @@ def farthest_point_sample(points: torch.Tensor, num_samples: int, count: torch.T
         return _fps_warp(points, num_samples, count, start)
     if method == "torch":
         return _fps_torch(points, num_samples, count, start)
-    raise ValueError(f"farthest_point_sample: method must be 'auto', 'warp' or 'torch', got {method!r}")
+    if method == "block":
+        return _fps_block(points, num_samples, count, start)
+    raise ValueError(f"farthest_point_sample: method must be 'auto', 'warp', 'block' or 'torch', got {method!r}")

@@ -115,7 +115,7 @@ def render_point_clouds(body_poses: np.ndarray, scene: SceneMeshes, cams: list[C
             width = cfg.max_candidates
         cand = torch.gather(ray_point, 1, order[..., None].expand(-1, -1, 3))
         start = (start_u[frame0:frame0 + num] * count).long().clamp(max=max(width - 1, 0))
-        pick = farthest_point_sample(cand, n_p, count, start)
+        pick = farthest_point_sample(cand, n_p, count, start, method=cfg.fps_method)
         ray_idx = torch.gather(order, 1, pick) if width else torch.zeros_like(pick)
         has = (count > 0)[:, None]
         sl = slice(frame0, frame0 + num)

@@ -153,7 +153,9 @@ def _assert_same_store(path, reference):
 
 def test_killed_replay_resumes_without_loss(reference_store, small_traj, tmp_path):
     out = tmp_path / "killed.zarr"
-    cmd = [sys.executable, "-m", "fbi_data.cli", *_replay_args(small_traj, out)]
+    # every episode written as it finishes (the default groups them by 1000 frames: this file's three
+    # would be one write); the resumed run below groups them again, and the data must not change
+    cmd = [sys.executable, "-m", "fbi_data.cli", *_replay_args(small_traj, out, "--write-frames", "1")]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 300
     while time.time() < deadline and proc.poll() is None:

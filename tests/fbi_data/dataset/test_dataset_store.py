@@ -68,6 +68,30 @@ def test_round_trip(tmp_path, zarr_format):
     assert reader.episode_slice(-1) == slice(200, 245)
 
 
+@pytest.mark.parametrize("zarr_format", [2, 3])
+def test_grouped_writes_equal_episode_writes(tmp_path, zarr_format):
+    """write_episodes (one write per array for a group, arrays in parallel) stores exactly what
+    one write_episode per episode does, whatever the grouping; a group is checked as a whole."""
+    lengths = [130, 70, 45, 55, 100]
+    one = tmp_path / "one.zarr"
+    write_store(one, lengths, zarr_format=zarr_format)
+    grouped = tmp_path / "grouped.zarr"
+    with DatasetWriter(grouped, ATTRS, zarr_format=zarr_format) as writer:
+        writer.reserve(sum(lengths), len(lengths))
+        writer.write_episodes([(f"ep{i}", make_episode(i, lengths[i])) for i in (0, 1)])
+        writer.write_episodes([(f"ep{i}", make_episode(i, lengths[i])) for i in (2, 3, 4)])
+        assert writer.num_episodes == 5 and writer.num_frames == sum(lengths)
+        with pytest.raises(DatasetError, match="'ep3' is already in the store"):
+            writer.write_episodes([("ep5", make_episode(5, 10)), ("ep3", make_episode(3, 10))])
+        with pytest.raises(DatasetError, match="'ep6'.*data/state has trailing shape"):
+            writer.write_episodes([("ep5", make_episode(5, 10)), ("ep6", {**make_episode(6, 10), "state": np.zeros((10, 5))})])
+        assert writer.num_episodes == 5  # a refused group writes none of its episodes
+    assert_store_equals(grouped, lengths)
+    a, b = open_dataset(one), open_dataset(grouped)
+    for key in a.keys:
+        np.testing.assert_array_equal(a.get(key), b.get(key))
+
+
 def test_format2_codec_and_chunks_on_disk(tmp_path):
     path = tmp_path / "ds.zarr"
     write_store(path)

@@ -24,7 +24,7 @@ def covering_radius(points: np.ndarray, subset: np.ndarray) -> float:
     return float(d.min(1).max())
 
 
-@pytest.mark.parametrize("method", ["warp", "torch"])
+@pytest.mark.parametrize("method", ["warp", "block", "torch"])
 def test_fps_matches_reference_and_covers_better_than_random(device, method):
     rng = np.random.default_rng(0)
     cloud = rng.normal(size=(3, 2000, 3)) * [0.1, 0.05, 0.02]
@@ -39,7 +39,7 @@ def test_fps_matches_reference_and_covers_better_than_random(device, method):
         assert covering_radius(cloud[f], cloud[f, idx[f]]) < 0.7 * covering_radius(cloud[f], cloud[f, random_pick])
 
 
-@pytest.mark.parametrize("method", ["warp", "torch"])
+@pytest.mark.parametrize("method", ["warp", "block", "torch"])
 def test_fps_uses_only_counted_points_and_pads_by_cycling(device, method):
     tdev = wp.device_to_torch(device)
     pts = torch.rand(3, 50, 3, device=tdev)
@@ -59,7 +59,8 @@ def test_fps_methods_agree_on_large_batches(device):
     start = torch.tensor([10, 0, 899, 0], device=tdev)
     a = farthest_point_sample(pts, 1024, count, start, method="warp")
     b = farthest_point_sample(pts, 1024, count, start, method="torch")
-    assert torch.equal(a, b)
+    c = farthest_point_sample(pts, 1024, count, start, method="block")
+    assert torch.equal(a, b) and torch.equal(a, c)
 
 
 def test_render_pads_small_clouds_and_is_deterministic(device, vis):
@@ -94,7 +95,7 @@ def test_max_candidates_subsamples_before_fps(device, vis):
     assert np.all(np.abs(capped.points[0, :, :2]).max(0) > 0.13)
 
 
-@pytest.mark.parametrize("method", ["torch", "warp"])
+@pytest.mark.parametrize("method", ["torch", "warp", "block"])
 def test_garbage_past_the_count_is_never_picked(method):
     """Ray buffers hold uninitialised memory (NaN on CUDA) past each frame's hit count; a NaN
     distance would win every argmax (torch.minimum propagates NaN)."""
@@ -122,4 +123,22 @@ def test_grid_fps_is_exact_on_surfaces_with_duplicates_and_ties():
     start = (torch.rand(6, generator=g) * count).long()
     a = farthest_point_sample(pts, 512, count, start, method="warp")
     b = farthest_point_sample(pts, 512, count, start, method="torch")
+    assert torch.equal(a, b)
+
+
+def test_block_fps_with_many_lanes_is_exact(monkeypatch):
+    """The block kernel's reductions across lanes (max, then the smallest index holding it) decide
+    every pick; Warp runs the lanes of a CPU block as fibers when enable_cpu_blocks is set, so the
+    CUDA layout is checked here against the grid kernel, ties and duplicates included."""
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+    g = torch.Generator().manual_seed(5)
+    sphere = torch.randn(4, 900, 3, generator=g)
+    sphere = sphere / sphere.norm(dim=-1, keepdim=True) * 0.03
+    lattice = torch.stack(torch.meshgrid(*(torch.arange(12.0),) * 2, indexing="ij"), -1).reshape(-1, 2) * 0.004
+    plane = torch.cat([lattice, torch.full((144, 1), -0.04)], 1).expand(4, -1, -1)
+    pts = torch.cat([sphere, plane, sphere[:, :60]], 1)  # 1104 points: several per lane, duplicates
+    count = torch.tensor([1104, 1000, 300, 3])  # fewer than the lanes, too, and padding by cycling
+    start = torch.tensor([7, 1050, 0, 2])
+    a = farthest_point_sample(pts, 512, count, start, method="warp")
+    b = farthest_point_sample(pts, 512, count, start, method="block")
     assert torch.equal(a, b)
