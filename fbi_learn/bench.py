@@ -195,7 +195,8 @@ def bench(run_dir: str | Path, device: str = "cpu", warmup: int = 10, iters: int
         ten = add("policy 10-step DDIM", lambda: sample(policy, cond, shape, ddim, device=dev))
         rows[-1]["note"] = f"{ten / one:.1f}x the 1-step policy"
 
-        noise_flow = torch.randn(1, shapes["point_cloud"][0], 3, generator=gen).to(dev)
+        flow_shape = (1, shapes["point_cloud"][0], 3)
+        noise_flow = (f2t.flow_x0(flow_shape, gen) if f2t is not None else torch.zeros(flow_shape)).to(dev)
         noise_act = torch.randn(shape, generator=gen).to(dev)
         modes = ([("visuotactile (1-step)", shortcut, False)] if cfg.policy.tactile != "none" else [])
         if f2t is not None:

@@ -21,6 +21,7 @@ OBJECTIVES = ("shortcut", "ddim")
 FUSIONS = ("transformer", "mlp", "add", "none")
 TACTILE_INPUTS = ("tactile", "tactile_force", "tactile_link", "none")
 TACTILE_LOSSES = ("bce", "mse")
+FLOW_STARTS = ("mean", "noise")
 DEVICES = ("cpu", "cuda")
 
 
@@ -159,6 +160,10 @@ class Flow2TactileConfig:
     """Weight of the paper's Chamfer loss CD(P(t), P(t-1) + f) on the flow-matching part."""
     epe_weight: float = 1.0
     """Weight of the supervised flow-matching loss on the dataset's GT flow (0 = paper's unsupervised CD only)."""
+    flow_start: str = "mean"
+    """Where the one-step flow sample starts: ``mean`` (x0 = 0, the noise's mean: deterministic, and a
+    point estimate nearer the true flow than a random draw) or ``noise`` (x0 ~ N(0, I), the paper's
+    sampling). The search module trains on flows sampled the same way."""
     search_on_predicted: float = 0.5
     """Share of each batch whose search input is the model's own one-step flow (detached) instead of
     the GT flow, so the search learns on the flow it sees at inference."""
@@ -199,6 +204,7 @@ class Flow2TactileConfig:
         if not 0.0 <= self.search_on_predicted <= 1.0:
             raise ValueError("config field 'flow2tactile.search_on_predicted' must be in [0, 1]")
         _choice("flow2tactile.tactile_loss", self.tactile_loss, TACTILE_LOSSES)
+        _choice("flow2tactile.flow_start", self.flow_start, FLOW_STARTS)
         if not 0.0 < self.threshold < 1.0:
             raise ValueError("config field 'flow2tactile.threshold' must be in (0, 1)")
 

@@ -239,8 +239,9 @@ class Flow2Tactile(nn.Module):
         n_pred = int(round(cfg.search_on_predicted * search_flow.shape[0]))
         if n_pred:
             with torch.no_grad():
+                x0 = targets.x0[-n_pred:] if cfg.flow_start == "noise" else torch.zeros_like(targets.x0[-n_pred:])
                 pred = sample(self, tuple(c[-n_pred:].detach() for c in cond), search_flow[-n_pred:].shape,
-                              self.gen, device=v.device, x0=targets.x0[-n_pred:])
+                              self.gen, device=v.device, x0=x0)
             search_flow = torch.cat([search_flow[:-n_pred], pred])
         out["loss_tactile"] = self._tactile_loss(self.search_logits(nb, search_flow), nb["tactile"])
         out["loss_pc_tactile"] = self._tactile_loss(self.pc_logits(nb), nb["tactile"])
@@ -250,9 +251,17 @@ class Flow2Tactile(nn.Module):
     @torch.no_grad()
     def predict_flow(self, nb: dict[str, Any], generator: torch.Generator | None = None,
                      steps: int | None = None) -> torch.Tensor:
-        """Sampled flow (B, Np, 3) in normalised units (one step by default)."""
+        """Sampled flow (B, Np, 3) in normalised units (one step by default), from ``cfg.flow_start``."""
         p = nb["p_m"]
-        return sample(self, self.condition(nb), (p.shape[0], p.shape[2], 3), self.gen, generator, p.device, steps)
+        return sample(self, self.condition(nb), (p.shape[0], p.shape[2], 3), self.gen, generator, p.device, steps,
+                      x0=self.flow_x0((p.shape[0], p.shape[2], 3), generator, p.device))
+
+    def flow_x0(self, shape: tuple[int, ...], generator: torch.Generator | None = None,
+                device: torch.device | str = "cpu") -> torch.Tensor:
+        """The flow sample's start (see ``Flow2TactileConfig.flow_start``): zeros or a normal draw."""
+        if self.cfg.flow_start == "mean":
+            return torch.zeros(shape, device=device)
+        return torch.randn(shape, generator=generator, device=device)
 
     @torch.no_grad()
     def predict_tactile(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None,

@@ -1,3 +1,5 @@
+import dataclasses
+
 import pytest
 import torch
 
@@ -45,6 +47,21 @@ def test_flow2tactile_shapes(tiny_batch, tiny_overrides, variant):
     expected = {"loss", "loss_fm", "loss_cd", "loss_tactile", "loss_pc_tactile"}
     assert expected | ({"loss_sc"} if cfg.gen.objective == "shortcut" else set()) <= set(losses)
     assert all(torch.isfinite(v) for v in losses.values())
+
+
+def test_flow_start_mean_is_the_sample_from_zero_noise_and_ignores_the_seed(tiny_batch, tiny_overrides):
+    model, cfg = _model(tiny_batch, tiny_overrides, "flow2tactile")
+    assert cfg.flow2tactile.flow_start == "mean"
+    nb = model.preprocess(tiny_batch[3])
+    a = model.predict_flow(nb, torch.Generator().manual_seed(0))
+    b = model.predict_flow(nb, torch.Generator().manual_seed(1))
+    zero = sample(model, model.condition(nb), a.shape, model.gen, x0=torch.zeros(a.shape))
+    assert torch.equal(a, b) and torch.equal(a, zero)
+    model.cfg = dataclasses.replace(model.cfg, flow_start="noise")
+    c = model.predict_flow(nb, torch.Generator().manual_seed(0))
+    d = model.predict_flow(nb, torch.Generator().manual_seed(1))
+    noise = torch.randn(a.shape, generator=torch.Generator().manual_seed(0))
+    assert not torch.equal(c, d) and torch.equal(c, sample(model, model.condition(nb), a.shape, model.gen, x0=noise))
 
 
 @pytest.mark.parametrize("motion", [True, False])
