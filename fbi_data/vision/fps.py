@@ -124,7 +124,7 @@ def _fps_block_kernel(
         if lane == 0:
             idx_out[f, j] = cur
         p = points[f, cur]
-        best = float(-1.0)
+        best = float(-1.0)  # noqa: UP018 (a dynamic Warp variable)
         best_i = int(_NO_INDEX)
         for i in range(lane, n, stride):
             m = wp.min(min_d2[f, i], wp.length_sq(points[f, i] - p))
