@@ -10,7 +10,7 @@ It reads as the sequence of stages, each in its own module:
 6. the goal point cloud  (``fbi_data.vision``)
 7. robot state and actions  (from the file)
 
-and the store is written episode by episode (``fbi_data.dataset``).
+and finished episodes are written to the store in groups (``fbi_data.dataset``).
 """
 
 from __future__ import annotations

@@ -178,6 +178,28 @@ def test_killed_replay_resumes_without_loss(reference_store, small_traj, tmp_pat
     assert open_dataset(out).complete
 
 
+def test_an_interrupted_replay_writes_its_finished_episodes_first(reference_store, small_traj, tmp_path, monkeypatch):
+    """Ctrl-C in the third episode: the two finished ones, still waiting for their group write
+    (1000 frames by default), are written before the interrupt propagates; --resume completes it."""
+    from fbi_data.replay import EpisodeReplayer
+
+    real = EpisodeReplayer.replay
+
+    def interrupted_at_third(self, ep, index):
+        if index == 2:
+            raise KeyboardInterrupt
+        return real(self, ep, index)
+
+    out = tmp_path / "interrupted.zarr"
+    monkeypatch.setattr(EpisodeReplayer, "replay", interrupted_at_third)
+    assert cli_main(_replay_args(small_traj, out)) == 130  # the CLI reports the interrupt
+    ds = open_dataset(out)
+    assert ds.num_episodes == 2 and not ds.complete
+    monkeypatch.setattr(EpisodeReplayer, "replay", real)
+    assert cli_main(_replay_args(small_traj, out, "--resume")) == 0
+    _assert_same_store(out, reference_store)
+
+
 def test_two_workers_write_the_same_dataset(reference_store, small_traj, tmp_path, capfd):
     out = tmp_path / "workers.zarr"
     assert cli_main(_replay_args(small_traj, out, "--workers", "2")) == 0
