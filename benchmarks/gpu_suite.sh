@@ -12,5 +12,7 @@ python3 -m pytest -q -p no:cacheprovider tests/fbi_data/contact tests/fbi_data/v
 python3 benchmarks/contact_throughput.py --device cuda --frames 100000 > "$OUT/contact_bench.txt" 2>&1
 python3 benchmarks/contact_throughput.py --device cuda --frames 200000 --traj examples/shadow_torus.h5 > "$OUT/contact_bench_replayed.txt" 2>&1
 python3 benchmarks/vision_throughput.py --device cuda > "$OUT/vision_bench.txt" 2>&1
-python3 benchmarks/replay_throughput.py --device cuda --workers 1 --peer-frames 1 > "$OUT/replay_bench.txt" 2>&1
+# replay: the CUDA default FPS (torch loop) and the block kernel, several workers sharing the GPU
+python3 benchmarks/replay_throughput.py --device cuda --workers 4 8 --peer-frames 1 > "$OUT/replay_bench.txt" 2>&1
+python3 benchmarks/replay_throughput.py --device cuda --workers 4 8 12 --fps-method block --peer-frames 1 > "$OUT/replay_bench_block.txt" 2>&1
 tail -n 40 "$OUT"/*.txt
