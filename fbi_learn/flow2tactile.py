@@ -253,8 +253,9 @@ class Flow2Tactile(nn.Module):
                      steps: int | None = None) -> torch.Tensor:
         """Sampled flow (B, Np, 3) in normalised units (one step by default), from ``cfg.flow_start``."""
         p = nb["p_m"]
-        return sample(self, self.condition(nb), (p.shape[0], p.shape[2], 3), self.gen, generator, p.device, steps,
-                      x0=self.flow_x0((p.shape[0], p.shape[2], 3), generator, p.device))
+        shape = (p.shape[0], p.shape[2], 3)
+        return sample(self, self.condition(nb), shape, self.gen, device=p.device, steps=steps,
+                      x0=self.flow_x0(shape, generator, p.device))
 
     def flow_x0(self, shape: tuple[int, ...], generator: torch.Generator | None = None,
                 device: torch.device | str = "cpu") -> torch.Tensor:

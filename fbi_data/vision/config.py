@@ -29,6 +29,8 @@ from fbi_data.transforms import matrix_to_pose, quat_normalize
 #: palm facing +z), looking down from the fingertip side.
 DEFAULT_CAMERA_POSITION = (1.0, 0.55, 0.8)
 DEFAULT_CAMERA_TARGET = (1.0, 0.9, 0.2)
+#: methods of ``fbi_data.vision.fps.farthest_point_sample`` (all pick the same points)
+FPS_METHODS = ("auto", "warp", "block", "torch")
 
 
 def _vec3(value, name: str) -> tuple[float, float, float]:
@@ -178,5 +180,5 @@ class VisionConfig:
             )
         if self.frames_per_batch is not None and self.frames_per_batch <= 0:
             raise ValueError(f"VisionConfig.frames_per_batch: must be > 0, got {self.frames_per_batch}")
-        if self.fps_method not in ("auto", "warp", "block", "torch"):
-            raise ValueError(f"VisionConfig.fps_method: must be 'auto', 'warp', 'block' or 'torch', got {self.fps_method!r}")
+        if self.fps_method not in FPS_METHODS:
+            raise ValueError(f"VisionConfig.fps_method: must be one of {FPS_METHODS}, got {self.fps_method!r}")

@@ -13,6 +13,8 @@ from __future__ import annotations
 import torch
 import warp as wp
 
+from fbi_data.vision.config import FPS_METHODS
+
 
 #: target candidates per grid cell of the Warp FPS (cells per axis = round((n / this) ** (1/3)))
 POINTS_PER_CELL = 48
@@ -142,18 +144,27 @@ def _fps_block_kernel(
             idx_out[f, j] = idx_out[f, j % n]
 
 
-def _fps_block(points: torch.Tensor, num_samples: int, count: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
-    device = wp.device_from_torch(points.device)
-    if points.is_cuda:  # the inputs come from torch's stream, the kernel runs on Warp's
+def _warp_device(points: torch.Tensor) -> wp.Device:
+    """The Warp device of ``points``, once torch's pending work on them is done."""
+    if points.is_cuda:  # the inputs come from torch's stream, the kernels run on Warp's
         torch.cuda.current_stream(points.device).synchronize()
+    return wp.device_from_torch(points.device)
+
+
+def _as_warp(t: torch.Tensor, dtype) -> wp.array:
+    """A Warp view of a (made contiguous) torch tensor."""
+    return wp.from_torch(t.contiguous(), dtype=dtype)
+
+
+def _fps_block(points: torch.Tensor, num_samples: int, count: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
+    device = _warp_device(points)
     num_frames, num_cand = points.shape[:2]
     min_d2 = wp.empty((num_frames, num_cand), dtype=wp.float32, device=device)
     idx = wp.empty((num_frames, num_samples), dtype=wp.int32, device=device)
     wp.launch_tiled(
         _fps_block_kernel, dim=[num_frames],
-        inputs=[wp.from_torch(points.detach().to(torch.float32).contiguous(), dtype=wp.vec3),
-                wp.from_torch(count.to(torch.int32).contiguous(), dtype=wp.int32),
-                wp.from_torch(start.to(torch.int32).contiguous(), dtype=wp.int32), num_samples, min_d2],
+        inputs=[_as_warp(points.detach().to(torch.float32), wp.vec3), _as_warp(count.to(torch.int32), wp.int32),
+                _as_warp(start.to(torch.int32), wp.int32), num_samples, min_d2],
         outputs=[idx], block_dim=BLOCK_DIM, device=device,
     )
     wp.synchronize_device(device)
@@ -161,9 +172,7 @@ def _fps_block(points: torch.Tensor, num_samples: int, count: torch.Tensor, star
 
 
 def _fps_warp(points: torch.Tensor, num_samples: int, count: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
-    device = wp.device_from_torch(points.device)
-    if points.is_cuda:  # the inputs come from torch's stream, the kernel runs on Warp's
-        torch.cuda.current_stream(points.device).synchronize()
+    device = _warp_device(points)
     points = points.detach().to(torch.float32)
     num_frames, num_cand = points.shape[:2]
     # a grid over each frame's valid points; cells per axis from the largest count
@@ -187,9 +196,6 @@ def _fps_warp(points: torch.Tensor, num_samples: int, count: torch.Tensor, start
         1, index3, sorted_pts, "amax", include_self=True)[:, :num_cells]
     start_pos = torch.argsort(order, dim=1).gather(1, start[:, None].long()).squeeze(1)
 
-    def w(t, dtype):
-        return wp.from_torch(t.contiguous(), dtype=dtype)
-
     min_d2 = wp.empty((num_frames, max(num_cand, 1)), dtype=wp.float32, device=device)
     cell_list = wp.empty((num_frames, num_cells), dtype=wp.int32, device=device)
     cell_max = wp.empty((num_frames, num_cells), dtype=wp.float32, device=device)
@@ -197,9 +203,10 @@ def _fps_warp(points: torch.Tensor, num_samples: int, count: torch.Tensor, start
     idx = wp.empty((num_frames, num_samples), dtype=wp.int32, device=device)
     wp.launch(
         _fps_grid_kernel, dim=num_frames,
-        inputs=[w(sorted_pts, wp.vec3), w(order.to(torch.int32), wp.int32), w(count.to(torch.int32), wp.int32),
-                w(start_pos.to(torch.int32), wp.int32), w(cell_start.to(torch.int32), wp.int32),
-                w(cell_lo, wp.vec3), w(cell_hi, wp.vec3), num_samples, min_d2, cell_list, cell_max, cell_arg],
+        inputs=[_as_warp(sorted_pts, wp.vec3), _as_warp(order.to(torch.int32), wp.int32),
+                _as_warp(count.to(torch.int32), wp.int32), _as_warp(start_pos.to(torch.int32), wp.int32),
+                _as_warp(cell_start.to(torch.int32), wp.int32), _as_warp(cell_lo, wp.vec3), _as_warp(cell_hi, wp.vec3),
+                num_samples, min_d2, cell_list, cell_max, cell_arg],
         outputs=[idx], device=device,
     )
     wp.synchronize_device(device)
@@ -262,4 +269,4 @@ def farthest_point_sample(points: torch.Tensor, num_samples: int, count: torch.T
         return _fps_torch(points, num_samples, count, start)
     if method == "block":
         return _fps_block(points, num_samples, count, start)
-    raise ValueError(f"farthest_point_sample: method must be 'auto', 'warp', 'block' or 'torch', got {method!r}")
+    raise ValueError(f"farthest_point_sample: method must be one of {FPS_METHODS}, got {method!r}")
