@@ -80,14 +80,15 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         if args.command == "fit":
-            from .config import make_config
+            from .config import RunConfig, make_config
             from .train import fit
 
             overrides = list(args.overrides)
             if args.episodes is not None:
                 overrides.append(f"data.episodes={args.episodes}")
             if args.resume:  # the run's own config; only train.* may be overridden
-                cfg = make_config(Path(args.out) / "config.json", overrides, model=args.model, seed=args.seed)
+                saved = RunConfig.load(Path(args.out) / "config.json")
+                cfg = make_config(None, overrides, base=saved, model=args.model, seed=args.seed)
             else:
                 cfg = make_config(args.config, overrides, model=args.model, seed=args.seed)
             run = fit(args.data, args.out, cfg, resume=args.resume, device=args.device,

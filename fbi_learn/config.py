@@ -176,6 +176,10 @@ class Flow2TactileConfig:
     keypoint_motion: bool = True
     """Give both search modules the keypoints' motion K(t) - K(t-1) (known from the joint states),
     and Flow2Tactile's tokens each gathered point's flow relative to it (False: paper's T_s(K(t), f))."""
+    flow_keypoints: bool = True
+    """Condition the flow model on the keypoints K(t-1), K(t) near each point (known from the joint
+    states): the hand's points move with them, and the object's points in contact too (False: the
+    paper's flow from the two clouds alone)."""
     search_global: bool = False
     """Add to each keypoint's query a max-pooled feature of the whole searched cloud and the keypoint's
     place (offset from the keypoints' centroid): most contacts are hidden from the camera, so the
@@ -235,6 +239,11 @@ class TrainConfig:
             raise ValueError(f"config field 'train.ema_decay' must be in [0, 1), got {self.ema_decay}")
 
 
+#: fields added after runs were first saved, with the value a saved run without them was trained
+#: with (``RunConfig.load`` fills them in; new configs take the dataclass default)
+SAVED_BEFORE: dict[str, Any] = {"flow2tactile.flow_keypoints": False}
+
+
 @dataclass
 class RunConfig:
     """Everything one ``fbi-learn fit`` run needs besides the data path."""
@@ -266,6 +275,10 @@ class RunConfig:
             d = json.loads(Path(path).read_text())
         except (OSError, json.JSONDecodeError) as e:
             raise ValueError(f"cannot read config {path}: {e}") from None
+        for key, old in SAVED_BEFORE.items():  # a run saved before a field existed keeps its old behaviour
+            section, name = key.split(".")
+            if isinstance(d.get(section), dict):
+                d[section].setdefault(name, old)
         return cls.from_dict(d)
 
 
@@ -349,10 +362,11 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 def make_config(config_file: str | Path | None = None, overrides: list[str] | None = None,
-                **top: Any) -> RunConfig:
-    """Defaults, then ``config_file`` (a JSON file, partial allowed, or a :data:`PRESETS` name),
-    then ``overrides``, then the non-None ``top`` keys (``model``, ``seed``)."""
-    d = RunConfig().to_dict()
+                base: RunConfig | None = None, **top: Any) -> RunConfig:
+    """Defaults (or ``base``, e.g. a saved run's config), then ``config_file`` (a JSON file, partial
+    allowed, or a :data:`PRESETS` name), then ``overrides``, then the non-None ``top`` keys
+    (``model``, ``seed``)."""
+    d = (base or RunConfig()).to_dict()
     if config_file is not None:
         if str(config_file) in PRESETS:
             file_d = PRESETS[str(config_file)]

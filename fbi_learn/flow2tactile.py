@@ -42,7 +42,16 @@ def chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 class FlowNet(nn.Module):
-    """Per-point velocity network of the flow shortcut model: ``(B, Np, 3)`` in normalised flow units."""
+    """Per-point velocity network of the flow shortcut model: ``(B, Np, 3)`` in normalised flow units.
+
+    With ``flow_keypoints`` each point of P(t-1) also sees its ``KIN_KNN`` nearest keypoints of
+    K(t-1) (offsets and their motion K(t) - K(t-1), max-pooled) and, as a direct input of the
+    head, their inverse-distance weighted motion: the hand's surface moves with its keypoints,
+    which the robot knows from its joint states.
+    """
+
+    #: keypoints of K(t-1) near each point whose motion conditions its flow (``flow_keypoints``)
+    KIN_KNN = 4
 
     def __init__(self, cfg: Flow2TactileConfig):
         super().__init__()
@@ -51,30 +60,49 @@ class FlowNet(nn.Module):
         self.local = mlp([7, 64, w], last_act=True)
         self.point = mlp([3, 64, w], last_act=True)
         self.glob = mlp([5, 64, w], last_act=True)
+        self.kin = mlp([7, 64, w], last_act=True) if cfg.flow_keypoints else None
         self.time = TimeEmbedding(cfg.embed_dim)
-        self.head = mlp([3 + 3 * w + self.time.out_dim, w, w, 3])
+        kin_dim = (w + 3) if cfg.flow_keypoints else 0
+        self.head = mlp([3 + 3 * w + kin_dim + self.time.out_dim, w, w, 3])
 
-    def condition(self, p_m: torch.Tensor, point_scale: torch.Tensor, flow_scale: torch.Tensor) -> tuple:
-        """Features of ``p_m (B, 2, Np, 3)`` m (P(t-1), P(t)): (local (B,Np,w), point (B,Np,w), global (B,w))."""
+    def condition(self, p_m: torch.Tensor, point_scale: torch.Tensor, flow_scale: torch.Tensor,
+                  kp_m: torch.Tensor | None = None, normalize_flow: Any = None) -> tuple:
+        """Features of ``p_m (B, 2, Np, 3)`` m (P(t-1), P(t)) and, with ``flow_keypoints``, of
+        ``kp_m (B, 2, K, 3)`` m (K(t-1), K(t)); ``normalize_flow`` maps a flow in m to model units.
+
+        Returns per-point features (B, Np, C) and the global one (B, w).
+        """
         p0, p1 = p_m[:, 0], p_m[:, 1]
         off = gather(p1, knn(p0, p1, self.k)) - p0[:, :, None]  # (B, Np, k, 3) m
         local_in = torch.cat([off * point_scale, (off * flow_scale).clamp(-4, 4),
                               off.norm(dim=-1, keepdim=True) * point_scale.mean()], dim=-1)
-        local = self.local(local_in).amax(2)
+        per_point = [self.local(local_in).amax(2)]
         pn = p_m * point_scale
         pn = pn - pn.mean(dim=(1, 2), keepdim=True)
-        point = self.point(pn[:, 0])
+        per_point.append(self.point(pn[:, 0]))
         tags = torch.zeros(*pn.shape[:3], 2, device=pn.device)
         tags[:, 0, :, 0] = 1.0
         tags[:, 1, :, 1] = 1.0
         glob = self.glob(torch.cat([pn, tags], dim=-1).flatten(1, 2)).amax(1)
-        return local, point, glob
+        if self.kin is not None:
+            if kp_m is None:
+                raise ValueError("flow2tactile.flow_keypoints needs the keypoints K(t-1), K(t)")
+            kp0 = kp_m[:, 0]
+            idx = knn(p0, kp0, self.KIN_KNN)
+            kp_off = gather(kp0, idx) - p0[:, :, None]  # (B, Np, KIN_KNN, 3) m
+            kp_move = gather(kp_m[:, 1] - kp0, idx)  # (B, Np, KIN_KNN, 3) m
+            dist = kp_off.norm(dim=-1, keepdim=True)
+            per_point.append(self.kin(torch.cat([kp_off * point_scale, dist * point_scale.mean(),
+                                                 (kp_move * flow_scale).clamp(-4, 4)], -1)).amax(2))
+            w = 1.0 / (dist + 1e-3)  # inverse distance, softened at 1 mm
+            per_point.append(normalize_flow((w * kp_move).sum(2) / w.sum(2)).clamp(-4, 4))
+        return torch.cat(per_point, -1), glob
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, d: torch.Tensor, cond: tuple) -> torch.Tensor:
-        local, point, glob = cond
+        per_point, glob = cond
         n = x.shape[1]
         c = torch.cat([glob, self.time(t, d)], dim=-1)[:, None].expand(-1, n, -1)
-        return self.head(torch.cat([x, local, point, c], dim=-1))
+        return self.head(torch.cat([x, per_point, c], dim=-1))
 
 
 class TactileSearch(nn.Module):
@@ -160,6 +188,8 @@ class Flow2Tactile(nn.Module):
         dev = device or next(self.parameters()).device
         kp = batch["keypoints"].to(dev)  # (B, 2, K, 3): K(t-1), K(t)
         nb: dict[str, Any] = {"p_m": batch["point_cloud"].to(dev), "keypoints": kp[:, 1]}
+        if self.cfg.flow_keypoints:
+            nb["kp_m"] = kp
         if self.cfg.keypoint_motion:
             nb["kp_motion"] = ((kp[:, 1] - kp[:, 0]) * self.normalizer.scale("point_flow", dev)).clamp(-4, 4)
         if "flow" in batch:
@@ -176,7 +206,8 @@ class Flow2Tactile(nn.Module):
         return nb["flow"]
 
     def condition(self, nb: dict[str, Any]) -> tuple:
-        return self.flow.condition(nb["p_m"], *self._scales(nb["p_m"].device))
+        return self.flow.condition(nb["p_m"], *self._scales(nb["p_m"].device), nb.get("kp_m"),
+                                   lambda f: self.normalizer.normalize("point_flow", f))
 
     def velocity(self, x: torch.Tensor, t: torch.Tensor, d: torch.Tensor, cond: tuple) -> torch.Tensor:
         return self.flow(x, t, d, cond)

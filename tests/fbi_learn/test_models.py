@@ -32,7 +32,7 @@ def test_policy_variants_predict_action_sequences(tiny_batch, tiny_overrides, ta
 @pytest.mark.parametrize("variant", [[], ["flow2tactile.tactile_loss=mse", "gen.objective=ddim"],
                                      ["flow2tactile.epe_weight=0", "flow2tactile.search_on_predicted=0"],
                                      ["flow2tactile.keypoint_motion=false"], ["flow2tactile.search_current_cloud=true"],
-                                     ["flow2tactile.search_global=true"]])
+                                     ["flow2tactile.search_global=true"], ["flow2tactile.flow_keypoints=false"]])
 def test_flow2tactile_shapes(tiny_batch, tiny_overrides, variant):
     model, cfg = _model(tiny_batch, tiny_overrides + variant, "flow2tactile")
     batch = tiny_batch[3]
@@ -88,6 +88,31 @@ def test_flow2tactile_tokens_get_the_flow_relative_to_the_keypoint_motion(tiny_b
     model.search_logits(nb, flow_n)
     assert seen["x"].shape[-1] == 4 + 3 + 3 + 3
     assert torch.allclose(seen["x"][..., -3:], torch.zeros(()), atol=1e-6)
+
+
+@pytest.mark.parametrize("on", [True, False])
+def test_flow_model_sees_the_keypoint_motion_only_with_flow_keypoints(tiny_batch, tiny_overrides, on):
+    model, _ = _model(tiny_batch, tiny_overrides + [f"flow2tactile.flow_keypoints={str(on).lower()}"], "flow2tactile")
+    batch = tiny_batch[3]
+    moved = dict(batch, keypoints=batch["keypoints"].clone())
+    moved["keypoints"][:, 1] += 0.004  # same clouds, the hand moved on by 4 mm
+    a, b = (model.predict_flow(model.preprocess(x)) for x in (batch, moved))
+    assert torch.equal(a, b) != on
+
+
+def test_flow_prior_of_a_point_on_a_keypoint_is_that_keypoints_motion(tiny_batch, tiny_overrides):
+    model, _ = _model(tiny_batch, tiny_overrides, "flow2tactile")
+    nb = model.preprocess(tiny_batch[3])
+    kp = nb["kp_m"]
+    p_m = nb["p_m"].clone()
+    p_m[:, 0, :5] = kp[:, 0, :5]  # five points of P(t-1) sit exactly on keypoints 0..4
+    per_point, _ = model.flow.condition(p_m, *model._scales(p_m.device), kp,
+                                        lambda f: model.normalizer.normalize("point_flow", f))
+    expected = model.normalizer.normalize("point_flow", kp[:, 1, :5] - kp[:, 0, :5]).clamp(-4, 4)
+    # inverse-distance weights (softened at 1 mm) put almost all weight on the coincident keypoint
+    assert torch.allclose(per_point[:, :5, -3:], expected, atol=0.05)
+    far = per_point[:, 5:, -3:]
+    assert not torch.allclose(far, expected[:, :1].expand_as(far), atol=0.05)
 
 
 @pytest.mark.parametrize("current", [True, False])
