@@ -187,6 +187,10 @@ class Flow2TactileConfig:
     search_current_cloud: bool = False
     """Flow2Tactile's search also gathers from the raw P(t) (tagged, no flow), not only from
     P(t-1) + f: the exact current geometry that PC->Tactile sees, plus the flow."""
+    search_object_motion: bool = False
+    """Add to each keypoint's query the motion that a learnt-weighted affine fit of the flow gives
+    at K(t-1), relative to the keypoint's own motion (``flow2tactile.ObjectMotion``): a keypoint in
+    contact moves with the object, and the fit reaches contacts the camera cannot see."""
     threshold: float = 0.5
     """Contact probability above which a keypoint counts as in contact (runs without calibration)."""
     calibrate: bool = True

@@ -105,6 +105,43 @@ class FlowNet(nn.Module):
         return self.head(torch.cat([x, per_point, c], dim=-1))
 
 
+class ObjectMotion(nn.Module):
+    """Motion of the scene's moving body at each keypoint, from the flow (``search_object_motion``).
+
+    A per-point score (from the point's place, its flow and its distance to the nearest
+    keypoint) weights an affine fit f(p) ~ A p + b of the flow of P(t-1); the fit, evaluated at
+    K(t-1), is the motion the body the weights pick out would give the keypoint. A keypoint in
+    sticking contact moves with the object it touches, one out of contact generally does not; the
+    fit reaches keypoints whose contact faces the camera cannot see. Two raw clouds without
+    correspondences cannot give this, so PC->Tactile has no counterpart.
+    """
+
+    #: ridge added to the fit's normal equations (in units of the weighted point count)
+    RIDGE = 1e-4
+
+    def __init__(self, cfg: Flow2TactileConfig):
+        super().__init__()
+        self.radius = cfg.search_radius
+        self.score = mlp([7, 32, 32, 1])
+
+    def forward(self, p0_m: torch.Tensor, flow_u: torch.Tensor, kp0_m: torch.Tensor,
+                kp_motion_u: torch.Tensor) -> torch.Tensor:
+        """p0_m (B, N, 3) m, its flow (B, N, 3) and the keypoints' motion (B, K, 3) in flow units
+        (metres times the flow scale), K(t-1) (B, K, 3) m -> features (B, K, 4): the fitted motion at
+        each keypoint minus its own motion, and that difference's length."""
+        centre = kp0_m.mean(1, keepdim=True)
+        q = (p0_m - centre) / self.radius
+        d_kp = torch.cdist(p0_m, kp0_m).amin(-1, keepdim=True) / self.radius
+        w = torch.sigmoid(self.score(torch.cat([q, flow_u.clamp(-4, 4), d_kp], -1)))  # (B, N, 1)
+        x = F.pad(q, (0, 1), value=1.0)  # (B, N, 4) homogeneous
+        normal = x.transpose(1, 2) @ (w * x)
+        normal = normal + self.RIDGE * w.sum(1, keepdim=True) * torch.eye(4, device=x.device)
+        coef = torch.linalg.solve(normal, x.transpose(1, 2) @ (w * flow_u))  # (B, 4, 3)
+        at_kp = F.pad((kp0_m - centre) / self.radius, (0, 1), value=1.0) @ coef  # (B, K, 3)
+        rel = (at_kp - kp_motion_u).clamp(-4, 4)
+        return torch.cat([rel, rel.norm(dim=-1, keepdim=True)], -1)
+
+
 class TactileSearch(nn.Module):
     """T_s: per-keypoint contact logits from the points near each keypoint.
 
@@ -117,7 +154,8 @@ class TactileSearch(nn.Module):
     them, then ``search_layers`` self-attention layers mix keypoints.
     """
 
-    def __init__(self, n_keypoints: int, feat_dim: int, cfg: Flow2TactileConfig, point_motion: bool):
+    def __init__(self, n_keypoints: int, feat_dim: int, cfg: Flow2TactileConfig, point_motion: bool,
+                 query_dim: int = 0):
         super().__init__()
         dm = cfg.search_dim
         self.k, self.radius = cfg.search_knn, cfg.search_radius
@@ -127,6 +165,7 @@ class TactileSearch(nn.Module):
         self.token = mlp([4 + feat_dim + motion_dim, dm, dm], last_act=True)
         self.scene = mlp([3 + feat_dim, dm, dm], last_act=True) if cfg.search_global else None
         self.place = mlp([3, dm, dm]) if cfg.search_global else None
+        self.query_in = mlp([query_dim, dm, dm]) if query_dim else None
         self.cross = nn.MultiheadAttention(dm, cfg.search_heads, batch_first=True)
         self.norm1 = nn.LayerNorm(dm)
         self.ffn = nn.Sequential(nn.Linear(dm, 2 * dm), nn.GELU(), nn.Linear(2 * dm, dm))
@@ -137,11 +176,13 @@ class TactileSearch(nn.Module):
         self.head = nn.Linear(dm, 1)
 
     def forward(self, keypoints: torch.Tensor, points: torch.Tensor, feats: torch.Tensor,
-                kp_motion: torch.Tensor | None = None, motion: torch.Tensor | None = None) -> torch.Tensor:
+                kp_motion: torch.Tensor | None = None, motion: torch.Tensor | None = None,
+                query_feats: torch.Tensor | None = None) -> torch.Tensor:
         """keypoints (B, K, 3) m, points (B, N, 3) m, feats (B, N, F) -> logits (B, K).
 
         ``kp_motion`` (B, K, 3) and ``motion`` (B, N, 3), in normalised flow units, are the
-        keypoints' and the points' motion (t-1 -> t); used when the module was built for them.
+        keypoints' and the points' motion (t-1 -> t); ``query_feats`` (B, K, Q) are added to each
+        keypoint's query; each is used when the module was built for it.
         """
         b, k_kp, _ = keypoints.shape
         idx = knn(keypoints, points, self.k)
@@ -157,6 +198,8 @@ class TactileSearch(nn.Module):
             centre = keypoints.mean(1, keepdim=True)
             q = q + self.scene(torch.cat([(points - centre) / self.radius, feats], -1)).amax(1, keepdim=True)
             q = q + self.place((keypoints - centre) / self.radius)
+        if self.query_in is not None:
+            q = q + self.query_in(query_feats)
         q = q.reshape(b * k_kp, 1, -1)
         kv = tok.reshape(b * k_kp, tok.shape[2], -1)
         h = self.norm1(q + self.cross(q, kv, kv, need_weights=False)[0])
@@ -177,7 +220,9 @@ class Flow2Tactile(nn.Module):
         super().__init__()
         self.cfg, self.gen, self.dims, self.normalizer = cfg, gen, dict(dims), normalizer
         self.flow = FlowNet(cfg)
-        self.search = TactileSearch(dims["n_keypoints"], 3 + int(cfg.search_current_cloud), cfg, point_motion=True)
+        self.search = TactileSearch(dims["n_keypoints"], 3 + int(cfg.search_current_cloud), cfg, point_motion=True,
+                                    query_dim=4 if cfg.search_object_motion else 0)
+        self.object_motion = ObjectMotion(cfg) if cfg.search_object_motion else None
         self.pc_search = TactileSearch(dims["n_keypoints"], 2, cfg, point_motion=False)
         #: decision threshold per prediction source; load_run replaces them by the run's calibration
         self.thresholds = {src: cfg.threshold for src in SOURCES}
@@ -188,7 +233,7 @@ class Flow2Tactile(nn.Module):
         dev = device or next(self.parameters()).device
         kp = batch["keypoints"].to(dev)  # (B, 2, K, 3): K(t-1), K(t)
         nb: dict[str, Any] = {"p_m": batch["point_cloud"].to(dev), "keypoints": kp[:, 1]}
-        if self.cfg.flow_keypoints:
+        if self.cfg.flow_keypoints or self.cfg.search_object_motion:
             nb["kp_m"] = kp
         if self.cfg.keypoint_motion:
             nb["kp_motion"] = ((kp[:, 1] - kp[:, 0]) * self.normalizer.scale("point_flow", dev)).clamp(-4, 4)
@@ -223,7 +268,13 @@ class Flow2Tactile(nn.Module):
             p1 = nb["p_m"][:, 1]
             feats = torch.cat([F.pad(flow_n, (0, 1)), F.pad(torch.zeros_like(p1), (0, 1), value=1.0)], 1)
             moved, motion = torch.cat([moved, p1], 1), torch.cat([motion, torch.zeros_like(p1)], 1)
-        return self.search(nb["keypoints"], moved, feats, nb.get("kp_motion"), motion)
+        query = None
+        if self.object_motion is not None:
+            kp = nb["kp_m"]
+            scale = self.normalizer.scale("point_flow", flow_m.device)
+            query = self.object_motion(nb["p_m"][:, 0], motion[:, :flow_m.shape[1]], kp[:, 0],
+                                       (kp[:, 1] - kp[:, 0]) * scale)
+        return self.search(nb["keypoints"], moved, feats, nb.get("kp_motion"), motion, query)
 
     def pc_logits(self, nb: dict[str, Any]) -> torch.Tensor:
         """PC->Tactile baseline logits (B, K) from the two raw clouds."""

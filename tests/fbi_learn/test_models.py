@@ -32,7 +32,8 @@ def test_policy_variants_predict_action_sequences(tiny_batch, tiny_overrides, ta
 @pytest.mark.parametrize("variant", [[], ["flow2tactile.tactile_loss=mse", "gen.objective=ddim"],
                                      ["flow2tactile.epe_weight=0", "flow2tactile.search_on_predicted=0"],
                                      ["flow2tactile.keypoint_motion=false"], ["flow2tactile.search_current_cloud=true"],
-                                     ["flow2tactile.search_global=true"], ["flow2tactile.flow_keypoints=false"]])
+                                     ["flow2tactile.search_global=true"], ["flow2tactile.flow_keypoints=false"],
+                                     ["flow2tactile.search_object_motion=true"]])
 def test_flow2tactile_shapes(tiny_batch, tiny_overrides, variant):
     model, cfg = _model(tiny_batch, tiny_overrides + variant, "flow2tactile")
     batch = tiny_batch[3]
@@ -113,6 +114,45 @@ def test_flow_prior_of_a_point_on_a_keypoint_is_that_keypoints_motion(tiny_batch
     assert torch.allclose(per_point[:, :5, -3:], expected, atol=0.05)
     far = per_point[:, 5:, -3:]
     assert not torch.allclose(far, expected[:, :1].expand_as(far), atol=0.05)
+
+
+def test_object_motion_fit_recovers_an_affine_flow_at_the_keypoints():
+    from fbi_learn.config import Flow2TactileConfig
+    from fbi_learn.flow2tactile import ObjectMotion
+
+    torch.manual_seed(0)
+    om = ObjectMotion(Flow2TactileConfig())
+    p0 = torch.rand(2, 300, 3) * 0.1  # m
+    kp0 = torch.rand(2, 20, 3) * 0.1
+    a = torch.tensor([[0.0, -0.3, 0.0], [0.3, 0.0, 0.0], [0.0, 0.0, 0.0]])  # a small rotation about z, per m
+    b = torch.tensor([0.002, -0.001, 0.003])
+    field = lambda x: x @ a.T + b  # noqa: E731 - the flow every point of the body follows (m)
+    # keypoints moving with the body: no relative motion, whatever weights the score gives
+    feats = om(p0, field(p0) * 100.0, kp0, field(kp0) * 100.0)
+    assert feats.shape == (2, 20, 4)
+    assert torch.allclose(feats, torch.zeros(()), atol=0.02)
+    # keypoints at rest: the fit gives the body's motion at each of them
+    still = om(p0, field(p0) * 100.0, kp0, torch.zeros_like(kp0))
+    assert torch.allclose(still[..., :3], field(kp0) * 100.0, atol=0.02)
+
+
+def test_object_motion_reaches_the_search_only_when_enabled(tiny_batch, tiny_overrides):
+    for on in (True, False):
+        model, _ = _model(tiny_batch, tiny_overrides + [f"flow2tactile.search_object_motion={str(on).lower()}"],
+                          "flow2tactile")
+        nb = model.preprocess(tiny_batch[3])
+        # change the flow only of points that stay out of every keypoint's neighbours: only a fit
+        # over the whole cloud sees it
+        moved = nb["p_m"][:, 0] + model.normalizer.unnormalize("point_flow", nb["flow"])
+        rank = torch.cdist(nb["keypoints"], moved).argsort(-1)  # (B, K, N)
+        gathered = torch.zeros(moved.shape[:2], dtype=torch.bool)
+        for bi in range(moved.shape[0]):
+            gathered[bi, rank[bi, :, :2 * model.cfg.search_knn].flatten()] = True
+        far = nb["flow"].clone()
+        assert (~gathered).any()
+        far[~gathered] += 1e-3
+        a, b = model.search_logits(nb, nb["flow"]), model.search_logits(nb, far)
+        assert torch.equal(a, b) != on, on
 
 
 @pytest.mark.parametrize("current", [True, False])
