@@ -126,7 +126,10 @@ def test_object_motion_fit_recovers_an_affine_flow_at_the_keypoints():
     kp0 = torch.rand(2, 20, 3) * 0.1
     a = torch.tensor([[0.0, -0.3, 0.0], [0.3, 0.0, 0.0], [0.0, 0.0, 0.0]])  # a small rotation about z, per m
     b = torch.tensor([0.002, -0.001, 0.003])
-    field = lambda x: x @ a.T + b  # noqa: E731 - the flow every point of the body follows (m)
+
+    def field(x):  # the flow every point of the body follows (m)
+        return x @ a.T + b
+
     # keypoints moving with the body: no relative motion, whatever weights the score gives
     feats = om(p0, field(p0) * 100.0, kp0, field(kp0) * 100.0)
     assert feats.shape == (2, 20, 4)
