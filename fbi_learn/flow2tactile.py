@@ -18,6 +18,7 @@ flow, so only the keypoint motion), trained jointly on the same batches.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -66,7 +67,8 @@ class FlowNet(nn.Module):
         self.head = mlp([3 + 3 * w + kin_dim + self.time.out_dim, w, w, 3])
 
     def condition(self, p_m: torch.Tensor, point_scale: torch.Tensor, flow_scale: torch.Tensor,
-                  kp_m: torch.Tensor | None = None, normalize_flow: Any = None) -> tuple:
+                  kp_m: torch.Tensor | None = None,
+                  normalize_flow: Callable[[torch.Tensor], torch.Tensor] | None = None) -> tuple:
         """Features of ``p_m (B, 2, Np, 3)`` m (P(t-1), P(t)) and, with ``flow_keypoints``, of
         ``kp_m (B, 2, K, 3)`` m (K(t-1), K(t)); ``normalize_flow`` maps a flow in m to model units.
 
@@ -85,8 +87,8 @@ class FlowNet(nn.Module):
         tags[:, 1, :, 1] = 1.0
         glob = self.glob(torch.cat([pn, tags], dim=-1).flatten(1, 2)).amax(1)
         if self.kin is not None:
-            if kp_m is None:
-                raise ValueError("flow2tactile.flow_keypoints needs the keypoints K(t-1), K(t)")
+            if kp_m is None or normalize_flow is None:
+                raise ValueError("flow2tactile.flow_keypoints needs the keypoints K(t-1), K(t) and the flow normaliser")
             kp0 = kp_m[:, 0]
             idx = knn(p0, kp0, self.KIN_KNN)
             kp_off = gather(kp0, idx) - p0[:, :, None]  # (B, Np, KIN_KNN, 3) m
@@ -262,18 +264,17 @@ class Flow2Tactile(nn.Module):
         """Flow2Tactile logits (B, K) from a normalised flow of the points of P(t-1)."""
         flow_m = self.normalizer.unnormalize("point_flow", flow_n)
         moved = nb["p_m"][:, 0] + flow_m
-        motion = flow_m * self.normalizer.scale("point_flow", flow_m.device)  # same units as kp_motion
+        scale = self.normalizer.scale("point_flow", flow_m.device)
+        motion = flow_m * scale  # same units as kp_motion
+        query = None
+        if self.object_motion is not None:
+            kp = nb["kp_m"]
+            query = self.object_motion(nb["p_m"][:, 0], motion, kp[:, 0], (kp[:, 1] - kp[:, 0]) * scale)
         feats = flow_n
         if self.cfg.search_current_cloud:  # plus the raw P(t), tagged: exact geometry, motion unknown (0)
             p1 = nb["p_m"][:, 1]
             feats = torch.cat([F.pad(flow_n, (0, 1)), F.pad(torch.zeros_like(p1), (0, 1), value=1.0)], 1)
             moved, motion = torch.cat([moved, p1], 1), torch.cat([motion, torch.zeros_like(p1)], 1)
-        query = None
-        if self.object_motion is not None:
-            kp = nb["kp_m"]
-            scale = self.normalizer.scale("point_flow", flow_m.device)
-            query = self.object_motion(nb["p_m"][:, 0], motion[:, :flow_m.shape[1]], kp[:, 0],
-                                       (kp[:, 1] - kp[:, 0]) * scale)
         return self.search(nb["keypoints"], moved, feats, nb.get("kp_motion"), motion, query)
 
     def pc_logits(self, nb: dict[str, Any]) -> torch.Tensor:
