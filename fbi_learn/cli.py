@@ -121,6 +121,9 @@ def main(argv: list[str] | None = None) -> int:
             if "flow_epe_mm" in res:
                 print(f"flow end-point error: {res['flow_epe_mm']:.3f} mm "
                       f"(predicting no motion: {res['flow_zero_epe_mm']:.3f} mm)")
+            if "object_flow_epe_mm" in res:
+                print(f"  on the object's points: {res['object_flow_epe_mm']:.3f} mm "
+                      f"(predicting no motion: {res['object_flow_zero_epe_mm']:.3f} mm)")
             print(res["text"])
             print(f"written: {args.run_dir}/eval.json, eval.csv, eval.png")
         else:

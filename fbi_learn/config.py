@@ -187,10 +187,22 @@ class Flow2TactileConfig:
     search_current_cloud: bool = False
     """Flow2Tactile's search also gathers from the raw P(t) (tagged, no flow), not only from
     P(t-1) + f: the exact current geometry that PC->Tactile sees, plus the flow."""
-    search_object_motion: bool = False
+    search_object_motion: bool = True
     """Add to each keypoint's query the motion that a learnt-weighted affine fit of the flow gives
     at K(t-1), relative to the keypoint's own motion (``flow2tactile.ObjectMotion``): a keypoint in
     contact moves with the object, and the fit reaches contacts the camera cannot see."""
+    rigid_object_flow: bool = True
+    """Segment the manipulated object's points in both clouds (a per-point network supervised by the
+    store's ``point_segment``) and replace their predicted flow by one rigid motion, refined by ICP
+    from P(t-1) to P(t): the object is rigid, and a per-point flow of it is far noisier than the
+    motion its hundreds of points agree on. The search sees each point's object probability, and
+    ``search_object_motion`` fits that rigid motion (Kabsch, object-weighted) instead of the
+    learnt-weighted affine one. Training then needs ``data/point_segment``; inference does not."""
+    rigid_icp_iters: int = 20
+    """ICP iterations of ``rigid_object_flow`` (nearest object point of P(t), trimmed at 1 cm), from the
+    Kabsch fit of the predicted flow."""
+    segment_weight: float = 1.0
+    """Weight of the object segmentation's BCE loss (``rigid_object_flow``)."""
     threshold: float = 0.5
     """Contact probability above which a keypoint counts as in contact (runs without calibration)."""
     calibrate: bool = True
@@ -203,7 +215,7 @@ class Flow2TactileConfig:
     def __post_init__(self) -> None:
         for name in ("flow_knn", "flow_width", "embed_dim", "search_knn", "search_dim",
                      "search_heads", "search_layers", "search_radius", "tactile_weight", "pos_weight",
-                     "calibration_windows"):
+                     "calibration_windows", "rigid_icp_iters", "segment_weight"):
             _positive(f"flow2tactile.{name}", getattr(self, name))
         if self.search_dim % self.search_heads:
             raise ValueError("config field 'flow2tactile.search_heads' must divide flow2tactile.search_dim")
@@ -245,7 +257,7 @@ class TrainConfig:
 
 #: fields added after runs were first saved, with the value a saved run without them was trained
 #: with (``RunConfig.load`` fills them in; new configs take the dataclass default)
-SAVED_BEFORE: dict[str, Any] = {"flow2tactile.flow_keypoints": False}
+SAVED_BEFORE: dict[str, Any] = {"flow2tactile.flow_keypoints": False, "flow2tactile.rigid_object_flow": False}
 
 
 @dataclass

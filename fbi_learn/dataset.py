@@ -13,6 +13,7 @@ keypoints      (2, K, 3) m      K(t-1), K(t) (known from the joint states)
 tactile        (2, K)           binary contact R(t-1), R(t) (float 0/1)
 tactile_force  (2, K) N         optional, continuous contact force
 tactile_link   (2, L)           optional, link-wise binary contact
+segment        (2, Np)          optional, body of each point of P(t-1), P(t) (0 = object; ``point_segment``)
 goal           (Ng, 3) m        goal cloud at frame t
 action         (H, A)           a(t-1) ... a(t+H-2), the last action repeated past the end
 frame          ()               global index of t
@@ -42,19 +43,21 @@ _WINDOW_KEY = {
     "tactile": "tactile",
     "tactile_force": "tactile_force",
     "tactile_link": "tactile_link",
+    "point_segment": "segment",
     "goal_point_cloud": "goal",
     "action": "action",
 }
 
 
 #: keys a window holds at both observation frames (t-1, t)
-PAIR_KEYS = ("state", "point_cloud", "keypoints", "tactile", "tactile_force", "tactile_link")
+PAIR_KEYS = ("state", "point_cloud", "point_segment", "keypoints", "tactile", "tactile_force", "tactile_link")
 
 
-def required_keys(model: str, tactile: str = "tactile") -> tuple[str, ...]:
-    """Store keys under ``data/`` that ``model`` needs (policy: plus its tactile input)."""
+def required_keys(model: str, tactile: str = "tactile", object_segment: bool = False) -> tuple[str, ...]:
+    """Store keys under ``data/`` that ``model`` needs (policy: plus its tactile input; Flow2Tactile
+    trained with ``rigid_object_flow``: plus ``point_segment``)."""
     if model == "flow2tactile":
-        return ("point_cloud", "point_flow", "keypoints", "tactile")
+        return ("point_cloud", "point_flow", "keypoints", "tactile") + (("point_segment",) if object_segment else ())
     keys = ("state", "action", "point_cloud", "goal_point_cloud")
     return keys + ((tactile,) if tactile != "none" else ())
 
@@ -81,8 +84,9 @@ class ReplayStore:
         return start, int(self.episode_ends[e])
 
 
-def open_store(path: str | Path, keys: tuple[str, ...]) -> ReplayStore:
-    """Open a store and load ``data/<key>`` for ``keys``; ValueError naming store and key."""
+def open_store(path: str | Path, keys: tuple[str, ...], optional: tuple[str, ...] = ()) -> ReplayStore:
+    """Open a store and load ``data/<key>`` for ``keys`` (ValueError naming store and key) and for
+    those of ``optional`` that it holds."""
     path = str(path)
     if not Path(path).exists():
         raise ValueError(f"dataset {path} does not exist")
@@ -104,7 +108,7 @@ def open_store(path: str | Path, keys: tuple[str, ...]) -> ReplayStore:
         raise ValueError(f"dataset {path}: 'meta/episode_ends' must be strictly increasing and positive")
     n = int(ends[-1])
     arrays = {}
-    for k in keys:
+    for k in keys + tuple(k for k in optional if k not in keys and f"data/{k}" in root):
         try:
             arr = root[f"data/{k}"]
         except KeyError:

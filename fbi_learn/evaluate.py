@@ -36,10 +36,10 @@ def format_table(rows: list[dict[str, Any]], columns: list[str]) -> str:
     return "\n".join([line(columns), line(["-" * w for w in widths])] + [line(r) for r in cells])
 
 
-def _eval_windows(store_path: str, meta: dict[str, Any], keys: tuple[str, ...], horizon: int
-                  ) -> tuple[WindowDataset, bool]:
+def _eval_windows(store_path: str, meta: dict[str, Any], keys: tuple[str, ...], horizon: int,
+                  optional: tuple[str, ...] = ()) -> tuple[WindowDataset, bool]:
     """Held-out windows: the run's validation episodes on its own store, else every episode."""
-    store = open_store(store_path, keys)
+    store = open_store(store_path, keys, optional)
     same = Path(store_path).resolve() == Path(meta["data"]).resolve()
     eps = np.asarray(meta["val_episodes"]) if same else np.arange(store.n_episodes)
     return WindowDataset(store, eps, horizon), same
@@ -86,7 +86,7 @@ def evaluate(run_dir: str | Path, data: str | Path | None = None, device: str = 
 
 @torch.no_grad()
 def _eval_flow2tactile(model, cfg, meta, data, dev, batch_size, seed) -> dict[str, Any]:
-    ds, same = _eval_windows(data, meta, required_keys("flow2tactile"), cfg.data.horizon)
+    ds, same = _eval_windows(data, meta, required_keys("flow2tactile"), cfg.data.horizon, ("point_segment",))
     train_store = ds.store if same else (open_store(meta["data"], ("keypoints", "tactile"))
                                          if Path(meta["data"]).exists() else None)
     gen = torch.Generator(device=dev).manual_seed(seed)
@@ -115,6 +115,8 @@ def _eval_flow2tactile(model, cfg, meta, data, dev, batch_size, seed) -> dict[st
 
     return {"model": "flow2tactile", "data": data, "n_windows": len(ds), "episodes": ds.episodes.tolist(),
             "flow_epe_mm": float(probs["epe"].mean() * 1e3), "flow_zero_epe_mm": float(probs["epe_zero"].mean() * 1e3),
+            **({"object_flow_epe_mm": float(probs["epe_object"].nanmean() * 1e3),
+                "object_flow_zero_epe_mm": float(probs["epe_zero_object"].nanmean() * 1e3)} if "epe_object" in probs else {}),
             "table": table, "columns": columns,
             "text": format_table(table, columns), "_plot": plot}
 

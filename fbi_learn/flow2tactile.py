@@ -13,7 +13,9 @@ rest (``search_on_predicted``), so it learns on the flow it meets at inference. 
 (known from the joint states) and, for Flow2Tactile, the gathered point's flow relative to
 it: points of the keypoint's own link move with it, other bodies generally do not. The
 PC->Tactile baseline is the same module on the two raw clouds (points tagged by frame, no
-flow, so only the keypoint motion), trained jointly on the same batches.
+flow, so only the keypoint motion), trained jointly on the same batches. With
+``rigid_object_flow`` a segmentation network (trained on the store's ``point_segment``) picks out
+the object's points, whose predicted flow is replaced by one rigid motion refined by ICP.
 """
 
 from __future__ import annotations
@@ -112,8 +114,9 @@ class ObjectMotion(nn.Module):
 
     A per-point score (from the point's place, its flow and its distance to the nearest
     keypoint) weights an affine fit f(p) ~ A p + b of the flow of P(t-1); the fit, evaluated at
-    K(t-1), is the motion the body the weights pick out would give the keypoint. A keypoint in
-    sticking contact moves with the object it touches, one out of contact generally does not; the
+    K(t-1), is the motion the body the weights pick out would give the keypoint. With
+    ``rigid_object_flow`` the weights are the segmentation's object probabilities and the fit is
+    rigid (:func:`rigid_fit`). A keypoint in sticking contact moves with the object it touches, one out of contact generally does not; the
     fit reaches keypoints whose contact faces the camera cannot see. Two raw clouds without
     correspondences cannot give this, so PC->Tactile has no counterpart.
     """
@@ -124,13 +127,22 @@ class ObjectMotion(nn.Module):
     def __init__(self, cfg: Flow2TactileConfig):
         super().__init__()
         self.radius = cfg.search_radius
-        self.score = mlp([7, 32, 32, 1])
+        self.score = None if cfg.rigid_object_flow else mlp([7, 32, 32, 1])
 
-    def forward(self, p0_m: torch.Tensor, flow_u: torch.Tensor, kp0_m: torch.Tensor,
-                kp_motion_u: torch.Tensor) -> torch.Tensor:
-        """p0_m (B, N, 3) m, its flow (B, N, 3) and the keypoints' motion (B, K, 3) in flow units
-        (metres times the flow scale), K(t-1) (B, K, 3) m -> features (B, K, 4): the fitted motion at
-        each keypoint minus its own motion, and that difference's length."""
+    def forward(self, p0_m: torch.Tensor, flow_m: torch.Tensor, kp0_m: torch.Tensor, kp_motion_m: torch.Tensor,
+                flow_scale: torch.Tensor, object_w: torch.Tensor | None = None) -> torch.Tensor:
+        """p0_m (B, N, 3) m and its flow (B, N, 3) m, K(t-1) (B, K, 3) m and the keypoints' motion
+        (B, K, 3) m; ``object_w (B, N)`` the object probabilities (rigid fit) -> features (B, K, 4):
+        the fitted motion at each keypoint minus its own motion, in flow units (metres times the flow
+        scale), and that difference's length."""
+        kp_motion_u = kp_motion_m * flow_scale
+        if self.score is None:
+            if object_w is None:
+                raise ValueError("ObjectMotion with rigid_object_flow needs the object probabilities")
+            rot, t = rigid_fit(p0_m, p0_m + flow_m, object_w)
+            rel = ((kp0_m @ rot.transpose(1, 2) + t[:, None] - kp0_m) * flow_scale - kp_motion_u).clamp(-4, 4)
+            return torch.cat([rel, rel.norm(dim=-1, keepdim=True)], -1)
+        flow_u = flow_m * flow_scale
         centre = kp0_m.mean(1, keepdim=True)
         q = (p0_m - centre) / self.radius
         d_kp = torch.cdist(p0_m, kp0_m).amin(-1, keepdim=True) / self.radius
@@ -138,10 +150,103 @@ class ObjectMotion(nn.Module):
         x = F.pad(q, (0, 1), value=1.0)  # (B, N, 4) homogeneous
         normal = x.transpose(1, 2) @ (w * x)
         normal = normal + self.RIDGE * w.sum(1, keepdim=True) * torch.eye(4, device=x.device)
-        coef = torch.linalg.solve(normal, x.transpose(1, 2) @ (w * flow_u))  # (B, 4, 3)
+        coef = torch.linalg.solve_ex(normal, x.transpose(1, 2) @ (w * flow_u))[0]  # (B, 4, 3); no host sync
         at_kp = F.pad((kp0_m - centre) / self.radius, (0, 1), value=1.0) @ coef  # (B, K, 3)
         rel = (at_kp - kp_motion_u).clamp(-4, 4)
         return torch.cat([rel, rel.norm(dim=-1, keepdim=True)], -1)
+
+
+class ObjectSegment(nn.Module):
+    """Per-point logit that a point of a cloud is the manipulated object's (``rigid_object_flow``).
+
+    Each point sees its place relative to the keypoints' centroid and its offsets to its
+    ``KP_KNN`` nearest keypoints (the hand's surface, known from the joint states); a max-pooled
+    feature of the whole cloud tells where the rest of the scene is. Trained with BCE on the
+    store's ``point_segment == 0``.
+    """
+
+    KP_KNN = 4
+
+    def __init__(self, cfg: Flow2TactileConfig, width: int = 64):
+        super().__init__()
+        self.radius = cfg.search_radius
+        self.local = mlp([3 + 4 * self.KP_KNN, width, width], last_act=True)
+        self.head = mlp([2 * width, width, 1])
+
+    def forward(self, p_m: torch.Tensor, kp_m: torch.Tensor, point_scale: torch.Tensor) -> torch.Tensor:
+        """Cloud ``p_m (B, N, 3)`` m with its frame's keypoints ``kp_m (B, K, 3)`` m -> logits (B, N)."""
+        q = (p_m - kp_m.mean(1, keepdim=True)) * point_scale
+        off = (gather(kp_m, knn(p_m, kp_m, self.KP_KNN)) - p_m[:, :, None]) / self.radius  # (B, N, k, 3)
+        h = self.local(torch.cat([q, off.flatten(2), off.norm(dim=-1)], -1))
+        return self.head(torch.cat([h, h.amax(1, keepdim=True).expand_as(h)], -1)).squeeze(-1)
+
+
+def _skew(v: torch.Tensor) -> torch.Tensor:
+    """(..., 3) -> (..., 3, 3) cross-product matrices [v]x."""
+    x, y, z = v.unbind(-1)
+    o = torch.zeros_like(x)
+    return torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).view(*v.shape, 3)
+
+
+def rotation_exp(omega: torch.Tensor) -> torch.Tensor:
+    """Rodrigues: rotation matrices (..., 3, 3) of rotation vectors ``omega (..., 3)`` rad."""
+    theta = omega.norm(dim=-1, keepdim=True)[..., None].clamp_min(1e-8)
+    k = _skew(omega)
+    return torch.eye(3, device=omega.device) + torch.sin(theta) / theta * k + (1 - torch.cos(theta)) / theta**2 * k @ k
+
+
+def _solve_sym3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """x (B, 3) with a x = b for symmetric a (B, 3, 3), by the adjugate: elementwise, so it needs no
+    host synchronisation (cuSOLVER's does) and runs inside a CUDA graph."""
+    r0, r1, r2 = a.unbind(1)
+    adj = torch.stack([torch.linalg.cross(r1, r2), torch.linalg.cross(r2, r0), torch.linalg.cross(r0, r1)], 1)
+    det = (r0 * adj[:, 0]).sum(-1, keepdim=True)  # adj's rows are the inverse's columns (a symmetric)
+    return (adj @ b[..., None]).squeeze(-1) / det
+
+
+def rigid_fit(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor, rot: torch.Tensor | None = None,
+              t: torch.Tensor | None = None, steps: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weighted least-squares rigid motion: the rotation R (B, 3, 3) and translation t (B, 3) that best
+    map ``a (B, N, 3)`` m onto ``b (B, N, 3)`` m with weights ``w (B, N)`` (b ~ a R^T + t), by ``steps``
+    Gauss-Newton steps on the rotation vector from (``rot``, ``t``) (default: no motion). Each step
+    solves the 3 x 3 inertia system about the weighted centroid; no weight at all leaves the motion
+    unchanged. For the small rotations between frames it converges in a few steps (Kabsch's SVD
+    would synchronise the GPU with the host)."""
+    w = (w / w.sum(1, keepdim=True).clamp_min(1e-9))[..., None]  # (B, N, 1), sums to 1 (or 0)
+    if rot is None or t is None:
+        rot, t = torch.eye(3, device=a.device).expand(a.shape[0], 3, 3), torch.zeros_like(a[:, 0])
+    eye = torch.eye(3, device=a.device)
+    for _ in range(steps):
+        x = a @ rot.transpose(1, 2) + t[:, None]
+        c = (w * x).sum(1)  # (B, 3)
+        xc, r = x - c[:, None], b - x
+        shift = (w * r).sum(1)
+        inertia = (w * xc).transpose(1, 2) @ xc  # sum w xc xc^T
+        trace = torch.diagonal(inertia, dim1=1, dim2=2).sum(-1)[:, None, None]
+        # a whisker of damping keeps a step finite for points on a line (no rotation about it)
+        inertia = (1.0 + 1e-4) * trace * eye - inertia + 1e-10 * eye
+        omega = _solve_sym3(inertia, (w * torch.linalg.cross(xc, r - shift[:, None])).sum(1))
+        step = rotation_exp(omega)
+        rot = step @ rot
+        t = ((t - c)[:, None] @ step.transpose(1, 2)).squeeze(1) + c + shift
+    return rot, t
+
+
+def rigid_icp(p0: torch.Tensor, p1: torch.Tensor, w0: torch.Tensor, w1: torch.Tensor,
+              flow_init: torch.Tensor, iters: int, trim: float = 0.01) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rigid motion (R, t) of the body that weights ``w0 (B, N)`` pick out of ``p0 (B, N, 3)`` m, from
+    the rigid fit of ``flow_init (B, N, 3)`` m, refined by ``iters`` ICP steps towards the points of
+    ``p1 (B, M, 3)`` m weighted ``w1 (B, M)`` (pairs further than ``trim`` m apart are dropped)."""
+    rot, t = rigid_fit(p0, p0 + flow_init, w0)
+    for _ in range(iters):  # one Gauss-Newton step per set of nearest-point pairs
+        moved = p0 @ rot.transpose(1, 2) + t[:, None]
+        d = torch.cdist(moved, p1) + (1.0 - w1[:, None]) * (4 * trim)  # other bodies' points are far
+        dist, j = d.min(-1)
+        w = w0 * w1.gather(1, j) * (dist < trim)
+        new_rot, new_t = rigid_fit(p0, gather(p1, j[..., None]).squeeze(2), w, rot, t, steps=1)
+        keep = (w.sum(1) < 3.0)[:, None]  # fewer than ~3 matched points: keep the last estimate
+        rot, t = torch.where(keep[..., None], rot, new_rot), torch.where(keep, t, new_t)
+    return rot, t
 
 
 class TactileSearch(nn.Module):
@@ -222,9 +327,11 @@ class Flow2Tactile(nn.Module):
         super().__init__()
         self.cfg, self.gen, self.dims, self.normalizer = cfg, gen, dict(dims), normalizer
         self.flow = FlowNet(cfg)
-        self.search = TactileSearch(dims["n_keypoints"], 3 + int(cfg.search_current_cloud), cfg, point_motion=True,
+        feat_dim = 3 + int(cfg.rigid_object_flow) + int(cfg.search_current_cloud)
+        self.search = TactileSearch(dims["n_keypoints"], feat_dim, cfg, point_motion=True,
                                     query_dim=4 if cfg.search_object_motion else 0)
         self.object_motion = ObjectMotion(cfg) if cfg.search_object_motion else None
+        self.segment = ObjectSegment(cfg) if cfg.rigid_object_flow else None
         self.pc_search = TactileSearch(dims["n_keypoints"], 2, cfg, point_motion=False)
         #: decision threshold per prediction source; load_run replaces them by the run's calibration
         self.thresholds = {src: cfg.threshold for src in SOURCES}
@@ -235,7 +342,7 @@ class Flow2Tactile(nn.Module):
         dev = device or next(self.parameters()).device
         kp = batch["keypoints"].to(dev)  # (B, 2, K, 3): K(t-1), K(t)
         nb: dict[str, Any] = {"p_m": batch["point_cloud"].to(dev), "keypoints": kp[:, 1]}
-        if self.cfg.flow_keypoints or self.cfg.search_object_motion:
+        if self.cfg.flow_keypoints or self.cfg.search_object_motion or self.cfg.rigid_object_flow:
             nb["kp_m"] = kp
         if self.cfg.keypoint_motion:
             nb["kp_motion"] = ((kp[:, 1] - kp[:, 0]) * self.normalizer.scale("point_flow", dev)).clamp(-4, 4)
@@ -243,6 +350,8 @@ class Flow2Tactile(nn.Module):
             nb["flow"] = self.normalizer.normalize("point_flow", batch["flow"].to(dev))
         if "tactile" in batch:
             nb["tactile"] = batch["tactile"][:, 1].to(dev)
+        if "segment" in batch:
+            nb["is_object"] = (batch["segment"] == 0).float().to(dev)  # (B, 2, Np)
         return nb
 
     def _scales(self, dev: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -260,20 +369,47 @@ class Flow2Tactile(nn.Module):
         return self.flow(x, t, d, cond)
 
     # --- tactile ----------------------------------------------------------------------
+    def object_logits(self, nb: dict[str, Any]) -> torch.Tensor:
+        """Object segmentation logits (B, 2, Np) of P(t-1), P(t) (``rigid_object_flow``), kept in ``nb``."""
+        if "object_logits" not in nb:
+            p, kp = nb["p_m"], nb["kp_m"]
+            logits = self.segment(p.flatten(0, 1), kp.flatten(0, 1), self.normalizer.scale("point_cloud", p.device))
+            nb["object_logits"] = logits.view(p.shape[:3])
+        return nb["object_logits"]
+
+    def refine_flow(self, nb: dict[str, Any], flow_n: torch.Tensor) -> torch.Tensor:
+        """With ``rigid_object_flow``, the normalised flow ``(B, Np, 3)`` whose object points move as one
+        rigid body (ICP from P(t-1) to P(t), from the flow's own fit), blended by the object
+        probability; otherwise ``flow_n`` unchanged."""
+        if self.segment is None:
+            return flow_n
+        w = torch.sigmoid(self.object_logits(nb)).detach()
+        p0, p1 = nb["p_m"][:, 0], nb["p_m"][:, 1]
+        flow_m = self.normalizer.unnormalize("point_flow", flow_n)
+        rot, t = rigid_icp(p0, p1, w[:, 0], w[:, 1], flow_m, self.cfg.rigid_icp_iters)
+        rigid = p0 @ rot.transpose(1, 2) + t[:, None] - p0
+        w0 = w[:, 0, :, None]
+        return self.normalizer.normalize("point_flow", w0 * rigid + (1.0 - w0) * flow_m)
+
     def search_logits(self, nb: dict[str, Any], flow_n: torch.Tensor) -> torch.Tensor:
         """Flow2Tactile logits (B, K) from a normalised flow of the points of P(t-1)."""
         flow_m = self.normalizer.unnormalize("point_flow", flow_n)
         moved = nb["p_m"][:, 0] + flow_m
         scale = self.normalizer.scale("point_flow", flow_m.device)
         motion = flow_m * scale  # same units as kp_motion
+        w = torch.sigmoid(self.object_logits(nb)).detach() if self.segment is not None else None  # (B, 2, Np)
         query = None
         if self.object_motion is not None:
             kp = nb["kp_m"]
-            query = self.object_motion(nb["p_m"][:, 0], motion, kp[:, 0], (kp[:, 1] - kp[:, 0]) * scale)
-        feats = flow_n
+            query = self.object_motion(nb["p_m"][:, 0], flow_m, kp[:, 0], kp[:, 1] - kp[:, 0], scale,
+                                       None if w is None else w[:, 0])
+        feats = flow_n if w is None else torch.cat([flow_n, w[:, 0, :, None]], -1)
         if self.cfg.search_current_cloud:  # plus the raw P(t), tagged: exact geometry, motion unknown (0)
             p1 = nb["p_m"][:, 1]
-            feats = torch.cat([F.pad(flow_n, (0, 1)), F.pad(torch.zeros_like(p1), (0, 1), value=1.0)], 1)
+            current = torch.zeros_like(feats)
+            if w is not None:
+                current[..., 3] = w[:, 1]
+            feats = torch.cat([F.pad(feats, (0, 1)), F.pad(current, (0, 1), value=1.0)], 1)
             moved, motion = torch.cat([moved, p1], 1), torch.cat([motion, torch.zeros_like(p1)], 1)
         return self.search(nb["keypoints"], moved, feats, nb.get("kp_motion"), motion, query)
 
@@ -318,6 +454,12 @@ class Flow2Tactile(nn.Module):
         if k:
             out["loss_sc"] = err[:k].mean()
             loss = loss + out["loss_sc"]
+        if self.segment is not None:  # before any no-grad use caches the logits
+            if "is_object" not in nb:
+                raise ValueError("flow2tactile.rigid_object_flow trains on the store's 'data/point_segment', "
+                                 "which this batch lacks")
+            out["loss_segment"] = F.binary_cross_entropy_with_logits(self.object_logits(nb), nb["is_object"])
+            loss = loss + cfg.segment_weight * out["loss_segment"]
         search_flow = nb["flow"]
         n_pred = int(round(cfg.search_on_predicted * search_flow.shape[0]))
         if n_pred:
@@ -325,6 +467,9 @@ class Flow2Tactile(nn.Module):
                 x0 = targets.x0[-n_pred:] if cfg.flow_start == "noise" else torch.zeros_like(targets.x0[-n_pred:])
                 pred = sample(self, tuple(c[-n_pred:].detach() for c in cond), search_flow[-n_pred:].shape,
                               self.gen, device=v.device, x0=x0)
+                if self.segment is not None:
+                    tail = {k: nb[k][-n_pred:] for k in ("p_m", "kp_m", "object_logits")}
+                    pred = self.refine_flow(tail, pred)
             search_flow = torch.cat([search_flow[:-n_pred], pred])
         out["loss_tactile"] = self._tactile_loss(self.search_logits(nb, search_flow), nb["tactile"])
         out["loss_pc_tactile"] = self._tactile_loss(self.pc_logits(nb), nb["tactile"])
@@ -334,11 +479,13 @@ class Flow2Tactile(nn.Module):
     @torch.no_grad()
     def predict_flow(self, nb: dict[str, Any], generator: torch.Generator | None = None,
                      steps: int | None = None) -> torch.Tensor:
-        """Sampled flow (B, Np, 3) in normalised units (one step by default), from ``cfg.flow_start``."""
+        """Sampled flow (B, Np, 3) in normalised units (one step by default), from ``cfg.flow_start``;
+        with ``rigid_object_flow``, its object points refined to one rigid motion."""
         p = nb["p_m"]
         shape = (p.shape[0], p.shape[2], 3)
-        return sample(self, self.condition(nb), shape, self.gen, device=p.device, steps=steps,
-                      x0=self.flow_x0(shape, generator, p.device))
+        flow_n = sample(self, self.condition(nb), shape, self.gen, device=p.device, steps=steps,
+                        x0=self.flow_x0(shape, generator, p.device))
+        return self.refine_flow(nb, flow_n)
 
     def flow_x0(self, shape: tuple[int, ...], generator: torch.Generator | None = None,
                 device: torch.device | str = "cpu") -> torch.Tensor:
@@ -368,7 +515,13 @@ class Flow2Tactile(nn.Module):
         prob = torch.sigmoid(self.search_logits(nb, flow_n))
         m = contact_metrics(prob > self.thresholds["flow"], nb["tactile"] > 0.5)
         err = self.normalizer.unnormalize("point_flow", flow_n) - batch["flow"].to(flow_n.device)
-        return {"f1": m["f1"], "accuracy": m["accuracy"], "flow_epe_mm": float(err.norm(dim=-1).mean() * 1e3)}
+        out = {"f1": m["f1"], "accuracy": m["accuracy"], "flow_epe_mm": float(err.norm(dim=-1).mean() * 1e3)}
+        if "is_object" in nb:
+            obj = nb["is_object"][:, 0] > 0.5
+            out["object_flow_epe_mm"] = float(err.norm(dim=-1)[obj].mean() * 1e3) if obj.any() else float("nan")
+            if self.segment is not None:
+                out["segment_accuracy"] = float(((self.object_logits(nb) > 0) == (nb["is_object"] > 0.5)).float().mean())
+        return out
 
 
 @torch.no_grad()
@@ -377,9 +530,12 @@ def contact_probabilities(model: Flow2Tactile, ds: Any, batch_size: int = 64,
                           idx: np.ndarray | None = None) -> dict[str, torch.Tensor]:
     """The windows ``idx`` (default: all) of ``ds`` (a WindowDataset): contact probabilities (N, K) per
     :data:`SOURCES`, ``gt`` (N, K) bool, ``keypoints`` K(t) (N, K, 3), the flow end-point error ``epe`` (N,) m
-    and, for reference, that of predicting no motion, ``epe_zero`` (N,) m, on the CPU."""
+    and, for reference, that of predicting no motion, ``epe_zero`` (N,) m, on the CPU; where ``ds`` holds
+    ``point_segment``, also both over the object's points alone, ``epe_object`` and ``epe_zero_object``
+    (N,) m (NaN for a window without object points)."""
     idx = np.arange(len(ds)) if idx is None else np.asarray(idx)
-    out: dict[str, list[torch.Tensor]] = {k: [] for k in (*SOURCES, "gt", "keypoints", "epe", "epe_zero")}
+    keys = (*SOURCES, "gt", "keypoints", "epe", "epe_zero", "epe_object", "epe_zero_object")
+    out: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
     for s in range(0, len(idx), batch_size):
         batch = ds.batch(idx[s:s + batch_size])
         nb = model.preprocess(batch)
@@ -387,12 +543,17 @@ def contact_probabilities(model: Flow2Tactile, ds: Any, batch_size: int = 64,
         out["flow"].append(torch.sigmoid(model.search_logits(nb, flow_n)).cpu())
         out["gt_flow"].append(torch.sigmoid(model.search_logits(nb, nb["flow"])).cpu())
         out["pc"].append(torch.sigmoid(model.pc_logits(nb)).cpu())
-        err = model.normalizer.unnormalize("point_flow", flow_n).cpu() - batch["flow"]
-        out["epe"].append(err.norm(dim=-1).mean(dim=1))
-        out["epe_zero"].append(batch["flow"].norm(dim=-1).mean(dim=1))
+        err = (model.normalizer.unnormalize("point_flow", flow_n).cpu() - batch["flow"]).norm(dim=-1)  # (B, Np) m
+        zero = batch["flow"].norm(dim=-1)
+        out["epe"].append(err.mean(dim=1))
+        out["epe_zero"].append(zero.mean(dim=1))
+        if "segment" in batch:
+            obj = (batch["segment"][:, 0] == 0).float()
+            out["epe_object"].append((err * obj).sum(1) / obj.sum(1))  # 0 / 0 = NaN without object points
+            out["epe_zero_object"].append((zero * obj).sum(1) / obj.sum(1))
         out["gt"].append(batch["tactile"][:, 1] > 0.5)
         out["keypoints"].append(batch["keypoints"][:, 1])
-    return {k: torch.cat(v) for k, v in out.items()}
+    return {k: torch.cat(v) for k, v in out.items() if v}
 
 
 def calibrate_thresholds(model: Flow2Tactile, ds: Any, batch_size: int = 64,

@@ -142,7 +142,7 @@ def fit(data: str | Path, out: str | Path, cfg: RunConfig, resume: bool = False,
                              "only train.* may change when resuming")
     elif (run / "checkpoint.pt").exists():
         raise ValueError(f"{run} already holds a run; pass --resume or choose another --out")
-    store = open_store(data, required_keys(cfg.model, cfg.policy.tactile))
+    store = open_store(data, required_keys(cfg.model, cfg.policy.tactile, cfg.flow2tactile.rigid_object_flow))
     train_eps, val_eps = split_episodes(store.n_episodes, cfg.data.val_fraction, cfg.seed)
     if cfg.data.episodes is not None:
         if cfg.data.episodes > len(train_eps):

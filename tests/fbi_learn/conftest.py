@@ -171,8 +171,8 @@ def tiny_batch(tiny_store: Path):
 
     from fbi_learn.dataset import WindowDataset, fit_normalizer, open_store
 
-    keys = ("point_cloud", "point_flow", "keypoints", "tactile", "tactile_force", "tactile_link", "state",
-            "action", "goal_point_cloud")
+    keys = ("point_cloud", "point_segment", "point_flow", "keypoints", "tactile", "tactile_force", "tactile_link",
+            "state", "action", "goal_point_cloud")
     store = open_store(tiny_store, keys)
     ds = WindowDataset(store, np.arange(6), horizon=16)
     return store, ds, fit_normalizer(ds), ds.batch(np.arange(0, 60, 10))

@@ -64,7 +64,10 @@ def test_fit_eval_bench_flow2tactile_through_the_cli(tiny_store, tmp_path, tiny_
     for row in ("Flow2Tactile (vision-only)", "Flow2Tactile (GT flow, oracle)", "PC->Tactile",
                 "nearest neighbour", "all-zero"):
         assert row in out
-    table = json.loads((run / "eval.json").read_text())["table"]
+    res = json.loads((run / "eval.json").read_text())
+    # the tiny store has point_segment: the object's points get their own end-point error
+    assert "on the object's points" in out and 0 < res["object_flow_zero_epe_mm"] < 10 and res["object_flow_epe_mm"] > 0
+    table = res["table"]
     zero = next(r for r in table if r["method"] == "all-zero")
     assert zero["recall"] == 0.0 and zero["accuracy"] == pytest.approx(1 - zero["contact_rate"])
     assert (run / "eval.csv").read_text().startswith("method,threshold,accuracy,precision,recall,f1,iou")

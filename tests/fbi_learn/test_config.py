@@ -13,14 +13,15 @@ def test_defaults_are_valid_and_round_trip_through_json(tmp_path):
     assert again.policy.unet_dims == (128, 256, 384)  # lists come back as tuples
 
 
-def test_a_run_saved_before_a_field_existed_loads_with_its_old_behaviour(tmp_path):
+@pytest.mark.parametrize("field", ["flow_keypoints", "rigid_object_flow"])
+def test_a_run_saved_before_a_field_existed_loads_with_its_old_behaviour(tmp_path, field):
     d = RunConfig().to_dict()
-    assert d["flow2tactile"]["flow_keypoints"] is True  # the default for new runs
-    del d["flow2tactile"]["flow_keypoints"]
+    assert d["flow2tactile"][field] is True  # the default for new runs
+    del d["flow2tactile"][field]
     (tmp_path / "old.json").write_text(json.dumps(d))
-    assert RunConfig.load(tmp_path / "old.json").flow2tactile.flow_keypoints is False
+    assert getattr(RunConfig.load(tmp_path / "old.json").flow2tactile, field) is False
     # a config file given to fit (partial by design) takes the defaults, not the old values
-    assert make_config(tmp_path / "old.json").flow2tactile.flow_keypoints is True
+    assert getattr(make_config(tmp_path / "old.json").flow2tactile, field) is True
 
 
 def test_overrides_and_file_are_applied_in_order(tmp_path):

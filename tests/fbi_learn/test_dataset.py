@@ -72,6 +72,11 @@ def test_missing_key_error_names_store_and_key(tmp_path, store_factory):
         open_store(path, required_keys("flow2tactile"))
     with pytest.raises(ValueError, match="does not exist"):
         open_store(tmp_path / "nope.zarr", ("state",))
+    path = store_factory(tmp_path / "seg.zarr", n_episodes=2, frames=5)
+    del zarr.open_group(str(path), mode="a")["data/point_segment"]  # only the rigid object flow trains on it
+    assert open_store(path, required_keys("flow2tactile")).n_episodes == 2
+    with pytest.raises(ValueError, match=r"seg\.zarr.*'data/point_segment'"):
+        open_store(path, required_keys("flow2tactile", object_segment=True))
 
 
 def test_reads_zarr_format_3(tmp_path, store_factory):

@@ -33,7 +33,9 @@ def test_policy_variants_predict_action_sequences(tiny_batch, tiny_overrides, ta
                                      ["flow2tactile.epe_weight=0", "flow2tactile.search_on_predicted=0"],
                                      ["flow2tactile.keypoint_motion=false"], ["flow2tactile.search_current_cloud=true"],
                                      ["flow2tactile.search_global=true"], ["flow2tactile.flow_keypoints=false"],
-                                     ["flow2tactile.search_object_motion=true"]])
+                                     ["flow2tactile.rigid_object_flow=false"],
+                                     ["flow2tactile.rigid_object_flow=false", "flow2tactile.search_object_motion=false"],
+                                     ["flow2tactile.search_object_motion=false"]])
 def test_flow2tactile_shapes(tiny_batch, tiny_overrides, variant):
     model, cfg = _model(tiny_batch, tiny_overrides + variant, "flow2tactile")
     batch = tiny_batch[3]
@@ -46,7 +48,8 @@ def test_flow2tactile_shapes(tiny_batch, tiny_overrides, variant):
     nb = model.preprocess(tiny_batch[1].batch(torch.arange(16).numpy()))  # 16 // 8 = 2 self-consistency rows
     losses = model.compute_loss(nb, make_targets(model, nb, cfg.gen, torch.Generator().manual_seed(1)))
     expected = {"loss", "loss_fm", "loss_cd", "loss_tactile", "loss_pc_tactile"}
-    assert expected | ({"loss_sc"} if cfg.gen.objective == "shortcut" else set()) <= set(losses)
+    expected |= {"loss_sc"} if cfg.gen.objective == "shortcut" else set()
+    assert expected | ({"loss_segment"} if cfg.flow2tactile.rigid_object_flow else set()) == set(losses)
     assert all(torch.isfinite(v) for v in losses.values())
 
 
@@ -56,19 +59,22 @@ def test_flow_start_mean_is_the_sample_from_zero_noise_and_ignores_the_seed(tiny
     nb = model.preprocess(tiny_batch[3])
     a = model.predict_flow(nb, torch.Generator().manual_seed(0))
     b = model.predict_flow(nb, torch.Generator().manual_seed(1))
-    zero = sample(model, model.condition(nb), a.shape, model.gen, x0=torch.zeros(a.shape))
+    zero = model.refine_flow(nb, sample(model, model.condition(nb), a.shape, model.gen, x0=torch.zeros(a.shape)))
     assert torch.equal(a, b) and torch.equal(a, zero)
     model.cfg = dataclasses.replace(model.cfg, flow_start="noise")
     c = model.predict_flow(nb, torch.Generator().manual_seed(0))
     d = model.predict_flow(nb, torch.Generator().manual_seed(1))
     noise = torch.randn(a.shape, generator=torch.Generator().manual_seed(0))
-    assert not torch.equal(c, d) and torch.equal(c, sample(model, model.condition(nb), a.shape, model.gen, x0=noise))
+    assert not torch.equal(c, d)
+    assert torch.equal(c, model.refine_flow(nb, sample(model, model.condition(nb), a.shape, model.gen, x0=noise)))
 
 
 @pytest.mark.parametrize("motion", [True, False])
 def test_search_sees_the_keypoint_motion_only_when_enabled(tiny_batch, tiny_overrides, motion):
-    model, _ = _model(tiny_batch, tiny_overrides + [f"flow2tactile.keypoint_motion={str(motion).lower()}"],
-                      "flow2tactile")
+    # K(t-1) also places the object segmentation and the object-motion fit: off here
+    model, _ = _model(tiny_batch, tiny_overrides + [f"flow2tactile.keypoint_motion={str(motion).lower()}",
+                                                    "flow2tactile.rigid_object_flow=false",
+                                                    "flow2tactile.search_object_motion=false"], "flow2tactile")
     batch = tiny_batch[3]
     moved = dict(batch, keypoints=batch["keypoints"].clone())
     moved["keypoints"][:, 0] -= 0.004  # same K(t), other K(t-1): only the keypoint motion differs
@@ -87,7 +93,7 @@ def test_flow2tactile_tokens_get_the_flow_relative_to_the_keypoint_motion(tiny_b
     flow_n = model.normalizer.normalize("point_flow", torch.zeros_like(nb["flow"]))
     nb["kp_motion"] = torch.zeros_like(nb["kp_motion"])
     model.search_logits(nb, flow_n)
-    assert seen["x"].shape[-1] == 4 + 3 + 3 + 3
+    assert seen["x"].shape[-1] == 4 + (3 + 1) + 3 + 3  # offset, |offset|; flow, object probability; motions
     assert torch.allclose(seen["x"][..., -3:], torch.zeros(()), atol=1e-6)
 
 
@@ -121,7 +127,7 @@ def test_object_motion_fit_recovers_an_affine_flow_at_the_keypoints():
     from fbi_learn.flow2tactile import ObjectMotion
 
     torch.manual_seed(0)
-    om = ObjectMotion(Flow2TactileConfig())
+    om = ObjectMotion(Flow2TactileConfig(rigid_object_flow=False))
     p0 = torch.rand(2, 300, 3) * 0.1  # m
     kp0 = torch.rand(2, 20, 3) * 0.1
     a = torch.tensor([[0.0, -0.3, 0.0], [0.3, 0.0, 0.0], [0.0, 0.0, 0.0]])  # a small rotation about z, per m
@@ -131,12 +137,103 @@ def test_object_motion_fit_recovers_an_affine_flow_at_the_keypoints():
         return x @ a.T + b
 
     # keypoints moving with the body: no relative motion, whatever weights the score gives
-    feats = om(p0, field(p0) * 100.0, kp0, field(kp0) * 100.0)
+    scale = torch.full((3,), 100.0)  # flow units per m
+    feats = om(p0, field(p0), kp0, field(kp0), scale)
     assert feats.shape == (2, 20, 4)
     assert torch.allclose(feats, torch.zeros(()), atol=0.02)
     # keypoints at rest: the fit gives the body's motion at each of them
-    still = om(p0, field(p0) * 100.0, kp0, torch.zeros_like(kp0))
+    still = om(p0, field(p0), kp0, torch.zeros_like(kp0), scale)
     assert torch.allclose(still[..., :3], field(kp0) * 100.0, atol=0.02)
+
+
+def _rotation(axis: list[float], angle: float) -> torch.Tensor:
+    """Rodrigues: the rotation by ``angle`` rad about ``axis``."""
+    k = torch.tensor(axis) / torch.tensor(axis).norm()
+    kx = torch.tensor([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return torch.eye(3) + torch.sin(torch.tensor(angle)) * kx + (1 - torch.cos(torch.tensor(angle))) * kx @ kx
+
+
+def test_rigid_fit_recovers_the_motion_of_the_weighted_points_only():
+    from fbi_learn.flow2tactile import rigid_fit
+
+    torch.manual_seed(0)
+    rot, t = _rotation([1.0, 2.0, 0.5], 0.2), torch.tensor([0.01, -0.02, 0.005])
+    a = torch.rand(1, 200, 3) * 0.05
+    b = a @ rot.T + t
+    b[:, 150:] = torch.rand(1, 50, 3)  # other bodies, weighted 0
+    w = torch.ones(1, 200)
+    w[:, 150:] = 0.0
+    r_fit, t_fit = rigid_fit(a, b, w)
+    assert torch.allclose(r_fit[0], rot, atol=1e-5) and torch.allclose(t_fit[0], t, atol=1e-6)
+    assert torch.det(r_fit[0]) > 0.99  # a rotation, not a reflection
+    r_all, _ = rigid_fit(a, b, torch.ones(1, 200))
+    assert not torch.allclose(r_all[0], rot, atol=1e-2)
+    # no weight at all: no motion rather than an arbitrary one
+    r0, t0 = rigid_fit(a, b, torch.zeros(1, 200))
+    assert torch.allclose(r0[0], torch.eye(3)) and torch.allclose(t0[0], torch.zeros(3))
+
+
+@pytest.mark.parametrize("device", ["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
+def test_rigid_icp_finds_a_body_motion_between_clouds_without_correspondences(device):
+    from fbi_learn.flow2tactile import rigid_icp
+
+    torch.manual_seed(0)
+    body = torch.randn(1, 400, 3) * torch.tensor([0.03, 0.02, 0.01])  # an ellipsoidal blob (m), no symmetry
+    rot, t = _rotation([0.3, -1.0, 0.4], 0.05), torch.tensor([0.004, -0.003, 0.002])  # 3 degrees, 5 mm
+    other = torch.rand(1, 100, 3) * 0.1 + torch.tensor([0.1, 0.0, 0.0])  # a second body, static
+    p0 = torch.cat([body, other], 1)
+    p1 = torch.cat([(body @ rot.T + t)[:, torch.randperm(400)], other], 1)[:, torch.randperm(500)]
+    w0 = torch.cat([torch.ones(1, 400), torch.zeros(1, 100)], 1)
+    w1 = (torch.cdist(p1, other).amin(-1) > 1e-6).float()
+    p0, p1, w0, w1 = (x.to(device) for x in (p0, p1, w0, w1))
+    zero = torch.zeros_like(p0)
+    r_fit, t_fit = rigid_icp(p0, p1, w0, w1, zero, iters=20)
+    assert r_fit.device.type == device
+    err = (body @ r_fit[0].cpu().T + t_fit[0].cpu() - (body @ rot.T + t)).norm(dim=-1)
+    assert err.max() < 2e-4, err.max()  # m
+    r_init, t_init = rigid_icp(p0, p1, w0, w1, zero, iters=0)  # from the (zero) flow alone: no motion
+    assert torch.allclose(r_init[0].cpu(), torch.eye(3), atol=1e-5) and t_init.abs().max() < 1e-6
+
+
+def test_rigid_object_flow_moves_the_object_points_as_one_body_and_keeps_the_others(tiny_batch, tiny_overrides):
+    model, _ = _model(tiny_batch, tiny_overrides + ["flow2tactile.rigid_object_flow=true"], "flow2tactile")
+    nb = model.preprocess(tiny_batch[3])
+    obj = nb["is_object"]  # (B, 2, N) from point_segment
+    nb["object_logits"] = 30.0 * (2 * obj - 1)  # a perfect segmentation
+    flow_n = torch.randn(nb["flow"].shape) * 0.3
+    refined = model.refine_flow(nb, flow_n)
+    p0 = nb["p_m"][:, 0]
+    moved = p0 + model.normalizer.unnormalize("point_flow", refined)
+    for bi in range(p0.shape[0]):
+        o = obj[bi, 0] > 0.5
+        assert o.sum() > 10
+        # rigid: the object's points keep their distances to each other (to float precision)
+        exact = "donot_use_mm_for_euclid_dist"
+        assert torch.allclose(torch.cdist(moved[bi, o], moved[bi, o], compute_mode=exact),
+                              torch.cdist(p0[bi, o], p0[bi, o], compute_mode=exact), atol=1e-6)
+        assert torch.allclose(refined[bi, ~o], flow_n[bi, ~o], atol=1e-5)
+    nb_plain = model.preprocess(tiny_batch[3])
+    model.segment = None  # without the segmentation the flow passes through
+    assert torch.equal(model.refine_flow(nb_plain, flow_n), flow_n)
+
+
+def test_rigid_object_motion_is_the_object_weighted_rigid_fit_at_the_keypoints():
+    from fbi_learn.config import Flow2TactileConfig
+    from fbi_learn.flow2tactile import ObjectMotion
+
+    torch.manual_seed(0)
+    om = ObjectMotion(Flow2TactileConfig(rigid_object_flow=True))
+    assert om.score is None  # the weights are the segmentation's
+    rot, t = _rotation([0.0, 0.0, 1.0], 0.1), torch.tensor([0.003, 0.0, -0.002])
+    p0, kp0 = torch.rand(1, 300, 3) * 0.1, torch.rand(1, 20, 3) * 0.1
+    flow = p0 @ rot.T + t - p0
+    flow[:, 200:] = 0.0  # the hand's points, at rest, weighted out
+    w = torch.cat([torch.ones(1, 200), torch.zeros(1, 100)], 1)
+    scale = torch.full((3,), 100.0)
+    feats = om(p0, flow, kp0, torch.zeros_like(kp0), scale, w)
+    assert torch.allclose(feats[..., :3], ((kp0 @ rot.T + t - kp0) * 100.0).clamp(-4, 4), atol=1e-3)
+    with pytest.raises(ValueError, match="object probabilities"):
+        om(p0, flow, kp0, torch.zeros_like(kp0), scale)
 
 
 def test_object_motion_reaches_the_search_only_when_enabled(tiny_batch, tiny_overrides):
