@@ -28,6 +28,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from fbi_data.rotation import rodrigues
+
 from .config import Flow2TactileConfig, GenerativeConfig
 from .generative import Targets, alphas_cumprod, sample
 from .layers import TimeEmbedding, gather, knn, mlp
@@ -116,8 +118,9 @@ class ObjectMotion(nn.Module):
     keypoint) weights an affine fit f(p) ~ A p + b of the flow of P(t-1); the fit, evaluated at
     K(t-1), is the motion the body the weights pick out would give the keypoint. With
     ``rigid_object_flow`` the weights are the segmentation's object probabilities and the fit is
-    rigid (:func:`rigid_fit`). A keypoint in sticking contact moves with the object it touches, one out of contact generally does not; the
-    fit reaches keypoints whose contact faces the camera cannot see. Two raw clouds without
+    rigid (:func:`rigid_fit`). A keypoint in sticking contact moves with the object it touches, one
+    out of contact generally does not; the fit reaches keypoints whose contact faces the camera
+    cannot see. Two raw clouds without
     correspondences cannot give this, so PC->Tactile has no counterpart.
     """
 
@@ -181,20 +184,6 @@ class ObjectSegment(nn.Module):
         return self.head(torch.cat([h, h.amax(1, keepdim=True).expand_as(h)], -1)).squeeze(-1)
 
 
-def _skew(v: torch.Tensor) -> torch.Tensor:
-    """(..., 3) -> (..., 3, 3) cross-product matrices [v]x."""
-    x, y, z = v.unbind(-1)
-    o = torch.zeros_like(x)
-    return torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).view(*v.shape, 3)
-
-
-def rotation_exp(omega: torch.Tensor) -> torch.Tensor:
-    """Rodrigues: rotation matrices (..., 3, 3) of rotation vectors ``omega (..., 3)`` rad."""
-    theta = omega.norm(dim=-1, keepdim=True)[..., None].clamp_min(1e-8)
-    k = _skew(omega)
-    return torch.eye(3, device=omega.device) + torch.sin(theta) / theta * k + (1 - torch.cos(theta)) / theta**2 * k @ k
-
-
 def _solve_sym3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """x (B, 3) with a x = b for symmetric a (B, 3, 3), by the adjugate: elementwise, so it needs no
     host synchronisation (cuSOLVER's does) and runs inside a CUDA graph."""
@@ -226,7 +215,7 @@ def rigid_fit(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor, rot: torch.Tens
         # a whisker of damping keeps a step finite for points on a line (no rotation about it)
         inertia = (1.0 + 1e-4) * trace * eye - inertia + 1e-10 * eye
         omega = _solve_sym3(inertia, (w * torch.linalg.cross(xc, r - shift[:, None])).sum(1))
-        step = rotation_exp(omega)
+        step = rodrigues(omega)
         rot = step @ rot
         t = ((t - c)[:, None] @ step.transpose(1, 2)).squeeze(1) + c + shift
     return rot, t
@@ -377,13 +366,18 @@ class Flow2Tactile(nn.Module):
             nb["object_logits"] = logits.view(p.shape[:3])
         return nb["object_logits"]
 
+    def object_probability(self, nb: dict[str, Any]) -> torch.Tensor:
+        """Detached object probabilities (B, 2, Np) of P(t-1), P(t): the segmentation is trained by its
+        own loss only, not through the fits and the search that read it."""
+        return torch.sigmoid(self.object_logits(nb)).detach()
+
     def refine_flow(self, nb: dict[str, Any], flow_n: torch.Tensor) -> torch.Tensor:
         """With ``rigid_object_flow``, the normalised flow ``(B, Np, 3)`` whose object points move as one
         rigid body (ICP from P(t-1) to P(t), from the flow's own fit), blended by the object
         probability; otherwise ``flow_n`` unchanged."""
         if self.segment is None:
             return flow_n
-        w = torch.sigmoid(self.object_logits(nb)).detach()
+        w = self.object_probability(nb)
         p0, p1 = nb["p_m"][:, 0], nb["p_m"][:, 1]
         flow_m = self.normalizer.unnormalize("point_flow", flow_n)
         rot, t = rigid_icp(p0, p1, w[:, 0], w[:, 1], flow_m, self.cfg.rigid_icp_iters)
@@ -397,7 +391,7 @@ class Flow2Tactile(nn.Module):
         moved = nb["p_m"][:, 0] + flow_m
         scale = self.normalizer.scale("point_flow", flow_m.device)
         motion = flow_m * scale  # same units as kp_motion
-        w = torch.sigmoid(self.object_logits(nb)).detach() if self.segment is not None else None  # (B, 2, Np)
+        w = self.object_probability(nb) if self.segment is not None else None  # (B, 2, Np)
         query = None
         if self.object_motion is not None:
             kp = nb["kp_m"]

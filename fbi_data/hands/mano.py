@@ -37,6 +37,7 @@ import torch
 import trimesh
 
 from fbi_data.hands.registry import LinkGeometry, register_hand
+from fbi_data.rotation import rodrigues
 
 DEFAULT_FILE = Path(__file__).resolve().parent / "mano_default.npz"
 JOINT_NAMES = [
@@ -149,18 +150,6 @@ def load_mano_pkl(path: str | Path) -> ManoModel:
 
 
 # --- forward function ----------------------------------------------------------------
-
-
-def rodrigues(aa: torch.Tensor) -> torch.Tensor:
-    """Rotation matrices (..., 3, 3) from axis-angle vectors (..., 3) rad; smooth at zero."""
-    theta = torch.linalg.norm(aa, dim=-1, keepdim=True).clamp_min(1e-12)
-    k = aa / theta
-    kx, ky, kz = k.unbind(-1)
-    zero = torch.zeros_like(kx)
-    K = torch.stack([zero, -kz, ky, kz, zero, -kx, -ky, kx, zero], -1).reshape(aa.shape[:-1] + (3, 3))
-    s, c = torch.sin(theta)[..., None], torch.cos(theta)[..., None]
-    eye = torch.eye(3, dtype=aa.dtype, device=aa.device).expand(K.shape)
-    return eye + s * K + (1 - c) * (K @ K)
 
 
 def mano_forward(model: ManoModel, pose: torch.Tensor, betas: torch.Tensor | None = None, trans: torch.Tensor | None = None):

@@ -147,10 +147,10 @@ def test_object_motion_fit_recovers_an_affine_flow_at_the_keypoints():
 
 
 def _rotation(axis: list[float], angle: float) -> torch.Tensor:
-    """Rodrigues: the rotation by ``angle`` rad about ``axis``."""
-    k = torch.tensor(axis) / torch.tensor(axis).norm()
-    kx = torch.tensor([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return torch.eye(3) + torch.sin(torch.tensor(angle)) * kx + (1 - torch.cos(torch.tensor(angle))) * kx @ kx
+    """The rotation by ``angle`` rad about ``axis``."""
+    from fbi_data.rotation import rodrigues
+
+    return rodrigues(torch.tensor(axis) / torch.tensor(axis).norm() * angle)
 
 
 def test_rigid_fit_recovers_the_motion_of_the_weighted_points_only():
