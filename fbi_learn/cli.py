@@ -78,6 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``fbi-learn`` console script."""
     args = build_parser().parse_args(argv)
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING  # no banner or line per kernel module under progress bars and tables
     try:
         if args.command == "fit":
             from .config import RunConfig, make_config
@@ -98,11 +101,7 @@ def main(argv: list[str] | None = None) -> int:
             from .evaluate import evaluate
 
             if args.env:
-                import warp as wp
-
                 from fbi_data.envs.closed_loop import format_table
-
-                wp.config.log_level = wp.LOG_WARNING  # no line per kernel module under the results table
 
                 from .closed_loop import closed_loop
 

@@ -196,7 +196,7 @@ class Flow2TactileConfig:
     store's ``point_segment``) and replace their predicted flow by one rigid motion, refined by ICP
     from P(t-1) to P(t): the object is rigid, and a per-point flow of it is far noisier than the
     motion its hundreds of points agree on. The search sees each point's object probability, and
-    ``search_object_motion`` fits that rigid motion (object-weighted, ``flow2tactile.rigid_fit``)
+    ``search_object_motion`` fits that rigid motion (object-weighted, ``fbi_learn.rigid.rigid_fit``)
     instead of the learnt-weighted affine one. Training then needs ``data/point_segment``; inference does not."""
     rigid_icp_iters: int = 20
     """ICP iterations of ``rigid_object_flow`` (nearest object point of P(t), trimmed at 1 cm), from the

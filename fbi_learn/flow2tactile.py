@@ -28,13 +28,12 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from fbi_data.rotation import rodrigues
-
 from .config import Flow2TactileConfig, GenerativeConfig
 from .generative import Targets, alphas_cumprod, sample
 from .layers import TimeEmbedding, gather, knn, mlp
 from .metrics import best_f1_threshold, contact_metrics
 from .normalize import MinMaxNormalizer
+from .rigid import rigid_fit, rigid_icp
 
 #: contact prediction sources: vision-only (predicted flow), search on GT flow (oracle), PC->Tactile
 SOURCES = ("flow", "gt_flow", "pc")
@@ -182,60 +181,6 @@ class ObjectSegment(nn.Module):
         off = (gather(kp_m, knn(p_m, kp_m, self.KP_KNN)) - p_m[:, :, None]) / self.radius  # (B, N, k, 3)
         h = self.local(torch.cat([q, off.flatten(2), off.norm(dim=-1)], -1))
         return self.head(torch.cat([h, h.amax(1, keepdim=True).expand_as(h)], -1)).squeeze(-1)
-
-
-def _solve_sym3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """x (B, 3) with a x = b for symmetric a (B, 3, 3), by the adjugate: elementwise, so it needs no
-    host synchronisation (cuSOLVER's does) and runs inside a CUDA graph."""
-    r0, r1, r2 = a.unbind(1)
-    adj = torch.stack([torch.linalg.cross(r1, r2), torch.linalg.cross(r2, r0), torch.linalg.cross(r0, r1)], 1)
-    det = (r0 * adj[:, 0]).sum(-1, keepdim=True)  # adj's rows are the inverse's columns (a symmetric)
-    return (adj @ b[..., None]).squeeze(-1) / det
-
-
-def rigid_fit(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor, rot: torch.Tensor | None = None,
-              t: torch.Tensor | None = None, steps: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
-    """Weighted least-squares rigid motion: the rotation R (B, 3, 3) and translation t (B, 3) that best
-    map ``a (B, N, 3)`` m onto ``b (B, N, 3)`` m with weights ``w (B, N)`` (b ~ a R^T + t), by ``steps``
-    Gauss-Newton steps on the rotation vector from (``rot``, ``t``) (default: no motion). Each step
-    solves the 3 x 3 inertia system about the weighted centroid; no weight at all leaves the motion
-    unchanged. For the small rotations between frames it converges in a few steps (Kabsch's SVD
-    would synchronise the GPU with the host)."""
-    w = (w / w.sum(1, keepdim=True).clamp_min(1e-9))[..., None]  # (B, N, 1), sums to 1 (or 0)
-    if rot is None or t is None:
-        rot, t = torch.eye(3, device=a.device).expand(a.shape[0], 3, 3), torch.zeros_like(a[:, 0])
-    eye = torch.eye(3, device=a.device)
-    for _ in range(steps):
-        x = a @ rot.transpose(1, 2) + t[:, None]
-        c = (w * x).sum(1)  # (B, 3)
-        xc, r = x - c[:, None], b - x
-        shift = (w * r).sum(1)
-        inertia = (w * xc).transpose(1, 2) @ xc  # sum w xc xc^T
-        trace = torch.diagonal(inertia, dim1=1, dim2=2).sum(-1)[:, None, None]
-        # a whisker of damping keeps a step finite for points on a line (no rotation about it)
-        inertia = (1.0 + 1e-4) * trace * eye - inertia + 1e-10 * eye
-        omega = _solve_sym3(inertia, (w * torch.linalg.cross(xc, r - shift[:, None])).sum(1))
-        step = rodrigues(omega)
-        rot = step @ rot
-        t = ((t - c)[:, None] @ step.transpose(1, 2)).squeeze(1) + c + shift
-    return rot, t
-
-
-def rigid_icp(p0: torch.Tensor, p1: torch.Tensor, w0: torch.Tensor, w1: torch.Tensor,
-              flow_init: torch.Tensor, iters: int, trim: float = 0.01) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rigid motion (R, t) of the body that weights ``w0 (B, N)`` pick out of ``p0 (B, N, 3)`` m, from
-    the rigid fit of ``flow_init (B, N, 3)`` m, refined by ``iters`` ICP steps towards the points of
-    ``p1 (B, M, 3)`` m weighted ``w1 (B, M)`` (pairs further than ``trim`` m apart are dropped)."""
-    rot, t = rigid_fit(p0, p0 + flow_init, w0)
-    for _ in range(iters):  # one Gauss-Newton step per set of nearest-point pairs
-        moved = p0 @ rot.transpose(1, 2) + t[:, None]
-        d = torch.cdist(moved, p1) + (1.0 - w1[:, None]) * (4 * trim)  # other bodies' points are far
-        dist, j = d.min(-1)
-        w = w0 * w1.gather(1, j) * (dist < trim)
-        new_rot, new_t = rigid_fit(p0, gather(p1, j[..., None]).squeeze(2), w, rot, t, steps=1)
-        keep = (w.sum(1) < 3.0)[:, None]  # fewer than ~3 matched points: keep the last estimate
-        rot, t = torch.where(keep[..., None], rot, new_rot), torch.where(keep, t, new_t)
-    return rot, t
 
 
 class TactileSearch(nn.Module):

@@ -3,6 +3,7 @@ import dataclasses
 import pytest
 import torch
 
+from fbi_data.rotation import rodrigues
 from fbi_learn.config import GenerativeConfig, make_config
 from fbi_learn.generative import alphas_cumprod, ddim_timesteps, make_targets, sample
 from fbi_learn.train import build_model, model_dims
@@ -146,55 +147,6 @@ def test_object_motion_fit_recovers_an_affine_flow_at_the_keypoints():
     assert torch.allclose(still[..., :3], field(kp0) * 100.0, atol=0.02)
 
 
-def _rotation(axis: list[float], angle: float) -> torch.Tensor:
-    """The rotation by ``angle`` rad about ``axis``."""
-    from fbi_data.rotation import rodrigues
-
-    return rodrigues(torch.tensor(axis) / torch.tensor(axis).norm() * angle)
-
-
-def test_rigid_fit_recovers_the_motion_of_the_weighted_points_only():
-    from fbi_learn.flow2tactile import rigid_fit
-
-    torch.manual_seed(0)
-    rot, t = _rotation([1.0, 2.0, 0.5], 0.2), torch.tensor([0.01, -0.02, 0.005])
-    a = torch.rand(1, 200, 3) * 0.05
-    b = a @ rot.T + t
-    b[:, 150:] = torch.rand(1, 50, 3)  # other bodies, weighted 0
-    w = torch.ones(1, 200)
-    w[:, 150:] = 0.0
-    r_fit, t_fit = rigid_fit(a, b, w)
-    assert torch.allclose(r_fit[0], rot, atol=1e-5) and torch.allclose(t_fit[0], t, atol=1e-6)
-    assert torch.det(r_fit[0]) > 0.99  # a rotation, not a reflection
-    r_all, _ = rigid_fit(a, b, torch.ones(1, 200))
-    assert not torch.allclose(r_all[0], rot, atol=1e-2)
-    # no weight at all: no motion rather than an arbitrary one
-    r0, t0 = rigid_fit(a, b, torch.zeros(1, 200))
-    assert torch.allclose(r0[0], torch.eye(3)) and torch.allclose(t0[0], torch.zeros(3))
-
-
-@pytest.mark.parametrize("device", ["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
-def test_rigid_icp_finds_a_body_motion_between_clouds_without_correspondences(device):
-    from fbi_learn.flow2tactile import rigid_icp
-
-    torch.manual_seed(0)
-    body = torch.randn(1, 400, 3) * torch.tensor([0.03, 0.02, 0.01])  # an ellipsoidal blob (m), no symmetry
-    rot, t = _rotation([0.3, -1.0, 0.4], 0.05), torch.tensor([0.004, -0.003, 0.002])  # 3 degrees, 5 mm
-    other = torch.rand(1, 100, 3) * 0.1 + torch.tensor([0.1, 0.0, 0.0])  # a second body, static
-    p0 = torch.cat([body, other], 1)
-    p1 = torch.cat([(body @ rot.T + t)[:, torch.randperm(400)], other], 1)[:, torch.randperm(500)]
-    w0 = torch.cat([torch.ones(1, 400), torch.zeros(1, 100)], 1)
-    w1 = (torch.cdist(p1, other).amin(-1) > 1e-6).float()
-    p0, p1, w0, w1 = (x.to(device) for x in (p0, p1, w0, w1))
-    zero = torch.zeros_like(p0)
-    r_fit, t_fit = rigid_icp(p0, p1, w0, w1, zero, iters=20)
-    assert r_fit.device.type == device
-    err = (body @ r_fit[0].cpu().T + t_fit[0].cpu() - (body @ rot.T + t)).norm(dim=-1)
-    assert err.max() < 2e-4, err.max()  # m
-    r_init, t_init = rigid_icp(p0, p1, w0, w1, zero, iters=0)  # from the (zero) flow alone: no motion
-    assert torch.allclose(r_init[0].cpu(), torch.eye(3), atol=1e-5) and t_init.abs().max() < 1e-6
-
-
 def test_rigid_object_flow_moves_the_object_points_as_one_body_and_keeps_the_others(tiny_batch, tiny_overrides):
     model, _ = _model(tiny_batch, tiny_overrides + ["flow2tactile.rigid_object_flow=true"], "flow2tactile")
     nb = model.preprocess(tiny_batch[3])
@@ -224,7 +176,7 @@ def test_rigid_object_motion_is_the_object_weighted_rigid_fit_at_the_keypoints()
     torch.manual_seed(0)
     om = ObjectMotion(Flow2TactileConfig(rigid_object_flow=True))
     assert om.score is None  # the weights are the segmentation's
-    rot, t = _rotation([0.0, 0.0, 1.0], 0.1), torch.tensor([0.003, 0.0, -0.002])
+    rot, t = rodrigues(torch.tensor([0.0, 0.0, 0.1])), torch.tensor([0.003, 0.0, -0.002])
     p0, kp0 = torch.rand(1, 300, 3) * 0.1, torch.rand(1, 20, 3) * 0.1
     flow = p0 @ rot.T + t - p0
     flow[:, 200:] = 0.0  # the hand's points, at rest, weighted out

@@ -1,0 +1,203 @@
+"""Rigid motion of one body's points: a weighted Gauss-Newton fit and ICP, as Warp kernels.
+
+Flow2Tactile's ``rigid_object_flow`` runs these once per frame. At batch 1 on a GPU their
+cost is kernel launches, not arithmetic: written in torch, each ICP step was about 75 small
+kernels (the 3 x 3 algebra), 1,500 for 20 steps. Here a step is three launches: nearest
+object point and moment terms per point (Warp), their sum over the points (torch), and the
+Gauss-Newton update per batch element (Warp). Warp launches on torch's current stream, so a
+torch CUDA graph captures them with the rest of the model (Warp's documented interop).
+
+No gradient flows through these fits: they read detached flows and probabilities. Each
+point's moment terms are taken about a weighted centroid of the body's points (``origin``),
+so the float32 second moments keep the body's few-centimetre scale rather than the scene's.
+"""
+
+from __future__ import annotations
+
+import torch
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})  # no gradient flows here: compile forward code only
+
+#: per point: weight w, w x (3), w y (3), w x x^T (9), w x y^T (9) for the pair (x, y)
+N_MOMENTS = 25
+#: an ICP target of object probability w1 is penalised by (1 - w1) * PENALTY * trim (other bodies are far)
+PENALTY = 4.0
+#: damping of the Gauss-Newton system relative to its trace: a step stays finite for points on a line
+DAMPING = 1e-4
+
+
+@wp.func
+def _rotation(omega: wp.vec3) -> wp.mat33:
+    """Rodrigues: the rotation by the rotation vector ``omega`` (rad)."""
+    theta = wp.length(omega)
+    if theta < 1.0e-12:
+        return wp.identity(n=3, dtype=float)
+    k = wp.skew(omega / theta)
+    return wp.identity(n=3, dtype=float) + wp.sin(theta) * k + (1.0 - wp.cos(theta)) * (k @ k)
+
+
+@wp.func
+def _write_moments(mom: wp.array3d(dtype=float), b: int, i: int, w: float, x: wp.vec3, y: wp.vec3):
+    mom[b, i, 0] = w
+    for r in range(3):
+        mom[b, i, 1 + r] = w * x[r]
+        mom[b, i, 4 + r] = w * y[r]
+        for c in range(3):
+            mom[b, i, 7 + 3 * r + c] = w * x[r] * x[c]
+            mom[b, i, 16 + 3 * r + c] = w * x[r] * y[c]
+
+
+@wp.kernel
+def pair_moments(a: wp.array2d(dtype=wp.vec3), target: wp.array2d(dtype=wp.vec3), w: wp.array2d(dtype=float),
+                 rot: wp.array(dtype=wp.mat33), t: wp.array(dtype=wp.vec3), origin: wp.array(dtype=wp.vec3),
+                 mom: wp.array3d(dtype=float)):
+    """Moment terms of the given pairs (R a + t, target), about ``origin``; thread (batch, point)."""
+    b, i = wp.tid()
+    x = rot[b] @ a[b, i] + t[b]
+    _write_moments(mom, b, i, w[b, i], x - origin[b], target[b, i] - origin[b])
+
+
+@wp.kernel
+def match_moments(a: wp.array2d(dtype=wp.vec3), p1: wp.array2d(dtype=wp.vec3), w0: wp.array2d(dtype=float),
+                  w1: wp.array2d(dtype=float), rot: wp.array(dtype=wp.mat33), t: wp.array(dtype=wp.vec3),
+                  origin: wp.array(dtype=wp.vec3), trim: float, mom: wp.array3d(dtype=float)):
+    """One ICP matching: the moved point R a + t pairs with its nearest point of ``p1`` (distance
+    plus the other-body penalty); a pair further than ``trim`` gets weight 0, else w0 * w1.
+    Thread (batch, point of ``a``)."""
+    b, i = wp.tid()
+    x = rot[b] @ a[b, i] + t[b]
+    best = float(1.0e30)
+    best_j = int(-1)
+    for j in range(p1.shape[1]):
+        pen = (1.0 - w1[b, j]) * PENALTY
+        if pen >= 1.0:  # penalised past trim on its own: never a kept pair, whatever the others are
+            continue
+        d = wp.length(x - p1[b, j]) + pen * trim
+        if d < best:
+            best = d
+            best_j = j
+    w = float(0.0)
+    y = x
+    if best_j >= 0 and best < trim:
+        w = w0[b, i] * w1[b, best_j]
+        y = p1[b, best_j]
+    _write_moments(mom, b, i, w, x - origin[b], y - origin[b])
+
+
+@wp.kernel
+def gauss_newton_step(mom: wp.array2d(dtype=float), origin: wp.array(dtype=wp.vec3), min_weight: float,
+                      rot: wp.array(dtype=wp.mat33), t: wp.array(dtype=wp.vec3)):
+    """One Gauss-Newton step of (rot, t) in place from the summed moments (B, N_MOMENTS): linearise
+    the rotation about the pairs' weighted centroid, solve the 3 x 3 inertia system for the rotation
+    vector, move the centroid onto the targets' one. A total weight <= ``min_weight`` leaves
+    (rot, t) as they are. Thread: batch element."""
+    b = wp.tid()
+    w = mom[b, 0]
+    if w <= min_weight:
+        return
+    c = wp.vec3(mom[b, 1], mom[b, 2], mom[b, 3]) / w
+    cy = wp.vec3(mom[b, 4], mom[b, 5], mom[b, 6]) / w
+    sxx = wp.mat33(mom[b, 7], mom[b, 8], mom[b, 9], mom[b, 10], mom[b, 11], mom[b, 12],
+                   mom[b, 13], mom[b, 14], mom[b, 15]) / w
+    sxy = wp.mat33(mom[b, 16], mom[b, 17], mom[b, 18], mom[b, 19], mom[b, 20], mom[b, 21],
+                   mom[b, 22], mom[b, 23], mom[b, 24]) / w
+    inertia = sxx - wp.outer(c, c)
+    cross = sxy - wp.outer(c, cy)  # sum w (x - c)(y - cy)^T; its antisymmetric part is the torque
+    torque = wp.vec3(cross[1, 2] - cross[2, 1], cross[2, 0] - cross[0, 2], cross[0, 1] - cross[1, 0])
+    eye = wp.identity(n=3, dtype=float)
+    system = ((1.0 + DAMPING) * wp.trace(inertia) + 1.0e-10) * eye - inertia
+    step = _rotation(wp.inverse(system) @ torque)
+    centre = c + origin[b]
+    t[b] = step @ (t[b] - centre) + centre + (cy - c)
+    rot[b] = step @ rot[b]
+
+
+def _launch(kernel: wp.Kernel, dim: tuple[int, ...], inputs: list, device: torch.device) -> None:
+    """Launch on the Warp device of ``device``; on CUDA on torch's current stream (graph-capturable)."""
+    if device.type == "cuda":
+        wp.launch(kernel, dim=dim, inputs=inputs, device=wp.device_from_torch(device),
+                  stream=wp.stream_from_torch(torch.cuda.current_stream(device)))
+    else:
+        wp.launch(kernel, dim=dim, inputs=inputs, device="cpu")
+
+
+def _vec3(x: torch.Tensor) -> wp.array:
+    return wp.from_torch(x.detach().float().contiguous(), dtype=wp.vec3)
+
+
+def _scalar(x: torch.Tensor) -> wp.array:
+    return wp.from_torch(x.detach().float().contiguous())
+
+
+class _Motion:
+    """(R, t) per batch element in torch buffers the kernels update in place."""
+
+    def __init__(self, n: int, device: torch.device, rot: torch.Tensor | None, t: torch.Tensor | None):
+        wp.init()  # no-op once done; lazy, so importing the learner does not start the CUDA driver
+        if rot is None or t is None:
+            self.rot = torch.eye(3, device=device).repeat(n, 1, 1)
+            self.t = torch.zeros(n, 3, device=device)
+        else:
+            self.rot = rot.detach().float().contiguous().clone()
+            self.t = t.detach().float().contiguous().clone()
+        self.wp_rot = wp.from_torch(self.rot, dtype=wp.mat33)
+        self.wp_t = wp.from_torch(self.t, dtype=wp.vec3)
+
+
+def _origin(a: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Weighted centroid (B, 3) of ``a`` (the plain one where the weights vanish)."""
+    w = w.detach()[..., None]
+    total = w.sum(1)
+    mean = torch.where(total > 1e-9, (w * a).sum(1) / total.clamp_min(1e-9), a.mean(1))
+    return mean.detach().float().contiguous()
+
+
+def _step(mom: torch.Tensor, origin: wp.array, motion: _Motion, min_weight: float, device: torch.device) -> None:
+    _launch(gauss_newton_step, (mom.shape[0],), [wp.from_torch(mom.sum(1)), origin, min_weight,
+                                                 motion.wp_rot, motion.wp_t], device)
+
+
+def _fit(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor, motion: _Motion, steps: int) -> None:
+    dev = a.device
+    origin = wp.from_torch(_origin(a, w), dtype=wp.vec3)
+    mom = torch.empty(a.shape[0], a.shape[1], N_MOMENTS, device=dev)
+    inputs = [_vec3(a), _vec3(b), _scalar(w), motion.wp_rot, motion.wp_t, origin, wp.from_torch(mom)]
+    for _ in range(steps):
+        _launch(pair_moments, tuple(a.shape[:2]), inputs, dev)
+        _step(mom, origin, motion, 1e-9, dev)
+
+
+@torch.no_grad()
+def rigid_fit(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor, rot: torch.Tensor | None = None,
+              t: torch.Tensor | None = None, steps: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weighted least-squares rigid motion: the rotation R (B, 3, 3) and translation t (B, 3) that best
+    map ``a (B, N, 3)`` m onto ``b (B, N, 3)`` m with weights ``w (B, N)`` (b ~ a R^T + t), by ``steps``
+    Gauss-Newton steps on the rotation vector from (``rot``, ``t``) (default: no motion). No weight at
+    all leaves the motion unchanged. For the small rotations between frames it converges in a few
+    steps (Kabsch's SVD would synchronise the GPU with the host)."""
+    motion = _Motion(a.shape[0], a.device, rot, t)
+    _fit(a, b, w, motion, steps)
+    return motion.rot, motion.t
+
+
+@torch.no_grad()
+def rigid_icp(p0: torch.Tensor, p1: torch.Tensor, w0: torch.Tensor, w1: torch.Tensor,
+              flow_init: torch.Tensor, iters: int, trim: float = 0.01) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rigid motion (R, t) of the body that weights ``w0 (B, N)`` pick out of ``p0 (B, N, 3)`` m, from
+    the rigid fit of ``flow_init (B, N, 3)`` m, refined by ``iters`` ICP steps towards the points of
+    ``p1 (B, M, 3)`` m weighted ``w1 (B, M)``: each step pairs every point with its nearest point of
+    ``p1`` (other bodies' points, w1 -> 0, are pushed ``PENALTY * trim`` away), drops pairs further
+    than ``trim`` m apart and takes one Gauss-Newton step; with fewer than about 3 matched points it
+    keeps the last estimate."""
+    dev = p0.device
+    motion = _Motion(p0.shape[0], dev, None, None)
+    _fit(p0, p0 + flow_init, w0, motion, 3)
+    origin = wp.from_torch(_origin(p0, w0), dtype=wp.vec3)
+    mom = torch.empty(p0.shape[0], p0.shape[1], N_MOMENTS, device=dev)
+    inputs = [_vec3(p0), _vec3(p1), _scalar(w0), _scalar(w1), motion.wp_rot, motion.wp_t, origin, float(trim),
+              wp.from_torch(mom)]
+    for _ in range(iters):
+        _launch(match_moments, tuple(p0.shape[:2]), inputs, dev)
+        _step(mom, origin, motion, 3.0, dev)
+    return motion.rot, motion.t
