@@ -113,15 +113,6 @@ def gauss_newton_step(mom: wp.array2d(dtype=float), origin: wp.array(dtype=wp.ve
     rot[b] = step @ rot[b]
 
 
-def _launch(kernel: wp.Kernel, dim: tuple[int, ...], inputs: list, device: torch.device) -> None:
-    """Launch on the Warp device of ``device``; on CUDA on torch's current stream (graph-capturable)."""
-    if device.type == "cuda":
-        wp.launch(kernel, dim=dim, inputs=inputs, device=wp.device_from_torch(device),
-                  stream=wp.stream_from_torch(torch.cuda.current_stream(device)))
-    else:
-        wp.launch(kernel, dim=dim, inputs=inputs, device="cpu")
-
-
 def _vec3(x: torch.Tensor) -> wp.array:
     return wp.from_torch(x.detach().float().contiguous(), dtype=wp.vec3)
 
@@ -130,42 +121,49 @@ def _scalar(x: torch.Tensor) -> wp.array:
     return wp.from_torch(x.detach().float().contiguous())
 
 
-class _Motion:
-    """(R, t) per batch element in torch buffers the kernels update in place."""
-
-    def __init__(self, n: int, device: torch.device, rot: torch.Tensor | None, t: torch.Tensor | None):
-        wp.init()  # no-op once done; lazy, so importing the learner does not start the CUDA driver
-        if rot is None or t is None:
-            self.rot = torch.eye(3, device=device).repeat(n, 1, 1)
-            self.t = torch.zeros(n, 3, device=device)
-        else:
-            self.rot = rot.detach().float().contiguous().clone()
-            self.t = t.detach().float().contiguous().clone()
-        self.wp_rot = wp.from_torch(self.rot, dtype=wp.mat33)
-        self.wp_t = wp.from_torch(self.t, dtype=wp.vec3)
-
-
-def _origin(a: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+def _origin(a: torch.Tensor, w: torch.Tensor) -> wp.array:
     """Weighted centroid (B, 3) of ``a`` (the plain one where the weights vanish)."""
     w = w.detach()[..., None]
     total = w.sum(1)
     mean = torch.where(total > 1e-9, (w * a).sum(1) / total.clamp_min(1e-9), a.mean(1))
-    return mean.detach().float().contiguous()
+    return _vec3(mean)
 
 
-def _step(mom: torch.Tensor, origin: wp.array, motion: _Motion, min_weight: float, device: torch.device) -> None:
-    _launch(gauss_newton_step, (mom.shape[0],), [wp.from_torch(mom.sum(1)), origin, min_weight,
-                                                 motion.wp_rot, motion.wp_t], device)
+class _Motion:
+    """(R, t) per batch element of ``n`` points each, in torch buffers the kernels update in place, and
+    the launches: on CUDA on torch's current stream, so a torch CUDA graph captures them."""
+
+    def __init__(self, shape: torch.Size, device: torch.device, rot: torch.Tensor | None = None,
+                 t: torch.Tensor | None = None):
+        wp.init()  # no-op once done; lazy, so importing the learner does not start the CUDA driver
+        b, n = shape[0], shape[1]
+        if rot is None or t is None:
+            self.rot, self.t = torch.eye(3, device=device).repeat(b, 1, 1), torch.zeros(b, 3, device=device)
+        else:
+            self.rot, self.t = rot.detach().float().contiguous().clone(), t.detach().float().contiguous().clone()
+        self.wp_rot, self.wp_t = wp.from_torch(self.rot, dtype=wp.mat33), wp.from_torch(self.t, dtype=wp.vec3)
+        self.terms = torch.empty(b, n, N_MOMENTS, device=device)  # per point; summed into `moments`
+        self.moments = torch.empty(b, N_MOMENTS, device=device)
+        self.wp_terms, self.wp_moments = wp.from_torch(self.terms), wp.from_torch(self.moments)
+        self.device = wp.device_from_torch(device)
+        self.stream = wp.stream_from_torch(torch.cuda.current_stream(device)) if device.type == "cuda" else None
+
+    def launch(self, kernel: wp.Kernel, dim: tuple[int, ...], inputs: list) -> None:
+        wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, stream=self.stream)
+
+    def step(self, origin: wp.array, min_weight: float) -> None:
+        """Sum the per-point terms, take one Gauss-Newton step."""
+        torch.sum(self.terms, 1, out=self.moments)
+        self.launch(gauss_newton_step, (self.rot.shape[0],),
+                    [self.wp_moments, origin, min_weight, self.wp_rot, self.wp_t])
 
 
 def _fit(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor, motion: _Motion, steps: int) -> None:
-    dev = a.device
-    origin = wp.from_torch(_origin(a, w), dtype=wp.vec3)
-    mom = torch.empty(a.shape[0], a.shape[1], N_MOMENTS, device=dev)
-    inputs = [_vec3(a), _vec3(b), _scalar(w), motion.wp_rot, motion.wp_t, origin, wp.from_torch(mom)]
+    origin = _origin(a, w)
+    inputs = [_vec3(a), _vec3(b), _scalar(w), motion.wp_rot, motion.wp_t, origin, motion.wp_terms]
     for _ in range(steps):
-        _launch(pair_moments, tuple(a.shape[:2]), inputs, dev)
-        _step(mom, origin, motion, 1e-9, dev)
+        motion.launch(pair_moments, tuple(a.shape[:2]), inputs)
+        motion.step(origin, 1e-9)
 
 
 @torch.no_grad()
@@ -176,7 +174,7 @@ def rigid_fit(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor, rot: torch.Tens
     Gauss-Newton steps on the rotation vector from (``rot``, ``t``) (default: no motion). No weight at
     all leaves the motion unchanged. For the small rotations between frames it converges in a few
     steps (Kabsch's SVD would synchronise the GPU with the host)."""
-    motion = _Motion(a.shape[0], a.device, rot, t)
+    motion = _Motion(a.shape, a.device, rot, t)
     _fit(a, b, w, motion, steps)
     return motion.rot, motion.t
 
@@ -190,14 +188,12 @@ def rigid_icp(p0: torch.Tensor, p1: torch.Tensor, w0: torch.Tensor, w1: torch.Te
     ``p1`` (other bodies' points, w1 -> 0, are pushed ``PENALTY * trim`` away), drops pairs further
     than ``trim`` m apart and takes one Gauss-Newton step; with fewer than about 3 matched points it
     keeps the last estimate."""
-    dev = p0.device
-    motion = _Motion(p0.shape[0], dev, None, None)
+    motion = _Motion(p0.shape, p0.device)
     _fit(p0, p0 + flow_init, w0, motion, 3)
-    origin = wp.from_torch(_origin(p0, w0), dtype=wp.vec3)
-    mom = torch.empty(p0.shape[0], p0.shape[1], N_MOMENTS, device=dev)
+    origin = _origin(p0, w0)
     inputs = [_vec3(p0), _vec3(p1), _scalar(w0), _scalar(w1), motion.wp_rot, motion.wp_t, origin, float(trim),
-              wp.from_torch(mom)]
+              motion.wp_terms]
     for _ in range(iters):
-        _launch(match_moments, tuple(p0.shape[:2]), inputs, dev)
-        _step(mom, origin, motion, 3.0, dev)
+        motion.launch(match_moments, tuple(p0.shape[:2]), inputs)
+        motion.step(origin, 3.0)
     return motion.rot, motion.t
