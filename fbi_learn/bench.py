@@ -135,7 +135,7 @@ def _cuda_graph(fn: Callable[..., torch.Tensor], static_in: dict[str, torch.Tens
             fn(static_in, noise_flow, noise_act)
     torch.cuda.current_stream().wait_stream(side)
     graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph):
+    with torch.cuda.graph(graph, stream=side):  # the warm-up's stream: Warp knows it already
         out = fn(static_in, noise_flow, noise_act)
 
     def run(host: dict[str, torch.Tensor]) -> torch.Tensor:

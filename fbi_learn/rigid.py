@@ -129,6 +129,18 @@ def _origin(a: torch.Tensor, w: torch.Tensor) -> wp.array:
     return _vec3(mean)
 
 
+_STREAMS: dict[int, wp.Stream] = {}
+
+
+def _warp_stream(device: torch.device) -> wp.Stream:
+    """Warp's view of torch's current stream, made once per stream: registering a stream while a CUDA
+    graph is being captured would be one more call inside the capture."""
+    stream = torch.cuda.current_stream(device)
+    if stream.cuda_stream not in _STREAMS:
+        _STREAMS[stream.cuda_stream] = wp.stream_from_torch(stream)  # keeps the torch stream alive
+    return _STREAMS[stream.cuda_stream]
+
+
 class _Motion:
     """(R, t) per batch element of ``n`` points each, in torch buffers the kernels update in place, and
     the launches: on CUDA on torch's current stream, so a torch CUDA graph captures them."""
@@ -146,7 +158,7 @@ class _Motion:
         self.moments = torch.empty(b, N_MOMENTS, device=device)
         self.wp_terms, self.wp_moments = wp.from_torch(self.terms), wp.from_torch(self.moments)
         self.device = wp.device_from_torch(device)
-        self.stream = wp.stream_from_torch(torch.cuda.current_stream(device)) if device.type == "cuda" else None
+        self.stream = _warp_stream(device) if device.type == "cuda" else None
 
     def launch(self, kernel: wp.Kernel, dim: tuple[int, ...], inputs: list) -> None:
         wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, stream=self.stream)

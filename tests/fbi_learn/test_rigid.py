@@ -96,7 +96,7 @@ def test_rigid_icp_is_captured_by_a_torch_cuda_graph():
         eager = rigid_icp(p0, p1, w, w, flow, iters=10)
     torch.cuda.current_stream().wait_stream(side)
     graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph):
+    with torch.cuda.graph(graph, stream=side):
         out = rigid_icp(p0, p1, w, w, flow, iters=10)
     p1.copy_(body)  # replays read the static inputs: no motion now
     graph.replay()
