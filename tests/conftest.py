@@ -21,3 +21,20 @@ def torus_rollout_file(tmp_path_factory):
     path = tmp_path_factory.mktemp("rollout") / "shadow_torus.h5"
     summary = rollout(RolloutConfig(object="torus", episodes=1, steps=30, seed=5), path, progress=False)
     return path, summary
+
+
+@pytest.fixture(scope="session")
+def cuda_cubin(tmp_path_factory):
+    """Compile a Warp module to CUDA machine code for an H100 (sm_90) with NVRTC, which needs no GPU:
+    CPU-only CI still catches kernels that would fail to build on CUDA. Returns the cubin's path."""
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING
+    wp.init()
+    out = tmp_path_factory.mktemp("cubin")
+
+    def compile_module(module):
+        paths = [p for p in wp.compile_aot_module(module, arch=90, module_dir=out) if str(p).endswith(".cubin")]
+        assert len(paths) == 1, paths
+        return paths[0]
+    return compile_module

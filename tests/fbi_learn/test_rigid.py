@@ -107,3 +107,9 @@ def test_rigid_icp_is_captured_by_a_torch_cuda_graph():
     torch.cuda.synchronize()
     assert torch.allclose(out[0], eager[0], atol=1e-6) and torch.allclose(out[1], eager[1], atol=1e-7)
     assert torch.allclose(out[0][0], rot, atol=1e-4)
+
+
+def test_rigid_kernels_compile_to_cuda_code(cuda_cubin):
+    import fbi_learn.rigid
+
+    assert cuda_cubin(fbi_learn.rigid).stat().st_size > 1000

@@ -208,3 +208,11 @@ def test_errors_name_the_field():
         ContactConfig(sign_method="rays")
     with pytest.raises(ValueError, match=r"objects\[0\] faces"):
         ContactMeshes.build([(np.zeros((8, 3)), np.array([[0, 1, 9]] * 4))])
+
+
+@pytest.mark.parametrize("winding_sign", [False, True])
+def test_contact_kernel_cuda_layout_compiles_to_cuda_code(cuda_cubin, winding_sign):
+    from fbi_data.contact.kernels import contact_kernel
+
+    kernel = contact_kernel(angular_weighting=True, winding_sign=winding_sign, per_frame=False)
+    assert cuda_cubin(kernel.module).stat().st_size > 1000

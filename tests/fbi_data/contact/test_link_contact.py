@@ -283,3 +283,9 @@ def test_link_contact_on_cuda_equals_cpu():
     np.testing.assert_array_equal(np.isfinite(cpu)[~edge], np.isfinite(cuda)[~edge])
     both = np.isfinite(cpu) & np.isfinite(cuda)
     np.testing.assert_allclose(cuda[both], cpu[both], atol=1e-6)
+
+
+def test_link_contact_kernels_compile_to_cuda_code(cuda_cubin):
+    import fbi_data.contact.link_contact
+
+    assert cuda_cubin(fbi_data.contact.link_contact).stat().st_size > 1000

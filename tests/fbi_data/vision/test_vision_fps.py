@@ -142,3 +142,9 @@ def test_block_fps_with_many_lanes_is_exact(monkeypatch):
     a = farthest_point_sample(pts, 512, count, start, method="warp")
     b = farthest_point_sample(pts, 512, count, start, method="block")
     assert torch.equal(a, b)
+
+
+def test_fps_kernels_compile_to_cuda_code(cuda_cubin):
+    import fbi_data.vision.fps
+
+    assert cuda_cubin(fbi_data.vision.fps).stat().st_size > 1000

@@ -217,3 +217,9 @@ def test_tile_masks_never_drop_a_body_a_ray_can_hit():
     assert np.all((masks >> 41) & 1)
     small = int(np.argmin(np.where(np.abs(local[:40, :2]).max(1) < 0.1, radii[:40], 1.0)))
     assert ((masks >> small) & 1).sum() < masks.size / 4
+
+
+def test_raycast_kernels_compile_to_cuda_code(cuda_cubin):
+    import fbi_data.vision.raycast
+
+    assert cuda_cubin(fbi_data.vision.raycast).stat().st_size > 1000
