@@ -170,11 +170,11 @@ class _Motion:
                     [self.wp_moments, origin, min_weight, self.wp_rot, self.wp_t])
 
 
-def _fit(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor, motion: _Motion, steps: int) -> None:
-    origin = _origin(a, w)
-    inputs = [_vec3(a), _vec3(b), _scalar(w), motion.wp_rot, motion.wp_t, origin, motion.wp_terms]
+def _fit(a: wp.array, b: torch.Tensor, w: wp.array, origin: wp.array, motion: _Motion, steps: int) -> None:
+    """``steps`` Gauss-Newton steps of ``motion`` on the pairs (a, b) weighted ``w``, moments about ``origin``."""
+    inputs = [a, _vec3(b), w, motion.wp_rot, motion.wp_t, origin, motion.wp_terms]
     for _ in range(steps):
-        motion.launch(pair_moments, tuple(a.shape[:2]), inputs)
+        motion.launch(pair_moments, a.shape, inputs)
         motion.step(origin, 1e-9)
 
 
@@ -187,7 +187,7 @@ def rigid_fit(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor, rot: torch.Tens
     all leaves the motion unchanged. For the small rotations between frames it converges in a few
     steps (Kabsch's SVD would synchronise the GPU with the host)."""
     motion = _Motion(a.shape, a.device, rot, t)
-    _fit(a, b, w, motion, steps)
+    _fit(_vec3(a), b, _scalar(w), _origin(a, w), motion, steps)
     return motion.rot, motion.t
 
 
@@ -201,10 +201,9 @@ def rigid_icp(p0: torch.Tensor, p1: torch.Tensor, w0: torch.Tensor, w1: torch.Te
     than ``trim`` m apart and takes one Gauss-Newton step; with fewer than about 3 matched points it
     keeps the last estimate."""
     motion = _Motion(p0.shape, p0.device)
-    _fit(p0, p0 + flow_init, w0, motion, 3)
-    origin = _origin(p0, w0)
-    inputs = [_vec3(p0), _vec3(p1), _scalar(w0), _scalar(w1), motion.wp_rot, motion.wp_t, origin, float(trim),
-              motion.wp_terms]
+    a, w, origin = _vec3(p0), _scalar(w0), _origin(p0, w0)  # one origin for the fit and every ICP step
+    _fit(a, p0 + flow_init, w, origin, motion, 3)
+    inputs = [a, _vec3(p1), w, _scalar(w1), motion.wp_rot, motion.wp_t, origin, float(trim), motion.wp_terms]
     for _ in range(iters):
         motion.launch(match_moments, tuple(p0.shape[:2]), inputs)
         motion.step(origin, 3.0)
