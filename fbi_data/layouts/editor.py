@@ -41,6 +41,7 @@ class LayoutEditor:
         self.hand = hand if hand is not None else hand_for(layout.hand)
         self.spec = spec_from_json(layout.spec, source=f"{layout.name}: spec")
         self.layout = layout
+        self._stored = layout  # the file as loaded: regenerations that reproduce it keep its hash
         self.save_path = Path(save_path) if save_path else layout.path
         self._lock = threading.RLock()
         self.names, self.limits = joint_table(self.hand)
@@ -192,7 +193,7 @@ class LayoutEditor:
     def _regenerate(self, initial: bool = False) -> bool:
         """Rebuild the layout from the spec; False (and status) when the spec cannot be built."""
         try:
-            new = generate_layout(self.spec, self.hand)
+            new = generate_layout(self.spec, self.hand, reference=self._stored)
         except ValueError as exc:
             self._set_status(f"not applied: {exc}")
             return False

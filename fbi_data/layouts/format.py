@@ -12,14 +12,19 @@ A layout file (``keypoint_layouts/<name>.json``, format described in ``docs/layo
 ``pos``/``normal`` are in the link (body) frame; ``uv`` are region-local 2D coordinates
 (m, origin at the region's lower-left corner). MANO keypoints carry ``face`` and ``bary``
 (barycentric coordinates on the MANO mesh) as well. The hash is the sha256 of the canonical
-JSON of ``{"hand", "keypoints"}`` and is what datasets record.
+JSON of ``{"hand", "keypoints"}`` as stored in the file and is what datasets record.
+
+A layout regenerated from its spec reproduces the stored file only to float noise (another numpy,
+trimesh or BLAS moves a position by ~1e-8 m, which can flip the 7th decimal), so regeneration keeps
+the stored file as the reference: :func:`matches_reference` compares within :data:`REGEN_TOL`, far
+below the layout's own 0.2 mm on-surface tolerance, and a match adopts the stored values and hash.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +33,10 @@ FORMAT_NAME = "fbi-keypoint-layout"
 FORMAT_VERSION = 1
 #: positions are written rounded to this many decimals of a metre (0.1 um) so hashes are stable
 POS_DECIMALS = 7
+
+#: per-field tolerances under which a regenerated layout is the stored one (float noise of another
+#: numpy / trimesh / BLAS is ~1e-8 m; the on-surface tolerance of a layout is 2e-4 m)
+REGEN_TOL = {"length_m": 1e-6, "unit": 1e-6, "area_rel": 1e-5}
 
 #: folder of the layouts shipped with the toolkit
 LAYOUT_DIR = Path(__file__).resolve().parents[2] / "keypoint_layouts"
@@ -144,6 +153,68 @@ def canonical_json(obj) -> str:
 def layout_hash(hand: str, keypoints: list[dict]) -> str:
     """sha256 hex digest of the canonical JSON of ``{"hand": hand, "keypoints": keypoints}``."""
     return hashlib.sha256(canonical_json({"hand": hand, "keypoints": keypoints}).encode()).hexdigest()
+
+
+def _json_close(a, b, atol: float, where: str) -> str | None:
+    """None when two JSON-like values are equal up to ``atol`` on floats, else where they differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        if a.keys() != b.keys():
+            return f"{where}: keys {sorted(a)} != {sorted(b)}"
+        return next((d for k in a if (d := _json_close(a[k], b[k], atol, f"{where}.{k}"))), None)
+    if isinstance(a, list) and isinstance(b, list):
+        if len(a) != len(b):
+            return f"{where}: length {len(a)} != {len(b)}"
+        return next((d for i, (x, y) in enumerate(zip(a, b)) if (d := _json_close(x, y, atol, f"{where}[{i}]"))), None)
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool) and not isinstance(b, bool):
+        return None if abs(a - b) <= atol else f"{where}: {a!r} != {b!r}"
+    return None if a == b else f"{where}: {a!r} != {b!r}"
+
+
+def reference_difference(layout: Layout, reference: Layout) -> str | None:
+    """None when ``layout`` equals ``reference`` within :data:`REGEN_TOL`, else the first difference.
+
+    Links, ids, regions and MANO faces must be equal; positions and uv within 1e-6 m, normals and
+    barycentric coordinates within 1e-6, areas within a relative 1e-5; region and spec metadata
+    (lengths in m, unit axes) within 1e-6.
+    """
+    tol = REGEN_TOL
+    if layout.hand != reference.hand:
+        return f"hand {layout.hand!r} != {reference.hand!r}"
+    if layout.num_keypoints != reference.num_keypoints:
+        return f"{layout.num_keypoints} keypoints != {reference.num_keypoints}"
+    names = np.asarray(layout.link_names, dtype=object)[layout.kp_link]
+    ref_names = np.asarray(reference.link_names, dtype=object)[reference.kp_link]
+    for field_name, a, b in (("link", names, ref_names), ("id", layout.kp_id, reference.kp_id),
+                             ("region", layout.kp_region, reference.kp_region), ("face", layout.kp_face, reference.kp_face)):
+        bad = np.flatnonzero(a != b)
+        if len(bad):
+            return f"keypoints[{int(bad[0])}].{field_name}: {a[bad[0]]!r} != {b[bad[0]]!r}"
+    for field_name, a, b, atol in (("pos", layout.kp_pos_link, reference.kp_pos_link, tol["length_m"]),
+                                   ("uv", layout.kp_uv, reference.kp_uv, tol["length_m"]),
+                                   ("normal", layout.kp_normal_link, reference.kp_normal_link, tol["unit"]),
+                                   ("bary", layout.kp_bary, reference.kp_bary, tol["unit"])):
+        err = np.abs(a - b).reshape(len(a), -1).max(axis=1)
+        if err.max(initial=0.0) > atol:
+            i = int(np.argmax(err))
+            return f"keypoints[{i}].{field_name} differs by {err[i]:.3g} (> {atol:g})"
+    rel = np.abs(layout.kp_area - reference.kp_area) / np.abs(reference.kp_area)
+    if rel.max(initial=0.0) > tol["area_rel"]:
+        i = int(np.argmax(rel))
+        return f"keypoints[{i}].area differs by a relative {rel[i]:.3g} (> {tol['area_rel']:g})"
+    meta = {"regions": layout.regions, "spec": layout.spec, "min_spacing": layout.min_spacing}
+    ref_meta = {"regions": reference.regions, "spec": reference.spec, "min_spacing": reference.min_spacing}
+    return _json_close(json.loads(json.dumps(meta)), json.loads(json.dumps(ref_meta)), tol["length_m"], "layout")
+
+
+def adopt_reference(layout: Layout, reference: Layout | None) -> Layout:
+    """``reference``'s stored values (and so its hash) when ``layout`` matches it, else ``layout``.
+
+    This is how regeneration keeps a layout's identity on every machine: the stored file is the
+    reference, and a regenerated layout within :data:`REGEN_TOL` of it *is* it.
+    """
+    if reference is None or reference_difference(layout, reference) is not None:
+        return layout
+    return replace(reference, name=layout.name, path=layout.path)
 
 
 def list_layouts() -> list[str]:

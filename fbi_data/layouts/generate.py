@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from fbi_data.layouts.format import LAYOUT_DIR, Layout
+from fbi_data.layouts.format import LAYOUT_DIR, Layout, adopt_reference, load_layout
 from fbi_data.layouts.spec import GridSpec, LayoutSpec, RegionSpec, load_spec
 
 #: extra distance (m) outside the link's bounding box the rays start from
@@ -103,8 +103,13 @@ def project_uv(region: RegionSpec, surface: trimesh.Trimesh, uv: np.ndarray) -> 
     return pos, normal, face
 
 
-def generate_layout(spec: LayoutSpec, hand=None) -> Layout:
-    """Build the :class:`Layout` a spec describes (deterministic)."""
+def generate_layout(spec: LayoutSpec, hand=None, reference: Layout | None = None) -> Layout:
+    """Build the :class:`Layout` a spec describes (deterministic up to float noise).
+
+    ``reference``: the stored layout this spec made before (its file). A result within
+    ``REGEN_TOL`` of it is returned as the reference itself, stored values and hash, so the
+    layout keeps its identity under library-level float noise (see ``format.adopt_reference``).
+    """
     hand = hand if hand is not None else hand_for(spec.hand)
     regions = {}
     link_names: list[str] = []
@@ -136,7 +141,7 @@ def generate_layout(spec: LayoutSpec, hand=None) -> Layout:
     used = {g.region for g in spec.grids}
     region_docs = [_region_doc(regions.get(r.name) or r) for r in spec.regions if r.name in used]
     resolved = LayoutSpec(spec.name, spec.hand, [regions.get(r.name, r) for r in spec.regions], spec.grids, spec.min_spacing, spec.description)
-    return Layout(
+    generated = Layout(
         name=spec.name,
         hand=spec.hand,
         link_names=link_names,
@@ -153,6 +158,7 @@ def generate_layout(spec: LayoutSpec, hand=None) -> Layout:
         min_spacing=spec.min_spacing,
         spec=resolved.to_json(inline_regions=True),
     )
+    return adopt_reference(generated, reference)
 
 
 def _region_doc(r: RegionSpec) -> dict:
@@ -178,6 +184,16 @@ def _mano_faces(hand, link: str, surface: trimesh.Trimesh, face: np.ndarray, pos
     return np.asarray(link_faces[link])[face].astype(np.int64), bary
 
 
+def _stored_layout(path: Path) -> Layout | None:
+    """The layout file already at ``path`` (the reference a regeneration keeps), None if none loads."""
+    if not path.is_file():
+        return None
+    try:
+        return load_layout(path)
+    except ValueError:  # a damaged or hand-edited file is no reference: it gets rewritten
+        return None
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m fbi_data.layouts.generate", description=__doc__.split("\n\n")[0])
     ap.add_argument("spec", nargs="+", help="spec file(s) (*.spec.json)")
@@ -187,8 +203,12 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--out takes one spec")
     for s in args.spec:
         spec = load_spec(s)
-        layout = generate_layout(spec)
         out = Path(args.out) if args.out else LAYOUT_DIR / f"{spec.name}.json"
+        reference = _stored_layout(out)
+        layout = generate_layout(spec, reference=reference)
+        if reference is not None and layout.hash == reference.hash:
+            print(f"{out}: unchanged (the spec regenerates it within float tolerance), hash {layout.hash[:12]}")
+            continue
         layout.save(out)
         print(f"{out}: {layout.num_keypoints} keypoints on {len(layout.link_names)} links, hash {layout.hash[:12]}")
     return 0

@@ -1,11 +1,13 @@
 import collections
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 
-from fbi_data.layouts.format import SPEC_DIR, load_layout
+from fbi_data.layouts.format import SPEC_DIR, adopt_reference, list_layouts, load_layout, reference_difference
 from fbi_data.layouts.generate import generate_layout
+from fbi_data.layouts.generate import main as generate_main
 from fbi_data.layouts.spec import load_spec, spec_from_json
 from fbi_data.layouts.validate import SURFACE_TOL, validate_layout
 
@@ -15,11 +17,71 @@ FINGER_LINKS = [f"robot0:{f}{s}" for f in ("ff", "mf", "rf", "lf") for s in ("pr
 ]
 
 
-@pytest.mark.parametrize("spec", sorted(p.name for p in SPEC_DIR.glob("*.spec.json")))
+SPECS = sorted(p.name for p in SPEC_DIR.glob("*.spec.json"))
+
+
+@pytest.mark.parametrize("spec", SPECS)
 def test_shipped_files_are_what_their_specs_generate(spec):
-    layout = generate_layout(load_spec(SPEC_DIR / spec))
-    shipped = load_layout(layout.name)
-    assert layout.hash == shipped.hash, f"{spec}: regenerate with `fbi-data layout generate {SPEC_DIR / spec}`"
+    # Every shipped layout has a spec, and regenerating it on this machine, with whatever numpy /
+    # trimesh / BLAS it has, gives back the shipped file's identity (the hash datasets record).
+    shipped = load_layout(spec.removesuffix(".spec.json"))
+    raw = generate_layout(load_spec(SPEC_DIR / spec))
+    assert reference_difference(raw, shipped) is None, f"{spec}: regenerate with `fbi-data layout generate {SPEC_DIR / spec}`"
+    assert generate_layout(load_spec(SPEC_DIR / spec), reference=shipped).hash == shipped.hash
+
+
+def test_every_shipped_layout_has_a_spec():
+    assert sorted(f"{n}.spec.json" for n in list_layouts()) == SPECS
+
+
+def _noisy(layout, scale, seed=0):
+    rng = np.random.default_rng(seed)
+    return dataclasses.replace(layout, kp_pos_link=layout.kp_pos_link + rng.uniform(-scale, scale, layout.kp_pos_link.shape))
+
+
+def test_noise_below_tolerance_keeps_the_stored_hash(shadow_456):
+    # 4e-8 m is the noise another library stack gave mano_468: enough to flip a 7th decimal ...
+    noisy = _noisy(shadow_456, 4e-8)
+    assert noisy.hash != shadow_456.hash
+    # ... and regeneration against the stored file keeps its identity and values
+    kept = adopt_reference(noisy, shadow_456)
+    assert kept.hash == shadow_456.hash and np.array_equal(kept.kp_pos_link, shadow_456.kp_pos_link)
+
+
+@pytest.mark.parametrize(("field", "delta", "message"), [("kp_pos_link", 5e-6, "pos"), ("kp_normal_link", 1e-4, "normal"),
+                                                         ("kp_area", 1e-7, "area"), ("kp_uv", 5e-6, "uv")])
+def test_a_real_change_is_not_taken_for_noise(shadow_456, field, delta, message):
+    values = getattr(shadow_456, field).copy()
+    values[17] += delta
+    moved = dataclasses.replace(shadow_456, **{field: values})
+    assert f"keypoints[17].{message}" in reference_difference(moved, shadow_456)
+    assert adopt_reference(moved, shadow_456).hash != shadow_456.hash
+
+
+def test_other_keypoints_or_spec_are_not_the_reference(shadow_456, sensor_148):
+    assert "keypoints" in reference_difference(sensor_148, shadow_456)
+    spec = json.loads(json.dumps(shadow_456.spec))
+    spec["grids"][0]["cols"] += 1
+    assert "spec.grids[0].cols" in reference_difference(dataclasses.replace(shadow_456, spec=spec), shadow_456)
+
+
+@pytest.mark.parametrize("name", ["shadow_456", "mano_468"])
+def test_hash_is_of_the_stored_values(tmp_path, name):
+    # load -> save writes the shipped bytes back and keeps the hash: the hash needs no arithmetic
+    # beyond parsing the file's decimals, so it is the same on every machine
+    shipped = load_layout(name)
+    path = shipped.save(tmp_path / f"{name}.json")
+    assert path.read_bytes() == (SPEC_DIR.parent / f"{name}.json").read_bytes()
+    assert load_layout(path).hash == shipped.hash == json.loads(path.read_text())["hash"]
+
+
+def test_generate_command_leaves_a_reproduced_file_alone(tmp_path, capsys):
+    spec_path = SPEC_DIR / "shadow_sensor_148.spec.json"
+    out = tmp_path / "layout.json"
+    out.write_bytes((SPEC_DIR.parent / "shadow_sensor_148.json").read_bytes())
+    before = out.read_bytes()
+    assert generate_main([str(spec_path), "-o", str(out)]) == 0
+    assert "unchanged" in capsys.readouterr().out and out.read_bytes() == before
 
 
 def test_shadow_456_counts(shadow_456):
