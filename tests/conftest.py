@@ -38,3 +38,60 @@ def cuda_cubin(tmp_path_factory):
         assert len(paths) == 1, paths
         return paths[0]
     return compile_module
+
+
+# --- a hand none of the toolkit's code knows: the MJCF a user of "bring your own hand" writes.
+# Three two-link fingers and a thumb of capsules on a box palm, position actuators, the palm facing
+# -y with the fingers along +z (so the toolkit must turn it palm up itself), mounted 0.3 m up.
+
+FINGER = """
+      <body name="{n}_proximal" pos="{x} 0 0.045">
+        <joint name="{n}_j1" axis="1 0 0" range="-0.1 1.4"/>
+        <geom type="capsule" fromto="0 0 0.009 0 0 0.04" size="0.009"/>
+        <body name="{n}_distal" pos="0 0 0.045">
+          <joint name="{n}_j2" axis="1 0 0" range="-0.1 1.5"/>
+          <geom type="capsule" fromto="0 0 0.008 0 0 0.03" size="0.008"/>
+        </body>
+      </body>"""
+
+USER_HAND_MJCF = """<mujoco model="user_test_hand">
+  <compiler angle="radian"/>
+  <option timestep="0.002" integrator="implicitfast"/>
+  <default>
+    <joint damping="0.1" armature="0.002"/>
+    <geom condim="4" friction="1 0.005 0.0001" density="800" rgba="0.7 0.7 0.75 1"/>
+    <position kp="2" forcerange="-1.5 1.5"/>
+  </default>
+  <worldbody>
+    <body name="mount" pos="0.2 -0.1 0.3">
+      <geom name="palm_box" type="box" size="0.04 0.01 0.045"/>{fingers}
+      <body name="thumb_proximal" pos="0.045 0 -0.015">
+        <joint name="thumb_j1" axis="0 0 -1" range="-0.1 1.3"/>
+        <geom type="capsule" fromto="0.009 0 0 0.04 0 0" size="0.009"/>
+        <body name="thumb_distal" pos="0.045 0 0">
+          <joint name="thumb_j2" axis="0 0 -1" range="-0.1 1.3"/>
+          <geom type="capsule" fromto="0.008 0 0 0.03 0 0" size="0.008"/>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>{actuators}
+  </actuator>
+</mujoco>
+"""
+
+JOINTS = [f"{n}_j{k}" for n in ("index", "middle", "ring", "thumb") for k in (1, 2)]
+
+
+def user_hand_mjcf() -> str:
+    fingers = "".join(FINGER.format(n=n, x=x) for n, x in (("index", -0.025), ("middle", 0.0), ("ring", 0.025)))
+    actuators = "".join(f'\n    <position name="A_{j}" joint="{j}" ctrlrange="-0.1 1.3"/>' for j in JOINTS)
+    return USER_HAND_MJCF.format(fingers=fingers, actuators=actuators)
+
+
+@pytest.fixture(scope="session")
+def user_hand_file(tmp_path_factory):
+    """An MJCF hand written by the tests (``user_hand_mjcf``), not one the toolkit ships."""
+    path = tmp_path_factory.mktemp("user_hand") / "my_hand.xml"
+    path.write_text(user_hand_mjcf())
+    return path

@@ -59,6 +59,9 @@ class HandModel:
     description: str = ""
     #: extra MuJoCo assets (file name -> bytes) needed to compile ``mjcf``
     assets: dict[str, bytes] = field(default_factory=dict)
+    #: (3,) m world position where an object starts above the palm, when the hand's own world
+    #: defines one (the Shadow's gymnasium-robotics scene); None: found from the palm's geometry
+    object_rest: tuple[float, float, float] | None = None
 
     def spec(self) -> mujoco.MjSpec:
         """A fresh MjSpec of the hand (callers may edit it)."""

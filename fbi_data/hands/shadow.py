@@ -38,6 +38,7 @@ def make_shadow() -> HandModel:
         mjcf=shadow_mjcf(),
         root_body=ROOT_BODY,
         description="Shadow Dexterous Hand (gymnasium-robotics MJCF, 24 joints, 20 actuators)",
+        object_rest=(1.0, 0.87, 0.2),  # the object body of gymnasium-robotics' manipulate scenes (PPO agents trained there)
     )
 
 

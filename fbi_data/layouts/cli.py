@@ -1,4 +1,4 @@
-"""``fbi-data layout list | show | validate | render | generate | edit``."""
+"""``fbi-data layout list | show | validate | render | generate | auto | edit``."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("layout", help="contact-keypoint layouts: list, show, validate, render, generate, edit")
+    p = subparsers.add_parser("layout", help="contact-keypoint layouts: list, show, validate, render, generate, auto, edit")
     sub = p.add_subparsers(dest="layout_command", metavar="ACTION", parser_class=type(p))
     sub.required = True
 
@@ -35,6 +35,19 @@ def register(subparsers) -> None:
     s.add_argument("spec", nargs="+", help="spec file(s) *.spec.json")
     s.add_argument("-o", "--out", help="output file (one spec only; default keypoint_layouts/<name>.json)")
     s.set_defaults(func=cmd_generate)
+
+    s = sub.add_parser("auto", help="dense layout for any MJCF/URDF hand: a grid on each link's contact-facing side",
+                       description="A dense layout for any MJCF / URDF hand: one region per link on its contact-facing "
+                       "side (palm normal for the palm, towards a point above the palm for the others), a grid of about "
+                       "--pitch spacing projected onto the link's collision surface, validated like the shipped layouts.")
+    s.add_argument("--hand", required=True, help="hand registry name or MJCF / URDF file")
+    s.add_argument("--pitch", type=float, default=0.004, help="keypoint spacing in m (default 0.004)")
+    s.add_argument("--out", required=True, help="output layout file (.json)")
+    s.add_argument("--links", help="comma-separated links to cover (default: the palm and every link below it)")
+    s.add_argument("--palm-normal", help="x,y,z world direction out of the palm at the open pose (default: from the geometry)")
+    s.add_argument("--name", help="layout name (default auto_<pitch>mm)")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+    s.set_defaults(func=cmd_auto)
 
     s = sub.add_parser("edit", help="browser editor (viser): pose the hand, edit grids, click to add/remove, save")
     s.add_argument("name", help="layout name or file")
@@ -123,6 +136,40 @@ def cmd_generate(args) -> int:
 
     argv = list(args.spec) + (["-o", args.out] if args.out else [])
     return main(argv)
+
+
+def cmd_auto(args) -> int:
+    from fbi_data.cli import UserError
+
+    out = Path(args.out)
+    if out.suffix != ".json":
+        raise UserError(f"--out {out}: a layout file ends in .json")
+    if out.is_dir():
+        raise UserError(f"--out {out}: is a directory")
+    if out.exists() and not args.overwrite:
+        raise UserError(f"--out {out}: exists; pass --overwrite to replace it")
+    if not args.pitch > 0:
+        raise UserError(f"--pitch {args.pitch}: must be a positive length in m")
+    normal = None
+    if args.palm_normal:
+        try:
+            normal = [float(x) for x in args.palm_normal.split(",")]
+        except ValueError:
+            normal = []
+        if len(normal) != 3 or not any(normal):
+            raise UserError(f"--palm-normal {args.palm_normal!r}: give three numbers x,y,z, not all zero")
+    from fbi_data.layouts.auto import auto_layout
+    from fbi_data.layouts.validate import validate_layout
+
+    links = [n.strip() for n in args.links.split(",") if n.strip()] if args.links else None
+    layout = auto_layout(args.hand, args.pitch, links, normal, args.name)
+    rep = validate_layout(layout)
+    if not rep.ok:
+        raise UserError(f"the automatic layout on {args.hand} does not validate: {rep.errors[0]}")
+    layout.save(out)
+    print(f"wrote {out}: {layout.num_keypoints} keypoints on {len(layout.link_names)} links, max on-surface error "
+          f"{rep.max_surface_error * 1e3:.4f} mm, hash {layout.hash[:16]}")
+    return 0
 
 
 def cmd_edit(args) -> int:

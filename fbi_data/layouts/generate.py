@@ -75,11 +75,11 @@ def grid_uv(region: RegionSpec, grid: GridSpec) -> tuple[np.ndarray, float]:
     return np.asarray(pts, dtype=np.float64).reshape(-1, 2), w * h / n_cells
 
 
-def project_uv(region: RegionSpec, surface: trimesh.Trimesh, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Project region-local points onto the surface along -side.
+def cast_uv(region: RegionSpec, surface: trimesh.Trimesh, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cast region-local points onto the surface along -side; the first hit of each ray.
 
-    Returns pos (N, 3) m and normal (N, 3) in the link frame, and the hit face index (N,)
-    into ``surface.faces``. Raises ValueError naming the region when a ray misses.
+    Returns pos (N, 3) m and normal (N, 3) in the link frame (normals flipped towards the palm
+    side), and the hit face index (N,) into ``surface.faces``, -1 (and NaN) where a ray misses.
     """
     frame = region.frame
     s_max = float((surface.vertices @ frame[2]).max())
@@ -94,12 +94,20 @@ def project_uv(region: RegionSpec, surface: trimesh.Trimesh, uv: np.ndarray) -> 
         d = float(np.dot(origins[r] - loc, frame[2]))
         if d < best[r]:
             best[r], pos[r], face[r] = d, loc, t
+    normal = np.full((len(uv), 3), np.nan)
+    hit = face >= 0
+    normal[hit] = surface.face_normals[face[hit]]
+    flip = hit & ((normal @ frame[2]) < 0)  # outward means towards the palm side
+    normal[flip] *= -1
+    return pos, normal, face
+
+
+def project_uv(region: RegionSpec, surface: trimesh.Trimesh, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`cast_uv`, raising ValueError naming the region when a ray misses."""
+    pos, normal, face = cast_uv(region, surface, uv)
     if np.any(face < 0):
         i = int(np.flatnonzero(face < 0)[0])
         raise ValueError(f"region {region.name!r} ({region.link}): the ray at uv={uv[i].round(4).tolist()} m misses the link surface; shrink the grid or ranges")
-    normal = surface.face_normals[face]
-    flip = (normal @ frame[2]) < 0  # outward means towards the palm side
-    normal[flip] *= -1
     return pos, normal, face
 
 

@@ -17,7 +17,7 @@ def register(sub) -> None:
         "by a smooth exploratory scripted policy within joint limits. Writes the full fbi-rl format "
         "(hand_qpos, object_pose, qpos/qvel/ctrl, actions, goal_pose, model_xml). Deterministic for a seed.",
     )
-    p.add_argument("--hand", default=d.hand, help=f"hand registry name (default {d.hand})")
+    p.add_argument("--hand", default=d.hand, help=f"hand registry name or MJCF / URDF file (default {d.hand})")
     p.add_argument("--object", default=d.object, help=f"object name or mesh path (default {d.object})")
     p.add_argument("--object-scale", type=float, default=d.object_scale, help="uniform object scale (default 1)")
     p.add_argument("--episodes", type=int, default=d.episodes, help=f"number of episodes (default {d.episodes})")

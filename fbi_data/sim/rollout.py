@@ -49,6 +49,26 @@ def make_scene(cfg: RolloutConfig) -> Scene:
     return build_scene(hand, obj, SceneConfig(timestep=cfg.timestep, table=cfg.table))
 
 
+def wrist_actuators(scene: Scene) -> np.ndarray:
+    """(nu,) bool, actuators whose joint moves the palm itself (a wrist): they stay near neutral so
+    the palm keeps holding the object up. Found from the tree: the joint's body is the palm link or
+    one of its ancestors."""
+    from fbi_data.hands.geometry import palm_link
+
+    m = scene.model
+    palm = m.body(palm_link(scene.hand)).id
+    above = set()
+    b = palm
+    while b > 0:
+        above.add(b)
+        b = int(m.body_parentid[b])
+    out = np.zeros(m.nu, dtype=bool)
+    for i in range(m.nu):
+        if m.actuator_trntype[i] == mujoco.mjtTrn.mjTRN_JOINT:
+            out[i] = int(m.jnt_bodyid[m.actuator_trnid[i, 0]]) in above
+    return out
+
+
 def hand_object_contacts(model: mujoco.MjModel, data: mujoco.MjData, object_body: int) -> set[int]:
     """Bodies (ids) of the hand in contact with the object in the current MuJoCo contact list."""
     touching = set()
@@ -65,7 +85,7 @@ def simulate_episode(scene: Scene, cfg: RolloutConfig, rng: np.random.Generator,
     """One episode of T = cfg.steps frames; returns it with contact statistics."""
     m = scene.model
     d = mujoco.MjData(m)
-    wrist = np.array(["WRJ" in m.actuator(i).name for i in range(m.nu)])
+    wrist = wrist_actuators(scene)
     policy = ScriptedPolicy(m.actuator_ctrlrange.copy(), cfg, rng, wrist)
     oq = scene.object_qpos_adr
     yaw = rng.uniform(-np.pi, np.pi)

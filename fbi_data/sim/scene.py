@@ -19,27 +19,35 @@ from fbi_data.objects.registry import ObjectAsset
 
 OBJECT_BODY = "object"
 TABLE_GEOM = "table"
+#: rad, a palm normal further than this from +z is turned up (``SceneConfig.palm_up``)
+PALM_UP_TOL = np.deg2rad(30.0)
+#: m, gap between the palm surface and the object's bounding sphere at the start
+OBJECT_CLEARANCE = 0.005
 
 
 @dataclass
 class SceneConfig:
     """Physical parameters of a scene.
 
-    object_pos: initial object position (m, world); default: above the Shadow palm
-        of the gymnasium-robotics world.
+    object_pos: initial object position (m, world); None: the hand's ``object_rest`` where it
+        defines one (the Shadow's gymnasium-robotics scene), else above its palm as the hand's
+        geometry finds it (``hands.geometry.palm_frame``), clear of the palm by the object's size.
+    palm_up: turn a hand whose palm (at the open pose) faces more than ``PALM_UP_TOL`` away from
+        +z about its palm centre so that it faces up and holds the object against gravity.
     object_density: kg/m^3 (the paper's objects average 463).
     friction: sliding, torsional, rolling coefficients of the object geoms.
     table: add a ground plane at ``table_height``.
     timestep: physics step (s).
     """
 
-    object_pos: tuple[float, float, float] = (1.0, 0.87, 0.2)
+    object_pos: tuple[float, float, float] | None = None
     object_quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
     object_density: float = 463.0
     friction: tuple[float, float, float] = (1.0, 0.005, 0.0001)
     table: bool = True
     table_height: float = 0.0
     timestep: float = 0.002
+    palm_up: bool = True
 
     def __post_init__(self):
         if self.object_density <= 0:
@@ -83,6 +91,13 @@ def build_scene(hand: HandModel, obj: ObjectAsset | None, config: SceneConfig | 
     spec = hand.spec()
     spec.option.timestep = config.timestep
     world = spec.worldbody
+    palm = None
+    if (config.object_pos is None and hand.object_rest is None and obj is not None) or config.palm_up:
+        from fbi_data.hands.geometry import palm_frame
+
+        palm = palm_frame(hand)
+        if config.palm_up and np.arccos(np.clip(palm.normal[2], -1, 1)) > PALM_UP_TOL:
+            palm = _turn_palm_up(spec, hand, palm)
     if config.table:
         world.add_geom(
             name=TABLE_GEOM,
@@ -92,7 +107,7 @@ def build_scene(hand: HandModel, obj: ObjectAsset | None, config: SceneConfig | 
             rgba=[0.8, 0.8, 0.8, 1.0],
         )
     if obj is not None:
-        body = world.add_body(name=OBJECT_BODY, pos=list(config.object_pos), quat=list(config.object_quat))
+        body = world.add_body(name=OBJECT_BODY, pos=list(_object_start(config, hand, obj, palm)), quat=list(config.object_quat))
         body.add_freejoint(name="object:joint")
         vis = spec.add_mesh(name="object_visual", uservert=obj.mesh.vertices.ravel().tolist(), userface=obj.mesh.faces.ravel().tolist())
         body.add_geom(
@@ -119,6 +134,43 @@ def build_scene(hand: HandModel, obj: ObjectAsset | None, config: SceneConfig | 
             )
     model = spec.compile()
     return _index(Scene(spec=spec, model=model, hand=hand, obj=obj, config=config))
+
+
+def _object_start(config: SceneConfig, hand: HandModel, obj: ObjectAsset, palm) -> np.ndarray:
+    """(3,) m world start of the object: given, the hand's own, or over the palm towards the fingers."""
+    if config.object_pos is not None:
+        return np.asarray(config.object_pos, dtype=np.float64)
+    if hand.object_rest is not None:
+        return np.asarray(hand.object_rest, dtype=np.float64)
+    radius = float(np.max(np.linalg.norm(obj.mesh.vertices, axis=1)))
+    # over the palm between its centre and the finger bases, where the fingers close on it
+    return palm.centre + 0.25 * palm.length * palm.finger_axis + (radius + OBJECT_CLEARANCE) * palm.normal
+
+
+def _turn_palm_up(spec: mujoco.MjSpec, hand: HandModel, palm):
+    """Rotate the hand's root body about the palm centre so the palm normal is +z; the new frame."""
+    from dataclasses import replace
+
+    from fbi_data.transforms import matrix_to_quat, quat_to_matrix
+
+    n, z = palm.normal, np.array([0.0, 0.0, 1.0])
+    axis = np.cross(n, z)
+    s, c = np.linalg.norm(axis), float(n @ z)
+    if s < 1e-9:  # palm straight down: turn about the finger axis
+        axis, s = palm.finger_axis, 0.0
+    k = axis / max(np.linalg.norm(axis), 1e-12)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    angle = np.arctan2(s, c)
+    R = np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+    m = hand.model  # the root hangs from the world: its compiled pose is its pose in the spec
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    rid = m.body(hand.root_body).id
+    root = spec.body(hand.root_body)
+    root.pos = (R @ (d.xpos[rid] - palm.centre) + palm.centre).tolist()
+    root.quat = matrix_to_quat(R @ quat_to_matrix(d.xquat[rid])).tolist()
+    root.alt.type = mujoco.mjtOrientation.mjORIENTATION_QUAT  # the quat wins over an euler / axis-angle of the file
+    return replace(palm, normal=R @ palm.normal, finger_axis=R @ palm.finger_axis)
 
 
 def _index(scene: Scene) -> Scene:

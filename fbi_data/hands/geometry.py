@@ -1,0 +1,130 @@
+"""Where a hand's palm is and which way it faces, found from the hand's own geometry and kinematics.
+
+Scene placement (the object rests on the palm), the scripted exploration and automatic layouts
+(keypoints on the contact-facing side of each link) need the palm centre and the palm normal. They
+come from the model, not from one hand's numbers, so a user's hand works as the shipped ones do:
+
+- the palm link: a link named ``*palm*`` if the hand has one, else the root-most link with the
+  largest contact surface;
+- the palm normal: fingers flex towards the palm side, so the mean displacement of the finger
+  links between the open pose and a flexed pose (``readable_pose`` curl 0 -> 0.6), with its
+  component along the fingers removed, points out of the palm;
+- the palm centre: the palm link's surface point furthest out along that normal, above the
+  middle of the palm surface.
+
+All results are world-frame (the hand as its MJCF places it, joints at the open pose).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+#: curl of the flexed pose whose finger motion gives the palm normal (fraction of each flexion range)
+FLEX_CURL = 0.6
+
+
+@dataclass(frozen=True)
+class PalmFrame:
+    """The palm of a hand in world coordinates at its open pose.
+
+    link: name of the palm link.
+    centre: (3,) m, point on the palm-side surface of the palm link, at the middle of the palm.
+    normal: (3,) unit vector out of the palm side (where a held object lies).
+    finger_axis: (3,) unit vector from the palm towards the fingertips, perpendicular to ``normal``.
+    length: m, extent of the hand (palm centre to the furthest finger link) along ``finger_axis``.
+    """
+
+    link: str
+    centre: np.ndarray
+    normal: np.ndarray
+    finger_axis: np.ndarray
+    length: float
+
+    def grasp_point(self, fraction: float = 0.3) -> np.ndarray:
+        """(3,) m, a point above the palm a ``fraction`` of the hand's length out along the normal."""
+        return self.centre + fraction * self.length * self.normal
+
+
+def _surface(geom):
+    return geom.contact_surface if getattr(geom, "contact_surface", None) is not None else geom.surface
+
+
+def palm_link(hand) -> str:
+    """The palm: a link named like ``palm``, else the largest-surface link among the first three."""
+    named = [n for n in hand.link_names if "palm" in n.lower().rsplit(":", 1)[-1]]
+    if named:
+        return named[0]
+    candidates = [n for n in hand.link_names[:3] if _surface(hand.links[n]) is not None]
+    if not candidates:
+        raise ValueError(f"hand {hand.name!r}: no link with geometry to serve as the palm")
+    return max(candidates, key=lambda n: _surface(hand.links[n]).area)
+
+
+def _link_centroids(hand, q: np.ndarray | None, names: list[str], palm: str) -> np.ndarray:
+    """(N, 3) m surface centroids of ``names`` in the palm link's frame (wrist motion cancels out)."""
+    from fbi_data.layouts.posing import link_transforms
+
+    T = link_transforms(hand, q)
+    to_palm = np.linalg.inv(T[palm])
+    out = []
+    for n in names:
+        c = _surface(hand.links[n]).centroid
+        M = to_palm @ T[n]
+        out.append(M[:3, :3] @ c + M[:3, 3])
+    return np.asarray(out)
+
+
+def palm_frame(hand, palm: str | None = None, normal=None) -> PalmFrame:
+    """The :class:`PalmFrame` of ``hand``; ``palm`` and ``normal`` (world, at the open pose) override
+    what the geometry gives (for a hand whose fingers do not flex towards its palm)."""
+    from fbi_data.layouts.posing import link_transforms, readable_pose
+
+    palm = palm or palm_link(hand)
+    if palm not in hand.links:
+        raise ValueError(f"hand {hand.name!r} has no link {palm!r}; links: {', '.join(hand.link_names)}")
+    links = [n for n in hand.link_names if _surface(hand.links[n]) is not None]
+    chain = _ancestors(hand, palm)
+    fingers = [n for n in links if n != palm and n not in chain]
+    if not fingers:
+        raise ValueError(f"hand {hand.name!r}: no finger links below the palm {palm!r}")
+    # work in the palm link's frame, return world vectors at the open pose
+    R, p = (T := link_transforms(hand, readable_pose(hand, 0.0))[palm])[:3, :3], T[:3, 3]
+    # surface samples, not vertices: a box palm has only its 8 corners
+    verts = np.asarray(trimesh.sample.sample_surface(_surface(hand.links[palm]), 4000, seed=0)[0])
+    mid = verts.mean(axis=0)
+    open_c = _link_centroids(hand, readable_pose(hand, 0.0), fingers, palm)
+    axis = open_c.mean(axis=0) - mid
+    axis /= np.linalg.norm(axis)
+    if normal is None:
+        move = (_link_centroids(hand, readable_pose(hand, FLEX_CURL), fingers, palm) - open_c).mean(axis=0)
+        move -= (move @ axis) * axis
+        if np.linalg.norm(move) < 1e-4:
+            raise ValueError(f"hand {hand.name!r}: its fingers do not flex towards a side; give the palm normal")
+        n = move / np.linalg.norm(move)
+    else:
+        n = R.T @ np.asarray(normal, dtype=np.float64)
+        n = n - (n @ axis) * axis
+        n /= np.linalg.norm(n)
+    # the palm-side surface above the palm's middle: the furthest vertex along n within the middle band
+    along = (verts - mid) @ axis
+    band = np.abs(along) <= 0.25 * np.ptp(along) + 1e-9
+    top = float(np.max(verts[band] @ n))
+    centre = mid + (top - mid @ n) * n
+    length = float(np.max((open_c - centre) @ axis))
+    return PalmFrame(link=palm, centre=R @ centre + p, normal=R @ n, finger_axis=R @ axis, length=length)
+
+
+def _ancestors(hand, link: str) -> set[str]:
+    """Links above ``link`` in the kinematic tree (forearm, wrist: not fingers)."""
+    model = getattr(hand, "model", None)
+    if model is None:  # MANO: the wrist joint is the palm; nothing above it
+        return set()
+    out, b = set(), model.body(link).id
+    while b > 0:
+        b = int(model.body_parentid[b])
+        if b > 0:
+            out.add(model.body(b).name)
+    return out

@@ -1,0 +1,56 @@
+"""The palm frame found from a hand's geometry, and scenes built on it."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from fbi_data.hands import get_hand
+from fbi_data.hands.geometry import palm_frame
+from fbi_data.objects import get_object
+from fbi_data.sim.scene import OBJECT_BODY, build_scene
+
+
+@pytest.mark.parametrize(("hand", "link", "normal"), [("shadow", "robot0:palm", [0, 0, 1]), ("allegro", "palm", [0, 0, 1]),
+                                                      ("mano", "wrist", [0, -1, 0])])
+def test_palm_frame_of_the_shipped_hands(hand, link, normal):
+    # Shadow and Allegro are mounted palm up; MANO's rest pose faces its palm along -y (docs/hands.md)
+    p = palm_frame(get_hand(hand))
+    assert p.link == link
+    assert p.normal @ normal > 0.95
+    assert abs(p.normal @ p.finger_axis) < 1e-9
+    assert 0.08 < p.length < 0.25  # a human-sized hand
+
+
+def test_palm_frame_of_a_user_hand(user_hand_file):
+    p = palm_frame(get_hand(str(user_hand_file)))
+    assert p.link == "mount" and p.normal @ [0, -1, 0] > 0.99  # the file's palm faces -y
+    assert np.allclose(p.centre, [0.2, -0.11, 0.3], atol=2e-3)  # on the palm box's -y face
+    given = palm_frame(get_hand(str(user_hand_file)), normal=[0, 1, 0])
+    assert given.normal @ [0, 1, 0] > 0.99
+
+
+def _object_over_palm(scene):
+    m = scene.model
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    return d.xpos[m.body(OBJECT_BODY).id]
+
+
+def test_scene_turns_a_user_hand_palm_up_and_puts_the_object_on_it(user_hand_file):
+    hand = get_hand(str(user_hand_file))
+    scene = build_scene(hand, get_object("cube"))
+    m = scene.model
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    palm_y = d.xmat[m.body("mount").id].reshape(3, 3) @ [0, -1, 0]  # the palm's normal in the scene
+    assert palm_y @ [0, 0, 1] > 0.99
+    obj = _object_over_palm(scene)
+    palm_centre = d.xpos[m.body("mount").id]
+    assert 0.01 < obj[2] - palm_centre[2] < 0.06 and np.linalg.norm(obj[:2] - palm_centre[:2]) < 0.05
+
+
+def test_shadow_keeps_the_gymnasium_robotics_placement():
+    scene = build_scene(get_hand("shadow"), get_object("cube"))
+    assert np.allclose(_object_over_palm(scene), [1.0, 0.87, 0.2])
