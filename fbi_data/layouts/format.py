@@ -38,8 +38,9 @@ POS_DECIMALS = 7
 #: numpy / trimesh / BLAS is ~1e-8 m; the on-surface tolerance of a layout is 2e-4 m)
 REGEN_TOL = {"length_m": 1e-6, "unit": 1e-6, "area_rel": 1e-5}
 
-#: folder of the layouts shipped with the toolkit
-LAYOUT_DIR = Path(__file__).resolve().parents[2] / "keypoint_layouts"
+#: folder of the layouts shipped with the toolkit: ``fbi_data/keypoint_layouts``, in the repository a
+#: link to their home ``keypoint_layouts/`` at the top level, in a wheel the files themselves
+LAYOUT_DIR = Path(__file__).resolve().parents[1] / "keypoint_layouts"
 SPEC_DIR = LAYOUT_DIR / "specs"
 
 _KP_REQUIRED = ("id", "link", "pos", "normal", "area", "region", "uv")
