@@ -26,6 +26,8 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})  # no gradient flows through these kernels: forward code only
+
 # ---------------------------------------------------------------- numpy reference
 
 
@@ -72,14 +74,6 @@ def barrier_force(d: np.ndarray, d_hat: float, d_ext: float, kappa: float, area:
 
 
 # ---------------------------------------------------------------- Warp (float64)
-
-
-@wp.func
-def barrier_wp(x: wp.float64, x_hat: wp.float64) -> wp.float64:
-    """``b(x)`` as :func:`barrier`."""
-    if x <= wp.float64(0.0) or x >= x_hat:
-        return wp.float64(0.0)
-    return -(x - x_hat) * (x - x_hat) * wp.log(x / x_hat)
 
 
 @wp.func

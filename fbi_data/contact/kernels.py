@@ -12,6 +12,11 @@ import warp as wp
 
 from fbi_data.contact.barrier import barrier_gap_force_wp
 
+wp.set_module_options({"enable_backward": False})  # no gradient flows through these kernels: forward code only
+
+#: m, distance standing for "no triangle found yet" in the nearest-triangle search
+FAR = wp.constant(1.0e30)
+
 
 @wp.func
 def closest_point_triangle_wp(p: wp.vec3d, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d):
@@ -121,7 +126,7 @@ def contact_kernel(angular_weighting: bool, winding_sign: bool, per_frame: bool)
             p = kp_in[row, k]
 
             # nearest object surface within the query distance (culled by each BVH), refined in float64
-            best_d = wp.float64(1.0e30)
+            best_d = wp.float64(FAR)
             best_m = int(-1)  # noqa: UP018, RUF046 (a dynamic Warp variable, reassigned in the loop)
             best_face = int(-1)  # noqa: UP018, RUF046
             best_pl = wp.vec3d()

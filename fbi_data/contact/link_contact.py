@@ -35,6 +35,11 @@ import warp as wp
 from fbi_data.contact.meshes import ContactMeshes
 from fbi_data.transforms import matrix_to_pose, pose_to_xyzw, quat_to_matrix
 
+wp.set_module_options({"enable_backward": False})  # no gradient flows through these kernels: forward code only
+
+#: m, the gap of a link no active sphere chunk reaches (the kernel lowers it with atomic_min)
+FAR_GAP = 1.0e30
+
 
 @dataclass(frozen=True)
 class LinkContactConfig:
@@ -344,7 +349,7 @@ def link_contact(
         near |= np.linalg.norm(gap, axis=-1) <= lr + cfg.tolerance
     start, size, chunk_link = _sphere_chunks(spheres.link)
     pair_frame, pair_chunk = np.nonzero(near[:, chunk_link])  # active (frame, chunk of spheres) pairs
-    out = wp.full((T, L), 1.0e30, dtype=float, device=device)
+    out = wp.full((T, L), FAR_GAP, dtype=float, device=device)
     obj_pose = wp.array(pose_to_xyzw(poses), dtype=wp.transform, device=device)
     link_pose = wp.array(pose_to_xyzw(matrix_to_pose(link_world)), dtype=wp.transform, device=device)
     if len(pair_frame):

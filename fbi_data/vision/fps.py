@@ -15,6 +15,8 @@ import warp as wp
 
 from fbi_data.vision.config import FPS_METHODS
 
+wp.set_module_options({"enable_backward": False})  # no gradient flows through these kernels: forward code only
+
 
 #: target candidates per grid cell of the Warp FPS (cells per axis = round((n / this) ** (1/3)))
 POINTS_PER_CELL = 48

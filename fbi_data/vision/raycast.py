@@ -17,22 +17,26 @@ from fbi_data.transforms import pose_to_matrix, pose_to_xyzw, transform_points
 from fbi_data.vision.config import CameraConfig
 from fbi_data.vision.scene import SceneMeshes
 
+wp.set_module_options({"enable_backward": False})  # no gradient flows through these kernels: forward code only
+
 #: Body index written for rays that give no point (miss, out of range, cropped).
 NO_HIT = -1
+#: ray parameter (m) of a miss: beyond every scene
+MISS_T = wp.constant(1.0e30)
 #: Side (px) of the image tiles over which the bodies a ray may hit are listed.
 TILE_PX = 16
 
 
 @wp.func
 def _sphere_entry_t(origin: wp.vec3, direction: wp.vec3, sphere: wp.vec4) -> float:
-    """Ray parameter t where ``origin + t * direction`` enters ``sphere`` (centre, radius); 1e30 if it misses."""
+    """Ray parameter t where ``origin + t * direction`` enters ``sphere`` (centre, radius); ``MISS_T`` if it misses."""
     oc = wp.vec3(sphere[0], sphere[1], sphere[2]) - origin
     dd = wp.dot(direction, direction)
     t_mid = wp.dot(oc, direction) / dd
     miss2 = wp.dot(oc, oc) - t_mid * t_mid * dd
     r2 = sphere[3] * sphere[3]
     if miss2 > r2:
-        return 1.0e30
+        return MISS_T
     return t_mid - wp.sqrt((r2 - miss2) / dd)
 
 
@@ -41,11 +45,11 @@ def _box_span(origin: wp.vec3, direction: wp.vec3, lo: wp.vec3, hi: wp.vec3) -> 
     """Ray parameters (t_enter, t_exit) of ``origin + t * direction`` in the box [lo, hi], t >= 0;
     t_enter > t_exit when the ray misses it."""
     t0 = float(0.0)
-    t1 = float(1.0e30)
+    t1 = float(MISS_T)
     for a in range(3):
         if wp.abs(direction[a]) < 1.0e-12:
             if origin[a] < lo[a] or origin[a] > hi[a]:
-                return wp.vec2(1.0e30, -1.0e30)
+                return wp.vec2(MISS_T, -MISS_T)
         else:
             inv = 1.0 / direction[a]
             ta = (lo[a] - origin[a]) * inv

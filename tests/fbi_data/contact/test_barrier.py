@@ -16,7 +16,6 @@ from fbi_data.contact.barrier import (
     barrier_gap_force_wp,
     barrier_second_derivative,
     barrier_second_derivative_wp,
-    barrier_wp,
 )
 from tests.fbi_data.contact.conftest import DEVICES
 
@@ -52,7 +51,6 @@ def _eval_barrier(
     out: wp.array2d(dtype=wp.float64),
 ):
     i = wp.tid()
-    out[i, 0] = barrier_wp(x[i], x_hat)
     out[i, 1] = barrier_first_derivative_wp(x[i], x_hat)
     out[i, 2] = barrier_second_derivative_wp(x[i], x_hat)
     # x doubles as a signed distance for the force (sign flipped on odd entries)
@@ -70,7 +68,6 @@ def test_warp_barrier_matches_numpy(samples, device):
     wp.launch(_eval_barrier, dim=len(x), inputs=[wp.array(x, dtype=wp.float64, device=device), x_hat, d_ext, out], device=device)
     got = out.numpy()
     d = np.sqrt(x) * np.where(np.arange(len(x)) % 2 == 1, -1.0, 1.0)
-    np.testing.assert_allclose(got[:, 0], barrier(x, x_hat), rtol=1e-12)
     np.testing.assert_allclose(got[:, 1], barrier_first_derivative(x, x_hat), rtol=1e-12)
     np.testing.assert_allclose(got[:, 2], barrier_second_derivative(x, x_hat), rtol=1e-12)
     np.testing.assert_allclose(got[:, 3], barrier_gap_force(d, np.sqrt(x_hat), d_ext), rtol=1e-12)
