@@ -29,7 +29,7 @@ import torch
 import trimesh
 import warp as wp
 
-from fbi_data.hands.registry import get_hand
+from fbi_data.hands import get_hand
 from fbi_data.transforms import quat_from_axis_angle, transform_points
 from fbi_data.vision import CameraConfig, RayCaster, SceneMeshes, VisionConfig, render_point_clouds
 

@@ -41,11 +41,11 @@ def format_summary(path: str | Path) -> str:
 def _flat_layout(layout) -> np.ndarray:
     """(K, 2) positions of the layout's keypoints on a flat map: the hand opened flat
     (all joints 0), keypoints projected on the plane of their two main directions."""
-    from fbi_data.layouts.generate import hand_for
-    from fbi_data.layouts.posing import keypoints_world, link_transforms
+    from fbi_data.hands import get_hand
+    from fbi_data.layouts.posing import keypoints_world
 
-    hand = hand_for(layout.hand)
-    kp, _ = keypoints_world(layout, link_transforms(hand, np.zeros(len(hand.joint_names))))
+    hand = get_hand(layout.hand)
+    kp, _ = keypoints_world(layout, hand.link_transforms(np.zeros(len(hand.joint_names))))
     centred = kp - kp.mean(axis=0)
     _, _, vt = np.linalg.svd(centred, full_matrices=False)
     return centred @ vt[:2].T

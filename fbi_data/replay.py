@@ -39,10 +39,7 @@ from fbi_data.contact.link_contact import (
 from fbi_data.contact.sensor_model import SensorModelConfig, apply_sensor_model
 from fbi_data.dataset import DatasetWriter
 from fbi_data.dataset.format import DatasetError
-from fbi_data.hands import HandModel, get_hand
-from fbi_data.hands.mano import ManoHand
-from fbi_data.kinematics import HandKinematics, keypoints_world
-from fbi_data.kinematics.mano_fk import ManoKinematics
+from fbi_data.hands import Hand, get_hand
 from fbi_data.layouts.format import Layout, load_layout
 from fbi_data.layouts.sparse import SparseLayout, sparse_from_dense
 from fbi_data.objects import get_object
@@ -52,7 +49,6 @@ from fbi_data.sim.scene import (
     OBJECT_BODY,
     TABLE_GEOM,
     compile_model_xml,
-    resolve_model_xml,
 )
 from fbi_data.trajectory import Episode, TrajectoryReader, validate_file
 from fbi_data.trajectory.io import file_sha256
@@ -61,8 +57,6 @@ from fbi_data.vision import CameraConfig, SceneMeshes, VisionConfig, render_poin
 from fbi_data.vision.scene import SEGMENT_OBJECT, SEGMENT_STATIC
 
 #: default dense and sensor layouts per registry hand
-DEFAULT_LAYOUTS = {"shadow": "shadow_456", "allegro": "allegro_558", "mano": "mano_468"}
-DEFAULT_SENSOR_LAYOUTS = {"shadow": "shadow_sensor_148"}
 #: half thickness of the box standing in for the table plane in contact queries (m)
 TABLE_HALF_THICKNESS = 0.05
 
@@ -130,7 +124,7 @@ class ReplayPlan:
     """Everything checked before work starts (one per run, rebuilt in each worker)."""
 
     cfg: ReplayConfig
-    hand: HandModel
+    hand: Hand
     hand_name: str
     layout: Layout
     sensor_layout: Layout | None
@@ -226,8 +220,8 @@ def make_plan(cfg: ReplayConfig, hand, hand_name: str, joint_names: list[str], c
               model_xml: str | None, episode_names: list[str]) -> ReplayPlan:
     """The plan for a hand and scene known without a file (also used by closed-loop evaluation,
     which observes a live environment exactly as replay observes a trajectory)."""
-    layout = _load_layout(cfg.layout or DEFAULT_LAYOUTS.get(hand.name), hand, "layout")
-    sensor_name = cfg.sensor_layout if cfg.sensor_layout is not None else DEFAULT_SENSOR_LAYOUTS.get(hand.name)
+    layout = _load_layout(cfg.layout or hand.default_layout, hand, "layout")
+    sensor_name = cfg.sensor_layout if cfg.sensor_layout is not None else hand.default_sensor_layout
     sensor_layout = _load_layout(sensor_name, hand, "sensor_layout") if sensor_name else None
     table, parts, visual = None, None, None
     if model_xml is not None:
@@ -278,7 +272,7 @@ def _relative(traj: Path, path: str) -> Path:
     return p if p.is_absolute() else traj.parent / p
 
 
-def _load_layout(name: str | None, hand: HandModel, fld: str) -> Layout:
+def _load_layout(name: str | None, hand: Hand, fld: str) -> Layout:
     if not name:
         raise ReplayError(f"no default {fld} for hand {hand.name!r}; pass --{fld.replace('_', '-')}")
     try:
@@ -311,28 +305,13 @@ class EpisodeReplayer:
 
     def __init__(self, p: ReplayPlan):
         self.p = p
-        if p.model_xml is not None:
-            xml, assets = resolve_model_xml(p.model_xml)
-        elif hasattr(p.hand, "mjcf"):
-            xml, assets = p.hand.mjcf, p.hand.assets
-        self.mano = isinstance(p.hand, ManoHand)
-        if self.mano:  # MANO uses its own forward function
-            self.kin = ManoKinematics(p.hand, p.joint_names, device=p.cfg.device)
-        else:
-            self.kin = HandKinematics(xml, p.hand.root_body, p.link_names, p.joint_names, assets, device=p.cfg.device)
-        index = {n: i for i, n in enumerate(p.link_names)}
-        lay = p.layout
-        kp_link = np.array([index[lay.link_names[i]] for i in lay.kp_link])
-        self.kp = (kp_link, lay.kp_pos_link, lay.kp_normal_link)
-        if p.sensor_layout is not None:
-            s = p.sensor_layout
-            self.sensor_kp = (np.array([index[s.link_names[i]] for i in s.kp_link]), s.kp_pos_link, s.kp_normal_link)
+        self.kin = p.hand.kinematics(p.joint_names, p.link_names, p.model_xml, device=p.cfg.device)
         self._links = [(p.hand.links[n].surface.vertices, p.hand.links[n].surface.faces) for n in p.link_names]
         # link-level reading from each sparse link's own collision geometry
         # (MANO has no collision geometry: its link reading is the OR of each link's keypoints)
-        model = compile_model_xml(p.model_xml) if p.model_xml is not None else getattr(p.hand, "model", None)
+        model = compile_model_xml(p.model_xml) if p.model_xml is not None else None if p.hand.mjcf is None else p.hand.model
         self.spheres = None if model is None else link_spheres(model, p.sparse.link_names, p.cfg.link_contact)
-        self._sparse_cols = np.array([index[n] for n in p.sparse.link_names])
+        self._sparse_cols = np.array([p.link_names.index(n) for n in p.sparse.link_names])
         self._objects: dict[tuple[str, float], object] = {}
         self._structures: dict[tuple[str, float], _SceneStructures] = {}
         self._table = box_mesh([2.0, 2.0, TABLE_HALF_THICKNESS])  # stands in for the table plane
@@ -394,12 +373,9 @@ class EpisodeReplayer:
                                                      contact, num_surfaces)
         return self._structures[key]
 
-    def _keypoints(self, link_world, layout: Layout, kp: tuple, ep: Episode) -> tuple[np.ndarray, np.ndarray]:
+    def _keypoints(self, link_world, layout: Layout, ep: Episode) -> tuple[np.ndarray, np.ndarray]:
         """kp_world (T, K, 3) m and outward normals of a layout, world frame."""
-        if self.mano:
-            out = self.kin.keypoints(layout, ep.hand_qpos, ep.hand_root)
-        else:
-            out = keypoints_world(link_world, *kp)
+        out = self.kin.keypoints(layout, ep.hand_qpos, ep.hand_root, link_world)
         return tuple(x.cpu().numpy() for x in out)
 
     def replay(self, ep: Episode, index: int) -> dict[str, np.ndarray]:
@@ -408,7 +384,7 @@ class EpisodeReplayer:
         T = ep.num_frames
         # 2. kinematics
         link_world = self.kin.link_poses(ep.hand_qpos, ep.hand_root)  # (T, L, 4, 4)
-        kp_world, kp_normal = self._keypoints(link_world, p.layout, self.kp, ep)
+        kp_world, kp_normal = self._keypoints(link_world, p.layout, ep)
         link_pose = matrix_to_pose(link_world.cpu().numpy())  # (T, L, 7)
 
         # 3. contact on the object (and the table when the scene has one)
@@ -437,7 +413,7 @@ class EpisodeReplayer:
             "keypoints": kp_world.astype(np.float32),
         }
         if p.sensor_layout is not None:
-            s_world, s_normal = self._keypoints(link_world, p.sensor_layout, self.sensor_kp, ep)
+            s_world, s_normal = self._keypoints(link_world, p.sensor_layout, ep)
             s = p.sensor_layout
             sres = compute(s_world, s_normal, obj_poses, meshes, structures.contact, kp_link=s.kp_link,
                            num_links=len(s.link_names), kp_area=s.kp_area, dt=dt, device=cfg.device)
@@ -522,17 +498,6 @@ class ReplaySummary:
         return "\n".join(lines)
 
 
-#: link-name prefixes (after any "robot0:") of the groups in the summary
-LINK_GROUPS = (("th", "thumb"), ("ff", "index"), ("mf", "middle"), ("rf", "ring"), ("lf", "little"))
-
-
-def _link_group(name: str) -> str:
-    short = name.split(":")[-1].lower()
-    if "palm" in short or "metacarpal" in short:
-        return "palm"
-    return next((group for prefix, group in LINK_GROUPS if short.startswith(prefix)), short)
-
-
 def replay(cfg: ReplayConfig) -> ReplaySummary:
     """Replay ``cfg.traj`` into ``cfg.out``; see the module docstring for the stages."""
     from tqdm import tqdm
@@ -549,7 +514,7 @@ def replay(cfg: ReplayConfig) -> ReplaySummary:
     todo = list(enumerate(p.episode_names))[done:]
     with TrajectoryReader(cfg.traj) as r:
         writer.reserve(sum(r.raw_group(name)["hand_qpos"].shape[0] for _, name in todo), len(todo))
-    groups = [_link_group(n) for n in p.layout.link_names]
+    groups = [p.hand.link_groups[n] for n in p.layout.link_names]
     group_names = list(dict.fromkeys(groups))
     contact_frames = {g: 0 for g in group_names}
     frames = 0

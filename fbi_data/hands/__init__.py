@@ -1,9 +1,11 @@
-"""Hand registry: MuJoCo models of the hands the toolkit replays.
+"""Hands: the :class:`Hand` protocol, its implementations and the registry.
 
-``get_hand("shadow")`` returns a :class:`HandModel`; a path to an MJCF file is
-accepted too. ``allegro`` and ``mano`` register themselves here as well.
+``get_hand("shadow")`` (or ``"allegro"``, ``"mano"``, a path to an MJCF / URDF / MANO ``.pkl``)
+returns a :class:`Hand`; stage code asks the protocol, never the type.
 """
 
-from fbi_data.hands.registry import HandModel, LinkGeometry, get_hand, list_hands, register_hand
+from fbi_data.hands.base import PALM_GROUP, Hand, Kinematics, LinkGeometry
+from fbi_data.hands.mjcf import MjcfHand
+from fbi_data.hands.registry import get_hand, list_hands, register_hand
 
-__all__ = ["HandModel", "LinkGeometry", "get_hand", "list_hands", "register_hand"]
+__all__ = ["PALM_GROUP", "Hand", "Kinematics", "LinkGeometry", "MjcfHand", "get_hand", "list_hands", "register_hand"]

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from fbi_data.hands.registry import HandModel, register_hand
+from fbi_data.hands.mjcf import MjcfHand
 
 ASSET = Path(__file__).resolve().parent / "assets" / "allegro_right.xml"
 ROOT_BODY = "palm"
@@ -160,16 +160,16 @@ def write_asset(path: Path = ASSET) -> Path:
     return path
 
 
-def make_allegro() -> HandModel:
-    return HandModel(
+def make_allegro() -> MjcfHand:
+    return MjcfHand(
         name="allegro",
         mjcf=ASSET.read_text(),
         root_body=ROOT_BODY,
         description="Allegro Hand v4 right (project MJCF from published kinematics, 16 joints, 16 position actuators)",
+        default_layout="allegro_558",
+        group_labels={"th": "thumb", "ff": "index", "mf": "middle", "rf": "ring"},
     )
 
-
-register_hand("allegro", make_allegro)
 
 if __name__ == "__main__":
     print(write_asset())

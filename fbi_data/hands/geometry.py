@@ -48,30 +48,24 @@ class PalmFrame:
         return self.centre + fraction * self.length * self.normal
 
 
-def _surface(geom):
-    return geom.contact_surface if getattr(geom, "contact_surface", None) is not None else geom.surface
-
-
 def palm_link(hand) -> str:
     """The palm: a link named like ``palm``, else the largest-surface link among the first three."""
     named = [n for n in hand.link_names if "palm" in n.lower().rsplit(":", 1)[-1]]
     if named:
         return named[0]
-    candidates = [n for n in hand.link_names[:3] if _surface(hand.links[n]) is not None]
+    candidates = [n for n in hand.link_names[:3] if hand.links[n].contact_surface is not None]
     if not candidates:
         raise ValueError(f"hand {hand.name!r}: no link with geometry to serve as the palm")
-    return max(candidates, key=lambda n: _surface(hand.links[n]).area)
+    return max(candidates, key=lambda n: hand.links[n].contact_surface.area)
 
 
 def _link_centroids(hand, q: np.ndarray | None, names: list[str], palm: str) -> np.ndarray:
     """(N, 3) m surface centroids of ``names`` in the palm link's frame (wrist motion cancels out)."""
-    from fbi_data.layouts.posing import link_transforms
-
-    T = link_transforms(hand, q)
+    T = hand.link_transforms(q)
     to_palm = np.linalg.inv(T[palm])
     out = []
     for n in names:
-        c = _surface(hand.links[n]).centroid
+        c = hand.links[n].contact_surface.centroid
         M = to_palm @ T[n]
         out.append(M[:3, :3] @ c + M[:3, 3])
     return np.asarray(out)
@@ -80,26 +74,25 @@ def _link_centroids(hand, q: np.ndarray | None, names: list[str], palm: str) -> 
 def palm_frame(hand, palm: str | None = None, normal=None) -> PalmFrame:
     """The :class:`PalmFrame` of ``hand``; ``palm`` and ``normal`` (world, at the open pose) override
     what the geometry gives (for a hand whose fingers do not flex towards its palm)."""
-    from fbi_data.layouts.posing import link_transforms, readable_pose
-
+    
     palm = palm or palm_link(hand)
     if palm not in hand.links:
         raise ValueError(f"hand {hand.name!r} has no link {palm!r}; links: {', '.join(hand.link_names)}")
-    links = [n for n in hand.link_names if _surface(hand.links[n]) is not None]
-    chain = _ancestors(hand, palm)
+    links = [n for n in hand.link_names if hand.links[n].contact_surface is not None]
+    chain = links_above(hand, palm)
     fingers = [n for n in links if n != palm and n not in chain]
     if not fingers:
         raise ValueError(f"hand {hand.name!r}: no finger links below the palm {palm!r}")
     # work in the palm link's frame, return world vectors at the open pose
-    R, p = (T := link_transforms(hand, readable_pose(hand, 0.0))[palm])[:3, :3], T[:3, 3]
+    R, p = (T := hand.link_transforms(hand.readable_pose(0.0))[palm])[:3, :3], T[:3, 3]
     # surface samples, not vertices: a box palm has only its 8 corners
-    verts = np.asarray(trimesh.sample.sample_surface(_surface(hand.links[palm]), 4000, seed=0)[0])
+    verts = np.asarray(trimesh.sample.sample_surface(hand.links[palm].contact_surface, 4000, seed=0)[0])
     mid = verts.mean(axis=0)
-    open_c = _link_centroids(hand, readable_pose(hand, 0.0), fingers, palm)
+    open_c = _link_centroids(hand, hand.readable_pose(0.0), fingers, palm)
     axis = open_c.mean(axis=0) - mid
     axis /= np.linalg.norm(axis)
     if normal is None:
-        move = (_link_centroids(hand, readable_pose(hand, FLEX_CURL), fingers, palm) - open_c).mean(axis=0)
+        move = (_link_centroids(hand, hand.readable_pose(FLEX_CURL), fingers, palm) - open_c).mean(axis=0)
         move -= (move @ axis) * axis
         if np.linalg.norm(move) < 1e-4:
             raise ValueError(f"hand {hand.name!r}: its fingers do not flex towards a side; give the palm normal")
@@ -117,14 +110,8 @@ def palm_frame(hand, palm: str | None = None, normal=None) -> PalmFrame:
     return PalmFrame(link=palm, centre=R @ centre + p, normal=R @ n, finger_axis=R @ axis, length=length)
 
 
-def _ancestors(hand, link: str) -> set[str]:
-    """Links above ``link`` in the kinematic tree (forearm, wrist: not fingers)."""
-    model = getattr(hand, "model", None)
-    if model is None:  # MANO: the wrist joint is the palm; nothing above it
-        return set()
-    out, b = set(), model.body(link).id
-    while b > 0:
-        b = int(model.body_parentid[b])
-        if b > 0:
-            out.add(model.body(b).name)
-    return out
+def links_above(hand, palm: str) -> set[str]:
+    """Links of the palm's group other than the palm: those above it (forearm, wrist), not fingers."""
+    from fbi_data.hands.base import PALM_GROUP
+
+    return {n for n, g in hand.link_groups.items() if g == PALM_GROUP and n != palm}

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 import trimesh
 
-from fbi_data.hands.registry import LinkGeometry, register_hand
+from fbi_data.hands.base import PALM_GROUP, LinkGeometry, group_by_prefix
 from fbi_data.rotation import rodrigues
 
 DEFAULT_FILE = Path(__file__).resolve().parent / "mano_default.npz"
@@ -387,8 +387,14 @@ class ManoHand:
     ``links[name].surface`` is the part of the rest mesh skinned mostly to that joint.
     """
 
+    mjcf = None  # a skinned mesh, not a MuJoCo body tree
+    skinned = True
+    default_sensor_layout = None
+
     def __init__(self, model: ManoModel | None = None, name: str = "mano", betas: np.ndarray | None = None):
         self.name = name
+        # its face ids belong to the built-in mesh: the official model needs a layout generated on it
+        self.default_layout = "mano_468" if model is None else None
         self.mano = model if model is not None else default_model()
         self.betas = np.zeros(self.mano.shapedirs.shape[-1]) if betas is None else np.asarray(betas, float)
         self.description = "MANO-format hand (project default mesh)" if model is None else "MANO-format hand"
@@ -404,6 +410,26 @@ class ManoHand:
     @property
     def link_names(self) -> list[str]:
         return list(JOINT_NAMES)
+
+    @property
+    def contact_links(self) -> list[str]:
+        """Every joint segment carries a sparse link-wise reading."""
+        return list(JOINT_NAMES)
+
+    @property
+    def link_groups(self) -> dict[str, str]:
+        """``palm`` for the wrist; index1..3 -> ``index`` and so on."""
+        fingers = [[n for n in JOINT_NAMES[1:] if n.rstrip("0123456789") == f] for f in dict.fromkeys(n.rstrip("0123456789") for n in JOINT_NAMES[1:])]
+        return {JOINT_NAMES[0]: PALM_GROUP} | group_by_prefix(fingers)
+
+    def kinematics(self, joint_names: list[str], link_names: list[str] | None = None, model_xml: str | None = None,
+                   device: str = "cpu"):
+        """MANO's own forward function (the root pose comes from ``hand_root``; there is no scene model)."""
+        from fbi_data.kinematics.mano_fk import ManoKinematics
+
+        if link_names is not None and list(link_names) != self.link_names:
+            raise ValueError(f"MANO kinematics returns its 16 joint frames, not {link_names}")
+        return ManoKinematics(self, joint_names, device=device)
 
     @property
     def joint_limits(self) -> np.ndarray:
@@ -497,5 +523,3 @@ class ManoHand:
         sign = np.sign(np.einsum("kc,kc->k", n_rest, layout.kp_normal_link))
         return pos, n * torch.as_tensor(sign, dtype=v.dtype)[None, :, None]
 
-
-register_hand("mano", ManoHand)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from fbi_data.hands.registry import HandModel, register_hand
+from fbi_data.hands.mjcf import MjcfHand
 
 ROOT_BODY = "robot0:hand mount"
 
@@ -32,14 +32,15 @@ def shadow_mjcf() -> str:
 </mujoco>"""
 
 
-def make_shadow() -> HandModel:
-    return HandModel(
+def make_shadow() -> MjcfHand:
+    return MjcfHand(
         name="shadow",
         mjcf=shadow_mjcf(),
         root_body=ROOT_BODY,
         description="Shadow Dexterous Hand (gymnasium-robotics MJCF, 24 joints, 20 actuators)",
         object_rest=(1.0, 0.87, 0.2),  # the object body of gymnasium-robotics' manipulate scenes (PPO agents trained there)
+        default_layout="shadow_456",
+        default_sensor_layout="shadow_sensor_148",
+        group_labels={"th": "thumb", "ff": "index", "mf": "middle", "rf": "ring", "lf": "little"},
     )
 
-
-register_hand("shadow", make_shadow)

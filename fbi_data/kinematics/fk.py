@@ -83,6 +83,15 @@ class HandKinematics:
         return root_w[:, None] @ rel
 
 
+    def keypoints(self, layout, hand_qpos, hand_root: np.ndarray | None = None,
+                  link_world: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """kp_world (T, K, 3) m and unit normals of ``layout`` (its links must be among ``link_names``)."""
+        link_world = self.link_poses(hand_qpos, hand_root) if link_world is None else link_world
+        index = {n: i for i, n in enumerate(self.link_names)}
+        kp_link = np.array([index[layout.link_names[i]] for i in layout.kp_link])
+        return keypoints_world(link_world, kp_link, layout.kp_pos_link, layout.kp_normal_link)
+
+
 def keypoints_world(
     link_world: torch.Tensor, kp_link: np.ndarray, kp_pos_link: np.ndarray, kp_normal_link: np.ndarray
 ) -> tuple[torch.Tensor, torch.Tensor]:

@@ -28,6 +28,7 @@ class ManoKinematics:
         self.dtype = dtype
         self._cols = torch.tensor([joint_names.index(j) for j in hand.joint_names], device=self.device)
         self.default_root_pose = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+        self.link_names = hand.link_names
 
     def _pose(self, hand_qpos) -> torch.Tensor:
         q = torch.as_tensor(np.asarray(hand_qpos), dtype=self.dtype, device=self.device)[:, self._cols]
@@ -44,8 +45,9 @@ class ManoKinematics:
         _, _, G = mano_forward(self.hand.mano, pose, betas)
         return self._root(len(pose), hand_root)[:, None] @ G
 
-    def keypoints(self, layout, hand_qpos, hand_root=None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Keypoints ``(T, K, 3)`` m and unit normals on the skinned mesh, world frame."""
+    def keypoints(self, layout, hand_qpos, hand_root=None, link_world=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Keypoints ``(T, K, 3)`` m and unit normals on the skinned mesh, world frame (the mesh
+        deforms: the joint frames ``link_world`` do not place them)."""
         pose = self._pose(hand_qpos)
         kp, n = self.hand.keypoints(layout, pose)
         root = self._root(len(pose), hand_root).to(kp.dtype)

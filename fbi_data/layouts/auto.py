@@ -23,7 +23,8 @@ from __future__ import annotations
 import numpy as np
 
 from fbi_data.layouts.format import Layout
-from fbi_data.layouts.generate import cast_uv, generate_layout, grid_uv, hand_for, link_surface, resolve_region
+from fbi_data.hands import get_hand
+from fbi_data.layouts.generate import cast_uv, generate_layout, grid_uv, link_surface, resolve_region
 from fbi_data.layouts.spec import GridSpec, LayoutSpec, RegionSpec
 
 #: curl of the half-closed pose at which each link's contact-facing side is found
@@ -44,14 +45,12 @@ def _principal_axes(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def default_links(hand, palm: str) -> list[str]:
     """The palm and every link below it that has a contact surface (forearm and wrist are left out)."""
-    from fbi_data.hands.geometry import _ancestors
+    from fbi_data.hands.geometry import links_above
 
-    above = _ancestors(hand, palm)
+    above = links_above(hand, palm)
     out = []
     for n in hand.link_names:
-        geom = hand.links[n]
-        surf = geom.contact_surface if getattr(geom, "contact_surface", None) is not None else geom.surface
-        if n not in above and surf is not None:
+        if n not in above and hand.links[n].contact_surface is not None:
             out.append(n)
     return out
 
@@ -59,11 +58,10 @@ def default_links(hand, palm: str) -> list[str]:
 def contact_sides(hand, links: list[str], palm_normal=None) -> dict[str, np.ndarray]:
     """Unit contact-facing direction of each link, in its link frame (see module docstring)."""
     from fbi_data.hands.geometry import palm_frame
-    from fbi_data.layouts.posing import link_transforms, readable_pose
-
+    
     palm = palm_frame(hand, normal=palm_normal)
-    T_open = link_transforms(hand, readable_pose(hand, 0.0))
-    T_grasp = link_transforms(hand, readable_pose(hand, GRASP_CURL))
+    T_open = hand.link_transforms(hand.readable_pose(0.0))
+    T_grasp = hand.link_transforms(hand.readable_pose(GRASP_CURL))
     # the grasp point rides with the palm (a wrist joint may move it between the two poses)
     to_grasp = T_grasp[palm.link] @ np.linalg.inv(T_open[palm.link])
     target = to_grasp[:3, :3] @ palm.grasp_point() + to_grasp[:3, 3]
@@ -101,7 +99,7 @@ def auto_spec(hand_name: str, pitch: float = 0.004, links: list[str] | None = No
 
     if not pitch > 0:
         raise ValueError(f"pitch must be a positive length in m, got {pitch!r}")
-    hand = hand if hand is not None else hand_for(hand_name)
+    hand = hand if hand is not None else get_hand(hand_name)
     palm = palm_link(hand)
     links = list(links) if links else default_links(hand, palm)
     unknown = [n for n in links if n not in hand.links]
@@ -141,7 +139,7 @@ def _vec(a: np.ndarray) -> list[float]:
 def auto_layout(hand_name: str, pitch: float = 0.004, links: list[str] | None = None, palm_normal=None,
                 name: str | None = None, hand=None) -> Layout:
     """A dense layout on any MJCF / URDF hand (see module docstring)."""
-    hand = hand if hand is not None else hand_for(hand_name)
+    hand = hand if hand is not None else get_hand(hand_name)
     return generate_layout(auto_spec(hand_name, pitch, links, palm_normal, name, hand), hand)
 
 

@@ -120,13 +120,12 @@ def cmd_validate(args) -> int:
 
 
 def cmd_render(args) -> int:
-    from fbi_data.layouts.generate import hand_for
-    from fbi_data.layouts.posing import readable_pose
+    from fbi_data.hands import get_hand
     from fbi_data.layouts.render import render_layout
 
     L = _load(args.name)
-    hand = hand_for(L.hand)
-    out = render_layout(L, args.png, hand=hand, q=readable_pose(hand, args.curl))
+    hand = get_hand(L.hand)
+    out = render_layout(L, args.png, hand=hand, q=hand.readable_pose(args.curl))
     print(f"wrote {out}")
     return 0
 

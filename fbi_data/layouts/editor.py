@@ -20,8 +20,9 @@ import numpy as np
 import trimesh
 
 from fbi_data.layouts.format import Layout
-from fbi_data.layouts.generate import generate_layout, hand_for
-from fbi_data.layouts.posing import joint_table, keypoints_world, link_transforms, readable_pose
+from fbi_data.hands import get_hand
+from fbi_data.layouts.generate import generate_layout
+from fbi_data.layouts.posing import joint_table, keypoints_world
 from fbi_data.layouts.render import region_colors
 from fbi_data.layouts.spec import GridSpec, spec_from_json
 from fbi_data.layouts.validate import validate_layout
@@ -38,14 +39,14 @@ class LayoutEditor:
 
         if not layout.spec:
             raise ValueError(f"layout {layout.name!r} has no embedded spec; regenerate it with `fbi-data layout generate`")
-        self.hand = hand if hand is not None else hand_for(layout.hand)
+        self.hand = hand if hand is not None else get_hand(layout.hand)
         self.spec = spec_from_json(layout.spec, source=f"{layout.name}: spec")
         self.layout = layout
         self._stored = layout  # the file as loaded: regenerations that reproduce it keep its hash
         self.save_path = Path(save_path) if save_path else layout.path
         self._lock = threading.RLock()
         self.names, self.limits = joint_table(self.hand)
-        self.q = readable_pose(self.hand)
+        self.q = self.hand.readable_pose()
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.port = self.server.get_port()
         self.status = ""
@@ -119,7 +120,7 @@ class LayoutEditor:
 
     def _on_curl(self, _=None) -> None:
         with self._lock:
-            self.q = readable_pose(self.hand, float(self.g_curl.value))
+            self.q = self.hand.readable_pose(float(self.g_curl.value))
             self._syncing = True
             for s, v in zip(self.g_joints, self.q):
                 s.value = float(np.clip(v, s.min, s.max))
@@ -147,7 +148,7 @@ class LayoutEditor:
         self._update_pose(points=False)
 
     def _update_pose(self, points: bool = True) -> None:
-        self.T = link_transforms(self.hand, self.q)
+        self.T = self.hand.link_transforms(self.q)
         for name, h in self._mesh_handles.items():
             T = self.T[name]
             h.position = T[:3, 3]
@@ -202,7 +203,7 @@ class LayoutEditor:
             self._set_status("note: the file differs from its embedded spec (edited by hand); saving writes the spec's layout")
         self.layout = new
         if not hasattr(self, "T"):
-            self.T = link_transforms(self.hand, self.q)
+            self.T = self.hand.link_transforms(self.q)
         self._update_points()
         self._validate()
         return True
@@ -222,7 +223,7 @@ class LayoutEditor:
         meshes, owner = [], []
         for name in self._mesh_handles:
             geom = self.hand.links[name]  # pick on the surface keypoints lie on (collision where present)
-            m = (getattr(geom, "contact_surface", None) or geom.surface).copy()
+            m = geom.contact_surface.copy()
             m.apply_transform(self.T[name])
             meshes.append(m)
             owner += [name] * len(m.faces)

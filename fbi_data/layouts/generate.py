@@ -17,23 +17,12 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from fbi_data.hands import get_hand
 from fbi_data.layouts.format import LAYOUT_DIR, Layout, adopt_reference, load_layout
 from fbi_data.layouts.spec import GridSpec, LayoutSpec, RegionSpec, load_spec
 
 #: extra distance (m) outside the link's bounding box the rays start from
 _RAY_START = 0.05
-
-
-def hand_for(name: str):
-    """The hand object a layout refers to: a registered name or MJCF/URDF path (HandModel), ``mano``
-    (the built-in MANO-format default) or a path to an official ``MANO_RIGHT.pkl`` (ManoHand)."""
-    from fbi_data.hands import get_hand
-
-    if str(name).endswith(".pkl"):
-        from fbi_data.hands.mano import ManoHand
-
-        return ManoHand.from_pkl(name)
-    return get_hand(name)
 
 
 def link_surface(hand, link: str) -> trimesh.Trimesh:
@@ -44,8 +33,7 @@ def link_surface(hand, link: str) -> trimesh.Trimesh:
     # Keypoints sit on the surface that touches in simulation (collision geometry where the
     # link has it): replayed states come from MuJoCo's collision shapes, and a visual mesh lying
     # millimetres inside or outside them would miss or invent contacts.
-    geom = links[link]
-    surf = getattr(geom, "contact_surface", None) or geom.surface
+    surf = links[link].contact_surface
     if surf is None:
         raise ValueError(f"hand {hand.name!r}: link {link!r} has no geometry to put keypoints on")
     return surf
@@ -118,7 +106,7 @@ def generate_layout(spec: LayoutSpec, hand=None, reference: Layout | None = None
     ``REGEN_TOL`` of it is returned as the reference itself, stored values and hash, so the
     layout keeps its identity under library-level float noise (see ``format.adopt_reference``).
     """
-    hand = hand if hand is not None else hand_for(spec.hand)
+    hand = hand if hand is not None else get_hand(spec.hand)
     regions = {}
     link_names: list[str] = []
     cols: dict[str, list] = {k: [] for k in ("link", "pos", "normal", "area", "region", "uv", "face", "bary")}
@@ -184,12 +172,11 @@ def _region_doc(r: RegionSpec) -> dict:
 
 def _mano_faces(hand, link: str, surface: trimesh.Trimesh, face: np.ndarray, pos: np.ndarray):
     """Global MANO face ids + barycentric coordinates of hits; (-1, zeros) for rigid hands."""
-    link_faces = getattr(hand, "link_face_ids", None)
-    if link_faces is None:
+    if not hand.skinned:
         return np.full(len(face), -1, dtype=np.int64), np.zeros((len(face), 3))
     tri = surface.triangles[face]
     bary = trimesh.triangles.points_to_barycentric(tri, pos)
-    return np.asarray(link_faces[link])[face].astype(np.int64), bary
+    return np.asarray(hand.link_face_ids[link])[face].astype(np.int64), bary
 
 
 def _stored_layout(path: Path) -> Layout | None:

@@ -18,7 +18,7 @@ import trimesh
 from matplotlib.collections import PolyCollection
 
 from fbi_data.layouts.format import Layout
-from fbi_data.layouts.posing import keypoints_world, link_transforms, readable_pose
+from fbi_data.layouts.posing import keypoints_world
 
 
 def region_colors(region_ids: np.ndarray) -> dict[int, tuple]:
@@ -85,12 +85,12 @@ def _draw(ax, mesh: trimesh.Trimesh, view: np.ndarray, kp: np.ndarray, kp_n: np.
 
 def render_layout(layout: Layout, out: str | Path, hand=None, q: np.ndarray | None = None, dpi: int = 140) -> Path:
     """Write a PNG of ``layout`` on its hand (palm view + side view); returns the path."""
-    from fbi_data.layouts.generate import hand_for
+    from fbi_data.hands import get_hand
 
-    hand = hand if hand is not None else hand_for(layout.hand)
-    q = readable_pose(hand) if q is None else q
-    transforms = link_transforms(hand, q)
-    if hasattr(hand, "vertices") and np.all(layout.kp_face >= 0):  # MANO: the skinned mesh itself
+    hand = hand if hand is not None else get_hand(layout.hand)
+    q = hand.readable_pose() if q is None else q
+    transforms = hand.link_transforms(q)
+    if hand.skinned and np.all(layout.kp_face >= 0):  # MANO: the skinned mesh itself
         pose = np.asarray(q).reshape(1, 16, 3)
         mesh = trimesh.Trimesh(hand.vertices(pose)[0].numpy(), hand.faces, process=False)
         kp, kp_n = (a[0].numpy() for a in hand.keypoints(layout, pose))

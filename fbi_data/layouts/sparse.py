@@ -39,20 +39,12 @@ class SparseLayout:
         return out
 
 
-def contact_links(hand) -> list[str]:
-    """Links moved by a joint that carry geometry (MANO: every joint segment)."""
-    if not hasattr(hand, "model"):
-        return list(hand.link_names)
-    m = hand.model
-    return [n for n in hand.link_names if m.body_jntnum[m.body(n).id] > 0]
-
-
 def sparse_from_dense(dense: Layout, hand=None) -> SparseLayout:
     """The sparse link-wise layout of ``dense``'s hand, with the dense keypoints' link assignment."""
-    from fbi_data.layouts.generate import hand_for
+    from fbi_data.hands import get_hand
 
-    hand = hand if hand is not None else hand_for(dense.hand)
-    jointed = contact_links(hand)
+    hand = hand if hand is not None else get_hand(dense.hand)
+    jointed = hand.contact_links
     unknown = [n for n in dense.link_names if n not in hand.link_names]
     if unknown:
         raise ValueError(f"{dense.name}: keypoint links {unknown} are not links of hand {dense.hand}")

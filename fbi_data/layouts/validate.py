@@ -49,12 +49,12 @@ def spacing(layout: Layout) -> np.ndarray:
 
 def validate_layout(layout: Layout, hand=None, max_errors: int = 20) -> LayoutReport:
     """Validate ``layout`` against its hand (loaded by name when not given)."""
-    from fbi_data.layouts.generate import hand_for
+    from fbi_data.hands import get_hand
 
     report = LayoutReport()
     errs = report.errors
     try:
-        hand = hand if hand is not None else hand_for(layout.hand)
+        hand = hand if hand is not None else get_hand(layout.hand)
     except KeyError as exc:
         errs.append(f"hand: {exc.args[0]}")
         return report
@@ -65,7 +65,7 @@ def validate_layout(layout: Layout, hand=None, max_errors: int = 20) -> LayoutRe
     worst = 0.0
     for li, link in enumerate(layout.link_names):
         geom = hand.links.get(link)
-        surface = None if geom is None else (getattr(geom, "contact_surface", None) or geom.surface)
+        surface = None if geom is None else geom.contact_surface
         if surface is None:
             errs.append(f"link {link!r} is not a link with a surface on hand {layout.hand!r}")
             continue
@@ -84,7 +84,7 @@ def validate_layout(layout: Layout, hand=None, max_errors: int = 20) -> LayoutRe
     close = np.flatnonzero(nn < layout.min_spacing - 1e-9)
     for j in close[:max_errors]:
         errs.append(f"keypoint id {layout.kp_id[j]} ({layout.link_names[layout.kp_link[j]]}) is {nn[j] * 1e3:.2f} mm from a neighbour (min_spacing {layout.min_spacing * 1e3:.2f} mm)")
-    if hasattr(hand, "faces") and np.any(layout.kp_face >= 0):
+    if hand.skinned and np.any(layout.kp_face >= 0):
         errs += _check_mano_faces(layout, hand)
     return report
 

@@ -20,7 +20,7 @@ import mujoco
 import numpy as np
 import trimesh
 
-from fbi_data.hands.registry import MESHABLE_GEOM_TYPES, geom_trimesh
+from fbi_data.hands.mjcf import MESHABLE_GEOM_TYPES, geom_trimesh
 
 #: icosphere subdivisions for spheres and ellipsoids: 4 gives 2,562 vertices and faces at most
 #: 0.12 % of the radius inside the sphere (0.04 mm on a 3 cm sphere), far under the barrier's d_hat

@@ -14,7 +14,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from fbi_data.hands.registry import HandModel
+from fbi_data.hands import Hand
 from fbi_data.objects.registry import ObjectAsset
 
 OBJECT_BODY = "object"
@@ -66,7 +66,7 @@ class Scene:
 
     spec: mujoco.MjSpec
     model: mujoco.MjModel
-    hand: HandModel
+    hand: Hand
     obj: ObjectAsset | None
     config: SceneConfig
     hand_qpos_adr: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
@@ -80,10 +80,10 @@ class Scene:
         return self.spec.to_xml()
 
 
-def build_scene(hand: HandModel, obj: ObjectAsset | None, config: SceneConfig | None = None) -> Scene:
+def build_scene(hand: Hand, obj: ObjectAsset | None, config: SceneConfig | None = None) -> Scene:
     """Hand (as its MJCF places it) + free object + optional table, compiled."""
     config = config or SceneConfig()
-    if not hasattr(hand, "spec"):
+    if hand.mjcf is None:
         raise ValueError(
             f"hand {hand.name!r} has no MuJoCo model (MANO is a skinned mesh, not an MJCF): simulate with an "
             "MJCF hand (shadow, allegro); MANO trajectories come from files and replay with --hand mano"
@@ -136,7 +136,7 @@ def build_scene(hand: HandModel, obj: ObjectAsset | None, config: SceneConfig | 
     return _index(Scene(spec=spec, model=model, hand=hand, obj=obj, config=config))
 
 
-def _object_start(config: SceneConfig, hand: HandModel, obj: ObjectAsset, palm) -> np.ndarray:
+def _object_start(config: SceneConfig, hand: Hand, obj: ObjectAsset, palm) -> np.ndarray:
     """(3,) m world start of the object: given, the hand's own, or over the palm towards the fingers."""
     if config.object_pos is not None:
         return np.asarray(config.object_pos, dtype=np.float64)
@@ -147,7 +147,7 @@ def _object_start(config: SceneConfig, hand: HandModel, obj: ObjectAsset, palm) 
     return palm.centre + 0.25 * palm.length * palm.finger_axis + (radius + OBJECT_CLEARANCE) * palm.normal
 
 
-def _turn_palm_up(spec: mujoco.MjSpec, hand: HandModel, palm):
+def _turn_palm_up(spec: mujoco.MjSpec, hand: Hand, palm):
     """Rotate the hand's root body about the palm centre so the palm normal is +z; the new frame."""
     from dataclasses import replace
 

@@ -4,7 +4,7 @@ import pytest
 
 from fbi_data.hands import get_hand
 from fbi_data.hands.allegro import ASSET, WIDTH, allegro_mjcf
-from fbi_data.hands.registry import hand_from_file
+from fbi_data.hands.mjcf import hand_from_file
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from fbi_data.hands import get_hand, list_hands
-from fbi_data.hands.registry import hand_from_file
+from fbi_data.hands.mjcf import hand_from_file
 
 TWO_LINK = """<mujoco>
   <compiler angle="radian"/>

@@ -3,12 +3,12 @@
 import pytest
 
 from fbi_data.layouts.format import load_layout
-from fbi_data.layouts.generate import hand_for
+from fbi_data.hands import get_hand
 
 
 @pytest.fixture(scope="session")
 def shadow():
-    hand = hand_for("shadow")
+    hand = get_hand("shadow")
     assert hand.links  # mesh the links once per session
     return hand
 

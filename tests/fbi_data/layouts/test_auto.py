@@ -8,7 +8,8 @@ import pytest
 from fbi_data.cli import main
 from fbi_data.layouts.auto import auto_layout, contact_sides, coverage
 from fbi_data.layouts.format import load_layout
-from fbi_data.layouts.generate import generate_layout, hand_for
+from fbi_data.hands import get_hand
+from fbi_data.layouts.generate import generate_layout
 from fbi_data.layouts.spec import spec_from_json
 from fbi_data.layouts.validate import SURFACE_TOL, validate_layout
 
@@ -34,7 +35,7 @@ def test_auto_layout_validates_and_covers_the_hand_written_one(auto_layouts, han
 
 def test_keypoints_face_the_grasp(auto_layouts):
     # normals agree with each link's contact-facing side, and fingertip pads face the palm side
-    hand = hand_for("shadow")
+    hand = get_hand("shadow")
     L = auto_layouts["shadow"]
     sides = contact_sides(hand, L.link_names)
     for i, n in enumerate(L.link_names):
@@ -45,7 +46,7 @@ def test_keypoints_face_the_grasp(auto_layouts):
 
 def test_the_embedded_spec_regenerates_the_layout(auto_layouts):
     L = auto_layouts["allegro"]
-    again = generate_layout(spec_from_json(L.spec), hand_for("allegro"))
+    again = generate_layout(spec_from_json(L.spec), get_hand("allegro"))
     assert again.hash == L.hash
 
 
@@ -66,7 +67,7 @@ def test_links_option_and_errors(tmp_path, capsys):
 
 def test_user_hand_gets_a_layout_on_every_link(user_hand_file):
     L = auto_layout(str(user_hand_file), 0.004)
-    hand = hand_for(str(user_hand_file))
+    hand = get_hand(str(user_hand_file))
     assert set(L.link_names) == set(hand.link_names)
     assert validate_layout(L, hand).ok
     # its palm faces -y in the file: the palm keypoints face -y

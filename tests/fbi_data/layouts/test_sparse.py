@@ -1,7 +1,8 @@
 import numpy as np
 
 from fbi_data.layouts.format import load_layout
-from fbi_data.layouts.sparse import contact_links, sparse_from_dense
+from fbi_data.hands import get_hand
+from fbi_data.layouts.sparse import sparse_from_dense
 
 
 def test_shadow_has_24_contact_links(shadow, shadow_456):
@@ -27,4 +28,4 @@ def test_sparse_for_other_hands():
     assert len(allegro.link_names) == 17  # 16 jointed links + the palm (fixed root with keypoints)
     mano = sparse_from_dense(load_layout("mano_468"))
     assert len(mano.link_names) == 16
-    assert contact_links(__import__("fbi_data.hands", fromlist=["get_hand"]).get_hand("allegro"))[0] == "ff_base"
+    assert get_hand("allegro").contact_links[0] == "ff_base"

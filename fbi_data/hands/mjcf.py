@@ -1,0 +1,235 @@
+"""Hands that are a rigid body tree in MuJoCo: MJCF or URDF files (Shadow, Allegro, a user's own hand).
+
+A :class:`MjcfHand` holds the MJCF of the hand alone (a ``<mujoco>`` document whose worldbody
+contains the hand, mesh paths absolute) and implements the :class:`~fbi_data.hands.base.Hand`
+protocol from it: joints with limits, per-link geometry in the link (body) frame, finger groups
+from the tree, MuJoCo poses and pytorch-kinematics FK.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import trimesh
+
+from fbi_data.hands.base import PALM_GROUP, LinkGeometry, group_by_prefix
+from fbi_data.transforms import pose_to_matrix
+
+
+@dataclass
+class MjcfHand:
+    """A hand as a MuJoCo body tree (see module docstring).
+
+    mjcf: MJCF text of the hand alone; ``root_body`` is the body whose world pose
+    ``hand_root`` in the ``fbi-rl`` format gives.
+    """
+
+    name: str
+    mjcf: str
+    root_body: str
+    description: str = ""
+    #: extra MuJoCo assets (file name -> bytes) needed to compile ``mjcf``
+    assets: dict[str, bytes] = field(default_factory=dict)
+    #: (3,) m world position where an object starts above the palm, when the hand's own world
+    #: defines one (the Shadow's gymnasium-robotics scene); None: found from the palm's geometry
+    object_rest: tuple[float, float, float] | None = None
+    default_layout: str | None = None
+    default_sensor_layout: str | None = None
+    #: finger-group labels by name prefix (Shadow: ``th`` -> ``thumb``); see ``base.group_by_prefix``
+    group_labels: dict[str, str] = field(default_factory=dict)
+
+    skinned = False
+
+    def spec(self) -> mujoco.MjSpec:
+        """A fresh MjSpec of the hand (callers may edit it)."""
+        return mujoco.MjSpec.from_string(self.mjcf, assets=self.assets or None)
+
+    @cached_property
+    def model(self) -> mujoco.MjModel:
+        """The compiled hand on its own (fixed root)."""
+        return self.spec().compile()
+
+    @cached_property
+    def joint_names(self) -> list[str]:
+        """Hinge/slide joint names in qpos order (the hand has no free joint)."""
+        m = self.model
+        return [m.joint(i).name for i in range(m.njnt) if m.jnt_type[i] != mujoco.mjtJoint.mjJNT_FREE]
+
+    @cached_property
+    def joint_limits(self) -> np.ndarray:
+        """(J, 2) lower/upper joint limits, rad or m; unlimited joints get +-inf."""
+        m = self.model
+        out = []
+        for name in self.joint_names:
+            j = m.joint(name)
+            out.append(j.range if m.jnt_limited[j.id] else [-np.inf, np.inf])
+        return np.asarray(out, dtype=np.float64)
+
+    @cached_property
+    def actuator_names(self) -> list[str]:
+        m = self.model
+        return [m.actuator(i).name for i in range(m.nu)]
+
+    @cached_property
+    def link_names(self) -> list[str]:
+        """Bodies below the root that carry at least one geom, in body order."""
+        m = self.model
+        root = m.body(self.root_body).id
+        names = []
+        for b in range(1, m.nbody):
+            if _is_descendant(m, b, root) and m.body_geomnum[b] > 0:
+                names.append(m.body(b).name)
+        return names
+
+    @cached_property
+    def links(self) -> dict[str, LinkGeometry]:
+        """Per-link visual and collision meshes in the link frame."""
+        return {name: _link_geometry(self.model, name) for name in self.link_names}
+
+    @cached_property
+    def contact_links(self) -> list[str]:
+        """Links moved by a joint that carry geometry (the sparse link-wise reading's columns)."""
+        m = self.model
+        return [n for n in self.link_names if m.body_jntnum[m.body(n).id] > 0]
+
+    @cached_property
+    def link_groups(self) -> dict[str, str]:
+        """``palm`` for the palm and the links above it; each chain below the palm a finger."""
+        from fbi_data.hands.geometry import palm_link
+
+        m = self.model
+        palm = m.body(palm_link(self)).id
+        chains: dict[int, list[str]] = {}
+        groups = {}
+        for n in self.link_names:
+            b = m.body(n).id
+            if b == palm or not _is_descendant(m, b, palm):
+                groups[n] = PALM_GROUP
+                continue
+            while int(m.body_parentid[b]) != palm:  # the palm's child this link hangs from
+                b = int(m.body_parentid[b])
+            chains.setdefault(b, []).append(n)
+        return groups | group_by_prefix(list(chains.values()), self.group_labels)
+
+    def readable_pose(self, curl: float = 0.25) -> np.ndarray:
+        """A joint vector with every flexion joint a fraction ``curl`` into its range (open, slightly curled).
+
+        Joints whose range straddles zero about evenly (abduction, wrist) stay at zero.
+        """
+        q = np.zeros(len(self.joint_limits))
+        for i, (lo, hi) in enumerate(self.joint_limits):
+            if not (np.isfinite(lo) and np.isfinite(hi)) or max(abs(lo), abs(hi)) < 1.2 * min(abs(lo), abs(hi)):
+                continue  # symmetric range: abduction / rotation, keep neutral
+            q[i] = np.clip(curl * (hi if abs(hi) > abs(lo) else lo), lo, hi)
+        return q
+
+    def link_transforms(self, q: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """(4, 4) world transform of every link for joint vector ``q`` (MuJoCo ``mj_kinematics``)."""
+        m = self.model
+        d = mujoco.MjData(m)
+        if q is not None:
+            for name, val in zip(self.joint_names, q):
+                d.qpos[m.jnt_qposadr[m.joint(name).id]] = val
+        mujoco.mj_kinematics(m, d)
+        return {name: pose_to_matrix(np.concatenate([d.xpos[m.body(name).id], d.xquat[m.body(name).id]]))
+                for name in self.link_names}
+
+    def kinematics(self, joint_names: list[str], link_names: list[str] | None = None, model_xml: str | None = None,
+                   device: str = "cpu"):
+        """pytorch-kinematics FK; ``model_xml`` (a trajectory's scene) places the root where it was simulated."""
+        from fbi_data.kinematics.fk import HandKinematics
+
+        if model_xml is not None:
+            from fbi_data.sim.scene import resolve_model_xml
+
+            xml, assets = resolve_model_xml(model_xml)
+        else:
+            xml, assets = self.mjcf, self.assets
+        return HandKinematics(xml, self.root_body, link_names or self.link_names, joint_names, assets, device=device)
+
+
+def _is_descendant(m: mujoco.MjModel, body: int, ancestor: int) -> bool:
+    while body > 0:
+        if body == ancestor:
+            return True
+        body = m.body_parentid[body]
+    return ancestor == 0
+
+
+#: geom types :func:`geom_trimesh` meshes (the others, planes and height fields, have no closed surface)
+MESHABLE_GEOM_TYPES = frozenset(int(t) for t in (mujoco.mjtGeom.mjGEOM_MESH, mujoco.mjtGeom.mjGEOM_CAPSULE,
+                                                  mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_SPHERE,
+                                                  mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_ELLIPSOID))
+
+
+def geom_trimesh(m: mujoco.MjModel, g: int, sphere_subdivisions: int = 3, sections: int = 24,
+                 capsule_count: tuple[int, int] = (48, 24)) -> trimesh.Trimesh | None:
+    """Mesh of geom ``g`` in its body's frame, or None for planes (and other open geoms).
+
+    Primitives are tessellated: spheres and ellipsoids as icospheres of ``sphere_subdivisions``,
+    cylinders with ``sections`` segments around, capsules with trimesh's ``count=capsule_count``
+    (the default's inner error is below 0.03 mm; trimesh's capsule is not closed for every count,
+    e.g. (128, 64)).
+    """
+    gtype = m.geom_type[g]
+    if int(gtype) not in MESHABLE_GEOM_TYPES:
+        return None
+    size = m.geom_size[g]
+    if gtype == mujoco.mjtGeom.mjGEOM_MESH:
+        mid = m.geom_dataid[g]
+        va, vn = m.mesh_vertadr[mid], m.mesh_vertnum[mid]
+        fa, fn = m.mesh_faceadr[mid], m.mesh_facenum[mid]
+        mesh = trimesh.Trimesh(m.mesh_vert[va : va + vn].copy(), m.mesh_face[fa : fa + fn].copy(), process=False)
+    elif gtype == mujoco.mjtGeom.mjGEOM_CAPSULE:
+        mesh = trimesh.creation.capsule(height=2 * size[1], radius=size[0], count=list(capsule_count))
+    elif gtype == mujoco.mjtGeom.mjGEOM_BOX:
+        mesh = trimesh.creation.box(extents=2 * size[:3])
+    elif gtype == mujoco.mjtGeom.mjGEOM_SPHERE:
+        mesh = trimesh.creation.icosphere(subdivisions=sphere_subdivisions, radius=size[0])
+    elif gtype == mujoco.mjtGeom.mjGEOM_CYLINDER:
+        mesh = trimesh.creation.cylinder(radius=size[0], height=2 * size[1], sections=sections)
+    else:  # ellipsoid
+        mesh = trimesh.creation.icosphere(subdivisions=sphere_subdivisions, radius=1.0)
+        mesh.apply_scale(size[:3])
+    mesh.apply_transform(pose_to_matrix(np.concatenate([m.geom_pos[g], m.geom_quat[g]])))
+    return mesh
+
+
+def _is_collision_geom(m: mujoco.MjModel, g: int) -> bool:
+    return bool(m.geom_contype[g] or m.geom_conaffinity[g])
+
+
+def _link_geometry(m: mujoco.MjModel, body_name: str) -> LinkGeometry:
+    b = m.body(body_name).id
+    visual, collision = [], []
+    for g in range(m.body_geomadr[b], m.body_geomadr[b] + m.body_geomnum[b]):
+        mesh = geom_trimesh(m, g)
+        if mesh is None:
+            continue
+        (collision if _is_collision_geom(m, g) else visual).append(mesh)
+    merge = lambda ms: trimesh.util.concatenate(ms) if ms else None  # noqa: E731
+    return LinkGeometry(body_name, merge(visual), merge(collision))
+
+
+def hand_from_file(path: Path, root_body: str | None = None) -> MjcfHand:
+    """A hand from a user MJCF (or URDF, which MuJoCo also reads); meshes resolve relative to the file."""
+    path = Path(path).resolve()
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: hand model file not found")
+    try:
+        spec = mujoco.MjSpec.from_file(str(path))
+        model = spec.compile()
+    except Exception as exc:  # mujoco raises ValueError with the parser message
+        raise ValueError(f"{path}: MuJoCo cannot load this hand model: {exc}") from None
+    if root_body is None:
+        roots = [model.body(b).name for b in range(1, model.nbody) if model.body_parentid[b] == 0]
+        if not roots:
+            raise ValueError(f"{path}: the model has no body under the worldbody")
+        root_body = roots[0]
+    # Re-serialise with absolute mesh paths so the text compiles from anywhere.
+    spec.meshdir = str(Path(path.parent, spec.meshdir or "").resolve())
+    return MjcfHand(name=str(path), mjcf=spec.to_xml(), root_body=root_body, description=f"user model {path}")
