@@ -1,0 +1,49 @@
+"""``fbi-data inspect --video``: an episode rendered frame by frame into an mp4 (imageio + its ffmpeg plugin).
+
+Each frame is the picture of ``fbi_data.pictures.frame`` at 1280 x 720; the file is written under a
+temporary name beside the target and renamed when complete, so a killed render leaves no mp4 that
+looks whole.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from tqdm import tqdm
+
+from fbi_data.pictures.frame import FramePicture
+
+
+def render_video(store: str | Path, episode: int, out: str | Path, fps: float | None = None,
+                 progress: bool = True) -> tuple[Path, int]:
+    """Write episode ``episode`` of ``store`` to the mp4 ``out`` at ``fps`` (default: the store's
+    control rate). Returns the path and the number of frames written."""
+    import imageio.v2 as imageio
+
+    from fbi_data.dataset import open_dataset
+    from fbi_data.dataset.format import DatasetError
+    from fbi_data.viewer.scene import load_episode_scene
+
+    ds = open_dataset(store)
+    if not 0 <= episode < ds.num_episodes:
+        raise DatasetError(f"{store}: episode {episode} out of range (0..{ds.num_episodes - 1})")
+    out = Path(out)
+    if out.suffix.lower() != ".mp4":
+        raise ValueError(f"{out}: the video is written as mp4; give a path ending in .mp4")
+    scene = load_episode_scene(ds, episode)
+    fps = float(fps or ds.attrs.get("control_hz") or 25.0)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.partial.mp4")
+    picture = FramePicture(scene, dpi=80)
+    try:
+        with imageio.get_writer(tmp, fps=fps, codec="libx264", quality=7, macro_block_size=8) as writer:
+            for t in tqdm(range(scene.num_frames), desc=f"video of episode {episode}", unit="frame",
+                          disable=not progress):
+                picture.draw(t)
+                writer.append_data(picture.rgb())
+        tmp.replace(out)
+    finally:
+        picture.close()
+        tmp.unlink(missing_ok=True)
+    return out, scene.num_frames

@@ -1,0 +1,1 @@
+"""Looking at a stored dataset: the scene of an episode and the browser viewer (``fbi-data view``)."""
