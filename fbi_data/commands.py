@@ -10,6 +10,7 @@ COMMAND_MODULES = (
     "fbi_data.sim.cli",  # rollout
     "fbi_data.replay_cli",  # replay, inspect
     "fbi_data.layouts.cli",  # layout
+    "fbi_data.viewer.cli",  # view
 )
 
 

@@ -62,14 +62,18 @@ def register(sub) -> None:
 
     q = sub.add_parser(
         "inspect",
-        help="summarise a dataset, or draw one frame as a picture",
-        description="Print a summary of a replay dataset; with --png draw one frame: the point cloud, keypoints "
-        "coloured by contact force, and the tactile readings on a flat map of the layout.",
+        help="summarise a dataset, draw one frame as a picture or an episode as a video",
+        description="Print a summary of a replay dataset; with --png draw one frame: the posed hand and object "
+        "from two sides with the keypoints in contact coloured by force, the camera's points with their flow "
+        "and the goal cloud, and the tactile readings on a per-link map of the layout; with --video render "
+        "every frame of an episode that way into an mp4.",
     )
     q.add_argument("dataset", help="Zarr store written by fbi-data replay")
     q.add_argument("--episode", type=int, default=0, help="episode index (default 0)")
     q.add_argument("--frame", type=int, help="frame within the episode (default: the frame with most contacts)")
     q.add_argument("--png", help="write the picture of that frame here")
+    q.add_argument("--video", help="write the episode, frame by frame, to this mp4")
+    q.add_argument("--quiet", action="store_true", help="no progress bar while the video renders")
     q.set_defaults(func=run_inspect)
 
 
@@ -115,13 +119,19 @@ def run_replay(args) -> int:
 
 def run_inspect(args) -> int:
     from fbi_data.dataset.format import DatasetError
-    from fbi_data.inspect import draw_frame, format_summary
+    from fbi_data.inspect import format_summary
+    from fbi_data.pictures.frame import draw_frame
 
     try:
         print(format_summary(args.dataset))
         if args.png:
             path, frame = draw_frame(args.dataset, args.episode, args.frame, args.png)
             print(f"wrote {path} (episode {args.episode}, frame {frame})")
+        if args.video:
+            from fbi_data.pictures.video import render_video
+
+            path, frames = render_video(args.dataset, args.episode, args.video, progress=not args.quiet)
+            print(f"wrote {path} (episode {args.episode}, {frames} frames)")
     except DatasetError as exc:
         raise UserError(str(exc)) from None
     return 0

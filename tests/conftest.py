@@ -38,3 +38,21 @@ def cuda_cubin(tmp_path_factory):
         assert len(paths) == 1, paths
         return paths[0]
     return compile_module
+
+
+@pytest.fixture(scope="session")
+def small_store(tmp_path_factory):
+    """A small real replay store to look at (pictures, video, viewer): Shadow + cube, 2 episodes x 12 frames,
+    a 160 x 144 camera and 256 points; returns its path."""
+    import json
+
+    from fbi_data.cli import main as cli_main
+
+    work = tmp_path_factory.mktemp("small_store")
+    traj = work / "cube.h5"
+    rollout(RolloutConfig(object="cube", episodes=2, steps=12, seed=11), traj, progress=False)
+    camera = json.dumps({"width": 160, "height": 144, "fx": 126.0, "fy": 126.0, "cx": 80.0, "cy": 72.0})
+    out = work / "cube.zarr"
+    assert cli_main(["replay", "--traj", str(traj), "--out", str(out), "--camera", camera, "--points", "256",
+                     "--quiet"]) == 0
+    return out

@@ -1,0 +1,34 @@
+"""``fbi-data view``: the browser viewer of a stored dataset."""
+
+from __future__ import annotations
+
+from fbi_data.cli import UserError
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "view",
+        help="browser viewer (viser): play stored episodes back with hand, object, points, flow and tactile",
+        description="Serve a page on localhost that plays a replay dataset back: the posed hand and object meshes, "
+        "the camera's point cloud with its ground-truth flow, the goal cloud and the keypoints coloured by contact "
+        "force, with a frame slider, play/pause, an episode picker and a toggle per layer. The store is opened "
+        "read-only; one still being written shows its committed episodes ('reload store' picks up new ones).",
+    )
+    p.add_argument("dataset", help="Zarr store written by fbi-data replay")
+    p.add_argument("--episode", type=int, default=0, help="episode shown first (default 0)")
+    p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1: this machine only)")
+    p.add_argument("--port", type=int, default=8080, help="port to serve on (default 8080)")
+    p.set_defaults(func=run_view)
+
+
+def run_view(args) -> int:
+    from fbi_data.dataset.format import DatasetError
+    from fbi_data.viewer.app import StoreViewer
+
+    try:
+        viewer = StoreViewer(args.dataset, episode=args.episode, host=args.host, port=args.port)
+    except (DatasetError, IndexError) as exc:
+        raise UserError(str(exc)) from None
+    print(f"viewer of {args.dataset} at http://{args.host}:{viewer.port}  (Ctrl-C to stop)")
+    viewer.serve_forever()
+    return 0
