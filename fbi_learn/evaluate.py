@@ -111,7 +111,11 @@ def _eval_flow2tactile(model, cfg, meta, data, dev, batch_size, seed) -> dict[st
     columns = ["method", "threshold", "accuracy", "precision", "recall", "f1", "iou", "contact_rate"]
 
     def plot(path: Path) -> None:
-        _plot_tactile(path, kp, gt, probs["flow"], model.thresholds["flow"])
+        from fbi_data.pictures.evaluation import draw_contact_windows
+
+        thr = model.thresholds["flow"]
+        draw_contact_windows(path, ds.store.attrs, gt.numpy(), (probs["flow"] > thr).numpy(),
+                             f"Flow2Tactile (vision-only) at threshold {thr:.2f} vs ground truth, held-out windows")
 
     return {"model": "flow2tactile", "data": data, "n_windows": len(ds), "episodes": ds.episodes.tolist(),
             "flow_epe_mm": float(probs["epe"].mean() * 1e3), "flow_zero_epe_mm": float(probs["epe_zero"].mean() * 1e3),
@@ -168,33 +172,3 @@ def _eval_policy(model, cfg, meta, data, dev, batch_size, seed) -> dict[str, Any
     return {"model": "policy", "data": data, "n_windows": len(ds), "episodes": ds.episodes.tolist(),
             "objective": cfg.gen.objective, "summary": summary, "table": table, "columns": columns,
             "text": format_table(table, columns), "_plot": plot}
-
-
-def _plot_tactile(path: Path, kp: torch.Tensor, gt: torch.Tensor, prob: torch.Tensor, thr: float,
-                  n_frames: int = 4) -> None:
-    """GT contact (top) vs predicted contact probability (bottom) on the keypoints of a few frames."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    order = torch.argsort(gt.sum(1), descending=True)
-    frames = order[torch.linspace(0, len(order) // 2, n_frames).long()].tolist()
-    fig, axes = plt.subplots(2, n_frames, figsize=(3.2 * n_frames, 5.0), squeeze=False)
-    for j, f in enumerate(frames):
-        xyz = kp[f].numpy()
-        centred = xyz - xyz.mean(0)
-        axes_2d = np.linalg.svd(centred, full_matrices=False)[2][:2]  # the two main directions
-        uv = centred @ axes_2d.T
-        for i, (vals, title) in enumerate(((gt[f].float(), "ground truth"), (prob[f], "Flow2Tactile"))):
-            ax = axes[i, j]
-            sc = ax.scatter(uv[:, 0], uv[:, 1], c=vals.numpy(), cmap="viridis", vmin=0, vmax=1, s=18)
-            if i == 1:
-                hit = (prob[f] > thr).numpy()
-                ax.scatter(uv[hit, 0], uv[hit, 1], facecolors="none", edgecolors="r", s=40, linewidths=0.8)
-            ax.set_title(f"window {f}: {title}", fontsize=9)
-            ax.set_aspect("equal")
-            ax.set_xticks([])
-            ax.set_yticks([])
-    fig.colorbar(sc, ax=axes.ravel().tolist(), shrink=0.6, label="contact (red ring: predicted > threshold)")
-    fig.savefig(path, dpi=100, bbox_inches="tight")
-    plt.close(fig)

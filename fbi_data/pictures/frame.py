@@ -25,8 +25,7 @@ from fbi_data.pictures.tactile_map import (
     OBJECT,
     draw_tactile_map,
     force_colors,
-    grid_map,
-    tactile_map,
+    store_map,
 )
 from fbi_data.viewer.scene import EpisodeScene
 
@@ -50,7 +49,7 @@ class FramePicture:
         self.scene, self.dpi, self.max_arrows = scene, dpi, max_arrows
         a = scene.arrays
         self.vmax = max(float(a["tactile_force"].max()), 1e-3)
-        self.tmap = tactile_map(scene.layout) if scene.layout is not None else grid_map(a["tactile"].shape[1])
+        self.tmap = store_map(scene.attrs, a["tactile"].shape[1])
         # limits: every frame's keypoints and object, so the views do not jump while the episode plays
         pts = np.concatenate([a["keypoints"].reshape(-1, 3), a["object_pose"][:, :3]])
         lo, hi = pts.min(0), pts.max(0)

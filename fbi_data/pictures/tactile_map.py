@@ -132,6 +132,17 @@ def grid_map(num_keypoints: int) -> TactileMap:
     return TactileMap(xy=xy, radius=np.full(num_keypoints, 0.0018), cells=[])
 
 
+def store_map(attrs: dict, num_keypoints: int) -> TactileMap:
+    """The per-link map of the layout a store names (its root ``attrs``), or a grid when that layout is not
+    available here with the store's hash."""
+    from fbi_data.viewer.scene import stored_layout
+
+    layout = stored_layout(attrs, [])
+    if layout is None or layout.num_keypoints != num_keypoints:
+        return grid_map(num_keypoints)
+    return tactile_map(layout)
+
+
 def _uv_axes(layout, kp_world: np.ndarray, region: int) -> tuple[np.ndarray, np.ndarray]:
     """World directions (unit) of increasing u and v of a region, fitted on its keypoints."""
     m = layout.kp_region == region
@@ -150,7 +161,7 @@ def _chains(layout, hand, palm_link: int) -> tuple[dict[int, int], dict[int, int
     of the kinematic tree) and its depth along that branch (layout links only)."""
     parent = _parents(hand)
     names = {n: i for i, n in enumerate(layout.link_names)}
-    present = set(int(k) for k in np.unique(layout.kp_link))
+    present = {int(k) for k in np.unique(layout.kp_link)}
     chain, depth = {}, {}
     for k in present - {palm_link}:
         path = []  # layout links from k up to (excluding) the palm link or the root

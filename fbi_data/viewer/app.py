@@ -17,7 +17,15 @@ from pathlib import Path
 import numpy as np
 
 from fbi_data.dataset import open_dataset
-from fbi_data.pictures.tactile_map import FLOW, GOAL, HAND, HAND_POINTS, NO_CONTACT, OBJECT, force_colors
+from fbi_data.pictures.tactile_map import (
+    FLOW,
+    GOAL,
+    HAND,
+    HAND_POINTS,
+    NO_CONTACT,
+    OBJECT,
+    force_colors,
+)
 from fbi_data.transforms import matrix_to_quat
 from fbi_data.viewer.scene import EpisodeScene, load_episode_scene
 
@@ -28,7 +36,7 @@ MESH_SHADE = 0.75  # the hand mesh a little darker than in the pictures: the bro
 
 
 def _rgb255(color) -> tuple[int, int, int]:
-    return tuple(int(round(255 * c)) for c in color)
+    return tuple(round(255 * float(c)) for c in color)
 
 
 class StoreViewer:

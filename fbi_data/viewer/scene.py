@@ -82,7 +82,7 @@ def load_episode_scene(store: str | Path | DatasetReader, episode: int) -> Episo
     scene = EpisodeScene(store=ds.path, episode=index, name=ds.episode_names[index] if index < len(ds.episode_names)
                          else str(index), arrays=arrays, attrs=ds.attrs)
     source = _source_trajectory(ds.attrs, scene.notes)
-    scene.layout = _stored_layout(ds.attrs, scene.notes)
+    scene.layout = stored_layout(ds.attrs, scene.notes)
     hand = _hand(ds.attrs, source, scene.notes)
     if hand is not None and scene.layout is not None:
         _pose_hand(scene, hand, source)
@@ -109,7 +109,8 @@ def _source_trajectory(attrs: dict, notes: list[str]) -> dict | None:
                 "objects": objects}
 
 
-def _stored_layout(attrs: dict, notes: list[str]):
+def stored_layout(attrs: dict, notes: list[str]):
+    """The layout a store names, if it is available here with the store's hash (else None and a note)."""
     from fbi_data.layouts.format import load_layout
 
     try:
