@@ -32,6 +32,7 @@ from fbi_data.viewer.scene import EpisodeScene, load_episode_scene
 LAYERS = ("hand mesh", "object mesh", "point cloud", "flow", "goal cloud", "tactile")
 
 
+KEYPOINT_LIFT = 1.5e-3  # m along the surface normal: keypoints lie on the collision surface, inside the visual mesh
 MESH_SHADE = 0.75  # the hand mesh a little darker than in the pictures: the browser's lights brighten it
 
 
@@ -144,6 +145,8 @@ class StoreViewer:
             contact = a["tactile"][t].astype(bool)
             kp_colors = (force_colors(a["tactile_force"][t], contact, self._vmax) * 255).astype(np.uint8)
             kp = a["keypoints"][t]
+            if s.keypoint_normals is not None:  # just above the surface, so the hand mesh does not hide them
+                kp = kp + KEYPOINT_LIFT * s.keypoint_normals[t]
             scene.add_point_cloud("/tactile/none", kp[~contact], kp_colors[~contact], point_size=0.0018,
                                   point_shape="circle", precision="float32", visible=on["tactile"])
             scene.add_point_cloud("/tactile/contact", kp[contact] if contact.any() else np.zeros((0, 3)),

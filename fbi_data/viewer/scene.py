@@ -33,7 +33,8 @@ class EpisodeScene:
     arrays: the episode's ``data/`` arrays (numpy). link_meshes: name -> mesh in the link frame (rigid
     hands). link_world: (T, L, 4, 4) world transforms of ``link_meshes`` in that order, or None.
     skinned: (vertices (T, V, 3) m, faces (F, 3)) of a MANO hand's mesh, or None. object_mesh: the object
-    surface in the object frame (m), or None. notes: why a part is missing.
+    surface in the object frame (m), or None. keypoint_normals: (T, K, 3) unit outward normals of the stored
+    keypoints on the posed hand, or None. notes: why a part is missing.
     """
 
     store: Path
@@ -46,6 +47,7 @@ class EpisodeScene:
     link_world: np.ndarray | None = None
     skinned: tuple[np.ndarray, np.ndarray] | None = None
     object_mesh: trimesh.Trimesh | None = None
+    keypoint_normals: np.ndarray | None = None
     hand_fit_error: float = float("nan")
     notes: list[str] = field(default_factory=list)
 
@@ -153,7 +155,7 @@ def _pose_hand(scene: EpisodeScene, hand, source: dict | None) -> None:
     with torch.no_grad():
         if isinstance(hand, ManoHand):
             kin = ManoKinematics(hand, joint_names)
-            kp = kin.keypoints(layout, state)[0].numpy()
+            kp, nrm = (x.numpy() for x in kin.keypoints(layout, state))
             verts = hand.vertices(kin._pose(state)).numpy()
         else:
             links = [n for n in hand.link_names if hand.links[n].surface is not None]
@@ -161,7 +163,8 @@ def _pose_hand(scene: EpisodeScene, hand, source: dict | None) -> None:
             link_world = kin.link_poses(state).numpy()
             index = {n: i for i, n in enumerate(links)}
             kp_link = np.array([index[layout.link_names[i]] for i in layout.kp_link])
-            kp = keypoints_world(torch.from_numpy(link_world), kp_link, layout.kp_pos_link, layout.kp_normal_link)[0].numpy()
+            kp, nrm = (x.numpy() for x in keypoints_world(torch.from_numpy(link_world), kp_link, layout.kp_pos_link,
+                                                          layout.kp_normal_link))
     R, p = rigid_fit(kp, scene.arrays["keypoints"].astype(np.float64))  # (T, 3, 3), (T, 3)
     moved = np.einsum("tij,tkj->tki", R, kp) + p[:, None]
     scene.hand_fit_error = float(np.linalg.norm(moved - scene.arrays["keypoints"], axis=-1).max())
@@ -169,6 +172,7 @@ def _pose_hand(scene: EpisodeScene, hand, source: dict | None) -> None:
         scene.notes.append(f"the hand's keypoints miss the stored ones by {scene.hand_fit_error * 1e3:.1f} mm: "
                            "no hand mesh")
         return
+    scene.keypoint_normals = np.einsum("tij,tkj->tki", R, nrm)
     if isinstance(hand, ManoHand):
         scene.skinned = (np.einsum("tij,tvj->tvi", R, verts) + p[:, None], np.asarray(hand.faces))
         return

@@ -22,6 +22,7 @@ def test_hand_and_object_are_posed_where_the_store_saw_them(small_store):
     scene = load_episode_scene(small_store, 1)
     assert scene.notes == [] and scene.hand_fit_error < 1e-5  # m: FK of the stored state on the stored keypoints
     assert scene.link_world.shape == (scene.num_frames, len(scene.link_meshes), 4, 4)
+    assert np.allclose(np.linalg.norm(scene.keypoint_normals, axis=-1), 1.0, atol=1e-6)
     for t in (0, scene.num_frames - 1):
         v, f = scene.object_world(t)
         mesh = trimesh.Trimesh(v, f, process=False)

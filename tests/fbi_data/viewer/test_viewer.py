@@ -101,7 +101,11 @@ def test_browser_draws_the_scene_and_the_slider_moves_it(viewer):
             page.set_default_timeout(90_000)
             page.goto(f"http://127.0.0.1:{viewer.port}")
             page.get_by_role("button", name="reload store").wait_for()
-            page.wait_for_timeout(4000)  # software WebGL on a busy 2-core machine draws slowly
+            page.wait_for_timeout(2000)
+            notice = page.locator(".mantine-Notification-closeButton")  # "software WebGL rendering detected"
+            if notice.count():
+                notice.first.click()
+            page.wait_for_timeout(3000)  # software WebGL on a busy 2-core machine draws slowly
             page.screenshot(path=str(shots[0]))
             slider = page.get_by_role("slider")
             assert slider.get_attribute("aria-valuemax") == str(last)
