@@ -135,12 +135,15 @@ class FramePicture:
         for v, f, base in parts:
             tri = (v @ view.T)[f]  # (F, 3, 3) screen x, y, depth
             normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-            shade = 0.55 + 0.45 * np.abs(normal[:, 2]) / np.maximum(np.linalg.norm(normal, axis=1), 1e-12)
+            front = normal[:, 2] > 0  # a closed mesh's back faces are hidden behind its front faces
+            tri, normal = tri[front], normal[front]
+            shade = 0.55 + 0.45 * normal[:, 2] / np.maximum(np.linalg.norm(normal, axis=1), 1e-12)
             tris.append(tri)
             colors.append(shade[:, None] * np.asarray(base)[None])
         tri, col = np.concatenate(tris), np.concatenate(colors)
         order = np.argsort(tri[:, :, 2].mean(1))  # far to near
-        ax.add_collection(PolyCollection(tri[order, :, :2], facecolors=col[order], edgecolors="none", antialiased=False))
+        ax.add_collection(PolyCollection(tri[order, :, :2], closed=False, facecolors=col[order], edgecolors="none",
+                                         antialiased=False))
 
     def _draw_points(self, ax, view: np.ndarray, t: int) -> None:
         a = self.scene.arrays
