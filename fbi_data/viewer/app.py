@@ -84,7 +84,7 @@ class StoreViewer:
         self.g_info = gui.add_markdown("")
         self.g_notes = gui.add_markdown("")
         self.g_episode.on_update(lambda _: self.set_episode(int(self.g_episode.value.split(":")[0])))
-        self.g_frame.on_update(lambda _: self.set_frame(int(self.g_frame.value)))
+        self.g_frame.on_update(lambda _: self._on_slider())
         for box in self.g_layers.values():
             box.on_update(lambda _: self.set_frame(self.frame))
         self.g_reload.on_click(lambda _: self.reload())
@@ -92,6 +92,10 @@ class StoreViewer:
     def _set_title(self) -> None:
         state = "complete" if self.ds.complete else "being written or interrupted: committed episodes only"
         self.g_title.content = f"**{self.store.name}**: {self.ds.num_episodes} episodes ({state})"
+
+    def _on_slider(self) -> None:
+        if int(self.g_frame.value) != self.frame:  # not the echo of set_frame moving the slider
+            self.set_frame(int(self.g_frame.value))
 
     # --- driving -------------------------------------------------------------------
     def reload(self) -> int:

@@ -40,6 +40,12 @@ def test_frames_episodes_and_layers(viewer):
     assert not hand.visible and viewer._mesh_handles["__object__"].visible
     viewer.set_episode(1)
     assert viewer.scene.episode == 1 and viewer.frame == 0 and viewer.g_episode.value.startswith("1:")
+    viewer.g_play.value = True  # play advances the frames on its own
+    deadline = time.time() + 20
+    while viewer.frame < 3 and time.time() < deadline:
+        time.sleep(0.05)
+    viewer.g_play.value = False
+    assert viewer.frame >= 3
 
 
 def test_a_store_being_written_shows_its_committed_episodes(small_store, tmp_path):
