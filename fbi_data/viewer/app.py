@@ -224,4 +224,5 @@ class StoreViewer:
 
     def stop(self) -> None:
         self._stop.set()
+        self._player.join(timeout=5.0)  # no frame is sent after the server stops
         self.server.stop()
