@@ -72,7 +72,9 @@ class Hand(Protocol):
     default_layout / default_sensor_layout: shipped layout names (None: give one, e.g. from
         ``fbi-data layout auto``).
     mjcf: the hand's MJCF (mesh paths absolute), None for a hand with no MuJoCo model.
-    skinned: keypoints live on a deforming mesh (face ids + barycentric coordinates), not on rigid links.
+    skinned: keypoints live on a deforming mesh (face ids + barycentric coordinates), not on rigid links;
+        such a hand also gives ``faces (F, 3)``, ``vertices(q (T, J)) -> (T, V, 3)`` m and
+        ``link_face_ids`` (link -> the mesh faces of its ``links[link].surface``).
     """
 
     name: str
@@ -97,6 +99,12 @@ class Hand(Protocol):
 
     @property
     def link_groups(self) -> dict[str, str]: ...
+
+    @property
+    def link_parents(self) -> dict[str, str | None]:
+        """Body (MANO: joint) -> its parent in the kinematic tree (None at the root); every body, not
+        only the links with geometry."""
+        ...
 
     @property
     def mjcf(self) -> str | None: ...

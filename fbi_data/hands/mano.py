@@ -417,6 +417,10 @@ class ManoHand:
         return list(JOINT_NAMES)
 
     @property
+    def link_parents(self) -> dict[str, str | None]:
+        return {n: (JOINT_NAMES[p] if p >= 0 else None) for n, p in zip(JOINT_NAMES, self.mano.parents)}
+
+    @property
     def link_groups(self) -> dict[str, str]:
         """``palm`` for the wrist; index1..3 -> ``index`` and so on."""
         fingers = [[n for n in JOINT_NAMES[1:] if n.rstrip("0123456789") == f] for f in dict.fromkeys(n.rstrip("0123456789") for n in JOINT_NAMES[1:])]
@@ -441,8 +445,10 @@ class ManoHand:
         return self.mano.f
 
     def vertices(self, pose, betas=None) -> torch.Tensor:
-        """Posed vertices (T, V, 3) m for pose (T, 16, 3) axis-angle (numpy or torch)."""
+        """Posed vertices (T, V, 3) m for pose (T, 16, 3) or (T, 48) axis-angle in ``joint_names``
+        order (numpy or torch)."""
         pose = torch.as_tensor(np.asarray(pose) if not torch.is_tensor(pose) else pose, dtype=torch.float64)
+        pose = pose.reshape(len(pose), 16, 3)
         betas = torch.as_tensor(self.betas if betas is None else betas, dtype=torch.float64)
         return mano_forward(self.mano, pose, betas)[0]
 

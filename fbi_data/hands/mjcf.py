@@ -97,6 +97,12 @@ class MjcfHand:
         return [n for n in self.link_names if m.body_jntnum[m.body(n).id] > 0]
 
     @cached_property
+    def link_parents(self) -> dict[str, str | None]:
+        m = self.model
+        return {m.body(i).name: (m.body(int(m.body_parentid[i])).name if m.body_parentid[i] > 0 else None)
+                for i in range(1, m.nbody)}
+
+    @cached_property
     def link_groups(self) -> dict[str, str]:
         """``palm`` for the palm and the links above it; each chain below the palm a finger."""
         from fbi_data.hands.geometry import palm_link
