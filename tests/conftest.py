@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import socket
+from pathlib import Path
+
 import pytest
 
 from fbi_data.sim.rollout import RolloutConfig, rollout
@@ -113,3 +116,47 @@ def small_store(tmp_path_factory):
     assert cli_main(["replay", "--traj", str(traj), "--out", str(out), "--camera", camera, "--points", "256",
                      "--quiet"]) == 0
     return out
+
+
+# --- browser tests: headless Debian Chromium driven by Playwright (software WebGL)
+
+CHROMIUM = Path("/usr/bin/chromium")
+
+
+@pytest.fixture
+def free_port():
+    """A function returning a free TCP port on 127.0.0.1 for a test server."""
+    def pick() -> int:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            return s.getsockname()[1]
+    return pick
+
+
+@pytest.fixture(scope="session")
+def artifacts() -> Path:
+    """tests/artifacts/: screenshots kept after the run (git-ignored)."""
+    path = Path(__file__).resolve().parent / "artifacts"
+    path.mkdir(exist_ok=True)
+    return path
+
+
+@pytest.fixture
+def chromium_page():
+    """A 1100 x 700 page of headless Chromium (skipped where Debian's chromium is not installed)."""
+    if not CHROMIUM.exists():
+        pytest.skip("Debian chromium not installed (apt-get install -y chromium)")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(
+            executable_path=str(CHROMIUM),
+            args=["--headless", "--no-sandbox", "--disable-gpu", "--use-gl=swiftshader", "--enable-unsafe-swiftshader",
+                  "--disable-background-networking"],
+        )
+        try:
+            page = browser.new_page(viewport={"width": 1100, "height": 700})
+            page.set_default_timeout(90_000)  # software WebGL on a busy 2-core machine is slow
+            yield page
+        finally:
+            browser.close()

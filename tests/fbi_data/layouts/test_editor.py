@@ -2,9 +2,7 @@
 
 import json
 import shutil
-import socket
 import time
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -14,21 +12,12 @@ from fbi_data.layouts.editor import LayoutEditor
 from fbi_data.layouts.format import load_layout
 from fbi_data.layouts.posing import keypoints_world
 
-ARTIFACTS = Path(__file__).resolve().parents[2] / "artifacts"
-CHROMIUM = Path("/usr/bin/chromium")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 @pytest.fixture
-def editor(tmp_path, sensor_148, shadow):
+def editor(tmp_path, sensor_148, shadow, free_port):
     path = tmp_path / "edit.json"
     shutil.copy(sensor_148.path, path)
-    ed = LayoutEditor(load_layout(path), port=_free_port(), hand=shadow)
+    ed = LayoutEditor(load_layout(path), port=free_port(), hand=shadow)
     yield ed
     ed.stop()
 
@@ -78,41 +67,28 @@ def test_bad_grid_is_refused_with_a_message(editor):
 
 
 @pytest.mark.browser
-@pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian chromium not installed (apt-get install -y chromium)")
-def test_browser_edit_saves_file(editor):
-    from playwright.sync_api import sync_playwright
-
+def test_browser_edit_saves_file(editor, chromium_page, artifacts):
+    page = chromium_page
     before = json.loads(editor.save_path.read_text())
-    ARTIFACTS.mkdir(exist_ok=True)
-    shot = ARTIFACTS / "layout_editor.png"
-    with sync_playwright() as p:
-        browser = p.chromium.launch(
-            executable_path=str(CHROMIUM),
-            args=["--headless", "--no-sandbox", "--disable-gpu", "--use-gl=swiftshader", "--enable-unsafe-swiftshader", "--disable-background-networking"],
-        )
-        try:
-            page = browser.new_page(viewport={"width": 1100, "height": 700})
-            page.set_default_timeout(90_000)
-            page.goto(f"http://127.0.0.1:{editor.port}")
-            page.get_by_role("button", name="Save").wait_for(timeout=90000)
-            rows = page.get_by_label("rows")
-            rows.fill("5")
-            rows.press("Enter", no_wait_after=True)
-            deadline = time.time() + 90  # software WebGL on a busy 2-core machine is slow
-            while editor.spec.grid("palm").rows != 5 and time.time() < deadline:
-                time.sleep(0.1)
-            assert editor.spec.grid("palm").rows == 5
-            # a real mouse click at the button (locator.click waits for a still page, which the
-            # software renderer makes slow)
-            box = page.get_by_role("button", name="Save").bounding_box()
-            page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
-            deadline = time.time() + 90  # software WebGL on a busy 2-core machine is slow
-            while json.loads(editor.save_path.read_text())["hash"] == before["hash"] and time.time() < deadline:
-                time.sleep(0.1)
-            page.wait_for_timeout(1500)  # let the software renderer draw the new points
-            page.screenshot(path=str(shot))
-        finally:
-            browser.close()
+    shot = artifacts / "layout_editor.png"
+    page.goto(f"http://127.0.0.1:{editor.port}")
+    page.get_by_role("button", name="Save").wait_for(timeout=90000)
+    rows = page.get_by_label("rows")
+    rows.fill("5")
+    rows.press("Enter", no_wait_after=True)
+    deadline = time.time() + 90  # software WebGL on a busy 2-core machine is slow
+    while editor.spec.grid("palm").rows != 5 and time.time() < deadline:
+        time.sleep(0.1)
+    assert editor.spec.grid("palm").rows == 5
+    # a real mouse click at the button (locator.click waits for a still page, which the
+    # software renderer makes slow)
+    box = page.get_by_role("button", name="Save").bounding_box()
+    page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    deadline = time.time() + 90
+    while json.loads(editor.save_path.read_text())["hash"] == before["hash"] and time.time() < deadline:
+        time.sleep(0.1)
+    page.wait_for_timeout(1500)  # let the software renderer draw the new points
+    page.screenshot(path=str(shot))
     print(f"editor screenshot: {shot}")
     after = load_layout(editor.save_path)
     assert after.num_keypoints == 148 - 54 + 30  # palm 9x6 -> 5x6
@@ -121,11 +97,11 @@ def test_browser_edit_saves_file(editor):
 
 
 @pytest.mark.parametrize("name, region", [("allegro_558", "ff_distal"), ("mano_468", "index3")])
-def test_editor_works_for_other_hands(tmp_path, name, region):
+def test_editor_works_for_other_hands(tmp_path, name, region, free_port):
     src = load_layout(name)
     path = tmp_path / f"{name}.json"
     shutil.copy(src.path, path)
-    ed = LayoutEditor(load_layout(path), port=_free_port())
+    ed = LayoutEditor(load_layout(path), port=free_port())
     try:
         assert ed.valid and ed.layout.hash == src.hash
         ed.g_curl.value = 0.6

@@ -2,7 +2,6 @@
 browser (mark ``browser``): the page draws the scene and moving the frame slider changes the picture."""
 
 import shutil
-import socket
 import time
 from pathlib import Path
 
@@ -12,19 +11,10 @@ import pytest
 from fbi_data.dataset import DatasetWriter, open_dataset
 from fbi_data.viewer.app import StoreViewer
 
-ARTIFACTS = Path(__file__).resolve().parents[2] / "artifacts"
-CHROMIUM = Path("/usr/bin/chromium")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 @pytest.fixture
-def viewer(small_store):
-    v = StoreViewer(small_store, port=_free_port())
+def viewer(small_store, free_port):
+    v = StoreViewer(small_store, port=free_port())
     yield v
     v.stop()
 
@@ -48,12 +38,12 @@ def test_frames_episodes_and_layers(viewer):
     assert viewer.frame >= 3
 
 
-def test_a_store_being_written_shows_its_committed_episodes(small_store, tmp_path):
+def test_a_store_being_written_shows_its_committed_episodes(small_store, tmp_path, free_port):
     store = tmp_path / "writing.zarr"
     shutil.copytree(small_store, store)
     ds = open_dataset(store)
     writer = DatasetWriter(store, {k: v for k, v in ds.attrs.items()}, resume=True)  # complete -> false
-    v = StoreViewer(store, port=_free_port())
+    v = StoreViewer(store, port=free_port())
     try:
         assert v.ds.num_episodes == 2 and "being written" in v.g_title.content
         writer.write_episode("extra", ds.episode(0))
@@ -66,13 +56,13 @@ def test_a_store_being_written_shows_its_committed_episodes(small_store, tmp_pat
     assert not open_dataset(store).complete  # the viewer wrote nothing
 
 
-def test_a_zarr_format_3_store_opens(small_store, tmp_path):
+def test_a_zarr_format_3_store_opens(small_store, tmp_path, free_port):
     src = open_dataset(small_store)
     store = tmp_path / "v3.zarr"
     with DatasetWriter(store, src.attrs, zarr_format=3) as w:
         for i, name in enumerate(src.episode_names):
             w.write_episode(name, src.episode(i))
-    v = StoreViewer(store, episode=1, port=_free_port())
+    v = StoreViewer(store, episode=1, port=free_port())
     try:
         assert v.ds.zarr_format == 3 and v.scene.episode == 1 and v.scene.link_world is not None
     finally:
@@ -88,43 +78,30 @@ def _changed_pixels(a: Path, b: Path) -> int:
 
 
 @pytest.mark.browser
-@pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian chromium not installed (apt-get install -y chromium)")
-def test_browser_draws_the_scene_and_the_slider_moves_it(viewer):
+def test_browser_draws_the_scene_and_the_slider_moves_it(viewer, chromium_page, artifacts):
     from PIL import Image
-    from playwright.sync_api import sync_playwright
 
-    ARTIFACTS.mkdir(exist_ok=True)
-    shots = [ARTIFACTS / "viewer_first_frame.png", ARTIFACTS / "viewer_last_frame.png"]
+    page = chromium_page
+    shots = [artifacts / "viewer_first_frame.png", artifacts / "viewer_last_frame.png"]
     last = viewer.scene.num_frames - 1
-    with sync_playwright() as p:
-        browser = p.chromium.launch(
-            executable_path=str(CHROMIUM),
-            args=["--headless", "--no-sandbox", "--disable-gpu", "--use-gl=swiftshader", "--enable-unsafe-swiftshader",
-                  "--disable-background-networking"],
-        )
-        try:
-            page = browser.new_page(viewport={"width": 1100, "height": 700})
-            page.set_default_timeout(90_000)
-            page.goto(f"http://127.0.0.1:{viewer.port}")
-            page.get_by_role("button", name="reload store").wait_for()
-            page.wait_for_timeout(2000)
-            notice = page.locator(".mantine-Notification-closeButton")  # "software WebGL rendering detected"
-            if notice.count():
-                notice.first.click()
-            page.wait_for_timeout(3000)  # software WebGL on a busy 2-core machine draws slowly
-            page.screenshot(path=str(shots[0]))
-            slider = page.get_by_role("slider")
-            assert slider.get_attribute("aria-valuemax") == str(last)
-            slider.focus()
-            slider.press("End")  # the keyboard moves the slider as a user's drag does
-            deadline = time.time() + 60
-            while viewer.frame != last and time.time() < deadline:
-                time.sleep(0.1)
-            assert viewer.frame == last
-            page.wait_for_timeout(4000)
-            page.screenshot(path=str(shots[1]))
-        finally:
-            browser.close()
+    page.goto(f"http://127.0.0.1:{viewer.port}")
+    page.get_by_role("button", name="reload store").wait_for()
+    page.wait_for_timeout(2000)
+    notice = page.locator(".mantine-Notification-closeButton")  # "software WebGL rendering detected"
+    if notice.count():
+        notice.first.click()
+    page.wait_for_timeout(3000)  # software WebGL on a busy 2-core machine draws slowly
+    page.screenshot(path=str(shots[0]))
+    slider = page.get_by_role("slider")
+    assert slider.get_attribute("aria-valuemax") == str(last)
+    slider.focus()
+    slider.press("End")  # the keyboard moves the slider as a user's drag does
+    deadline = time.time() + 60
+    while viewer.frame != last and time.time() < deadline:
+        time.sleep(0.1)
+    assert viewer.frame == last
+    page.wait_for_timeout(4000)
+    page.screenshot(path=str(shots[1]))
     print(f"viewer screenshots: {shots[0]} {shots[1]}")
     scene = np.asarray(Image.open(shots[0]).convert("RGB"), dtype=int)[:, :700]  # left of the GUI panel
     orange = (scene[..., 0] > 180) & (scene[..., 1] > 90) & (scene[..., 1] < 190) & (scene[..., 2] < 110)
