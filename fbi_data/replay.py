@@ -16,12 +16,7 @@ and finished episodes are written to the store in groups (``fbi_data.dataset``).
 from __future__ import annotations
 
 import contextlib
-import multiprocessing as mp
-import pickle
-import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -47,6 +42,7 @@ from fbi_data.layouts.format import Layout, load_layout
 from fbi_data.layouts.sparse import SparseLayout, sparse_from_dense
 from fbi_data.objects import get_object
 from fbi_data.objects.registry import ObjectError
+from fbi_data.replay_executors import EXECUTORS, WorkerLost, import_ray, make_executor
 from fbi_data.sim.body_geometry import body_collision_meshes, body_visual_meshes
 from fbi_data.sim.scene import (
     OBJECT_BODY,
@@ -80,7 +76,10 @@ class ReplayConfig:
     layout / sensor_layout: layout names or files (None: the hand's defaults; ``sensor_layout=""`` disables it).
     cameras: depth cameras (default: one Azure-Kinect-like camera looking at the palm).
     device: Warp/torch device for FK, contact and ray casts (``cpu`` or ``cuda``).
-    workers: episodes replayed in parallel processes (the store is the same as with one).
+    workers: episodes replayed in parallel processes of this host (the store is the same as with one).
+    executor: where episodes run: ``process`` (this host: this process, or ``workers`` processes) or
+        ``ray`` (Ray tasks on the cluster at ``ray_address``; None: a new local Ray, or the one this
+        process joined). The driver writes the store either way: the same store, the same ``resume``.
     contact_geometry: the object surface contact is measured against. ``"collision"`` (default): its
         convex collision parts, the surface MuJoCo simulated (envpool's shipped parts enclose their
         visual meshes by a median 0.4 to 3 mm, so on the visual mesh the hand would hover out of
@@ -101,6 +100,8 @@ class ReplayConfig:
     sensor: SensorModelConfig = field(default_factory=SensorModelConfig)
     device: str = "cpu"
     workers: int = 1
+    executor: str = "process"
+    ray_address: str | None = None
     resume: bool = False
     overwrite: bool = False
     zarr_format: int = 2
@@ -117,6 +118,13 @@ class ReplayConfig:
             raise ValueError(f"ReplayConfig.contact_geometry must be 'collision' or 'visual', got {self.contact_geometry!r}")
         if self.workers < 1:
             raise ValueError(f"ReplayConfig.workers must be >= 1, got {self.workers}")
+        if self.executor not in EXECUTORS:
+            raise ValueError(f"ReplayConfig.executor must be one of {list(EXECUTORS)}, got {self.executor!r}")
+        if self.executor == "ray" and self.workers != 1:
+            raise ValueError("ReplayConfig.workers is for the process executor: Ray runs as many episodes at once "
+                             "as the cluster has CPUs (GPUs with device cuda)")
+        if self.ray_address is not None and self.executor != "ray":
+            raise ValueError("ReplayConfig.ray_address needs executor 'ray'")
         if self.write_frames < 1:
             raise ValueError(f"ReplayConfig.write_frames must be >= 1, got {self.write_frames}")
         if self.zarr_format not in (2, 3):
@@ -476,28 +484,15 @@ def _actions(ep: Episode) -> np.ndarray:
     return np.concatenate([ep.hand_qpos[1:], ep.hand_qpos[-1:]], axis=0)
 
 
-# --- workers -----------------------------------------------------------------------
-
-_WORKER: EpisodeReplayer | None = None
+# --- the task each worker runs (fbi_data.replay_executors) ---------------------------
 
 
-def _worker_init(plan_file: str) -> None:
-    global _WORKER
-    import warp as wp
-
-    with open(plan_file, "rb") as f:
-        p: ReplayPlan = pickle.load(f)
-
-    torch.set_num_threads(1)  # one process per core
-    wp.config.log_level = wp.LOG_WARNING  # one line per kernel module and worker is noise under a progress bar
-    _WORKER = EpisodeReplayer(p)
-
-
-def _worker_replay(item: tuple[int, str]) -> tuple[int, str, dict]:
+def replay_item(replayer: EpisodeReplayer, item: tuple[int, str]) -> tuple[int, str, dict]:
+    """Replay the episode ``item = (index, name)`` of the plan's file: (index, name, arrays)."""
     index, name = item
-    with TrajectoryReader(_WORKER.p.cfg.traj) as r:
+    with TrajectoryReader(replayer.p.cfg.traj) as r:
         ep = r.load_episode(name)
-    return index, name, _WORKER.replay(ep, index)
+    return index, name, replayer.replay(ep, index)
 
 
 @dataclass
@@ -539,6 +534,11 @@ def replay(cfg: ReplayConfig) -> ReplaySummary:
 
     t0 = time.perf_counter()
     p = plan(cfg)
+    if cfg.executor == "ray":  # before the store is made
+        try:
+            import_ray()
+        except ModuleNotFoundError as exc:
+            raise ReplayError(str(exc)) from None
     try:
         writer = DatasetWriter(cfg.out, p.attrs(), resume=cfg.resume, overwrite=cfg.overwrite, zarr_format=cfg.zarr_format)
     except DatasetError as exc:
@@ -578,41 +578,17 @@ def replay(cfg: ReplayConfig) -> ReplaySummary:
         bar.set_postfix(frames=frames, fps=f"{frames / (time.perf_counter() - t0):.1f}")
 
     try:
-        if cfg.workers == 1 or len(todo) <= 1:
-            rep = EpisodeReplayer(p)
-            threads = torch.get_num_threads()
-            # as in the workers: torch's ops here are small, and intra-op threads only contend
-            torch.set_num_threads(1)
-            try:
-                with TrajectoryReader(cfg.traj) as r:
-                    for index, name in todo:
-                        consume(name, rep.replay(r.load_episode(name), index))
-            finally:
-                torch.set_num_threads(threads)
-        else:
-            ctx = mp.get_context("spawn")  # Warp and torch are not fork-safe
-            with tempfile.TemporaryDirectory(prefix="fbi-replay-") as tmp:
-                # the plan (meshes, layouts: ~10 MB pickled) goes by file: passed inline, each worker's
-                # start would block this process until that worker had imported torch and Warp, so the
-                # workers would start one after another
-                plan_file = Path(tmp) / "plan.pickle"
-                plan_file.write_bytes(pickle.dumps(p, protocol=pickle.HIGHEST_PROTOCOL))
-                # an executor, not a Pool: a worker that dies (killed, out of memory) breaks it and raises
-                # here, where a Pool would wait for its lost episode forever
-                pool = ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_worker_init, initargs=(str(plan_file),))
-                try:
-                    for _, name, arrays in pool.map(_worker_replay, todo):
-                        consume(name, arrays)
-                except BrokenProcessPool:
-                    # the surviving workers would keep the executor (and this process) waiting on them
-                    for child in mp.active_children():
-                        child.terminate()
-                    raise ReplayError(
-                        f"{cfg.out}: a replay worker process died (killed or out of memory) after {frames} frames; "
-                        "the complete episodes are kept: rerun with --resume (or fewer --workers)") from None
-                finally:
-                    # also on any other error (a bad episode, Ctrl-C): no queued episode starts
-                    pool.shutdown(cancel_futures=True)
+        executor = make_executor(cfg.executor, EpisodeReplayer, replay_item, p, workers=cfg.workers, items=len(todo),
+                                 ray_address=cfg.ray_address, device=cfg.device)
+        try:
+            for _, name, arrays in executor.map(todo):
+                consume(name, arrays)
+        except WorkerLost as exc:
+            raise ReplayError(
+                f"{cfg.out}: {exc} after {frames} frames; the complete episodes are kept: rerun with --resume"
+                + (" (or fewer --workers)" if cfg.executor == "process" else "")) from None
+        finally:
+            executor.close()
         flush()
         writer.finalize()
     except BaseException:
@@ -627,7 +603,7 @@ def replay(cfg: ReplayConfig) -> ReplaySummary:
     import resource
 
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    if cfg.workers > 1:
+    if cfg.workers > 1:  # the pool's workers (Ray's run outside this process tree)
         peak += resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
     return ReplaySummary(
         out=cfg.out,

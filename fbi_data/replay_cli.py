@@ -46,7 +46,13 @@ def register(sub) -> None:
     p.add_argument("--camera", action="append", help="camera as JSON (CameraConfig fields) or a JSON file; repeat for several")
     p.add_argument("--points", type=int, default=1024, help="points per cloud after farthest-point sampling (default 1024)")
     p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
-    p.add_argument("--workers", type=int, default=1, help="episodes replayed in parallel processes (default 1)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="episodes replayed in parallel processes of this host (default 1; --executor process)")
+    p.add_argument("--executor", choices=("process", "ray"), default="process",
+                   help="where episodes run: 'process' (this host, --workers processes; default) or 'ray' (Ray "
+                        "tasks, one CPU each, one GPU each with --device cuda; needs pip install 'fbi-toolkit[ray]')")
+    p.add_argument("--ray-address", metavar="ADDRESS",
+                   help="Ray cluster to join (host:port of its head, or 'auto'; default: start a local Ray)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--resume", action="store_true", help="continue an interrupted replay into the same store")
     mode.add_argument("--overwrite", action="store_true", help="delete an existing store and start again")
@@ -99,6 +105,8 @@ def run_replay(args) -> int:
             vision=VisionConfig(num_points=args.points),
             device=args.device,
             workers=args.workers,
+            executor=args.executor,
+            ray_address=args.ray_address,
             resume=args.resume,
             overwrite=args.overwrite,
             zarr_format=args.zarr_format,

@@ -38,3 +38,17 @@ def cuda_cubin(tmp_path_factory):
         assert len(paths) == 1, paths
         return paths[0]
     return compile_module
+
+
+@pytest.fixture(scope="session")
+def local_ray():
+    """A real local Ray of 2 CPUs, joined by this process once for the whole session (starting one takes
+    seconds). Yields the cluster's address, for drivers run in subprocesses (``--ray-address``)."""
+    import logging
+
+    ray = pytest.importorskip("ray", reason="Ray is the optional extra [ray] (part of [test])")
+    ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False)
+    try:
+        yield ray.get_runtime_context().gcs_address
+    finally:
+        ray.shutdown()
