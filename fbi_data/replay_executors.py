@@ -139,7 +139,7 @@ def import_ray():
     try:
         import ray
     except ModuleNotFoundError:
-        raise ModuleNotFoundError("the Ray executor needs Ray: pip install 'fbi-toolkit[ray]' (or pip install 'ray>=2.9')",
+        raise ModuleNotFoundError("the Ray executor needs Ray: pip install 'fbi-toolkit[ray]' (or 'ray>=2.9')",
                                   name="ray") from None
     return ray
 
@@ -204,7 +204,8 @@ class RayEpisodeExecutor:
             except ray.exceptions.RayTaskError as exc:  # the task's own exception (a bad episode)
                 raise (exc.cause if isinstance(exc.cause, BaseException) else exc) from None
             except ray.exceptions.RayError as exc:  # its worker or node died, retries spent
-                raise WorkerLost(f"a Ray task's worker died {RAY_TASK_RETRIES + 1} times ({type(exc).__name__})") from None
+                died = f"a Ray task's worker died {RAY_TASK_RETRIES + 1} times ({type(exc).__name__})"
+                raise WorkerLost(died) from None
             self.pending.popleft()
             item = next(todo, None)
             if item is not None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -96,7 +97,8 @@ def main(argv: list[str] | None = None) -> int:
                 cfg = make_config(args.config, overrides, model=args.model, seed=args.seed)
             run = fit(args.data, args.out, cfg, resume=args.resume, device=args.device,
                       progress=not args.no_progress)
-            print(f"run written to {run}")
+            if int(os.environ.get("RANK", "0")) == 0:  # under torchrun: once, by the rank that wrote it
+                print(f"run written to {run}")
         elif args.command == "eval":
             from .evaluate import evaluate
 

@@ -21,6 +21,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 
 from .config import GenerativeConfig
@@ -58,21 +59,24 @@ def _bcast(v: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
 
 @torch.no_grad()
 def make_targets(model: Any, nb: dict[str, torch.Tensor], cfg: GenerativeConfig,
-                 generator: torch.Generator) -> Targets:
+                 generator: torch.Generator, rows: np.ndarray | None = None, batch_size: int | None = None) -> Targets:
     """Build the targets of ``cfg.objective`` for a normalised batch (pure given the generator).
 
     ``model`` is the network the self-consistency targets come from (the EMA copy by
-    default); for DDIM it is not called.
+    default); for DDIM it is not called. ``rows`` (sorted): ``nb`` holds these rows of a batch of
+    ``batch_size`` (a data-parallel rank, ``fbi_learn.distributed``); the random draws are the whole
+    batch's, so the targets are those rows of the whole batch's targets.
     """
     x1 = model.target(nb)
     dev = x1.device
-    b = x1.shape[0]
-    x0 = torch.randn(x1.shape, generator=generator, device=dev)
+    b = x1.shape[0] if rows is None else int(batch_size)
+    sel = slice(None) if rows is None else torch.as_tensor(rows, device=dev)
+    x0 = torch.randn((b, *x1.shape[1:]), generator=generator, device=dev)[sel]
     if cfg.objective == "ddim":
-        k = torch.randint(0, cfg.ddim_train_steps, (b,), generator=generator, device=dev)
+        k = torch.randint(0, cfg.ddim_train_steps, (b,), generator=generator, device=dev)[sel]
         ab = _bcast(alphas_cumprod(cfg.ddim_train_steps, dev)[k], x1)
         x_t = ab.sqrt() * x1 + (1 - ab).sqrt() * x0
-        return Targets(x_t, k.float() / cfg.ddim_train_steps, torch.zeros(b, device=dev), x0, 0, x0, x1)
+        return Targets(x_t, k.float() / cfg.ddim_train_steps, torch.zeros(len(k), device=dev), x0, 0, x0, x1)
 
     n_sc = b // cfg.bootstrap_every
     n_min = 2 ** cfg.log2_sections
@@ -86,6 +90,9 @@ def make_targets(model: Any, nb: dict[str, torch.Tensor], cfg: GenerativeConfig,
         t_sc = torch.floor(torch.rand(n_sc, generator=generator, device=dev) * sections) / sections
         t = torch.cat([t_sc, t_fm[n_sc:]])
         d = torch.cat([1.0 / sections, d[n_sc:]])
+    t, d = t[sel], d[sel]
+    if rows is not None:  # this part's self-consistency rows: its first ones (rows are sorted)
+        n_sc = int(np.sum(np.asarray(rows) < n_sc))
     tb = _bcast(t, x1)
     x_t = (1 - (1 - _FM_EPS) * tb) * x0 + tb * x1
     v_target = x1 - (1 - _FM_EPS) * x0

@@ -10,6 +10,8 @@ Run directory layout::
     calibration.json  Flow2Tactile (``flow2tactile.calibrate``): contact thresholds chosen on the training episodes
     log.csv           step, split, name, value
     tb/               TensorBoard events
+
+Under torchrun the run is data-parallel (``fbi_learn.distributed``); rank 0 alone writes the directory.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from . import distributed
 from .config import RunConfig
 from .dataset import WindowDataset, fit_normalizer, open_store, required_keys, split_episodes
 from .flow2tactile import Flow2Tactile, calibrate_thresholds, flow2tactile_dims
@@ -128,10 +131,20 @@ def fit(data: str | Path, out: str | Path, cfg: RunConfig, resume: bool = False,
     """Train ``cfg.model`` on the store ``data``; write (or continue, with ``resume``) the run ``out``.
 
     Deterministic for ``cfg.seed`` on a given device: batches and noise are functions of
-    (seed, step), so a resumed run continues exactly where it stopped.
+    (seed, step), so a resumed run continues exactly where it stopped. Under torchrun each process
+    trains on its rows of every batch (``fbi_learn.distributed``), and the run is the same.
     """
     run = Path(out)
-    dev = resolve_device(device)
+    ctx = distributed.setup(resolve_device(device))
+    try:
+        return _fit(data, run, cfg, resume, ctx, progress)
+    finally:
+        ctx.close()
+
+
+def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distributed.DistContext,
+         progress: bool) -> Path:
+    dev = ctx.device
     if resume:
         if not (run / "checkpoint.pt").exists():
             raise ValueError(f"--resume: {run} holds no checkpoint.pt")
@@ -158,9 +171,16 @@ def fit(data: str | Path, out: str | Path, cfg: RunConfig, resume: bool = False,
             "layout_name": store.attrs.get("layout_name"), "link_names": store.attrs.get("link_names")}
     torch.manual_seed(cfg.seed)
     model = build_model(cfg, dims, norm).to(dev)
-    save_run_files(run, cfg, norm, meta)
-    ema = copy.deepcopy(model).requires_grad_(False)
     tc = cfg.train
+    rows = ctx.rows(tc.batch_size)
+    if ctx.is_main:
+        save_run_files(run, cfg, norm, meta)
+        if not distributed.exactly_one_process(cfg, ctx.world_size):
+            tqdm.write(f"fit: the loss shares of train.batch_size {tc.batch_size} do not split evenly over "
+                       f"{ctx.world_size} processes: a correct data-parallel run, but not the one-process run")
+    ctx.barrier()  # the other ranks start once the run directory is there
+    ema = copy.deepcopy(model).requires_grad_(False)
+    loss_fn = ctx.loss_fn(model)
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(tc.warmup_steps, 1)))
     start = 0
@@ -171,16 +191,18 @@ def fit(data: str | Path, out: str | Path, cfg: RunConfig, resume: bool = False,
         opt.load_state_dict(ck["optim"])
         sched.load_state_dict(ck["sched"])
         start = int(ck["step"])
-    logger = _Logger(run, resume)
+    logger = _Logger(run, resume) if ctx.is_main else None
     val_idx = np.linspace(0, len(val_ds) - 1, min(len(val_ds), tc.val_batches * tc.batch_size)).astype(np.int64)
-    bar = tqdm(range(start, tc.steps), initial=start, total=tc.steps, disable=not progress, desc=f"fit {cfg.model}")
+    bar = tqdm(range(start, tc.steps), initial=start, total=tc.steps, disable=not (progress and ctx.is_main),
+               desc=f"fit {cfg.model}")
     try:
         for step in bar:
-            batch = train_ds.batch(batch_indices(len(train_ds), tc.batch_size, cfg.seed, step))
+            idx = batch_indices(len(train_ds), tc.batch_size, cfg.seed, step)
+            batch = train_ds.batch(idx if rows is None else idx[rows])
             nb = model.preprocess(batch, dev)
             gen = _generator(dev, cfg.seed * _SEED_STRIDE + step + (1 << 40))
-            targets = make_targets(ema if cfg.gen.targets_from_ema else model, nb, cfg.gen, gen)
-            losses = model.compute_loss(nb, targets)
+            targets = make_targets(ema if cfg.gen.targets_from_ema else model, nb, cfg.gen, gen, rows, tc.batch_size)
+            losses = loss_fn(nb, targets)
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
             if tc.grad_clip > 0:
@@ -190,22 +212,27 @@ def fit(data: str | Path, out: str | Path, cfg: RunConfig, resume: bool = False,
             _ema_update(ema, model, min(tc.ema_decay, (1 + step) / (10 + step)))
             done = step + 1
             if done % tc.log_every == 0 or done == tc.steps:
-                vals = {k: float(v.detach()) for k, v in losses.items()}
+                vals = ctx.mean({k: float(v.detach()) for k, v in losses.items()})
                 vals["lr"] = sched.get_last_lr()[0]
-                logger.log(done, "train", vals)
+                if ctx.is_main:
+                    logger.log(done, "train", vals)
                 bar.set_postfix(loss=f"{vals['loss']:.4f}")
+            if not ctx.is_main:  # validation, checkpoints and calibration: rank 0's EMA is every rank's
+                continue
             if done % tc.val_every == 0 or done == tc.steps:
                 logger.log(done, "val", validate(ema, val_ds, val_idx, cfg, dev, tc.batch_size))
             if done % tc.ckpt_every == 0 or done == tc.steps:
                 _save(run, model, ema, opt, sched, done)
-        if cfg.model == "flow2tactile" and cfg.flow2tactile.calibrate:
+        if cfg.model == "flow2tactile" and cfg.flow2tactile.calibrate and ctx.is_main:
             cal = calibrate_thresholds(ema.eval(), train_ds, tc.batch_size, _generator(dev, cfg.seed))
             cal["episodes"] = train_eps.tolist()
             (run / "calibration.json").write_text(json.dumps(cal, indent=1) + "\n")
             logger.log(tc.steps, "calibration", {f"{name}_{src}": v for name in ("threshold", "f1")
                                                  for src, v in cal[name].items()})
     finally:
-        logger.close()
+        if logger is not None:
+            logger.close()
+    ctx.barrier()  # the run is complete when every rank returns
     return run
 
 
