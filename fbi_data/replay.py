@@ -42,7 +42,7 @@ from fbi_data.layouts.format import Layout, load_layout
 from fbi_data.layouts.sparse import SparseLayout, sparse_from_dense
 from fbi_data.objects import get_object
 from fbi_data.objects.registry import ObjectError
-from fbi_data.replay_executors import EXECUTORS, WorkerLost, import_ray, make_executor
+from fbi_data.replay_executors import EXECUTORS, ExecutorUnavailable, WorkerLost, import_ray, make_executor
 from fbi_data.sim.body_geometry import body_collision_meshes, body_visual_meshes
 from fbi_data.sim.scene import (
     OBJECT_BODY,
@@ -578,8 +578,11 @@ def replay(cfg: ReplayConfig) -> ReplaySummary:
         bar.set_postfix(frames=frames, fps=f"{frames / (time.perf_counter() - t0):.1f}")
 
     try:
-        executor = make_executor(cfg.executor, EpisodeReplayer, replay_item, p, workers=cfg.workers, items=len(todo),
-                                 ray_address=cfg.ray_address, device=cfg.device)
+        try:
+            executor = make_executor(cfg.executor, EpisodeReplayer, replay_item, p, workers=cfg.workers,
+                                     items=len(todo), ray_address=cfg.ray_address, device=cfg.device)
+        except ExecutorUnavailable as exc:  # Ray not reached, or without the resources a task asks for
+            raise ReplayError(f"{cfg.out}: {exc}") from None
         try:
             for _, name, arrays in executor.map(todo):
                 consume(name, arrays)

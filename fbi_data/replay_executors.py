@@ -41,6 +41,10 @@ class WorkerLost(RuntimeError):
     """A worker process died (killed, out of memory) and its item was not recovered."""
 
 
+class ExecutorUnavailable(RuntimeError):
+    """The executor cannot run: its cluster cannot be joined, or it lacks the resources a task asks for."""
+
+
 class EpisodeExecutor(Protocol):
     """Runs ``task(state, item)`` over items; see the module docstring."""
 
@@ -175,13 +179,16 @@ class RayEpisodeExecutor:
         if self.owns_ray:
             import logging
 
-            ray.init(address=address, logging_level=logging.WARNING, include_dashboard=False)
+            try:
+                ray.init(address=address, logging_level=logging.WARNING, include_dashboard=False)
+            except Exception as exc:  # Ray raises several types for an address it cannot join
+                raise ExecutorUnavailable(f"cannot join the Ray cluster at {address}: {exc}") from None
         self.gpu = device.startswith("cuda")
         resource = "GPU" if self.gpu else "CPU"
         slots = int(ray.cluster_resources().get(resource, 0))
         if slots < 1:
             self.close()
-            raise RuntimeError(f"the Ray cluster at {address or 'this process'} has no {resource} for replay's tasks "
+            raise ExecutorUnavailable(f"the Ray cluster at {address or 'this process'} has no {resource} for replay's tasks "
                                f"(its resources: {ray.cluster_resources()})")
         self.window = RAY_TASKS_PER_SLOT * slots
         options = {"num_gpus": 1, "num_cpus": 1} if self.gpu else {"num_cpus": 1}

@@ -112,7 +112,10 @@ def test_a_killed_driver_leaves_a_store_that_resume_completes(local_ray, traj, o
     _assert_same_store(out, one_worker_store)
 
 
-def test_ray_missing_or_misused_is_one_clear_line(traj, tmp_path, capsys, monkeypatch):
+def test_ray_missing_or_misused_is_one_clear_line(local_ray, traj, tmp_path, capsys, monkeypatch):
+    assert cli_main(_args(traj, tmp_path / "g.zarr", "--executor", "ray", "--device", "cuda")) == 1
+    err = capsys.readouterr().err
+    assert "has no GPU" in err and len(err.strip().splitlines()) == 1  # the local Ray has 2 CPUs, no GPU
     assert cli_main(_args(traj, tmp_path / "w.zarr", "--executor", "ray", "--workers", "2")) == 1
     assert "workers is for the process executor" in capsys.readouterr().err
     assert cli_main(_args(traj, tmp_path / "a.zarr", "--ray-address", "127.0.0.1:6379")) == 1
