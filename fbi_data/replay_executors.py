@@ -175,6 +175,7 @@ class RayEpisodeExecutor:
     def __init__(self, init: Callable[[Any], Any], task: Callable[[Any, Any], Any], payload: Any,
                  address: str | None = None, device: str = "cpu"):
         ray = self.ray = import_ray()
+        self.pending: collections.deque = collections.deque()  # ObjectRefs of the tasks in flight, oldest first
         self.owns_ray = not ray.is_initialized()
         if self.owns_ray:
             import logging
@@ -188,15 +189,15 @@ class RayEpisodeExecutor:
         slots = int(ray.cluster_resources().get(resource, 0))
         if slots < 1:
             self.close()
-            raise ExecutorUnavailable(f"the Ray cluster at {address or 'this process'} has no {resource} for replay's tasks "
-                               f"(its resources: {ray.cluster_resources()})")
+            where = address or "this process"
+            raise ExecutorUnavailable(f"the Ray cluster at {where} has no {resource} for replay's tasks "
+                                      f"(its resources: {ray.cluster_resources()})")
         self.window = RAY_TASKS_PER_SLOT * slots
         options = {"num_gpus": 1, "num_cpus": 1} if self.gpu else {"num_cpus": 1}
         self.remote = ray.remote(max_retries=RAY_TASK_RETRIES, **options)(_ray_call)
         self.key = uuid.uuid4().hex
         self.payload_box = [ray.put(pickle.dumps(payload, protocol=pickle.HIGHEST_PROTOCOL))]
         self.init, self.task = init, task
-        self.pending: collections.deque = collections.deque()
 
     def map(self, items: Sequence[Any]) -> Iterator[Any]:
         ray = self.ray
@@ -223,7 +224,6 @@ class RayEpisodeExecutor:
         for ref in self.pending:  # queued episodes do not start; a running one is stopped
             self.ray.cancel(ref, force=True)
         self.pending.clear()
-        self.payload_box = []
         if self.owns_ray:
             self.ray.shutdown()
 
