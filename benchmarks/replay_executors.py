@@ -114,16 +114,16 @@ def main() -> None:
         ray.shutdown()
     mb = sum(a.nbytes for a in arrays.values()) / 1e6
     writes = writer_ceiling(tmp / "out.zarr", tmp / "rewrite.zarr")
-    rows = [(name, frames / min(sec), min(sec)) for name, sec in runs.items()]
+    rows = [(name, frames / min(sec), sec) for name, sec in runs.items()]
     ref = rows[0][1]
     print(f"\nreplay executors, Shadow 456 keypoints + 148 taxels, 1024 points, {args.episodes} x {args.steps}-frame "
           f"cube episodes ({frames} frames)")
     print(f"machine: {machine()}\n")
     print(f"best of {args.repeats} runs per row; 1-minute load average {load:.1f} before, "
           f"{os.getloadavg()[0]:.1f} after (other processes share the cores)\n")
-    print(f"{'executor':<44} {'frames/s':>9} {'seconds':>8} {'vs pool':>8}")
+    print(f"{'executor':<44} {'frames/s':>9} {'vs pool':>8}  seconds of each run")
     for name, fps, sec in rows:
-        print(f"{name:<44} {fps:>9.1f} {sec:>8.1f} {fps / ref:>7.2f}x")
+        print(f"{name:<44} {fps:>9.1f} {fps / ref:>7.2f}x  {' '.join(f'{s:.1f}' for s in sec)}")
     print(f"\nRay task returning one {args.steps}-frame episode's arrays ({mb:.1f} MB), no replay: "
           f"{1e3 * per_task:.1f} ms per task ({n} in parallel)")
     print(f"the driver's store writes alone (Blosc zstd, groups of 1000 frames): {writes:.0f} frames/s")

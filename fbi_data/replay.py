@@ -21,7 +21,6 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-import torch
 import trimesh
 
 from fbi_data.contact import ContactConfig, ContactMeshes, box_mesh, compute
