@@ -208,6 +208,11 @@ class Flow2TactileConfig:
     calibrate: bool = True
     """At the end of ``fit``, choose each prediction's threshold to maximise contact F1 on the training
     episodes (written to calibration.json; eval and vision-only use it). False: ``threshold`` everywhere."""
+    cache_neighbours: bool = True
+    """Find the nearest-neighbour indices that depend on a window's data alone (the flow embedding's
+    points, each point's nearest keypoints, the PC->Tactile search and the search on the GT flow) once
+    per window, in the first training or validation batch that holds it, and keep them: the same
+    indices, found once. About 80 kB per window at Shadow sizes; False searches at every step."""
     calibration_windows: int = 1000
     """At most this many training windows (evenly spaced) choose the thresholds: inference over all of
     them would cost as much as a long validation."""

@@ -25,6 +25,7 @@ t-1 and the executed actions are ``action[1 : 1 + n_action_steps]``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -144,6 +145,31 @@ class WindowDataset(torch.utils.data.Dataset):
         self.ends = np.concatenate(ends) if ends else np.zeros(0, np.int64)
         if len(self.frames) == 0:
             raise ValueError(f"dataset {store.path}: the selected episodes hold no two-frame window")
+        #: per-window integer arrays (len(self), ...) that ``cache_with``'s function computes, by key
+        self.cached: dict[str, np.ndarray] = {}
+        self._cache_fn: Callable[[dict[str, torch.Tensor]], dict[str, np.ndarray]] | None = None
+        self._is_cached = np.zeros(len(self.frames), bool)
+
+    def cache_with(self, fn: Callable[[dict[str, torch.Tensor]], dict[str, np.ndarray]]) -> None:
+        """Keep what ``fn(raw batch) -> {key: (B, ...) integer array}`` computes from the windows' data
+        alone (e.g. nearest-neighbour indices): computed for a window in the first batch that holds it,
+        then served by ``batch`` under its key as an int64 tensor, so a run never computes it twice and
+        never before it needs it."""
+        self._cache_fn = fn
+        self.cached.clear()
+        self._is_cached[:] = False
+
+    def _fill_cache(self, idx: np.ndarray, raw: dict[str, torch.Tensor]) -> None:
+        windows, first = np.unique(idx, return_index=True)
+        todo = ~self._is_cached[windows]
+        if not todo.any():
+            return
+        rows = torch.from_numpy(first[todo])
+        for key, arr in self._cache_fn({k: v[rows] for k, v in raw.items()}).items():
+            if key not in self.cached:
+                self.cached[key] = np.zeros((len(self), *arr.shape[1:]), arr.dtype)
+            self.cached[key][windows[todo]] = arr
+        self._is_cached[windows[todo]] = True
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -169,6 +195,10 @@ class WindowDataset(torch.utils.data.Dataset):
             else:
                 v = arr[t]
             out[wk] = torch.from_numpy(np.ascontiguousarray(v, np.float32))
+        if self._cache_fn is not None:
+            self._fill_cache(idx, out)
+            for key, arr in self.cached.items():
+                out[key] = torch.from_numpy(arr[idx].astype(np.int64))
         return out
 
 

@@ -37,12 +37,27 @@ from .rigid import rigid_fit, rigid_icp
 
 #: contact prediction sources: vision-only (predicted flow), search on GT flow (oracle), PC->Tactile
 SOURCES = ("flow", "gt_flow", "pc")
+#: window keys of the nearest-neighbour indices that depend on a window's data alone
+#: (``Flow2Tactile.neighbours``; cached once per window by :func:`cache_neighbours`):
+#: ``nn_flow`` (Np, flow_knn) of P(t) around each point of P(t-1); ``nn_keypoints`` (2, Np, 4) of
+#: K(t-1) / K(t) around each point of P(t-1) / P(t); ``nn_pc`` (K, search_knn) of P(t-1) u P(t) around
+#: each keypoint of K(t); ``nn_search_gt`` (K, search_knn) of P(t-1) + GT flow around each keypoint
+NEIGHBOUR_KEYS = ("nn_flow", "nn_keypoints", "nn_pc", "nn_search_gt")
 
 
 def chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Symmetric Chamfer distance (B,): mean squared nearest distance a->b plus b->a."""
-    d = torch.cdist(a, b).pow(2)
-    return d.amin(2).mean(1) + d.amin(1).mean(1)
+    """Symmetric Chamfer distance (B,) of ``a (B, N, 3)`` and ``b (B, M, 3)``: mean squared nearest
+    distance a->b plus b->a.
+
+    The nearest pairs are found without gradient and only their distances carry it: the gradient
+    of a minimum is that of its argmin, and the backward pass of the whole (B, N, M) distance
+    matrix (most of a CPU training step's backward) is spared.
+    """
+    with torch.no_grad():  # two distance matrices: an argmin along a matrix's rows is far faster than down its columns
+        a_to_b, b_to_a = torch.cdist(a, b).argmin(2), torch.cdist(b, a).argmin(2)  # (B, N), (B, M)
+    near_b = gather(b, a_to_b[..., None])[:, :, 0]
+    near_a = gather(a, b_to_a[..., None])[:, :, 0]
+    return (a - near_b).pow(2).sum(-1).mean(1) + (b - near_a).pow(2).sum(-1).mean(1)
 
 
 class FlowNet(nn.Module):
@@ -71,14 +86,19 @@ class FlowNet(nn.Module):
 
     def condition(self, p_m: torch.Tensor, point_scale: torch.Tensor, flow_scale: torch.Tensor,
                   kp_m: torch.Tensor | None = None,
-                  normalize_flow: Callable[[torch.Tensor], torch.Tensor] | None = None) -> tuple:
+                  normalize_flow: Callable[[torch.Tensor], torch.Tensor] | None = None,
+                  flow_idx: torch.Tensor | None = None, kin_idx: torch.Tensor | None = None) -> tuple:
         """Features of ``p_m (B, 2, Np, 3)`` m (P(t-1), P(t)) and, with ``flow_keypoints``, of
         ``kp_m (B, 2, K, 3)`` m (K(t-1), K(t)); ``normalize_flow`` maps a flow in m to model units.
+        ``flow_idx (B, Np, flow_knn)`` and ``kin_idx (B, Np, >= KIN_KNN)``, the neighbours of
+        :meth:`neighbours`, are computed here unless given (cached by the dataset).
 
         Returns per-point features (B, Np, C) and the global one (B, w).
         """
         p0, p1 = p_m[:, 0], p_m[:, 1]
-        off = gather(p1, knn(p0, p1, self.k)) - p0[:, :, None]  # (B, Np, k, 3) m
+        if flow_idx is None:
+            flow_idx = knn(p0, p1, self.k)
+        off = gather(p1, flow_idx) - p0[:, :, None]  # (B, Np, k, 3) m
         local_in = torch.cat([off * point_scale, (off * flow_scale).clamp(-4, 4),
                               off.norm(dim=-1, keepdim=True) * point_scale.mean()], dim=-1)
         per_point = [self.local(local_in).amax(2)]
@@ -93,7 +113,7 @@ class FlowNet(nn.Module):
             if kp_m is None or normalize_flow is None:
                 raise ValueError("flow2tactile.flow_keypoints needs the keypoints K(t-1), K(t) and the flow normaliser")
             kp0 = kp_m[:, 0]
-            idx = knn(p0, kp0, self.KIN_KNN)
+            idx = knn(p0, kp0, self.KIN_KNN) if kin_idx is None else kin_idx[..., :self.KIN_KNN]
             kp_off = gather(kp0, idx) - p0[:, :, None]  # (B, Np, KIN_KNN, 3) m
             kp_move = gather(kp_m[:, 1] - kp0, idx)  # (B, Np, KIN_KNN, 3) m
             dist = kp_off.norm(dim=-1, keepdim=True)
@@ -175,10 +195,13 @@ class ObjectSegment(nn.Module):
         self.local = mlp([3 + 4 * self.KP_KNN, width, width], last_act=True)
         self.head = mlp([2 * width, width, 1])
 
-    def forward(self, p_m: torch.Tensor, kp_m: torch.Tensor, point_scale: torch.Tensor) -> torch.Tensor:
-        """Cloud ``p_m (B, N, 3)`` m with its frame's keypoints ``kp_m (B, K, 3)`` m -> logits (B, N)."""
+    def forward(self, p_m: torch.Tensor, kp_m: torch.Tensor, point_scale: torch.Tensor,
+                idx: torch.Tensor | None = None) -> torch.Tensor:
+        """Cloud ``p_m (B, N, 3)`` m with its frame's keypoints ``kp_m (B, K, 3)`` m -> logits (B, N);
+        ``idx (B, N, >= KP_KNN)``: the nearest keypoints of each point, if already known."""
         q = (p_m - kp_m.mean(1, keepdim=True)) * point_scale
-        off = (gather(kp_m, knn(p_m, kp_m, self.KP_KNN)) - p_m[:, :, None]) / self.radius  # (B, N, k, 3)
+        idx = knn(p_m, kp_m, self.KP_KNN) if idx is None else idx[..., :self.KP_KNN]
+        off = (gather(kp_m, idx) - p_m[:, :, None]) / self.radius  # (B, N, k, 3)
         h = self.local(torch.cat([q, off.flatten(2), off.norm(dim=-1)], -1))
         return self.head(torch.cat([h, h.amax(1, keepdim=True).expand_as(h)], -1)).squeeze(-1)
 
@@ -216,17 +239,32 @@ class TactileSearch(nn.Module):
             for _ in range(cfg.search_layers))
         self.head = nn.Linear(dm, 1)
 
+    def attend(self, q: torch.Tensor, tok: torch.Tensor) -> torch.Tensor:
+        """``self.cross``'s multi-head attention from each keypoint's single query ``q (B, K, D)`` to
+        its ``tok (B, K, k, D)`` -> (B, K, D), written out: with one query per sequence, nn.MultiheadAttention
+        spends most of its time reshaping B * K tiny sequences (3x slower forward and backward on a CPU)."""
+        mha = self.cross
+        heads, dim = mha.num_heads, q.shape[-1]
+        w_q, w_k, w_v = mha.in_proj_weight.chunk(3)
+        b_q, b_k, b_v = mha.in_proj_bias.chunk(3)
+        qh = F.linear(q, w_q, b_q).unflatten(-1, (heads, dim // heads))[:, :, None]  # (B, K, 1, h, dh)
+        kh = F.linear(tok, w_k, b_k).unflatten(-1, (heads, dim // heads))  # (B, K, k, h, dh)
+        vh = F.linear(tok, w_v, b_v).unflatten(-1, (heads, dim // heads))
+        att = ((qh * kh).sum(-1) * (dim // heads) ** -0.5).softmax(2)  # (B, K, k, h)
+        return mha.out_proj((att[..., None] * vh).sum(2).flatten(-2))
+
     def forward(self, keypoints: torch.Tensor, points: torch.Tensor, feats: torch.Tensor,
                 kp_motion: torch.Tensor | None = None, motion: torch.Tensor | None = None,
-                query_feats: torch.Tensor | None = None) -> torch.Tensor:
+                query_feats: torch.Tensor | None = None, idx: torch.Tensor | None = None) -> torch.Tensor:
         """keypoints (B, K, 3) m, points (B, N, 3) m, feats (B, N, F) -> logits (B, K).
 
         ``kp_motion`` (B, K, 3) and ``motion`` (B, N, 3), in normalised flow units, are the
         keypoints' and the points' motion (t-1 -> t); ``query_feats`` (B, K, Q) are added to each
-        keypoint's query; each is used when the module was built for it.
+        keypoint's query; each is used when the module was built for it. ``idx (B, K, search_knn)``:
+        the points nearest each keypoint, if already known (``knn(keypoints, points, search_knn)``).
         """
-        b, k_kp, _ = keypoints.shape
-        idx = knn(keypoints, points, self.k)
+        if idx is None:
+            idx = knn(keypoints, points, self.k)
         rel = (gather(points, idx) - keypoints[:, :, None]) / self.radius
         parts = [rel, rel.norm(dim=-1, keepdim=True), gather(feats, idx)]
         if kp_motion is not None:
@@ -241,10 +279,8 @@ class TactileSearch(nn.Module):
             q = q + self.place((keypoints - centre) / self.radius)
         if self.query_in is not None:
             q = q + self.query_in(query_feats)
-        q = q.reshape(b * k_kp, 1, -1)
-        kv = tok.reshape(b * k_kp, tok.shape[2], -1)
-        h = self.norm1(q + self.cross(q, kv, kv, need_weights=False)[0])
-        h = self.norm2(h + self.ffn(h)).view(b, k_kp, -1)
+        h = self.norm1(q + self.attend(q, tok))
+        h = self.norm2(h + self.ffn(h))
         for layer in self.mix:
             h = layer(h)
         return self.head(h).squeeze(-1)
@@ -286,7 +322,26 @@ class Flow2Tactile(nn.Module):
             nb["tactile"] = batch["tactile"][:, 1].to(dev)
         if "segment" in batch:
             nb["is_object"] = (batch["segment"] == 0).float().to(dev)  # (B, 2, Np)
+        for key in NEIGHBOUR_KEYS:  # cached by the dataset (``cache_neighbours``)
+            if key in batch:
+                nb[key] = batch[key].to(dev)
         return nb
+
+    @torch.no_grad()
+    def neighbours(self, nb: dict[str, Any]) -> dict[str, torch.Tensor]:
+        """The nearest-neighbour indices of a preprocessed batch that depend on its data alone (see
+        :data:`NEIGHBOUR_KEYS`), exactly as the forward passes compute them without a cache."""
+        p0, p1 = nb["p_m"][:, 0], nb["p_m"][:, 1]
+        kp1 = nb["keypoints"]
+        out = {"nn_flow": knn(p0, p1, self.flow.k),
+               "nn_pc": knn(kp1, nb["p_m"].flatten(1, 2), self.pc_search.k)}
+        if self.cfg.flow_keypoints or self.segment is not None:
+            kp = nb["kp_m"]
+            k = max(FlowNet.KIN_KNN, ObjectSegment.KP_KNN)
+            out["nn_keypoints"] = torch.stack([knn(p0, kp[:, 0], k), knn(p1, kp[:, 1], k)], 1)
+        if "flow" in nb and not self.cfg.search_current_cloud:
+            out["nn_search_gt"] = knn(kp1, p0 + self.normalizer.unnormalize("point_flow", nb["flow"]), self.search.k)
+        return out
 
     def _scales(self, dev: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
         return self.normalizer.scale("point_cloud", dev), self.normalizer.scale("point_flow", dev)
@@ -296,8 +351,9 @@ class Flow2Tactile(nn.Module):
         return nb["flow"]
 
     def condition(self, nb: dict[str, Any]) -> tuple:
+        kin_idx = nb["nn_keypoints"][:, 0] if "nn_keypoints" in nb else None
         return self.flow.condition(nb["p_m"], *self._scales(nb["p_m"].device), nb.get("kp_m"),
-                                   lambda f: self.normalizer.normalize("point_flow", f))
+                                   lambda f: self.normalizer.normalize("point_flow", f), nb.get("nn_flow"), kin_idx)
 
     def velocity(self, x: torch.Tensor, t: torch.Tensor, d: torch.Tensor, cond: tuple) -> torch.Tensor:
         return self.flow(x, t, d, cond)
@@ -307,7 +363,8 @@ class Flow2Tactile(nn.Module):
         """Object segmentation logits (B, 2, Np) of P(t-1), P(t) (``rigid_object_flow``), kept in ``nb``."""
         if "object_logits" not in nb:
             p, kp = nb["p_m"], nb["kp_m"]
-            logits = self.segment(p.flatten(0, 1), kp.flatten(0, 1), self.normalizer.scale("point_cloud", p.device))
+            idx = nb["nn_keypoints"].flatten(0, 1) if "nn_keypoints" in nb else None
+            logits = self.segment(p.flatten(0, 1), kp.flatten(0, 1), self.normalizer.scale("point_cloud", p.device), idx)
             nb["object_logits"] = logits.view(p.shape[:3])
         return nb["object_logits"]
 
@@ -330,8 +387,9 @@ class Flow2Tactile(nn.Module):
         w0 = w[:, 0, :, None]
         return self.normalizer.normalize("point_flow", w0 * rigid + (1.0 - w0) * flow_m)
 
-    def search_logits(self, nb: dict[str, Any], flow_n: torch.Tensor) -> torch.Tensor:
-        """Flow2Tactile logits (B, K) from a normalised flow of the points of P(t-1)."""
+    def search_logits(self, nb: dict[str, Any], flow_n: torch.Tensor, idx: torch.Tensor | None = None) -> torch.Tensor:
+        """Flow2Tactile logits (B, K) from a normalised flow of the points of P(t-1); ``idx (B, K, search_knn)``:
+        the flowed points nearest each keypoint, if already known (``nn_search_gt`` for the GT flow)."""
         flow_m = self.normalizer.unnormalize("point_flow", flow_n)
         moved = nb["p_m"][:, 0] + flow_m
         scale = self.normalizer.scale("point_flow", flow_m.device)
@@ -350,7 +408,7 @@ class Flow2Tactile(nn.Module):
                 current[..., 3] = w[:, 1]
             feats = torch.cat([F.pad(feats, (0, 1)), F.pad(current, (0, 1), value=1.0)], 1)
             moved, motion = torch.cat([moved, p1], 1), torch.cat([motion, torch.zeros_like(p1)], 1)
-        return self.search(nb["keypoints"], moved, feats, nb.get("kp_motion"), motion, query)
+        return self.search(nb["keypoints"], moved, feats, nb.get("kp_motion"), motion, query, idx)
 
     def pc_logits(self, nb: dict[str, Any]) -> torch.Tensor:
         """PC->Tactile baseline logits (B, K) from the two raw clouds."""
@@ -359,7 +417,8 @@ class Flow2Tactile(nn.Module):
         tags = torch.zeros(b, 2, n, 2, device=p.device)
         tags[:, 0, :, 0] = 1.0
         tags[:, 1, :, 1] = 1.0
-        return self.pc_search(nb["keypoints"], p.flatten(1, 2), tags.flatten(1, 2), nb.get("kp_motion"))
+        return self.pc_search(nb["keypoints"], p.flatten(1, 2), tags.flatten(1, 2), nb.get("kp_motion"),
+                              idx=nb.get("nn_pc"))
 
     def _tactile_loss(self, logits: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
         if self.cfg.tactile_loss == "bce":
@@ -399,7 +458,7 @@ class Flow2Tactile(nn.Module):
                                  "which this batch lacks")
             out["loss_segment"] = F.binary_cross_entropy_with_logits(self.object_logits(nb), nb["is_object"])
             loss = loss + cfg.segment_weight * out["loss_segment"]
-        search_flow = nb["flow"]
+        search_flow, search_idx = nb["flow"], nb.get("nn_search_gt")
         n_pred = int(round(cfg.search_on_predicted * search_flow.shape[0]))
         if n_pred:
             with torch.no_grad():
@@ -410,7 +469,10 @@ class Flow2Tactile(nn.Module):
                     tail = {k: nb[k][-n_pred:] for k in ("p_m", "kp_m", "object_logits")}
                     pred = self.refine_flow(tail, pred)
             search_flow = torch.cat([search_flow[:-n_pred], pred])
-        out["loss_tactile"] = self._tactile_loss(self.search_logits(nb, search_flow), nb["tactile"])
+            if search_idx is not None:  # the GT rows' neighbours are cached, the predicted rows' are not
+                moved = nb["p_m"][-n_pred:, 0] + self.normalizer.unnormalize("point_flow", pred)
+                search_idx = torch.cat([search_idx[:-n_pred], knn(nb["keypoints"][-n_pred:], moved, self.search.k)])
+        out["loss_tactile"] = self._tactile_loss(self.search_logits(nb, search_flow, search_idx), nb["tactile"])
         out["loss_pc_tactile"] = self._tactile_loss(self.pc_logits(nb), nb["tactile"])
         out["loss"] = loss + cfg.tactile_weight * (out["loss_tactile"] + out["loss_pc_tactile"])
         return out
@@ -480,7 +542,7 @@ def contact_probabilities(model: Flow2Tactile, ds: Any, batch_size: int = 64,
         nb = model.preprocess(batch)
         flow_n = model.predict_flow(nb, generator)
         out["flow"].append(torch.sigmoid(model.search_logits(nb, flow_n)).cpu())
-        out["gt_flow"].append(torch.sigmoid(model.search_logits(nb, nb["flow"])).cpu())
+        out["gt_flow"].append(torch.sigmoid(model.search_logits(nb, nb["flow"], nb.get("nn_search_gt"))).cpu())
         out["pc"].append(torch.sigmoid(model.pc_logits(nb)).cpu())
         err = (model.normalizer.unnormalize("point_flow", flow_n).cpu() - batch["flow"]).norm(dim=-1)  # (B, Np) m
         zero = batch["flow"].norm(dim=-1)
@@ -493,6 +555,20 @@ def contact_probabilities(model: Flow2Tactile, ds: Any, batch_size: int = 64,
         out["gt"].append(batch["tactile"][:, 1] > 0.5)
         out["keypoints"].append(batch["keypoints"][:, 1])
     return {k: torch.cat(v) for k, v in out.items() if v}
+
+
+def cache_neighbours(model: Flow2Tactile, ds: Any) -> None:
+    """Let ``ds`` (a WindowDataset) keep :meth:`Flow2Tactile.neighbours` of each window from the first
+    batch that holds it, so later batches carry them instead of searching anew
+    (``flow2tactile.cache_neighbours``). They depend on the clouds, keypoints, GT flow and the model's
+    ``k`` alone, not on its weights. Stored as int16 where the indices fit."""
+    dtype = np.int16 if 2 * model.dims["n_points"] < 2**15 else np.int32
+
+    @torch.no_grad()
+    def neighbours(batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+        return {k: v.cpu().numpy().astype(dtype) for k, v in model.neighbours(model.preprocess(batch)).items()}
+
+    ds.cache_with(neighbours)
 
 
 def calibrate_thresholds(model: Flow2Tactile, ds: Any, batch_size: int = 64,

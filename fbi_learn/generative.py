@@ -45,11 +45,9 @@ class Targets:
     x1: torch.Tensor
 
 
-def slice_cond(cond: Any, rows: slice) -> Any:
-    """Rows of a condition (a tensor or a tuple of tensors)."""
-    if isinstance(cond, tuple):
-        return tuple(c[rows] for c in cond)
-    return cond[rows]
+def slice_batch(nb: dict[str, Any], rows: slice) -> dict[str, Any]:
+    """Rows of a normalised batch (its tensors are batch first; anything else is kept as is)."""
+    return {k: v[rows] if isinstance(v, torch.Tensor) else v for k, v in nb.items()}
 
 
 def _bcast(v: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
@@ -90,7 +88,7 @@ def make_targets(model: Any, nb: dict[str, torch.Tensor], cfg: GenerativeConfig,
     x_t = (1 - (1 - _FM_EPS) * tb) * x0 + tb * x1
     v_target = x1 - (1 - _FM_EPS) * x0
     if n_sc:
-        cond = slice_cond(model.condition(nb), slice(0, n_sc))
+        cond = model.condition(slice_batch(nb, slice(0, n_sc)))  # rows are independent: only the bootstrap rows
         half = d[:n_sc] / 2
         xs, ts = x_t[:n_sc], t[:n_sc]
         v1 = model.velocity(xs, ts, half, cond)

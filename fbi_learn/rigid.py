@@ -60,16 +60,20 @@ def pair_moments(a: wp.array2d(dtype=wp.vec3), target: wp.array2d(dtype=wp.vec3)
 
 @wp.kernel
 def match_moments(a: wp.array2d(dtype=wp.vec3), p1: wp.array2d(dtype=wp.vec3), w0: wp.array2d(dtype=float),
-                  w1: wp.array2d(dtype=float), rot: wp.array(dtype=wp.mat33), t: wp.array(dtype=wp.vec3),
+                  w1: wp.array2d(dtype=float), candidates: wp.array2d(dtype=wp.int32), n_candidates: wp.array(dtype=wp.int32),
+                  rot: wp.array(dtype=wp.mat33), t: wp.array(dtype=wp.vec3),
                   origin: wp.array(dtype=wp.vec3), trim: float, mom: wp.array3d(dtype=float)):
     """One ICP matching: the moved point R a + t pairs with its nearest point of ``p1`` (distance
-    plus the other-body penalty); a pair further than ``trim`` gets weight 0, else w0 * w1.
-    Thread (batch, point of ``a``)."""
+    plus the other-body penalty); a pair further than ``trim`` gets weight 0, else w0 * w1. Only the
+    first ``n_candidates[b]`` indices of ``candidates[b]`` (ascending) are searched: a superset of the
+    points whose penalty alone stays below ``trim`` (see ``_candidates``), so the match is that of a
+    search over all of ``p1``. Thread (batch, point of ``a``)."""
     b, i = wp.tid()
     x = rot[b] @ a[b, i] + t[b]
     best = float(1.0e30)
     best_j = int(-1)
-    for j in range(p1.shape[1]):
+    for c in range(n_candidates[b]):
+        j = candidates[b, c]
         pen = (1.0 - w1[b, j]) * PENALTY
         if pen >= 1.0:  # penalised past trim on its own: never a kept pair, whatever the others are
             continue
@@ -127,6 +131,17 @@ def _origin(a: torch.Tensor, w: torch.Tensor) -> wp.array:
     total = w.sum(1)
     mean = torch.where(total > 1e-9, (w * a).sum(1) / total.clamp_min(1e-9), a.mean(1))
     return _vec3(mean)
+
+
+def _candidates(w1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The points of each batch element an ICP match can pick, ``(B, M)`` int32 indices (those first,
+    ascending), and their count ``(B,)`` int32: a point whose other-body penalty (1 - w1) * PENALTY is
+    >= 1 is never kept (``match_moments`` skips it), so the search visits only the others, a few
+    hundred object points out of the whole cloud once the segmentation has learnt. The bound is
+    loosened by 1e-5 so that float rounding here never drops a point the kernel would keep."""
+    keep = w1.detach() > 1.0 - 1.0 / PENALTY - 1e-5
+    order = torch.argsort((~keep).to(torch.uint8), dim=1, stable=True)
+    return order.int().contiguous(), keep.sum(1).int().contiguous()
 
 
 _STREAMS: dict[int, wp.Stream] = {}
@@ -203,7 +218,10 @@ def rigid_icp(p0: torch.Tensor, p1: torch.Tensor, w0: torch.Tensor, w1: torch.Te
     motion = _Motion(p0.shape, p0.device)
     a, w, origin = _vec3(p0), _scalar(w0), _origin(p0, w0)  # one origin for the fit and every ICP step
     _fit(a, p0 + flow_init, w, origin, motion, 3)
-    inputs = [a, _vec3(p1), w, _scalar(w1), motion.wp_rot, motion.wp_t, origin, float(trim), motion.wp_terms]
+    candidates, n_candidates = _candidates(w1)
+    inputs = [a, _vec3(p1), w, _scalar(w1), wp.from_torch(candidates, dtype=wp.int32),
+              wp.from_torch(n_candidates, dtype=wp.int32), motion.wp_rot, motion.wp_t, origin, float(trim),
+              motion.wp_terms]
     for _ in range(iters):
         motion.launch(match_moments, tuple(p0.shape[:2]), inputs)
         motion.step(origin, 3.0)

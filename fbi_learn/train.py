@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from .config import RunConfig
 from .dataset import WindowDataset, fit_normalizer, open_store, required_keys, split_episodes
-from .flow2tactile import Flow2Tactile, calibrate_thresholds, flow2tactile_dims
+from .flow2tactile import Flow2Tactile, cache_neighbours, calibrate_thresholds, flow2tactile_dims
 from .generative import make_targets
 from .normalize import MinMaxNormalizer
 from .policy import VisuotactilePolicy, policy_dims
@@ -158,6 +158,9 @@ def fit(data: str | Path, out: str | Path, cfg: RunConfig, resume: bool = False,
             "layout_name": store.attrs.get("layout_name"), "link_names": store.attrs.get("link_names")}
     torch.manual_seed(cfg.seed)
     model = build_model(cfg, dims, norm).to(dev)
+    if cfg.model == "flow2tactile" and cfg.flow2tactile.cache_neighbours:  # same indices, searched once per window
+        for ds in (train_ds, val_ds):
+            cache_neighbours(model, ds)
     save_run_files(run, cfg, norm, meta)
     ema = copy.deepcopy(model).requires_grad_(False)
     tc = cfg.train
