@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -27,6 +28,15 @@ def _positive_int(s: str) -> int:
     return v
 
 
+def _free_cores(threads: int) -> int:
+    """Torch CPU threads for a run: its default ``threads`` (one per core) less the cores other jobs keep
+    busy (the 1-minute load average), at least 1. Threads that wait for a core spin in torch's
+    parallel regions: on the shared 2-core VM of docs/benchmarks.md two threads ran a step 2 to 5x
+    slower than one."""
+    busy = int(os.getloadavg()[0] + 0.5) if hasattr(os, "getloadavg") else 0
+    return max(1, min(threads, threads - busy))
+
+
 def _version() -> str:
     from importlib.metadata import PackageNotFoundError, version
 
@@ -44,7 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     f = sub.add_parser("fit", help="train a model on an fbi-dataset store")
     f.add_argument("--data", required=True, help="Zarr store written by fbi-data replay")
     f.add_argument("--model", required=True, choices=["flow2tactile", "policy"])
-    f.add_argument("--config", help="JSON file with (partial) RunConfig fields, or a preset: paper, tiny")
+    f.add_argument("--config", help="JSON file with (partial) RunConfig fields, or a preset: default, cpu, paper, "
+                   "tiny (without it: default where a GPU is present, else cpu)")
     f.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override one config field, e.g. --set train.steps=500 (repeatable)")
     f.add_argument("--out", required=True, help="run directory to create (or continue with --resume)")
@@ -53,6 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     f.add_argument("--seed", type=int, help="random seed (default: config seed)")
     f.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    f.add_argument("--threads", type=_positive_int, help="torch CPU threads (default: one per core that other "
+                   "jobs leave free, at least 1)")
 
     e = sub.add_parser("eval", help="held-out metrics of a run")
     e.add_argument("run_dir")
@@ -83,9 +96,17 @@ def main(argv: list[str] | None = None) -> int:
     wp.config.log_level = wp.LOG_WARNING  # no banner or line per kernel module under progress bars and tables
     try:
         if args.command == "fit":
-            from .config import RunConfig, make_config
+            import torch
+
+            from .config import RunConfig, default_preset, make_config
             from .train import fit
 
+            threads = args.threads or _free_cores(torch.get_num_threads())
+            if threads != torch.get_num_threads():
+                if not args.threads:
+                    print(f"other jobs keep {torch.get_num_threads() - threads} of {torch.get_num_threads()} cores busy: "
+                          f"torch uses {threads} thread(s) (--threads to choose)", flush=True)
+                torch.set_num_threads(threads)
             overrides = list(args.overrides)
             if args.episodes is not None:
                 overrides.append(f"data.episodes={args.episodes}")
@@ -93,7 +114,12 @@ def main(argv: list[str] | None = None) -> int:
                 saved = RunConfig.load(Path(args.out) / "config.json")
                 cfg = make_config(None, overrides, base=saved, model=args.model, seed=args.seed)
             else:
-                cfg = make_config(args.config, overrides, model=args.model, seed=args.seed)
+                config = args.config
+                if config is None:
+                    config, note = default_preset(torch.cuda.is_available())
+                    if note:
+                        print(note, flush=True)
+                cfg = make_config(config, overrides, model=args.model, seed=args.seed)
             run = fit(args.data, args.out, cfg, resume=args.resume, device=args.device,
                       progress=not args.no_progress)
             print(f"run written to {run}")

@@ -369,6 +369,18 @@ PRESETS: dict[str, dict[str, Any]] = {
         "flow2tactile": {"flow_width": 128, "search_dim": 64, "search_knn": 16, "flow_knn": 16},
         "train": {"batch_size": 128, "lr": 1e-4, "steps": 50000, "val_every": 1000, "ckpt_every": 1000},
     },
+    # The dataclass defaults (Simple-DP3 sized): what ``fbi-learn fit`` runs without --config where a GPU is present.
+    "default": {},
+    # What ``fbi-learn fit`` runs without --config where no GPU is present (``CPU_PRESET``): networks between
+    # tiny and default, a small batch and few steps, so that the README's fit takes minutes on a 2-core CPU.
+    "cpu": {
+        "policy": {"point_hidden": [32, 64, 128], "visual_out": 64, "state_hidden": [64, 64], "state_out": 64,
+                   "tactile_hidden": [64, 64, 64], "tactile_out": 64, "unet_dims": [64, 128, 256], "embed_dim": 64},
+        "flow2tactile": {"flow_width": 32, "embed_dim": 32, "search_dim": 32, "search_heads": 4,
+                         "flow_knn": 8, "search_knn": 8, "calibration_windows": 300},
+        "train": {"batch_size": 8, "lr": 1e-3, "warmup_steps": 20, "steps": 300, "log_every": 10,
+                  "val_every": 100, "ckpt_every": 100, "val_batches": 2},
+    },
     # Trains in seconds on a laptop CPU: smoke runs and tests.
     "tiny": {
         "policy": {"point_hidden": [16, 16, 32], "visual_out": 16, "state_hidden": [16, 16], "state_out": 16,
@@ -380,6 +392,20 @@ PRESETS: dict[str, dict[str, Any]] = {
                   "val_every": 50, "ckpt_every": 50},
     },
 }
+
+
+#: the preset ``fbi-learn fit`` takes without ``--config`` on a machine without a GPU
+CPU_PRESET = "cpu"
+
+
+def default_preset(gpu: bool) -> tuple[str | None, str | None]:
+    """(preset, note) for a ``fit`` without ``--config``: the dataclass defaults where a GPU is present,
+    else :data:`CPU_PRESET` and the one line that says so."""
+    if gpu:
+        return None, None
+    t = PRESETS[CPU_PRESET]["train"]
+    return CPU_PRESET, (f"no GPU: using the '{CPU_PRESET}' preset (batch {t['batch_size']}, {t['steps']} steps, "
+                        "smaller networks); pass --config default to override")
 
 
 def make_config(config_file: str | Path | None = None, overrides: list[str] | None = None,

@@ -181,3 +181,21 @@ def tiny_batch(tiny_store: Path):
 @pytest.fixture(scope="session")
 def tiny_overrides() -> list[str]:
     return list(TINY)
+
+
+@pytest.fixture(scope="session")
+def replayed_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small store made by the real pipeline: 6 scripted cube episodes of 24 steps -> fbi-data replay
+    (Shadow 456 keypoints, 96 points, 32 goal points, one small camera)."""
+    from fbi_data.replay import ReplayConfig, replay
+    from fbi_data.sim.rollout import RolloutConfig, rollout
+    from fbi_data.vision import CameraConfig, VisionConfig
+
+    root = tmp_path_factory.mktemp("replayed")
+    traj = root / "rl.h5"
+    rollout(RolloutConfig(object="cube", episodes=6, steps=24, seed=21), traj, progress=False)
+    cam = CameraConfig(width=160, height=144, fx=126.0, fy=126.0, cx=80.0, cy=72.0)
+    out = root / "data.zarr"
+    replay(ReplayConfig(traj=traj, out=out, cameras=[cam], vision=VisionConfig(num_points=96, goal_points=32),
+                        progress=False))
+    return out

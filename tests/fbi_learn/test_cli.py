@@ -74,3 +74,22 @@ def test_fit_eval_bench_flow2tactile_through_the_cli(tiny_store, tmp_path, tiny_
     assert (run / "eval.png").stat().st_size > 10_000
     code, out, _ = _run(["bench", str(run), "--warmup", "1", "--iters", "2"], capsys)
     assert code == 0 and "flow (1-step shortcut)" in out and "tactile search" in out
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the preset chosen on a machine without a GPU")
+def test_fit_without_config_and_without_gpu_takes_the_cpu_preset_and_says_so(tiny_store, tmp_path, capsys):
+    from fbi_learn.config import PRESETS
+
+    fast = ["--set", "train.steps=2", "--set", "flow2tactile.calibrate=false", "--no-progress", "--threads", "1"]
+    code, out, _ = _run(["fit", "--data", str(tiny_store), "--model", "flow2tactile", "--out", str(tmp_path / "cpu"),
+                         *fast], capsys)
+    assert code == 0
+    assert [ln for ln in out.splitlines() if "preset" in ln] == [
+        "no GPU: using the 'cpu' preset (batch 8, 300 steps, smaller networks); pass --config default to override"]
+    saved = json.loads((tmp_path / "cpu" / "config.json").read_text())
+    assert saved["train"]["batch_size"] == PRESETS["cpu"]["train"]["batch_size"]
+    assert saved["flow2tactile"]["flow_width"] == PRESETS["cpu"]["flow2tactile"]["flow_width"]
+    code, out, _ = _run(["fit", "--data", str(tiny_store), "--model", "flow2tactile", "--out", str(tmp_path / "default"),
+                         "--config", "default", *fast], capsys)
+    assert code == 0 and "preset" not in out
+    assert json.loads((tmp_path / "default" / "config.json").read_text())["train"]["batch_size"] == 64

@@ -55,3 +55,16 @@ def test_set_needs_key_value():
 def test_presets_are_valid(preset):
     cfg = make_config(preset)
     assert cfg.policy.unet_dims == ((512, 1024, 2048) if preset == "paper" else (16, 32))
+
+
+def test_the_default_preset_is_the_dataclass_defaults_and_the_cpu_preset_is_named_in_one_line():
+    from fbi_learn.config import CPU_PRESET, PRESETS, default_preset
+
+    assert make_config("default") == RunConfig()
+    assert default_preset(gpu=True) == (None, None)
+    preset, note = default_preset(gpu=False)
+    cpu = make_config(preset)
+    assert preset == CPU_PRESET and cpu.train.batch_size == PRESETS["cpu"]["train"]["batch_size"]
+    assert cpu.flow2tactile.flow_width < RunConfig().flow2tactile.flow_width
+    assert note.startswith("no GPU: using the 'cpu' preset (batch 8, 300 steps") and "--config default" in note
+    assert "\n" not in note

@@ -97,3 +97,23 @@ def test_all_zero_goal_clouds_do_not_stretch_the_point_range(tiny_store):
     expect_lo = np.minimum(a["point_cloud"][frames].reshape(-1, 3).min(0), a["goal_point_cloud"][30:60].reshape(-1, 3).min(0))
     np.testing.assert_array_equal(lo, expect_lo)
     assert np.all(lo > 0.5)  # the zero goal (the origin) is not in the range
+
+
+def test_cache_with_computes_each_window_once_from_its_first_batch(tiny_store):
+    store = open_store(tiny_store, ("keypoints", "tactile"))
+    ds = WindowDataset(store, np.array([0, 1]), horizon=16)
+    seen = []
+
+    def first_keypoint_index(raw):  # an integer array of the windows' own data
+        seen.append(raw["frame"].numpy().copy())
+        return {"nn_x": np.stack([raw["frame"].numpy(), 2 * raw["frame"].numpy()], 1).astype(np.int16)}
+
+    ds.cache_with(first_keypoint_index)
+    b = ds.batch(np.array([3, 1, 3]))  # a window twice in a batch is computed once
+    assert sorted(seen[0]) == sorted(ds.frames[[1, 3]]) and len(seen) == 1
+    assert b["nn_x"].dtype == torch.int64 and b["nn_x"][:, 0].tolist() == ds.frames[[3, 1, 3]].tolist()
+    b = ds.batch(np.array([1, 2]))
+    assert len(seen) == 2 and seen[1].tolist() == ds.frames[[2]].tolist()
+    assert b["nn_x"][:, 1].tolist() == (2 * ds.frames[[1, 2]]).tolist()
+    ds.batch(np.array([2, 3, 1]))
+    assert len(seen) == 2  # all cached: nothing computed again

@@ -298,3 +298,102 @@ def test_horizon_must_fit_the_unet(tiny_batch, tiny_overrides):
     with pytest.raises(ValueError, match="data.horizon"):
         _model(tiny_batch, tiny_overrides + ["policy.unet_dims=[16,32,64]", "data.horizon=10",
                                                  "data.n_action_steps=4"])
+
+
+def _replayed_flow2tactile(replayed_store, overrides):
+    """A Flow2Tactile model and a dataset of every window of the store made by the real pipeline."""
+    import numpy as np
+
+    from fbi_learn.dataset import WindowDataset, fit_normalizer, open_store, required_keys
+
+    cfg = make_config(None, overrides, model="flow2tactile")
+    store = open_store(replayed_store, required_keys("flow2tactile", object_segment=True))
+    ds = WindowDataset(store, np.arange(store.n_episodes), cfg.data.horizon)
+    torch.manual_seed(0)
+    return build_model(cfg, model_dims(cfg, store.arrays), fit_normalizer(ds)), cfg, ds
+
+
+def _loss_and_grads(model, cfg, nb):
+    model.zero_grad(set_to_none=True)
+    losses = model.compute_loss(nb, make_targets(model, nb, cfg.gen, torch.Generator().manual_seed(3)))
+    losses["loss"].backward()
+    return {k: float(v.detach()) for k, v in losses.items()}, [p.grad.clone() for p in model.parameters() if p.grad is not None]
+
+
+def test_cached_neighbours_are_the_direct_search_and_train_the_same(replayed_store, tiny_overrides):
+    import numpy as np
+
+    from fbi_learn.flow2tactile import NEIGHBOUR_KEYS, cache_neighbours
+    from fbi_learn.layers import knn
+
+    model, cfg, ds = _replayed_flow2tactile(replayed_store, tiny_overrides)
+    idx = np.linspace(0, len(ds) - 1, 16).astype(np.int64)  # 16 windows: 2 self-consistency rows, 8 searched on GT flow
+    direct = ds.batch(idx)
+    cache_neighbours(model, ds)
+    filled, served = ds.batch(idx), ds.batch(idx[::-1].copy())  # the first fills the cache, the second reads it
+    assert set(NEIGHBOUR_KEYS) <= set(filled) and not set(NEIGHBOUR_KEYS) & set(direct)
+    for key in NEIGHBOUR_KEYS:
+        assert torch.equal(served[key], filled[key].flip(0))
+    nb_direct, nb_cached = model.preprocess(direct), model.preprocess(filled)
+    p0, p1 = nb_direct["p_m"][:, 0], nb_direct["p_m"][:, 1]
+    kp0, kp1 = nb_direct["kp_m"][:, 0], nb_direct["kp_m"][:, 1]
+    f2t = cfg.flow2tactile
+    gt_moved = p0 + model.normalizer.unnormalize("point_flow", nb_direct["flow"])
+    assert torch.equal(nb_cached["nn_flow"], knn(p0, p1, f2t.flow_knn))
+    assert torch.equal(nb_cached["nn_keypoints"], torch.stack([knn(p0, kp0, 4), knn(p1, kp1, 4)], 1))
+    assert torch.equal(nb_cached["nn_pc"], knn(kp1, nb_direct["p_m"].flatten(1, 2), f2t.search_knn))
+    assert torch.equal(nb_cached["nn_search_gt"], knn(kp1, gt_moved, f2t.search_knn))
+    loss_d, grads_d = _loss_and_grads(model, cfg, nb_direct)
+    loss_c, grads_c = _loss_and_grads(model, cfg, nb_cached)
+    assert loss_c == pytest.approx(loss_d, rel=1e-5, abs=1e-7)
+    assert len(grads_c) == len(grads_d) and all(torch.allclose(a, b, rtol=1e-4, atol=1e-7) for a, b in zip(grads_c, grads_d))
+
+
+def test_chamfer_through_its_argmin_pairs_is_the_dense_minimum_in_value_and_gradient(replayed_store):
+    import numpy as np
+
+    from fbi_learn.dataset import open_store
+    from fbi_learn.flow2tactile import chamfer
+
+    a = open_store(replayed_store, ("point_cloud", "point_flow")).arrays
+    t = np.array([3, 10, 40, 70])
+    current = torch.from_numpy(a["point_cloud"][t + 1])  # P(t): (4, 96, 3) m
+    torch.manual_seed(0)
+    moved = torch.from_numpy(a["point_cloud"][t] + a["point_flow"][t]) + 0.002 * torch.randn(4, 96, 3)
+    ref_moved = moved.double().requires_grad_(True)
+    d = torch.cdist(current.double(), ref_moved).pow(2)  # the dense formula, in float64
+    ref = d.amin(2).mean(1) + d.amin(1).mean(1)
+    ref.sum().backward()
+    assert torch.allclose(chamfer(current, moved).double(), ref, rtol=1e-5)  # float32, as trained
+    # in float64 the nearest pairs are unambiguous: the gradient through them is the dense minimum's
+    moved64 = moved.double().requires_grad_(True)
+    got = chamfer(current.double(), moved64)
+    got.sum().backward()
+    assert torch.allclose(got, ref, rtol=1e-12)
+    assert torch.allclose(moved64.grad, ref_moved.grad, rtol=1e-9, atol=1e-15) and ref_moved.grad.abs().max() > 0
+
+
+def test_single_query_attention_is_the_modules_multihead_attention(tiny_batch, tiny_overrides):
+    model, _ = _model(tiny_batch, tiny_overrides + ["flow2tactile.search_dim=32", "flow2tactile.search_heads=4"],
+                      "flow2tactile")
+    search = model.search
+    q, tok = torch.randn(3, 7, 32), torch.randn(3, 7, 5, 32)
+    ref = search.cross(q.reshape(21, 1, 32), tok.reshape(21, 5, 32), tok.reshape(21, 5, 32), need_weights=False)[0]
+    assert torch.allclose(search.attend(q, tok), ref.view(3, 7, 32), atol=1e-6)
+
+
+@pytest.mark.parametrize("model_name", ["policy", "flow2tactile"])
+def test_self_consistency_targets_condition_only_their_rows_and_equal_the_full_batch_ones(tiny_batch, tiny_overrides,
+                                                                                          model_name):
+    model, cfg = _model(tiny_batch, tiny_overrides, model_name)
+    nb = model.preprocess(tiny_batch[1].batch(torch.arange(24).numpy()))  # 24 // 8 = 3 bootstrap rows
+    with torch.no_grad():
+        targets = make_targets(model, nb, cfg.gen, torch.Generator().manual_seed(5))
+        n = targets.n_bootstrap
+        full = model.condition(nb)  # what the targets were built from before: the whole batch's condition, sliced
+        cond = tuple(c[:n] for c in full) if isinstance(full, tuple) else full[:n]
+        half, xs, ts = targets.d[:n] / 2, targets.x_t[:n], targets.t[:n]
+        v1 = model.velocity(xs, ts, half, cond)
+        v2 = model.velocity(xs + half.view(-1, *[1] * (xs.dim() - 1)) * v1, ts + half, half, cond)
+    clip = cfg.gen.target_clip
+    assert n == 3 and torch.allclose(targets.v_target[:n], ((v1 + v2) / 2).clamp(-clip, clip), atol=1e-5)

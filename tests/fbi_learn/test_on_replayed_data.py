@@ -7,22 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from fbi_data.replay import ReplayConfig, replay
-from fbi_data.sim.rollout import RolloutConfig, rollout
-from fbi_data.vision import CameraConfig, VisionConfig
 from fbi_learn.evaluate import evaluate
 from fbi_learn.train import load_run
-
-
-@pytest.fixture(scope="module")
-def replayed_store(tmp_path_factory):
-    root = tmp_path_factory.mktemp("replayed")
-    traj = root / "rl.h5"
-    rollout(RolloutConfig(object="cube", episodes=6, steps=24, seed=21), traj, progress=False)
-    cam = CameraConfig(width=160, height=144, fx=126.0, fy=126.0, cx=80.0, cy=72.0)
-    out = root / "data.zarr"
-    replay(ReplayConfig(traj=traj, out=out, cameras=[cam], vision=VisionConfig(num_points=96, goal_points=32), progress=False))
-    return out
 
 
 def _losses(run):

@@ -113,3 +113,24 @@ def test_rigid_kernels_compile_to_cuda_code(cuda_cubin):
     import fbi_learn.rigid
 
     assert cuda_cubin(fbi_learn.rigid).stat().st_size > 1000
+
+
+def test_icp_over_its_candidate_points_is_the_search_over_every_point(replayed_store, monkeypatch):
+    import fbi_learn.rigid as rigid
+    from fbi_learn.dataset import open_store
+
+    a = open_store(replayed_store, ("point_cloud", "point_flow", "point_segment")).arrays
+    t = np.array([2, 9, 30, 55, 80])
+    p0, p1 = torch.from_numpy(a["point_cloud"][t]), torch.from_numpy(a["point_cloud"][t + 1])
+    is_obj = torch.from_numpy(a["point_segment"][np.stack([t, t + 1])] == 0).float()  # (2, B, N)
+    torch.manual_seed(0)  # probabilities as a half-trained segmentation gives them, some near the 0.75 cut
+    w0, w1 = (0.1 + 0.8 * m + 0.1 * torch.rand_like(m) for m in is_obj)
+    w1[:, ::7] = 0.75
+    flow = torch.from_numpy(a["point_flow"][t]) + 0.001 * torch.randn(*p0.shape)
+    candidates, count = rigid._candidates(w1)
+    assert 0 < int(count.min()) and int(count.max()) < p1.shape[1]  # the search does skip points
+    fast = rigid_icp(p0, p1, w0, w1, flow, iters=10)
+    every = (torch.arange(p1.shape[1], dtype=torch.int32).repeat(len(t), 1), torch.full((len(t),), p1.shape[1], dtype=torch.int32))
+    monkeypatch.setattr(rigid, "_candidates", lambda w: every)
+    full = rigid_icp(p0, p1, w0, w1, flow, iters=10)
+    assert torch.equal(fast[0], full[0]) and torch.equal(fast[1], full[1])

@@ -1,0 +1,219 @@
+"""Seconds per training step of ``fbi-learn fit``, per model and preset, against named peers.
+
+A step is what ``fbi_learn.train.fit`` does per step (batch, preprocess, self-consistency targets
+from the EMA copy, loss, backward, clip, AdamW, EMA update), on a store replayed from
+``examples/shadow_cube.h5`` (made once in ``--work``) or ``--data``. Each (source tree, model,
+preset) runs in its own process: warm-up steps (with ``flow2tactile.cache_neighbours`` this fills
+the per-window cache, timed apart as "cache fill"), then ``--repeats`` timings of ``--steps`` steps
+each; the median is reported. ``--peer NAME=DIR`` times the same steps with the ``fbi_learn`` of
+another source tree (e.g. ``git archive <commit> fbi_learn fbi_data | tar -x -C DIR``) in the same
+run, and the table gives each peer's time over this tree's. ``--profile`` adds the step's breakdown
+(forward time of each part, backward, optimiser, data).
+
+    python benchmarks/train_step.py                                   # tiny / cpu / default, both models
+    python benchmarks/train_step.py --peer before=/tmp/base --presets tiny,cpu
+    python benchmarks/train_step.py --device cuda --presets paper     # H100 goal: >= 20 steps/s
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+#: forward parts timed by --profile (module attribute names of each model; functions of flow2tactile)
+PARTS = {"flow2tactile": ("flow.condition", "flow.forward", "segment.forward", "search.forward", "pc_search.forward",
+                          "object_motion.forward"),
+         "policy": ("state_enc.forward", "point_enc.forward", "tactile_enc.forward", "fusion.forward", "unet.forward")}
+F2T_FUNCTIONS = ("rigid_icp", "rigid_fit", "chamfer", "knn")
+
+
+def make_store(work: Path) -> Path:
+    """The example cube rollout (6 episodes x 100 frames) replayed with the defaults, made once."""
+    store = work / "shadow_cube.zarr"
+    if not (store / "zarr.json").exists() and not (store / ".zgroup").exists():
+        from fbi_data.replay import ReplayConfig, replay
+
+        replay(ReplayConfig(traj=REPO / "examples" / "shadow_cube.h5", out=store, progress=False))
+    return store
+
+
+def worker(args: argparse.Namespace) -> dict:
+    """Time ``args.steps`` x ``args.repeats`` training steps in this process (fbi_learn from sys.path)."""
+    import copy
+
+    import numpy as np
+    import torch
+    import warp as wp
+    from torch import nn
+
+    import fbi_learn.flow2tactile as f2t_module
+    from fbi_learn.config import make_config
+    from fbi_learn.dataset import WindowDataset, fit_normalizer, open_store, required_keys, split_episodes
+    from fbi_learn.generative import make_targets
+    from fbi_learn.train import _ema_update, _generator, batch_indices, build_model, model_dims, resolve_device
+
+    wp.config.log_level = wp.LOG_WARNING
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    preset = None if args.preset == "default" else args.preset
+    cfg = make_config(preset, args.overrides, model=args.model)
+    dev = resolve_device(args.device)
+    store = open_store(args.data, required_keys(cfg.model, cfg.policy.tactile, cfg.flow2tactile.rigid_object_flow))
+    train_eps, _ = split_episodes(store.n_episodes, cfg.data.val_fraction, cfg.seed)
+    ds = WindowDataset(store, train_eps, cfg.data.horizon)
+    norm = fit_normalizer(ds)
+    torch.manual_seed(cfg.seed)
+    model = build_model(cfg, model_dims(cfg, store.arrays), norm).to(dev)
+    ema = copy.deepcopy(model).requires_grad_(False)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+    bs = cfg.train.batch_size
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
+    timers: dict[str, float] = {}
+
+    def timed(name: str, fn):
+        def run(*a, **k):
+            sync()
+            t0 = time.perf_counter()
+            out = fn(*a, **k)
+            sync()
+            timers[name] = timers.get(name, 0.0) + time.perf_counter() - t0
+            return out
+        return run
+
+    def step(s: int) -> None:
+        batch = timed("data (batch + preprocess)", lambda: model.preprocess(ds.batch(batch_indices(len(ds), bs, cfg.seed, s)), dev))()
+        nb = batch
+        targets = timed("targets (EMA)", make_targets)(ema if cfg.gen.targets_from_ema else model, nb, cfg.gen,
+                                                       _generator(dev, cfg.seed * 1_000_003 + s + (1 << 40)))
+        losses = timed("loss (forward)", model.compute_loss)(nb, targets)
+
+        def backward():
+            opt.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+        timed("backward", backward)()
+
+        def update():
+            nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
+            opt.step()
+            _ema_update(ema, model, min(cfg.train.ema_decay, (1 + s) / (10 + s)))
+        timed("optimiser + EMA", update)()
+
+    cached = cfg.model == "flow2tactile" and getattr(cfg.flow2tactile, "cache_neighbours", False)
+    if cached:
+        f2t_module.cache_neighbours(model, ds)
+    t0 = time.perf_counter()
+    if cached:  # every window once, as the first epoch of a run does
+        for s in range(0, len(ds), bs):
+            ds.batch(np.arange(s, min(s + bs, len(ds))))
+    fill = time.perf_counter() - t0
+    for s in range(args.warmup):
+        step(s)
+    if args.profile:  # forward time of each part, on the model and the EMA copy alike
+        for part in PARTS[cfg.model]:
+            name, method = part.split(".")
+            for m in (model, ema):
+                sub = getattr(m, name, None)
+                if sub is not None:
+                    setattr(sub, method, timed(f"  {name if method == 'forward' else part}", getattr(sub, method)))
+        if cfg.model == "flow2tactile":
+            for fn in F2T_FUNCTIONS:
+                if hasattr(f2t_module, fn):
+                    setattr(f2t_module, fn, timed(f"  {fn}()", getattr(f2t_module, fn)))
+    timers.clear()
+    times, s = [], args.warmup
+    for _ in range(args.repeats):
+        sync()
+        t0 = time.perf_counter()
+        for _ in range(args.steps):
+            step(s)
+            s += 1
+        sync()
+        times.append((time.perf_counter() - t0) / args.steps)
+    n = args.repeats * args.steps
+    return {"s_per_step": statistics.median(times), "all": times, "cache_fill_s": fill if cached else None,
+            "batch_size": bs, "threads": torch.get_num_threads(), "windows": len(ds),
+            "profile": {k: v / n for k, v in timers.items()} if args.profile else None}
+
+
+def run_worker(src: Path, args: argparse.Namespace, model: str, preset: str) -> dict:
+    cmd = [sys.executable, __file__, "--worker", "--data", str(args.data), "--model", model, "--preset", preset,
+           "--device", args.device, "--steps", str(args.steps), "--repeats", str(args.repeats),
+           "--warmup", str(args.warmup), "--threads", str(args.threads)]
+    cmd += [a for o in args.overrides for a in ("--set", o)] + (["--profile"] if args.profile else [])
+    env = dict(os.environ, PYTHONPATH=f"{src}{os.pathsep}{REPO}")
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if res.returncode:
+        return {"error": (res.stderr.strip().splitlines() or ["failed"])[-1]}
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", help="fbi-dataset store (default: examples/shadow_cube.h5 replayed into --work)")
+    p.add_argument("--work", default="/tmp/fbi_train_step", help="folder for the replayed example store")
+    p.add_argument("--models", default="flow2tactile,policy")
+    p.add_argument("--presets", default="tiny,cpu,default", help="comma-separated: tiny, cpu, default, paper")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    p.add_argument("--steps", type=int, default=3, help="steps per timing")
+    p.add_argument("--repeats", type=int, default=3, help="timings per measurement (median reported)")
+    p.add_argument("--warmup", type=int, default=2, help="untimed steps first")
+    p.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: torch's default)")
+    p.add_argument("--peer", action="append", default=[], metavar="NAME=DIR",
+                   help="another source tree timed in the same run (repeatable)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--profile", action="store_true", help="also print each step's breakdown")
+    p.add_argument("--json", help="write all results to this file")
+    p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--model", help=argparse.SUPPRESS)
+    p.add_argument("--preset", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.worker:
+        print(json.dumps(worker(args)))
+        return 0
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    args.data = Path(args.data) if args.data else make_store(work)
+    trees = [("this tree", REPO)] + [(n, Path(d)) for n, d in (pe.split("=", 1) for pe in args.peer)]
+    load = os.getloadavg()
+    print(f"{args.device}, {os.cpu_count()} cores, load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}; "
+          f"store {args.data}; median of {args.repeats} x {args.steps} steps after {args.warmup} warm-up")
+    results = []
+    header = f"{'model':<13} {'preset':<8} {'batch':>5} " + " ".join(f"{n + ' s/step':>18}" for n, _ in trees)
+    header += "".join(f" {n + ' / this':>16}" for n, _ in trees[1:]) + f" {'cache fill s':>13}"
+    print(header)
+    for model in args.models.split(","):
+        for preset in args.presets.split(","):
+            row = {"model": model, "preset": preset}
+            for name, src in trees:
+                row[name] = run_worker(src, args, model, preset)
+            results.append(row)
+            this = row["this tree"]
+            cells = [f"{r['s_per_step']:18.3f}" if "error" not in r else f"{'error':>18}"
+                     for r in (row[n] for n, _ in trees)]
+            ratios = [f"{row[n]['s_per_step'] / this['s_per_step']:15.2f}x" if "error" not in row[n]
+                      and "error" not in this else f"{'-':>16}" for n, _ in trees[1:]]
+            fill = this.get("cache_fill_s")
+            print(f"{model:<13} {preset:<8} {this.get('batch_size', '-'):>5} " + " ".join(cells) + " " + " ".join(ratios)
+                  + f" {fill if fill is None else round(fill, 1)!s:>13}")
+            for name, _ in trees:
+                if "error" in row[name]:
+                    print(f"  {name}: {row[name]['error']}")
+                elif row[name].get("profile"):
+                    print(f"  breakdown, {name} (s per step):")
+                    for k, v in row[name]["profile"].items():
+                        print(f"    {k:<28} {v:8.3f}")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"load": load, "results": results}, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
