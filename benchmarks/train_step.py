@@ -63,8 +63,7 @@ def worker(args: argparse.Namespace) -> dict:
     wp.config.log_level = wp.LOG_WARNING
     if args.threads:
         torch.set_num_threads(args.threads)
-    preset = None if args.preset == "default" else args.preset
-    cfg = make_config(preset, args.overrides, model=args.model)
+    cfg = make_config(args.preset, args.overrides, model=args.model)
     dev = resolve_device(args.device)
     store = open_store(args.data, required_keys(cfg.model, cfg.policy.tactile, cfg.flow2tactile.rigid_object_flow))
     train_eps, _ = split_episodes(store.n_episodes, cfg.data.val_fraction, cfg.seed)
@@ -143,13 +142,23 @@ def worker(args: argparse.Namespace) -> dict:
             "profile": {k: v / n for k, v in timers.items()} if args.profile else None}
 
 
+def preset_file(work: Path, preset: str) -> Path:
+    """This tree's preset as a JSON file: a peer tree runs the same configuration, also one it lacks."""
+    from fbi_learn.config import PRESETS
+
+    path = work / f"preset_{preset}.json"
+    path.write_text(json.dumps(PRESETS[preset]) + "\n")
+    return path
+
+
 def run_worker(src: Path, args: argparse.Namespace, model: str, preset: str) -> dict:
-    cmd = [sys.executable, __file__, "--worker", "--data", str(args.data), "--model", model, "--preset", preset,
+    config = preset_file(Path(args.work), preset)
+    cmd = [sys.executable, __file__, "--worker", "--data", str(args.data), "--model", model, "--preset", str(config),
            "--device", args.device, "--steps", str(args.steps), "--repeats", str(args.repeats),
            "--warmup", str(args.warmup), "--threads", str(args.threads)]
     cmd += [a for o in args.overrides for a in ("--set", o)] + (["--profile"] if args.profile else [])
     env = dict(os.environ, PYTHONPATH=f"{src}{os.pathsep}{REPO}")
-    res = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     if res.returncode:
         return {"error": (res.stderr.strip().splitlines() or ["failed"])[-1]}
     return json.loads(res.stdout.strip().splitlines()[-1])
@@ -178,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.worker:
         print(json.dumps(worker(args)))
         return 0
+    sys.path.insert(0, str(REPO))  # this tree's presets
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     args.data = Path(args.data) if args.data else make_store(work)

@@ -116,7 +116,7 @@ def test_rigid_kernels_compile_to_cuda_code(cuda_cubin):
 
 
 def test_icp_over_its_candidate_points_is_the_search_over_every_point(replayed_store, monkeypatch):
-    import fbi_learn.rigid as rigid
+    from fbi_learn import rigid
     from fbi_learn.dataset import open_store
 
     a = open_store(replayed_store, ("point_cloud", "point_flow", "point_segment")).arrays
@@ -127,7 +127,7 @@ def test_icp_over_its_candidate_points_is_the_search_over_every_point(replayed_s
     w0, w1 = (0.1 + 0.8 * m + 0.1 * torch.rand_like(m) for m in is_obj)
     w1[:, ::7] = 0.75
     flow = torch.from_numpy(a["point_flow"][t]) + 0.001 * torch.randn(*p0.shape)
-    candidates, count = rigid._candidates(w1)
+    _, count = rigid._candidates(w1)
     assert 0 < int(count.min()) and int(count.max()) < p1.shape[1]  # the search does skip points
     fast = rigid_icp(p0, p1, w0, w1, flow, iters=10)
     every = (torch.arange(p1.shape[1], dtype=torch.int32).repeat(len(t), 1), torch.full((len(t),), p1.shape[1], dtype=torch.int32))
