@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "fit":
             import torch
 
-            from .config import RunConfig, default_preset, make_config
+            from .config import RunConfig, cpu_preset_note, default_preset, make_config
             from .train import fit
 
             threads = args.threads or _free_cores(torch.get_num_threads())
@@ -114,12 +114,10 @@ def main(argv: list[str] | None = None) -> int:
                 saved = RunConfig.load(Path(args.out) / "config.json")
                 cfg = make_config(None, overrides, base=saved, model=args.model, seed=args.seed)
             else:
-                config = args.config
-                if config is None:
-                    config, note = default_preset(torch.cuda.is_available())
-                    if note:
-                        print(note, flush=True)
+                config = args.config or default_preset(torch.cuda.is_available())
                 cfg = make_config(config, overrides, model=args.model, seed=args.seed)
+                if args.config is None and config is not None:
+                    print(cpu_preset_note(cfg), flush=True)
             run = fit(args.data, args.out, cfg, resume=args.resume, device=args.device,
                       progress=not args.no_progress)
             print(f"run written to {run}")

@@ -398,14 +398,17 @@ PRESETS: dict[str, dict[str, Any]] = {
 CPU_PRESET = "cpu"
 
 
-def default_preset(gpu: bool) -> tuple[str | None, str | None]:
-    """(preset, note) for a ``fit`` without ``--config``: the dataclass defaults where a GPU is present,
-    else :data:`CPU_PRESET` and the one line that says so."""
-    if gpu:
-        return None, None
-    t = PRESETS[CPU_PRESET]["train"]
-    return CPU_PRESET, (f"no GPU: using the '{CPU_PRESET}' preset (batch {t['batch_size']}, {t['steps']} steps, "
-                        "smaller networks); pass --config default to override")
+def default_preset(gpu: bool) -> str | None:
+    """The preset of a ``fit`` without ``--config``: the dataclass defaults (None) where a GPU is present,
+    else :data:`CPU_PRESET` (say so with :func:`cpu_preset_note`)."""
+    return None if gpu else CPU_PRESET
+
+
+def cpu_preset_note(cfg: RunConfig) -> str:
+    """The one line ``fit`` prints when it took :data:`CPU_PRESET` by itself (``cfg``: the run's config,
+    overrides applied)."""
+    return (f"no GPU: using the '{CPU_PRESET}' preset (batch {cfg.train.batch_size}, {cfg.train.steps} steps, "
+            "smaller networks); pass --config default to override")
 
 
 def make_config(config_file: str | Path | None = None, overrides: list[str] | None = None,

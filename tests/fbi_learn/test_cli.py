@@ -85,7 +85,7 @@ def test_fit_without_config_and_without_gpu_takes_the_cpu_preset_and_says_so(tin
                          *fast], capsys)
     assert code == 0
     assert [ln for ln in out.splitlines() if "preset" in ln] == [
-        "no GPU: using the 'cpu' preset (batch 8, 300 steps, smaller networks); pass --config default to override"]
+        "no GPU: using the 'cpu' preset (batch 8, 2 steps, smaller networks); pass --config default to override"]
     saved = json.loads((tmp_path / "cpu" / "config.json").read_text())
     assert saved["train"]["batch_size"] == PRESETS["cpu"]["train"]["batch_size"]
     assert saved["flow2tactile"]["flow_width"] == PRESETS["cpu"]["flow2tactile"]["flow_width"]

@@ -58,13 +58,14 @@ def test_presets_are_valid(preset):
 
 
 def test_the_default_preset_is_the_dataclass_defaults_and_the_cpu_preset_is_named_in_one_line():
-    from fbi_learn.config import CPU_PRESET, PRESETS, default_preset
+    from fbi_learn.config import CPU_PRESET, PRESETS, cpu_preset_note, default_preset
 
     assert make_config("default") == RunConfig()
-    assert default_preset(gpu=True) == (None, None)
-    preset, note = default_preset(gpu=False)
-    cpu = make_config(preset)
-    assert preset == CPU_PRESET and cpu.train.batch_size == PRESETS["cpu"]["train"]["batch_size"]
+    assert default_preset(gpu=True) is None and default_preset(gpu=False) == CPU_PRESET
+    cpu = make_config(CPU_PRESET)
+    assert cpu.train.batch_size == PRESETS["cpu"]["train"]["batch_size"]
     assert cpu.flow2tactile.flow_width < RunConfig().flow2tactile.flow_width
+    note = cpu_preset_note(cpu)
     assert note.startswith("no GPU: using the 'cpu' preset (batch 8, 300 steps") and "--config default" in note
     assert "\n" not in note
+    assert "(batch 8, 20 steps" in cpu_preset_note(make_config(CPU_PRESET, ["train.steps=20"]))
