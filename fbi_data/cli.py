@@ -2,12 +2,14 @@
 
 Each subcommand lives with its stage and registers itself through a
 ``register(subparsers)`` function; errors the user can fix end in one line on
-stderr and exit status 2 (usage) or 1 (bad input), never a traceback.
+stderr, never a traceback. Exit status (the same for ``fbi-learn``): 0 done, 1 bad input or
+a failed check, 2 bad arguments, 130 interrupted (Ctrl-C), 141 output pipe closed (``| head``).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from fbi_data import __version__
@@ -15,6 +17,25 @@ from fbi_data import __version__
 
 class UserError(Exception):
     """An error caused by the user's input; printed as one line."""
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1 (the message names the option, before any heavy import)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid int value: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def device_name(text: str) -> str:
+    """argparse type: ``cpu``, ``cuda`` or ``cuda:N``."""
+    kind, _, index = text.partition(":")
+    if kind == "cpu" and not index or kind == "cuda" and (not index or index.isdigit()):
+        return text
+    raise argparse.ArgumentTypeError(f"expected cpu, cuda or cuda:N, got {text!r}")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -37,15 +58,36 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def os_error_line(exc: OSError) -> str:
+    """``path: reason`` of an OSError (``[Errno 13] ...: 'x'`` reads worse)."""
+    if exc.filename is not None:
+        return f"{exc.filename}: {exc.strerror or exc}"
+    return exc.strerror or str(exc)
+
+
+def closed_pipe() -> int:
+    """The reader of stdout went away (``| head``): stop quietly, as a program killed by SIGPIPE."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())  # the interpreter's last flush at exit must not fail again
+    return 141
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()
+        return code
+    except BrokenPipeError:
+        return closed_pipe()
     except UserError as exc:
         print(f"fbi-data {args.command}: error: {exc}", file=sys.stderr)
         return 1
-    except (FileNotFoundError, KeyError, ValueError) as exc:
+    except OSError as exc:  # a read-only folder, a directory where a file is expected, a full disk
+        print(f"fbi-data {args.command}: error: {os_error_line(exc)}", file=sys.stderr)
+        return 1
+    except (KeyError, ValueError) as exc:
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"fbi-data {args.command}: error: {msg}", file=sys.stderr)
         return 1

@@ -9,6 +9,7 @@ COMMAND_MODULES = (
     "fbi_data.trajectory.cli",  # validate
     "fbi_data.sim.cli",  # rollout
     "fbi_data.replay_cli",  # replay, inspect
+    "fbi_data.dataset.cli",  # verify
     "fbi_data.layouts.cli",  # layout
 )
 

@@ -8,6 +8,8 @@ import numpy as np
 
 from fbi_data.dataset import open_dataset
 from fbi_data.dataset.format import DatasetError
+from fbi_data.dataset.lock import writer_holding
+from fbi_data.output import atomic_output
 
 
 def format_summary(path: str | Path) -> str:
@@ -15,9 +17,18 @@ def format_summary(path: str | Path) -> str:
     ds = open_dataset(path)
     s = ds.summary()
     a = ds.attrs
+    problems = ds.cheap_problems()
+    writer = writer_holding(path)
+    if problems:
+        status = f"DAMAGED ({problems[0]}; run fbi-data verify {path})"
+    elif s["complete"]:
+        status = "complete"
+    elif writer:
+        status = f"INCOMPLETE (being written now by {writer})"
+    else:
+        status = "INCOMPLETE (interrupted; finish it with fbi-data replay --resume)"
     lines = [
-        f"{s['path']}: {s['format']} v{s['format_version']} (zarr format {s['zarr_format']}), "
-        + ("complete" if s["complete"] else "INCOMPLETE (interrupted; rerun with --resume)"),
+        f"{s['path']}: {s['format']} v{s['format_version']} (zarr format {s['zarr_format']}), {status}",
         f"  episodes: {s['episodes']}  frames: {s['frames']}  (length min {s['episode_length']['min']}, "
         f"mean {s['episode_length']['mean']:.1f}, max {s['episode_length']['max']})",
         f"  hand: {a.get('hand')}  layout: {a.get('layout_name')} ({str(a.get('layout_hash'))[:12]})  "
@@ -27,9 +38,12 @@ def format_summary(path: str | Path) -> str:
     ]
     for key, info in s["arrays"].items():
         lines.append(f"    {key:<18} {str(tuple(info['shape'])):<18} {info['dtype']}")
-    if s["frames"] and "tactile" in ds.keys:
-        tact = ds.get("tactile")
-        force = ds.get("tactile_force")
+    if s["frames"] and {"tactile", "tactile_force"} <= set(ds.keys) and not problems:
+        try:
+            tact, force = ds.get("tactile"), ds.get("tactile_force")
+        except Exception as exc:  # noqa: BLE001 - a damaged chunk raises whatever its codec raises
+            raise DatasetError(f"{path}: data/tactile or data/tactile_force cannot be read ({type(exc).__name__}: "
+                               f"{exc}); run fbi-data verify {path}") from None
         lines.append(
             f"  contact: {100 * tact.any(axis=1).mean():.1f} % of frames touch, "
             f"{tact.sum(axis=1).mean():.1f} keypoints in contact per frame on average, "
@@ -51,9 +65,14 @@ def _flat_layout(layout) -> np.ndarray:
     return centred @ vt[:2].T
 
 
-def draw_frame(path: str | Path, episode: int, frame: int | None, png: str | Path) -> tuple[Path, int]:
+def draw_frame(path: str | Path, episode: int, frame: int | None, png: str | Path,
+               overwrite: bool = False) -> tuple[Path, int]:
     """Draw one frame: point cloud (by segment) with keypoints coloured by force, from two
-    views, and the tactile readings on the flat layout map. Returns the PNG path and frame."""
+    views, and the tactile readings on the flat layout map. Returns the PNG path (``.png`` added
+    when ``png`` has no suffix) and frame. An existing file is refused unless ``overwrite``."""
+    png = Path(png)
+    if not png.suffix:
+        png = png.with_name(png.name + ".png")
     import matplotlib
 
     matplotlib.use("Agg")
@@ -64,7 +83,11 @@ def draw_frame(path: str | Path, episode: int, frame: int | None, png: str | Pat
     ds = open_dataset(path)
     if not 0 <= episode < ds.num_episodes:
         raise DatasetError(f"{path}: episode {episode} out of range (0..{ds.num_episodes - 1})")
-    ep = ds.episode(episode)
+    try:
+        ep = ds.episode(episode)
+    except Exception as exc:  # noqa: BLE001 - a damaged chunk raises whatever its codec raises
+        raise DatasetError(f"{path}: episode {episode} cannot be read ({type(exc).__name__}: {exc}); "
+                           f"run fbi-data verify {path}") from None
     T = len(ep["state"])
     if frame is None:
         frame = int(np.argmax(ep["tactile"].sum(axis=1)))
@@ -109,8 +132,7 @@ def draw_frame(path: str | Path, episode: int, frame: int | None, png: str | Pat
     ax.set_title(f"tactile map: {int(contact.sum())} of {len(force)} keypoints in contact", fontsize=10)
     fig.colorbar(im, cax=fig.add_axes([0.955, 0.2, 0.008, 0.55]), label="force (N)")
     fig.suptitle(f"{Path(path).name}  episode {episode}  frame {frame}/{T - 1}", fontsize=11)
-    png = Path(png)
-    png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png, dpi=100)
+    with atomic_output(png, overwrite) as tmp:
+        fig.savefig(tmp, dpi=100, format=png.suffix[1:])
     plt.close(fig)
     return png, frame

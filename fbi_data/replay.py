@@ -194,6 +194,7 @@ class ReplayPlan:
 
 def plan(cfg: ReplayConfig) -> ReplayPlan:
     """Validate the whole input before any work; raises :class:`ReplayError` naming file, episode and field."""
+    check_device(cfg.device)
     report = validate_file(cfg.traj)
     if not report.ok:
         raise ReplayError(report.format())
@@ -202,6 +203,12 @@ def plan(cfg: ReplayConfig) -> ReplayPlan:
         names = list(r.episode_names)
         objects = {(str(r.raw_group(n).attrs["object"]), float(r.raw_group(n).attrs.get("object_scale", 1.0)), n) for n in names}
     hand_name = cfg.hand or header.hand
+    known = _registry_names()
+    if hand_name not in known and not _relative(cfg.traj, hand_name).exists() \
+            and Path(hand_name).suffix.lower() not in (".xml", ".urdf", ".mjcf"):
+        where = "--hand" if cfg.hand else f"{cfg.traj}: field 'hand'"
+        raise ReplayError(f"{where}: unknown hand {hand_name!r}; known hands: {', '.join(known)} "
+                          "(or an MJCF/URDF file with --hand-model)")
     try:
         hand = get_hand(hand_name if hand_name in _registry_names() else str(_relative(cfg.traj, hand_name)))
     except (KeyError, FileNotFoundError, ValueError) as exc:
@@ -220,6 +227,24 @@ def plan(cfg: ReplayConfig) -> ReplayPlan:
             except ObjectError as exc:
                 raise ReplayError(f"{cfg.traj}: episode '{ep}', field 'object': {exc}") from None
     return p
+
+
+def check_device(device: str) -> None:
+    """Refuse a device this machine lacks, before anything is created."""
+    if device == "cpu":
+        return
+    from fbi_data.warp_setup import init_warp
+
+    init_warp()
+    import warp as wp
+
+    if not device.startswith("cuda") or not wp.is_cuda_available():
+        raise ReplayError(f"--device {device}: Warp finds no such device on this machine "
+                          f"(CUDA available: {wp.is_cuda_available()}); use --device cpu")
+    try:
+        wp.get_device(device)
+    except (RuntimeError, ValueError) as exc:
+        raise ReplayError(f"--device {device}: {exc}") from None
 
 
 def make_plan(cfg: ReplayConfig, hand, hand_name: str, joint_names: list[str], control_hz: float,
@@ -483,13 +508,13 @@ _WORKER: EpisodeReplayer | None = None
 
 def _worker_init(plan_file: str) -> None:
     global _WORKER
-    import warp as wp
+    from fbi_data.warp_setup import init_warp
 
     with open(plan_file, "rb") as f:
         p: ReplayPlan = pickle.load(f)
 
     torch.set_num_threads(1)  # one process per core
-    wp.config.log_level = wp.LOG_WARNING  # one line per kernel module and worker is noise under a progress bar
+    init_warp(quiet=True)  # one line per kernel module and worker is noise under a progress bar
     _WORKER = EpisodeReplayer(p)
 
 
@@ -547,8 +572,6 @@ def replay(cfg: ReplayConfig) -> ReplaySummary:
     if done and list(writer.episode_names) != p.episode_names[:done]:
         raise ReplayError(f"{cfg.out}: its episodes do not match the first {done} of {cfg.traj}; use --overwrite")
     todo = list(enumerate(p.episode_names))[done:]
-    with TrajectoryReader(cfg.traj) as r:
-        writer.reserve(sum(r.raw_group(name)["hand_qpos"].shape[0] for _, name in todo), len(todo))
     groups = [_link_group(n) for n in p.layout.link_names]
     group_names = list(dict.fromkeys(groups))
     contact_frames = {g: 0 for g in group_names}

@@ -6,7 +6,7 @@ import json
 from dataclasses import fields
 from pathlib import Path
 
-from fbi_data.cli import UserError
+from fbi_data.cli import UserError, device_name, positive_int
 
 
 def _camera_arg(text: str):
@@ -44,9 +44,9 @@ def register(sub) -> None:
     p.add_argument("--layout", help="keypoint layout name or JSON file (default: the hand's dense layout, shadow_456)")
     p.add_argument("--sensor-layout", help="real-sensor layout (default for shadow: shadow_sensor_148; 'none' disables)")
     p.add_argument("--camera", action="append", help="camera as JSON (CameraConfig fields) or a JSON file; repeat for several")
-    p.add_argument("--points", type=int, default=1024, help="points per cloud after farthest-point sampling (default 1024)")
-    p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
-    p.add_argument("--workers", type=int, default=1, help="episodes replayed in parallel processes (default 1)")
+    p.add_argument("--points", type=positive_int, default=1024, help="points per cloud after farthest-point sampling (default 1024)")
+    p.add_argument("--device", type=device_name, default="cpu", help="cpu, cuda or cuda:N (default cpu)")
+    p.add_argument("--workers", type=positive_int, default=1, help="episodes replayed in parallel processes (default 1)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--resume", action="store_true", help="continue an interrupted replay into the same store")
     mode.add_argument("--overwrite", action="store_true", help="delete an existing store and start again")
@@ -54,7 +54,7 @@ def register(sub) -> None:
     p.add_argument("--contact-geometry", choices=("collision", "visual"), default="collision",
                    help="object surface for contact: its convex collision parts, as MuJoCo simulated them "
                         "(default), or the visual mesh")
-    p.add_argument("--write-frames", type=int, default=1000,
+    p.add_argument("--write-frames", type=positive_int, default=1000,
                    help="write finished episodes in groups of at least this many frames (default 1000; 1: every "
                         "episode at once; a killed run loses at most one group's work)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -70,23 +70,23 @@ def register(sub) -> None:
     q.add_argument("--episode", type=int, default=0, help="episode index (default 0)")
     q.add_argument("--frame", type=int, help="frame within the episode (default: the frame with most contacts)")
     q.add_argument("--png", help="write the picture of that frame here")
+    q.add_argument("--overwrite", action="store_true", help="replace the --png file if it exists")
     q.set_defaults(func=run_inspect)
 
 
-def _quiet_warp() -> None:
-    """Warp prints a line per kernel module it loads; the progress bar says enough."""
-    import warp as wp
-
-    wp.config.log_level = wp.LOG_WARNING
-
-
 def run_replay(args) -> int:
-    _quiet_warp()
-    from fbi_data.replay import ReplayConfig, ReplayError, replay
-    from fbi_data.vision import CameraConfig, VisionConfig
+    from fbi_data.output import check_writable_folder
 
     if not Path(args.traj).exists():
         raise UserError(f"{args.traj}: trajectory file not found")
+    if Path(args.traj).is_dir():
+        raise UserError(f"{args.traj}: is a directory; --traj takes an fbi-rl .h5 file")
+    check_writable_folder(args.out)
+    from fbi_data.warp_setup import init_warp
+
+    init_warp(quiet=args.quiet)  # Warp prints a line per kernel module it loads; the progress bar says enough
+    from fbi_data.replay import ReplayConfig, ReplayError, replay
+    from fbi_data.vision import CameraConfig, VisionConfig
     sensor = "" if (args.sensor_layout or "").lower() == "none" else args.sensor_layout
     try:
         cfg = ReplayConfig(
@@ -114,13 +114,20 @@ def run_replay(args) -> int:
 
 
 def run_inspect(args) -> int:
+    from fbi_data.dataset import open_dataset
     from fbi_data.dataset.format import DatasetError
     from fbi_data.inspect import draw_frame, format_summary
+    from fbi_data.output import check_output_file
 
+    if args.png:
+        check_output_file(args.png if Path(args.png).suffix else args.png + ".png", args.overwrite)
     try:
         print(format_summary(args.dataset))
+        problems = open_dataset(args.dataset).cheap_problems()
+        if problems:
+            raise UserError(f"{args.dataset}: {problems[0]}; run fbi-data verify {args.dataset} for every problem")
         if args.png:
-            path, frame = draw_frame(args.dataset, args.episode, args.frame, args.png)
+            path, frame = draw_frame(args.dataset, args.episode, args.frame, args.png, overwrite=args.overwrite)
             print(f"wrote {path} (episode {args.episode}, frame {frame})")
     except DatasetError as exc:
         raise UserError(str(exc)) from None

@@ -1,4 +1,4 @@
-"""Constants of the ``fbi-dataset`` Zarr layout, version 1 (docs/dataset-format.md)."""
+"""Constants of the ``fbi-dataset`` Zarr layout, version 2 (docs/dataset-format.md)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,10 @@ import numcodecs
 import zarr.codecs
 
 FORMAT_NAME = "fbi-dataset"
-FORMAT_VERSION = 1
+#: 2: every chunk stored (a missing one is damage) and ``meta/episode_ends`` never longer than the
+#: committed episodes; 1: the same arrays, written before these guarantees (still read)
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 #: Frames per chunk along the time axis (whole extent along the other axes).
 CHUNK_FRAMES = 100
 DATA_GROUP = "data"

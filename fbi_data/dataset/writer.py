@@ -1,16 +1,19 @@
 """Streaming writer of ``fbi-dataset`` Zarr stores, an episode or a group of episodes at a time, resumable.
 
-Commit protocol (what makes a killed run recoverable), per group:
+One writer at a time: the writer holds the store's lock (:mod:`fbi_data.dataset.lock`) from its
+creation to :meth:`DatasetWriter.close`; a second writer is refused with a line naming the holder.
 
-1. every ``data/*`` array is resized and the group's frames written;
+Commit protocol of a group (:meth:`DatasetWriter.write_episodes`, the one call a driver needs):
+
+1. every ``data/*`` array is grown to the group's last frame and the group's frames written;
 2. the ``episode_names`` attribute gets the new names;
-3. ``meta/episode_ends`` gets the new ends: this is the commit point.
+3. the new ends are written into ``meta/episode_ends``'s chunk beyond its current length, then its
+   length is grown: that one metadata file write (atomic: temporary file + rename) is the commit point.
 
-A store killed anywhere in 1-3 therefore holds the previous episodes intact,
-``episode_ends`` lists exactly the committed ones (an entry whose value was
-never written reads as the fill value 0 and is discarded), frames beyond
-``episode_ends[-1]`` are garbage, and ``episode_names[:len(episode_ends)]``
-names the committed episodes. Resuming truncates the garbage.
+So a reader of a store killed at any moment, even one that knows nothing of this toolkit, sees
+``episode_ends`` strictly increasing and listing only committed episodes, and every array at
+least as long as ``episode_ends[-1]`` (longer only by the frames of a group killed in step 1).
+``episode_names[:len(episode_ends)]`` names the committed episodes. Resuming truncates the rest.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import zarr
+from zarr.core.array import AsyncArray
 
 from fbi_data import __version__
 from fbi_data.dataset.format import (
@@ -31,10 +35,17 @@ from fbi_data.dataset.format import (
     FORMAT_NAME,
     FORMAT_VERSION,
     PROVENANCE_KEYS,
+    READABLE_VERSIONS,
     DatasetError,
     compressor,
     json_normalized,
 )
+from fbi_data.dataset.lock import LOCK_NAME, StoreLock
+
+#: entries of a store's root directory that the writer makes (all it deletes on overwrite)
+STORE_ENTRIES = frozenset({".zgroup", ".zattrs", ".zmetadata", "zarr.json", DATA_GROUP, "meta", LOCK_NAME})
+#: every chunk is stored, also one that holds only the fill value, so that a missing chunk is damage
+ARRAY_CONFIG = {"write_empty_chunks": True}
 
 
 def is_zarr_store(path: Path) -> bool:
@@ -53,6 +64,19 @@ def committed_episodes(ends: np.ndarray, num_frames: int) -> int:
     return count
 
 
+def root_format(path: Path) -> object:
+    """The root attribute ``format`` of the Zarr group at ``path`` (None when it has none)."""
+    try:
+        return zarr.open_group(str(path), mode="r").attrs.get("format")
+    except Exception:  # noqa: BLE001 - unreadable metadata: not a store this toolkit can vouch for
+        return None
+
+
+def _short(value, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 class DatasetWriter:
     """Writes a store episode by episode; memory does not grow with the episode count.
 
@@ -61,10 +85,10 @@ class DatasetWriter:
     ``episode_names`` and ``complete`` are managed here.
     resume: continue an existing store after its last complete episode (its
     provenance must match ``attrs``); a missing store is created.
-    overwrite: delete an existing store and start again.
-    Without either, an existing path is refused. ``zarr_format``: 2 (default,
-    readable by zarr 2.x) or 3. Call ``finalize()`` at the end (or use ``with``:
-    a clean exit finalises, an exception leaves ``complete = False``).
+    overwrite: delete an existing store of this toolkit and start again (anything else is refused).
+    Without either, an existing store is refused. ``zarr_format``: 2 (default,
+    readable by zarr 2.x) or 3. The writer holds the store's lock until ``close()`` (``finalize()``
+    closes; or use ``with``: a clean exit finalises, an exception leaves ``complete = False``).
     """
 
     def __init__(self, path: str | Path, attrs: dict | None = None, *, resume: bool = False,
@@ -72,8 +96,8 @@ class DatasetWriter:
         self.path = Path(path)
         self.zarr_format = int(zarr_format)
         self.chunk_frames = int(chunk_frames)
-        self._reserved = (0, 0)  # (frames, episodes) the arrays grow to at once: see reserve()
         self._pool: ThreadPoolExecutor | None = None  # writes the arrays in parallel (write_episodes)
+        self._lock = StoreLock(self.path)
         compressor(self.zarr_format)  # validates zarr_format
         if resume and overwrite:
             raise DatasetError(f"{self.path}: give resume or overwrite, not both")
@@ -81,29 +105,65 @@ class DatasetWriter:
             raise DatasetError(f"{self.path}: chunk_frames must be > 0, got {chunk_frames}")
         attrs = json_normalized(dict(attrs or {}))
         attrs.update(format=FORMAT_NAME, format_version=FORMAT_VERSION, toolkit_version=__version__)
-        if self.path.exists():
-            if resume:
+        self._existing(resume, overwrite)  # refuses what it must before anything is written
+        self.path.mkdir(parents=True, exist_ok=True)
+        self._lock.acquire()
+        try:  # what the previous holder left, seen under the lock
+            if self._existing(resume, overwrite) and resume:
                 self._open_for_resume(attrs)
-                return
-            if not overwrite:
-                raise DatasetError(
-                    f"{self.path}: already exists; pass resume (continue after its last complete episode) "
-                    "or overwrite (delete it and start again)"
-                )
-            if not is_zarr_store(self.path) and (not self.path.is_dir() or any(self.path.iterdir())):
-                raise DatasetError(f"{self.path}: exists and is not a Zarr store; refusing to delete it")
-            shutil.rmtree(self.path) if self.path.is_dir() else self.path.unlink()
-        self._create(attrs)
+            else:
+                self._clear()
+                self._create(attrs)
+        except BaseException:
+            self._lock.release()
+            raise
 
     # -- setup -------------------------------------------------------------------------
 
+    def _existing(self, resume: bool, overwrite: bool) -> bool:
+        """Whether ``path`` holds a store of this toolkit; raises for what must not be touched."""
+        p = self.path
+        if not p.exists():
+            return False
+        if not p.is_dir():
+            raise DatasetError(f"{p}: exists and is not a directory (not an {FORMAT_NAME} store); refusing to touch it")
+        entries = sorted(e.name for e in p.iterdir())
+        if not is_zarr_store(p):
+            if set(entries) <= {LOCK_NAME}:  # empty, or a store whose creation was cut off before its metadata
+                return False
+            listed = ", ".join(entries[:5]) + (", ..." if len(entries) > 5 else "")
+            raise DatasetError(f"{p}: exists and is not an {FORMAT_NAME} store (it holds {listed}); "
+                               "refusing to write into or delete it")
+        fmt = root_format(p)
+        if fmt != FORMAT_NAME:
+            raise DatasetError(f"{p}: is a Zarr store not written by this toolkit (root attribute 'format' is "
+                               f"{_short(fmt)}, expected {FORMAT_NAME!r}); refusing to resume into or delete it")
+        if not resume and not overwrite:
+            raise DatasetError(f"{p}: already exists; rerun with --resume (continue after its last complete "
+                               "episode) or --overwrite (delete it and start again)")
+        foreign = [e for e in entries if e not in STORE_ENTRIES]
+        if overwrite and foreign:
+            raise DatasetError(f"{p}: holds files this toolkit did not write ({', '.join(foreign[:5])}); "
+                               "refusing to delete it")
+        return True
+
+    def _clear(self) -> None:
+        """Delete the store's own entries (never the lock this writer holds, nor anything else)."""
+        for name in sorted(STORE_ENTRIES - {LOCK_NAME}):
+            entry = self.path / name
+            if entry.is_dir():
+                shutil.rmtree(entry)
+            elif entry.exists():
+                entry.unlink()
+
     def _create(self, attrs: dict) -> None:
-        self.root = zarr.open_group(str(self.path), mode="w", zarr_format=self.zarr_format)
+        # mode "a" creates the group beside the lock file; "w" would delete the lock file
+        self.root = zarr.open_group(str(self.path), mode="a", zarr_format=self.zarr_format)
         self.data = self.root.create_group(DATA_GROUP)
         meta = self.root.create_group("meta")
         self.ends = meta.create_array(
             "episode_ends", shape=(0,), chunks=(1000,), dtype="int64", fill_value=0,
-            compressors=compressor(self.zarr_format),
+            compressors=compressor(self.zarr_format), config=ARRAY_CONFIG,
         )
         self.arrays: dict[str, zarr.Array] = {}
         self.episode_names: list[str] = []
@@ -111,8 +171,6 @@ class DatasetWriter:
         self.root.attrs.update({**attrs, "episode_names": [], "complete": False})
 
     def _open_for_resume(self, attrs: dict) -> None:
-        if not is_zarr_store(self.path):
-            raise DatasetError(f"{self.path}: cannot resume, not a Zarr store")
         self.root = zarr.open_group(str(self.path), mode="r+")
         stored_format = self.root.metadata.zarr_format
         if stored_format != self.zarr_format:
@@ -121,20 +179,25 @@ class DatasetWriter:
                 f"zarr_format={self.zarr_format} was asked"
             )
         stored = dict(self.root.attrs)
+        if stored.get("format_version") != FORMAT_VERSION and stored.get("format_version") in READABLE_VERSIONS:
+            raise DatasetError(
+                f"{self.path}: cannot resume, it is format version {stored.get('format_version')} and this toolkit "
+                f"writes version {FORMAT_VERSION}; --overwrite to replay it again"
+            )
         diffs = [
-            f"{key}: store has {stored.get(key)!r}, this run has {attrs.get(key)!r}"
+            f"{key}: store has {_short(stored.get(key))}, this run has {_short(attrs.get(key))}"
             for key in PROVENANCE_KEYS
             if (key in stored or key in attrs) and stored.get(key) != attrs.get(key)
         ]
         if diffs:
             raise DatasetError(
-                f"{self.path}: cannot resume, provenance differs (use overwrite to start again): " + "; ".join(diffs)
+                f"{self.path}: cannot resume, provenance differs (--overwrite to start again): " + "; ".join(diffs)
             )
         if DATA_GROUP not in self.root or EPISODE_ENDS not in self.root:
             raise DatasetError(f"{self.path}: cannot resume, '{DATA_GROUP}' or '{EPISODE_ENDS}' is missing")
         self.data = self.root[DATA_GROUP]
-        self.ends = self.root[EPISODE_ENDS]
-        self.arrays = {name: arr for name, arr in self.data.arrays()}
+        self.ends = self.root[EPISODE_ENDS].with_config(ARRAY_CONFIG)
+        self.arrays = {name: arr.with_config(ARRAY_CONFIG) for name, arr in self.data.arrays()}
         shortest = min((a.shape[0] for a in self.arrays.values()), default=0)
         ends = self.ends[:]
         count = committed_episodes(ends, shortest)
@@ -182,6 +245,8 @@ class DatasetWriter:
         commit protocol is the same, applied to the whole group: a run killed during the call keeps
         the episodes committed before it and none of the group.
         """
+        if not self._lock.held:
+            raise DatasetError(f"{self.path}: this writer is closed; open a new one with resume")
         checked, names = [], []
         for name, arrays in episodes:
             if name in self.episode_names or name in names:
@@ -200,6 +265,7 @@ class DatasetWriter:
                     self.arrays[key] = self.data.create_array(
                         key, shape=(0,) + value.shape[1:], chunks=(self.chunk_frames,) + value.shape[1:],
                         dtype=value.dtype, fill_value=0, compressors=compressor(self.zarr_format),
+                        config=ARRAY_CONFIG,
                     )
             checked.append((num, arrays))
             names.append(name)
@@ -210,7 +276,7 @@ class DatasetWriter:
         stop = int(ends[-1])
         for arr in self.arrays.values():
             if arr.shape[0] < stop:
-                arr.resize((max(stop, self._reserved[0]),) + arr.shape[1:])
+                arr.resize((stop,) + arr.shape[1:])
 
         def write(item: tuple[str, zarr.Array]) -> None:
             key, arr = item
@@ -222,12 +288,19 @@ class DatasetWriter:
             self._pool = ThreadPoolExecutor(min(len(self.arrays), os.cpu_count() or 1), thread_name_prefix="fbi-writer")
         list(self._pool.map(write, self.arrays.items()))
         self.root.attrs["episode_names"] = self.episode_names + names
-        first = self.num_episodes
-        if self.ends.shape[0] < first + len(names):
-            self.ends.resize((max(first + len(names), self._reserved[1]),))
-        self.ends[first : first + len(names)] = ends  # commit point
+        self._commit_ends(ends)
         self.episode_names.extend(names)
         self.num_frames = stop
+
+    def _commit_ends(self, ends: np.ndarray) -> None:
+        """Append ``ends`` to ``meta/episode_ends`` so that no reader ever sees an unwritten entry: the
+        values go into the chunk(s) past the current length first, through a view of the array that
+        is longer in memory only; then the length grows, one atomic metadata write (the commit point)."""
+        first, stop = self.ends.shape[0], self.ends.shape[0] + len(ends)
+        grown = self.ends._async_array  # the public API writes only within the stored shape
+        staged = zarr.Array(AsyncArray(grown.metadata.update_shape((stop,)), grown.store_path, grown.config))
+        staged[first:stop] = ends
+        self.ends.resize((stop,))
 
     def _check_keys(self, name: str, arrays: dict[str, np.ndarray]) -> None:
         missing = sorted(set(self.arrays) - set(arrays))
@@ -246,28 +319,18 @@ class DatasetWriter:
                     f"{self.path}: episode {name!r}: data/{key} is {value.dtype}, the store has {arr.dtype}"
                 )
 
-    def reserve(self, frames: int, episodes: int) -> None:
-        """Size the arrays for ``frames`` more frames in ``episodes`` more episodes at their next growth,
-        instead of one resize per array and episode (a metadata write each). The commit protocol is
-        unchanged: until :meth:`finalize` trims them, frames past ``episode_ends[-1]`` and ends past
-        the committed ones are the fill value, which readers skip."""
-        self._reserved = (self.num_frames + int(frames), self.num_episodes + int(episodes))
-
     def finalize(self) -> None:
-        """Trim what :meth:`reserve` left unused, then mark the store complete."""
-        for arr in self.arrays.values():
-            if arr.shape[0] != self.num_frames:
-                arr.resize((self.num_frames,) + arr.shape[1:])
-        if self.ends.shape[0] != self.num_episodes:
-            self.ends.resize((self.num_episodes,))
+        """Mark the store complete and release it (every committed group is already on disk)."""
         self.root.attrs["complete"] = True
         self.close()
 
     def close(self) -> None:
-        """Stop the writer's threads (:meth:`finalize` does; call it when giving up on a store)."""
+        """Stop the writer's threads and release the store's lock (:meth:`finalize` does; call it when
+        giving up on a store: what was committed stays, for a later resume)."""
         if self._pool is not None:
             self._pool.shutdown()
             self._pool = None
+        self._lock.release()
 
     def __enter__(self) -> "DatasetWriter":
         return self

@@ -26,12 +26,16 @@ def register(sub) -> None:
     p.add_argument("--control-hz", type=float, default=d.control_hz, help=f"control rate in Hz (default {d.control_hz:g})")
     p.add_argument("--no-table", action="store_true", help="simulate without the ground plane")
     p.add_argument("--out", required=True, help="output .h5 path")
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    from fbi_data.output import check_output_file
+
+    check_output_file(args.out, args.overwrite)  # before the simulation, not after it
     cfg = RolloutConfig(
         hand=args.hand,
         object=args.object,
@@ -46,7 +50,7 @@ def run(args) -> int:
     from fbi_data.trajectory.validate import validate_file
 
     t0 = time.perf_counter()
-    summary = rollout(cfg, args.out, progress=not args.quiet)
+    summary = rollout(cfg, args.out, progress=not args.quiet, overwrite=args.overwrite)
     summary["seconds"] = time.perf_counter() - t0
     report = validate_file(args.out)
     summary["valid"] = report.ok

@@ -16,6 +16,7 @@ from tqdm import tqdm
 
 from fbi_data.hands import get_hand
 from fbi_data.objects import get_object
+from fbi_data.output import atomic_output, check_output_file
 from fbi_data.sim.config import RolloutConfig
 from fbi_data.sim.scene import OBJECT_BODY, Scene, SceneConfig, build_scene
 from fbi_data.transforms import quat_from_axis_angle, quat_mul
@@ -118,15 +119,19 @@ def simulate_episode(scene: Scene, cfg: RolloutConfig, rng: np.random.Generator,
     return ep, stats
 
 
-def rollout(cfg: RolloutConfig, out_path, progress: bool = True) -> dict:
-    """Simulate ``cfg.episodes`` episodes into an ``fbi-rl`` file; returns a summary dict."""
+def rollout(cfg: RolloutConfig, out_path, progress: bool = True, overwrite: bool = False) -> dict:
+    """Simulate ``cfg.episodes`` episodes into an ``fbi-rl`` file; returns a summary dict.
+
+    An existing ``out_path`` is refused unless ``overwrite``; the file appears under its name only
+    when complete (a killed rollout leaves none)."""
+    check_output_file(out_path, overwrite)
     scene = make_scene(cfg)
     header = TrajectoryHeader(
         hand=cfg.hand, control_hz=cfg.control_hz, joint_names=list(scene.hand.joint_names), model_xml=scene.xml
     )
     rng = np.random.default_rng(cfg.seed)
     stats = []
-    with TrajectoryWriter(out_path, header) as w:
+    with atomic_output(out_path, overwrite) as tmp, TrajectoryWriter(tmp, header) as w:
         for i in tqdm(range(cfg.episodes), desc="rollout", unit="ep", disable=not progress):
             ep, st = simulate_episode(scene, cfg, rng, f"episode_{i:05d}")
             ep.extra_attrs["generator"] = "fbi-data rollout"

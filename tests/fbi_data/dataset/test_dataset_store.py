@@ -56,7 +56,7 @@ def test_round_trip(tmp_path, zarr_format):
     reader = open_dataset(path)
     assert reader.zarr_format == zarr_format
     assert reader.attrs["layout_hash"] == "abc123" and reader.attrs["format"] == "fbi-dataset"
-    assert reader.attrs["format_version"] == 1 and reader.attrs["toolkit_version"]
+    assert reader.attrs["format_version"] == 2 and reader.attrs["toolkit_version"]
     assert reader.keys == ["point_cloud", "point_segment", "state", "tactile"]
     summary = reader.summary()
     assert summary["episodes"] == 3 and summary["frames"] == sum(LENGTHS)
@@ -77,7 +77,6 @@ def test_grouped_writes_equal_episode_writes(tmp_path, zarr_format):
     write_store(one, lengths, zarr_format=zarr_format)
     grouped = tmp_path / "grouped.zarr"
     with DatasetWriter(grouped, ATTRS, zarr_format=zarr_format) as writer:
-        writer.reserve(sum(lengths), len(lengths))
         writer.write_episodes([(f"ep{i}", make_episode(i, lengths[i])) for i in (0, 1)])
         writer.write_episodes([(f"ep{i}", make_episode(i, lengths[i])) for i in (2, 3, 4)])
         assert writer.num_episodes == 5 and writer.num_frames == sum(lengths)
@@ -134,7 +133,7 @@ def test_exception_in_with_leaves_incomplete(tmp_path):
 def test_refuses_existing_store_without_resume_or_overwrite(tmp_path):
     path = tmp_path / "ds.zarr"
     write_store(path)
-    with pytest.raises(DatasetError, match="already exists; pass resume .* or overwrite"):
+    with pytest.raises(DatasetError, match="already exists; rerun with --resume .* or --overwrite"):
         DatasetWriter(path, ATTRS)
     assert_store_equals(path)  # untouched
 
@@ -148,9 +147,9 @@ def test_overwrite_recreates(tmp_path):
 
 def test_overwrite_refuses_a_directory_that_is_not_a_store(tmp_path):
     (tmp_path / "precious.txt").write_text("keep me")
-    with pytest.raises(DatasetError, match="not a Zarr store; refusing to delete"):
+    with pytest.raises(DatasetError, match="is not an fbi-dataset store .*precious.txt.*refusing to write into or delete"):
         DatasetWriter(tmp_path, ATTRS, overwrite=True)
-    assert (tmp_path / "precious.txt").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["precious.txt"]  # not even a lock file left
 
 
 def test_resume_of_missing_store_creates_it(tmp_path):
@@ -174,6 +173,7 @@ def test_resume_after_partial_episode(tmp_path, killed_at):
     writer = DatasetWriter(path, ATTRS)
     for i in range(2):
         writer.write_episode(f"ep{i}", make_episode(i, LENGTHS[i]))
+    writer.close()  # the kill: the lock dies with its process
     # Step 1 of episode 2, cut half-way: some arrays grown and filled with garbage.
     root = zarr.open_group(str(path), mode="r+")
     for key in ("point_cloud", "state"):
@@ -191,6 +191,7 @@ def test_resume_after_partial_episode(tmp_path, killed_at):
     writer = DatasetWriter(path, ATTRS, resume=True)
     assert writer.episode_names == ["ep0", "ep1"] and writer.num_frames == 200
     assert open_dataset(path).array("point_cloud").shape[0] == 200  # garbage truncated
+    writer.close()
     _resume_and_finish(path)
     assert_store_equals(path)
 
@@ -199,6 +200,7 @@ def test_resume_before_first_commit_recreates_arrays(tmp_path):
     path = tmp_path / "ds.zarr"
     writer = DatasetWriter(path, ATTRS)
     writer.data.create_array("point_cloud", shape=(5, 8, 3), dtype="float32")  # half-made first episode
+    writer.close()
     _resume_and_finish(path)
     assert_store_equals(path)
 
@@ -263,28 +265,3 @@ def test_writer_memory_does_not_grow_with_episodes(tmp_path):
     tracemalloc.stop()
     assert peaks[-1] < 1.5 * peaks[2] + 1e6
     assert max(peaks) < 3 * episode["point_cloud"].nbytes  # about one episode, never the 30 written
-
-
-def test_reserved_store_reads_committed_episodes_then_trims(tmp_path):
-    """reserve() sizes the arrays once; a store cut off before finalize shows only committed episodes,
-    resumes like any other, and finalize trims the unused reservation."""
-    path = tmp_path / "ds.zarr"
-    writer = DatasetWriter(path, ATTRS)
-    writer.reserve(sum(LENGTHS) + 55, len(LENGTHS) + 2)  # more than will come
-    for i in range(2):
-        writer.write_episode(f"ep{i}", make_episode(i, LENGTHS[i]))
-    root = zarr.open_group(str(path), mode="r")
-    assert root["data/point_cloud"].shape[0] == sum(LENGTHS) + 55  # one resize, not one per episode
-    reader = open_dataset(path)  # "killed" here
-    assert reader.episode_names == ["ep0", "ep1"] and reader.num_frames == 200 and not reader.complete
-    _resume_and_finish(path)
-    assert_store_equals(path)
-    assert zarr.open_group(str(path), mode="r")["meta/episode_ends"].shape == (3,)
-
-    whole = tmp_path / "whole.zarr"
-    with DatasetWriter(whole, ATTRS) as w:
-        w.reserve(sum(LENGTHS), len(LENGTHS))
-        for i, length in enumerate(LENGTHS):
-            w.write_episode(f"ep{i}", make_episode(i, length))
-    assert_store_equals(whole)
-    assert zarr.open_group(str(whole), mode="r")["data/state"].shape == (sum(LENGTHS), 4)

@@ -1,0 +1,55 @@
+"""Files written by commands: an existing one is refused unless ``--overwrite``, and the file appears
+under its name only once complete (written to a temporary name in the same folder, then renamed)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+
+class OutputError(ValueError):
+    """An output path that cannot or must not be written; the message names it."""
+
+
+def check_output_file(path: str | Path, overwrite: bool = False) -> Path:
+    """``path`` as a file this command may write, checked before any work: not a directory, not an
+    existing file (unless ``overwrite``), in a folder that exists or can be made and is writable."""
+    p = Path(path)
+    if p.is_dir():
+        raise OutputError(f"{p}: is a directory; give the path of a file to write")
+    if p.exists() and not overwrite:
+        raise OutputError(f"{p}: already exists; pass --overwrite to replace it")
+    check_writable_folder(p.parent, p)
+    return p
+
+
+def check_writable_folder(folder: str | Path, target: str | Path | None = None) -> None:
+    """``folder`` (or, when missing, the nearest folder above it, where it would be made) is a writable
+    directory; ``target`` names what is to be written there, for the message."""
+    what = target if target is not None else folder
+    folder = Path(folder)
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        raise OutputError(f"{folder}: is not a directory, cannot write {what} there")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise OutputError(f"{folder}: folder is not writable, cannot write {what}")
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | Path, overwrite: bool = False) -> Iterator[Path]:
+    """Yield a temporary path beside ``path`` (same suffix) to write; on success it is renamed to
+    ``path``, on any error deleted, so a killed or failed command leaves no half file under the name."""
+    p = check_output_file(path, overwrite)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(f".{p.stem}.{os.getpid()}.partial{p.suffix}")
+    try:
+        yield tmp
+        if p.exists() and not overwrite:  # made by someone else while this command ran
+            raise OutputError(f"{p}: appeared while this command ran; pass --overwrite to replace it")
+        os.replace(tmp, p)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()

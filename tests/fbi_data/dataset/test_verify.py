@@ -1,0 +1,136 @@
+"""``fbi-data verify`` finds each kind of damage, one line naming array and chunk; ``inspect`` points to it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import zarr
+
+from fbi_data.cli import main
+from fbi_data.dataset import PROVENANCE_KEYS, DatasetWriter
+from fbi_data.dataset.verify import verify_store
+
+K, NP = 6, 8
+ATTRS = {key: f"value of {key}" for key in PROVENANCE_KEYS if key not in ("format", "format_version")}
+ATTRS.update(link_names=["l0", "l1"], keypoint_link=[0, 0, 0, 1, 1, 1], num_points=NP, control_hz=30.0)
+
+
+def _episode(i, n):
+    rng = np.random.default_rng(i)
+    return {"point_cloud": rng.normal(size=(n, NP, 3)).astype(np.float32),
+            "point_flow": rng.normal(size=(n, NP, 3)).astype(np.float32),
+            "keypoints": rng.normal(size=(n, K, 3)).astype(np.float32),
+            "tactile": rng.integers(0, 2, size=(n, K)).astype(np.uint8),
+            "tactile_force": rng.uniform(size=(n, K)).astype(np.float32),
+            "tactile_link": np.zeros((n, 2), np.uint8),  # all-zero chunks are stored too
+            "state": rng.normal(size=(n, 4)).astype(np.float32)}
+
+
+@pytest.fixture
+def store(tmp_path):
+    path = tmp_path / "ds.zarr"
+    with DatasetWriter(path, ATTRS, chunk_frames=10) as w:
+        w.write_episodes([("e0", _episode(0, 17)), ("e1", _episode(1, 25))])
+        w.write_episode("e2", _episode(2, 13))
+    return path
+
+
+def _verify(path, capsys):
+    code = main(["verify", str(path), "--quiet"])
+    out = capsys.readouterr()
+    return code, out.out + out.err
+
+
+def _inspect(path, capsys):
+    code = main(["inspect", str(path)])
+    return code, capsys.readouterr().err
+
+
+def test_a_sound_store_verifies(store, capsys):
+    code, text = _verify(store, capsys)
+    assert code == 0 and text.strip() == f"{store}: ok, 3 episodes, 55 frames, 42 chunks read"
+    assert _inspect(store, capsys)[0] == 0
+
+
+def test_deleted_chunk(store, capsys):
+    (store / "data" / "point_cloud" / "1.0.0").unlink()
+    (store / "data" / "tactile_link" / "3.0").unlink()  # all zeros: reads back the same, still lost
+    code, text = _verify(store, capsys)
+    assert code == 1
+    assert f"{store}: data/point_cloud chunk 1 (frames 10-19): missing" in text
+    assert "data/tactile_link chunk 3 (frames 30-39): missing" in text
+    assert len(text.strip().splitlines()) == 2
+    code, err = _inspect(store, capsys)
+    assert code == 1 and "chunk 1 is missing" in err and f"run fbi-data verify {store}" in err
+
+
+def test_truncated_chunk(store, capsys):
+    chunk = store / "data" / "tactile" / "2.0"
+    data = chunk.read_bytes()
+    chunk.write_bytes(data[: len(data) // 2])  # Blosc decodes this one into garbage without an error
+    code, text = _verify(store, capsys)
+    assert code == 1 and f"data/tactile chunk 2 (frames 20-29): truncated ({len(data) // 2} bytes on disk" in text
+    assert len(text.strip().splitlines()) == 1
+
+
+def test_garbled_chunk(store, capsys):
+    chunk = store / "data" / "tactile" / "1.0"
+    chunk.write_bytes(bytes(16) + b"x" * 40)
+    code, text = _verify(store, capsys)
+    assert code == 1 and "data/tactile chunk 1 (frames 10-19): " in text and len(text.strip().splitlines()) == 1
+    code, err = _inspect(store, capsys)  # inspect reads tactile for its contact line
+    assert code == 1 and "run fbi-data verify" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("edit, needle", [
+    (lambda ends: ends.__setitem__(1, 5), "meta/episode_ends[1] = 5 does not increase"),
+    (lambda ends: ends.__setitem__(2, 90), "meta/episode_ends[2] = 90 is beyond the 55 frames"),
+])
+def test_edited_episode_ends(store, capsys, edit, needle):
+    edit(zarr.open_group(str(store), mode="r+")["meta/episode_ends"])
+    code, text = _verify(store, capsys)
+    assert code == 1 and needle in text
+    code, err = _inspect(store, capsys)
+    assert code == 1 and needle in err and "run fbi-data verify" in err
+
+
+def test_shortened_array(store, capsys):
+    zarr.open_group(str(store), mode="r+")["data/state"].resize((40, 4))
+    code, text = _verify(store, capsys)
+    assert code == 1 and "data/state: 40 frames, meta/episode_ends ends at 55" in text
+    assert _inspect(store, capsys)[0] == 1
+
+
+def test_non_finite_values(store, capsys):
+    arr = zarr.open_group(str(store), mode="r+")["data/point_cloud"]
+    arr[23, 2, 1] = np.nan
+    arr[54, 0, 0] = np.inf
+    code, text = _verify(store, capsys)
+    assert code == 1
+    assert f"{store}: data/point_cloud chunk 2 (frames 20-29): non-finite value at frame 23" in text
+    assert "data/point_cloud chunk 5 (frames 50-54): non-finite value at frame 54" in text
+
+
+def test_dtype_shape_and_provenance(store, capsys):
+    root = zarr.open_group(str(store), mode="r+")
+    root.attrs["keypoint_link"] = [0, 1]
+    del root.attrs["source_sha256"]
+    del root["data/point_flow"]
+    root["data"].create_array("point_flow", data=np.zeros((55, NP + 1, 3), np.float64), chunks=(10, NP + 1, 3))
+    report = verify_store(store)
+    text = "\n".join(report.problems)
+    assert "data/point_flow: dtype float64, expected float32" in text
+    assert "data/point_flow: Np = 9, but data/point_cloud has Np = 8" in text
+    assert "root attribute 'keypoint_link' says 2" in text
+    assert "root attributes missing: source_sha256" in text
+
+
+def test_incomplete_and_foreign_stores(tmp_path, capsys):
+    w = DatasetWriter(tmp_path / "k.zarr", ATTRS)
+    w.write_episode("e0", _episode(0, 5))
+    w.close()  # killed
+    code, text = _verify(tmp_path / "k.zarr", capsys)
+    assert code == 1 and "incomplete" in text and "fbi-data replay --resume" in text
+    zarr.open_group(str(tmp_path / "x.zarr"), mode="w", zarr_format=2)
+    code, text = _verify(tmp_path / "x.zarr", capsys)
+    assert code == 1 and "'format' is None" in text and len(text.strip().splitlines()) == 1
