@@ -1,4 +1,8 @@
-"""``fbi-learn``: fit / eval / bench, a thin argparse layer over :mod:`fbi_learn`."""
+"""``fbi-learn``: fit / eval / bench, a thin argparse layer over :mod:`fbi_learn`.
+
+Exit status, as ``fbi-data``'s: 0 done, 1 bad input or a run that had to stop, 2 bad arguments,
+130 interrupted (Ctrl-C), 141 output pipe closed.
+"""
 
 from __future__ import annotations
 
@@ -78,9 +82,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``fbi-learn`` console script."""
     args = build_parser().parse_args(argv)
-    import warp as wp
+    from fbi_data.cli import closed_pipe, os_error_line
+    from fbi_data.warp_setup import init_warp
 
-    wp.config.log_level = wp.LOG_WARNING  # no banner or line per kernel module under progress bars and tables
+    init_warp()  # no banner, line per kernel module or CUDA-driver notice under progress bars and tables
     try:
         if args.command == "fit":
             from .config import RunConfig, make_config
@@ -133,9 +138,18 @@ def main(argv: list[str] | None = None) -> int:
             weights = ", untrained weights (timing only)" if res["untrained"] else ""
             print(f"batch 1 on {res['device']} ({res['iters']} iters after {res['warmup']} warmup{weights})")
             print(res["text"])
-    except (ValueError, FileNotFoundError) as e:
+        sys.stdout.flush()
+    except BrokenPipeError:
+        return closed_pipe()
+    except OSError as e:  # a read-only folder, a directory where a file is expected, a full disk
+        sys.stderr.write(f"fbi-learn {args.command}: error: {os_error_line(e)}\n")
+        return 1
+    except ValueError as e:
         sys.stderr.write(f"fbi-learn {args.command}: error: {e}\n")
-        return 2
+        return 1
+    except KeyboardInterrupt as e:
+        sys.stderr.write(f"fbi-learn {args.command}: {str(e) or 'interrupted'}\n")
+        return 130
     return 0
 
 

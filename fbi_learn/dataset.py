@@ -96,8 +96,11 @@ def open_store(path: str | Path, keys: tuple[str, ...], optional: tuple[str, ...
         raise ValueError(f"dataset {path} is not a Zarr store: {e}") from None
     attrs = dict(root.attrs)
     version = attrs.get("format_version", 1)
-    if attrs.get("format", "fbi-dataset") != "fbi-dataset" or int(version) > 1:
+    if attrs.get("format", "fbi-dataset") != "fbi-dataset" or int(version) > 2:
         raise ValueError(f"dataset {path}: unsupported format {attrs.get('format')!r} version {version}")
+    if attrs.get("complete", True) is False:  # a store without the attribute (DP3's) is taken as it is
+        raise ValueError(f"dataset {path} is incomplete (its replay was interrupted, or is still running): finish it "
+                         f"with fbi-data replay --traj {attrs.get('source_file', 'SOURCE.h5')} --out {path} --resume")
     try:
         ends = np.asarray(root["meta/episode_ends"][:], np.int64)
     except KeyError:
@@ -105,7 +108,8 @@ def open_store(path: str | Path, keys: tuple[str, ...], optional: tuple[str, ...
     if ends.size == 0:
         raise ValueError(f"dataset {path} holds no complete episode (meta/episode_ends is empty)")
     if np.any(np.diff(ends) <= 0) or ends[0] <= 0:
-        raise ValueError(f"dataset {path}: 'meta/episode_ends' must be strictly increasing and positive")
+        raise ValueError(f"dataset {path}: 'meta/episode_ends' is not strictly increasing and positive (damaged): "
+                         f"run fbi-data verify {path}")
     n = int(ends[-1])
     arrays = {}
     for k in keys + tuple(k for k in optional if k not in keys and f"data/{k}" in root):
@@ -116,7 +120,22 @@ def open_store(path: str | Path, keys: tuple[str, ...], optional: tuple[str, ...
         if arr.shape[0] < n:
             raise ValueError(f"dataset {path}: 'data/{k}' has {arr.shape[0]} frames, episode_ends needs {n}")
         arrays[k] = np.asarray(arr[:n])
+        _check_finite(path, k, arrays[k], ends)
     return ReplayStore(path, arrays, ends, attrs)
+
+
+def _check_finite(path: str, key: str, values: np.ndarray, ends: np.ndarray) -> None:
+    """ValueError naming the array, frame and episode of the first NaN or infinity: a model trained on
+    one learns nothing and says nothing."""
+    if values.dtype.kind != "f":
+        return
+    bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+    if bad.any():
+        frame = int(np.argmax(bad))
+        episode = int(np.searchsorted(ends, frame, side="right"))
+        start = int(ends[episode - 1]) if episode else 0
+        raise ValueError(f"dataset {path}: 'data/{key}' is not finite at frame {frame} (episode {episode}, its frame "
+                         f"{frame - start}; {int(bad.sum())} frames in all): run fbi-data verify {path}")
 
 
 def split_episodes(n_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:

@@ -123,15 +123,35 @@ class _Logger:
         self.tb.close()
 
 
+class NonFiniteLoss(ValueError):
+    """The training loss became NaN or infinite; the run stopped with its last good checkpoint."""
+
+
+class FitInterrupted(KeyboardInterrupt):
+    """Ctrl-C during ``fit``; the message says which checkpoint was kept and how to resume."""
+
+
+def _kept(run: Path, last_ckpt: int | None) -> str:
+    if last_ckpt is None:
+        return f"no checkpoint was written yet, {run} holds none"
+    return f"kept {run}/checkpoint.pt of step {last_ckpt}"
+
+
 def fit(data: str | Path, out: str | Path, cfg: RunConfig, resume: bool = False, device: str = "cpu",
         progress: bool = True) -> Path:
     """Train ``cfg.model`` on the store ``data``; write (or continue, with ``resume``) the run ``out``.
 
     Deterministic for ``cfg.seed`` on a given device: batches and noise are functions of
-    (seed, step), so a resumed run continues exactly where it stopped.
+    (seed, step), so a resumed run continues exactly where it stopped. A loss that turns non-finite
+    stops the run (:class:`NonFiniteLoss`) before it is checkpointed, so the last checkpoint is good.
     """
     run = Path(out)
     dev = resolve_device(device)
+    if run.exists() and not run.is_dir():
+        raise ValueError(f"{run}: exists and is not a directory; --out takes a run directory")
+    if run.is_dir() and any(run.iterdir()) and not (run / "config.json").exists():
+        held = ", ".join(sorted(p.name for p in run.iterdir())[:5])
+        raise ValueError(f"{run}: exists and is not an fbi-learn run (it holds {held}); choose another --out")
     if resume:
         if not (run / "checkpoint.pt").exists():
             raise ValueError(f"--resume: {run} holds no checkpoint.pt")
@@ -163,17 +183,19 @@ def fit(data: str | Path, out: str | Path, cfg: RunConfig, resume: bool = False,
     tc = cfg.train
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(tc.warmup_steps, 1)))
-    start = 0
+    start, last_ckpt = 0, None
     if resume:
         ck = torch.load(run / "checkpoint.pt", map_location=dev, weights_only=True)
         model.load_state_dict(ck["model"])
         ema.load_state_dict(ck["ema"])
         opt.load_state_dict(ck["optim"])
         sched.load_state_dict(ck["sched"])
-        start = int(ck["step"])
+        start = last_ckpt = int(ck["step"])
     logger = _Logger(run, resume)
     val_idx = np.linspace(0, len(val_ds) - 1, min(len(val_ds), tc.val_batches * tc.batch_size)).astype(np.int64)
     bar = tqdm(range(start, tc.steps), initial=start, total=tc.steps, disable=not progress, desc=f"fit {cfg.model}")
+    finite = torch.ones((), dtype=torch.bool, device=dev)  # every loss since the last check; read at log/ckpt steps
+    checked = done = start
     try:
         for step in bar:
             batch = train_ds.batch(batch_indices(len(train_ds), tc.batch_size, cfg.seed, step))
@@ -181,6 +203,7 @@ def fit(data: str | Path, out: str | Path, cfg: RunConfig, resume: bool = False,
             gen = _generator(dev, cfg.seed * _SEED_STRIDE + step + (1 << 40))
             targets = make_targets(ema if cfg.gen.targets_from_ema else model, nb, cfg.gen, gen)
             losses = model.compute_loss(nb, targets)
+            finite &= torch.isfinite(losses["loss"].detach())  # no host sync here
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
             if tc.grad_clip > 0:
@@ -189,6 +212,12 @@ def fit(data: str | Path, out: str | Path, cfg: RunConfig, resume: bool = False,
             sched.step()
             _ema_update(ema, model, min(tc.ema_decay, (1 + step) / (10 + step)))
             done = step + 1
+            if done % tc.log_every == 0 or done % tc.ckpt_every == 0 or done == tc.steps:
+                if not bool(finite):
+                    raise NonFiniteLoss(
+                        f"{run}: the training loss became non-finite between steps {checked + 1} and {done}; stopped, "
+                        f"{_kept(run, last_ckpt)} (lower train.lr, or check the data with fbi-data verify)")
+                checked = done
             if done % tc.log_every == 0 or done == tc.steps:
                 vals = {k: float(v.detach()) for k, v in losses.items()}
                 vals["lr"] = sched.get_last_lr()[0]
@@ -198,12 +227,17 @@ def fit(data: str | Path, out: str | Path, cfg: RunConfig, resume: bool = False,
                 logger.log(done, "val", validate(ema, val_ds, val_idx, cfg, dev, tc.batch_size))
             if done % tc.ckpt_every == 0 or done == tc.steps:
                 _save(run, model, ema, opt, sched, done)
+                last_ckpt = done
         if cfg.model == "flow2tactile" and cfg.flow2tactile.calibrate:
             cal = calibrate_thresholds(ema.eval(), train_ds, tc.batch_size, _generator(dev, cfg.seed))
             cal["episodes"] = train_eps.tolist()
             (run / "calibration.json").write_text(json.dumps(cal, indent=1) + "\n")
             logger.log(tc.steps, "calibration", {f"{name}_{src}": v for name in ("threshold", "f1")
                                                  for src, v in cal[name].items()})
+    except KeyboardInterrupt:
+        how = (f"continue with: fbi-learn fit --data {data} --model {cfg.model} --out {run} --resume"
+               if last_ckpt is not None else "rerun without --resume to start again")
+        raise FitInterrupted(f"interrupted after step {done}; {_kept(run, last_ckpt)}; {how}") from None
     finally:
         logger.close()
     return run

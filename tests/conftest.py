@@ -38,3 +38,20 @@ def cuda_cubin(tmp_path_factory):
         assert len(paths) == 1, paths
         return paths[0]
     return compile_module
+
+
+@pytest.fixture
+def read_only_dir(tmp_path):
+    """A folder this process cannot write into: a chmod 555 folder, or for root (whom permissions do
+    not stop) a folder of the read-only sysfs."""
+    import os
+    from pathlib import Path
+
+    if os.geteuid() == 0:
+        yield Path("/sys/kernel")
+        return
+    folder = tmp_path / "read_only"
+    folder.mkdir()
+    folder.chmod(0o555)
+    yield folder
+    folder.chmod(0o755)

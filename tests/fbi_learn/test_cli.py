@@ -29,27 +29,27 @@ def test_bad_arguments_give_one_line_and_exit_2(argv, needle, capsys):
 def test_errors_from_the_api_are_one_clear_line(tmp_path, tiny_store, capsys):
     code, _, err = _run(["fit", "--data", str(tmp_path / "none.zarr"), "--model", "policy", "--out",
                          str(tmp_path / "r")], capsys)
-    assert code == 2 and "none.zarr does not exist" in err and "Traceback" not in err
+    assert code == 1 and "none.zarr does not exist" in err and "Traceback" not in err
     code, _, err = _run(["fit", "--data", str(tiny_store), "--model", "policy", "--out", str(tmp_path / "r"),
                          "--set", "train.nope=1"], capsys)
-    assert code == 2 and "unknown config field 'train.nope'" in err
+    assert code == 1 and "unknown config field 'train.nope'" in err
     code, _, err = _run(["eval", str(tmp_path)], capsys)
-    assert code == 2 and "not a finished fbi-learn run" in err
+    assert code == 1 and "not a finished fbi-learn run" in err
     code, _, err = _run(["fit", "--data", str(tiny_store), "--model", "policy", "--out", str(tmp_path / "r"),
                          "--resume"], capsys)
-    assert code == 2 and "config.json" in err
+    assert code == 1 and "config.json" in err
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")
 def test_cuda_without_cuda_is_a_clear_error(tmp_path, tiny_store, capsys):
     code, _, err = _run(["fit", "--data", str(tiny_store), "--model", "policy", "--out", str(tmp_path / "r"),
                          "--device", "cuda"], capsys)
-    assert code == 2 and "CUDA is not available" in err
+    assert code == 1 and "CUDA is not available" in err
 
 
 def test_unknown_env_is_a_clear_error(policy_run, capsys):
     code, _, err = _run(["eval", str(policy_run), "--env", "shadow-reorient"], capsys)
-    assert code == 2 and "unknown environment 'shadow-reorient'" in err
+    assert code == 1 and "unknown environment 'shadow-reorient'" in err
 
 
 def test_fit_eval_bench_flow2tactile_through_the_cli(tiny_store, tmp_path, tiny_overrides, capsys):

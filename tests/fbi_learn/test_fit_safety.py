@@ -1,0 +1,124 @@
+"""``fit`` never trains on bad data silently: NaN inputs, incomplete or damaged stores, a loss that turns
+non-finite, Ctrl-C and foreign output folders each end in one line, with the last good checkpoint kept."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+import zarr
+
+from fbi_learn.cli import main
+from fbi_learn.config import make_config
+from fbi_learn.train import NonFiniteLoss, fit
+
+
+def _copy(tiny_store, tmp_path, name="copy.zarr"):
+    dst = tmp_path / name
+    shutil.copytree(tiny_store, dst)
+    return dst
+
+
+def _fit_cli(store, out, capsys, *extra, overrides=()):
+    from tests.fbi_learn.conftest import TINY
+
+    sets = [a for o in [*TINY, "train.steps=4", *overrides] for a in ("--set", o)]
+    code = main(["fit", "--data", str(store), "--model", "flow2tactile", "--out", str(out), "--no-progress",
+                 *sets, *extra])
+    err = capsys.readouterr().err
+    return code, err
+
+
+def test_non_finite_input_is_refused_at_load_naming_array_and_frame(tiny_store, tmp_path, capsys):
+    store = _copy(tiny_store, tmp_path)
+    zarr.open_group(str(store), mode="r+")["data/point_flow"][65, 3, 1] = np.nan  # episode 2, its frame 5
+    code, err = _fit_cli(store, tmp_path / "run", capsys)
+    assert code == 1 and len(err.strip().splitlines()) == 1
+    assert "'data/point_flow' is not finite at frame 65 (episode 2, its frame 5" in err and "fbi-data verify" in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_incomplete_store_says_how_to_finish_it(tiny_store, tmp_path, capsys):
+    store = _copy(tiny_store, tmp_path)
+    root = zarr.open_group(str(store), mode="r+")
+    root.attrs.update(complete=False, source_file="/data/rl.h5")
+    # as format 1 left a killed replay: ends reserved, the unwritten ones read as 0
+    ends = root["meta/episode_ends"]
+    ends[6:] = 0
+    code, err = _fit_cli(store, tmp_path / "run", capsys)
+    assert code == 1 and "is incomplete" in err and "strictly increasing" not in err
+    assert f"fbi-data replay --traj /data/rl.h5 --out {store} --resume" in err
+
+
+def test_damaged_episode_ends_point_to_verify(tiny_store, tmp_path, capsys):
+    store = _copy(tiny_store, tmp_path)
+    zarr.open_group(str(store), mode="r+")["meta/episode_ends"][3] = 10
+    code, err = _fit_cli(store, tmp_path / "run", capsys)
+    assert code == 1 and f"run fbi-data verify {store}" in err
+
+
+def test_a_loss_turning_non_finite_stops_the_run_keeping_the_last_good_checkpoint(tiny_store, tmp_path, fit_tiny):
+    """A learning rate of 1e30: the first step's loss is finite (and checkpointed), the weights it
+    leaves overflow, and the run stops before it would checkpoint them."""
+    with pytest.raises(NonFiniteLoss, match=r"non-finite between steps (\d+) and \1; stopped, kept .*checkpoint.pt "
+                                            r"of step \d+ \(lower train.lr"):
+        fit_tiny(tiny_store, tmp_path / "run", "policy", 30,
+                 ["train.lr=1e30", "train.grad_clip=0", "train.ckpt_every=1", "train.log_every=1"])
+    kept = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    assert 1 <= kept["step"] < 30
+    assert all(torch.isfinite(v).all() for v in kept["model"].values() if v.is_floating_point())
+    ema = torch.load(tmp_path / "run" / "model.pt", weights_only=True)
+    assert all(torch.isfinite(v).all() for v in ema.values() if v.is_floating_point())
+
+
+def test_fit_refuses_an_out_folder_that_is_not_a_run(tiny_store, tmp_path, capsys):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("keep")
+    code, err = _fit_cli(tiny_store, out, capsys)
+    assert code == 1 and "is not an fbi-learn run (it holds notes.txt)" in err
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+    (tmp_path / "file").write_text("x")
+    code, err = _fit_cli(tiny_store, tmp_path / "file", capsys)
+    assert code == 1 and "is not a directory" in err
+
+
+def test_fit_into_a_read_only_folder_is_one_line(tiny_store, read_only_dir, capsys):
+    code, err = _fit_cli(tiny_store, read_only_dir / "run", capsys)
+    assert code == 1 and len(err.strip().splitlines()) == 1 and str(read_only_dir) in err
+    assert "Traceback" not in err
+
+
+def test_ctrl_c_says_which_checkpoint_was_kept_and_how_to_resume(tiny_store, tmp_path):
+    from tests.fbi_learn.conftest import TINY
+
+    run = tmp_path / "run"
+    sets = [a for o in [*TINY, "train.steps=100000", "train.ckpt_every=2"] for a in ("--set", o)]
+    cmd = [sys.executable, "-m", "fbi_learn.cli", "fit", "--data", str(tiny_store), "--model", "flow2tactile",
+           "--out", str(run), "--no-progress", *sets]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        import time
+
+        deadline = time.time() + 120
+        while not (run / "checkpoint.pt").exists() and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.1)
+        assert (run / "checkpoint.pt").exists(), proc.stderr.read() if proc.poll() is not None else "no checkpoint"
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err
+    step = torch.load(run / "checkpoint.pt", weights_only=True)["step"]
+    assert f"kept {run}/checkpoint.pt of step {step}" in lines[0]
+    assert f"fbi-learn fit --data {tiny_store} --model flow2tactile --out {run} --resume" in lines[0]
