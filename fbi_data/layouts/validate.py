@@ -114,6 +114,9 @@ def validate_file(path: str | Path, hand=None) -> tuple[Layout | None, LayoutRep
     if not path.exists():
         report.errors.append(f"{path}: file not found")
         return None, report
+    if path.is_dir():
+        report.errors.append(f"{path}: is a directory, not a layout .json file")
+        return None, report
     try:
         doc = json.loads(path.read_text())
         layout = layout_from_json(doc, source=str(path))

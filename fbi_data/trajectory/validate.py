@@ -76,10 +76,13 @@ def validate_file(path: str | Path, check_model: bool = True) -> ValidationRepor
     if not path.exists():
         report.add("missing-file", "-", "file not found")
         return report
+    if path.is_dir():
+        report.add("is-a-directory", "-", "is a directory, not an fbi-rl .h5 file")
+        return report
     try:
         h5 = h5py.File(path, "r")
-    except OSError as exc:
-        report.add("not-hdf5", "-", f"cannot open as HDF5: {exc}")
+    except OSError as exc:  # h5py's text may span lines: keep it to one
+        report.add("not-hdf5", "-", f"cannot open as HDF5: {' '.join(str(exc).split())[:200]}")
         return report
     with h5:
         _validate_open(h5, path, report, check_model)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -171,6 +173,13 @@ def test_killed_replay_resumes_without_loss(reference_store, small_traj, tmp_pat
     proc.wait()
     ds = open_dataset(out)
     assert not ds.complete and 1 <= ds.num_episodes < 3
+    # a reader that knows nothing of the toolkit (diffusion_policy's ReplayBuffer) sees the committed
+    # episodes only: ends strictly increasing, every array at least as long as the last end
+    root = zarr.open_group(str(out), mode="r")
+    ends = root["meta/episode_ends"][:]
+    np.testing.assert_array_equal(ends, ds.episode_ends)
+    assert (np.diff(ends, prepend=0) > 0).all()
+    assert all(arr.shape[0] >= ends[-1] for _, arr in root["data"].arrays())
     # a rerun without --resume refuses and changes nothing
     assert subprocess.run(cmd, capture_output=True).returncode == 1
     assert cli_main(_replay_args(small_traj, out, "--resume")) == 0
@@ -349,3 +358,100 @@ def test_the_files_model_defines_the_object_the_camera_sees(tmp_path):
         goal = f["data/episode_00000/goal_pose"][()]
     g = (ep["goal_point_cloud"][0].astype(np.float64) - goal[:3]) @ quat_to_matrix(goal[3:])
     np.testing.assert_allclose(np.abs(g).max(axis=1), 0.03, atol=1e-5)
+
+
+def test_a_replay_store_verifies_and_quiet_keeps_stderr_empty(reference_store, small_traj, tmp_path, capsys):
+    """--quiet: nothing on stderr, not even Warp's notice that this machine has no CUDA driver."""
+    out = tmp_path / "quiet.zarr"
+    r = subprocess.run([sys.executable, "-m", "fbi_data.cli", *_replay_args(small_traj, out)], capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    assert cli_main(["verify", str(out), "--quiet"]) == 0
+    assert capsys.readouterr().out.startswith(f"{out}: ok, 3 episodes, 48 frames")
+
+
+def _hold(store):
+    """A process holding the writer lock of ``store`` (a toolkit store) until its stdin closes."""
+    code = ("import sys, zarr; from fbi_data.dataset import DatasetWriter; "
+            "attrs = dict(zarr.open_group(sys.argv[1], mode='r').attrs); "
+            "w = DatasetWriter(sys.argv[1], attrs, resume=True); print('held', flush=True); sys.stdin.read()")
+    proc = subprocess.Popen([sys.executable, "-c", code, str(store)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            text=True)
+    assert proc.stdout.readline().strip() == "held"
+    return proc
+
+
+@pytest.mark.parametrize("mode", ["--overwrite", "--resume"])
+def test_a_second_replay_into_a_store_being_written_is_refused(reference_store, small_traj, tmp_path, capsys, mode):
+    out = tmp_path / "busy.zarr"
+    shutil.copytree(reference_store, out)
+    before = open_dataset(out).attrs
+    proc = _hold(out)
+    try:
+        assert cli_main(_replay_args(small_traj, out, mode)) == 1
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and f"another writer holds this store: pid {proc.pid}" in err
+    finally:
+        proc.communicate("", timeout=60)
+    assert open_dataset(out).attrs["episode_names"] == before["episode_names"]
+
+
+def test_overwrite_and_resume_refuse_a_store_the_toolkit_did_not_write(small_traj, tmp_path, capsys):
+    out = tmp_path / "theirs.zarr"
+    root = zarr.open_group(str(out), mode="w", zarr_format=2)
+    root.create_array("weights", data=np.arange(4.0))
+    root.attrs.update({"format": "diffusion_policy", "config": "x" * 3000})
+    for mode in ("--overwrite", "--resume"):
+        assert cli_main(_replay_args(small_traj, out, mode)) == 1
+        err = capsys.readouterr().err.strip()
+        assert "not written by this toolkit" in err and str(out) in err and len(err) < 400
+    np.testing.assert_array_equal(zarr.open_group(str(out), mode="r")["weights"][:], np.arange(4.0))
+
+
+def test_unknown_hand_lists_the_known_ones(small_traj, tmp_path, capsys):
+    out = tmp_path / "never.zarr"
+    assert cli_main(_replay_args(small_traj, out, "--hand", "no_such_hand")) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "unknown hand 'no_such_hand'" in err and "shadow" in err and "allegro" in err
+    assert not out.exists()
+
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="checks the refusal on a machine without CUDA")
+def test_cuda_on_a_machine_without_it_is_refused_before_any_store(small_traj, tmp_path, capsys):
+    out = tmp_path / "never.zarr"
+    assert cli_main(_replay_args(small_traj, out, "--device", "cuda")) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--device cuda" in err and "--device cpu" in err
+    assert not out.exists()
+
+
+def test_replay_into_a_read_only_folder_is_one_line(small_traj, read_only_dir, capsys):
+    assert cli_main(_replay_args(small_traj, read_only_dir / "s.zarr")) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(read_only_dir) in err
+
+
+def test_inspect_png_adds_the_suffix_and_refuses_an_existing_file(reference_store, tmp_path, capsys):
+    target = tmp_path / "adir"
+    assert cli_main(["inspect", str(reference_store), "--png", str(target)]) == 0
+    assert f"wrote {target}.png " in capsys.readouterr().out and (tmp_path / "adir.png").stat().st_size > 20_000
+    assert cli_main(["inspect", str(reference_store), "--png", str(target)]) == 1
+    assert "adir.png: already exists; pass --overwrite" in capsys.readouterr().err
+    assert cli_main(["inspect", str(reference_store), "--png", str(target), "--overwrite"]) == 0
+    assert [p.name for p in tmp_path.iterdir()] == ["adir.png"]  # no temporary file left
+
+
+def test_inspect_png_into_a_read_only_folder_is_one_line(reference_store, read_only_dir, capsys):
+    assert cli_main(["inspect", str(reference_store), "--png", str(read_only_dir / "f.png")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(read_only_dir) in err and "Traceback" not in err
+
+
+def test_inspect_into_a_closed_pipe_ends_quietly(reference_store):
+    """``fbi-data inspect store | head -1``: the reader is gone before inspect prints."""
+    r, w = os.pipe()
+    os.close(r)
+    proc = subprocess.run([sys.executable, "-m", "fbi_data.cli", "inspect", str(reference_store)], stdout=w,
+                          stderr=subprocess.PIPE, text=True, timeout=120)
+    os.close(w)
+    assert proc.returncode == 141 and proc.stderr == "", proc.stderr
