@@ -46,6 +46,7 @@ def atomic_output(path: str | Path, overwrite: bool = False) -> Iterator[Path]:
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_name(f".{p.stem}.{os.getpid()}.partial{p.suffix}")
     try:
+        open(tmp, "wb").close()  # the folder takes a file (root passes os.access checks a read-only mount fails)
         yield tmp
         if p.exists() and not overwrite:  # made by someone else while this command ran
             raise OutputError(f"{p}: appeared while this command ran; pass --overwrite to replace it")

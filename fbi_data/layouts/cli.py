@@ -34,6 +34,7 @@ def register(subparsers) -> None:
     s = sub.add_parser("generate", help="build layout file(s) from spec(s)")
     s.add_argument("spec", nargs="+", help="spec file(s) *.spec.json")
     s.add_argument("-o", "--out", help="output file (one spec only; default keypoint_layouts/<name>.json)")
+    s.add_argument("--overwrite", action="store_true", help="replace existing layout files")
     s.set_defaults(func=cmd_generate)
 
     s = sub.add_parser("edit", help="browser editor (viser): pose the hand, edit grids, click to add/remove, save")
@@ -41,6 +42,7 @@ def register(subparsers) -> None:
     s.add_argument("--port", type=int, default=8080, help="HTTP port (default 8080)")
     s.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
     s.add_argument("--out", help="save to this file instead of the layout's own file")
+    s.add_argument("--overwrite", action="store_true", help="let Save replace an existing --out file")
     s.set_defaults(func=cmd_edit)
 
 
@@ -121,14 +123,19 @@ def cmd_render(args) -> int:
 def cmd_generate(args) -> int:
     from fbi_data.layouts.generate import main
 
-    argv = list(args.spec) + (["-o", args.out] if args.out else [])
+    argv = list(args.spec) + (["-o", args.out] if args.out else []) + (["--overwrite"] if args.overwrite else [])
     return main(argv)
 
 
 def cmd_edit(args) -> int:
     from fbi_data.layouts.editor import LayoutEditor
 
+    from fbi_data.output import check_output_file
+
     L = _load(args.name)
+    own = Path(L.path).resolve() if L.path else None
+    if args.out and Path(args.out).resolve() != own:  # editing a layout saves onto its own file
+        check_output_file(args.out, args.overwrite)  # before the server starts, not at the first Save
     editor = LayoutEditor(L, host=args.host, port=args.port, save_path=Path(args.out) if args.out else None)
     print(f"layout editor for {L.name} at http://{args.host}:{editor.port}  (Ctrl-C to stop)")
     editor.serve_forever()

@@ -19,6 +19,7 @@ import trimesh
 
 from fbi_data.layouts.format import LAYOUT_DIR, Layout
 from fbi_data.layouts.spec import GridSpec, LayoutSpec, RegionSpec, load_spec
+from fbi_data.output import check_output_file
 
 #: extra distance (m) outside the link's bounding box the rays start from
 _RAY_START = 0.05
@@ -182,13 +183,17 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m fbi_data.layouts.generate", description=__doc__.split("\n\n")[0])
     ap.add_argument("spec", nargs="+", help="spec file(s) (*.spec.json)")
     ap.add_argument("-o", "--out", help="output layout file (one spec only); default keypoint_layouts/<name>.json")
+    ap.add_argument("--overwrite", action="store_true", help="replace existing layout files")
     args = ap.parse_args(argv)
     if args.out and len(args.spec) > 1:
         ap.error("--out takes one spec")
-    for s in args.spec:
-        spec = load_spec(s)
+    specs = [load_spec(s) for s in args.spec]
+    outs = [Path(args.out) if args.out else LAYOUT_DIR / f"{spec.name}.json" for spec in specs]
+    for out in outs:  # all refused before any is generated
+        check_output_file(out, args.overwrite)
+    for spec, out in zip(specs, outs):
         layout = generate_layout(spec)
-        out = Path(args.out) if args.out else LAYOUT_DIR / f"{spec.name}.json"
+        out.parent.mkdir(parents=True, exist_ok=True)
         layout.save(out)
         print(f"{out}: {layout.num_keypoints} keypoints on {len(layout.link_names)} links, hash {layout.hash[:12]}")
     return 0

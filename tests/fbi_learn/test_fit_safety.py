@@ -122,3 +122,11 @@ def test_ctrl_c_says_which_checkpoint_was_kept_and_how_to_resume(tiny_store, tmp
     step = torch.load(run / "checkpoint.pt", weights_only=True)["step"]
     assert f"kept {run}/checkpoint.pt of step {step}" in lines[0]
     assert f"fbi-learn fit --data {tiny_store} --model flow2tactile --out {run} --resume" in lines[0]
+
+
+def test_eval_on_a_killed_store_says_it_is_incomplete(f2t_run, tiny_store, tmp_path, capsys):
+    store = _copy(tiny_store, tmp_path)
+    zarr.open_group(str(store), mode="r+").attrs["complete"] = False
+    code = main(["eval", str(f2t_run), "--data", str(store)])
+    err = capsys.readouterr().err
+    assert code == 1 and "is incomplete" in err and "--resume" in err and len(err.strip().splitlines()) == 1

@@ -1,0 +1,100 @@
+"""Commands that write files refuse an existing one unless --overwrite, leave no half file when killed,
+and end every bad argument or path in one line before the heavy imports."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from fbi_data.cli import main
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def _one_line_error(capsys, code, expected_code=1):
+    err = capsys.readouterr().err.strip()
+    assert code == expected_code, err
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    return err
+
+
+def test_rollout_refuses_an_existing_file_unless_overwrite(tmp_path, capsys):
+    out = tmp_path / "rl.h5"
+    out.write_bytes(b"someone's data")
+    args = ["rollout", "--episodes", "1", "--steps", "5", "--quiet", "--out", str(out)]
+    err = _one_line_error(capsys, main(args))
+    assert f"{out}: already exists; pass --overwrite" in err and out.read_bytes() == b"someone's data"
+    assert main([*args, "--overwrite"]) == 0
+    assert out.read_bytes()[:8] == b"\x89HDF\r\n\x1a\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rl.h5"]  # no temporary file left
+
+
+def test_rollout_into_a_directory_or_a_read_only_folder_is_one_line(tmp_path, read_only_dir, capsys):
+    err = _one_line_error(capsys, main(["rollout", "--episodes", "1", "--steps", "5", "--out", str(tmp_path)]))
+    assert f"{tmp_path}: is a directory" in err
+    err = _one_line_error(capsys, main(["rollout", "--episodes", "1", "--steps", "5", "--quiet",
+                                        "--out", str(read_only_dir / "rl.h5")]))
+    assert str(read_only_dir) in err
+
+
+def test_a_killed_rollout_leaves_no_file_under_its_name(tmp_path):
+    out = tmp_path / "rl.h5"
+    proc = subprocess.Popen([sys.executable, "-m", "fbi_data.cli", "rollout", "--episodes", "200", "--steps", "50",
+                             "--quiet", "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not any(p.name.endswith(".partial.h5") for p in tmp_path.iterdir()):
+        time.sleep(0.05)
+    assert proc.poll() is None, "the rollout ended before it could be killed"
+    time.sleep(0.5)  # some episodes into the temporary file
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not out.exists()
+
+
+def test_layout_generate_refuses_an_existing_file_unless_overwrite(tmp_path, capsys):
+    spec = os.path.join(ROOT, "keypoint_layouts", "specs", "shadow_456.spec.json")
+    out = tmp_path / "mine.json"
+    out.write_text("{}")
+    err = _one_line_error(capsys, main(["layout", "generate", spec, "-o", str(out)]))
+    assert "mine.json: already exists; pass --overwrite" in err and out.read_text() == "{}"
+
+
+def test_layout_edit_refuses_to_save_over_another_file(tmp_path, capsys):
+    out = tmp_path / "other.json"
+    out.write_text("{}")
+    err = _one_line_error(capsys, main(["layout", "edit", "shadow_sensor_148", "--out", str(out)]))
+    assert "other.json: already exists; pass --overwrite" in err and out.read_text() == "{}"
+
+
+def test_layout_validate_and_render_paths(tmp_path, read_only_dir, capsys):
+    code = main(["layout", "validate", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 1 and f"{tmp_path}: is a directory" in err and "Traceback" not in err
+    err = _one_line_error(capsys, main(["layout", "render", "shadow_sensor_148", "--png",
+                                        str(read_only_dir / "l.png")]))
+    assert str(read_only_dir) in err
+
+
+def test_validate_a_directory(tmp_path, capsys):
+    code = main(["validate", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 1 and "is a directory" in err and "HDF5" not in err
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["replay", "--traj", "t.h5", "--out", "s.zarr", "--workers", "0"], "argument --workers: must be >= 1, got 0"),
+    (["replay", "--traj", "t.h5", "--out", "s.zarr", "--write-frames", "-3"], "argument --write-frames: must be >= 1"),
+    (["replay", "--traj", "t.h5", "--out", "s.zarr", "--device", "gpu"], "argument --device: expected cpu, cuda"),
+    (["rollout", "--out", "x.h5", "--episodes", "0"], "argument --episodes: must be >= 1"),
+])
+def test_argument_errors_name_the_option_before_heavy_imports(argv, needle):
+    code = ("import sys\nfrom fbi_data.cli import main\ntry:\n    main(sys.argv[1:])\nexcept SystemExit as e:\n"
+            "    print(e.code, 'torch' in sys.modules, 'warp' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=120)
+    assert r.stdout.split() == ["2", "False", "False"], r.stdout + r.stderr
+    assert needle in r.stderr and "Config" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
