@@ -235,6 +235,8 @@ def fit(data: str | Path, out: str | Path, cfg: RunConfig, resume: bool = False,
             logger.log(tc.steps, "calibration", {f"{name}_{src}": v for name in ("threshold", "f1")
                                                  for src, v in cal[name].items()})
     except KeyboardInterrupt:
+        if (run / "checkpoint.pt").exists():  # the interrupt may have come inside _save: ask the file
+            last_ckpt = int(torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=True)["step"])
         how = (f"continue with: fbi-learn fit --data {data} --model {cfg.model} --out {run} --resume"
                if last_ckpt is not None else "rerun without --resume to start again")
         raise FitInterrupted(f"interrupted after step {done}; {_kept(run, last_ckpt)}; {how}") from None
@@ -280,4 +282,5 @@ def _save(run: Path, model: nn.Module, ema: nn.Module, opt: torch.optim.Optimize
           "sched": sched.state_dict(), "step": step}
     torch.save(ck, run / "checkpoint.tmp")
     (run / "checkpoint.tmp").replace(run / "checkpoint.pt")
-    torch.save(ema.state_dict(), run / "model.pt")
+    torch.save(ema.state_dict(), run / "model.tmp")  # as the checkpoint: a kill never leaves half a file
+    (run / "model.tmp").replace(run / "model.pt")

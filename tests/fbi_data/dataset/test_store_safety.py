@@ -137,11 +137,8 @@ def _assert_consistent(view, committed):
     assert all(n >= ends[-1] for n in view["lengths"].values())
 
 
-@pytest.mark.parametrize("zarr_format", [2, 3])
-def test_a_store_killed_at_the_commit_point_shows_only_committed_episodes(tmp_path, monkeypatch, zarr_format):
-    """The process dies while it writes episode_ends (the commit of the third group): every reader,
-    also one that knows nothing of the toolkit, sees the two committed groups and nothing of the third."""
-    store = tmp_path / "s.zarr"
+def _killed_at_the_commit_point(store, monkeypatch, zarr_format):
+    """Three groups committed, then the process dies while it writes episode_ends for the fourth."""
     w = DatasetWriter(store, ATTRS, zarr_format=zarr_format)
     w.write_episodes([("a0", {"x": np.ones((10, 3), np.float32)}), ("a1", {"x": np.ones((5, 3), np.float32)})])
     w.write_episode("a2", {"x": np.ones((7, 3), np.float32)})
@@ -157,19 +154,31 @@ def test_a_store_killed_at_the_commit_point_shows_only_committed_episodes(tmp_pa
         w.write_episode("a3", {"x": np.ones((9, 3), np.float32)})
     monkeypatch.undo()
     w.close()
+
+
+@pytest.mark.parametrize("zarr_format", [2, 3])
+def test_a_store_killed_at_the_commit_point_shows_only_committed_episodes(tmp_path, monkeypatch, zarr_format):
+    """Every reader, also one that knows nothing of the toolkit, sees the committed groups and nothing
+    of the one being committed."""
+    store = tmp_path / "s.zarr"
+    _killed_at_the_commit_point(store, monkeypatch, zarr_format)
     _assert_consistent(_plain_view(sys.executable, store, tmp_path), [10, 15, 22])
     assert open_dataset(store).episode_names == ["a0", "a1", "a2"] and open_dataset(store).cheap_problems() == []
 
 
-def test_a_killed_store_reads_consistently_in_zarr2(tmp_path, zarr2_python):
+def test_a_killed_store_reads_consistently_in_zarr2(tmp_path, monkeypatch, zarr2_python):
     store = tmp_path / "s.zarr"
-    w = DatasetWriter(store, ATTRS)
+    _killed_at_the_commit_point(store, monkeypatch, 2)
+    view = _plain_view(zarr2_python, store, tmp_path)
+    _assert_consistent(view, [10, 15, 22])
+    assert view["lengths"] == {"x": 31}  # the frames of the uncommitted group, after the last end
+
+    between = tmp_path / "between.zarr"
+    w = DatasetWriter(between, ATTRS)
     w.write_episode("a0", {"x": np.ones((10, 3), np.float32)})
     w.write_episode("a1", {"x": np.ones((5, 3), np.float32)})
-    w.close()  # killed between two groups
-    view = _plain_view(zarr2_python, store, tmp_path)
-    _assert_consistent(view, [10, 15])
-    assert view["lengths"] == {"x": 15}  # diffusion_policy's ReplayBuffer asserts this equality
+    w.close()  # killed between two groups: diffusion_policy's ReplayBuffer asserts this equality
+    assert _plain_view(zarr2_python, between, tmp_path) == {"ends": [10, 15], "lengths": {"x": 15}}
 
 
 def test_a_closed_writer_refuses_to_write(tmp_path):
