@@ -9,7 +9,6 @@ other hosts): see docs/dataset-format.md.
 
 from __future__ import annotations
 
-import errno
 import fcntl
 import json
 import os
@@ -22,6 +21,7 @@ from fbi_data.dataset.format import DatasetError
 
 #: name of the lock file in the store's root directory (a dot file: Zarr readers list no such member)
 LOCK_NAME = ".fbi-writer.lock"
+_ATTEMPTS = 10  # tries, 50 ms apart, before a held lock is reported
 
 
 def _holder_text(path: Path) -> str:
@@ -49,20 +49,27 @@ class StoreLock:
     def acquire(self) -> None:
         fd = os.open(self.path / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as exc:
+            self._lock(fd)
+        except BaseException:
             os.close(fd)
-            if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-                raise
-            raise DatasetError(
-                f"{self.path}: another writer holds this store: {_holder_text(self.path)}; "
-                "wait for it to finish (or stop it), then rerun with --resume"
-            ) from None
+            raise
         record = {"pid": os.getpid(), "host": socket.gethostname(),
                   "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "command": " ".join(sys.argv)[:300]}
         os.ftruncate(fd, 0)
         os.pwrite(fd, (json.dumps(record) + "\n").encode(), 0)
         self._fd = fd
+
+    def _lock(self, fd: int) -> None:
+        for _ in range(_ATTEMPTS):  # a reader's test (writer_holding) holds it for microseconds: try again
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return
+            except BlockingIOError:
+                time.sleep(0.05)
+        raise DatasetError(
+            f"{self.path}: another writer holds this store: {_holder_text(self.path)}; "
+            "wait for it to finish (or stop it), then rerun with --resume"
+        )
 
     def release(self) -> None:
         if self._fd is not None:

@@ -8,7 +8,13 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from fbi_data.dataset.format import DATA_GROUP, EPISODE_ENDS, FORMAT_NAME, READABLE_VERSIONS, DatasetError
+from fbi_data.dataset.format import (
+    DATA_GROUP,
+    EPISODE_ENDS,
+    FORMAT_NAME,
+    READABLE_VERSIONS,
+    DatasetError,
+)
 from fbi_data.dataset.writer import committed_episodes, is_zarr_store
 
 

@@ -17,7 +17,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from fbi_data.dataset.format import DATA_GROUP, EPISODE_ENDS, PROVENANCE_KEYS, DatasetError
+from fbi_data.dataset.format import (
+    DATA_GROUP,
+    EPISODE_ENDS,
+    PROVENANCE_KEYS,
+    DatasetError,
+)
 from fbi_data.dataset.reader import DatasetReader, missing_chunks
 
 #: documented dtype and trailing shape of each array; letters name sizes that must agree across arrays

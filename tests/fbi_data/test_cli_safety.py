@@ -95,6 +95,6 @@ def test_validate_a_directory(tmp_path, capsys):
 def test_argument_errors_name_the_option_before_heavy_imports(argv, needle):
     code = ("import sys\nfrom fbi_data.cli import main\ntry:\n    main(sys.argv[1:])\nexcept SystemExit as e:\n"
             "    print(e.code, 'torch' in sys.modules, 'warp' in sys.modules)")
-    r = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=120)
+    r = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=120, check=False)
     assert r.stdout.split() == ["2", "False", "False"], r.stdout + r.stderr
     assert needle in r.stderr and "Config" not in r.stderr and len(r.stderr.strip().splitlines()) == 1

@@ -15,8 +15,7 @@ import torch
 import zarr
 
 from fbi_learn.cli import main
-from fbi_learn.config import make_config
-from fbi_learn.train import NonFiniteLoss, fit
+from fbi_learn.train import NonFiniteLoss
 
 
 def _copy(tiny_store, tmp_path, name="copy.zarr"):

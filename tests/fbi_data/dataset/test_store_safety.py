@@ -125,7 +125,7 @@ PLAIN_READER = textwrap.dedent(
 def _plain_view(python, store, tmp_path):
     script = tmp_path / "plain.py"
     script.write_text(PLAIN_READER)
-    out = subprocess.run([python, str(script), str(store)], capture_output=True, text=True, timeout=120)
+    out = subprocess.run([python, str(script), str(store)], capture_output=True, text=True, timeout=120, check=False)
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout)
 
