@@ -44,9 +44,11 @@ def register(sub) -> None:
     p.add_argument("--layout", help="keypoint layout name or JSON file (default: the hand's dense layout, shadow_456)")
     p.add_argument("--sensor-layout", help="real-sensor layout (default for shadow: shadow_sensor_148; 'none' disables)")
     p.add_argument("--camera", action="append", help="camera as JSON (CameraConfig fields) or a JSON file; repeat for several")
-    p.add_argument("--points", type=positive_int, default=1024, help="points per cloud after farthest-point sampling (default 1024)")
+    p.add_argument("--points", type=positive_int, default=1024,
+                   help="points per cloud after farthest-point sampling (default 1024)")
     p.add_argument("--device", type=device_name, default="cpu", help="cpu, cuda or cuda:N (default cpu)")
-    p.add_argument("--workers", type=positive_int, default=1, help="episodes replayed in parallel processes (default 1)")
+    p.add_argument("--workers", type=positive_int, default=1,
+                   help="episodes replayed in parallel processes (default 1)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--resume", action="store_true", help="continue an interrupted replay into the same store")
     mode.add_argument("--overwrite", action="store_true", help="delete an existing store and start again")

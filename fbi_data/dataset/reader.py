@@ -93,7 +93,8 @@ class DatasetReader:
         last = int(raw[-1]) if len(raw) else 0
         if lengths and max(lengths.values()) < last:
             i = int(np.argmax(raw > max(lengths.values())))
-            problems.append(f"{EPISODE_ENDS}[{i}] = {raw[i]} is beyond the {max(lengths.values())} frames of the arrays")
+            longest = max(lengths.values())
+            problems.append(f"{EPISODE_ENDS}[{i}] = {raw[i]} is beyond the {longest} frames of the arrays")
         else:
             for key, n in lengths.items():
                 if n < last or (self.complete and n > last):

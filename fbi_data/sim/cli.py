@@ -21,7 +21,8 @@ def register(sub) -> None:
     p.add_argument("--hand", default=d.hand, help=f"hand registry name (default {d.hand})")
     p.add_argument("--object", default=d.object, help=f"object name or mesh path (default {d.object})")
     p.add_argument("--object-scale", type=float, default=d.object_scale, help="uniform object scale (default 1)")
-    p.add_argument("--episodes", type=positive_int, default=d.episodes, help=f"number of episodes (default {d.episodes})")
+    p.add_argument("--episodes", type=positive_int, default=d.episodes,
+                   help=f"number of episodes (default {d.episodes})")
     p.add_argument("--steps", type=positive_int, default=d.steps, help=f"frames per episode (default {d.steps})")
     p.add_argument("--seed", type=int, default=d.seed, help=f"random seed (default {d.seed})")
     p.add_argument("--control-hz", type=float, default=d.control_hz, help=f"control rate in Hz (default {d.control_hz:g})")

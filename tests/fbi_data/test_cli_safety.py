@@ -98,3 +98,8 @@ def test_argument_errors_name_the_option_before_heavy_imports(argv, needle):
     r = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=120, check=False)
     assert r.stdout.split() == ["2", "False", "False"], r.stdout + r.stderr
     assert needle in r.stderr and "Config" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_replay_of_a_directory_is_one_line(tmp_path, capsys):
+    err = _one_line_error(capsys, main(["replay", "--traj", str(tmp_path), "--out", str(tmp_path / "s.zarr")]))
+    assert f"{tmp_path}: is a directory" in err and not (tmp_path / "s.zarr").exists()

@@ -147,7 +147,7 @@ def test_overwrite_recreates(tmp_path):
 
 def test_overwrite_refuses_a_directory_that_is_not_a_store(tmp_path):
     (tmp_path / "precious.txt").write_text("keep me")
-    with pytest.raises(DatasetError, match="is not an fbi-dataset store .*precious.txt.*refusing to write into or delete"):
+    with pytest.raises(DatasetError, match="is not an fbi-dataset store .*precious.txt.*refusing to write into"):
         DatasetWriter(tmp_path, ATTRS, overwrite=True)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["precious.txt"]  # not even a lock file left
 

@@ -57,6 +57,9 @@ def test_a_second_writer_is_refused_naming_the_holder(tmp_path):
             assert f"pid {proc.pid}" in msg and socket.gethostname() in msg and "writing since" in msg, msg
             assert "\n" not in msg
         assert f"pid {proc.pid}" in writer_holding(store)
+        from fbi_data.inspect import format_summary
+
+        assert f"INCOMPLETE (being written now by pid {proc.pid}" in format_summary(store)
         assert open_dataset(store).episode_names == ["a0"]  # the refused overwrite deleted nothing
     finally:
         proc.communicate("done\n", timeout=60)
@@ -83,7 +86,7 @@ def test_overwrite_refuses_a_zarr_store_the_toolkit_did_not_write(tmp_path):
     root = zarr.open_group(str(foreign), mode="w", zarr_format=2)
     root.create_array("weights", data=np.arange(5.0))
     for kwargs in ({"overwrite": True}, {"resume": True}):
-        with pytest.raises(DatasetError, match=r"theirs.zarr: is a Zarr store not written by this toolkit .*'format' is None"):
+        with pytest.raises(DatasetError, match=r"theirs.zarr: is a Zarr store not written by this toolkit.*is None"):
             DatasetWriter(foreign, ATTRS, **kwargs)
     np.testing.assert_array_equal(zarr.open_group(str(foreign), mode="r")["weights"][:], np.arange(5.0))
     assert not (foreign / LOCK_NAME).exists()

@@ -19,7 +19,8 @@ FINGER_LINKS = [f"robot0:{f}{s}" for f in ("ff", "mf", "rf", "lf") for s in ("pr
 def test_shipped_files_are_what_their_specs_generate(spec):
     layout = generate_layout(load_spec(SPEC_DIR / spec))
     shipped = load_layout(layout.name)
-    assert layout.hash == shipped.hash, f"{spec}: regenerate with `fbi-data layout generate {SPEC_DIR / spec}`"
+    hint = f"regenerate with `fbi-data layout generate {SPEC_DIR / spec} --overwrite`"
+    assert layout.hash == shipped.hash, f"{spec}: {hint}"
 
 
 def test_shadow_456_counts(shadow_456):
