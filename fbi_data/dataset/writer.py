@@ -44,6 +44,8 @@ from fbi_data.dataset.lock import LOCK_NAME, StoreLock
 
 #: entries of a store's root directory that the writer makes (all it deletes on overwrite)
 STORE_ENTRIES = frozenset({".zgroup", ".zattrs", ".zmetadata", "zarr.json", DATA_GROUP, "meta", LOCK_NAME})
+#: a store whose creation stopped before it wrote its attributes holds only these
+_BARE_GROUP = frozenset({".zgroup", ".zattrs", "zarr.json", LOCK_NAME})
 #: every chunk is stored, also one that holds only the fill value, so that a missing chunk is damage
 ARRAY_CONFIG = {"write_empty_chunks": True}
 
@@ -135,6 +137,8 @@ class DatasetWriter:
             raise DatasetError(f"{p}: exists and is not an {FORMAT_NAME} store (it holds {listed}); "
                                "refusing to write into or delete it")
         fmt = root_format(p)
+        if fmt != FORMAT_NAME and LOCK_NAME in entries and set(entries) <= _BARE_GROUP:
+            return False  # a writer's creation of it, cut off before the attributes: nothing in it
         if fmt != FORMAT_NAME:
             raise DatasetError(f"{p}: is a Zarr store not written by this toolkit (root attribute 'format' is "
                                f"{_short(fmt)}, expected {FORMAT_NAME!r}); refusing to resume into or delete it")
@@ -157,8 +161,10 @@ class DatasetWriter:
                 entry.unlink()
 
     def _create(self, attrs: dict) -> None:
-        # mode "a" creates the group beside the lock file; "w" would delete the lock file
+        # mode "a" creates the group beside the lock file; "w" would delete the lock file. The attributes
+        # come first, so that a store cut off during its creation is still recognisably this toolkit's
         self.root = zarr.open_group(str(self.path), mode="a", zarr_format=self.zarr_format)
+        self.root.attrs.update({**attrs, "episode_names": [], "complete": False})
         self.data = self.root.create_group(DATA_GROUP)
         meta = self.root.create_group("meta")
         self.ends = meta.create_array(
@@ -168,7 +174,6 @@ class DatasetWriter:
         self.arrays: dict[str, zarr.Array] = {}
         self.episode_names: list[str] = []
         self.num_frames = 0
-        self.root.attrs.update({**attrs, "episode_names": [], "complete": False})
 
     def _open_for_resume(self, attrs: dict) -> None:
         self.root = zarr.open_group(str(self.path), mode="r+")
@@ -194,6 +199,10 @@ class DatasetWriter:
                 f"{self.path}: cannot resume, provenance differs (--overwrite to start again): " + "; ".join(diffs)
             )
         if DATA_GROUP not in self.root or EPISODE_ENDS not in self.root:
+            if "episode_names" in stored and not stored["episode_names"]:  # cut off while being created
+                self._clear()
+                self._create(attrs)
+                return
             raise DatasetError(f"{self.path}: cannot resume, '{DATA_GROUP}' or '{EPISODE_ENDS}' is missing")
         self.data = self.root[DATA_GROUP]
         self.ends = self.root[EPISODE_ENDS].with_config(ARRAY_CONFIG)

@@ -189,3 +189,20 @@ def test_a_closed_writer_refuses_to_write(tmp_path):
     w.close()
     with pytest.raises(DatasetError, match="closed"):
         w.write_episode("a0", {"x": np.ones((3, 3), np.float32)})
+
+
+def test_a_store_cut_off_while_being_created_is_created_again(tmp_path):
+    """Killed before its attributes (a bare group beside the lock file) or before its arrays (the
+    attributes only): neither is refused as foreign, both are created again."""
+    bare = tmp_path / "bare.zarr"
+    zarr.open_group(str(bare), mode="w", zarr_format=2)
+    (bare / LOCK_NAME).write_text("")
+    with DatasetWriter(bare, ATTRS, overwrite=True) as w:
+        w.write_episode("a0", {"x": np.ones((3, 3), np.float32)})
+    assert open_dataset(bare).episode_names == ["a0"]
+    started = tmp_path / "started.zarr"
+    root = zarr.open_group(str(started), mode="w", zarr_format=2)
+    root.attrs.update({**ATTRS, "format": "fbi-dataset", "format_version": 2, "episode_names": [], "complete": False})
+    with DatasetWriter(started, ATTRS, resume=True) as w:
+        w.write_episode("a0", {"x": np.ones((3, 3), np.float32)})
+    assert open_dataset(started).episode_names == ["a0"] and open_dataset(started).complete
