@@ -60,11 +60,12 @@ class EpisodeExecutor(Protocol):
 
 def _worker_setup() -> None:
     """Per worker process: one torch thread (a process per core; torch's intra-op threads only
-    contend on replay's small tensors), and no Warp line per kernel module under a progress bar."""
-    import warp as wp
+    contend on replay's small tensors), and Warp quiet (no line per kernel module under a progress
+    bar, no CUDA-driver notice per worker)."""
+    from fbi_data.warp_setup import init_warp
 
     torch.set_num_threads(1)
-    wp.config.log_level = wp.LOG_WARNING
+    init_warp(quiet=True)
 
 
 class InProcessExecutor:

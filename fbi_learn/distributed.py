@@ -75,6 +75,14 @@ class DistContext:
         keys = dict.fromkeys(k for g in gathered for k in g)
         return {k: float(np.mean([g[k] for g in gathered if k in g])) for k in keys}
 
+    def all_true(self, flag: torch.Tensor) -> bool:
+        """Whether the bool tensor ``flag`` holds on every rank (a host sync: call it at log steps only)."""
+        if self.world_size == 1:
+            return bool(flag)
+        t = flag.to(torch.int32).reshape(1)
+        dist.all_reduce(t, op=dist.ReduceOp.MIN)
+        return bool(t.item())
+
     def barrier(self) -> None:
         if self.world_size > 1:
             dist.barrier()

@@ -20,6 +20,7 @@ import trimesh
 from fbi_data.hands import get_hand
 from fbi_data.layouts.format import LAYOUT_DIR, Layout, adopt_reference, load_layout
 from fbi_data.layouts.spec import GridSpec, LayoutSpec, RegionSpec, load_spec
+from fbi_data.output import check_output_file
 
 #: extra distance (m) outside the link's bounding box the rays start from
 _RAY_START = 0.05
@@ -193,17 +194,24 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m fbi_data.layouts.generate", description=__doc__.split("\n\n")[0])
     ap.add_argument("spec", nargs="+", help="spec file(s) (*.spec.json)")
     ap.add_argument("-o", "--out", help="output layout file (one spec only); default keypoint_layouts/<name>.json")
+    ap.add_argument("--overwrite", action="store_true", help="replace existing layout files")
     args = ap.parse_args(argv)
     if args.out and len(args.spec) > 1:
         ap.error("--out takes one spec")
-    for s in args.spec:
-        spec = load_spec(s)
-        out = Path(args.out) if args.out else LAYOUT_DIR / f"{spec.name}.json"
+    specs = [load_spec(s) for s in args.spec]
+    outs = [Path(args.out) if args.out else LAYOUT_DIR / f"{spec.name}.json" for spec in specs]
+    built = []
+    for spec, out in zip(specs, outs):
         reference = _stored_layout(out)
         layout = generate_layout(spec, reference=reference)
-        if reference is not None and layout.hash == reference.hash:
+        if reference is not None and layout.hash == reference.hash:  # nothing to write: no --overwrite needed
             print(f"{out}: unchanged (the spec regenerates it within float tolerance), hash {layout.hash[:12]}")
             continue
+        built.append((layout, out))
+    for _, out in built:  # all refused before any is written
+        check_output_file(out, args.overwrite)
+    for layout, out in built:
+        out.parent.mkdir(parents=True, exist_ok=True)
         layout.save(out)
         print(f"{out}: {layout.num_keypoints} keypoints on {len(layout.link_names)} links, hash {layout.hash[:12]}")
     return 0

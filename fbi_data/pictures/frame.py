@@ -164,17 +164,27 @@ class FramePicture:
             ax.text(0.02, 0.02, "flow arrows: 5 x the motion to the next frame", transform=ax.transAxes, fontsize=7)
 
 
-def draw_frame(store: str | Path, episode: int, frame: int | None, png: str | Path) -> tuple[Path, int]:
-    """Write the picture of one frame (default: the episode's frame with most contacts) to ``png``.
-    Returns the PNG path and the frame drawn."""
+def draw_frame(store: str | Path, episode: int, frame: int | None, png: str | Path,
+               overwrite: bool = False) -> tuple[Path, int]:
+    """Write the picture of one frame (default: the episode's frame with most contacts) to ``png``
+    (``.png`` added when it has no suffix). An existing file is refused unless ``overwrite``; the
+    file appears only once written. Returns the PNG path and the frame drawn."""
     from fbi_data.dataset import open_dataset
     from fbi_data.dataset.format import DatasetError
+    from fbi_data.output import atomic_output
     from fbi_data.viewer.scene import load_episode_scene
 
+    png = Path(png)
+    if not png.suffix:
+        png = png.with_name(png.name + ".png")
     ds = open_dataset(store)
     if not 0 <= episode < ds.num_episodes:
         raise DatasetError(f"{store}: episode {episode} out of range (0..{ds.num_episodes - 1})")
-    scene = load_episode_scene(ds, episode)
+    try:
+        scene = load_episode_scene(ds, episode)
+    except Exception as exc:  # noqa: BLE001 - a damaged chunk raises whatever its codec raises
+        raise DatasetError(f"{store}: episode {episode} cannot be read ({type(exc).__name__}: {exc}); "
+                           f"run fbi-data verify {store}") from None
     T = scene.num_frames
     if frame is None:
         frame = int(np.argmax(scene.arrays["tactile"].sum(axis=1)))
@@ -183,9 +193,8 @@ def draw_frame(store: str | Path, episode: int, frame: int | None, png: str | Pa
     picture = FramePicture(scene)
     try:
         picture.draw(frame)
-        png = Path(png)
-        png.parent.mkdir(parents=True, exist_ok=True)
-        picture.fig.savefig(png, dpi=picture.dpi)
+        with atomic_output(png, overwrite) as tmp:
+            picture.fig.savefig(tmp, dpi=picture.dpi, format=png.suffix[1:])
     finally:
         picture.close()
     return png, frame

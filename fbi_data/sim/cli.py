@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import time
 
+from fbi_data.cli import positive_int
 from fbi_data.sim.config import RolloutConfig
 
 
@@ -20,18 +21,23 @@ def register(sub) -> None:
     p.add_argument("--hand", default=d.hand, help=f"hand registry name or MJCF / URDF file (default {d.hand})")
     p.add_argument("--object", default=d.object, help=f"object name or mesh path (default {d.object})")
     p.add_argument("--object-scale", type=float, default=d.object_scale, help="uniform object scale (default 1)")
-    p.add_argument("--episodes", type=int, default=d.episodes, help=f"number of episodes (default {d.episodes})")
-    p.add_argument("--steps", type=int, default=d.steps, help=f"frames per episode (default {d.steps})")
+    p.add_argument("--episodes", type=positive_int, default=d.episodes,
+                   help=f"number of episodes (default {d.episodes})")
+    p.add_argument("--steps", type=positive_int, default=d.steps, help=f"frames per episode (default {d.steps})")
     p.add_argument("--seed", type=int, default=d.seed, help=f"random seed (default {d.seed})")
     p.add_argument("--control-hz", type=float, default=d.control_hz, help=f"control rate in Hz (default {d.control_hz:g})")
     p.add_argument("--no-table", action="store_true", help="simulate without the ground plane")
     p.add_argument("--out", required=True, help="output .h5 path")
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    from fbi_data.output import check_output_file
+
+    check_output_file(args.out, args.overwrite)  # before the simulation, not after it
     cfg = RolloutConfig(
         hand=args.hand,
         object=args.object,
@@ -46,7 +52,7 @@ def run(args) -> int:
     from fbi_data.trajectory.validate import validate_file
 
     t0 = time.perf_counter()
-    summary = rollout(cfg, args.out, progress=not args.quiet)
+    summary = rollout(cfg, args.out, progress=not args.quiet, overwrite=args.overwrite)
     summary["seconds"] = time.perf_counter() - t0
     report = validate_file(args.out)
     summary["valid"] = report.ok

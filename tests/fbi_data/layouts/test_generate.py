@@ -26,7 +26,7 @@ def test_shipped_files_are_what_their_specs_generate(spec):
     # trimesh / BLAS it has, gives back the shipped file's identity (the hash datasets record).
     shipped = load_layout(spec.removesuffix(".spec.json"))
     raw = generate_layout(load_spec(SPEC_DIR / spec))
-    assert reference_difference(raw, shipped) is None, f"{spec}: regenerate with `fbi-data layout generate {SPEC_DIR / spec}`"
+    assert reference_difference(raw, shipped) is None, f"{spec}: regenerate with `fbi-data layout generate {SPEC_DIR / spec} --overwrite`"
     assert generate_layout(load_spec(SPEC_DIR / spec), reference=shipped).hash == shipped.hash
 
 
