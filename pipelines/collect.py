@@ -30,24 +30,38 @@ from fbi_data.trajectory import Episode, TrajectoryHeader, TrajectoryWriter  # n
 Policy = Callable[[np.ndarray], np.ndarray]
 
 
-def record_episode(env: InHandEnv, policy: Policy, seed: int, name: str) -> tuple[Episode, dict]:
-    """Run one episode of ``policy`` in ``env`` and record it with its full state."""
+def record_episode(env: InHandEnv, policy: Policy, seed: int, name: str, min_frames: int = 0) -> tuple[Episode, dict]:
+    """Run one episode of ``policy`` in ``env`` and record it with its full state.
+
+    An episode that ends early on success (not on a drop) is followed by a hold phase: the last
+    action (the joint target that reached the goal) is held, the physics runs on and every step is
+    recorded, until the episode has ``min_frames`` frames (a policy's action horizon: a push reaches
+    1 mm in a few steps). The returned stats are those at the end of the task, before the hold.
+    """
     obs, info = env.reset(seed=seed)
     d = env.data
     rec = {k: [] for k in ("qpos", "qvel", "ctrl", "actions", "rewards", "success")}
     action = np.zeros(env.action_space.shape)
-    done = False
-    while not done:
-        action = np.asarray(policy(obs), dtype=np.float64)
+    holding, hold_steps = False, 0
+    while True:
+        if not holding:
+            action = np.asarray(policy(obs), dtype=np.float64)
         ctrl = env.action_to_ctrl(action)
         rec["qpos"].append(d.qpos.copy())
         rec["qvel"].append(d.qvel.copy())
         rec["ctrl"].append(ctrl)
         rec["actions"].append(action)
-        obs, reward, term, trunc, info = env.step(action)
+        obs, reward, term, trunc, step_info = env.step(action)
+        info = info if holding else step_info
+        hold_steps += holding
         rec["rewards"].append(reward)
-        rec["success"].append(info["error"] <= env.config.success_threshold)
-        done = term or trunc
+        rec["success"].append(step_info["error"] <= env.config.success_threshold)
+        if not holding and (term or trunc):  # the task ended: hold on after an early success
+            holding = term and not info["dropped"]
+            if not holding:
+                break
+        if holding and len(rec["qpos"]) + 1 >= min_frames:  # the recorded states plus the terminal one
+            break
     # terminal state, holding the last target
     rec["qpos"].append(d.qpos.copy())
     rec["qvel"].append(d.qvel.copy())
@@ -75,16 +89,18 @@ def record_episode(env: InHandEnv, policy: Policy, seed: int, name: str) -> tupl
     )
     stats = {k: v for k, v in info.items() if k.startswith("success@") or k in ("min_error", "error", "dropped")}
     ep.extra_attrs.update(seed=int(seed), min_error=float(info["min_error"]), final_error=float(info["error"]),
-                          dropped=bool(info["dropped"]), object_mass=env.object_mass)
+                          dropped=bool(info["dropped"]), object_mass=env.object_mass, hold_steps=hold_steps)
     return ep, stats
 
 
 def collect(policy: Policy, env_name: str, out: str | Path, episodes: int, env_options: dict | None = None,
             only_success: bool = False, seed: int = 0, max_attempts: int | None = None, progress: bool = True,
-            generator: str = "pipelines/collect.py") -> dict:
+            generator: str = "pipelines/collect.py", min_frames: int = 0) -> dict:
     """Write ``episodes`` episodes (successful ones only with ``only_success``) to ``out``.
 
     Seeds run ``seed, seed+1, ...`` up to ``max_attempts`` (default 10 x episodes) tries.
+    ``min_frames``: episodes that end early on success hold their last target until they have this
+    many frames (:func:`record_episode`).
     Returns a summary: attempts, kept, success rates over all attempts.
     """
     env = make_env(env_name, **(env_options or {}))
@@ -97,7 +113,7 @@ def collect(policy: Policy, env_name: str, out: str | Path, episodes: int, env_o
     bar = tqdm(total=episodes, desc="collect", unit="ep", disable=not progress)
     with TrajectoryWriter(out, header) as w:
         while kept < episodes and attempts < max_attempts:
-            ep, st = record_episode(env, policy, seed + attempts, f"episode_{kept:05d}")
+            ep, st = record_episode(env, policy, seed + attempts, f"episode_{kept:05d}", min_frames)
             attempts += 1
             all_stats.append(st)
             if only_success and not ep.success:
@@ -125,6 +141,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--env-options", type=json.loads, default=None, help="JSON env options (default: the checkpoint's)")
     p.add_argument("--seed", type=int, default=100_000, help="first episode seed (away from training seeds)")
     p.add_argument("--max-attempts", type=int, default=None)
+    p.add_argument("--min-frames", type=int, default=0,
+                   help="hold the last target after an early success until the episode has this many frames "
+                        "(a policy's horizon, e.g. 16)")
     p.add_argument("--stochastic", action="store_true", help="sample the policy's Gaussian (default: its mean)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
@@ -140,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     options = a.env_options if a.env_options is not None else cfg["args"]["env_options"]
     rng = np.random.default_rng(a.seed) if a.stochastic else None
     summary = collect(lambda o: agent.act(o[None], rng)[0], env_name, a.out, a.episodes, options, a.only_success,
-                      a.seed, a.max_attempts, progress=not a.no_progress)
+                      a.seed, a.max_attempts, progress=not a.no_progress, min_frames=a.min_frames)
     print(json.dumps(summary))
     return 0
 
