@@ -28,9 +28,9 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from collections.abc import Callable
 from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -97,7 +97,7 @@ CONFIGS = {
                                                         "train.ckpt_every": 250, "train.val_batches": 2,
                                                         "flow2tactile.calibration_windows": 300}),
 }
-# medium's sizes on 5 demos, 20 steps and one episode per seed: stage times that ``estimate`` scales
+# medium's sizes on 5 demos, 20 steps and one episode per seed: the unit costs of docs/results.md's estimate
 CONFIGS["probe"] = replace(CONFIGS["medium"], demos=5, f2t_steps=20, policy_steps=20, eval_episodes=1, data_scale=(2,))
 
 
@@ -348,27 +348,6 @@ def draw_table(doc: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def estimate(times: dict[str, float], probe: TableConfig, target: TableConfig) -> dict[str, float]:
-    """Wall time (s) of each of ``target``'s stages, scaled from a ``probe`` run's stage times by the
-    sizes that drive them (demos, steps, episodes; the data-scale stages by their count). Fixed costs
-    (imports, Warp loads, validation) are scaled too, so the figure errs long; closed-loop episodes of
-    a barely trained probe policy fail, and run their full length, or drop the object early."""
-    out = {}
-    for name, wall in times.items():
-        if name.startswith(("collect", "replay", "eval f2t")):
-            k = target.demos / probe.demos
-        elif name.startswith("fit f2t"):
-            k = target.f2t_steps / probe.f2t_steps
-        elif name.startswith("fit"):
-            k = target.policy_steps / probe.policy_steps
-        else:
-            k = target.eval_episodes / probe.eval_episodes
-        if name.endswith("ep"):  # a data-scale stage: one per count
-            k *= len(target.data_scale) / len(probe.data_scale)
-        out[name] = wall * k
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--work", required=True, help="working directory of every stage (a rerun resumes it)")
@@ -391,17 +370,6 @@ def main(argv: list[str] | None = None) -> int:
     for k, v in doc["times_s"].items():
         print(f"| {k} | {v:.1f} |")
     print(f"| total (this run, finished stages skipped) | {time.time() - t0:.1f} |")
-    if a.config == "probe":
-        est = estimate(doc["times_s"], CONFIGS["probe"], CONFIGS["medium"])
-        _write_json(work / "estimate_medium.json", est)
-        groups: dict[str, float] = {}
-        for name, v in est.items():
-            key = name.split(" inhand")[0]
-            groups[key] = groups.get(key, 0.0) + v
-        print("\n| medium, estimated from these stage times | wall time (min) |\n|---|---|")
-        for k, v in groups.items():
-            print(f"| {k} | {v / 60:.1f} |")
-        print(f"| total | {sum(est.values()) / 60:.1f} |")
     print(f"\nwritten: {work}/table.md, table.json, table.png")
     return 0
 

@@ -52,3 +52,22 @@ def test_only_success_keeps_successful_episodes(tmp_path):
     s = collect(ZERO, "inhand-reorient", tmp_path / "b.h5", 2, {"max_steps": 4}, only_success=True,
                 max_attempts=2, progress=False)
     assert s["episodes"] == 0 and s["attempts"] == 2 and s["success@0.1"] == 0.0
+
+
+def test_early_success_holds_the_last_target_until_min_frames(tmp_path):
+    solved = {"max_steps": 4, "goal_angle": (0.0, 0.0)}  # success on the first step
+    seq = iter(np.linspace(-0.2, 0.2, 20)[None].repeat(50, 0))  # a new action per policy call
+    s = collect(lambda obs: next(seq), "inhand-reorient", tmp_path / "h.h5", 1, solved, only_success=True,
+                progress=False, min_frames=16)
+    assert s["episodes"] == 1
+    _, (ep,) = read_trajectory(tmp_path / "h.h5")
+    # 1 policy step, 14 held steps, the terminal state; max_steps does not cut the hold
+    assert ep.num_frames == 16 and ep.extra_attrs["hold_steps"] == 14 and ep.success
+    np.testing.assert_array_equal(ep.actions, np.repeat(ep.actions[:1], 16, 0))
+    assert not np.allclose(ep.qpos[1], ep.qpos[-1])  # the physics ran on: states are recorded, not copied
+    collect(ZERO, "inhand-reorient", tmp_path / "n.h5", 1, solved, progress=False, min_frames=0)
+    _, (ep,) = read_trajectory(tmp_path / "n.h5")
+    assert ep.num_frames == 2 and ep.extra_attrs["hold_steps"] == 0
+    collect(ZERO, "inhand-reorient", tmp_path / "t.h5", 1, {"max_steps": 4}, progress=False, min_frames=16)
+    _, (ep,) = read_trajectory(tmp_path / "t.h5")
+    assert ep.num_frames == 5 and not ep.success  # a failed (truncated) episode is not extended

@@ -1,0 +1,107 @@
+"""paper_table.py end to end at the smoke size: every method, ablation and data-scale row, resumable."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from fbi_data.dataset import open_dataset
+from fbi_data.trajectory import read_trajectory
+from pipelines.paper_table import (
+    ABLATION,
+    CONFIGS,
+    METHOD_ROWS,
+    StageError,
+    Stages,
+    main,
+)
+
+SMOKE = CONFIGS["smoke"]
+
+
+@pytest.fixture(scope="module")
+def smoke_table(tmp_path_factory):
+    work = tmp_path_factory.mktemp("table")
+    assert main(["--config", "smoke", "--work", str(work)]) == 0
+    return work, json.loads((work / "table.json").read_text())
+
+
+def _check_rate(r: dict) -> None:
+    assert len(r["per_seed"]) == len(SMOKE.seeds) == 3 and r["episodes"] == SMOKE.eval_episodes
+    for v in (r["success_mean"], r["success_std"], *r["per_seed"]):
+        assert math.isfinite(v) and 0.0 <= v <= 1.0
+    assert r["success_mean"] == pytest.approx(np.mean(r["per_seed"]))
+
+
+def test_table_has_every_row_with_rates_over_three_seeds(smoke_table):
+    work, doc = smoke_table
+    assert set(doc["main"]) == {"inhand-reorient", "inhand-push"}
+    for rows in doc["main"].values():
+        assert list(rows) == list(METHOD_ROWS)
+        for r in rows.values():
+            _check_rate(r)
+    assert list(doc["ablation"]) == list(ABLATION) == ["dense binary", "dense continuous", "sparse link-wise", "none"]
+    for r in doc["ablation"].values():
+        _check_rate(r)
+    ds = doc["data_scale"]
+    assert ds["method"] in METHOD_ROWS and ds["task"] == "inhand-reorient"
+    assert sorted(int(n) for n in ds["rows"]) == [1, 3]  # 4 demos: 3 train, 1 held out
+    for r in ds["rows"].values():
+        _check_rate(r)
+    text = (work / "table.md").read_text()
+    for label in [*METHOD_ROWS, *ABLATION, "Data scale", "Flow2Tactile, reorient", "Flow2Tactile, push"]:
+        assert label in text
+    with Image.open(work / "table.png") as im:
+        assert im.format == "PNG" and im.size[0] > 800 and im.size[1] > 300
+
+
+def test_flow2tactile_report_names_the_baselines(smoke_table):
+    _, doc = smoke_table
+    for rep in doc["flow2tactile"].values():
+        methods = [r["method"] for r in rep["table"]]
+        for m in ("Flow2Tactile (vision-only)", "Flow2Tactile (GT flow, oracle)", "PC->Tactile", "all-zero"):
+            assert m in methods
+        for r in rep["table"]:
+            assert all(0.0 <= r[k] <= 1.0 for k in ("f1", "precision", "recall", "accuracy"))
+        assert rep["n_windows"] > 0 and len(rep["episodes"]) == 1  # 20 % of 4 demos held out
+
+
+def test_every_demo_carries_the_policy_horizon(smoke_table):
+    work, doc = smoke_table
+    for task in ("reorient", "push"):
+        _, eps = read_trajectory(work / task / "rl.h5")
+        assert len(eps) == SMOKE.demos and all(ep.success for ep in eps)
+        assert min(ep.num_frames for ep in eps) >= doc["horizon"] == 16
+        ends = np.asarray(open_dataset(work / task / "dataset.zarr").episode_ends)
+        assert np.diff(ends, prepend=0).min() >= doc["horizon"]
+    # push reaches 1 mm within a few steps: its demos are held, every one exactly the horizon long
+    _, eps = read_trajectory(work / "push" / "rl.h5")
+    assert any(ep.extra_attrs["hold_steps"] > 0 for ep in eps)
+
+
+def test_rerun_skips_finished_stages_and_redoes_a_missing_one(smoke_table, capsys):
+    work, doc = smoke_table
+    (work / "stages" / "closed_loop_dp3_inhand-push.json").unlink()
+    capsys.readouterr()
+    assert main(["--config", "smoke", "--work", str(work)]) == 0
+    out = capsys.readouterr().out
+    assert out.count("skipped") == len(doc["times_s"]) - 1
+    assert "[closed loop dp3 inhand-push] done before" not in out and "[closed loop dp3 inhand-push]" in out
+    again = json.loads((work / "table.json").read_text())
+    assert again["main"]["inhand-push"]["DP3-like"] == doc["main"]["inhand-push"]["DP3-like"]  # seeded: same rates
+
+
+def test_failed_stage_is_named_and_leaves_no_record(tmp_path):
+    st = Stages(tmp_path)
+
+    def broken():
+        raise ValueError("bad store")
+
+    with pytest.raises(StageError, match="stage 'replay x' failed: ValueError: bad store"):
+        st.run("replay x", broken)
+    assert not list((tmp_path / "stages").iterdir())
+    assert st.run("ok", lambda a: a + 1, 1) == 2 and st.run("ok", lambda a: a + 5, 1) == 2  # recorded once
