@@ -90,11 +90,11 @@ CONFIGS = {
     "smoke": TableConfig(demos=4, points=64, f2t_steps=4, policy_steps=4, eval_episodes=1, data_scale=(1,),
                          learner={"train.batch_size": 4, "train.val_batches": 1, "flow2tactile.calibration_windows": 20},
                          eval_env_options={"max_steps": 12}),
-    # this 2-core CPU in about 90 minutes (docs/results.md: measured stage times and the estimate)
-    "medium": TableConfig(demos=100, points=256, f2t_steps=600, policy_steps=1500, eval_episodes=20,
+    # the smallest sensible run on this 2-core CPU (docs/results.md: the measured unit costs and the estimate)
+    "medium": TableConfig(demos=100, points=256, f2t_steps=300, policy_steps=300, eval_episodes=20,
                           data_scale=(20, 40), learner={"train.batch_size": 16, "train.lr": 1e-3,
-                                                        "train.warmup_steps": 50, "train.val_every": 500,
-                                                        "train.ckpt_every": 250, "train.val_batches": 2,
+                                                        "train.warmup_steps": 50, "train.val_every": 250,
+                                                        "train.ckpt_every": 100, "train.val_batches": 2,
                                                         "flow2tactile.calibration_windows": 300}),
 }
 # medium's sizes on 5 demos, 20 steps and one episode per seed: the unit costs of docs/results.md's estimate

@@ -89,7 +89,7 @@ def test_rerun_skips_finished_stages_and_redoes_a_missing_one(smoke_table, capsy
     capsys.readouterr()
     assert main(["--config", "smoke", "--work", str(work)]) == 0
     out = capsys.readouterr().out
-    assert out.count("skipped") == len(doc["times_s"]) - 1
+    assert out.count("] done before (") == len(doc["times_s"]) - 1
     assert "[closed loop dp3 inhand-push] done before" not in out and "[closed loop dp3 inhand-push]" in out
     again = json.loads((work / "table.json").read_text())
     assert again["main"]["inhand-push"]["DP3-like"] == doc["main"]["inhand-push"]["DP3-like"]  # seeded: same rates
