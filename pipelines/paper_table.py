@@ -90,11 +90,11 @@ CONFIGS = {
     "smoke": TableConfig(demos=4, points=64, f2t_steps=4, policy_steps=4, eval_episodes=1, data_scale=(1,),
                          learner={"train.batch_size": 4, "train.val_batches": 1, "flow2tactile.calibration_windows": 20},
                          eval_env_options={"max_steps": 12}),
-    # the smallest sensible run on this 2-core CPU (docs/results.md: the measured unit costs and the estimate)
-    "medium": TableConfig(demos=100, points=256, f2t_steps=300, policy_steps=300, eval_episodes=20,
+    # about an hour on this 2-core CPU when other jobs leave it free (docs/results.md: unit costs, estimate)
+    "medium": TableConfig(demos=100, points=256, f2t_steps=1500, policy_steps=2000, eval_episodes=20,
                           data_scale=(20, 40), learner={"train.batch_size": 16, "train.lr": 1e-3,
-                                                        "train.warmup_steps": 50, "train.val_every": 250,
-                                                        "train.ckpt_every": 100, "train.val_batches": 2,
+                                                        "train.warmup_steps": 50, "train.val_every": 500,
+                                                        "train.ckpt_every": 250, "train.val_batches": 2,
                                                         "flow2tactile.calibration_windows": 300}),
 }
 # medium's sizes on 5 demos, 20 steps and one episode per seed: the unit costs of docs/results.md's estimate
@@ -352,7 +352,13 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--work", required=True, help="working directory of every stage (a rerun resumes it)")
     p.add_argument("--config", choices=sorted(CONFIGS), default="smoke")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads of the fits and policies (default: torch's; 1 where other jobs keep the cores busy)")
     a = p.parse_args(argv)
+    if a.threads:
+        import torch
+
+        torch.set_num_threads(a.threads)
     work = Path(a.work)
     t0 = time.time()
     try:
