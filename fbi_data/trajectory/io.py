@@ -78,6 +78,13 @@ class TrajectoryReader:
         """The HDF5 group of an episode (for the validator)."""
         return self._h5["data"][name]
 
+    def episode_object(self, name: str) -> tuple[str, float]:
+        """An episode's ``(object, object_scale)`` without reading its arrays."""
+        attrs = self._h5["data"][name].attrs
+        if "object" not in attrs:
+            raise TrajectoryFormatError(f"{self.path}: episode '{name}': attribute 'object' is missing")
+        return _attr_str(attrs["object"]), float(attrs.get("object_scale", 1.0))
+
     def load_episode(self, name: str) -> Episode:
         """Read one episode fully into memory (arrays as float64 / bool)."""
         where = f"{self.path}: episode '{name}'"

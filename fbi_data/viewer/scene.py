@@ -105,8 +105,7 @@ def _source_trajectory(attrs: dict, notes: list[str]) -> dict | None:
         notes.append(f"source trajectory {path} changed since the replay (sha256 differs): not used")
         return None
     with TrajectoryReader(path) as r:
-        objects = {n: (str(r.raw_group(n).attrs["object"]), float(r.raw_group(n).attrs.get("object_scale", 1.0)))
-                   for n in r.episode_names}
+        objects = {n: r.episode_object(n) for n in r.episode_names}
         return {"path": path, "joint_names": list(r.header.joint_names), "model_xml": r.header.model_xml,
                 "objects": objects}
 

@@ -1,0 +1,209 @@
+"""The per-episode pipeline: :class:`EpisodeReplayer` turns one episode into the dataset's arrays.
+
+Its stages, each in its own module:
+
+2. forward kinematics of links and keypoints  (``fbi_data.kinematics``)
+3. dense contact + sparse link-wise + sensor-model readings  (``fbi_data.contact``)
+4. partial point clouds seen by the camera(s)  (``fbi_data.vision``)
+5. ground-truth point flow  (``fbi_data.vision``, from the same ray hits)
+6. the goal point cloud  (``fbi_data.vision``)
+7. robot state and actions  (from the file)
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+import trimesh
+
+from fbi_data.contact import ContactConfig, ContactMeshes, box_mesh, compute
+from fbi_data.contact.link_contact import ObjectSamples, link_contact, link_spheres
+from fbi_data.contact.sensor_model import SensorModelConfig, apply_sensor_model
+from fbi_data.layouts.format import Layout
+from fbi_data.objects import get_object
+from fbi_data.replay.plan import ReplayPlan
+from fbi_data.sim.scene import compile_model_xml
+from fbi_data.trajectory import Episode, TrajectoryReader
+from fbi_data.transforms import matrix_to_pose
+from fbi_data.vision import SceneMeshes, VisionConfig, render_point_clouds
+from fbi_data.vision.scene import SEGMENT_OBJECT, SEGMENT_STATIC
+
+#: half thickness of the box standing in for the table plane in contact queries (m)
+TABLE_HALF_THICKNESS = 0.05
+
+
+@dataclass
+class _SceneStructures:
+    """Per-object Warp structures of a replayer: contact meshes (object, table), the link-contact
+    vertex test's samples of them, the camera scene (object, hand links, table), and the contact
+    parameters for this object (the winding-number sign when its mesh is not closed)."""
+
+    contact_meshes: ContactMeshes
+    samples: ObjectSamples | None  # None when the hand has no collision geometry (MANO)
+    scene: SceneMeshes
+    contact: ContactConfig
+    object_surfaces: int  # contact meshes of the object (its convex parts, or 1), before the table
+
+
+class EpisodeReplayer:
+    """The per-process state of a replay: kinematics and layouts, built once."""
+
+    def __init__(self, p: ReplayPlan):
+        self.p = p
+        self.kin = p.hand.kinematics(p.joint_names, p.link_names, p.model_xml, device=p.cfg.device)
+        self._links = [(p.hand.links[n].surface.vertices, p.hand.links[n].surface.faces) for n in p.link_names]
+        # link-level reading from each sparse link's own collision geometry
+        # (MANO has no collision geometry: its link reading is the OR of each link's keypoints)
+        model = compile_model_xml(p.model_xml) if p.model_xml is not None else None if p.hand.mjcf is None else p.hand.model
+        self.spheres = None if model is None else link_spheres(model, p.sparse.link_names, p.cfg.link_contact)
+        self._sparse_cols = np.array([p.link_names.index(n) for n in p.sparse.link_names])
+        self._objects: dict[tuple[str, float], object] = {}
+        self._structures: dict[tuple[str, float], _SceneStructures] = {}
+        self._table = box_mesh([2.0, 2.0, TABLE_HALF_THICKNESS])  # stands in for the table plane
+
+    def _object(self, ep: Episode):
+        key = (ep.object, ep.object_scale)
+        if key not in self._objects:
+            self._objects[key] = get_object(ep.object, scale=ep.object_scale, base_dir=self.p.cfg.traj.parent)
+        return self._objects[key]
+
+    def object_contact_surfaces(self, ep: Episode) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The object surfaces contact is measured on, object frame: [(V (n, 3) m, F (m, 3))]; see
+        :attr:`ReplayPlan.contact_parts`."""
+        if self.p.contact_parts == "model_xml":  # the surface the file's physics simulated
+            return list(self.p.model_object_parts)
+        if self.p.contact_parts == "visual" and self.p.object_geometry == "model_xml":
+            return self._model_visual_parts()
+        obj = self._object(ep)
+        surfaces = obj.convex_parts if self.p.contact_parts == "registry" else [obj.mesh]
+        return [(s.vertices, s.faces) for s in surfaces]
+
+    def object_visual_surface(self, ep: Episode) -> tuple[np.ndarray, np.ndarray, bool]:
+        """The object surface the cameras see, object frame: (V (n, 3) m, F (m, 3), closed); see
+        :attr:`ReplayPlan.object_geometry`."""
+        if self.p.object_geometry == "registry":
+            obj = self._object(ep)
+            return obj.mesh.vertices, obj.mesh.faces, bool(obj.closed)
+        parts = self._model_visual_parts()
+        mesh = trimesh.util.concatenate([trimesh.Trimesh(v, f, process=False) for v, f in parts])
+        closed = all(trimesh.Trimesh(v, f, process=True).is_watertight for v, f in parts)
+        return np.asarray(mesh.vertices), np.asarray(mesh.faces), closed
+
+    def _model_visual_parts(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        # a body with only undrawn collision geoms is still seen by a real depth camera
+        return list(self.p.model_object_visual or self.p.model_object_parts)
+
+    def _scene_structures(self, ep: Episode) -> _SceneStructures:
+        """The Warp structures of this episode's scene, built once per object: the hand, table and
+        cameras do not change between episodes."""
+        key = (ep.object, ep.object_scale)
+        if key not in self._structures:
+            p, device = self.p, self.p.cfg.device
+            vis_v, vis_f, vis_closed = self.object_visual_surface(ep)
+            contact_objects = self.object_contact_surfaces(ep)
+            num_surfaces = len(contact_objects)
+            bodies = [(vis_v, vis_f), *self._links]
+            segments = [SEGMENT_OBJECT, *range(1, len(self._links) + 1)]
+            if p.table_height is not None:
+                contact_objects.append(self._table)
+                bodies.append(self._table)
+                segments.append(SEGMENT_STATIC)
+            meshes = ContactMeshes.build(contact_objects, device=device)
+            samples = None if self.spheres is None else ObjectSamples.build(meshes, p.cfg.link_contact.edge_spacing)
+            # the pseudonormal inside test needs a closed surface (convex parts are); the winding number
+            # tolerates the small holes of a nearly closed visual mesh
+            closed = p.cfg.contact_geometry == "collision" or vis_closed
+            contact = p.cfg.contact if closed else replace(p.cfg.contact, sign_method="winding")
+            self._structures[key] = _SceneStructures(meshes, samples, SceneMeshes.build(bodies, segments, device=device),
+                                                     contact, num_surfaces)
+        return self._structures[key]
+
+    def _keypoints(self, link_world, layout: Layout, ep: Episode) -> tuple[np.ndarray, np.ndarray]:
+        """kp_world (T, K, 3) m and outward normals of a layout, world frame."""
+        out = self.kin.keypoints(layout, ep.hand_qpos, ep.hand_root, link_world)
+        return tuple(x.cpu().numpy() for x in out)
+
+    def replay(self, ep: Episode, index: int) -> dict[str, np.ndarray]:
+        """All dataset arrays of one episode (see docs/dataset-format.md)."""
+        p, cfg = self.p, self.p.cfg
+        T = ep.num_frames
+        # 2. kinematics
+        link_world = self.kin.link_poses(ep.hand_qpos, ep.hand_root)  # (T, L, 4, 4)
+        kp_world, kp_normal = self._keypoints(link_world, p.layout, ep)
+        link_pose = matrix_to_pose(link_world.cpu().numpy())  # (T, L, 7)
+
+        # 3. contact on the object (and the table when the scene has one)
+        structures = self._scene_structures(ep)
+        meshes = structures.contact_meshes
+        poses = [np.repeat(ep.object_pose[:, None], structures.object_surfaces, axis=1)]  # (T, n, 7)
+        if p.table_height is not None:
+            table_pose = np.array([0.0, 0.0, p.table_height - TABLE_HALF_THICKNESS, 1.0, 0.0, 0.0, 0.0])
+            poses.append(np.broadcast_to(table_pose, (T, 1, 7)))
+        obj_poses = np.concatenate(poses, axis=1)
+        dt = 1.0 / p.control_hz
+        layout = p.layout
+        res = compute(kp_world, kp_normal, obj_poses, meshes, structures.contact, kp_link=layout.kp_link,
+                      num_links=len(layout.link_names), kp_area=layout.kp_area, dt=dt, device=cfg.device)
+        if res.overflow:
+            raise RuntimeError(f"episode '{ep.name}': contact buffer overflow ({res.contacts_dropped} contacts dropped)")
+        out = {
+            "tactile": res.binary.astype(np.uint8),
+            "tactile_force": res.force.astype(np.float32),
+            "tactile_link": (
+                p.sparse.reduce(res.binary).astype(np.uint8)
+                if self.spheres is None
+                else link_contact(link_world.cpu().numpy()[:, self._sparse_cols], self.spheres, obj_poses, meshes,
+                                  cfg.link_contact, structures.samples)[1]
+            ),
+            "keypoints": kp_world.astype(np.float32),
+        }
+        if p.sensor_layout is not None:
+            s_world, s_normal = self._keypoints(link_world, p.sensor_layout, ep)
+            s = p.sensor_layout
+            sres = compute(s_world, s_normal, obj_poses, meshes, structures.contact, kp_link=s.kp_link,
+                           num_links=len(s.link_names), kp_area=s.kp_area, dt=dt, device=cfg.device)
+            out["sensor"] = _sensor_per_frame(sres.force, p.control_hz, replace(cfg.sensor, seed=cfg.sensor.seed + index))
+
+        # 4-6. point clouds, flow and goal cloud from Warp ray casts
+        body_poses = [ep.object_pose[:, None], link_pose]
+        if p.table_height is not None:
+            body_poses.append(poses[1])
+        scene = structures.scene
+        vision = VisionConfig(**{**asdict(cfg.vision), "seed": cfg.vision.seed + index})
+        pc = render_point_clouds(np.concatenate(body_poses, axis=1), scene, cfg.cameras, vision,
+                                 goal_pose=ep.goal_pose, crop_points=kp_world, device=cfg.device)
+        out.update(point_cloud=pc.points, point_segment=pc.segment, point_flow=pc.flow, goal_point_cloud=pc.goal_points)
+
+        # 7. state and actions
+        out["state"] = ep.hand_qpos.astype(np.float32)
+        out["action"] = _actions(ep).astype(np.float32)
+        out["object_pose"] = ep.object_pose.astype(np.float32)
+        return out
+
+
+def _sensor_per_frame(force: np.ndarray, control_hz: float, cfg: SensorModelConfig) -> np.ndarray:
+    """Real-sensor readings (T, S) N as the controller sees them: at each frame, the latest
+    sample of the (slower) sensor, taken at or before the frame's time."""
+    readings = apply_sensor_model(force, control_hz, cfg)
+    t = np.arange(len(force)) / control_hz
+    sample = np.minimum(np.floor(t * cfg.rate_hz + 1e-9).astype(np.int64), len(readings.force) - 1)
+    return readings.force[sample].astype(np.float32)
+
+
+def _actions(ep: Episode) -> np.ndarray:
+    """The file's actions, or the next frame's joint positions (absolute targets) when it has none."""
+    if ep.actions is not None:
+        return ep.actions
+    return np.concatenate([ep.hand_qpos[1:], ep.hand_qpos[-1:]], axis=0)
+
+
+# --- the task each worker runs (fbi_data.replay.executors) ---------------------------
+
+
+def replay_item(replayer: EpisodeReplayer, item: tuple[int, str]) -> tuple[int, str, dict]:
+    """Replay the episode ``item = (index, name)`` of the plan's file: (index, name, arrays)."""
+    index, name = item
+    with TrajectoryReader(replayer.p.cfg.traj) as r:
+        ep = r.load_episode(name)
+    return index, name, replayer.replay(ep, index)
