@@ -10,7 +10,6 @@ the contact engine's readings (the simulated sensor).
 
 from __future__ import annotations
 
-from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -19,17 +18,13 @@ import torch
 from fbi_data.contact import ContactConfig
 from fbi_data.contact.link_contact import LinkContactConfig
 from fbi_data.contact.sensor_model import SensorModelConfig
+from fbi_data.config import load_config
 from fbi_data.dataset import open_dataset
 from fbi_data.replay import EpisodeReplayer, ReplayConfig, make_plan
 from fbi_data.trajectory import Episode
 from fbi_data.vision import CameraConfig, VisionConfig
 from fbi_learn.dataset import _WINDOW_KEY, PAIR_KEYS
 from fbi_learn.train import load_run
-
-def _dataclass_from(cls, doc: dict):
-    names = {f.name for f in fields(cls)}
-    return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in doc.items() if k in names})
-
 
 class ReplayObserver:
     """``obs_fn(env)`` of :func:`fbi_data.envs.closed_loop.evaluate` that observes like replay.
@@ -52,11 +47,11 @@ class ReplayObserver:
             out=Path("closed-loop.zarr"),
             layout=a["layout_name"],
             sensor_layout=a.get("sensor_layout_name") or "",
-            cameras=[_dataclass_from(CameraConfig, c) for c in a["cameras"]],
-            vision=_dataclass_from(VisionConfig, a["vision"]),
-            contact=_dataclass_from(ContactConfig, a["contact"]),
-            link_contact=_dataclass_from(LinkContactConfig, a.get("link_contact", {})),
-            sensor=_dataclass_from(SensorModelConfig, a.get("sensor_model", {})),
+            cameras=[load_config(CameraConfig, c) for c in a["cameras"]],
+            vision=load_config(VisionConfig, a["vision"]),
+            contact=load_config(ContactConfig, a["contact"]),
+            link_contact=load_config(LinkContactConfig, a.get("link_contact", {})),
+            sensor=load_config(SensorModelConfig, a.get("sensor_model", {})),
             device=self.device,
             progress=False,
         )

@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from fbi_data.config import apply_overrides, load_config
 
 MODELS = ("policy", "flow2tactile")
 OBJECTIVES = ("shortcut", "ddim")
@@ -22,7 +22,6 @@ FUSIONS = ("transformer", "mlp", "add", "none")
 TACTILE_INPUTS = ("tactile", "tactile_force", "tactile_link", "none")
 TACTILE_LOSSES = ("bce", "mse")
 FLOW_STARTS = ("mean", "noise")
-DEVICES = ("cpu", "cuda")
 
 
 def _positive(name: str, value: float) -> None:
@@ -76,7 +75,9 @@ class GenerativeConfig:
     sample_steps: int = 1
     """Shortcut inference steps (1 = one-step sampling with d = 1); a power of two."""
     ddim_train_steps: int = 100
+    """Diffusion steps of the DDIM baseline's training noise schedule."""
     ddim_inference_steps: int = 10
+    """DDIM sampling steps at inference (the paper's DP3 baseline: 10)."""
 
     def __post_init__(self) -> None:
         _choice("gen.objective", self.objective, OBJECTIVES)
@@ -100,17 +101,27 @@ class PolicyConfig:
     fusion: str = "transformer"
     """``transformer`` (ours), ``mlp``, ``add`` or ``none`` (no tactile)."""
     state_hidden: tuple[int, ...] = (64, 64)
+    """Hidden widths of the robot-state MLP (2 widths: a 3-layer MLP)."""
     state_out: int = 64
+    """Width of the state feature."""
     point_hidden: tuple[int, ...] = (64, 128, 256)
+    """Hidden widths of the per-point MLP of the point-cloud encoder (3 widths), max-pooled."""
     visual_out: int = 128
+    """Width of the point-cloud feature."""
     tactile_hidden: tuple[int, ...] = (256, 128, 128)
+    """Hidden widths of the tactile MLP (3 widths: a 4-layer MLP)."""
     tactile_out: int = 128
+    """Width of the tactile feature."""
     fusion_tokens: int = 4
     """Visual and tactile features are split into this many tokens for cross-attention."""
     fusion_heads: int = 4
+    """Attention heads of the visuotactile cross-attention."""
     unet_dims: tuple[int, ...] = (128, 256, 384)
+    """Channels per level of the 1D conditional U-Net over the action horizon."""
     kernel_size: int = 5
+    """Temporal kernel of the U-Net's convolutions."""
     n_groups: int = 8
+    """GroupNorm groups of the U-Net (divides every width of unet_dims)."""
     embed_dim: int = 128
     """Width of the sinusoidal embeddings of t and d."""
     flow2tactile_run: str | None = None
@@ -147,11 +158,15 @@ class Flow2TactileConfig:
     flow_knn: int = 16
     """Neighbours in P(t) of each point of P(t-1) for the flow embedding."""
     flow_width: int = 128
+    """Width of the flow model's per-point network."""
     embed_dim: int = 64
+    """Width of the sinusoidal embeddings of t and d in the flow model."""
     search_knn: int = 16
     """Points of the cloud gathered around each keypoint by the search module."""
     search_dim: int = 64
+    """Width of the search module's tokens."""
     search_heads: int = 4
+    """Attention heads of the search module."""
     search_layers: int = 1
     """Self-attention layers across keypoints after the local cross-attention."""
     search_radius: float = 0.02
@@ -170,6 +185,7 @@ class Flow2TactileConfig:
     tactile_loss: str = "bce"
     """``bce`` on logits (default) or the paper's ``mse`` on sigmoid outputs."""
     tactile_weight: float = 1.0
+    """Weight of the tactile loss."""
     pos_weight: float = 1.0
     """BCE weight of in-contact keypoints: contact is rare in replayed data (2 to 5 % of keypoint
     frames), and an unweighted loss lets small models settle on all-zero."""
@@ -239,17 +255,27 @@ class TrainConfig:
     """Optimisation schedule (step based, so resume is exact)."""
 
     steps: int = 3000
+    """Optimiser steps of the run."""
     batch_size: int = 64
+    """Windows per step (the global batch: split across processes under torchrun)."""
     lr: float = 1e-4
+    """AdamW learning rate after warm-up."""
     weight_decay: float = 1e-6
+    """AdamW weight decay."""
     warmup_steps: int = 100
+    """Steps of linear learning-rate warm-up."""
     grad_clip: float = 1.0
+    """Gradient-norm clip (0: none)."""
     ema_decay: float = 0.999
     """EMA decay, warmed up as min(decay, (1 + step) / (10 + step))."""
     log_every: int = 10
+    """Steps between training-loss logs (and non-finite checks)."""
     val_every: int = 250
+    """Steps between validations of the EMA weights."""
     val_batches: int = 4
+    """Validation batches (fixed windows, fixed noise)."""
     ckpt_every: int = 500
+    """Steps between checkpoints."""
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "lr", "log_every", "val_every", "val_batches", "ckpt_every"):
@@ -270,7 +296,9 @@ class RunConfig:
     """Everything one ``fbi-learn fit`` run needs besides the data path."""
 
     model: str = "policy"
+    """``policy`` (the visuotactile shortcut policy) or ``flow2tactile``."""
     seed: int = 0
+    """Seed of the run: initialisation, batches and noise are functions of (seed, step)."""
     data: DataConfig = field(default_factory=DataConfig)
     gen: GenerativeConfig = field(default_factory=GenerativeConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
@@ -287,8 +315,8 @@ class RunConfig:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "RunConfig":
-        return _build(cls, d, "")
+    def from_dict(cls, d: dict[str, Any], source: str = "") -> "RunConfig":
+        return load_config(cls, d, source)
 
     @classmethod
     def load(cls, path: str | Path) -> "RunConfig":
@@ -300,63 +328,7 @@ class RunConfig:
             section, name = key.split(".")
             if isinstance(d.get(section), dict):
                 d[section].setdefault(name, old)
-        return cls.from_dict(d)
-
-
-def _coerce(tp: Any, value: Any, name: str) -> Any:
-    """Coerce a JSON value to the annotated field type (lists -> tuples, int -> float)."""
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if dataclasses.is_dataclass(tp):
-        if not isinstance(value, dict):
-            raise ValueError(f"config field '{name}' must be an object")
-        return _build(tp, value, name + ".")
-    if origin is tuple:
-        if not isinstance(value, (list, tuple)):
-            raise ValueError(f"config field '{name}' must be a list")
-        return tuple(_coerce(args[0], v, name) for v in value)
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        return _coerce(next(a for a in args if a is not type(None)), value, name)
-    if tp is float and isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
-    if tp in (int, float, str, bool) and not (isinstance(value, tp) and not (tp is int and isinstance(value, bool))):
-        raise ValueError(f"config field '{name}' must be {tp.__name__}, got {value!r}")
-    return value
-
-
-def _build(cls: Any, d: dict[str, Any], prefix: str) -> Any:
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - names)
-    if unknown:
-        raise ValueError(f"unknown config field '{prefix}{unknown[0]}'")
-    kwargs = {k: _coerce(hints[k], v, prefix + k) for k, v in d.items()}
-    return cls(**kwargs)
-
-
-def apply_overrides(d: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
-    """Apply ``section.key=value`` strings to a config dict (values parsed as JSON, else text)."""
-    out = json.loads(json.dumps(d))
-    for item in overrides:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--set expects key=value, got {item!r}")
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        node = out
-        parts = key.split(".")
-        for p in parts[:-1]:
-            if not isinstance(node.get(p), dict):
-                raise ValueError(f"unknown config field '{key}'")
-            node = node[p]
-        if parts[-1] not in node:
-            raise ValueError(f"unknown config field '{key}'")
-        node[parts[-1]] = value
-    return out
+        return cls.from_dict(d, str(path))
 
 
 #: Built-in partial configs, usable as ``--config NAME``.

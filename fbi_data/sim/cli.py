@@ -6,11 +6,14 @@ import json
 import time
 
 from fbi_data.cli import positive_int
+from fbi_data.config import add_config_arguments, config_from_arguments
 from fbi_data.sim.config import RolloutConfig
+
+#: the RolloutConfig fields the command line sets (the others keep their defaults)
+OPTIONS = ["hand", "object", "object_scale", "episodes", "steps", "seed", "control_hz", "table"]
 
 
 def register(sub) -> None:
-    d = RolloutConfig()
     p = sub.add_parser(
         "rollout",
         help="simulate scripted hand-object episodes (MuJoCo) into an fbi-rl file",
@@ -18,15 +21,7 @@ def register(sub) -> None:
         "by a smooth exploratory scripted policy within joint limits. Writes the full fbi-rl format "
         "(hand_qpos, object_pose, qpos/qvel/ctrl, actions, goal_pose, model_xml). Deterministic for a seed.",
     )
-    p.add_argument("--hand", default=d.hand, help=f"hand registry name or MJCF / URDF file (default {d.hand})")
-    p.add_argument("--object", default=d.object, help=f"object name or mesh path (default {d.object})")
-    p.add_argument("--object-scale", type=float, default=d.object_scale, help="uniform object scale (default 1)")
-    p.add_argument("--episodes", type=positive_int, default=d.episodes,
-                   help=f"number of episodes (default {d.episodes})")
-    p.add_argument("--steps", type=positive_int, default=d.steps, help=f"frames per episode (default {d.steps})")
-    p.add_argument("--seed", type=int, default=d.seed, help=f"random seed (default {d.seed})")
-    p.add_argument("--control-hz", type=float, default=d.control_hz, help=f"control rate in Hz (default {d.control_hz:g})")
-    p.add_argument("--no-table", action="store_true", help="simulate without the ground plane")
+    add_config_arguments(p, RolloutConfig, OPTIONS, types_={"episodes": positive_int, "steps": positive_int})
     p.add_argument("--out", required=True, help="output .h5 path")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -38,16 +33,7 @@ def run(args) -> int:
     from fbi_data.output import check_output_file
 
     check_output_file(args.out, args.overwrite)  # before the simulation, not after it
-    cfg = RolloutConfig(
-        hand=args.hand,
-        object=args.object,
-        object_scale=args.object_scale,
-        episodes=args.episodes,
-        steps=args.steps,
-        seed=args.seed,
-        control_hz=args.control_hz,
-        table=not args.no_table,
-    )
+    cfg = config_from_arguments(RolloutConfig, args, OPTIONS)
     from fbi_data.sim.rollout import rollout
     from fbi_data.trajectory.validate import validate_file
 

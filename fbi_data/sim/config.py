@@ -7,28 +7,34 @@ from dataclasses import dataclass
 
 @dataclass
 class RolloutConfig:
-    """Settings of ``fbi-data rollout`` (defaults in one place).
-
-    control_hz: policy rate (Hz); each control step runs ``1 / (control_hz * timestep)`` physics steps.
-    base_flex: base pose as a fraction of each actuator's range (0 = lower end).
-    amplitude: oscillation amplitude as a fraction of each actuator's range.
-    freq_range: range of oscillation frequencies (Hz).
-    settle_s: simulated time before recording, so the object rests in the palm.
-    """
+    """Settings of ``fbi-data rollout`` (defaults in one place; the CLI's options come from these fields)."""
 
     hand: str = "shadow"
+    """Hand registry name or MJCF / URDF file."""
     object: str = "cube"
+    """Object name or mesh path."""
     object_scale: float = 1.0
+    """Uniform object scale."""
     episodes: int = 4
+    """Number of episodes."""
     steps: int = 100
+    """Frames per episode."""
     seed: int = 0
+    """Random seed (a run is deterministic for it)."""
     control_hz: float = 25.0
+    """Policy rate (Hz); each control step runs 1 / (control_hz * timestep) physics steps."""
     timestep: float = 0.002
+    """Physics step (s)."""
     base_flex: float = 0.45
+    """Base pose as a fraction of each actuator's range (0 = lower end)."""
     amplitude: float = 0.45
+    """Oscillation amplitude as a fraction of each actuator's range."""
     freq_range: tuple[float, float] = (0.2, 1.2)
+    """Range of oscillation frequencies (Hz)."""
     settle_s: float = 0.4
+    """Simulated time before recording, so the object rests in the palm (s)."""
     table: bool = True
+    """A ground plane under the hand (--no-table: none)."""
 
     def __post_init__(self):
         for name in ("episodes", "steps"):
@@ -39,7 +45,7 @@ class RolloutConfig:
         substeps = 1.0 / (self.control_hz * self.timestep)
         if abs(substeps - round(substeps)) > 1e-6:
             raise ValueError(
-                f"RolloutConfig: 1/(control_hz*timestep) = {substeps:.4g} must be an integer number of physics steps"
+                f"RolloutConfig.control_hz: 1/(control_hz*timestep) = {substeps:.4g} must be an integer number of physics steps"
             )
         if not 0 <= self.amplitude <= 0.5:
             raise ValueError(f"RolloutConfig.amplitude must be in [0, 0.5], got {self.amplitude}")

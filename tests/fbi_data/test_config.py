@@ -1,0 +1,55 @@
+"""The one configuration mechanism: attribute docstrings, the strict loader, options derived from fields."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import pytest
+
+from fbi_data.config import add_config_arguments, apply_overrides, config_from_arguments, field_docs, load_config
+from fbi_data.sim.config import RolloutConfig
+from fbi_learn.config import RunConfig
+
+
+def _all_sections(cls) -> list[type]:
+    out = [cls]
+    for f in dataclasses.fields(cls):
+        if dataclasses.is_dataclass(f.type) or (isinstance(f.type, str) and f.type.endswith("Config")):
+            out += _all_sections(type(getattr(cls(), f.name)))
+    return out
+
+
+@pytest.mark.parametrize("cls", [RolloutConfig, *_all_sections(RunConfig)])
+def test_every_field_is_documented_below_it(cls):
+    docs = field_docs(cls)
+    plain = [f.name for f in dataclasses.fields(cls) if not dataclasses.is_dataclass(getattr(cls(), f.name))]
+    missing = [n for n in plain if not docs.get(n)]
+    assert not missing, f"{cls.__name__}: fields without a docstring: {missing}"
+
+
+def test_loader_is_strict_and_names_source_and_field():
+    cfg = load_config(RolloutConfig, {"episodes": 3, "control_hz": 25, "freq_range": [0.1, 0.5]}, "run.json")
+    assert cfg.episodes == 3 and isinstance(cfg.control_hz, float) and cfg.freq_range == (0.1, 0.5)
+    with pytest.raises(ValueError, match=r"run\.json: unknown config field 'episodez'"):
+        load_config(RolloutConfig, {"episodez": 3}, "run.json")
+    with pytest.raises(ValueError, match=r"config field 'steps' must be int, got 'ten'"):
+        load_config(RolloutConfig, {"steps": "ten"})
+    with pytest.raises(ValueError, match=r"unknown config field 'train\.stepz'"):
+        load_config(RunConfig, {"train": {"stepz": 1}}, "config.json")
+    assert apply_overrides({"train": {"steps": 1}}, ["train.steps=5"]) == {"train": {"steps": 5}}
+
+
+def test_options_come_from_the_fields():
+    p = argparse.ArgumentParser()
+    names = ["hand", "episodes", "freq_range", "table"]
+    add_config_arguments(p, RolloutConfig, names)
+    defaults = p.parse_args([])
+    assert config_from_arguments(RolloutConfig, defaults, names) == RolloutConfig()
+    assert "Number of episodes (default 4)" in p.format_help()
+    args = p.parse_args(["--episodes", "7", "--freq-range", "0.3", "0.9", "--no-table", "--hand", "allegro"])
+    cfg = config_from_arguments(RolloutConfig, args, names)
+    assert (cfg.episodes, cfg.freq_range, cfg.table, cfg.hand) == (7, (0.3, 0.9), False, "allegro")
+    bad = p.parse_args(["--episodes", "0"])
+    with pytest.raises(ValueError, match="^--episodes must be >= 1"):  # the option's name, not RolloutConfig.episodes
+        config_from_arguments(RolloutConfig, bad, names)
