@@ -28,7 +28,8 @@ import re
 import textwrap
 import types
 import typing
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 
 @functools.cache

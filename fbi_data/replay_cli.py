@@ -130,8 +130,8 @@ def run_inspect(args) -> int:
     from fbi_data.dataset import open_dataset
     from fbi_data.dataset.format import DatasetError
     from fbi_data.inspect import format_summary
-    from fbi_data.pictures.frame import draw_frame
     from fbi_data.output import check_output_file
+    from fbi_data.pictures.frame import draw_frame
 
     if args.png:
         check_output_file(args.png if Path(args.png).suffix else args.png + ".png", args.overwrite)

@@ -15,8 +15,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -205,13 +206,13 @@ def bench(run_dir: str | Path, device: str = "cpu", warmup: int = 10, iters: int
         for name, gen_cfg, vision_only in modes:
             fn = _pipeline(f2t, policy, gen_cfg, vision_only, shape)
             note = f2t_note if vision_only else ""
-            eager[name] = add(f"end to end {name}", lambda: fn({k: v.to(dev) for k, v in raw.items()},
-                                                              noise_flow, noise_act).cpu(), note)
+            eager[name] = add(f"end to end {name}", lambda fn=fn: fn({k: v.to(dev) for k, v in raw.items()},
+                                                                    noise_flow, noise_act).cpu(), note)
             if dev.type == "cuda":
                 try:
                     graphed = _cuda_graph(fn, on_dev, noise_flow, noise_act)
                     pinned = {k: v.pin_memory() for k, v in raw.items()}
-                    add(f"end to end {name}, CUDA graph", lambda: graphed(pinned), note)
+                    add(f"end to end {name}, CUDA graph", lambda g=graphed, p=pinned: g(p), note)
                 except Exception as e:  # capture is an optimisation: report why it failed, keep the eager rows
                     rows.append({"component": f"end to end {name}, CUDA graph", "median_ms": float("nan"),
                                  "mean_ms": float("nan"), "note": f"capture failed: {type(e).__name__}: {e}"[:160]})

@@ -13,7 +13,6 @@ import sys
 from pathlib import Path
 
 
-
 class _Parser(argparse.ArgumentParser):
     """Bad arguments end with one line on stderr and exit status 2."""
 

@@ -15,16 +15,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from fbi_data.config import load_config
 from fbi_data.contact import ContactConfig
 from fbi_data.contact.link_contact import LinkContactConfig
 from fbi_data.contact.sensor_model import SensorModelConfig
-from fbi_data.config import load_config
 from fbi_data.dataset import open_dataset
 from fbi_data.replay import EpisodeReplayer, ReplayConfig, make_plan
 from fbi_data.trajectory import Episode
 from fbi_data.vision import CameraConfig, VisionConfig
 from fbi_learn.dataset import _WINDOW_KEY, PAIR_KEYS
 from fbi_learn.train import load_run
+
 
 class ReplayObserver:
     """``obs_fn(env)`` of :func:`fbi_data.envs.closed_loop.evaluate` that observes like replay.

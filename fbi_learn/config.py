@@ -315,11 +315,11 @@ class RunConfig:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any], source: str = "") -> "RunConfig":
+    def from_dict(cls, d: dict[str, Any], source: str = "") -> RunConfig:
         return load_config(cls, d, source)
 
     @classmethod
-    def load(cls, path: str | Path) -> "RunConfig":
+    def load(cls, path: str | Path) -> RunConfig:
         try:
             d = json.loads(Path(path).read_text())
         except (OSError, json.JSONDecodeError) as e:

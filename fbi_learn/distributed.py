@@ -23,8 +23,9 @@ holds the unwrapped model's state, so ``--resume`` works with any world size.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch

@@ -61,12 +61,12 @@ class MinMaxNormalizer:
         return {k: {"min": lo.tolist(), "max": hi.tolist()} for k, (lo, hi) in self.stats.items()}
 
     @classmethod
-    def from_dict(cls, d: dict[str, dict[str, list[float]]]) -> "MinMaxNormalizer":
+    def from_dict(cls, d: dict[str, dict[str, list[float]]]) -> MinMaxNormalizer:
         return cls({k: (v["min"], v["max"]) for k, v in d.items()})
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=1) + "\n")
 
     @classmethod
-    def load(cls, path: str | Path) -> "MinMaxNormalizer":
+    def load(cls, path: str | Path) -> MinMaxNormalizer:
         return cls.from_dict(json.loads(Path(path).read_text()))

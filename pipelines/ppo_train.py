@@ -239,7 +239,7 @@ def train(args: Args, resume: bool = False) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
-    np.random.seed(args.seed)
+    np.random.seed(args.seed)  # noqa: NPY002 - gymnasium's samplers draw from numpy's global generator
     device = torch.device(args.device)
     envs = make_vector_env(args)
     obs_dim, act_dim = envs.obs_dim, envs.act_dim

@@ -341,7 +341,7 @@ class DatasetWriter:
             self._pool = None
         self._lock.release()
 
-    def __enter__(self) -> "DatasetWriter":
+    def __enter__(self) -> DatasetWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:

@@ -19,8 +19,9 @@ rates, then their mean and standard deviation; optionally per object variant
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Protocol
+from typing import Protocol
 
 import numpy as np
 

@@ -74,7 +74,7 @@ def _link_centroids(hand, q: np.ndarray | None, names: list[str], palm: str) -> 
 def palm_frame(hand, palm: str | None = None, normal=None) -> PalmFrame:
     """The :class:`PalmFrame` of ``hand``; ``palm`` and ``normal`` (world, at the open pose) override
     what the geometry gives (for a hand whose fingers do not flex towards its palm)."""
-    
+
     palm = palm or palm_link(hand)
     if palm not in hand.links:
         raise ValueError(f"hand {hand.name!r} has no link {palm!r}; links: {', '.join(hand.link_names)}")

@@ -163,7 +163,10 @@ def mano_forward(model: ManoModel, pose: torch.Tensor, betas: torch.Tensor | Non
     dev = pose.device
     pose = pose.reshape(pose.shape[0], 16, 3).to(dtype)
     T = pose.shape[0]
-    t = lambda a: torch.as_tensor(a, dtype=dtype, device=dev)
+
+    def t(a):
+        return torch.as_tensor(a, dtype=dtype, device=dev)
+
     shapedirs = t(model.shapedirs)
     if betas is None:
         betas = torch.zeros(shapedirs.shape[-1], dtype=dtype, device=dev)
@@ -255,7 +258,7 @@ def _loft(centres: np.ndarray, frames: np.ndarray, sections: list[np.ndarray], t
     else:  # hemispherical cap in 3 rings, shrinking the last cross-section
         prev = (R - 1) * n
         last = sections[-1]
-        for j, phi in enumerate((np.pi / 6, np.pi / 3), start=1):
+        for phi in (np.pi / 6, np.pi / 3):
             ring = centres[-1] + np.cos(phi) * (last[:, :1] * frames[-1][0] + last[:, 1:] * frames[-1][1]) + tip * np.sin(phi) * d_end
             start = len(verts)
             verts = np.vstack([verts, ring])
@@ -351,7 +354,7 @@ def build_default_model() -> ManoModel:
     S[:, 2, 2] = 0.06 * V[:, 2]
     dom = W.argmax(1)
     S[:, 1, 3] = 0.08 * (V[:, 1] - (J[dom, 1] * (1 - palm_w) + 0 * palm_w))
-    for name, (ids, base, direction, lengths, radius) in _FINGER_SPECS.items():
+    for name, (ids, _, direction, _, _) in _FINGER_SPECS.items():
         d = np.asarray(direction, float) / np.linalg.norm(direction)
         sel = np.isin(dom, ids)
         along = np.clip((V[sel] - J[ids[0]]) @ d, 0, None)
@@ -461,7 +464,7 @@ class ManoHand:
 
     def rest_link_frames(self) -> dict[str, np.ndarray]:
         out = {}
-        for k, (n, j) in enumerate(zip(JOINT_NAMES, self.rest_joints())):
+        for n, j in zip(JOINT_NAMES, self.rest_joints()):
             T = np.eye(4)
             T[:3, 3] = j
             out[n] = T

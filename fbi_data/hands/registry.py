@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import importlib
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from fbi_data.hands.base import Hand
 

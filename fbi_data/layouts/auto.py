@@ -22,8 +22,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from fbi_data.layouts.format import Layout
 from fbi_data.hands import get_hand
+from fbi_data.layouts.format import Layout
 from fbi_data.layouts.generate import cast_uv, generate_layout, grid_uv, link_surface, resolve_region
 from fbi_data.layouts.spec import GridSpec, LayoutSpec, RegionSpec
 
@@ -58,7 +58,7 @@ def default_links(hand, palm: str) -> list[str]:
 def contact_sides(hand, links: list[str], palm_normal=None) -> dict[str, np.ndarray]:
     """Unit contact-facing direction of each link, in its link frame (see module docstring)."""
     from fbi_data.hands.geometry import palm_frame
-    
+
     palm = palm_frame(hand, normal=palm_normal)
     T_open = hand.link_transforms(hand.readable_pose(0.0))
     T_grasp = hand.link_transforms(hand.readable_pose(GRASP_CURL))

@@ -175,7 +175,6 @@ def cmd_auto(args) -> int:
 
 def cmd_edit(args) -> int:
     from fbi_data.layouts.editor import LayoutEditor
-
     from fbi_data.output import check_output_file
 
     L = _load(args.name)

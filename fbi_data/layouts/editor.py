@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from fbi_data.layouts.format import Layout
 from fbi_data.hands import get_hand
+from fbi_data.layouts.format import Layout
 from fbi_data.layouts.generate import generate_layout
 from fbi_data.layouts.posing import joint_table, keypoints_world
 from fbi_data.layouts.render import region_colors

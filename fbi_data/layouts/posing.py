@@ -8,7 +8,6 @@ from __future__ import annotations
 import numpy as np
 
 
-
 def joint_table(hand) -> tuple[list[str], np.ndarray]:
     """Joint names and (J, 2) limits of a hand (MuJoCo hand or MANO)."""
     return list(hand.joint_names), np.asarray(hand.joint_limits, dtype=np.float64)

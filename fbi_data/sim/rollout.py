@@ -19,8 +19,8 @@ from fbi_data.objects import get_object
 from fbi_data.output import atomic_output, check_output_file
 from fbi_data.sim.config import RolloutConfig
 from fbi_data.sim.scene import OBJECT_BODY, Scene, SceneConfig, build_scene
-from fbi_data.transforms import quat_from_axis_angle, quat_mul
 from fbi_data.trajectory import Episode, TrajectoryHeader, TrajectoryWriter
+from fbi_data.transforms import quat_from_axis_angle, quat_mul
 
 
 class ScriptedPolicy:

@@ -62,7 +62,7 @@ class TrajectoryReader:
             raise TrajectoryFormatError(f"{self.path}: group '/data' is missing")
         self.episode_names = sorted(self._h5["data"].keys())
 
-    def __enter__(self) -> "TrajectoryReader":
+    def __enter__(self) -> TrajectoryReader:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -130,7 +130,7 @@ class TrajectoryWriter:
             a["model_xml"] = header.model_xml
         self._data = self._h5.create_group("data")
 
-    def __enter__(self) -> "TrajectoryWriter":
+    def __enter__(self) -> TrajectoryWriter:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -98,7 +98,7 @@ class CameraConfig:
                 raise ValueError("CameraConfig.up: must not be parallel to the viewing direction")
 
     @classmethod
-    def azure_kinect_nfov_unbinned(cls, **overrides) -> "CameraConfig":
+    def azure_kinect_nfov_unbinned(cls, **overrides) -> CameraConfig:
         """The full-resolution Azure Kinect NFOV mode (640 x 576 px)."""
         params = dict(width=640, height=576, fx=504.0, fy=504.0, cx=320.0, cy=288.0, far=3.86,
                       name="kinect_nfov_unbinned")

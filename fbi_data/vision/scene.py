@@ -40,7 +40,7 @@ class SceneMeshes:
         return len(self.meshes)
 
     @classmethod
-    def build(cls, bodies, segment_ids, device=None) -> "SceneMeshes":
+    def build(cls, bodies, segment_ids, device=None) -> SceneMeshes:
         """Build BVHs for ``bodies = [(vertices (V, 3) m body frame, faces (F, 3)), ...]``.
 
         ``segment_ids`` gives one id per body (object 0, hand link i -> 1 + i,

@@ -6,8 +6,14 @@ import numpy as np
 import pytest
 
 from fbi_data.envs import make_env
-from fbi_data.envs.closed_loop import (ActionSmoother, ObjectVariant, SmoothingConfig, evaluate, format_table,
-                                       zero_shot_objects)
+from fbi_data.envs.closed_loop import (
+    ActionSmoother,
+    ObjectVariant,
+    SmoothingConfig,
+    evaluate,
+    format_table,
+    zero_shot_objects,
+)
 from pipelines.evaluate import RAW, PPOPolicy, ScriptedChunkPolicy
 from pipelines.ppo_train import load_agent
 

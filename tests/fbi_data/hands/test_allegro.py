@@ -31,7 +31,10 @@ def test_published_kinematics(allegro):
     d = mujoco.MjData(m)
     mujoco.mj_kinematics(m, d)
     palm = d.xmat[m.body("palm").id].reshape(3, 3)
-    local = lambda b: palm.T @ (d.xpos[m.body(b).id] - d.xpos[m.body("palm").id])
+
+    def local(b):
+        return palm.T @ (d.xpos[m.body(b).id] - d.xpos[m.body("palm").id])
+
     np.testing.assert_allclose(local("ff_base")[1], 0.0435, atol=1e-9)
     np.testing.assert_allclose(local("rf_base")[1], -0.0435, atol=1e-9)
     np.testing.assert_allclose(local("th_base"), [-0.0182, 0.019333, -0.045987], atol=1e-9)

@@ -9,7 +9,16 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from fbi_data.hands import get_hand
-from fbi_data.hands.mano import DEFAULT_FILE, PARENTS, ManoHand, ManoModel, build_default_model, default_model, load_mano_pkl, mano_forward
+from fbi_data.hands.mano import (
+    DEFAULT_FILE,
+    PARENTS,
+    ManoHand,
+    ManoModel,
+    build_default_model,
+    default_model,
+    load_mano_pkl,
+    mano_forward,
+)
 
 
 def _synthetic_arrays(seed=0, V=60, posedirs=True):

@@ -2,8 +2,8 @@
 
 import pytest
 
-from fbi_data.layouts.format import load_layout
 from fbi_data.hands import get_hand
+from fbi_data.layouts.format import load_layout
 
 
 @pytest.fixture(scope="session")

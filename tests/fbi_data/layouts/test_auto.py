@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from fbi_data.cli import main
+from fbi_data.hands import get_hand
 from fbi_data.layouts.auto import auto_layout, contact_sides, coverage
 from fbi_data.layouts.format import load_layout
-from fbi_data.hands import get_hand
 from fbi_data.layouts.generate import generate_layout
 from fbi_data.layouts.spec import spec_from_json
 from fbi_data.layouts.validate import SURFACE_TOL, validate_layout

@@ -1,7 +1,7 @@
 import numpy as np
 
-from fbi_data.layouts.format import load_layout
 from fbi_data.hands import get_hand
+from fbi_data.layouts.format import load_layout
 from fbi_data.layouts.sparse import sparse_from_dense
 
 
