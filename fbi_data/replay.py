@@ -195,7 +195,8 @@ class ReplayPlan:
 
 def plan(cfg: ReplayConfig) -> ReplayPlan:
     """Validate the whole input before any work; raises :class:`ReplayError` naming file, episode and field."""
-    check_device(cfg.device)
+    if cfg.executor != "ray":  # Ray's workers hold the GPUs: the executor checks the cluster when it joins
+        check_device(cfg.device)
     report = validate_file(cfg.traj)
     if not report.ok:
         raise ReplayError(report.format())
