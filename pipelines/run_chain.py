@@ -16,7 +16,6 @@ naming what is missing):
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import subprocess
 import sys
 import time
@@ -54,17 +53,8 @@ class StageError(RuntimeError):
     """A stage could not run; the message names the missing piece."""
 
 
-def _module_available(name: str) -> bool:
-    try:
-        return importlib.util.find_spec(name) is not None
-    except ModuleNotFoundError:
-        return False
-
-
-def _run(stage: str, cmd: list[str], needs: str | None = None) -> float:
+def _run(stage: str, cmd: list[str]) -> float:
     """Run one stage command; returns its wall time (s)."""
-    if needs and not _module_available(needs):
-        raise StageError(f"stage '{stage}' needs the module {needs} (not built yet)")
     print(f"\n[{stage}] $ {' '.join(cmd)}", flush=True)
     t0 = time.time()
     proc = subprocess.run(cmd, cwd=ROOT)
@@ -90,8 +80,7 @@ def run_chain(cfg: ChainConfig, work: Path, device: str = "cpu", times: dict | N
                                         str(cfg.episodes), "--only-success", "--out", str(rl), "--no-progress"])
     store = work / "dataset.zarr"
     times["replay"] = _run("replay", [py, "-m", "fbi_data.cli", "replay", "--traj", str(rl), "--out", str(store),
-                                      "--points", str(cfg.points), "--device", device, "--overwrite", "--quiet"],
-                           needs="fbi_data.replay")
+                                      "--points", str(cfg.points), "--device", device, "--overwrite", "--quiet"])
     runs = {}
     for model in ("flow2tactile", "policy"):
         runs[model] = work / f"run_{model}"
@@ -101,11 +90,10 @@ def run_chain(cfg: ChainConfig, work: Path, device: str = "cpu", times: dict | N
             f"fit {model}",
             [py, "-m", "fbi_learn.cli", "fit", "--data", str(store), "--model", model, "--out", str(runs[model]),
              "--set", f"train.steps={cfg.fit_steps}", "--set", f"train.batch_size={cfg.batch_size}", *link,
-             "--device", device, "--no-progress"],
-            needs="fbi_learn.cli")
+             "--device", device, "--no-progress"])
     # fbi-learn eval prints the closed-loop table (mean +- std over 3 seeds) itself
     times["eval"] = _run("eval", [py, "-m", "fbi_learn.cli", "eval", str(runs["policy"]), "--env", cfg.env,
-                                  "--episodes", str(cfg.eval_episodes), "--device", device], needs="fbi_learn.cli")
+                                  "--episodes", str(cfg.eval_episodes), "--device", device])
     return {"config": asdict(cfg), "times_s": times}
 
 
