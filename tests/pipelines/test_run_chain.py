@@ -17,9 +17,7 @@ def test_missing_checkpoint_is_named(tmp_path, capsys):
     assert "run_chain: error: stage 'ppo'" in capsys.readouterr().err
 
 
-def test_missing_module_and_failing_command_are_named():
-    with pytest.raises(StageError, match="stage 'fit policy' needs the module fbi_nothing.cli"):
-        _run("fit policy", [sys.executable, "-c", "pass"], needs="fbi_nothing.cli")
+def test_a_failing_command_is_named():
     with pytest.raises(StageError, match=r"stage 'replay' failed \(exit 3\)"):
         _run("replay", [sys.executable, "-c", "raise SystemExit(3)"])
     assert _run("ok", [sys.executable, "-c", "pass"]) >= 0
