@@ -41,6 +41,7 @@ import trimesh
 import warp as wp
 
 from fbi_data.contact import ContactConfig, ContactEngine, ContactMeshes, compute
+from fbi_data.contact.engine import previous_frames
 from fbi_data.transforms import quat_from_axis_angle, quat_to_matrix
 
 NUM_FINGER_LINKS = 14
@@ -226,7 +227,7 @@ def main() -> None:
     B = cfg.batch_frames
     engine = ContactEngine(meshes, cfg, K, kp_link, num_links, np.full(K, cfg.default_area), B, args.device)
     rot_all = quat_to_matrix(poses[..., 3:7])
-    engine.stage(kp_world, n_world, rot_all, poses[..., :3], 1, 0, B)
+    engine.stage(kp_world, n_world, rot_all, poses[..., :3], previous_frames([B]), 0, B)
 
     def kernel_only():
         engine.launch(B, 1.0 / 25.0, 0)

@@ -8,10 +8,12 @@ Rows measured in the same run:
     image), timed on a few frames and extrapolated per frame.
 
     python benchmarks/replay_throughput.py [--device cpu|cuda] [--episodes 40] [--steps 100] [--workers 2 [N ...]]
-                                           [--traj FILE] [--quick]
+                                           [--batch-frames 1 500 [N ...]] [--traj FILE] [--quick]
 
 ``--workers`` takes several counts (one row each, 1 is always measured): on a GPU host the workers
 share the device, and the counts show how far more processes overlap its host-side work.
+``--batch-frames`` takes several ``ReplayConfig.batch_frames`` values (a row per value and worker
+count; 1, the one-episode path, is always measured and is the named peer of the ``vs 1 ep`` column).
 ``--traj`` replays a given ``fbi-rl`` file (e.g. PPO demonstrations) instead of a fresh scripted rollout.
 
 40 episodes by default: worker processes take about 3 s to start (imports), which a run of a few
@@ -49,13 +51,14 @@ def machine() -> str:
     return f"{cpu} ({os.cpu_count()} cores)" + (f", GPU {gpu}" if gpu else "")
 
 
-def run_replay(traj: Path, out: Path, device: str, workers: int, fps_method: str = "auto") -> dict:
+def run_replay(traj: Path, out: Path, device: str, workers: int, fps_method: str = "auto",
+               batch_frames: int | None = None) -> dict:
     from fbi_data.replay import ReplayConfig, replay
     from fbi_data.vision import VisionConfig
 
     t0 = time.perf_counter()
     s = replay(ReplayConfig(traj=traj, out=out, device=device, workers=workers, overwrite=True, progress=False,
-                            vision=VisionConfig(fps_method=fps_method)))
+                            vision=VisionConfig(fps_method=fps_method), batch_frames=batch_frames))
     return {"frames": s.frames, "seconds": time.perf_counter() - t0, "peak_mb": s.peak_rss_mb}
 
 
@@ -104,6 +107,8 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=40)
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--workers", type=int, nargs="+", default=[2])
+    ap.add_argument("--batch-frames", type=int, nargs="+", default=[1, 500],
+                    help="ReplayConfig.batch_frames values (1, the one-episode path, always measured)")
     ap.add_argument("--fps-method", default="auto", help="VisionConfig.fps_method (same picks, other speed)")
     ap.add_argument("--traj", type=Path, help="replay this file instead of a fresh cube rollout")
     ap.add_argument("--peer-frames", type=int, default=3)
@@ -123,19 +128,26 @@ def main() -> None:
     warm = tmp / "warm.h5"
     rollout(RolloutConfig(object="cube", episodes=1, steps=args.steps, seed=1), warm, progress=False)
     run_replay(warm, tmp / "warm.zarr", args.device, 1, args.fps_method)
-    rows = []
+    rows = []  # (name, frames/s, peak MB, frames, frames/s of the one-episode path with these workers)
     for workers in sorted({1, *args.workers}):
-        r = run_replay(traj, tmp / f"w{workers}.zarr", args.device, workers, args.fps_method)
-        fps_note = "" if args.fps_method == "auto" else f", FPS {args.fps_method}"
-        rows.append((f"fbi-data replay ({args.device}, {workers} worker{'s' if workers > 1 else ''}{fps_note})", r["frames"] / r["seconds"], r["peak_mb"], r["frames"]))
+        one_episode = None
+        for batch in sorted({1, *args.batch_frames}):
+            r = run_replay(traj, tmp / f"w{workers}b{batch}.zarr", args.device, workers, args.fps_method, batch)
+            fps = r["frames"] / r["seconds"]
+            one_episode = fps if batch == 1 else one_episode
+            fps_note = "" if args.fps_method == "auto" else f", FPS {args.fps_method}"
+            name = f"fbi-data replay ({args.device}, {workers} worker{'s' if workers > 1 else ''}, batch {batch}{fps_note})"
+            rows.append((name, fps, r["peak_mb"], r["frames"], one_episode))
     peer = naive_peer(traj, args.peer_frames)
-    rows.append(("naive trimesh pipeline (cpu, 1 process)", 1.0 / peer, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, args.peer_frames))
+    rows.append(("naive trimesh pipeline (cpu, 1 process)", 1.0 / peer, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                 args.peer_frames, None))
     source = str(args.traj) if args.traj else f"{args.episodes} x {args.steps}-frame cube rollout"
     print(f"\nreplay throughput, Shadow 456 keypoints + 148 taxels, 1024 points, {rows[0][3]} frames ({source})")
     print(f"machine: {machine()}\n")
-    print(f"{'pipeline':<46} {'frames/s':>10} {'vs trimesh':>11} {'peak MB':>9}")
-    for name, fps, mb, _ in rows:
-        print(f"{name:<46} {fps:>10.1f} {fps * peer:>10.1f}x {mb:>9.0f}")
+    print(f"{'pipeline':<58} {'frames/s':>10} {'vs 1 ep':>8} {'vs trimesh':>11} {'peak MB':>9}")
+    for name, fps, mb, _, one_episode in rows:
+        vs_one = f"{fps / one_episode:>7.2f}x" if one_episode else f"{'':>8}"
+        print(f"{name:<58} {fps:>10.1f} {vs_one} {fps * peer:>10.1f}x {mb:>9.0f}")
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": machine(), "rows": rows}, indent=2))
 

@@ -64,6 +64,10 @@ def register(sub) -> None:
     p.add_argument("--write-frames", type=positive_int, default=1000,
                    help="write finished episodes in groups of at least this many frames (default 1000; 1: every "
                         "episode at once; a killed run loses at most one group's work)")
+    p.add_argument("--batch-frames", type=positive_int, default=None,
+                   help="replay consecutive episodes of one object together, up to this many frames per batch (the "
+                        "same store whatever the value; default per device: fbi_data.replay.config.BATCH_FRAMES; "
+                        "1: one episode at a time)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run_replay)
 
@@ -118,6 +122,7 @@ def run_replay(args) -> int:
             progress=not args.quiet,
             contact_geometry=args.contact_geometry,
             write_frames=args.write_frames,
+            batch_frames=args.batch_frames,
         )
         summary = replay(cfg)
     except ReplayError as exc:

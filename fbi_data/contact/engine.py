@@ -101,11 +101,12 @@ class ContactEngine:
         dev = self.device
         self.kp_link = wp.array(kp_link.astype(np.int32), dtype=wp.int32, device=dev)
         self.kp_area = wp.array(kp_area.astype(np.float64), dtype=wp.float64, device=dev)
-        # inputs: on CUDA staged batches (row 0: the frame before the batch, for slip); on the CPU the
-        # kernel reads the caller's arrays in place (see stage)
+        # inputs: on CUDA staged batches (row 0: the frame before the batch, row B + 1 the one after: the
+        # previous frames of slip lie there); on the CPU the kernel reads the caller's arrays in place (see stage)
         self._staged_inputs = None if dev.is_cpu else tuple(
-            _Staged((B + 1, n), dtype, dev) for n, dtype in ((K, wp.vec3d), (K, wp.vec3d), (M, wp.mat33d), (M, wp.vec3d))
+            _Staged((B + 2, n), dtype, dev) for n, dtype in ((K, wp.vec3d), (K, wp.vec3d), (M, wp.mat33d), (M, wp.vec3d))
         )
+        self._staged_prev = None if dev.is_cpu else _Staged((B,), wp.int32, dev)
         self._inputs: tuple | None = None
         self.outputs = {
             "distance": _Staged((B, K), wp.float32, dev),
@@ -125,9 +126,11 @@ class ContactEngine:
         self.per_frame = self.device.is_cpu if per_frame is None else per_frame
         self.kernel = contact_kernel(cfg.angular_weighting, cfg.sign_method == "winding", self.per_frame)
 
-    def stage(self, kp: np.ndarray, kpn: np.ndarray, rot: np.ndarray, pos: np.ndarray, prev: int, start: int, stop: int) -> int:
-        """Make frames ``start:stop`` the kernel's input, after frame ``prev`` (for slip): ``kp (T, K, 3)``,
-        ``kpn (T, K, 3)``, ``rot (T, M, 3, 3)``, ``pos (T, M, 3)``, float64; returns the number of frames.
+    def stage(self, kp: np.ndarray, kpn: np.ndarray, rot: np.ndarray, pos: np.ndarray, prev: np.ndarray,
+              start: int, stop: int) -> int:
+        """Make frames ``start:stop`` the kernel's input: ``kp (T, K, 3)``, ``kpn (T, K, 3)``,
+        ``rot (T, M, 3, 3)``, ``pos (T, M, 3)``, float64, and ``prev (T,) int32``, the frame each frame's
+        slip is taken against (within one frame of it: see :func:`previous_frames`); returns the number of frames.
 
         On CUDA the frames are copied to the device; on the CPU the kernel reads the arrays in place
         (C-contiguous float64 ones without a copy), so they must stay alive until :meth:`launch`."""
@@ -137,13 +140,21 @@ class ContactEngine:
                 wp.array(np.ascontiguousarray(a, dtype=np.float64), dtype=dtype, device=self.device, copy=False)
                 for a, dtype in ((kp, wp.vec3d), (kpn, wp.vec3d), (rot, wp.mat33d), (pos, wp.vec3d))
             )
-            self._inputs = (*arrays, start, prev)
+            prev_rows = wp.array(np.ascontiguousarray(prev[start:stop], dtype=np.int32), dtype=wp.int32,
+                                 device=self.device, copy=False)
+            self._inputs = (*arrays, start, prev_rows)
             return n
+        T = len(kp)
+        before, after = max(start - 1, 0), min(stop, T - 1)
         for staged, arr in zip(self._staged_inputs, (kp, kpn, rot, pos), strict=True):
-            staged.np[0] = arr[prev]
+            staged.np[0] = arr[before]
             staged.np[1 : n + 1] = arr[start:stop]
+            staged.np[n + 1] = arr[after]
             staged.upload()
-        self._inputs = (*(staged.dev for staged in self._staged_inputs), 1, 0)
+        # staged row of frame i is i - start + 1 (the frame after the batch: row n + 1)
+        self._staged_prev.np[:n] = prev[start:stop] - start + 1
+        self._staged_prev.upload()
+        self._inputs = (*(staged.dev for staged in self._staged_inputs), 1, self._staged_prev.dev)
         return n
 
     def launch(self, n: int, dt: float, frame_offset: int, into: dict[str, np.ndarray] | None = None) -> None:
@@ -154,7 +165,7 @@ class ContactEngine:
         cfg = self.cfg
         if self._inputs is None:
             raise RuntimeError("ContactEngine.launch: call stage() first")
-        kp, kpn, rot, pos, row0, prev_row = self._inputs
+        kp, kpn, rot, pos, row0, prev_rows = self._inputs
         if into is None:
             out = {name: staged.dev for name, staged in self.outputs.items()}
         else:
@@ -171,7 +182,7 @@ class ContactEngine:
                 m.mesh_ids, m.verts64, m.tris, m.pseudonormals, m.face_offset, self.kp_link, self.kp_area,
                 cfg.query_distance, cfg.winding_accuracy, cfg.d_hat, cfg.d_ext, cfg.kappa,
                 math.cos(cfg.max_angle), 1.0 / dt, cfg.binary_threshold, frame_offset, self.contact_capacity,
-                row0, prev_row, kp, kpn, rot, pos,
+                row0, prev_rows, kp, kpn, rot, pos,
             ],
             outputs=[
                 out["distance"], out["closest_point"], out["contact_normal"], out["object_id"],
@@ -195,6 +206,17 @@ class ContactEngine:
             self.contacts.download()
             wp.synchronize_device(self.device)
         return self.contacts.np[:kept].astype(np.int64), count - kept
+
+
+def previous_frames(episode_lengths: list[int] | np.ndarray) -> np.ndarray:
+    """``prev (T,) int32``: the frame each frame's slip is measured against, for episodes of these lengths
+    laid end to end: the frame before, and for an episode's first frame its second (the forward
+    difference: the same speed), its only frame for a one-frame episode. Slip never crosses episodes."""
+    lengths = np.asarray(episode_lengths, dtype=np.int64)
+    prev = np.arange(int(lengths.sum()), dtype=np.int64) - 1
+    first = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    prev[first] = first + np.minimum(1, lengths - 1)
+    return prev.astype(np.int32)
 
 
 def _validate(kp_world, kp_normal_world, obj_poses, meshes, kp_link, num_links, kp_area, dt, cfg):
@@ -243,6 +265,7 @@ def compute(
     kp_area: np.ndarray | None = None,
     dt: float = 1.0 / 25.0,
     device: str | None = None,
+    episode_lengths: list[int] | None = None,
 ) -> ContactResult:
     """Contact readings at every keypoint and frame.
 
@@ -257,12 +280,18 @@ def compute(
         kp_area: (K,) m^2 taxel areas (default: ``cfg.default_area``).
         dt: s between consecutive frames (``1 / control_hz``), for slip speed.
         device: Warp device; defaults to the meshes' device.
+        episode_lengths: the T frames are these episodes laid end to end (default: one episode), so that
+            slip is never taken across an episode boundary (see :func:`previous_frames`).
     """
     cfg = ContactConfig() if cfg is None else cfg
     kp_world, kp_normal_world, obj_poses, kp_link, num_links, kp_area = _validate(
         kp_world, kp_normal_world, obj_poses, meshes, kp_link, num_links, kp_area, dt, cfg
     )
     T, K, _ = kp_world.shape
+    lengths = [T] if episode_lengths is None else list(episode_lengths)
+    if sum(lengths) != T or min(lengths) < 1:
+        raise ValueError(f"compute: episode_lengths must be >= 1 each and sum to T = {T}, got {lengths}")
+    prev = previous_frames(lengths)
     rot_all = quat_to_matrix(obj_poses[..., 3:7])
     pos_all = np.ascontiguousarray(obj_poses[..., :3])  # contiguous once: the CPU stage reads it in place
     B = min(cfg.batch_frames, T)
@@ -283,8 +312,6 @@ def compute(
     contacts, dropped = [], 0
     for start in range(0, T, B):
         stop = min(start + B, T)
-        # previous frame for slip; frame 0 pairs with frame 1 (the forward difference, same speed)
-        prev = start - 1 if start > 0 else min(1, T - 1)
         n = engine.stage(kp_world, kp_normal_world, rot_all, pos_all, prev, start, stop)
         # on the CPU the kernel writes straight into the result (no device copy to make)
         direct = engine.device.is_cpu

@@ -89,10 +89,10 @@ def contact_kernel(angular_weighting: bool, winding_sign: bool, per_frame: bool)
         binary_threshold: wp.float64,
         frame_offset: wp.int32,
         contact_capacity: wp.int32,
-        # data in: local frame t is row ``row0 + t``; its previous frame (for slip) is the row before,
-        # or row ``prev_row`` for t = 0
+        # data in: local frame t is row ``row0 + t``; its previous frame (for slip) is row ``prev_in[t]``
+        # (the row before, or the frame after for an episode's first frame: several episodes share a launch)
         row0: wp.int32,
-        prev_row: wp.int32,
+        prev_in: wp.array(dtype=wp.int32),
         kp_in: wp.array2d(dtype=wp.vec3d),
         kpn_in: wp.array2d(dtype=wp.vec3d),
         rot_in: wp.array2d(dtype=wp.mat33d),
@@ -119,9 +119,7 @@ def contact_kernel(angular_weighting: bool, winding_sign: bool, per_frame: bool)
             t, k_begin = wp.tid()
             k_end = k_begin + 1
         row = row0 + t
-        prev = row - 1
-        if t == 0:
-            prev = prev_row
+        prev = prev_in[t]
         for k in range(k_begin, k_end):
             p = kp_in[row, k]
 

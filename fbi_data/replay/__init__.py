@@ -15,13 +15,14 @@ the executor runs them (``executors.py``: this process, a process pool, Ray), wi
 summary (``summary.py``). Settings: :class:`ReplayConfig` (``config.py``).
 """
 
-from fbi_data.replay.config import ReplayConfig, ReplayError
-from fbi_data.replay.episode import TABLE_HALF_THICKNESS, EpisodeReplayer, replay_item
+from fbi_data.replay.config import BATCH_FRAMES, ReplayConfig, ReplayError
+from fbi_data.replay.episode import TABLE_HALF_THICKNESS, EpisodeReplayer, replay_items
 from fbi_data.replay.plan import ReplayPlan, check_device, make_plan, plan
 from fbi_data.replay.run import replay
 from fbi_data.replay.summary import ReplaySummary
 
 __all__ = [
+    "BATCH_FRAMES",
     "TABLE_HALF_THICKNESS",
     "EpisodeReplayer",
     "ReplayConfig",
@@ -32,5 +33,5 @@ __all__ = [
     "make_plan",
     "plan",
     "replay",
-    "replay_item",
+    "replay_items",
 ]

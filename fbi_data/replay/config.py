@@ -11,6 +11,11 @@ from fbi_data.contact.sensor_model import SensorModelConfig
 from fbi_data.replay.executors import EXECUTORS
 from fbi_data.vision import CameraConfig, VisionConfig
 
+#: frames replayed per batch when ``ReplayConfig.batch_frames`` is None, per device kind: on CUDA enough
+#: to fill the GPU's threads; on the CPU, where a launch runs on one thread and batching saves only the
+#: per-launch and per-episode overheads, a few episodes, so that ``workers`` processes still share a run
+BATCH_FRAMES = {"cpu": 500, "cuda": 8192}
+
 
 class ReplayError(ValueError):
     """Bad input found before any work; the message names file, episode and field."""
@@ -60,6 +65,10 @@ class ReplayConfig:
     """Finished episodes are written to the store in groups of at least this many frames (one write
     per array for the group: a chunk two episodes share is compressed once). A run killed between
     writes loses at most that much work, never the store's consistency; 1 writes every episode."""
+    batch_frames: int | None = None
+    """Consecutive episodes of the same object are replayed together, up to this many frames per batch
+    (one launch of each stage for the batch; an episode longer than this is a batch alone): the store is
+    the same whatever the value. None: :data:`BATCH_FRAMES` for the device; 1: one episode at a time."""
 
     def __post_init__(self):
         self.traj, self.out = Path(self.traj), Path(self.out)
@@ -76,7 +85,16 @@ class ReplayConfig:
             raise ValueError("ReplayConfig.ray_address needs executor 'ray'")
         if self.write_frames < 1:
             raise ValueError(f"ReplayConfig.write_frames must be >= 1, got {self.write_frames}")
+        if self.batch_frames is not None and self.batch_frames < 1:
+            raise ValueError(f"ReplayConfig.batch_frames must be >= 1, got {self.batch_frames}")
         if self.zarr_format not in (2, 3):
             raise ValueError(f"ReplayConfig.zarr_format must be 2 or 3, got {self.zarr_format}")
         if self.resume and self.overwrite:
             raise ValueError("ReplayConfig: resume and overwrite exclude each other")
+
+    @property
+    def frames_per_batch(self) -> int:
+        """``batch_frames``, or the device's default (:data:`BATCH_FRAMES`)."""
+        if self.batch_frames is not None:
+            return self.batch_frames
+        return BATCH_FRAMES["cuda" if self.device.startswith("cuda") else "cpu"]

@@ -119,24 +119,53 @@ class EpisodeReplayer:
                                                      contact, num_surfaces)
         return self._structures[key]
 
-    def _keypoints(self, link_world, layout: Layout, ep: Episode) -> tuple[np.ndarray, np.ndarray]:
+    def _keypoints(self, link_world, layout: Layout, hand_qpos, hand_root) -> tuple[np.ndarray, np.ndarray]:
         """kp_world (T, K, 3) m and outward normals of a layout, world frame."""
-        out = self.kin.keypoints(layout, ep.hand_qpos, ep.hand_root, link_world)
+        out = self.kin.keypoints(layout, hand_qpos, hand_root, link_world)
         return tuple(x.cpu().numpy() for x in out)
 
     def replay(self, ep: Episode, index: int) -> dict[str, np.ndarray]:
-        """All dataset arrays of one episode (see docs/dataset-format.md)."""
+        """All dataset arrays of one episode (see docs/dataset-format.md); ``index``: its place in the
+        file, which seeds its depth noise, point sampling and sensor noise."""
+        return self._replay_together([(index, ep)])[0]
+
+    def replay_batch(self, episodes: list[tuple[int, Episode]]) -> list[dict[str, np.ndarray]]:
+        """The arrays of each ``(index, episode)``, in order, each exactly what :meth:`replay` gives it:
+        the episodes of one object (the key of the per-object structures) go through every stage
+        together, their frames laid end to end (slip and flow stop at each episode's ends, each keeps
+        its own seeds), then the results are split per episode."""
+        if len(episodes) == 1 or self.p.cfg.vision.max_candidates is not None:
+            # one episode; or candidate subsets, drawn from one generator per episode's render call
+            return [self.replay(ep, index) for index, ep in episodes]
+        groups: dict[tuple, list[int]] = {}
+        for i, (_, ep) in enumerate(episodes):
+            groups.setdefault((ep.object, ep.object_scale, ep.hand_root is None), []).append(i)
+        out: list[dict | None] = [None] * len(episodes)
+        for members in groups.values():
+            for i, arrays in zip(members, self._replay_together([episodes[i] for i in members]), strict=True):
+                out[i] = arrays
+        return out
+
+    def _replay_together(self, episodes: list[tuple[int, Episode]]) -> list[dict[str, np.ndarray]]:
+        """Every stage once over the episodes' frames laid end to end (all of one object, all with or
+        all without ``hand_root``); the arrays split per episode."""
         p, cfg = self.p, self.p.cfg
-        T = ep.num_frames
+        indices = [index for index, _ in episodes]
+        eps = [ep for _, ep in episodes]
+        lengths = [ep.num_frames for ep in eps]
+        T = sum(lengths)
+        hand_qpos = np.concatenate([ep.hand_qpos for ep in eps])
+        hand_root = None if eps[0].hand_root is None else np.concatenate([ep.hand_root for ep in eps])
+        object_pose = np.concatenate([ep.object_pose for ep in eps])
         # 2. kinematics
-        link_world = self.kin.link_poses(ep.hand_qpos, ep.hand_root)  # (T, L, 4, 4)
-        kp_world, kp_normal = self._keypoints(link_world, p.layout, ep)
+        link_world = self.kin.link_poses(hand_qpos, hand_root)  # (T, L, 4, 4)
+        kp_world, kp_normal = self._keypoints(link_world, p.layout, hand_qpos, hand_root)
         link_pose = matrix_to_pose(link_world.cpu().numpy())  # (T, L, 7)
 
         # 3. contact on the object (and the table when the scene has one)
-        structures = self._scene_structures(ep)
+        structures = self._scene_structures(eps[0])
         meshes = structures.contact_meshes
-        poses = [np.repeat(ep.object_pose[:, None], structures.object_surfaces, axis=1)]  # (T, n, 7)
+        poses = [np.repeat(object_pose[:, None], structures.object_surfaces, axis=1)]  # (T, n, 7)
         if p.table_height is not None:
             table_pose = np.array([0.0, 0.0, p.table_height - TABLE_HALF_THICKNESS, 1.0, 0.0, 0.0, 0.0])
             poses.append(np.broadcast_to(table_pose, (T, 1, 7)))
@@ -144,9 +173,11 @@ class EpisodeReplayer:
         dt = 1.0 / p.control_hz
         layout = p.layout
         res = compute(kp_world, kp_normal, obj_poses, meshes, structures.contact, kp_link=layout.kp_link,
-                      num_links=len(layout.link_names), kp_area=layout.kp_area, dt=dt, device=cfg.device)
+                      num_links=len(layout.link_names), kp_area=layout.kp_area, dt=dt, device=cfg.device,
+                      episode_lengths=lengths)
         if res.overflow:
-            raise RuntimeError(f"episode '{ep.name}': contact buffer overflow ({res.contacts_dropped} contacts dropped)")
+            names = ", ".join(f"'{ep.name}'" for ep in eps)
+            raise RuntimeError(f"episode {names}: contact buffer overflow ({res.contacts_dropped} contacts dropped)")
         out = {
             "tactile": res.binary.astype(np.uint8),
             "tactile_force": res.force.astype(np.float32),
@@ -158,28 +189,42 @@ class EpisodeReplayer:
             ),
             "keypoints": kp_world.astype(np.float32),
         }
+        sensor_force = None
         if p.sensor_layout is not None:
-            s_world, s_normal = self._keypoints(link_world, p.sensor_layout, ep)
+            s_world, s_normal = self._keypoints(link_world, p.sensor_layout, hand_qpos, hand_root)
             s = p.sensor_layout
             sres = compute(s_world, s_normal, obj_poses, meshes, structures.contact, kp_link=s.kp_link,
-                           num_links=len(s.link_names), kp_area=s.kp_area, dt=dt, device=cfg.device)
-            out["sensor"] = _sensor_per_frame(sres.force, p.control_hz, replace(cfg.sensor, seed=cfg.sensor.seed + index))
+                           num_links=len(s.link_names), kp_area=s.kp_area, dt=dt, device=cfg.device,
+                           episode_lengths=lengths)
+            sensor_force = sres.force
 
         # 4-6. point clouds, flow and goal cloud from Warp ray casts
-        body_poses = [ep.object_pose[:, None], link_pose]
+        body_poses = [object_pose[:, None], link_pose]
         if p.table_height is not None:
             body_poses.append(poses[1])
-        scene = structures.scene
-        vision = VisionConfig(**{**asdict(cfg.vision), "seed": cfg.vision.seed + index})
-        pc = render_point_clouds(np.concatenate(body_poses, axis=1), scene, cfg.cameras, vision,
-                                 goal_pose=ep.goal_pose, crop_points=kp_world, device=cfg.device)
+        seeds = [cfg.vision.seed + index for index in indices]
+        vision = VisionConfig(**{**asdict(cfg.vision), "seed": seeds[0]})
+        one = len(eps) == 1
+        pc = render_point_clouds(np.concatenate(body_poses, axis=1), structures.scene, cfg.cameras, vision,
+                                 goal_pose=eps[0].goal_pose if one else [ep.goal_pose for ep in eps],
+                                 crop_points=kp_world, device=cfg.device, episode_lengths=lengths, episode_seeds=seeds)
         out.update(point_cloud=pc.points, point_segment=pc.segment, point_flow=pc.flow, goal_point_cloud=pc.goal_points)
 
-        # 7. state and actions
-        out["state"] = ep.hand_qpos.astype(np.float32)
-        out["action"] = _actions(ep).astype(np.float32)
-        out["object_pose"] = ep.object_pose.astype(np.float32)
-        return out
+        # split per episode; 7. state and actions, the sensor model (its filter and noise run per episode)
+        bounds = np.cumsum(lengths)[:-1]
+        split = {name: np.split(value, bounds) if not one else [value] for name, value in out.items()}
+        sensor_split = None if sensor_force is None else (np.split(sensor_force, bounds) if not one else [sensor_force])
+        results = []
+        for e, (index, ep) in enumerate(episodes):
+            arrays = {name: parts[e] for name, parts in split.items()}
+            if sensor_split is not None:
+                arrays["sensor"] = _sensor_per_frame(sensor_split[e], p.control_hz,
+                                                     replace(cfg.sensor, seed=cfg.sensor.seed + index))
+            arrays["state"] = ep.hand_qpos.astype(np.float32)
+            arrays["action"] = _actions(ep).astype(np.float32)
+            arrays["object_pose"] = ep.object_pose.astype(np.float32)
+            results.append(arrays)
+        return results
 
 
 def _sensor_per_frame(force: np.ndarray, control_hz: float, cfg: SensorModelConfig) -> np.ndarray:
@@ -201,9 +246,9 @@ def _actions(ep: Episode) -> np.ndarray:
 # --- the task each worker runs (fbi_data.replay.executors) ---------------------------
 
 
-def replay_item(replayer: EpisodeReplayer, item: tuple[int, str]) -> tuple[int, str, dict]:
-    """Replay the episode ``item = (index, name)`` of the plan's file: (index, name, arrays)."""
-    index, name = item
+def replay_items(replayer: EpisodeReplayer, items: list[tuple[int, str]]) -> list[tuple[int, str, dict]]:
+    """Replay the episodes ``items = [(index, name)]`` of the plan's file as one batch: [(index, name, arrays)]."""
     with TrajectoryReader(replayer.p.cfg.traj) as r:
-        ep = r.load_episode(name)
-    return index, name, replayer.replay(ep, index)
+        episodes = [(index, r.load_episode(name)) for index, name in items]
+    arrays = replayer.replay_batch(episodes)
+    return [(index, name, a) for (index, name), a in zip(items, arrays, strict=True)]

@@ -41,6 +41,20 @@ class ReplayPlan:
     # model_xml or when the body has no such geom (see fbi_data.sim.body_geometry)
     model_object_parts: list[tuple[np.ndarray, np.ndarray]] | None = None  # collision geoms
     model_object_visual: list[tuple[np.ndarray, np.ndarray]] | None = None  # drawn geoms
+    episode_frames: list[int] | None = None  # frames of each episode (None without a file: closed loop)
+
+    def batches(self, todo: list[tuple[int, str]]) -> list[list[tuple[int, str]]]:
+        """The ``(index, name)`` episodes ``todo`` (in order) in consecutive batches of at most
+        ``cfg.frames_per_batch`` frames (an episode longer than that is a batch alone)."""
+        limit, out, frames = self.cfg.frames_per_batch, [], 0
+        for item in todo:
+            n = self.episode_frames[item[0]]
+            if not out or frames + n > limit:
+                out.append([])
+                frames = 0
+            out[-1].append(item)
+            frames += n
+        return out
 
     @property
     def contact_parts(self) -> str:
@@ -99,6 +113,7 @@ def plan(cfg: ReplayConfig) -> ReplayPlan:
         header = r.header
         names = list(r.episode_names)
         objects = {(*r.episode_object(n), n) for n in names}
+        frames = [r.episode_num_frames(n) for n in names]
     hand_name = cfg.hand or header.hand
     known = _registry_names()
     if hand_name not in known and not _relative(cfg.traj, hand_name).exists() \
@@ -117,6 +132,7 @@ def plan(cfg: ReplayConfig) -> ReplayPlan:
         p = make_plan(cfg, hand, hand_name, list(header.joint_names), header.control_hz, header.model_xml, names)
     except ReplayError as exc:
         raise ReplayError(f"{cfg.traj}: {exc}") from None
+    p.episode_frames = frames
     if p.needs_registry_object:
         for obj, scale, ep in sorted(objects):
             try:

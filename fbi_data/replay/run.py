@@ -8,7 +8,7 @@ import time
 from fbi_data.dataset import DatasetWriter
 from fbi_data.dataset.format import DatasetError
 from fbi_data.replay.config import ReplayConfig, ReplayError
-from fbi_data.replay.episode import EpisodeReplayer, replay_item
+from fbi_data.replay.episode import EpisodeReplayer, replay_items
 from fbi_data.replay.executors import (
     ExecutorUnavailable,
     WorkerLost,
@@ -63,18 +63,20 @@ def replay(cfg: ReplayConfig) -> ReplaySummary:
     writer = open_store(cfg, p)
     done = writer.num_episodes
     todo = list(enumerate(p.episode_names))[done:]
+    batches = p.batches(todo)  # consecutive episodes, up to cfg.frames_per_batch frames each
     progress = ReplayProgress(p, len(todo), t0, enabled=cfg.progress)
     writes = GroupedWrites(writer, cfg.write_frames)
     try:
         try:
-            executor = make_executor(cfg.executor, EpisodeReplayer, replay_item, p, workers=cfg.workers,
-                                     items=len(todo), ray_address=cfg.ray_address, device=cfg.device)
+            executor = make_executor(cfg.executor, EpisodeReplayer, replay_items, p, workers=cfg.workers,
+                                     items=len(batches), ray_address=cfg.ray_address, device=cfg.device)
         except ExecutorUnavailable as exc:  # Ray not reached, or without the resources a task asks for
             raise ReplayError(f"{cfg.out}: {exc}") from None
         try:
-            for _, name, arrays in executor.map(todo):  # 2-7. each episode's stages (fbi_data.replay.episode)
-                progress.add(arrays)
-                writes.add(name, arrays)
+            for batch in executor.map(batches):  # 2-7. each batch's stages (fbi_data.replay.episode)
+                for _, name, arrays in batch:
+                    progress.add(arrays)
+                    writes.add(name, arrays)
         except WorkerLost as exc:
             raise ReplayError(
                 f"{cfg.out}: {exc} after {progress.frames} frames; the complete episodes are kept: rerun with --resume"

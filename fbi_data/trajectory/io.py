@@ -85,6 +85,13 @@ class TrajectoryReader:
             raise TrajectoryFormatError(f"{self.path}: episode '{name}': attribute 'object' is missing")
         return _attr_str(attrs["object"]), float(attrs.get("object_scale", 1.0))
 
+    def episode_num_frames(self, name: str) -> int:
+        """An episode's frame count (the length of its ``hand_qpos``) without reading its arrays."""
+        g = self._h5["data"][name]
+        if "hand_qpos" not in g:
+            raise TrajectoryFormatError(f"{self.path}: episode '{name}': field 'hand_qpos' is missing")
+        return int(g["hand_qpos"].shape[0])
+
     def load_episode(self, name: str) -> Episode:
         """Read one episode fully into memory (arrays as float64 / bool)."""
         where = f"{self.path}: episode '{name}'"

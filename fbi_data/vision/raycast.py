@@ -71,9 +71,13 @@ def _cast_rays_kernel(
     intrinsics: wp.vec4,
     depth_range: wp.vec2,
     noise_std: float,
-    seed: int,
+    seed_offset: int,
     image_size: wp.vec2i,
-    # per frame
+    # per frame: its episode's seed, its index in the episode (the noise stream), the frame after it
+    # in the episode (flow; -1 for an episode's last frame)
+    seed_in: wp.array(dtype=wp.int32),
+    episode_frame_in: wp.array(dtype=wp.int32),
+    next_in: wp.array(dtype=wp.int32),
     rect_in: wp.array2d(dtype=wp.int32),
     crop_lo_in: wp.array(dtype=wp.vec3),
     crop_hi_in: wp.array(dtype=wp.vec3),
@@ -135,7 +139,7 @@ def _cast_rays_kernel(
         return
     depth = best_t
     if noise_std > 0.0:
-        rng = wp.rand_init(seed, (f * image_size[1] + v) * image_size[0] + u)
+        rng = wp.rand_init(seed_in[f] + seed_offset, (episode_frame_in[f] * image_size[1] + v) * image_size[0] + u)
         depth = depth + noise_std * wp.randn(rng)
     p_body = best_o + depth * best_d
     p_world = wp.transform_point(body_pose[f, best_b], p_body)
@@ -146,8 +150,9 @@ def _cast_rays_kernel(
         body_out[i, col] = NO_HIT
         return
     flow = wp.vec3()
-    if f + 1 < body_pose.shape[0]:
-        flow = wp.transform_point(body_pose[f + 1, best_b], p_body) - p_world
+    f_next = next_in[f]
+    if f_next >= 0:
+        flow = wp.transform_point(body_pose[f_next, best_b], p_body) - p_world
     point_out[i, col] = p_world
     flow_out[i, col] = flow
     body_out[i, col] = best_b
@@ -228,12 +233,26 @@ class RayCaster:
     """
 
     def __init__(self, scene: SceneMeshes, cams: list[CameraConfig], body_poses: np.ndarray,
-                 box_lo: np.ndarray, box_hi: np.ndarray, seed: int):
+                 box_lo: np.ndarray, box_hi: np.ndarray, seed: int | list[int],
+                 episode_lengths: list[int] | None = None):
+        """``episode_lengths``: the frames are these episodes laid end to end (default one), ``seed``
+        one per episode: each episode's depth noise and flow are as if it were cast alone."""
         self.scene = scene
         self.cams = cams
         self.device = scene.device
         self.num_frames = body_poses.shape[0]
-        self.seed = int(seed)
+        lengths = np.asarray([self.num_frames] if episode_lengths is None else episode_lengths, dtype=np.int64)
+        seeds = np.atleast_1d(np.asarray(seed, dtype=np.int64))
+        if lengths.sum() != self.num_frames or len(seeds) != len(lengths):
+            raise ValueError(f"RayCaster: {len(seeds)} seeds and episode lengths {lengths.tolist()} "
+                             f"for {self.num_frames} frames")
+        first = np.repeat(np.cumsum(lengths) - lengths, lengths)  # (T,) first frame of each frame's episode
+        episode_frame = np.arange(self.num_frames) - first
+        next_frame = np.arange(1, self.num_frames + 1)
+        next_frame[episode_frame == np.repeat(lengths, lengths) - 1] = -1  # flow stops at each episode's end
+        as_int = lambda a: wp.array(a.astype(np.int32), dtype=wp.int32, device=self.device)  # noqa: E731
+        self.frame_seed, self.episode_frame = as_int(np.repeat(seeds, lengths)), as_int(episode_frame)
+        self.next_frame = as_int(next_frame)
         self.body_pose = poses_to_warp(body_poses, self.device)
         frames_bodies = body_poses.shape[:2]
         centers = transform_points(body_poses, np.broadcast_to(scene.bound_center, frames_bodies + (3,))[:, :, None])
@@ -270,7 +289,8 @@ class RayCaster:
                 inputs=[
                     self.scene.mesh_ids, self.body_pose, self.body_sphere, self.tile_masks[c], cam_tf,
                     wp.vec4(cam.fx, cam.fy, cam.cx, cam.cy), wp.vec2(cam.near, cam.far),
-                    float(cam.depth_noise_std), self.seed + 1000 * c, wp.vec2i(cam.width, cam.height),
+                    float(cam.depth_noise_std), 1000 * c, wp.vec2i(cam.width, cam.height),
+                    self.frame_seed, self.episode_frame, self.next_frame,
                     self.rects[c], self.crop_lo, self.crop_hi, frame0, offset,
                 ],
                 outputs=[point, flow, body],

@@ -64,14 +64,20 @@ def crop_boxes(num_frames: int, cfg: VisionConfig, crop_points: np.ndarray | Non
 def render_point_clouds(body_poses: np.ndarray, scene: SceneMeshes, cams: list[CameraConfig] | None = None,
                         cfg: VisionConfig | None = None, goal_pose: np.ndarray | None = None,
                         object_mesh: tuple[np.ndarray, np.ndarray] | None = None,
-                        crop_points: np.ndarray | None = None, device=None) -> PointCloudFrames:
-    """Partial point clouds with ground-truth flow for one episode.
+                        crop_points: np.ndarray | None = None, device=None,
+                        episode_lengths: list[int] | None = None,
+                        episode_seeds: list[int] | None = None) -> PointCloudFrames:
+    """Partial point clouds with ground-truth flow for one episode, or several laid end to end.
 
     body_poses: (T, B, 7) world poses of the scene's B bodies (numpy or torch; same order as
         ``SceneMeshes.build``). cams: cameras whose clouds are fused (default one
-        ``CameraConfig()``). goal_pose: (7,) or (T, 7) or None. object_mesh:
-        (vertices, faces) sampled for the goal cloud, default the scene's
-        segment-0 body. crop_points: (T, K, 3) hand points to crop around.
+        ``CameraConfig()``). goal_pose: (7,) or (T, 7) or None; with several episodes a list of
+        those, one per episode. object_mesh: (vertices, faces) sampled for the goal cloud, default
+        the scene's segment-0 body. crop_points: (T, K, 3) hand points to crop around.
+    episode_lengths, episode_seeds: the T frames are these episodes (default one, seeded by
+        ``cfg.seed``); each one's clouds are exactly those of a call for it alone with its seed
+        (flow stops at its last frame), so episodes can share the launches. Not with
+        ``cfg.max_candidates``, whose subsets draw from one generator per call.
     Deterministic for ``cfg.seed``: FPS starts at a seeded random visible point.
     """
     cfg = cfg or VisionConfig()
@@ -80,15 +86,23 @@ def render_point_clouds(body_poses: np.ndarray, scene: SceneMeshes, cams: list[C
         raise ValueError("render_point_clouds: cams is empty")
     if device is not None and wp.get_device(device) != scene.device:
         raise ValueError(f"render_point_clouds: device {device} differs from the scene's device {scene.device}")
-    body_poses, crop_points, goal_pose = (_host(x) for x in (body_poses, crop_points, goal_pose))
+    body_poses, crop_points = (_host(x) for x in (body_poses, crop_points))
     if body_poses.ndim != 3 or body_poses.shape[1:] != (scene.num_bodies, 7):
         raise ValueError(f"body_poses: shape {body_poses.shape}, expected (T, {scene.num_bodies}, 7)")
     num_frames = body_poses.shape[0]
+    lengths = [num_frames] if episode_lengths is None else [int(n) for n in episode_lengths]
+    seeds = [cfg.seed] if episode_seeds is None else [int(x) for x in episode_seeds]
+    if len(seeds) != len(lengths) or sum(lengths) != num_frames or min(lengths) < 1:
+        raise ValueError(f"render_point_clouds: episode_lengths {lengths} (>= 1 each, summing to T = {num_frames}) "
+                         f"and {len(seeds)} episode_seeds")
+    if len(lengths) > 1 and cfg.max_candidates is not None:
+        raise ValueError("render_point_clouds: several episodes per call need max_candidates None")
     box_lo, box_hi = crop_boxes(num_frames, cfg, crop_points)
-    caster = RayCaster(scene, cams, body_poses, box_lo, box_hi, cfg.seed)
+    caster = RayCaster(scene, cams, body_poses, box_lo, box_hi, seeds, lengths)
     tdev = wp.device_to_torch(scene.device)
     seg_lut = torch.as_tensor(scene.segment_ids, device=tdev)
-    start_u = torch.as_tensor(np.random.default_rng(cfg.seed).random(num_frames), device=tdev)
+    start_u = torch.as_tensor(np.concatenate([np.random.default_rng(seed).random(n) for seed, n in zip(seeds, lengths, strict=True)]),
+                              device=tdev)
     gen = torch.Generator().manual_seed(cfg.seed)  # host generator: the same draws on every device
 
     n_p = cfg.num_points
@@ -126,13 +140,21 @@ def render_point_clouds(body_poses: np.ndarray, scene: SceneMeshes, cams: list[C
         segment[sl] = torch.where(has, seg_lut[body], 0).cpu().numpy()
         num_visible[sl] = visible.cpu().numpy()
 
-    if goal_pose is None:
-        goal = np.zeros((num_frames, cfg.goal_points, 3), np.float32)
-    else:
-        if object_mesh is None:
-            objects = np.flatnonzero(scene.segment_ids == 0)
-            if len(objects) == 0:
-                raise ValueError("render_point_clouds: goal_pose given but no object_mesh and no segment-0 body")
-            object_mesh = (scene.vertices[objects[0]], scene.faces[objects[0]])
-        goal = goal_point_cloud(object_mesh[0], object_mesh[1], goal_pose, num_frames, cfg.goal_points, cfg.seed)
+    goal_poses = goal_pose if len(lengths) > 1 else [goal_pose]
+    if len(goal_poses) != len(lengths):
+        raise ValueError(f"render_point_clouds: {len(goal_poses)} goal poses for {len(lengths)} episodes")
+    goal = np.concatenate([_goal_cloud(scene, cfg, g, object_mesh, n, seed)
+                           for g, n, seed in zip(goal_poses, lengths, seeds, strict=True)])
     return PointCloudFrames(points, segment, flow, goal, num_visible)
+
+
+def _goal_cloud(scene: SceneMeshes, cfg: VisionConfig, goal_pose, object_mesh, num_frames: int, seed: int) -> np.ndarray:
+    """One episode's goal cloud (T, Ng, 3) m: zeros without a goal."""
+    if goal_pose is None:
+        return np.zeros((num_frames, cfg.goal_points, 3), np.float32)
+    if object_mesh is None:
+        objects = np.flatnonzero(scene.segment_ids == 0)
+        if len(objects) == 0:
+            raise ValueError("render_point_clouds: goal_pose given but no object_mesh and no segment-0 body")
+        object_mesh = (scene.vertices[objects[0]], scene.faces[objects[0]])
+    return goal_point_cloud(object_mesh[0], object_mesh[1], _host(goal_pose), num_frames, cfg.goal_points, seed)

@@ -188,8 +188,9 @@ def test_killed_replay_resumes_without_loss(reference_store, small_traj, tmp_pat
 
 
 def test_an_interrupted_replay_writes_its_finished_episodes_first(reference_store, small_traj, tmp_path, monkeypatch):
-    """Ctrl-C in the third episode: the two finished ones, still waiting for their group write
-    (1000 frames by default), are written before the interrupt propagates; --resume completes it."""
+    """Ctrl-C in the third episode, replayed one at a time: the two finished ones, still waiting for
+    their group write (1000 frames by default), are written before the interrupt propagates; --resume
+    (in one batch) completes it."""
     from fbi_data.replay import EpisodeReplayer
 
     real = EpisodeReplayer.replay
@@ -201,7 +202,7 @@ def test_an_interrupted_replay_writes_its_finished_episodes_first(reference_stor
 
     out = tmp_path / "interrupted.zarr"
     monkeypatch.setattr(EpisodeReplayer, "replay", interrupted_at_third)
-    assert cli_main(_replay_args(small_traj, out)) == 130  # the CLI reports the interrupt
+    assert cli_main(_replay_args(small_traj, out, "--batch-frames", "1")) == 130  # the CLI reports the interrupt
     ds = open_dataset(out)
     assert ds.num_episodes == 2 and not ds.complete
     monkeypatch.setattr(EpisodeReplayer, "replay", real)
@@ -211,7 +212,7 @@ def test_an_interrupted_replay_writes_its_finished_episodes_first(reference_stor
 
 def test_two_workers_write_the_same_dataset(reference_store, small_traj, tmp_path, capfd):
     out = tmp_path / "workers.zarr"
-    assert cli_main(_replay_args(small_traj, out, "--workers", "2")) == 0
+    assert cli_main(_replay_args(small_traj, out, "--workers", "2", "--batch-frames", "16")) == 0
     printed = "".join(capfd.readouterr())
     assert "load on device" not in printed  # the workers' Warp prints no line per kernel module
     got, _ = _arrays(out)
@@ -233,7 +234,7 @@ def test_a_dead_worker_fails_the_run_with_a_clear_error(reference_store, small_t
     """SIGKILL of one of two workers: the replay exits 1 naming the store and --resume (it does not
     hang on the lost episode), and --resume completes the same dataset."""
     out = tmp_path / "dead_worker.zarr"
-    cmd = [sys.executable, "-m", "fbi_data.cli", *_replay_args(small_traj, out, "--workers", "2")]
+    cmd = [sys.executable, "-m", "fbi_data.cli", *_replay_args(small_traj, out, "--workers", "2", "--batch-frames", "16")]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 120
     workers = []

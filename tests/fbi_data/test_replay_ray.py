@@ -36,6 +36,7 @@ def traj(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def one_worker_store(traj, tmp_path_factory):
+    """In this process, the four episodes in one batch; the Ray runs below give each episode a task."""
     out = tmp_path_factory.mktemp("ray_ref") / "ref.zarr"
     assert cli_main(_args(traj, out)) == 0
     return out
@@ -52,7 +53,7 @@ def _assert_same_store(path, reference):
 
 def test_ray_tasks_write_the_one_worker_store(local_ray, traj, one_worker_store, tmp_path):
     out = tmp_path / "ray.zarr"
-    assert cli_main(_args(traj, out, "--executor", "ray")) == 0  # the Ray this process joined
+    assert cli_main(_args(traj, out, "--executor", "ray", "--batch-frames", "12")) == 0  # the Ray this process joined
     _assert_same_store(out, one_worker_store)
 
 
@@ -73,7 +74,7 @@ def test_a_task_killed_mid_episode_is_retried(local_ray, traj, one_worker_store,
     """SIGKILL of the worker running an episode: Ray runs the task again, and the store is unchanged."""
     out = tmp_path / "retried.zarr"
     result = {}
-    run = threading.Thread(target=lambda: result.update(code=cli_main(_args(traj, out, "--executor", "ray"))))
+    run = threading.Thread(target=lambda: result.update(code=cli_main(_args(traj, out, "--executor", "ray", "--batch-frames", "12"))))
     run.start()
     killed = None
     deadline = time.time() + 120
@@ -93,7 +94,7 @@ def test_a_task_killed_mid_episode_is_retried(local_ray, traj, one_worker_store,
 def test_a_killed_driver_leaves_a_store_that_resume_completes(local_ray, traj, one_worker_store, tmp_path):
     out = tmp_path / "driver_killed.zarr"
     cmd = [sys.executable, "-m", "fbi_data.cli",
-           *_args(traj, out, "--executor", "ray", "--ray-address", local_ray, "--write-frames", "1")]
+           *_args(traj, out, "--executor", "ray", "--batch-frames", "12", "--ray-address", local_ray, "--write-frames", "1")]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 180
     while time.time() < deadline and proc.poll() is None:
@@ -108,7 +109,7 @@ def test_a_killed_driver_leaves_a_store_that_resume_completes(local_ray, traj, o
     proc.wait()
     ds = open_dataset(out)
     assert not ds.complete and 1 <= ds.num_episodes < 4
-    assert cli_main(_args(traj, out, "--executor", "ray", "--resume")) == 0
+    assert cli_main(_args(traj, out, "--executor", "ray", "--batch-frames", "12", "--resume")) == 0
     _assert_same_store(out, one_worker_store)
 
 

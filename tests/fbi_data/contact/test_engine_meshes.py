@@ -95,6 +95,34 @@ def test_matches_cpu_reference(device, torus_mesh):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_episodes_laid_end_to_end_read_as_each_alone(device, torus_mesh):
+    """Several episodes in one call (``episode_lengths``), in staged batches that cross their
+    boundaries (2 frames), read exactly what each episode reads alone on the CPU (on CUDA: to the
+    parity tolerances of ``test_matches_cpu_reference``); slip is never taken across episodes."""
+    lengths = [3, 1, 4]
+    poses, _, kp, normals = _posed_frames(torus_mesh, sum(lengths), 120, np.random.default_rng(9))
+    meshes_cpu = ContactMeshes.build([(torus_mesh.vertices, torus_mesh.faces)], device="cpu")
+    meshes_dev = ContactMeshes.build([(torus_mesh.vertices, torus_mesh.faces)], device=device)
+    got = compute(kp, normals, poses, meshes_dev, ContactConfig(batch_frames=2), dt=0.04, device=device,
+                  episode_lengths=lengths)
+    bounds = np.cumsum(lengths)[:-1]
+    alone = [compute(k, n, p, meshes_cpu, dt=0.04, device="cpu")
+             for k, n, p in zip(np.split(kp, bounds), np.split(normals, bounds), np.split(poses, bounds), strict=True)]
+    assert np.any(got.slip_speed > 0) and np.all(got.slip_speed[3] == 0)  # a one-frame episode has no motion
+    for name in ("distance", "force", "slip_speed", "binary", "object_id"):
+        want = np.concatenate([getattr(r, name) for r in alone])
+        if device == "cpu":
+            np.testing.assert_array_equal(getattr(got, name), want, err_msg=name)
+        elif name in ("binary", "object_id"):
+            np.testing.assert_array_equal(getattr(got, name), want, err_msg=name)
+        else:
+            finite = np.isfinite(want)
+            np.testing.assert_allclose(getattr(got, name)[finite], want[finite], rtol=1e-5, atol=1e-7, err_msg=name)
+    with pytest.raises(ValueError, match="episode_lengths"):
+        compute(kp, normals, poses, meshes_cpu, dt=0.04, device="cpu", episode_lengths=[3, 3])
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_contact_list_overflow_is_flagged(device):
     from fbi_data.contact import box_mesh
 
@@ -116,37 +144,62 @@ def test_contact_list_overflow_is_flagged(device):
 
 def test_thread_layouts_agree(torus_mesh):
     """The CPU's one-thread-per-frame kernel reading frames in place, and CUDA's one-thread-per-(frame,
-    keypoint) kernel in place and from staged batches, all run on the CPU, write identical outputs
-    (the CUDA-vs-CPU parity runs only where a GPU is)."""
-    import warp as wp
-
-    from fbi_data.contact import ContactEngine
-    from fbi_data.contact.engine import _Staged
-    from fbi_data.transforms import quat_to_matrix
+    keypoint) kernel in place and from staged batches (row 0 the frame before the batch, the last row
+    the one after), all run on the CPU, write identical outputs, for one episode and for several laid
+    end to end in one launch or in batches of 2 frames (the CUDA-vs-CPU parity runs only where a GPU is)."""
+    from fbi_data.contact.engine import previous_frames
 
     rng = np.random.default_rng(8)
     T, K = 6, 150
     poses, _, kp, normals = _posed_frames(torus_mesh, T, K, rng)
     meshes = ContactMeshes.build([(torus_mesh.vertices, torus_mesh.faces)], device="cpu")
     link = rng.integers(0, 4, size=K)
-    out = {}
-    # (CPU layout, in place), (CUDA layout, in place), (CUDA layout, staged as on CUDA: row 0 the previous frame)
-    for variant, per_frame, staged in (("cpu", True, False), ("cuda-layout", False, False), ("cuda-staged", False, True)):
-        engine = ContactEngine(meshes, ContactConfig(), K, link, 4, np.full(K, 1e-5), T, "cpu", per_frame=per_frame)
-        if staged:
-            engine._staged_inputs = tuple(_Staged((T + 1, n), dtype, engine.device) for n, dtype in
-                                          ((K, wp.vec3d), (K, wp.vec3d), (1, wp.mat33d), (1, wp.vec3d)))
-        engine.stage(kp, normals, quat_to_matrix(poses[..., 3:7]), np.ascontiguousarray(poses[..., :3]), 1, 0, T)
-        engine.launch(T, 0.04, 0)
-        contacts, dropped = engine.fetch(T, None, 0)
-        out[variant] = {name: buf.np.copy() for name, buf in engine.outputs.items()}
-        out[variant]["contacts"] = contacts[np.lexsort((contacts[:, 1], contacts[:, 0]))]
+    for lengths in ([T], [1, 3, 2]):
+        prev = previous_frames(lengths)
+        out = {(v, b): _run_engine(meshes, poses, kp, normals, link, prev, K, v, b)
+               for v in ("cpu", "cuda-layout", "cuda-staged") for b in (T, 2)}
+        ref = out[("cpu", T)]
+        assert (ref["object_id"] >= 0).mean() > 0.3 and len(ref["contacts"]) > 0
+        assert np.any(ref["slip_speed"] > 0)  # the previous-frame rows are read
+        for key, value in out.items():
+            for name in ref:
+                np.testing.assert_array_equal(value[name], ref[name], err_msg=f"{key} {lengths}: {name}")
+    # slip of an episode's first frame is taken against its second, never the previous episode's last
+    one = _run_engine(meshes, poses[1:4], kp[1:4], normals[1:4], link, previous_frames([3]), K, "cuda-staged", 2)
+    np.testing.assert_array_equal(ref["slip_speed"][1:4], one["slip_speed"])
+    assert not np.array_equal(previous_frames([T])[1:4], previous_frames([1, 3, 2])[1:4])
+
+
+def _run_engine(meshes, poses, kp, normals, link, prev, K, variant, batch):
+    """Outputs of the contact engine over all frames in batches of ``batch`` frames, one thread layout."""
+    import warp as wp
+
+    from fbi_data.contact import ContactEngine
+    from fbi_data.contact.engine import _Staged
+    from fbi_data.transforms import quat_to_matrix
+
+    T = len(kp)
+    engine = ContactEngine(meshes, ContactConfig(), K, link, 4, np.full(K, 1e-5), batch, "cpu",
+                           per_frame=variant == "cpu")
+    if variant == "cuda-staged":
+        engine._staged_inputs = tuple(_Staged((batch + 2, n), dtype, engine.device) for n, dtype in
+                                      ((K, wp.vec3d), (K, wp.vec3d), (1, wp.mat33d), (1, wp.vec3d)))
+        engine._staged_prev = _Staged((batch,), wp.int32, engine.device)
+    rot, pos = quat_to_matrix(poses[..., 3:7]), np.ascontiguousarray(poses[..., :3])
+    out = {name: [] for name in engine.outputs}
+    contacts = []
+    for start in range(0, T, batch):
+        n = engine.stage(kp, normals, rot, pos, prev, start, min(start + batch, T))
+        engine.launch(n, 0.04, start)
+        batch_contacts, dropped = engine.fetch(n, None, start)
         assert dropped == 0
-    assert (out["cpu"]["object_id"] >= 0).mean() > 0.3 and len(out["cpu"]["contacts"]) > 0
-    assert np.any(out["cpu"]["slip_speed"] > 0)  # the previous-frame rows are read
-    for variant in ("cuda-layout", "cuda-staged"):
-        for name, value in out["cpu"].items():
-            np.testing.assert_array_equal(out[variant][name], value, err_msg=f"{variant}: {name}")
+        contacts.append(batch_contacts)
+        for name, buf in engine.outputs.items():
+            out[name].append(buf.np[:n].copy())
+    out = {name: np.concatenate(parts) for name, parts in out.items()}
+    contacts = np.concatenate(contacts)
+    out["contacts"] = contacts[np.lexsort((contacts[:, 1], contacts[:, 0]))]
+    return out
 
 
 def test_winding_sign_on_a_nearly_closed_mesh():

@@ -142,6 +142,59 @@ def test_depth_noise_is_seeded(device, vis):
     assert 0.001 < dz.std() < 0.003  # noise along the ray is ~ along z here
 
 
+def _moving_scene(vis, num_frames: int) -> tuple[list, np.ndarray]:
+    """A table, a sphere and a box moving over it: meshes and (T, 3, 7) poses."""
+    meshes = [vis.box_mesh((0.4, 0.4, 0.1)), vis.sphere_mesh(0.05), vis.box_mesh((0.05, 0.08, 0.03))]
+    poses = vis.static_poses([[0, 0, 0], [0.0, 0.05, 0.15], [0.02, -0.03, 0.1]], num_frames)
+    poses[:, 2, :3] += np.arange(num_frames)[:, None] * 0.01
+    poses[:, 1, 0] -= np.arange(num_frames) * 0.004
+    return meshes, poses
+
+
+def test_episodes_laid_end_to_end_render_as_each_alone(device, vis):
+    """Episodes in one call (``episode_lengths``, one seed each) give each episode exactly the clouds
+    of a call for it alone: its own noise and FPS starts, flow zero on its last frame only."""
+    lengths, seeds = [3, 1, 5], [4, 9, 2]
+    meshes, poses = _moving_scene(vis, sum(lengths))
+    scene = SceneMeshes.build(meshes, [-1, 0, 1], device=device)
+    cam = vis.down_camera(depth_noise_std=0.002)
+    cfg = VisionConfig(num_points=128, goal_points=16, frames_per_batch=4)  # batches across episode ends
+    goals = [poses[0, 1], None, poses[-1, 1]]
+    got = render_point_clouds(poses, scene, [cam], cfg, goal_pose=goals, device=device,
+                              episode_lengths=lengths, episode_seeds=seeds)
+    bounds = np.cumsum(lengths)[:-1]
+    alone = [render_point_clouds(p, scene, [cam], replace(cfg, seed=s), goal_pose=g, device=device)
+             for p, s, g in zip(np.split(poses, bounds), seeds, goals, strict=True)]
+    for name in ("points", "segment", "flow", "goal_points", "num_visible"):
+        np.testing.assert_array_equal(getattr(got, name), np.concatenate([getattr(a, name) for a in alone]), err_msg=name)
+    moving = np.abs(got.flow).sum(axis=(1, 2)) > 0
+    np.testing.assert_array_equal(moving, [True, True, False, False, True, True, True, True, False])
+    with pytest.raises(ValueError, match="max_candidates"):
+        render_point_clouds(poses, scene, [cam], replace(cfg, max_candidates=64), goal_pose=goals, device=device,
+                            episode_lengths=lengths, episode_seeds=seeds)
+
+
+def test_episodes_laid_end_to_end_on_cuda_match_the_cpu(vis):
+    """CUDA parity of the per-episode seeds, frame indices and flow ends (the same rays hit, 1e-5 m)."""
+    if "cuda" not in vis.devices:
+        pytest.skip("device cuda not available")
+    lengths, seeds = [3, 1, 5], [4, 9, 2]
+    meshes, poses = _moving_scene(vis, sum(lengths))
+    cam = vis.down_camera(depth_noise_std=0.002)
+    out = {}
+    for dev in ("cpu", "cuda"):
+        scene = SceneMeshes.build(meshes, [-1, 0, 1], device=dev)
+        caster = RayCaster(scene, [cam], poses, np.full((9, 3), -np.inf), np.full((9, 3), np.inf), seeds, lengths)
+        out[dev] = [x.cpu().numpy() for x in caster.cast(0, sum(lengths))]
+    (pa, fa, ba), (pb, fb, bb) = out["cpu"], out["cuda"]
+    agree = ba == bb
+    assert agree.mean() > 0.999
+    hit = agree & (ba >= 0)
+    np.testing.assert_allclose(pa[hit], pb[hit], atol=1e-5)
+    np.testing.assert_allclose(fa[hit], fb[hit], atol=1e-5)
+    assert np.all(fb[[2, 3, 8]][hit[[2, 3, 8]]] == 0)
+
+
 @pytest.mark.parametrize("other", ["cpu", "cuda"])
 def test_device_parity(device, other, vis):
     """Same scene on two devices: the same rays hit, at the same places (1e-5 m)."""
