@@ -1,7 +1,8 @@
 """Where replay's episodes run: in this process, a local process pool, or a Ray cluster.
 
 Replay asks one small interface, :class:`EpisodeExecutor`: ``map(items)`` runs a task on each item
-(an ``(index, episode name)`` pair) and yields the results in the items' order as they finish (a
+(a batch of ``(index, episode name)`` pairs: consecutive episodes replayed together, see
+``ReplayConfig.batch_frames``) and yields the results in the items' order as they finish (a
 finished episode waits only for those before it, which the store's commit order needs). Each
 worker process builds its state once from the payload (replay's plan: meshes, layouts, kinematics)
 with ``init(payload)``, then runs ``task(state, item)`` per item. The driver alone writes the store,
