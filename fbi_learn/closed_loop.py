@@ -48,7 +48,7 @@ class ReplayObserver:
             out=Path("closed-loop.zarr"),
             layout=a["layout_name"],
             sensor_layout=a.get("sensor_layout_name") or "",
-            cameras=[load_config(CameraConfig, c) for c in a["cameras"]],
+            cameras=[CameraConfig.from_dict(c, "store attribute 'cameras'") for c in a["cameras"]],
             vision=load_config(VisionConfig, a["vision"]),
             contact=load_config(ContactConfig, a["contact"]),
             link_contact=load_config(LinkContactConfig, a.get("link_contact", {})),

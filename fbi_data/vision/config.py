@@ -120,10 +120,18 @@ class CameraConfig:
         return matrix_to_pose(m)
 
     def to_dict(self) -> dict:
-        """JSON-ready description (stored in the dataset's ``cameras`` attribute)."""
+        """JSON-ready description (stored in the dataset's ``cameras`` attribute): the fields, plus the
+        derived ``cam_to_world`` pose for readers that do not compute it."""
         out = asdict(self)
         out["cam_to_world"] = [float(v) for v in self.cam_to_world()]
         return out
+
+    @classmethod
+    def from_dict(cls, doc: dict, source: str = "") -> CameraConfig:
+        """The camera :meth:`to_dict` wrote (its derived ``cam_to_world`` is recomputed, not read)."""
+        from fbi_data.config import load_config
+
+        return load_config(cls, {k: v for k, v in doc.items() if k != "cam_to_world"}, source)
 
 
 @dataclass
