@@ -262,7 +262,7 @@ class RayCaster:
         self.tile_masks = [wp.array(body_tile_masks(c, centers[:, :, 0, :], radii[..., 0]), dtype=wp.int64, device=self.device)
                            for c in cams]
         rects = [pixel_rects(c, box_lo, box_hi) for c in cams]
-        self.rays_per_camera = [int((r[:, 2] * r[:, 3]).max()) for r in rects]
+        self.frame_rays = [r[:, 2].astype(np.int64) * r[:, 3] for r in rects]  # (T,) rays of each frame, per camera
         self.rects = [wp.array(r, dtype=wp.int32, device=self.device) for r in rects]
         self.crop_lo = wp.array(np.clip(box_lo, -1e30, 1e30).astype(np.float32), dtype=wp.vec3, device=self.device)
         self.crop_hi = wp.array(np.clip(box_hi, -1e30, 1e30).astype(np.float32), dtype=wp.vec3, device=self.device)
@@ -273,19 +273,22 @@ class RayCaster:
         Returns torch views on the scene's device: ``point (num, R, 3) m world``,
         ``flow (num, R, 3) m`` and ``body (num, R) int32`` (-1: no point).
         """
-        total = max(sum(self.rays_per_camera), 1)
+        # each camera's rays: as many as its largest crop rectangle among these frames (a batch of many
+        # episodes is not sized by its largest frame)
+        rays = [int(r[frame0:frame0 + num].max()) for r in self.frame_rays]
+        total = max(sum(rays), 1)
         point = wp.empty((num, total), dtype=wp.vec3, device=self.device)
         flow = wp.empty((num, total), dtype=wp.vec3, device=self.device)
         body = wp.full((num, total), NO_HIT, dtype=wp.int32, device=self.device)
         offset = 0
         for c, cam in enumerate(self.cams):
-            if self.rays_per_camera[c] == 0:
+            if rays[c] == 0:
                 continue
             pose = cam.cam_to_world()
             cam_tf = wp.transform(wp.vec3(*pose[:3]), wp.quat(pose[4], pose[5], pose[6], pose[3]))
             wp.launch(
                 _cast_rays_kernel,
-                dim=(num, self.rays_per_camera[c]),
+                dim=(num, rays[c]),
                 inputs=[
                     self.scene.mesh_ids, self.body_pose, self.body_sphere, self.tile_masks[c], cam_tf,
                     wp.vec4(cam.fx, cam.fy, cam.cx, cam.cy), wp.vec2(cam.near, cam.far),
@@ -296,6 +299,6 @@ class RayCaster:
                 outputs=[point, flow, body],
                 device=self.device,
             )
-            offset += self.rays_per_camera[c]
+            offset += rays[c]
         wp.synchronize_device(self.device)
         return wp.to_torch(point), wp.to_torch(flow), wp.to_torch(body)
