@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from dataclasses import fields
 from pathlib import Path
 
 from fbi_data.cli import UserError, device_name, positive_int
@@ -11,6 +10,7 @@ from fbi_data.cli import UserError, device_name, positive_int
 
 def _camera_arg(text: str):
     """``--camera`` value: a JSON object of CameraConfig fields, or a path to a JSON file holding one or a list."""
+    from fbi_data.config import load_config
     from fbi_data.vision import CameraConfig
 
     try:
@@ -18,14 +18,10 @@ def _camera_arg(text: str):
     except json.JSONDecodeError as exc:
         raise UserError(f"--camera: not JSON or a JSON file: {exc}") from None
     docs = doc if isinstance(doc, list) else [doc]
-    names = {f.name for f in fields(CameraConfig)}
-    cams = []
-    for d in docs:
-        bad = sorted(set(d) - names)
-        if bad:
-            raise UserError(f"--camera: unknown field(s) {', '.join(bad)}; known: {', '.join(sorted(names))}")
-        cams.append(CameraConfig(**d))
-    return cams
+    try:
+        return [load_config(CameraConfig, d, "--camera") for d in docs]
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
 
 
 def register(sub) -> None:

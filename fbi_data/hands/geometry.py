@@ -59,9 +59,9 @@ def palm_link(hand) -> str:
     return max(candidates, key=lambda n: hand.links[n].contact_surface.area)
 
 
-def _link_centroids(hand, q: np.ndarray | None, names: list[str], palm: str) -> np.ndarray:
-    """(N, 3) m surface centroids of ``names`` in the palm link's frame (wrist motion cancels out)."""
-    T = hand.link_transforms(q)
+def _link_centroids(T: dict[str, np.ndarray], hand, names: list[str], palm: str) -> np.ndarray:
+    """(N, 3) m surface centroids of ``names`` in the palm link's frame, for link poses ``T`` (wrist
+    motion cancels out)."""
     to_palm = np.linalg.inv(T[palm])
     out = []
     for n in names:
@@ -84,15 +84,17 @@ def palm_frame(hand, palm: str | None = None, normal=None) -> PalmFrame:
     if not fingers:
         raise ValueError(f"hand {hand.name!r}: no finger links below the palm {palm!r}")
     # work in the palm link's frame, return world vectors at the open pose
-    R, p = (T := hand.link_transforms(hand.readable_pose(0.0))[palm])[:3, :3], T[:3, 3]
+    T_open = hand.link_transforms(hand.readable_pose(0.0))
+    R, p = T_open[palm][:3, :3], T_open[palm][:3, 3]
     # surface samples, not vertices: a box palm has only its 8 corners
     verts = np.asarray(trimesh.sample.sample_surface(hand.links[palm].contact_surface, 4000, seed=0)[0])
     mid = verts.mean(axis=0)
-    open_c = _link_centroids(hand, hand.readable_pose(0.0), fingers, palm)
+    open_c = _link_centroids(T_open, hand, fingers, palm)
     axis = open_c.mean(axis=0) - mid
     axis /= np.linalg.norm(axis)
     if normal is None:
-        move = (_link_centroids(hand, hand.readable_pose(FLEX_CURL), fingers, palm) - open_c).mean(axis=0)
+        flexed = hand.link_transforms(hand.readable_pose(FLEX_CURL))
+        move = (_link_centroids(flexed, hand, fingers, palm) - open_c).mean(axis=0)
         move -= (move @ axis) * axis
         if np.linalg.norm(move) < 1e-4:
             raise ValueError(f"hand {hand.name!r}: its fingers do not flex towards a side; give the palm normal")

@@ -141,14 +141,12 @@ def cmd_generate(args) -> int:
 
 def cmd_auto(args) -> int:
     from fbi_data.cli import UserError
+    from fbi_data.output import check_output_file
 
     out = Path(args.out)
     if out.suffix != ".json":
         raise UserError(f"--out {out}: a layout file ends in .json")
-    if out.is_dir():
-        raise UserError(f"--out {out}: is a directory")
-    if out.exists() and not args.overwrite:
-        raise UserError(f"--out {out}: exists; pass --overwrite to replace it")
+    check_output_file(out, args.overwrite)  # before the layout is built
     if not args.pitch > 0:
         raise UserError(f"--pitch {args.pitch}: must be a positive length in m")
     normal = None

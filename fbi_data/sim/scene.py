@@ -151,24 +151,22 @@ def _turn_palm_up(spec: mujoco.MjSpec, hand: Hand, palm):
     """Rotate the hand's root body about the palm centre so the palm normal is +z; the new frame."""
     from dataclasses import replace
 
-    from fbi_data.transforms import matrix_to_quat, quat_to_matrix
+    from fbi_data.transforms import quat_from_axis_angle, quat_mul, quat_to_matrix
 
     n, z = palm.normal, np.array([0.0, 0.0, 1.0])
     axis = np.cross(n, z)
     s, c = np.linalg.norm(axis), float(n @ z)
     if s < 1e-9:  # palm straight down: turn about the finger axis
         axis, s = palm.finger_axis, 0.0
-    k = axis / max(np.linalg.norm(axis), 1e-12)
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    angle = np.arctan2(s, c)
-    R = np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+    turn = quat_from_axis_angle(axis, np.arctan2(s, c))
+    R = quat_to_matrix(turn)
     m = hand.model  # the root hangs from the world: its compiled pose is its pose in the spec
     d = mujoco.MjData(m)
     mujoco.mj_kinematics(m, d)
     rid = m.body(hand.root_body).id
     root = spec.body(hand.root_body)
     root.pos = (R @ (d.xpos[rid] - palm.centre) + palm.centre).tolist()
-    root.quat = matrix_to_quat(R @ quat_to_matrix(d.xquat[rid])).tolist()
+    root.quat = quat_mul(turn, d.xquat[rid]).tolist()
     root.alt.type = mujoco.mjtOrientation.mjORIENTATION_QUAT  # the quat wins over an euler / axis-angle of the file
     return replace(palm, normal=R @ palm.normal, finger_axis=R @ palm.finger_axis)
 
