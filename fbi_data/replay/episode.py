@@ -160,7 +160,8 @@ class EpisodeReplayer:
         # 2. kinematics
         link_world = self.kin.link_poses(hand_qpos, hand_root)  # (T, L, 4, 4)
         kp_world, kp_normal = self._keypoints(link_world, p.layout, hand_qpos, hand_root)
-        link_pose = matrix_to_pose(link_world.cpu().numpy())  # (T, L, 7)
+        link_world_host = link_world.cpu().numpy()  # one device-to-host copy, for poses and link contact
+        link_pose = matrix_to_pose(link_world_host)  # (T, L, 7)
 
         # 3. contact on the object (and the table when the scene has one)
         structures = self._scene_structures(eps[0])
@@ -184,7 +185,7 @@ class EpisodeReplayer:
             "tactile_link": (
                 p.sparse.reduce(res.binary).astype(np.uint8)
                 if self.spheres is None
-                else link_contact(link_world.cpu().numpy()[:, self._sparse_cols], self.spheres, obj_poses, meshes,
+                else link_contact(link_world_host[:, self._sparse_cols], self.spheres, obj_poses, meshes,
                                   cfg.link_contact, structures.samples)[1]
             ),
             "keypoints": kp_world.astype(np.float32),
