@@ -1,25 +1,35 @@
 #!/usr/bin/env bash
-# Everything that only a CUDA GPU can show, in one go: the device-parity tests of the Warp
-# kernels and the MANO forward function, then the contact, vision, replay and learner
-# benchmarks on cuda. Results go to ${OUT:-gpu_results}/ as text files.
-#   bash benchmarks/gpu_suite.sh            (from the repository root, toolkit importable)
+# Everything that only a CUDA GPU can show, in parts that each fit one device call:
+#   bash benchmarks/gpu_suite.sh tests     the CUDA parity tests (Warp kernels, batched replay, MANO, rigid fit)
+#   bash benchmarks/gpu_suite.sh replay    vision, contact and end-to-end replay throughput over batch sizes
+#   bash benchmarks/gpu_suite.sh learn     training steps per second (tiny / default / paper) and batch-1 latency
+#   bash benchmarks/gpu_suite.sh all       the three in turn
+# From the repository root, toolkit importable. Results go to ${OUT:-gpu_results}/ as text files.
 set -uo pipefail
 OUT=${OUT:-gpu_results}
 mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1
+part=${1:-all}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
-python3 -m pytest -q -p no:cacheprovider tests/fbi_data/contact tests/fbi_data/vision tests/fbi_data/hands/test_mano.py \
-  -k "cuda or device or parity" 2>&1 | tail -25 > "$OUT/cuda_tests.txt"
-python3 benchmarks/contact_throughput.py --device cuda --frames 100000 > "$OUT/contact_bench.txt" 2>&1
-python3 benchmarks/contact_throughput.py --device cuda --frames 200000 --traj examples/shadow_torus.h5 > "$OUT/contact_bench_replayed.txt" 2>&1
-python3 benchmarks/vision_throughput.py --device cuda > "$OUT/vision_bench.txt" 2>&1
-# replay: the CUDA default FPS (torch loop) and the block kernel, several workers sharing the GPU
-python3 benchmarks/replay_throughput.py --device cuda --workers 4 8 --peer-frames 1 > "$OUT/replay_bench.txt" 2>&1
-python3 benchmarks/replay_throughput.py --device cuda --workers 4 8 12 --fps-method block --peer-frames 1 > "$OUT/replay_bench_block.txt" 2>&1
-# learner: the CUDA tests of the rigid fit (CUDA-graph capture included), then batch-1 latency of the
-# default (rigid object flow, 20 ICP steps) and, as its peer, the same networks without the rigid object flow
-python3 -m pytest -q -p no:cacheprovider tests/fbi_learn/test_rigid.py tests/fbi_learn/test_models.py \
-  -k "rigid or deterministic" 2>&1 | tail -6 > "$OUT/learn_cuda_tests.txt"
-python3 -m fbi_learn.cli bench "$OUT/learn_default" --make-untrained --config paper --device cuda > "$OUT/learn_bench.txt" 2>&1
-python3 -c "from fbi_learn.config import make_config; make_config('paper', ['flow2tactile.rigid_object_flow=false'], model='flow2tactile').save('$OUT/no_rigid.json')"
-python3 -m fbi_learn.cli bench "$OUT/learn_no_rigid" --make-untrained --config "$OUT/no_rigid.json" --device cuda > "$OUT/learn_bench_no_rigid.txt" 2>&1
-tail -n 40 "$OUT"/*.txt
+
+if [[ $part == tests || $part == all ]]; then
+  python3 -m pytest -q -p no:cacheprovider -k cuda -rs \
+    tests/fbi_data/contact tests/fbi_data/vision tests/fbi_data/hands/test_mano.py tests/fbi_data/test_replay_batch.py \
+    tests/fbi_learn/test_rigid.py tests/fbi_learn/test_pipeline.py tests/fbi_learn/test_models.py 2>&1 | tee "$OUT/cuda_tests.txt" | tail -15
+fi
+
+if [[ $part == replay || $part == all ]]; then
+  python3 benchmarks/vision_throughput.py --device cuda --frames 8192 2>&1 | tee "$OUT/vision_bench.txt" | tail -20
+  python3 benchmarks/contact_throughput.py --device cuda --frames 100000 2>&1 | tee "$OUT/contact_bench.txt" | tail -12
+  # issue 20's goal: one process, many episodes per launch, Zarr written
+  python3 benchmarks/replay_throughput.py --device cuda --episodes 400 --workers 1 --batch-frames 1 1024 8192 \
+    --peer-frames 1 2>&1 | tee "$OUT/replay_bench.txt" | tail -25
+fi
+
+if [[ $part == learn || $part == all ]]; then
+  # issue 19's goal: the paper preset at >= 20 steps/s
+  python3 benchmarks/train_step.py --device cuda --presets tiny,default,paper --threads 0 --work "$OUT/train_work" \
+    2>&1 | tee "$OUT/train_step.txt" | tail -20
+  python3 -m fbi_learn.cli bench "$OUT/learn_default" --make-untrained --config paper --device cuda \
+    2>&1 | tee "$OUT/learn_bench.txt" | tail -10
+fi

@@ -112,3 +112,14 @@ def test_a_batched_run_interrupted_and_resumed_with_another_batch_size(mixed_tra
     monkeypatch.setattr(EpisodeReplayer, "replay_batch", real)
     replay(_config(mixed_traj, out, batch_frames=10_000, resume=True))
     _assert_same(_arrays(out), one_at_a_time)
+
+
+@pytest.mark.skipif(not __import__("warp").is_cuda_available(), reason="needs a CUDA device")
+def test_on_cuda_any_batch_size_writes_the_one_episode_store(mixed_traj, tmp_path):
+    """The same identity on the GPU: the batched kernels against CUDA's one-episode path."""
+    replay(_config(mixed_traj, tmp_path / "one.zarr", batch_frames=1, device="cuda"))
+    want = _arrays(tmp_path / "one.zarr")
+    for batch_frames in (6, 10_000):
+        out = tmp_path / f"b{batch_frames}.zarr"
+        replay(_config(mixed_traj, out, batch_frames=batch_frames, device="cuda"))
+        _assert_same(_arrays(out), want)
