@@ -55,6 +55,7 @@ def worker(args: argparse.Namespace) -> dict:
     from torch import nn
 
     import fbi_learn.flow2tactile as f2t_module
+    import fbi_learn.train as train_module
     from fbi_learn.config import make_config
     from fbi_learn.dataset import WindowDataset, fit_normalizer, open_store, required_keys, split_episodes
     from fbi_learn.generative import make_targets
@@ -72,7 +73,10 @@ def worker(args: argparse.Namespace) -> dict:
     torch.manual_seed(cfg.seed)
     model = build_model(cfg, model_dims(cfg, store.arrays), norm).to(dev)
     ema = copy.deepcopy(model).requires_grad_(False)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+    if hasattr(train_module, "make_optimizer"):  # fit's optimiser (a peer tree may predate the function)
+        opt = train_module.make_optimizer(model, cfg.train)
+    else:
+        opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     bs = cfg.train.batch_size
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     timers: dict[str, float] = {}

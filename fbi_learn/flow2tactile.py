@@ -30,7 +30,7 @@ from torch.nn import functional as F
 
 from .config import Flow2TactileConfig, GenerativeConfig
 from .generative import Targets, alphas_cumprod, sample
-from .layers import TimeEmbedding, gather, knn, mlp
+from .layers import Linear, TimeEmbedding, broadcast_linear, gather, knn, max_pool, mlp
 from .metrics import best_f1_threshold, contact_metrics
 from .normalize import MinMaxNormalizer
 from .rigid import rigid_fit, rigid_icp
@@ -49,14 +49,13 @@ def chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Symmetric Chamfer distance (B,) of ``a (B, N, 3)`` and ``b (B, M, 3)``: mean squared nearest
     distance a->b plus b->a.
 
-    The nearest pairs are found without gradient and only their distances carry it: the gradient
-    of a minimum is that of its argmin, and the backward pass of the whole (B, N, M) distance
-    matrix (most of a CPU training step's backward) is spared.
+    The nearest pairs are found without gradient (:func:`knn`: a k-d tree on a CPU) and only their
+    distances carry it: the gradient of a minimum is that of its argmin, and the backward pass of the
+    whole (B, N, M) distance matrix (most of a CPU training step's backward) is spared.
     """
-    with torch.no_grad():  # two distance matrices: an argmin along a matrix's rows is far faster than down its columns
-        a_to_b, b_to_a = torch.cdist(a, b).argmin(2), torch.cdist(b, a).argmin(2)  # (B, N), (B, M)
-    near_b = gather(b, a_to_b[..., None])[:, :, 0]
-    near_a = gather(a, b_to_a[..., None])[:, :, 0]
+    a_to_b, b_to_a = knn(a, b, 1), knn(b, a, 1)  # (B, N, 1), (B, M, 1)
+    near_b = gather(b, a_to_b)[:, :, 0]
+    near_a = gather(a, b_to_a)[:, :, 0]
     return (a - near_b).pow(2).sum(-1).mean(1) + (b - near_a).pow(2).sum(-1).mean(1)
 
 
@@ -101,14 +100,14 @@ class FlowNet(nn.Module):
         off = gather(p1, flow_idx) - p0[:, :, None]  # (B, Np, k, 3) m
         local_in = torch.cat([off * point_scale, (off * flow_scale).clamp(-4, 4),
                               off.norm(dim=-1, keepdim=True) * point_scale.mean()], dim=-1)
-        per_point = [self.local(local_in).amax(2)]
+        per_point = [max_pool(self.local, local_in, 2)]
         pn = p_m * point_scale
         pn = pn - pn.mean(dim=(1, 2), keepdim=True)
         per_point.append(self.point(pn[:, 0]))
         tags = torch.zeros(*pn.shape[:3], 2, device=pn.device)
         tags[:, 0, :, 0] = 1.0
         tags[:, 1, :, 1] = 1.0
-        glob = self.glob(torch.cat([pn, tags], dim=-1).flatten(1, 2)).amax(1)
+        glob = max_pool(self.glob, torch.cat([pn, tags], dim=-1).flatten(1, 2), 1)
         if self.kin is not None:
             if kp_m is None or normalize_flow is None:
                 raise ValueError("flow2tactile.flow_keypoints needs the keypoints K(t-1), K(t) and the flow normaliser")
@@ -117,17 +116,16 @@ class FlowNet(nn.Module):
             kp_off = gather(kp0, idx) - p0[:, :, None]  # (B, Np, KIN_KNN, 3) m
             kp_move = gather(kp_m[:, 1] - kp0, idx)  # (B, Np, KIN_KNN, 3) m
             dist = kp_off.norm(dim=-1, keepdim=True)
-            per_point.append(self.kin(torch.cat([kp_off * point_scale, dist * point_scale.mean(),
-                                                 (kp_move * flow_scale).clamp(-4, 4)], -1)).amax(2))
+            per_point.append(max_pool(self.kin, torch.cat([kp_off * point_scale, dist * point_scale.mean(),
+                                                           (kp_move * flow_scale).clamp(-4, 4)], -1), 2))
             w = 1.0 / (dist + 1e-3)  # inverse distance, softened at 1 mm
             per_point.append(normalize_flow((w * kp_move).sum(2) / w.sum(2)).clamp(-4, 4))
         return torch.cat(per_point, -1), glob
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, d: torch.Tensor, cond: tuple) -> torch.Tensor:
         per_point, glob = cond
-        n = x.shape[1]
-        c = torch.cat([glob, self.time(t, d)], dim=-1)[:, None].expand(-1, n, -1)
-        return self.head(torch.cat([x, per_point, c], dim=-1))
+        h = broadcast_linear(self.head[0], torch.cat([x, per_point], dim=-1), torch.cat([glob, self.time(t, d)], dim=-1))
+        return self.head[1:](h)
 
 
 class ObjectMotion(nn.Module):
@@ -203,7 +201,7 @@ class ObjectSegment(nn.Module):
         idx = knn(p_m, kp_m, self.KP_KNN) if idx is None else idx[..., :self.KP_KNN]
         off = (gather(kp_m, idx) - p_m[:, :, None]) / self.radius  # (B, N, k, 3)
         h = self.local(torch.cat([q, off.flatten(2), off.norm(dim=-1)], -1))
-        return self.head(torch.cat([h, h.amax(1, keepdim=True).expand_as(h)], -1)).squeeze(-1)
+        return self.head[1:](broadcast_linear(self.head[0], h, h.amax(1))).squeeze(-1)
 
 
 class TactileSearch(nn.Module):
@@ -232,7 +230,7 @@ class TactileSearch(nn.Module):
         self.query_in = mlp([query_dim, dm, dm]) if query_dim else None
         self.cross = nn.MultiheadAttention(dm, cfg.search_heads, batch_first=True)
         self.norm1 = nn.LayerNorm(dm)
-        self.ffn = nn.Sequential(nn.Linear(dm, 2 * dm), nn.GELU(), nn.Linear(2 * dm, dm))
+        self.ffn = nn.Sequential(Linear(dm, 2 * dm), nn.GELU(), Linear(2 * dm, dm))
         self.norm2 = nn.LayerNorm(dm)
         self.mix = nn.ModuleList(
             nn.TransformerEncoderLayer(dm, cfg.search_heads, 2 * dm, dropout=0.0, batch_first=True, norm_first=True)

@@ -4,20 +4,70 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
+
+
+class _NarrowInputLinear(torch.autograd.Function):
+    """``F.linear`` whose weight gradient is computed as ``(x^T g)^T`` rather than autograd's ``g^T x``:
+    the same sums, but for a layer with few inputs (7 or 19 features over 65,536 rows) MKL's product in
+    the second orientation is 5 to 7x slower on a CPU."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+        ctx.save_for_backward(x, weight)
+        ctx.has_bias = bias is not None
+        return F.linear(x, weight, bias)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        x, weight = ctx.saved_tensors
+        g2 = grad.reshape(-1, grad.shape[-1])
+        gx = grad @ weight if ctx.needs_input_grad[0] else None
+        gw = (x.reshape(-1, x.shape[-1]).t() @ g2).t() if ctx.needs_input_grad[1] else None
+        gb = g2.sum(0) if ctx.has_bias and ctx.needs_input_grad[2] else None
+        return gx, gw, gb
+
+
+class Linear(nn.Linear):
+    """``nn.Linear`` (same parameters and state_dict) whose backward takes the faster product orientation
+    for a layer with fewer inputs than outputs on a CPU (``_NarrowInputLinear``)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.in_features < self.out_features and x.device.type == "cpu" and torch.is_grad_enabled() \
+                and self.weight.requires_grad:
+            return _NarrowInputLinear.apply(x, self.weight, self.bias)
+        return F.linear(x, self.weight, self.bias)
 
 
 def mlp(dims: list[int] | tuple[int, ...], norm: bool = True, last_act: bool = False) -> nn.Sequential:
     """Linear layers ``dims[0] -> ... -> dims[-1]`` with LayerNorm + ReLU between them (DP3 style)."""
     layers: list[nn.Module] = []
     for i in range(len(dims) - 1):
-        layers.append(nn.Linear(dims[i], dims[i + 1]))
+        layers.append(Linear(dims[i], dims[i + 1]))
         if i < len(dims) - 2 or last_act:
             if norm:
                 layers.append(nn.LayerNorm(dims[i + 1]))
-            layers.append(nn.ReLU())
+            layers.append(nn.ReLU(inplace=True))  # on a fresh Linear / LayerNorm output, which no backward reads
     return nn.Sequential(*layers)
+
+
+def max_pool(net: nn.Sequential, x: torch.Tensor, dim: int) -> torch.Tensor:
+    """``net(x).amax(dim)`` with ``net``'s trailing ReLU (if any) applied after the pooling: the
+    maximum and the ReLU commute, values and gradients alike, and the ReLU then runs on 1 / k of the rows."""
+    if isinstance(net[-1], nn.ReLU):
+        return torch.relu(net[:-1](x).amax(dim))
+    return net(x).amax(dim)
+
+
+def broadcast_linear(layer: nn.Linear, x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """``layer(cat([x, g[:, None].expand(...)], -1))`` for ``x (B, N, Cx)`` and one ``g (B, Cg)`` per row,
+    without the expanded copy: the weights' ``g`` columns act once per row, not once per point (the same
+    sums, split in two)."""
+    cx = x.shape[-1]
+    return F.linear(x, layer.weight[:, :cx], layer.bias) + F.linear(g, layer.weight[:, cx:])[:, None]
 
 
 class SinusoidalEmbedding(nn.Module):
@@ -47,10 +97,35 @@ class TimeEmbedding(nn.Module):
         return torch.cat([self.t_emb(t), self.d_emb(d)], dim=-1)
 
 
+@torch.no_grad()
 def knn(query: torch.Tensor, points: torch.Tensor, k: int) -> torch.Tensor:
-    """Indices (B, Q, k) of the k nearest ``points (B, N, 3)`` to each ``query (B, Q, 3)``."""
+    """Indices (B, Q, k) of the k nearest ``points (B, N, 3)`` to each ``query (B, Q, 3)``, nearest first.
+
+    On a CPU a k-d tree per batch element (scipy, float64 distances), points at the same distance in
+    index order (as a stable sort of the distances): a dense (B, Q, N) distance matrix and its ``topk``
+    cost 10 to 30x more there, and a static point is often at exactly the same place in P(t-1) and P(t).
+    On a GPU the dense search (``torch.cdist``, whose float32 expansion |q|^2 - 2 q.p + |p|^2 can order
+    points within its rounding of an equal distance differently, and ``topk`` breaks ties as it may)."""
     k = min(k, points.shape[1])
-    return torch.cdist(query, points).topk(k, dim=-1, largest=False).indices
+    if query.device.type != "cpu":
+        return torch.cdist(query, points).topk(k, dim=-1, largest=False).indices
+    from scipy.spatial import cKDTree  # imported late: only the CPU search needs it
+
+    q, p = query.double().numpy(), points.double().numpy()
+    n = p.shape[1]
+    wide = min(2 * k, n)  # room for the points tied with the k-th
+    out = np.empty((*q.shape[:2], k), np.int64)
+    for b in range(len(q)):
+        dist, idx = cKDTree(p[b]).query(q[b], k=wide)
+        dist, idx = dist.reshape(len(q[b]), wide), idx.reshape(len(q[b]), wide)
+        order = np.lexsort((idx, dist), axis=-1)  # by distance, then index
+        dist, idx = np.take_along_axis(dist, order, -1), np.take_along_axis(idx, order, -1)
+        out[b] = idx[:, :k]
+        if wide < n:  # a tie at the k-th distance may reach past the ones found: those rows from all points
+            for r in np.flatnonzero(dist[:, wide - 1] == dist[:, k - 1]):
+                d = np.linalg.norm(p[b] - q[b, r], axis=-1)
+                out[b, r] = np.argsort(d, kind="stable")[:k]
+    return torch.from_numpy(out)
 
 
 def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:

@@ -28,7 +28,7 @@ from torch import nn
 from tqdm import tqdm
 
 from . import distributed
-from .config import RunConfig
+from .config import RunConfig, TrainConfig
 from .dataset import WindowDataset, fit_normalizer, open_store, required_keys, split_episodes
 from .flow2tactile import Flow2Tactile, cache_neighbours, calibrate_thresholds, flow2tactile_dims
 from .generative import make_targets
@@ -93,10 +93,15 @@ def _generator(device: torch.device, seed: int) -> torch.Generator:
     return torch.Generator(device=device).manual_seed(seed)
 
 
+def make_optimizer(model: nn.Module, tc: TrainConfig) -> torch.optim.Optimizer:
+    """AdamW of ``fit``, stepping all parameters in a few multi-tensor ops (``foreach``: on a CPU too,
+    where torch's default loops over the tensors; the same arithmetic, bitwise)."""
+    return torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay, foreach=True)
+
+
 @torch.no_grad()
 def _ema_update(ema: nn.Module, model: nn.Module, decay: float) -> None:
-    for pe, p in zip(ema.parameters(), model.parameters()):
-        pe.lerp_(p, 1.0 - decay)
+    torch._foreach_lerp_(list(ema.parameters()), list(model.parameters()), 1.0 - decay)  # one op, bitwise a loop's
     for be, b in zip(ema.buffers(), model.buffers()):
         be.copy_(b)
 
@@ -205,7 +210,7 @@ def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distrib
     ctx.barrier()  # the other ranks start once the run directory is there
     ema = copy.deepcopy(model).requires_grad_(False)
     loss_fn = ctx.loss_fn(model)
-    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    opt = make_optimizer(model, tc)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(tc.warmup_steps, 1)))
     start, last_ckpt = 0, None
     if resume:

@@ -349,6 +349,38 @@ def test_cached_neighbours_are_the_direct_search_and_train_the_same(replayed_sto
     assert len(grads_c) == len(grads_d) and all(torch.allclose(a, b, rtol=1e-4, atol=1e-7) for a, b in zip(grads_c, grads_d))
 
 
+def test_a_training_step_with_the_cpu_fast_paths_is_the_direct_computation(replayed_store, tiny_overrides, monkeypatch):
+    """Loss and gradients of a Flow2Tactile step (k-d tree searches, narrow-input Linear backward, pooling
+    before the ReLU, per-row columns of a Linear applied once) against the same step written directly."""
+    import numpy as np
+    from torch.nn import functional as F
+
+    import fbi_learn.flow2tactile as f2t_module
+    from fbi_learn.layers import Linear
+
+    model, cfg, ds = _replayed_flow2tactile(replayed_store, tiny_overrides)
+    nb = model.preprocess(ds.batch(np.linspace(0, len(ds) - 1, 16).astype(np.int64)))
+    fast_loss, fast_grads = _loss_and_grads(model, cfg, dict(nb))
+
+    def dense_knn(query, points, k):  # the whole float64 distance matrix, no expansion rounding
+        d = (query.detach().double()[:, :, None] - points.detach().double()[:, None]).norm(dim=-1)
+        return d.argsort(dim=-1, stable=True)[..., :min(k, points.shape[1])]
+
+    monkeypatch.setattr(f2t_module, "knn", dense_knn)
+    monkeypatch.setattr(f2t_module, "max_pool", lambda net, x, dim: net(x).amax(dim))
+    monkeypatch.setattr(f2t_module, "broadcast_linear", lambda layer, x, g: layer(
+        torch.cat([x, g[:, None].expand(-1, x.shape[1], -1)], -1)))
+    monkeypatch.setattr(Linear, "forward", lambda self, x: F.linear(x, self.weight, self.bias))
+    ref_loss, ref_grads = _loss_and_grads(model, cfg, dict(nb))
+    assert fast_loss == pytest.approx(ref_loss, rel=1e-5, abs=1e-7)
+    assert len(fast_grads) == len(ref_grads) > 100
+    # float rounding only: each path alone is exact or within 1e-5 (tests/fbi_learn/test_layers.py); through the
+    # segmentation's probabilities and the LayerNorms it reaches small, cancelling sums such as the queries' gradient
+    flat_fast, flat_ref = torch.cat([g.flatten() for g in fast_grads]), torch.cat([g.flatten() for g in ref_grads])
+    assert float((flat_fast - flat_ref).norm() / flat_ref.norm()) < 1e-5
+    assert all(float((a - b).norm()) <= 1e-3 * float(b.norm()) + 1e-9 for a, b in zip(fast_grads, ref_grads))
+
+
 def test_chamfer_through_its_argmin_pairs_is_the_dense_minimum_in_value_and_gradient(replayed_store):
     import numpy as np
 

@@ -94,3 +94,33 @@ def test_episodes_flag_limits_training_episodes(tiny_store, tmp_path, fit_tiny):
     assert len(meta["train_episodes"]) == 2 and meta["n_train_windows"] == 2 * 29
     with pytest.raises(ValueError, match="only 6 training episodes"):
         fit_tiny(tiny_store, tmp_path / "many", "policy", 2, ["data.episodes=50"])
+
+
+def test_fits_multi_tensor_optimiser_and_ema_update_are_the_per_tensor_loops_bitwise(tiny_batch, tiny_overrides):
+    import copy
+
+    from fbi_learn.train import _ema_update, make_optimizer
+
+    store, _, norm, _ = tiny_batch
+    cfg = make_config(None, tiny_overrides, model="flow2tactile")
+    torch.manual_seed(0)
+    fast = build_model(cfg, model_dims(cfg, store.arrays), norm)
+    loop, ema_fast = copy.deepcopy(fast), copy.deepcopy(fast).requires_grad_(False)
+    ema_loop = copy.deepcopy(ema_fast)
+    opt_fast = make_optimizer(fast, cfg.train)
+    opt_loop = torch.optim.AdamW(loop.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay, foreach=False)
+    gen = torch.Generator().manual_seed(1)
+    for step in range(4):
+        for p, q in zip(fast.parameters(), loop.parameters()):
+            p.grad = torch.randn(p.shape, generator=gen)
+            q.grad = p.grad.clone()
+        opt_fast.step()
+        opt_loop.step()
+        decay = min(cfg.train.ema_decay, (1 + step) / (10 + step))
+        _ema_update(ema_fast, fast, decay)
+        with torch.no_grad():
+            for pe, p in zip(ema_loop.parameters(), loop.parameters()):
+                pe.lerp_(p, 1.0 - decay)
+    assert all(torch.equal(p, q) for p, q in zip(fast.parameters(), loop.parameters()))
+    assert all(torch.equal(p, q) for p, q in zip(ema_fast.parameters(), ema_loop.parameters()))
+    assert not all(torch.equal(p, q) for p, q in zip(ema_fast.parameters(), fast.parameters()))  # it did average
