@@ -113,18 +113,18 @@ def knn(query: torch.Tensor, points: torch.Tensor, k: int) -> torch.Tensor:
 
     q, p = query.double().numpy(), points.double().numpy()
     n = p.shape[1]
-    wide = min(2 * k, n)  # room for the points tied with the k-th
+    wide = min(k + 1, n)  # one more: is the k-th tied with a point past it?
     out = np.empty((*q.shape[:2], k), np.int64)
     for b in range(len(q)):
         dist, idx = cKDTree(p[b]).query(q[b], k=wide)
         dist, idx = dist.reshape(len(q[b]), wide), idx.reshape(len(q[b]), wide)
-        order = np.lexsort((idx, dist), axis=-1)  # by distance, then index
-        dist, idx = np.take_along_axis(dist, order, -1), np.take_along_axis(idx, order, -1)
+        tied = np.flatnonzero((dist[:, 1:] == dist[:, :-1]).any(1))
+        order = np.lexsort((idx[tied], dist[tied]), axis=-1)  # by distance, then index
+        idx[tied] = np.take_along_axis(idx[tied], order, -1)
         out[b] = idx[:, :k]
-        if wide < n:  # a tie at the k-th distance may reach past the ones found: those rows from all points
-            for r in np.flatnonzero(dist[:, wide - 1] == dist[:, k - 1]):
-                d = np.linalg.norm(p[b] - q[b, r], axis=-1)
-                out[b, r] = np.argsort(d, kind="stable")[:k]
+        if wide > k:  # a tie across the k-th distance: the row from all points
+            for r in np.flatnonzero(dist[:, k] == dist[:, k - 1]):
+                out[b, r] = np.argsort(np.linalg.norm(p[b] - q[b, r], axis=-1), kind="stable")[:k]
     return torch.from_numpy(out)
 
 

@@ -90,6 +90,39 @@ def match_moments(a: wp.array2d(dtype=wp.vec3), p1: wp.array2d(dtype=wp.vec3), w
 
 
 @wp.kernel
+def match_moments_grid(a: wp.array2d(dtype=wp.vec3), p1: wp.array2d(dtype=wp.vec3), w0: wp.array2d(dtype=float),
+                       w1: wp.array2d(dtype=float), grid: wp.uint64, rot: wp.array(dtype=wp.mat33),
+                       t: wp.array(dtype=wp.vec3), origin: wp.array(dtype=wp.vec3), trim: float,
+                       mom: wp.array3d(dtype=float)):
+    """``match_moments`` with the candidates of batch element b looked up in a hash grid (group b, see
+    ``_candidate_grid``) within ``trim`` of the moved point: a kept pair is nearer than ``trim``
+    (the penalty only adds), so no point further away can be the match that counts, and an unmatched point
+    has weight 0 either way. Ties go to the lowest index, as in the scan in index order. Thread (batch, point)."""
+    b, i = wp.tid()
+    x = rot[b] @ a[b, i] + t[b]
+    n = p1.shape[1]
+    best = float(1.0e30)
+    best_j = int(-1)
+    query = wp.hash_grid_query(grid, x, trim, b)
+    k = int(0)
+    while wp.hash_grid_query_next(query, k):
+        j = k - b * n
+        pen = (1.0 - w1[b, j]) * PENALTY
+        if pen >= 1.0:
+            continue
+        d = wp.length(x - p1[b, j]) + pen * trim
+        if d < best or (d == best and j < best_j):
+            best = d
+            best_j = j
+    w = float(0.0)
+    y = x
+    if best_j >= 0 and best < trim:
+        w = w0[b, i] * w1[b, best_j]
+        y = p1[b, best_j]
+    _write_moments(mom, b, i, w, x - origin[b], y - origin[b])
+
+
+@wp.kernel
 def gauss_newton_step(mom: wp.array2d(dtype=float), origin: wp.array(dtype=wp.vec3), min_weight: float,
                       rot: wp.array(dtype=wp.mat33), t: wp.array(dtype=wp.vec3)):
     """One Gauss-Newton step of (rot, t) in place from the summed moments (B, N_MOMENTS): linearise
@@ -142,6 +175,19 @@ def _candidates(w1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     keep = w1.detach() > 1.0 - 1.0 / PENALTY - 1e-5
     order = torch.argsort((~keep).to(torch.uint8), dim=1, stable=True)
     return order.int().contiguous(), keep.sum(1).int().contiguous()
+
+
+def _candidate_grid(p1: torch.Tensor, w1: torch.Tensor, cell: float) -> tuple[wp.HashGrid, list]:
+    """A hash grid of cell ``cell`` m over the points of ``p1 (B, M, 3)`` m, the candidates of
+    ``_candidates`` of batch element b in group b and the others in group -1 (never queried), and the
+    Warp arrays it reads (to be kept alive while it is in use)."""
+    b, m = p1.shape[:2]
+    keep = w1.detach() > 1.0 - 1.0 / PENALTY - 1e-5
+    groups = torch.where(keep, torch.arange(b, device=p1.device)[:, None], -1).int().flatten().contiguous()
+    points, group_ids = _vec3(p1.reshape(b * m, 3)), wp.from_torch(groups, dtype=wp.int32)
+    grid = wp.HashGrid(128, 128, 128, device=wp.device_from_torch(p1.device))
+    grid.build(points, cell, groups=group_ids)
+    return grid, [points, group_ids, groups]
 
 
 _STREAMS: dict[int, wp.Stream] = {}
@@ -208,21 +254,32 @@ def rigid_fit(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor, rot: torch.Tens
 
 @torch.no_grad()
 def rigid_icp(p0: torch.Tensor, p1: torch.Tensor, w0: torch.Tensor, w1: torch.Tensor,
-              flow_init: torch.Tensor, iters: int, trim: float = 0.01) -> tuple[torch.Tensor, torch.Tensor]:
+              flow_init: torch.Tensor, iters: int, trim: float = 0.01,
+              grid: bool | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Rigid motion (R, t) of the body that weights ``w0 (B, N)`` pick out of ``p0 (B, N, 3)`` m, from
     the rigid fit of ``flow_init (B, N, 3)`` m, refined by ``iters`` ICP steps towards the points of
     ``p1 (B, M, 3)`` m weighted ``w1 (B, M)``: each step pairs every point with its nearest point of
     ``p1`` (other bodies' points, w1 -> 0, are pushed ``PENALTY * trim`` away), drops pairs further
     than ``trim`` m apart and takes one Gauss-Newton step; with fewer than about 3 matched points it
-    keeps the last estimate."""
+    keeps the last estimate. ``grid``: find the matches in a hash grid of the candidates
+    (``match_moments_grid``; default on a CPU, where scanning a trained segmentation's few hundred object
+    points for each of the cloud's points was most of a step's ICP) or scan them in index order
+    (``match_moments``; default on a GPU, where the scan's fixed launches are captured in a CUDA graph).
+    Both give the same matches, bitwise."""
     motion = _Motion(p0.shape, p0.device)
     a, w, origin = _vec3(p0), _scalar(w0), _origin(p0, w0)  # one origin for the fit and every ICP step
     _fit(a, p0 + flow_init, w, origin, motion, 3)
-    candidates, n_candidates = _candidates(w1)
-    inputs = [a, _vec3(p1), w, _scalar(w1), wp.from_torch(candidates, dtype=wp.int32),
-              wp.from_torch(n_candidates, dtype=wp.int32), motion.wp_rot, motion.wp_t, origin, float(trim),
-              motion.wp_terms]
+    if iters == 0:
+        return motion.rot, motion.t
+    tail = [motion.wp_rot, motion.wp_t, origin, float(trim), motion.wp_terms]
+    if p0.device.type == "cpu" if grid is None else grid:
+        hash_grid, alive = _candidate_grid(p1, w1, trim)
+        kernel, inputs = match_moments_grid, [a, _vec3(p1), w, _scalar(w1), hash_grid.id, *tail]
+    else:
+        candidates, n_candidates = _candidates(w1)
+        kernel, inputs = match_moments, [a, _vec3(p1), w, _scalar(w1), wp.from_torch(candidates, dtype=wp.int32),
+                                         wp.from_torch(n_candidates, dtype=wp.int32), *tail]
     for _ in range(iters):
-        motion.launch(match_moments, tuple(p0.shape[:2]), inputs)
+        motion.launch(kernel, tuple(p0.shape[:2]), inputs)
         motion.step(origin, 3.0)
     return motion.rot, motion.t

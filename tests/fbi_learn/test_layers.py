@@ -46,6 +46,17 @@ def test_knn_keeps_the_gradient_free_and_works_on_float64():
     assert torch.equal(idx, _dense_knn(q.detach(), p, 3)[1].argsort(dim=-1, stable=True)[..., :3])  # random: no ties
 
 
+@pytest.mark.parametrize("k", [1, 3, 4])
+def test_knn_breaks_ties_in_index_order_as_a_stable_sort(k):
+    """Every point twice (a static point is at the same place in P(t-1) and P(t)): ties inside the k found
+    and across the k-th, which the k-d tree alone would order as it may."""
+    torch.manual_seed(1)
+    p = torch.rand(2, 40, 3).repeat(1, 2, 1)[:, torch.randperm(80)]
+    q = torch.cat([p[:, :10], torch.rand(2, 10, 3)], 1)  # queries on a point and between points
+    want = _dense_knn(q, p, k)[1].argsort(dim=-1, stable=True)[..., :k]
+    assert torch.equal(knn(q, p, k), want)
+
+
 def test_narrow_input_linear_has_nn_linears_values_gradients_and_state_dict():
     torch.manual_seed(0)
     ref, fast = nn.Linear(7, 64), Linear(7, 64)

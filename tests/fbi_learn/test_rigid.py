@@ -115,7 +115,7 @@ def test_rigid_kernels_compile_to_cuda_code(cuda_cubin):
     assert cuda_cubin(fbi_learn.rigid).stat().st_size > 1000
 
 
-def test_icp_over_its_candidate_points_is_the_search_over_every_point(replayed_store, monkeypatch):
+def test_icp_over_its_candidate_points_or_their_hash_grid_is_the_search_over_every_point(replayed_store, monkeypatch):
     from fbi_learn import rigid
     from fbi_learn.dataset import open_store
 
@@ -129,8 +129,12 @@ def test_icp_over_its_candidate_points_is_the_search_over_every_point(replayed_s
     flow = torch.from_numpy(a["point_flow"][t]) + 0.001 * torch.randn(*p0.shape)
     _, count = rigid._candidates(w1)
     assert 0 < int(count.min()) and int(count.max()) < p1.shape[1]  # the search does skip points
-    fast = rigid_icp(p0, p1, w0, w1, flow, iters=10)
+    fast = rigid_icp(p0, p1, w0, w1, flow, iters=10, grid=False)
+    grid = rigid_icp(p0, p1, w0, w1, flow, iters=10, grid=True)  # the CPU default: candidates within trim, hashed
+    assert torch.equal(grid[0], rigid_icp(p0, p1, w0, w1, flow, iters=10)[0])
     every = (torch.arange(p1.shape[1], dtype=torch.int32).repeat(len(t), 1), torch.full((len(t),), p1.shape[1], dtype=torch.int32))
     monkeypatch.setattr(rigid, "_candidates", lambda w: every)
-    full = rigid_icp(p0, p1, w0, w1, flow, iters=10)
+    full = rigid_icp(p0, p1, w0, w1, flow, iters=10, grid=False)
     assert torch.equal(fast[0], full[0]) and torch.equal(fast[1], full[1])
+    assert torch.equal(grid[0], full[0]) and torch.equal(grid[1], full[1])
+    assert not torch.allclose(full[0], torch.eye(3).expand_as(full[0]), atol=1e-6)  # it did move
