@@ -7,11 +7,13 @@ preset) runs in its own process: warm-up steps (with ``flow2tactile.cache_neighb
 the per-window cache, timed apart as "cache fill"), then ``--repeats`` timings of ``--steps`` steps
 each; the median is reported. ``--peer NAME=DIR`` times the same steps with the ``fbi_learn`` of
 another source tree (e.g. ``git archive <commit> fbi_learn fbi_data | tar -x -C DIR``) in the same
-run, and the table gives each peer's time over this tree's. ``--profile`` adds the step's breakdown
-(forward time of each part, backward, optimiser, data).
+run, and the table gives each peer's time over this tree's; ``--rounds N`` runs each tree N times,
+interleaved (every other round in reverse order), and reports the median round. The process CPU time
+per step is printed beside the wall time: on a shared machine it moves less with the other jobs.
+``--profile`` adds the step's breakdown (forward time of each part, backward, optimiser, data).
 
     python benchmarks/train_step.py                                   # tiny / cpu / default, both models
-    python benchmarks/train_step.py --peer before=/tmp/base --presets tiny,cpu
+    python benchmarks/train_step.py --peer before=/tmp/base --presets tiny,cpu --rounds 2
     python benchmarks/train_step.py --device cuda --presets paper     # H100 goal: >= 20 steps/s
 """
 
@@ -131,19 +133,30 @@ def worker(args: argparse.Namespace) -> dict:
                 if hasattr(f2t_module, fn):
                     setattr(f2t_module, fn, timed(f"  {fn}()", getattr(f2t_module, fn)))
     timers.clear()
-    times, s = [], args.warmup
+    times, cpu_times, s = [], [], args.warmup
     for _ in range(args.repeats):
         sync()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(args.steps):
             step(s)
             s += 1
         sync()
         times.append((time.perf_counter() - t0) / args.steps)
+        cpu_times.append((time.process_time() - c0) / args.steps)
     n = args.repeats * args.steps
-    return {"s_per_step": statistics.median(times), "all": times, "cache_fill_s": fill if cached else None,
+    return {"s_per_step": statistics.median(times), "all": times, "cpu_s_per_step": statistics.median(cpu_times),
+            "cache_fill_s": fill if cached else None,
             "batch_size": bs, "threads": torch.get_num_threads(), "windows": len(ds),
             "profile": {k: v / n for k, v in timers.items()} if args.profile else None}
+
+
+def _median_run(runs: list[dict]) -> dict:
+    """The run with the median seconds per step (the first error if any run failed)."""
+    errors = [r for r in runs if "error" in r]
+    if errors:
+        return errors[0]
+    ranked = sorted(runs, key=lambda r: r["s_per_step"])
+    return dict(ranked[(len(ranked) - 1) // 2], rounds=[r["s_per_step"] for r in runs])
 
 
 def preset_file(work: Path, preset: str) -> Path:
@@ -178,6 +191,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=3, help="steps per timing")
     p.add_argument("--repeats", type=int, default=3, help="timings per measurement (median reported)")
     p.add_argument("--warmup", type=int, default=2, help="untimed steps first")
+    p.add_argument("--rounds", type=int, default=1,
+                   help="processes per tree and configuration, interleaved (every other round in reverse order); "
+                        "the round with the median time is reported")
     p.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: torch's default)")
     p.add_argument("--peer", action="append", default=[], metavar="NAME=DIR",
                    help="another source tree timed in the same run (repeatable)")
@@ -198,7 +214,8 @@ def main(argv: list[str] | None = None) -> int:
     trees = [("this tree", REPO)] + [(n, Path(d)) for n, d in (pe.split("=", 1) for pe in args.peer)]
     load = os.getloadavg()
     print(f"{args.device}, {os.cpu_count()} cores, load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}; "
-          f"store {args.data}; median of {args.repeats} x {args.steps} steps after {args.warmup} warm-up")
+          f"store {args.data}; median of {args.repeats} x {args.steps} steps after {args.warmup} warm-up, "
+          f"{args.rounds} interleaved round(s)")
     results = []
     header = f"{'model':<13} {'preset':<8} {'batch':>5} " + " ".join(f"{n + ' s/step':>18}" for n, _ in trees)
     header += "".join(f" {n + ' / this':>16}" for n, _ in trees[1:]) + f" {'cache fill s':>13}"
@@ -206,8 +223,12 @@ def main(argv: list[str] | None = None) -> int:
     for model in args.models.split(","):
         for preset in args.presets.split(","):
             row = {"model": model, "preset": preset}
-            for name, src in trees:
-                row[name] = run_worker(src, args, model, preset)
+            runs: dict[str, list[dict]] = {name: [] for name, _ in trees}
+            for r in range(args.rounds):  # interleaved, every other round in reverse order
+                for name, src in (trees if r % 2 == 0 else trees[::-1]):
+                    runs[name].append(run_worker(src, args, model, preset))
+            for name, _ in trees:
+                row[name] = _median_run(runs[name])
             results.append(row)
             this = row["this tree"]
             cells = [f"{r['s_per_step']:18.3f}" if "error" not in r else f"{'error':>18}"
@@ -217,6 +238,9 @@ def main(argv: list[str] | None = None) -> int:
             fill = this.get("cache_fill_s")
             print(f"{model:<13} {preset:<8} {this.get('batch_size', '-'):>5} " + " ".join(cells) + " " + " ".join(ratios)
                   + f" {fill if fill is None else round(fill, 1)!s:>13}")
+            if "error" not in this:
+                print("  process CPU time, s/step: " + ", ".join(
+                    f"{n} {row[n]['cpu_s_per_step']:.3f}" for n, _ in trees if "error" not in row[n]))
             for name, _ in trees:
                 if "error" in row[name]:
                     print(f"  {name}: {row[name]['error']}")
@@ -224,8 +248,10 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"  breakdown, {name} (s per step):")
                     for k, v in row[name]["profile"].items():
                         print(f"    {k:<28} {v:8.3f}")
+    end = os.getloadavg()
+    print(f"load average at the end {end[0]:.1f} / {end[1]:.1f} / {end[2]:.1f}")
     if args.json:
-        Path(args.json).write_text(json.dumps({"load": load, "results": results}, indent=1) + "\n")
+        Path(args.json).write_text(json.dumps({"load": load, "load_end": end, "results": results}, indent=1) + "\n")
     return 0
 
 

@@ -166,26 +166,42 @@ def _origin(a: torch.Tensor, w: torch.Tensor) -> wp.array:
     return _vec3(mean)
 
 
+def _candidate_mask(w1: torch.Tensor) -> torch.Tensor:
+    """``(B, M)`` bool: the points an ICP match can pick. A point whose other-body penalty
+    (1 - w1) * PENALTY is >= 1 is never kept (the match kernels skip it), so the search visits only the
+    others, a few hundred object points out of the whole cloud once the segmentation has learnt. The
+    bound is loosened by 1e-5 so that float rounding here never drops a point the kernel would keep."""
+    return w1.detach() > 1.0 - 1.0 / PENALTY - 1e-5
+
+
 def _candidates(w1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The points of each batch element an ICP match can pick, ``(B, M)`` int32 indices (those first,
-    ascending), and their count ``(B,)`` int32: a point whose other-body penalty (1 - w1) * PENALTY is
-    >= 1 is never kept (``match_moments`` skips it), so the search visits only the others, a few
-    hundred object points out of the whole cloud once the segmentation has learnt. The bound is
-    loosened by 1e-5 so that float rounding here never drops a point the kernel would keep."""
-    keep = w1.detach() > 1.0 - 1.0 / PENALTY - 1e-5
+    """The points of each batch element an ICP match can pick (``_candidate_mask``), ``(B, M)`` int32
+    indices (those first, ascending), and their count ``(B,)`` int32."""
+    keep = _candidate_mask(w1)
     order = torch.argsort((~keep).to(torch.uint8), dim=1, stable=True)
     return order.int().contiguous(), keep.sum(1).int().contiguous()
 
 
-def _candidate_grid(p1: torch.Tensor, w1: torch.Tensor, cell: float) -> tuple[wp.HashGrid, list]:
-    """A hash grid of cell ``cell`` m over the points of ``p1 (B, M, 3)`` m, the candidates of
-    ``_candidates`` of batch element b in group b and the others in group -1 (never queried), and the
-    Warp arrays it reads (to be kept alive while it is in use)."""
+#: cells of the ICP's hash grid per axis: hashed, so a cloud wider than 64 cells only shares buckets
+GRID_DIM = 64
+#: fewest candidates (in the batch element with the most) for which a CPU ICP looks matches up in a hash
+#: grid (``rigid_icp``'s ``grid``): an untrained segmentation leaves a handful, which a scan visits faster
+GRID_MIN_CANDIDATES = 80
+_GRIDS: dict[str, wp.HashGrid] = {}
+
+
+def _candidate_grid(p1: torch.Tensor, keep: torch.Tensor, cell: float) -> tuple[wp.HashGrid, list]:
+    """A hash grid of cell ``cell`` m over the points of ``p1 (B, M, 3)`` m, those that ``keep (B, M)``
+    marks (``_candidate_mask``) of batch element b in group b and the others in group -1
+    (never queried), and the Warp arrays it reads (to be kept alive while it is in use). One grid per
+    device, rebuilt on each call: making one clears its GRID_DIM^3 cells."""
     b, m = p1.shape[:2]
-    keep = w1.detach() > 1.0 - 1.0 / PENALTY - 1e-5
     groups = torch.where(keep, torch.arange(b, device=p1.device)[:, None], -1).int().flatten().contiguous()
     points, group_ids = _vec3(p1.reshape(b * m, 3)), wp.from_torch(groups, dtype=wp.int32)
-    grid = wp.HashGrid(128, 128, 128, device=wp.device_from_torch(p1.device))
+    device = wp.device_from_torch(p1.device)
+    if str(device) not in _GRIDS:
+        _GRIDS[str(device)] = wp.HashGrid(GRID_DIM, GRID_DIM, GRID_DIM, device=device)
+    grid = _GRIDS[str(device)]
     grid.build(points, cell, groups=group_ids)
     return grid, [points, group_ids, groups]
 
@@ -272,11 +288,13 @@ def rigid_icp(p0: torch.Tensor, p1: torch.Tensor, w0: torch.Tensor, w1: torch.Te
     if iters == 0:
         return motion.rot, motion.t
     tail = [motion.wp_rot, motion.wp_t, origin, float(trim), motion.wp_terms]
-    if p0.device.type == "cpu" if grid is None else grid:
-        hash_grid, alive = _candidate_grid(p1, w1, trim)
+    candidates, n_candidates = _candidates(w1)
+    if grid is None:  # reading the count synchronises a GPU: there, always the scan
+        grid = p0.device.type == "cpu" and int(n_candidates.max()) >= GRID_MIN_CANDIDATES
+    if grid:
+        hash_grid, alive = _candidate_grid(p1, _candidate_mask(w1), trim)
         kernel, inputs = match_moments_grid, [a, _vec3(p1), w, _scalar(w1), hash_grid.id, *tail]
     else:
-        candidates, n_candidates = _candidates(w1)
         kernel, inputs = match_moments, [a, _vec3(p1), w, _scalar(w1), wp.from_torch(candidates, dtype=wp.int32),
                                          wp.from_torch(n_candidates, dtype=wp.int32), *tail]
     for _ in range(iters):

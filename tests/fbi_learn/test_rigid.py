@@ -130,8 +130,8 @@ def test_icp_over_its_candidate_points_or_their_hash_grid_is_the_search_over_eve
     _, count = rigid._candidates(w1)
     assert 0 < int(count.min()) and int(count.max()) < p1.shape[1]  # the search does skip points
     fast = rigid_icp(p0, p1, w0, w1, flow, iters=10, grid=False)
-    grid = rigid_icp(p0, p1, w0, w1, flow, iters=10, grid=True)  # the CPU default: candidates within trim, hashed
-    assert torch.equal(grid[0], rigid_icp(p0, p1, w0, w1, flow, iters=10)[0])
+    grid = rigid_icp(p0, p1, w0, w1, flow, iters=10, grid=True)  # candidates within trim, hashed
+    assert torch.equal(grid[0], rigid_icp(p0, p1, w0, w1, flow, iters=10)[0])  # the default, whichever it takes
     every = (torch.arange(p1.shape[1], dtype=torch.int32).repeat(len(t), 1), torch.full((len(t),), p1.shape[1], dtype=torch.int32))
     monkeypatch.setattr(rigid, "_candidates", lambda w: every)
     full = rigid_icp(p0, p1, w0, w1, flow, iters=10, grid=False)
