@@ -12,8 +12,9 @@ in the attribute docstring right below it::
   path; lists become tuples, integers floats where the field says so; nested dataclasses recurse.
 - :func:`apply_overrides` applies ``section.key=value`` strings (``fbi-learn --set``).
 - :func:`add_config_arguments` / :func:`config_from_arguments` give a command one ``--field-name``
-  option per chosen field, with its type, default and help from the dataclass, and build the
-  config from the parsed arguments; a value the dataclass refuses is reported under the option's name.
+  option per chosen field (nested ones too), with its type, choices, default and help from the
+  dataclass, and build the config from the parsed arguments over the defaults or a loaded base
+  config; a value the dataclass refuses is reported under the option's name.
 """
 
 from __future__ import annotations
@@ -68,6 +69,10 @@ def _coerce(tp: Any, value: Any, name: str, source: str) -> Any:
         if value is None and type(None) in args:
             return None
         return _coerce(next(a for a in args if a is not type(None)), value, name, source)
+    if origin is typing.Literal:
+        if not any(value == a and type(value) is type(a) for a in args):
+            raise ValueError(f"{source}config field '{name}' must be one of {list(args)}, got {value!r}")
+        return value
     if tp is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
     if tp in (int, float, str, bool) and not (isinstance(value, tp) and not (tp is int and isinstance(value, bool))):
@@ -81,7 +86,13 @@ def _build(cls: type, doc: dict[str, Any], prefix: str, source: str) -> Any:
     unknown = sorted(set(doc) - set(names))
     if unknown:
         raise ValueError(f"{source}unknown config field '{prefix}{unknown[0]}' (known: {', '.join(names)})")
-    return cls(**{k: _coerce(hints[k], v, prefix + k, source) for k, v in doc.items()})
+    values = {k: _coerce(hints[k], v, prefix + k, source) for k, v in doc.items()}
+    try:
+        return cls(**values)
+    except ValueError as exc:  # the dataclass's own checks: name the source too
+        if not source or str(exc).startswith(source):
+            raise
+        raise ValueError(f"{source}{exc}") from None
 
 
 def load_config(cls: type, doc: dict[str, Any], source: str = "") -> Any:
@@ -116,54 +127,106 @@ def apply_overrides(doc: dict[str, Any], overrides: list[str]) -> dict[str, Any]
 
 
 def option_name(field: str) -> str:
-    return "--" + field.replace("_", "-")
+    """``--field-name`` of a field path (``vision.num_points`` -> ``--vision-num-points``)."""
+    return "--" + field.replace("_", "-").replace(".", "-")
 
 
-def add_config_arguments(parser: argparse.ArgumentParser, cls: type, names: list[str],
+def _options(options: list[str] | dict[str, str]) -> dict[str, str]:
+    """Field path -> option name (a list: each field's :func:`option_name`)."""
+    return dict(options) if isinstance(options, dict) else {name: option_name(name) for name in options}
+
+
+def _owner(cls: type, path: str) -> tuple[type, str]:
+    """The dataclass that declares the last field of ``path``, and that field's name."""
+    *sections, leaf = path.split(".")
+    for section in sections:
+        cls = typing.get_type_hints(cls)[section]
+    return cls, leaf
+
+
+_NO_DEFAULT = object()
+
+
+def _default(cls: type, path: str) -> Any:
+    """The default of a field path (a nested field's from its section's default), or ``_NO_DEFAULT``."""
+    head, _, rest = path.partition(".")
+    f = {f.name: f for f in dataclasses.fields(cls)}[head]
+    value = f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
+    if value is dataclasses.MISSING:
+        return _NO_DEFAULT
+    return _default(type(value), rest) if rest else value
+
+
+def add_config_arguments(parser: argparse.ArgumentParser | argparse._ActionsContainer, cls: type,
+                         options: list[str] | dict[str, str],
                          types_: dict[str, Callable[[str], Any]] | None = None,
                          helps: dict[str, str] | None = None) -> None:
-    """One option per field in ``names``: ``--field-name`` (a True-by-default bool becomes
-    ``--no-field-name``), typed by the annotation or ``types_[name]`` (a checking type such as
-    ``positive_int``), defaulting to the dataclass default, helped by the field's docstring or ``helps``."""
-    hints = typing.get_type_hints(cls)
-    docs = field_docs(cls)
-    defaults = {f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
-    defaults |= {f.name: f.default_factory() for f in dataclasses.fields(cls) if f.default_factory is not dataclasses.MISSING}
-    for name in names:
-        tp, default = hints[name], defaults.get(name)
-        text = (helps or {}).get(name) or docs.get(name, "")
+    """One option per field path in ``options`` (``vision.num_points`` reaches a nested section's field):
+    ``--field-name`` or the name ``options`` maps it to; a bool that defaults to True becomes
+    ``--no-field-name`` (or the mapped name) and sets it False. Typed by the annotation (a ``Literal``
+    gives the choices, a tuple several values) or ``types_[path]`` (a checking type such as
+    ``positive_int``); helped by the field's docstring (or ``helps[path]``) and its default.
+
+    The defaults stay in the dataclass: an option not given is absent from the parsed namespace
+    (``argparse.SUPPRESS``), so :func:`config_from_arguments` keeps the dataclass's (or a base config's)
+    value. A field without a default is a required option."""
+    for path, flag in _options(options).items():
+        owner, name = _owner(cls, path)
+        tp, default = typing.get_type_hints(owner)[name], _default(cls, path)
+        text = ((helps or {}).get(path) or field_docs(owner).get(name, "")).replace("``", "")
+        common: dict[str, Any] = {"dest": path, "default": argparse.SUPPRESS}
         if tp is bool:
-            if default:
-                parser.add_argument(option_name("no_" + name), dest=name, action="store_false", help=text)
-            else:
-                parser.add_argument(option_name(name), dest=name, action="store_true", help=text)
+            parser.add_argument(flag, action="store_false" if default is True else "store_true", help=text, **common)
             continue
-        kwargs: dict[str, Any] = {"dest": name, "default": default}
         origin, args = typing.get_origin(tp), typing.get_args(tp)
         if origin in (typing.Union, types.UnionType):
             tp = next(a for a in args if a is not type(None))
             origin, args = typing.get_origin(tp), typing.get_args(tp)
         if origin in (tuple, list):
-            kwargs["nargs"] = "+"
+            common["nargs"] = "+"
             tp = args[0] if args else str
-        kwargs["type"] = (types_ or {}).get(name) or (tp if tp in (int, float, str) else str)
-        shown = " ".join(map(str, default)) if isinstance(default, (tuple, list)) else default
-        kwargs["help"] = f"{text.rstrip('.')} (default {shown})" if default not in (None, "") else text
-        parser.add_argument(option_name(name), **kwargs)
+        if typing.get_origin(tp) is typing.Literal:
+            common["choices"] = typing.get_args(tp)
+            tp = type(common["choices"][0])
+        common["type"] = (types_ or {}).get(path) or (tp if tp in (int, float, str) else str)
+        if "choices" not in common:
+            common["metavar"] = flag.lstrip("-").replace("-", "_").upper()
+        if default is _NO_DEFAULT:
+            common["required"] = True
+        elif default not in (None, ""):
+            shown = " ".join(map(str, default)) if isinstance(default, (tuple, list)) else default
+            text = f"{text.rstrip('.')} (default {shown})"
+        parser.add_argument(flag, help=text, **common)
 
 
-_FIELD_REF = re.compile(r"\b[A-Z]\w*Config\.(\w+)")
+_FIELD_REF = re.compile(r"\b([A-Z]\w*Config)\.(\w+)")
 
 
-def config_from_arguments(cls: type, args: argparse.Namespace, names: list[str], **fixed: Any) -> Any:
-    """``cls`` from the options :func:`add_config_arguments` made (plus ``fixed`` fields); a value the
-    dataclass refuses raises ValueError naming the option (``--episodes``, not ``RolloutConfig.episodes``)."""
-    hints = typing.get_type_hints(cls)
-    kwargs = {}
-    for name in names:
-        value = getattr(args, name)
-        kwargs[name] = tuple(value) if typing.get_origin(hints[name]) is tuple and value is not None else value
+def config_from_arguments(cls: type, args: argparse.Namespace, options: list[str] | dict[str, str],
+                          base: Any = None, **fixed: Any) -> Any:
+    """``cls`` from the options :func:`add_config_arguments` made: the fields given on the command line,
+    ``fixed`` fields, and every other from ``base`` (a ``cls``, such as a loaded ``--config`` file) or the
+    dataclass defaults. A value the dataclass refuses raises ValueError naming the option (``--episodes``,
+    not ``RolloutConfig.episodes``)."""
+    flags = _options(options)
+    top: dict[str, Any] = {}
+    sections: dict[str, dict[str, Any]] = {}
+    for path in flags:
+        if not hasattr(args, path):
+            continue
+        owner, name = _owner(cls, path)
+        value = getattr(args, path)
+        if typing.get_origin(typing.get_type_hints(owner)[name]) is tuple and value is not None:
+            value = tuple(value)
+        section, _, leaf = path.rpartition(".")
+        (sections.setdefault(section, {}) if section else top)[leaf] = value
+    by_field = {(_owner(cls, path)[0].__name__, _owner(cls, path)[1]): flag for path, flag in flags.items()}
     try:
-        return cls(**kwargs, **fixed)
+        for section, values in sections.items():
+            current = getattr(base, section) if base is not None else _default(cls, section)
+            top[section] = dataclasses.replace(current, **values)
+        top.update(fixed)
+        return dataclasses.replace(base, **top) if base is not None else cls(**top)
     except ValueError as exc:
-        raise ValueError(_FIELD_REF.sub(lambda m: option_name(m.group(1)), str(exc))) from None
+        text = _FIELD_REF.sub(lambda m: by_field.get((m.group(1), m.group(2)), option_name(m.group(2))), str(exc))
+        raise ValueError(text) from None

@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
 from fbi_data.cli import UserError, device_name, positive_int
+from fbi_data.config import add_config_arguments, config_from_arguments, load_config
+from fbi_data.replay.config import ReplayConfig
+from fbi_data.vision.config import CameraConfig
 
 
 def _camera_arg(text: str):
     """``--camera`` value: a JSON object of CameraConfig fields, or a path to a JSON file holding one or a list."""
     from fbi_data.config import load_config
-    from fbi_data.vision import CameraConfig
 
     try:
         doc = json.loads(Path(text).read_text()) if Path(text).is_file() else json.loads(text)
@@ -24,47 +27,61 @@ def _camera_arg(text: str):
         raise UserError(str(exc)) from None
 
 
+def _sensor_layout(text: str) -> str:
+    """``--sensor-layout`` value: a layout name or file; ``none`` disables the sensor readings."""
+    return "" if text.lower() == "none" else text
+
+
+#: ReplayConfig field paths -> the options that set them (types, defaults and help come from the
+#: dataclass); the fields not listed, and the nested sections, come from --config or keep their defaults
+PATHS = {"traj": "--traj", "out": "--out"}
+HAND = {"hand": "--hand"}
+SETTINGS = {
+    "layout": "--layout",
+    "sensor_layout": "--sensor-layout",
+    "vision.num_points": "--points",
+    "device": "--device",
+    "workers": "--workers",
+    "executor": "--executor",
+    "ray_address": "--ray-address",
+}
+MODE = {"resume": "--resume", "overwrite": "--overwrite"}
+STORE = {
+    "zarr_format": "--zarr-format",
+    "contact_geometry": "--contact-geometry",
+    "write_frames": "--write-frames",
+    "batch_frames": "--batch-frames",
+    "progress": "--quiet",
+}
+OPTIONS = {**PATHS, **HAND, **SETTINGS, **MODE, **STORE}
+#: checking types of options, so that a bad value is an argument error (exit 2) before any heavy import
+TYPES = {"vision.num_points": positive_int, "device": device_name, "workers": positive_int,
+         "write_frames": positive_int, "batch_frames": positive_int, "sensor_layout": _sensor_layout}
+
+
 def register(sub) -> None:
     p = sub.add_parser(
         "replay",
         help="replay an fbi-rl file into a Zarr dataset (contact, point clouds, flow)",
         description="Replay trajectories: forward kinematics of the keypoint layout, Warp barrier contact at every "
         "keypoint (dense, link-wise, real-sensor model), partial point clouds from depth camera(s) with "
-        "ground-truth flow, goal clouds; writes a DP3-compatible Zarr store episode by episode.",
+        "ground-truth flow, goal clouds; writes a DP3-compatible Zarr store episode by episode. Every option "
+        "is a field of fbi_data.replay.ReplayConfig, with its default there; --config sets any field.",
     )
-    p.add_argument("--traj", required=True, help="fbi-rl .h5 trajectory file")
-    p.add_argument("--out", required=True, help="output Zarr store (directory)")
+    add_config_arguments(p, ReplayConfig, PATHS)
     hand = p.add_mutually_exclusive_group()
-    hand.add_argument("--hand", help="registry hand overriding the file's 'hand' attribute")
-    hand.add_argument("--hand-model", help="MJCF/URDF path of the hand overriding the file's 'hand'")
-    p.add_argument("--layout", help="keypoint layout name or JSON file (default: the hand's dense layout, shadow_456)")
-    p.add_argument("--sensor-layout", help="real-sensor layout (default for shadow: shadow_sensor_148; 'none' disables)")
-    p.add_argument("--camera", action="append", help="camera as JSON (CameraConfig fields) or a JSON file; repeat for several")
-    p.add_argument("--points", type=positive_int, default=1024,
-                   help="points per cloud after farthest-point sampling (default 1024)")
-    p.add_argument("--device", type=device_name, default="cpu", help="cpu, cuda or cuda:N (default cpu)")
-    p.add_argument("--workers", type=positive_int, default=1,
-                   help="episodes replayed in parallel processes of this host (default 1; --executor process)")
-    p.add_argument("--executor", choices=("process", "ray"), default="process",
-                   help="where episodes run: 'process' (this host, --workers processes; default) or 'ray' (Ray "
-                        "tasks, one CPU each, one GPU each with --device cuda; needs pip install 'fbi-toolkit[ray]')")
-    p.add_argument("--ray-address", metavar="ADDRESS",
-                   help="Ray cluster to join (host:port of its head, or 'auto'; default: start a local Ray)")
-    mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--resume", action="store_true", help="continue an interrupted replay into the same store")
-    mode.add_argument("--overwrite", action="store_true", help="delete an existing store and start again")
-    p.add_argument("--zarr-format", type=int, choices=(2, 3), default=2, help="Zarr format (default 2: zarr 2.x readers)")
-    p.add_argument("--contact-geometry", choices=("collision", "visual"), default="collision",
-                   help="object surface for contact: its convex collision parts, as MuJoCo simulated them "
-                        "(default), or the visual mesh")
-    p.add_argument("--write-frames", type=positive_int, default=1000,
-                   help="write finished episodes in groups of at least this many frames (default 1000; 1: every "
-                        "episode at once; a killed run loses at most one group's work)")
-    p.add_argument("--batch-frames", type=positive_int, default=None,
-                   help="replay consecutive episodes of one object together, up to this many frames per batch (the "
-                        "same store whatever the value; default per device: fbi_data.replay.config.BATCH_FRAMES; "
-                        "1: one episode at a time)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_config_arguments(hand, ReplayConfig, HAND)
+    hand.add_argument("--hand-model", dest="hand", metavar="FILE", default=argparse.SUPPRESS,
+                      help="MJCF / URDF path of the hand overriding the file's 'hand' (the same field as --hand)")
+    add_config_arguments(p, ReplayConfig, SETTINGS, types_=TYPES)
+    p.add_argument("--camera", action="append", metavar="JSON",
+                   help="camera as JSON (CameraConfig fields) or a JSON file of one or a list; repeat for several "
+                        "(default: ReplayConfig.cameras, one Azure-Kinect-like camera looking at the palm)")
+    add_config_arguments(p.add_mutually_exclusive_group(), ReplayConfig, MODE)
+    add_config_arguments(p, ReplayConfig, STORE, types_=TYPES)
+    p.add_argument("--config", metavar="FILE",
+                   help="JSON object of ReplayConfig fields, nested sections included (vision, contact, link_contact, "
+                        "sensor, cameras); read strictly, an unknown field is an error; options given here override it")
     p.set_defaults(func=run_replay)
 
     q = sub.add_parser(
@@ -85,6 +102,30 @@ def register(sub) -> None:
     q.set_defaults(func=run_inspect)
 
 
+def replay_config(args) -> ReplayConfig:
+    """The run's ReplayConfig: the --config file's fields (strictly loaded), then the options given."""
+    base = None
+    if args.config:
+        path = Path(args.config)
+        if not path.is_file():
+            raise UserError(f"{path}: config file not found" if not path.exists() else f"{path}: is not a file")
+        try:
+            doc = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise UserError(f"{path}: not JSON: {exc}") from None
+        if isinstance(doc, dict):
+            doc = {**doc, "traj": str(args.traj), "out": str(args.out)}
+        try:
+            base = load_config(ReplayConfig, doc, str(path))
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+    cameras = {"cameras": [c for text in args.camera for c in _camera_arg(text)]} if args.camera else {}
+    try:
+        return config_from_arguments(ReplayConfig, args, OPTIONS, base=base, **cameras)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+
+
 def run_replay(args) -> int:
     from fbi_data.output import check_writable_folder
 
@@ -93,33 +134,13 @@ def run_replay(args) -> int:
     if Path(args.traj).is_dir():
         raise UserError(f"{args.traj}: is a directory; --traj takes an fbi-rl .h5 file")
     check_writable_folder(args.out)
+    cfg = replay_config(args)
     from fbi_data.warp_setup import init_warp
 
-    init_warp(quiet=args.quiet)  # Warp prints a line per kernel module it loads; the progress bar says enough
-    from fbi_data.replay import ReplayConfig, ReplayError, replay
-    from fbi_data.vision import CameraConfig, VisionConfig
-    sensor = "" if (args.sensor_layout or "").lower() == "none" else args.sensor_layout
+    init_warp(quiet=not cfg.progress)  # Warp prints a line per kernel module it loads; the progress bar says enough
+    from fbi_data.replay import ReplayError, replay
+
     try:
-        cfg = ReplayConfig(
-            traj=args.traj,
-            out=args.out,
-            hand=args.hand_model or args.hand,
-            layout=args.layout,
-            sensor_layout=sensor,
-            cameras=[c for text in args.camera for c in _camera_arg(text)] if args.camera else [CameraConfig()],
-            vision=VisionConfig(num_points=args.points),
-            device=args.device,
-            workers=args.workers,
-            executor=args.executor,
-            ray_address=args.ray_address,
-            resume=args.resume,
-            overwrite=args.overwrite,
-            zarr_format=args.zarr_format,
-            progress=not args.quiet,
-            contact_geometry=args.contact_geometry,
-            write_frames=args.write_frames,
-            batch_frames=args.batch_frames,
-        )
         summary = replay(cfg)
     except ReplayError as exc:
         raise UserError(str(exc)) from None

@@ -1,4 +1,5 @@
-"""Configuration of the dense-contact engine (all defaults in one place; units in names/docstrings)."""
+"""Configurations of the dense-contact engine and of the link-wise reading (defaults in one place; units in
+the field docs). Plain dataclasses, no Warp: the command line derives its options from them."""
 
 from __future__ import annotations
 
@@ -68,3 +69,27 @@ class ContactConfig:
     def query_distance(self) -> float:
         """Largest distance (m) a keypoint is queried at: ``d_hat + query_margin``."""
         return self.d_hat + self.query_margin
+
+
+@dataclass(frozen=True)
+class LinkContactConfig:
+    """The sparse link-wise reading: which links touch an object (``fbi_data.contact.link_contact``)."""
+
+    tolerance: float = 5.0e-6
+    """A link touches when its collision shape is within this of an object (m)."""
+    sphere_spacing: float = 0.5e-3
+    """Spacing of the spheres along capsule and cylinder axes (m)."""
+    box_spacing: float = 2.0e-3
+    """Spacing of the points on box faces (m)."""
+    edge_spacing: float = 0.5e-3
+    """Spacing of the points along the object's mesh edges (m)."""
+    max_depth: float = 5.0e-3
+    """Deepest penetration of a link sphere into an object that the BVH query sees (m); replayed MuJoCo
+    states penetrate by up to a few millimetres."""
+
+    def __post_init__(self):
+        if not self.tolerance >= 0:
+            raise ValueError(f"LinkContactConfig.tolerance must be >= 0 m, got {self.tolerance}")
+        for name in ("sphere_spacing", "box_spacing", "edge_spacing", "max_depth"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"LinkContactConfig.{name} must be > 0 m, got {getattr(self, name)}")

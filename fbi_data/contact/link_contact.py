@@ -32,6 +32,7 @@ import mujoco
 import numpy as np
 import warp as wp
 
+from fbi_data.contact.config import LinkContactConfig
 from fbi_data.contact.meshes import ContactMeshes
 from fbi_data.transforms import matrix_to_pose, pose_to_xyzw, quat_to_matrix
 
@@ -39,29 +40,6 @@ wp.set_module_options({"enable_backward": False})  # no gradient flows through t
 
 #: m, the gap of a link no active sphere chunk reaches (the kernel lowers it with atomic_min)
 FAR_GAP = 1.0e30
-
-
-@dataclass(frozen=True)
-class LinkContactConfig:
-    """tolerance: a link touches when its collision shape is within this of an object (m).
-    sphere_spacing: spacing of the spheres along capsule and cylinder axes (m).
-    box_spacing: spacing of the points on box faces (m).
-    edge_spacing: spacing of the points along the object's mesh edges (m).
-    max_depth: deepest penetration of a link sphere into an object that the BVH query sees (m);
-        replayed MuJoCo states penetrate by up to a few millimetres."""
-
-    tolerance: float = 5.0e-6
-    sphere_spacing: float = 0.5e-3
-    box_spacing: float = 2.0e-3
-    edge_spacing: float = 0.5e-3
-    max_depth: float = 5.0e-3
-
-    def __post_init__(self):
-        if not self.tolerance >= 0:
-            raise ValueError(f"LinkContactConfig.tolerance must be >= 0 m, got {self.tolerance}")
-        for name in ("sphere_spacing", "box_spacing", "edge_spacing", "max_depth"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"LinkContactConfig.{name} must be > 0 m, got {getattr(self, name)}")
 
 
 #: analytic primitives of the vertex test (``_primitive_sdf``'s ``kind``)

@@ -12,17 +12,28 @@ A run is the sequence of its stages, each in its own module:
 
 and finished episodes are written to the store in groups (``run.py``, ``fbi_data.dataset``), where
 the executor runs them (``executors.py``: this process, a process pool, Ray), with progress and a
-summary (``summary.py``). Settings: :class:`ReplayConfig` (``config.py``).
+summary (``summary.py``). Settings: :class:`ReplayConfig` (``config.py``), which imports lightly
+(the command line derives its options from it); the stages load on first use.
 """
 
-from fbi_data.replay.config import BATCH_FRAMES, ReplayConfig, ReplayError
-from fbi_data.replay.episode import TABLE_HALF_THICKNESS, EpisodeReplayer, replay_items
-from fbi_data.replay.plan import ReplayPlan, check_device, make_plan, plan
-from fbi_data.replay.run import replay
-from fbi_data.replay.summary import ReplaySummary
+from fbi_data.lazy import lazy_exports
+from fbi_data.replay.config import BATCH_FRAMES, EXECUTORS, ReplayConfig, ReplayError
+
+__getattr__, __dir__ = lazy_exports(__name__, {
+    "TABLE_HALF_THICKNESS": "fbi_data.replay.episode",
+    "EpisodeReplayer": "fbi_data.replay.episode",
+    "replay_items": "fbi_data.replay.episode",
+    "ReplayPlan": "fbi_data.replay.plan",
+    "check_device": "fbi_data.replay.plan",
+    "make_plan": "fbi_data.replay.plan",
+    "plan": "fbi_data.replay.plan",
+    "replay": "fbi_data.replay.run",
+    "ReplaySummary": "fbi_data.replay.summary",
+})
 
 __all__ = [
     "BATCH_FRAMES",
+    "EXECUTORS",
     "TABLE_HALF_THICKNESS",
     "EpisodeReplayer",
     "ReplayConfig",

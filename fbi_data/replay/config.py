@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
-from fbi_data.contact import ContactConfig
-from fbi_data.contact.link_contact import LinkContactConfig
+from fbi_data.contact.config import ContactConfig, LinkContactConfig
 from fbi_data.contact.sensor_model import SensorModelConfig
-from fbi_data.replay.executors import EXECUTORS
-from fbi_data.vision import CameraConfig, VisionConfig
+from fbi_data.vision.config import CameraConfig, VisionConfig
 
+#: where episodes run (``fbi_data.replay.executors``): this host's processes, or Ray tasks
+Executor = Literal["process", "ray"]
+EXECUTORS: tuple[str, ...] = typing.get_args(Executor)
+#: the object surface contact is measured against
+ContactGeometry = Literal["collision", "visual"]
 #: frames replayed per batch when ``ReplayConfig.batch_frames`` is None, per device kind: on CUDA enough
 #: to fill the GPU's threads; on the CPU, where a launch runs on one thread and batching saves only the
 #: per-launch and per-episode overheads, a few episodes, so that ``workers`` processes still share a run
@@ -23,56 +28,74 @@ class ReplayError(ValueError):
 
 @dataclass
 class ReplayConfig:
-    """Settings of one replay (defaults in one place; the CLI mirrors them).
-
-    traj: the ``fbi-rl`` file. out: the Zarr store to write.
-    hand: registry name or MJCF path overriding the file's ``hand``.
-    layout / sensor_layout: layout names or files (None: the hand's defaults; ``sensor_layout=""`` disables it).
-    cameras: depth cameras (default: one Azure-Kinect-like camera looking at the palm).
-    device: Warp/torch device for FK, contact and ray casts (``cpu`` or ``cuda``).
-    workers: episodes replayed in parallel processes of this host (the store is the same as with one).
-    executor: where episodes run: ``process`` (this host: this process, or ``workers`` processes) or
-        ``ray`` (Ray tasks on the cluster at ``ray_address``; None: a new local Ray, or the one this
-        process joined). The driver writes the store either way: the same store, the same ``resume``.
-    contact_geometry: the object surface contact is measured against. ``"collision"`` (default): its
-        convex collision parts, the surface MuJoCo simulated (envpool's shipped parts enclose their
-        visual meshes by a median 0.4 to 3 mm, so on the visual mesh the hand would hover out of
-        reach of the barrier while the physics has it pressing). ``"visual"``: the visual mesh (the
-        camera always sees the visual mesh). With ``model_xml`` both come from that model's body
-        ``object`` (its collision geoms, its drawn geoms) and the episodes' object names are labels.
-    """
+    """Settings of one replay: each default here, once (``fbi-data replay`` derives its options from the
+    fields; ``--config`` reads a JSON object of them)."""
 
     traj: Path
+    """The ``fbi-rl`` trajectory file (.h5) to replay."""
     out: Path
+    """The Zarr store (a directory) to write."""
     hand: str | None = None
+    """Registry hand name or MJCF / URDF path overriding the file's ``hand`` attribute (None: the file's)."""
     layout: str | None = None
+    """Keypoint layout name or JSON file (None: the hand's dense layout, shadow_456 for the Shadow)."""
     sensor_layout: str | None = None
+    """Real-sensor layout name or file (None: the hand's, shadow_sensor_148 for the Shadow; "", or 'none' on
+    the command line: no sensor readings)."""
     cameras: list[CameraConfig] = field(default_factory=lambda: [CameraConfig()])
+    """Depth cameras (default: one Azure-Kinect-like camera looking at the palm)."""
     vision: VisionConfig = field(default_factory=VisionConfig)
+    """The point-cloud stage."""
     contact: ContactConfig = field(default_factory=ContactConfig)
+    """The dense barrier contact at every keypoint."""
     link_contact: LinkContactConfig = field(default_factory=LinkContactConfig)
+    """The sparse link-wise reading."""
     sensor: SensorModelConfig = field(default_factory=SensorModelConfig)
+    """The real-sensor model applied to the sensor layout's forces."""
     device: str = "cpu"
+    """Warp / torch device of kinematics, contact and ray casts: cpu, cuda or cuda:N."""
     workers: int = 1
-    executor: str = "process"
+    """Episodes replayed in parallel processes of this host (executor process; the store is the same as with one)."""
+    executor: Executor = "process"
+    """Where episodes run: 'process' (this host: this process, or ``workers`` processes) or 'ray' (Ray tasks,
+    one CPU each, one GPU each on cuda; pip install 'fbi-toolkit[ray]').
+
+    The driver writes the store either way: the same store, the same ``resume``."""
     ray_address: str | None = None
+    """Ray cluster to join (host:port of its head, or 'auto'; None: a new local Ray, or the one this process
+    joined)."""
     resume: bool = False
+    """Continue an interrupted replay into the same store."""
     overwrite: bool = False
-    zarr_format: int = 2
+    """Delete an existing store (one this toolkit wrote) and start again."""
+    zarr_format: Literal[2, 3] = 2
+    """Zarr format of the store (2: readable by zarr 2.x readers)."""
     progress: bool = True
-    contact_geometry: str = "collision"
+    """A progress bar on stderr (--quiet: none)."""
+    contact_geometry: ContactGeometry = "collision"
+    """Object surface contact is measured against: its convex collision parts, as MuJoCo simulated them, or
+    the visual mesh.
+
+    Envpool's shipped parts enclose their visual meshes by a median 0.4 to 3 mm, so on the visual mesh the
+    hand would hover out of reach of the barrier while the physics has it pressing; the camera always sees
+    the visual mesh. With ``model_xml`` both come from that model's body ``object`` (its collision geoms,
+    its drawn geoms) and the episodes' object names are labels."""
     write_frames: int = 1000
-    """Finished episodes are written to the store in groups of at least this many frames (one write
-    per array for the group: a chunk two episodes share is compressed once). A run killed between
-    writes loses at most that much work, never the store's consistency; 1 writes every episode."""
+    """Write finished episodes in groups of at least this many frames (1: every episode at once); a killed
+    run loses at most one group's work.
+
+    One write per array for the group: a chunk two episodes share is compressed once. A run killed between
+    writes never loses the store's consistency."""
     batch_frames: int | None = None
-    """Consecutive episodes of the same object are replayed together, up to this many frames per batch
-    (one launch of each stage for the batch; an episode longer than this is a batch alone): the store is
-    the same whatever the value. None: :data:`BATCH_FRAMES` for the device; 1: one episode at a time."""
+    """Replay consecutive episodes of one object together, up to this many frames per batch; the store is the
+    same whatever the value (None: fbi_data.replay.config.BATCH_FRAMES of the device kind; 1: one episode at
+    a time).
+
+    One launch of each stage for the batch; an episode longer than this is a batch alone."""
 
     def __post_init__(self):
         self.traj, self.out = Path(self.traj), Path(self.out)
-        if self.contact_geometry not in ("collision", "visual"):
+        if self.contact_geometry not in typing.get_args(ContactGeometry):
             raise ValueError(f"ReplayConfig.contact_geometry must be 'collision' or 'visual', got {self.contact_geometry!r}")
         if self.workers < 1:
             raise ValueError(f"ReplayConfig.workers must be >= 1, got {self.workers}")

@@ -29,7 +29,8 @@ from typing import Any, Protocol
 
 import torch
 
-EXECUTORS = ("process", "ray")
+from fbi_data.replay.config import EXECUTORS
+
 #: times Ray runs a task again after its worker process (or node) died: a killed or preempted worker
 #: costs a rerun of its episode, not the replay (an exception raised by the task is not retried)
 RAY_TASK_RETRIES = 3

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import sys
 
-from fbi_data.trajectory.validate import validate_file
-
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -21,6 +19,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    from fbi_data.trajectory.validate import validate_file
+
     report = validate_file(args.file, check_model=not args.no_model_check)
     print(report.format(), file=sys.stdout if report.ok else sys.stderr)
     return 0 if report.ok else 1

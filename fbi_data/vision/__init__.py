@@ -2,15 +2,26 @@
 
 Hidden surfaces are removed with Warp ray casts against per-body BVHs; clouds are
 cropped, farthest-point sampled, and each point carries its body's segment id and
-exact motion to the next frame. See ``render_point_clouds``.
+exact motion to the next frame. See ``render_point_clouds``. The configs import
+lightly; the rest (Warp, torch) on first use.
 """
 
+from fbi_data.lazy import lazy_exports
 from fbi_data.vision.config import CameraConfig, VisionConfig
-from fbi_data.vision.fps import farthest_point_sample
-from fbi_data.vision.goal import goal_point_cloud, sample_surface_points
-from fbi_data.vision.raycast import RayCaster, pixel_rects
-from fbi_data.vision.render import PointCloudFrames, crop_boxes, render_point_clouds
-from fbi_data.vision.scene import SEGMENT_OBJECT, SEGMENT_STATIC, SceneMeshes
+
+__getattr__, __dir__ = lazy_exports(__name__, {
+    "SceneMeshes": "fbi_data.vision.scene",
+    "SEGMENT_OBJECT": "fbi_data.vision.scene",
+    "SEGMENT_STATIC": "fbi_data.vision.scene",
+    "PointCloudFrames": "fbi_data.vision.render",
+    "render_point_clouds": "fbi_data.vision.render",
+    "crop_boxes": "fbi_data.vision.render",
+    "RayCaster": "fbi_data.vision.raycast",
+    "pixel_rects": "fbi_data.vision.raycast",
+    "farthest_point_sample": "fbi_data.vision.fps",
+    "sample_surface_points": "fbi_data.vision.goal",
+    "goal_point_cloud": "fbi_data.vision.goal",
+})
 
 __all__ = [
     "CameraConfig",

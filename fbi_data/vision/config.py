@@ -42,32 +42,38 @@ def _vec3(value, name: str) -> tuple[float, float, float]:
 
 @dataclass
 class CameraConfig:
-    """One pinhole depth camera.
-
-    width, height: image size (px). fx, fy, cx, cy: intrinsics (px); pixel (u, v)
-        has its centre at integer coordinates (OpenCV), ray = ((u-cx)/fx, (v-cy)/fy, 1).
-    position, look_at, up: world pose of the camera (m) when ``pose`` is None.
-    pose: camera-to-world pose (7,) ``[x, y, z, qw, qx, qy, qz]``, OpenCV axes;
-        overrides position / look_at / up.
-    near, far: valid z-depth range (m); surfaces nearer than ``near`` give no
-        point (as a ToF camera reports an invalid pixel), they do not see through.
-    depth_noise_std: std of Gaussian noise added to each z-depth (m), 0 = exact.
-    """
+    """One pinhole depth camera (OpenCV axes: x right, y down, z forward)."""
 
     width: int = 320
+    """Image width (px)."""
     height: int = 288
+    """Image height (px)."""
     fx: float = 252.0
+    """Focal length along x (px); the ray of pixel (u, v) is ((u - cx) / fx, (v - cy) / fy, 1), pixel centres
+    at integer coordinates (OpenCV)."""
     fy: float = 252.0
+    """Focal length along y (px)."""
     cx: float = 160.0
+    """Principal point, x (px)."""
     cy: float = 144.0
+    """Principal point, y (px)."""
     position: tuple[float, float, float] = DEFAULT_CAMERA_POSITION
+    """Camera centre in the world (m), when ``pose`` is None."""
     look_at: tuple[float, float, float] = DEFAULT_CAMERA_TARGET
+    """World point (m) the camera looks at, when ``pose`` is None."""
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    """World direction that appears up in the image (minus the image's y axis), when ``pose`` is None."""
     pose: tuple[float, ...] | None = None
+    """Camera-to-world pose (7,) ``[x, y, z, qw, qx, qy, qz]`` (m), OpenCV axes; overrides position, look_at and up."""
     near: float = 0.5
+    """Nearest valid z-depth (m): a surface nearer gives no point (as a ToF camera reports an invalid pixel);
+    the camera does not see through it."""
     far: float = 5.46
+    """Farthest valid z-depth (m)."""
     depth_noise_std: float = 0.0
+    """Standard deviation (m) of Gaussian noise added to each z-depth; 0: exact."""
     name: str = "kinect_nfov_binned"
+    """Label stored with the camera."""
 
     def __post_init__(self):
         for key in ("width", "height"):
@@ -136,33 +142,31 @@ class CameraConfig:
 
 @dataclass
 class VisionConfig:
-    """The point-cloud stage.
-
-    num_points: N_p points per frame after farthest-point sampling (1024; 512 allowed).
-    goal_points: N_g surface points of the goal cloud.
-    crop_box_center, crop_box_size: a fixed world axis-aligned crop box (m);
-        used when no hand points are given to ``render_point_clouds``.
-    crop_margin: margin (m) added on every side of the box around the given
-        hand points (``crop_points``) when cropping around the hand.
-    max_candidates: cap on the visible points entering FPS; above it a seeded
-        random subset is taken first (FPS costs ~ candidates x num_points).
-        None = exact FPS over every visible point.
-    frames_per_batch: frames ray-cast per kernel launch (bounds memory); None: 32 on the CPU,
-        256 on CUDA, where one FPS pass serves the whole batch and launches are the cost.
-    fps_method: ``farthest_point_sample``'s method (``auto``, ``warp``, ``block``, ``torch``); all
-        pick the same points, so it changes speed only.
-    seed: makes the FPS start points, depth noise and goal samples reproducible.
-    """
+    """The point-cloud stage."""
 
     num_points: int = 1024
+    """Points per frame (N_p) after farthest-point sampling (the paper's 1024; 512 allowed)."""
     goal_points: int = 256
+    """Surface points (N_g) of the goal cloud."""
     crop_box_center: tuple[float, float, float] | None = None
+    """Centre (m) of a fixed world axis-aligned crop box, used when no hand points are given to
+    ``render_point_clouds``; with ``crop_box_size``."""
     crop_box_size: tuple[float, float, float] | None = None
+    """Edge lengths (m) of that fixed crop box."""
     crop_margin: float = 0.05
+    """Margin (m) added on every side of the box around the given hand points (``crop_points``) when cropping
+    around the hand."""
     max_candidates: int | None = None
+    """Cap on the visible points entering FPS; above it a seeded random subset is taken first (FPS costs
+    about candidates x num_points). None: exact FPS over every visible point."""
     frames_per_batch: int | None = None
+    """Frames ray-cast per kernel launch (bounds memory). None: 32 on the CPU, 256 on CUDA, where one FPS pass
+    serves the whole batch and launches are the cost."""
     fps_method: str = "auto"
+    """``farthest_point_sample``'s method (``auto``, ``warp``, ``block``, ``torch``); all pick the same points,
+    so it changes speed only."""
     seed: int = 0
+    """Makes the FPS start points, depth noise and goal samples reproducible."""
 
     def __post_init__(self):
         if self.num_points <= 0:
