@@ -131,9 +131,12 @@ def option_name(field: str) -> str:
     return "--" + field.replace("_", "-").replace(".", "-")
 
 
-def _options(options: list[str] | dict[str, str]) -> dict[str, str]:
-    """Field path -> option name (a list: each field's :func:`option_name`)."""
-    return dict(options) if isinstance(options, dict) else {name: option_name(name) for name in options}
+def _options(cls: type, options: list[str] | dict[str, str]) -> dict[str, str]:
+    """Field path -> option name (a list: each field's :func:`option_name`, ``--no-...`` for a bool that
+    defaults to True)."""
+    if isinstance(options, dict):
+        return dict(options)
+    return {path: option_name(f"no_{path}" if _default(cls, path) is True else path) for path in options}
 
 
 def _owner(cls: type, path: str) -> tuple[type, str]:
@@ -170,7 +173,7 @@ def add_config_arguments(parser: argparse.ArgumentParser | argparse._ActionsCont
     The defaults stay in the dataclass: an option not given is absent from the parsed namespace
     (``argparse.SUPPRESS``), so :func:`config_from_arguments` keeps the dataclass's (or a base config's)
     value. A field without a default is a required option."""
-    for path, flag in _options(options).items():
+    for path, flag in _options(cls, options).items():
         owner, name = _owner(cls, path)
         tp, default = typing.get_type_hints(owner)[name], _default(cls, path)
         text = ((helps or {}).get(path) or field_docs(owner).get(name, "")).replace("``", "")
@@ -208,7 +211,7 @@ def config_from_arguments(cls: type, args: argparse.Namespace, options: list[str
     ``fixed`` fields, and every other from ``base`` (a ``cls``, such as a loaded ``--config`` file) or the
     dataclass defaults. A value the dataclass refuses raises ValueError naming the option (``--episodes``,
     not ``RolloutConfig.episodes``)."""
-    flags = _options(options)
+    flags = _options(cls, options)
     top: dict[str, Any] = {}
     sections: dict[str, dict[str, Any]] = {}
     for path in flags:

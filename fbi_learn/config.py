@@ -300,10 +300,15 @@ class RunConfig:
     seed: int = 0
     """Seed of the run: initialisation, batches and noise are functions of (seed, step)."""
     data: DataConfig = field(default_factory=DataConfig)
+    """Windows read from the store."""
     gen: GenerativeConfig = field(default_factory=GenerativeConfig)
+    """How the velocity / noise network is trained and sampled (shared by both models)."""
     policy: PolicyConfig = field(default_factory=PolicyConfig)
+    """The visuotactile shortcut policy."""
     flow2tactile: Flow2TactileConfig = field(default_factory=Flow2TactileConfig)
+    """Flow2Tactile: shortcut flow model + transformer search module."""
     train: TrainConfig = field(default_factory=TrainConfig)
+    """The optimisation schedule (step based, so resume is exact)."""
 
     def __post_init__(self) -> None:
         _choice("model", self.model, MODELS)

@@ -8,23 +8,28 @@ import dataclasses
 import pytest
 
 from fbi_data.config import add_config_arguments, apply_overrides, config_from_arguments, field_docs, load_config
+from fbi_data.replay.config import ReplayConfig
 from fbi_data.sim.config import RolloutConfig
+from fbi_data.vision.config import CameraConfig
 from fbi_learn.config import RunConfig
 
 
-def _all_sections(cls) -> list[type]:
-    out = [cls]
-    for f in dataclasses.fields(cls):
-        if dataclasses.is_dataclass(f.type) or (isinstance(f.type, str) and f.type.endswith("Config")):
-            out += _all_sections(type(getattr(cls(), f.name)))
+def _all_sections(config) -> list[type]:
+    """The dataclass of ``config`` (an instance) and of every section nested in it."""
+    out = [type(config)]
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            out += _all_sections(value)
     return out
 
 
-@pytest.mark.parametrize("cls", [RolloutConfig, *_all_sections(RunConfig)])
+@pytest.mark.parametrize("cls", [RolloutConfig, CameraConfig, *_all_sections(RunConfig()),
+                                 *_all_sections(ReplayConfig(traj="t.h5", out="s.zarr"))],
+                         ids=lambda cls: cls.__name__)
 def test_every_field_is_documented_below_it(cls):
     docs = field_docs(cls)
-    plain = [f.name for f in dataclasses.fields(cls) if not dataclasses.is_dataclass(getattr(cls(), f.name))]
-    missing = [n for n in plain if not docs.get(n)]
+    missing = [f.name for f in dataclasses.fields(cls) if not docs.get(f.name)]
     assert not missing, f"{cls.__name__}: fields without a docstring: {missing}"
 
 
