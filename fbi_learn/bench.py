@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .config import Flow2TactileConfig, GenerativeConfig
+from .config import BenchConfig, Flow2TactileConfig, GenerativeConfig
 from .evaluate import format_table
 from .flow2tactile import Flow2Tactile
 from .generative import sample
@@ -82,7 +82,7 @@ def _fresh_flow2tactile(meta: dict[str, Any], norm: MinMaxNormalizer, device: to
     return Flow2Tactile(Flow2TactileConfig(), GenerativeConfig(), dims, MinMaxNormalizer(stats)).to(device).eval()
 
 
-def make_untrained_runs(out: str | Path, preset: str | None = "paper", n_keypoints: int = 456,
+def make_untrained_runs(out: str | Path, preset: str | None = BenchConfig.preset, n_keypoints: int = 456,
                         n_points: int = 1024, n_goal: int = 256, state_dim: int = 24, action_dim: int = 20
                         ) -> Path:
     """Write ``out/flow2tactile`` and ``out/policy`` (vision-only, linked) with freshly initialised
@@ -148,8 +148,8 @@ def _cuda_graph(fn: Callable[..., torch.Tensor], static_in: dict[str, torch.Tens
 
 
 @torch.no_grad()
-def bench(run_dir: str | Path, device: str = "cpu", warmup: int = 10, iters: int = 50, seed: int = 0
-          ) -> dict[str, Any]:
+def bench(run_dir: str | Path, device: str = "cpu", warmup: int = BenchConfig.warmup, iters: int = BenchConfig.iters,
+          seed: int = 0) -> dict[str, Any]:
     """Latency table of a run (rows: name, median_ms, mean_ms, note); also written to bench.json."""
     run = Path(run_dir)
     dev = resolve_device(device)

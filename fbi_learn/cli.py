@@ -12,6 +12,10 @@ import os
 import sys
 from pathlib import Path
 
+from fbi_data.config import add_config_arguments, config_from_arguments
+
+from .config import BenchConfig, EvalConfig
+
 
 class _Parser(argparse.ArgumentParser):
     """Bad arguments end with one line on stderr and exit status 2."""
@@ -29,6 +33,12 @@ def _positive_int(s: str) -> int:
     if v <= 0:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}")
     return v
+
+
+POSITIVE = {"batch_size": _positive_int, "episodes": _positive_int, "warmup": _positive_int, "iters": _positive_int}
+#: the EvalConfig / BenchConfig fields the command line sets (their defaults live in the dataclasses)
+EVAL_OPTIONS = ["batch_size", "episodes"]
+BENCH_OPTIONS = {"warmup": "--warmup", "iters": "--iters", "preset": "--config"}
 
 
 def _free_cores(threads: int) -> int:
@@ -74,20 +84,19 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("run_dir")
     e.add_argument("--data", help="store to evaluate on (default: the run's store, validation episodes)")
     e.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    e.add_argument("--batch-size", type=_positive_int, default=64)
+    add_config_arguments(e, EvalConfig, ["batch_size"], types_=POSITIVE)
     e.add_argument("--env", help="closed-loop success rate in an environment (inhand-reorient, inhand-push, ...): "
                    "observations made as replay makes them, 3 seeds x --episodes")
-    e.add_argument("--episodes", type=_positive_int, default=20, help="closed-loop episodes per seed (default 20)")
+    add_config_arguments(e, EvalConfig, ["episodes"], types_=POSITIVE)
     e.add_argument("--zero-shot", action="store_true", help="closed loop on the unseen objects (scaled and chamfered cubes)")
 
     b = sub.add_parser("bench", help="batch-1 latency per component and end to end")
     b.add_argument("run_dir")
     b.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    b.add_argument("--warmup", type=_positive_int, default=20)
-    b.add_argument("--iters", type=_positive_int, default=100)
+    add_config_arguments(b, BenchConfig, ["warmup", "iters"], types_=POSITIVE)
     b.add_argument("--make-untrained", action="store_true",
                    help="first write untrained Shadow-sized runs into RUN_DIR (latency needs no data)")
-    b.add_argument("--config", default="paper", help="preset or JSON file for --make-untrained (default: paper)")
+    add_config_arguments(b, BenchConfig, {"preset": "--config"})
     return p
 
 
@@ -129,13 +138,15 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "eval":
             from .evaluate import evaluate
 
+            ev = config_from_arguments(EvalConfig, args, EVAL_OPTIONS)
+
             if args.env:
                 from fbi_data.envs.closed_loop import format_table
 
                 from .closed_loop import closed_loop
 
                 try:
-                    results = closed_loop(args.run_dir, args.env, episodes=args.episodes, device=args.device,
+                    results = closed_loop(args.run_dir, args.env, episodes=ev.episodes, device=args.device,
                                           zero_shot=args.zero_shot)
                 except KeyError as exc:
                     raise ValueError(exc.args[0]) from None
@@ -144,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
                     print(format_table(res))
                 (Path(args.run_dir) / f"closed_loop_{args.env}.json").write_text(json.dumps(results, indent=1) + "\n")
                 return 0
-            res = evaluate(args.run_dir, args.data, device=args.device, batch_size=args.batch_size)
+            res = evaluate(args.run_dir, args.data, device=args.device, batch_size=ev.batch_size)
             print(f"{res['model']} on {res['n_windows']} held-out windows of {res['data']}")
             if "flow_epe_mm" in res:
                 print(f"flow end-point error: {res['flow_epe_mm']:.3f} mm "
@@ -157,8 +168,9 @@ def main(argv: list[str] | None = None) -> int:
         else:
             from .bench import bench, make_untrained_runs
 
-            run_dir = make_untrained_runs(args.run_dir, args.config) if args.make_untrained else args.run_dir
-            res = bench(run_dir, device=args.device, warmup=args.warmup, iters=args.iters)
+            bc = config_from_arguments(BenchConfig, args, BENCH_OPTIONS)
+            run_dir = make_untrained_runs(args.run_dir, bc.preset) if args.make_untrained else args.run_dir
+            res = bench(run_dir, device=args.device, warmup=bc.warmup, iters=bc.iters)
             weights = ", untrained weights (timing only)" if res["untrained"] else ""
             print(f"batch 1 on {res['device']} ({res['iters']} iters after {res['warmup']} warmup{weights})")
             print(res["text"])

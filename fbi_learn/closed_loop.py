@@ -16,13 +16,12 @@ import numpy as np
 import torch
 
 from fbi_data.config import load_config
-from fbi_data.contact import ContactConfig
-from fbi_data.contact.link_contact import LinkContactConfig
-from fbi_data.contact.sensor_model import SensorModelConfig
+from fbi_data.contact import ContactConfig, LinkContactConfig, SensorModelConfig
 from fbi_data.dataset import open_dataset
 from fbi_data.replay import EpisodeReplayer, ReplayConfig, make_plan
 from fbi_data.trajectory import Episode
 from fbi_data.vision import CameraConfig, VisionConfig
+from fbi_learn.config import EvalConfig
 from fbi_learn.dataset import _WINDOW_KEY, PAIR_KEYS
 from fbi_learn.train import load_run
 
@@ -116,7 +115,7 @@ class FBIPolicy:
         return self.model.predict_action(batch, self.gen, tactile=tactile)["action"][0].cpu().numpy()
 
 
-def closed_loop(run_dir: str | Path, env_name: str, episodes: int = 20, seeds=(0, 1, 2), device: str = "cpu",
+def closed_loop(run_dir: str | Path, env_name: str, episodes: int = EvalConfig.episodes, seeds=(0, 1, 2), device: str = "cpu",
                 zero_shot: bool = False, env_options: dict | None = None) -> dict:
     """Success rates of a policy run in ``env_name`` in both modes (vision-only when it has a
     linked Flow2Tactile run, visuotactile otherwise too), mean and std over ``seeds``."""

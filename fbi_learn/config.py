@@ -337,6 +337,30 @@ class RunConfig:
 
 
 #: Built-in partial configs, usable as ``--config NAME``.
+@dataclass(frozen=True)
+class EvalConfig:
+    """``fbi-learn eval``'s settings; the defaults of :func:`fbi_learn.evaluate.evaluate` and
+    :func:`fbi_learn.closed_loop.closed_loop` too."""
+
+    batch_size: int = 64
+    """Held-out windows per forward pass."""
+    episodes: int = 20
+    """Closed-loop episodes per seed (with --env)."""
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """``fbi-learn bench``'s settings; the defaults of :func:`fbi_learn.bench.bench` and
+    :func:`fbi_learn.bench.make_untrained_runs` too."""
+
+    warmup: int = 20
+    """Untimed batch-1 calls before each component is timed."""
+    iters: int = 100
+    """Timed batch-1 calls per component (the table gives their median and mean)."""
+    preset: str = "paper"
+    """Preset or JSON file of the untrained runs --make-untrained writes."""
+
+
 PRESETS: dict[str, dict[str, Any]] = {
     # DP3-sized networks (NOTES §5): point MLP 64-128-256 -> 64, state 64-64, U-Net 512/1024/2048.
     "paper": {

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from .config import EvalConfig
 from .dataset import WindowDataset, open_store, required_keys
 from .flow2tactile import contact_probabilities
 from .metrics import contact_metrics
@@ -60,7 +61,7 @@ def nearest_neighbour_tactile(train_kp: torch.Tensor, train_tactile: torch.Tenso
     return train_tactile[best_i]
 
 
-def evaluate(run_dir: str | Path, data: str | Path | None = None, device: str = "cpu", batch_size: int = 64,
+def evaluate(run_dir: str | Path, data: str | Path | None = None, device: str = "cpu", batch_size: int = EvalConfig.batch_size,
              seed: int = 0, env: str | None = None, plot: bool = True) -> dict[str, Any]:
     """Evaluate a run on held-out episodes; writes eval.json, eval.csv and eval.png into ``run_dir``."""
     if env is not None:

@@ -3,7 +3,9 @@ import json
 import pytest
 import torch
 
-from fbi_learn.cli import main
+from fbi_data.config import config_from_arguments
+from fbi_learn.cli import BENCH_OPTIONS, EVAL_OPTIONS, build_parser, main
+from fbi_learn.config import BenchConfig, EvalConfig
 
 
 def _run(argv, capsys):
@@ -17,6 +19,7 @@ def _run(argv, capsys):
     (["fit", "--data", "d", "--model", "vae", "--out", "x"], "invalid choice"),
     (["fit", "--data", "d", "--model", "policy", "--out", "x", "--episodes", "0"], "positive integer"),
     (["bench"], "run_dir"),
+    (["eval", "r", "--batch-size", "0"], "argument --batch-size: expected a positive integer"),
     ([], "command"),
 ])
 def test_bad_arguments_give_one_line_and_exit_2(argv, needle, capsys):
@@ -24,6 +27,28 @@ def test_bad_arguments_give_one_line_and_exit_2(argv, needle, capsys):
         main(argv)
     err = capsys.readouterr().err
     assert e.value.code == 2 and needle in err and len(err.strip().splitlines()) == 1
+
+
+def test_eval_and_bench_options_default_to_their_configs():
+    import inspect
+
+    from fbi_learn.bench import bench, make_untrained_runs
+    from fbi_learn.closed_loop import closed_loop
+    from fbi_learn.evaluate import evaluate
+
+    p = build_parser()
+    assert config_from_arguments(EvalConfig, p.parse_args(["eval", "r"]), EVAL_OPTIONS) == EvalConfig()
+    assert config_from_arguments(BenchConfig, p.parse_args(["bench", "r"]), BENCH_OPTIONS) == BenchConfig()
+    given = p.parse_args(["bench", "r", "--warmup", "3", "--iters", "4", "--config", "tiny"])
+    assert config_from_arguments(BenchConfig, given, BENCH_OPTIONS) == BenchConfig(warmup=3, iters=4, preset="tiny")
+
+    def default(fn, name):
+        return inspect.signature(fn).parameters[name].default
+
+    assert (default(bench, "warmup"), default(bench, "iters"), default(make_untrained_runs, "preset")) == \
+        (BenchConfig().warmup, BenchConfig().iters, BenchConfig().preset)
+    assert (default(evaluate, "batch_size"), default(closed_loop, "episodes")) == \
+        (EvalConfig().batch_size, EvalConfig().episodes)
 
 
 def test_errors_from_the_api_are_one_clear_line(tmp_path, tiny_store, capsys):
