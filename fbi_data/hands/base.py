@@ -16,6 +16,8 @@ import trimesh
 
 #: the group of the palm (and of the links above it, forearm and wrist) in ``Hand.link_groups``
 PALM_GROUP = "palm"
+#: fraction of each flexion range of the readable pose (open, slightly curled) the layout tools draw
+READABLE_CURL = 0.25
 
 
 @dataclass
@@ -112,7 +114,7 @@ class Hand(Protocol):
     @property
     def skinned(self) -> bool: ...
 
-    def readable_pose(self, curl: float = 0.25) -> np.ndarray:
+    def readable_pose(self, curl: float = READABLE_CURL) -> np.ndarray:
         """(J,) an open, slightly curled pose: each flexion joint ``curl`` of the way into its range."""
         ...
 

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 import trimesh
 
-from fbi_data.hands.base import PALM_GROUP, LinkGeometry, group_by_prefix
+from fbi_data.hands.base import PALM_GROUP, READABLE_CURL, LinkGeometry, group_by_prefix
 from fbi_data.rotation import rodrigues
 
 DEFAULT_FILE = Path(__file__).resolve().parent / "mano_default.npz"
@@ -497,7 +497,7 @@ class ManoHand:
         """Per link: global face id of each face of ``links[name].surface``."""
         return self._segments[1]
 
-    def readable_pose(self, curl: float = 0.25) -> np.ndarray:
+    def readable_pose(self, curl: float = READABLE_CURL) -> np.ndarray:
         """(48,) an open, slightly curled pose: every finger joint flexed by ``curl`` x 1.2 rad."""
         pose = np.zeros((16, 3))
         for name, (ids, _, direction, _, _) in _FINGER_SPECS.items():

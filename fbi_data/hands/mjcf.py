@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 import trimesh
 
-from fbi_data.hands.base import PALM_GROUP, LinkGeometry, group_by_prefix
+from fbi_data.hands.base import PALM_GROUP, READABLE_CURL, LinkGeometry, group_by_prefix
 from fbi_data.transforms import pose_to_matrix
 
 
@@ -121,7 +121,7 @@ class MjcfHand:
             chains.setdefault(b, []).append(n)
         return groups | group_by_prefix(list(chains.values()), self.group_labels)
 
-    def readable_pose(self, curl: float = 0.25) -> np.ndarray:
+    def readable_pose(self, curl: float = READABLE_CURL) -> np.ndarray:
         """A joint vector with every flexion joint a fraction ``curl`` into its range (open, slightly curled).
 
         Joints whose range straddles zero about evenly (abduction, wrist) stay at zero.

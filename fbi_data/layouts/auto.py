@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from fbi_data.hands import get_hand
+from fbi_data.layouts.config import AutoLayoutConfig
 from fbi_data.layouts.format import Layout
 from fbi_data.layouts.generate import cast_uv, generate_layout, grid_uv, link_surface, resolve_region
 from fbi_data.layouts.spec import GridSpec, LayoutSpec, RegionSpec
@@ -92,7 +93,7 @@ def _region_axes(side: np.ndarray, verts: np.ndarray) -> tuple[np.ndarray, np.nd
     return u / np.linalg.norm(u), v
 
 
-def auto_spec(hand_name: str, pitch: float = 0.004, links: list[str] | None = None, palm_normal=None,
+def auto_spec(hand_name: str, pitch: float = AutoLayoutConfig.pitch, links: list[str] | None = None, palm_normal=None,
               name: str | None = None, hand=None) -> LayoutSpec:
     """The spec of a dense layout on ``hand_name`` (a registered hand or an MJCF / URDF path)."""
     from fbi_data.hands.geometry import palm_link
@@ -136,7 +137,7 @@ def _vec(a: np.ndarray) -> list[float]:
     return [round(float(x), 9) for x in a]
 
 
-def auto_layout(hand_name: str, pitch: float = 0.004, links: list[str] | None = None, palm_normal=None,
+def auto_layout(hand_name: str, pitch: float = AutoLayoutConfig.pitch, links: list[str] | None = None, palm_normal=None,
                 name: str | None = None, hand=None) -> Layout:
     """A dense layout on any MJCF / URDF hand (see module docstring)."""
     hand = hand if hand is not None else get_hand(hand_name)

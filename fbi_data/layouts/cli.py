@@ -8,6 +8,10 @@ from pathlib import Path
 
 import numpy as np
 
+from fbi_data.config import add_config_arguments, config_from_arguments
+from fbi_data.layouts.config import AutoLayoutConfig
+from fbi_data.viewer.config import ServeConfig
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("layout", help="contact-keypoint layouts: list, show, validate, render, generate, auto, edit")
@@ -28,7 +32,8 @@ def register(subparsers) -> None:
     s = sub.add_parser("render", help="PNG of the hand in an open pose with keypoints coloured by region")
     s.add_argument("name", help="layout name or file")
     s.add_argument("--png", required=True, help="output PNG path")
-    s.add_argument("--curl", type=float, default=0.25, help="fraction of each flexion range (default 0.25)")
+    s.add_argument("--curl", type=float, help="fraction of each flexion range (default: the hand's readable pose, "
+                   "fbi_data.hands.base.READABLE_CURL)")
     s.set_defaults(func=cmd_render)
 
     s = sub.add_parser("generate", help="build layout file(s) from spec(s)")
@@ -42,7 +47,7 @@ def register(subparsers) -> None:
                        "side (palm normal for the palm, towards a point above the palm for the others), a grid of about "
                        "--pitch spacing projected onto the link's collision surface, validated like the shipped layouts.")
     s.add_argument("--hand", required=True, help="hand registry name or MJCF / URDF file")
-    s.add_argument("--pitch", type=float, default=0.004, help="keypoint spacing in m (default 0.004)")
+    add_config_arguments(s, AutoLayoutConfig, ["pitch"])
     s.add_argument("--out", required=True, help="output layout file (.json)")
     s.add_argument("--links", help="comma-separated links to cover (default: the palm and every link below it)")
     s.add_argument("--palm-normal", help="x,y,z world direction out of the palm at the open pose (default: from the geometry)")
@@ -52,8 +57,7 @@ def register(subparsers) -> None:
 
     s = sub.add_parser("edit", help="browser editor (viser): pose the hand, edit grids, click to add/remove, save")
     s.add_argument("name", help="layout name or file")
-    s.add_argument("--port", type=int, default=8080, help="HTTP port (default 8080)")
-    s.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
+    add_config_arguments(s, ServeConfig, ["port", "host"])
     s.add_argument("--out", help="save to this file instead of the layout's own file")
     s.add_argument("--overwrite", action="store_true", help="let Save replace an existing --out file")
     s.set_defaults(func=cmd_edit)
@@ -127,7 +131,7 @@ def cmd_render(args) -> int:
 
     L = _load(args.name)
     hand = get_hand(L.hand)
-    out = render_layout(L, args.png, hand=hand, q=hand.readable_pose(args.curl))
+    out = render_layout(L, args.png, hand=hand, q=hand.readable_pose() if args.curl is None else hand.readable_pose(args.curl))
     print(f"wrote {out}")
     return 0
 
@@ -147,8 +151,9 @@ def cmd_auto(args) -> int:
     if out.suffix != ".json":
         raise UserError(f"--out {out}: a layout file ends in .json")
     check_output_file(out, args.overwrite)  # before the layout is built
-    if not args.pitch > 0:
-        raise UserError(f"--pitch {args.pitch}: must be a positive length in m")
+    pitch = config_from_arguments(AutoLayoutConfig, args, ["pitch"]).pitch
+    if not pitch > 0:
+        raise UserError(f"--pitch {pitch}: must be a positive length in m")
     normal = None
     if args.palm_normal:
         try:
@@ -161,7 +166,7 @@ def cmd_auto(args) -> int:
     from fbi_data.layouts.validate import validate_layout
 
     links = [n.strip() for n in args.links.split(",") if n.strip()] if args.links else None
-    layout = auto_layout(args.hand, args.pitch, links, normal, args.name)
+    layout = auto_layout(args.hand, pitch, links, normal, args.name)
     rep = validate_layout(layout)
     if not rep.ok:
         raise UserError(f"the automatic layout on {args.hand} does not validate: {rep.errors[0]}")
@@ -179,8 +184,9 @@ def cmd_edit(args) -> int:
     own = Path(L.path).resolve() if L.path else None
     if args.out and Path(args.out).resolve() != own:  # editing a layout saves onto its own file
         check_output_file(args.out, args.overwrite)  # before the server starts, not at the first Save
-    editor = LayoutEditor(L, host=args.host, port=args.port, save_path=Path(args.out) if args.out else None)
-    print(f"layout editor for {L.name} at http://{args.host}:{editor.port}  (Ctrl-C to stop)")
+    serve = config_from_arguments(ServeConfig, args, ["host", "port"])
+    editor = LayoutEditor(L, host=serve.host, port=serve.port, save_path=Path(args.out) if args.out else None)
+    print(f"layout editor for {L.name} at http://{serve.host}:{editor.port}  (Ctrl-C to stop)")
     editor.serve_forever()
     return 0
 

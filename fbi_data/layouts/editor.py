@@ -20,6 +20,7 @@ import numpy as np
 import trimesh
 
 from fbi_data.hands import get_hand
+from fbi_data.hands.base import READABLE_CURL
 from fbi_data.layouts.format import Layout
 from fbi_data.layouts.generate import generate_layout
 from fbi_data.layouts.posing import joint_table, keypoints_world
@@ -27,6 +28,7 @@ from fbi_data.layouts.render import region_colors
 from fbi_data.layouts.spec import GridSpec, spec_from_json
 from fbi_data.layouts.validate import validate_layout
 from fbi_data.transforms import matrix_to_quat
+from fbi_data.viewer.config import ServeConfig
 
 _CLICK_RADIUS = 0.006  # m, a remove-click picks the nearest keypoint within this distance of the ray
 
@@ -34,7 +36,8 @@ _CLICK_RADIUS = 0.006  # m, a remove-click picks the nearest keypoint within thi
 class LayoutEditor:
     """A viser server editing one layout; ``save()`` writes ``save_path`` (default: the layout's file)."""
 
-    def __init__(self, layout: Layout, host: str = "127.0.0.1", port: int = 8080, save_path: Path | None = None, hand=None):
+    def __init__(self, layout: Layout, host: str = ServeConfig.host, port: int = ServeConfig.port,
+                 save_path: Path | None = None, hand=None):
         import viser
 
         if not layout.spec:
@@ -72,7 +75,7 @@ class LayoutEditor:
         self.g_status = gui.add_markdown("")
         self.g_valid = gui.add_markdown("")
         with gui.add_folder("pose"):
-            self.g_curl = gui.add_slider("curl", min=0.0, max=1.0, step=0.01, initial_value=0.25)
+            self.g_curl = gui.add_slider("curl", min=0.0, max=1.0, step=0.01, initial_value=READABLE_CURL)
             self.g_joints = []
             if len(self.names) <= 30:  # MuJoCo hands; MANO's 48 axis-angle columns are driven by curl only
                 for name, (lo, hi), v in zip(self.names, self.limits, self.q):

@@ -27,6 +27,7 @@ from fbi_data.pictures.tactile_map import (
     force_colors,
 )
 from fbi_data.transforms import matrix_to_quat
+from fbi_data.viewer.config import ServeConfig
 from fbi_data.viewer.scene import EpisodeScene, load_episode_scene
 
 LAYERS = ("hand mesh", "object mesh", "point cloud", "flow", "goal cloud", "tactile")
@@ -43,7 +44,7 @@ def _rgb255(color) -> tuple[int, int, int]:
 class StoreViewer:
     """A viser server showing one store; ``set_episode`` / ``set_frame`` drive it as the GUI does."""
 
-    def __init__(self, store: str | Path, episode: int = 0, host: str = "127.0.0.1", port: int = 8080):
+    def __init__(self, store: str | Path, episode: int = 0, host: str = ServeConfig.host, port: int = ServeConfig.port):
         import viser
 
         self.store = Path(store)

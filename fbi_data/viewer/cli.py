@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 from fbi_data.cli import UserError
+from fbi_data.config import add_config_arguments, config_from_arguments
+from fbi_data.viewer.config import ServeConfig
 
 
 def register(sub) -> None:
@@ -16,8 +18,7 @@ def register(sub) -> None:
     )
     p.add_argument("dataset", help="Zarr store written by fbi-data replay")
     p.add_argument("--episode", type=int, default=0, help="episode shown first (default 0)")
-    p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1: this machine only)")
-    p.add_argument("--port", type=int, default=8080, help="port to serve on (default 8080)")
+    add_config_arguments(p, ServeConfig, ["host", "port"])
     p.set_defaults(func=run_view)
 
 
@@ -26,9 +27,10 @@ def run_view(args) -> int:
     from fbi_data.viewer.app import StoreViewer
 
     try:
-        viewer = StoreViewer(args.dataset, episode=args.episode, host=args.host, port=args.port)
+        serve = config_from_arguments(ServeConfig, args, ["host", "port"])
+        viewer = StoreViewer(args.dataset, episode=args.episode, host=serve.host, port=serve.port)
     except (DatasetError, IndexError) as exc:
         raise UserError(str(exc)) from None
-    print(f"viewer of {args.dataset} at http://{args.host}:{viewer.port}  (Ctrl-C to stop)")
+    print(f"viewer of {args.dataset} at http://{serve.host}:{viewer.port}  (Ctrl-C to stop)")
     viewer.serve_forever()
     return 0

@@ -58,3 +58,26 @@ def test_options_come_from_the_fields():
     bad = p.parse_args(["--episodes", "0"])
     with pytest.raises(ValueError, match="^--episodes must be >= 1"):  # the option's name, not RolloutConfig.episodes
         config_from_arguments(RolloutConfig, bad, names)
+
+
+def _options_with_defaults(parser: argparse.ArgumentParser, prefix: str):
+    """(command, option, default) of every option whose default the parser itself holds."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _options_with_defaults(sub, f"{prefix} {name}")
+        elif (action.option_strings and action.default is not argparse.SUPPRESS and action.default is not None
+              and not isinstance(action, (argparse._HelpAction, argparse._VersionAction, argparse._StoreTrueAction,
+                                          argparse._StoreFalseAction))):
+            yield prefix, action.option_strings[0], action.default
+
+
+def test_no_command_line_holds_a_second_copy_of_a_default():
+    from fbi_data.cli import build_parser as fbi_data_parser
+    from fbi_learn.cli import build_parser as fbi_learn_parser
+
+    held = [*_options_with_defaults(fbi_data_parser(), "fbi-data"), *_options_with_defaults(fbi_learn_parser(), "fbi-learn")]
+    # what is left is not a setting of a config: the first episode shown, the device of a command, an empty list
+    assert {(cmd, opt) for cmd, opt, _ in held} == {
+        ("fbi-data inspect", "--episode"), ("fbi-data view", "--episode"), ("fbi-learn fit", "--set"),
+        ("fbi-learn fit", "--device"), ("fbi-learn eval", "--device"), ("fbi-learn bench", "--device")}, held
