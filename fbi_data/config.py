@@ -164,7 +164,7 @@ def add_config_arguments(parser: argparse.ArgumentParser | argparse._ActionsCont
                          options: list[str] | dict[str, str],
                          types_: dict[str, Callable[[str], Any]] | None = None,
                          helps: dict[str, str] | None = None) -> None:
-    """One option per field path in ``options`` (``vision.num_points`` reaches a nested section's field):
+    """One option per field path in ``options`` (``vision.num_points``: a field of a section, one level down):
     ``--field-name`` or the name ``options`` maps it to; a bool that defaults to True becomes
     ``--no-field-name`` (or the mapped name) and sets it False. Typed by the annotation (a ``Literal``
     gives the choices, a tuple several values) or ``types_[path]`` (a checking type such as
