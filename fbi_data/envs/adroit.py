@@ -29,12 +29,16 @@ SUCCESS_STEPS = {"door": 25, "hammer": 25, "pen": 20}
 
 @dataclass
 class AdroitConfig:
-    """task: door, hammer or pen; max_steps: 200 as in gymnasium-robotics' registration."""
+    """An Adroit task of gymnasium-robotics."""
 
     task: str = "door"
+    """door, hammer or pen."""
     max_steps: int = 200
+    """Episode length in control steps (200, as in gymnasium-robotics' registration)."""
     frame_skip: int = 5
+    """Physics steps per control step."""
     sparse_reward: bool = False
+    """gymnasium-robotics' sparse reward instead of its dense one."""
 
     def __post_init__(self):
         if self.task not in TASKS:

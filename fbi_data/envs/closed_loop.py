@@ -40,13 +40,14 @@ class ChunkPolicy(Protocol):
 
 @dataclass
 class SmoothingConfig:
-    """ema: weight of the newest action in the moving average (1 = off).
-    interp: fraction of the way from the current actuated pose to the target (1 = off).
-    execute_steps: actions run from each chunk before re-planning."""
+    """How a policy's action chunks are executed."""
 
     ema: float = 0.5
+    """Weight of the newest action in the moving average (1: off)."""
     interp: float = 1.0
+    """Fraction of the way from the current actuated pose to the target (1: off)."""
     execute_steps: int = 8
+    """Actions run from each chunk before re-planning."""
 
     def __post_init__(self):
         for name in ("ema", "interp"):

@@ -38,57 +38,68 @@ DEFAULT_REPORT = {"reorient": (0.1, 0.2), "push": (0.001, 0.005, 0.01)}
 
 @dataclass
 class InHandConfig:
-    """Settings of an in-hand task (defaults in one place).
-
-    task: ``reorient`` (goal orientation) or ``push`` (goal position on the palm).
-    object / object_scale: object registry name and scale.
-    max_steps: episode length in control steps (25 Hz: 100 steps = 4 s).
-    goal_mode: ``z`` = goal is the start orientation rotated about the palm normal
-        (world z) by an angle of magnitude in ``goal_angle`` = (min, max) rad and random
-        sign; ``arbitrary`` = a uniformly random orientation.
-    push_radius: (min, max) distance (m) of the push target from the settled
-        object, sampled in the palm plane (world xy).
-    The minimum goal distances exceed every report threshold, so no episode
-    starts solved.
-    success_threshold: rad (reorient) or m (push, measured in the palm plane);
-        None = the paper's 0.1 rad / 1 mm.
-    base_flex: resting pose as a fraction of each finger actuator's range (wrist at 0).
-    mass_range / friction_range: multiplicative domain randomisation of the object's
-        mass (and inertia) and sliding friction per episode; None = off.
-    drop_height: the episode ends (dropped) when the object falls this far (m)
-        below its settled height, or leaves the palm by ``drop_radius`` (m).
-    reward_*: weights of the dense reward (see ``step``). ``reward_error`` (a per-step
-        penalty on the error) is off by default: with termination on drop it pays the
-        agent to drop the object early, which PPO finds within 50k steps on push.
-    """
+    """Settings of an in-hand task (defaults in one place)."""
 
     task: str = "reorient"
+    """``reorient`` (reach a goal orientation) or ``push`` (reach a goal position on the palm)."""
     object: str = "cube"
+    """Object registry name or mesh path."""
     object_scale: float = 1.0
+    """Uniform object scale."""
     hand: str = "shadow"
+    """Hand registry name or MJCF / URDF file."""
     control_hz: float = 25.0
+    """Control rate (Hz); 1 / (control_hz * timestep) must be an integer number of physics steps."""
     timestep: float = 0.002
+    """Physics step (s)."""
     max_steps: int = 100
+    """Episode length in control steps (at 25 Hz, 100 steps = 4 s)."""
     settle_s: float = 0.4
+    """Time (s) the object settles in the resting hand before an episode starts."""
     goal_mode: str = "z"
+    """``z``: the goal is the start orientation rotated about the palm normal (world z) by an angle of magnitude
+    in ``goal_angle`` and random sign; ``arbitrary``: a uniformly random orientation."""
     goal_angle: tuple[float, float] = (0.3, np.pi / 2)
+    """(min, max) magnitude (rad) of the goal rotation of goal_mode z.
+
+    The minimum goal distances exceed every report threshold, so no episode starts solved."""
     push_radius: tuple[float, float] = (0.012, 0.025)
+    """(min, max) distance (m) of the push target from the settled object, sampled in the palm plane (world xy)."""
     success_threshold: float | None = None
+    """Goal reached at this error: rad (reorient) or m (push, measured in the palm plane); None: the paper's
+    0.1 rad / 1 mm."""
     report_thresholds: tuple[float, ...] | None = None
+    """Errors for which the info dict reports whether the episode ever got below them (None: the task's)."""
     terminate_on_success: bool = True
+    """End the episode when the goal is reached."""
     relative_actions: bool = False
+    """Actions move the joint targets by ``a * relative_step`` of the range per control step, instead of
+    setting them."""
     relative_step: float = 0.05
+    """Fraction of each actuator's range a relative action of 1 moves its target per control step."""
     base_flex: float = 0.4
+    """Resting pose as a fraction of each finger actuator's range (wrist at 0)."""
     mass_range: tuple[float, float] | None = None
+    """Multiplicative domain randomisation of the object's mass (and inertia) per episode; None: off."""
     friction_range: tuple[float, float] | None = None
+    """Multiplicative domain randomisation of the object's sliding friction per episode; None: off."""
     drop_height: float = 0.04
+    """The episode ends (dropped) when the object falls this far (m) below its settled height."""
     drop_radius: float = 0.08
+    """The episode also ends (dropped) when the object moves this far (m) from its start in the palm plane."""
     reward_progress: float = 10.0
+    """Weight of the dense reward on the decrease of the error per step (push errors in cm)."""
     reward_error: float = 0.0
+    """Weight of a per-step penalty on the error; off by default: with termination on drop it pays the agent
+    to drop the object early, which PPO finds within 50k steps on push."""
     reward_success: float = 10.0
+    """Reward of a step at which the goal is reached."""
     reward_drop: float = 10.0
+    """Penalty of a drop."""
     reward_action_rate: float = 0.01
+    """Weight of the penalty on the squared change of the action per step."""
     reward_drift: float = 1.0
+    """Weight of the penalty on the object's drift (m) in the palm plane from its start (reorient only)."""
 
     def __post_init__(self):
         if self.task not in TASKS:

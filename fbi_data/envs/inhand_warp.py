@@ -36,28 +36,27 @@ WARP_ENVS = {"inhand-reorient": "reorient", "inhand-push": "push"}
 
 @dataclass
 class WarpConfig:
-    """Settings of the batched simulation (the task settings are :class:`InHandConfig`).
-
-    num_envs: worlds simulated at once (``nworld``).
-    device: Warp device, ``cpu`` or ``cuda[:i]``; the torch tensors live on the same device.
-    seed: seeds the settled-state bank, goals and domain randomisation (``reset(seed=)`` reseeds).
-    bank_size: settled start states made at construction (at least one per world: the
-        bank holds ``ceil(bank_size / num_envs) * num_envs`` states, one settle of
-        ``settle_s`` per ``num_envs`` of them).
-    nconmax / njmax: contacts / constraint rows allocated per world. A settled object on
-        the palm has up to ~12 contacts and ~80 rows on the CPU (limits + pyramidal
-        condim-4 contacts); the defaults leave room for more.
-    cuda_graph: on CUDA, capture the ``substeps`` physics steps of a control period in one
-        CUDA graph (one launch per env step instead of hundreds of kernels).
-    """
+    """Settings of the batched simulation (the task settings are :class:`InHandConfig`)."""
 
     num_envs: int = 4096
+    """Worlds simulated at once (``nworld``)."""
     device: str = "cuda"
+    """Warp device, cpu or cuda[:i]; the torch tensors live on the same device."""
     seed: int = 0
+    """Seeds the settled-state bank, goals and domain randomisation (``reset(seed=)`` reseeds)."""
     bank_size: int = 1024
+    """Settled start states made at construction, at least one per world: the bank holds
+    ``ceil(bank_size / num_envs) * num_envs`` states, one settle of ``settle_s`` per ``num_envs`` of them."""
     nconmax: int = 48
+    """Contacts allocated per world.
+
+    A settled object on the palm has up to ~12 contacts and ~80 constraint rows on the CPU (limits +
+    pyramidal condim-4 contacts); the defaults leave room for more."""
     njmax: int = 256
+    """Constraint rows allocated per world."""
     cuda_graph: bool = True
+    """On CUDA, capture the ``substeps`` physics steps of a control period in one CUDA graph (one launch per
+    env step instead of hundreds of kernels)."""
 
     def __post_init__(self):
         for name in ("num_envs", "bank_size", "nconmax", "njmax"):

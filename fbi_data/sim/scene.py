@@ -27,27 +27,27 @@ OBJECT_CLEARANCE = 0.005
 
 @dataclass
 class SceneConfig:
-    """Physical parameters of a scene.
-
-    object_pos: initial object position (m, world); None: the hand's ``object_rest`` where it
-        defines one (the Shadow's gymnasium-robotics scene), else above its palm as the hand's
-        geometry finds it (``hands.geometry.palm_frame``), clear of the palm by the object's size.
-    palm_up: turn a hand whose palm (at the open pose) faces more than ``PALM_UP_TOL`` away from
-        +z about its palm centre so that it faces up and holds the object against gravity.
-    object_density: kg/m^3 (the paper's objects average 463).
-    friction: sliding, torsional, rolling coefficients of the object geoms.
-    table: add a ground plane at ``table_height``.
-    timestep: physics step (s).
-    """
+    """Physical parameters of a scene."""
 
     object_pos: tuple[float, float, float] | None = None
+    """Initial object position (m, world); None: the hand's ``object_rest`` where it defines one (the
+    Shadow's gymnasium-robotics scene), else above its palm as the hand's geometry finds it
+    (``hands.geometry.palm_frame``), clear of the palm by the object's size."""
     object_quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    """Initial object orientation (w, x, y, z), world."""
     object_density: float = 463.0
+    """Object density (kg/m^3; the paper's objects average 463)."""
     friction: tuple[float, float, float] = (1.0, 0.005, 0.0001)
+    """Sliding, torsional and rolling friction coefficients of the object geoms."""
     table: bool = True
+    """Add a ground plane at ``table_height``."""
     table_height: float = 0.0
+    """Height (m, world z) of the ground plane."""
     timestep: float = 0.002
+    """Physics step (s)."""
     palm_up: bool = True
+    """Turn a hand whose palm (at the open pose) faces more than ``PALM_UP_TOL`` away from +z about its palm
+    centre, so that it faces up and holds the object against gravity."""
 
     def __post_init__(self):
         if self.object_density <= 0:

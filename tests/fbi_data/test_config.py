@@ -4,29 +4,37 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib
+import re
+from pathlib import Path
 
 import pytest
 
+import fbi_data
 from fbi_data.config import add_config_arguments, apply_overrides, config_from_arguments, field_docs, load_config
-from fbi_data.replay.config import ReplayConfig
 from fbi_data.sim.config import RolloutConfig
-from fbi_data.vision.config import CameraConfig
 from fbi_learn.config import RunConfig
 
 
-def _all_sections(config) -> list[type]:
-    """The dataclass of ``config`` (an instance) and of every section nested in it."""
-    out = [type(config)]
-    for f in dataclasses.fields(config):
-        value = getattr(config, f.name)
-        if dataclasses.is_dataclass(value):
-            out += _all_sections(value)
-    return out
+def _configs() -> list[type]:
+    """Every config dataclass of the toolkit: each ``class ...Config`` of fbi_data and fbi_learn."""
+    root = Path(fbi_data.__file__).resolve().parent.parent
+    found = []
+    for path in sorted([*root.glob("fbi_data/**/*.py"), *root.glob("fbi_learn/**/*.py")]):
+        for name in re.findall(r"^class (\w+Config)\b", path.read_text(), re.M):
+            module = importlib.import_module(".".join(path.relative_to(root).with_suffix("").parts))
+            if dataclasses.is_dataclass(getattr(module, name)):
+                found.append(getattr(module, name))
+    return found
 
 
-@pytest.mark.parametrize("cls", [RolloutConfig, CameraConfig, *_all_sections(RunConfig()),
-                                 *_all_sections(ReplayConfig(traj="t.h5", out="s.zarr"))],
-                         ids=lambda cls: cls.__name__)
+def test_the_configs_are_found():
+    names = {cls.__name__ for cls in _configs()}
+    assert {"ReplayConfig", "VisionConfig", "CameraConfig", "ContactConfig", "LinkContactConfig", "SensorModelConfig",
+            "RolloutConfig", "RunConfig", "TrainConfig", "InHandConfig", "ServeConfig"} <= names, names
+
+
+@pytest.mark.parametrize("cls", _configs(), ids=lambda cls: cls.__name__)
 def test_every_field_is_documented_below_it(cls):
     docs = field_docs(cls)
     missing = [f.name for f in dataclasses.fields(cls) if not docs.get(f.name)]
