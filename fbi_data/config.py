@@ -202,9 +202,6 @@ def add_config_arguments(parser: argparse.ArgumentParser | argparse._ActionsCont
         parser.add_argument(flag, help=text, **common)
 
 
-_FIELD_REF = re.compile(r"\b([A-Z]\w*Config)\.(\w+)")
-
-
 def config_from_arguments(cls: type, args: argparse.Namespace, options: list[str] | dict[str, str],
                           base: Any = None, **fixed: Any) -> Any:
     """``cls`` from the options :func:`add_config_arguments` made: the fields given on the command line,
@@ -230,6 +227,8 @@ def config_from_arguments(cls: type, args: argparse.Namespace, options: list[str
             top[section] = dataclasses.replace(current, **values)
         top.update(fixed)
         return dataclasses.replace(base, **top) if base is not None else cls(**top)
-    except ValueError as exc:
-        text = _FIELD_REF.sub(lambda m: by_field.get((m.group(1), m.group(2)), option_name(m.group(2))), str(exc))
+    except ValueError as exc:  # "Owner.field ..." -> "--option ...", for the classes of the options given
+        owners = "|".join(sorted({owner for owner, _ in by_field} | {cls.__name__}))
+        text = re.sub(rf"\b({owners})\.(\w+)", lambda m: by_field.get((m.group(1), m.group(2)), option_name(m.group(2))),
+                      str(exc))
         raise ValueError(text) from None

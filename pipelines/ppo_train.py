@@ -25,6 +25,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
+from typing import Literal
 
 import gymnasium as gym
 import numpy as np
@@ -34,6 +35,7 @@ from torch.distributions import Normal
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from fbi_data.config import add_config_arguments, config_from_arguments, load_config  # noqa: E402
 from fbi_data.envs import make_env  # noqa: E402
 
 
@@ -42,45 +44,62 @@ class Args:
     """PPO settings (defaults in one place; every field is a ``--kebab-case`` flag)."""
 
     env: str = "inhand-reorient"
-    """environment name in fbi_data.envs"""
+    """Environment name in fbi_data.envs."""
     env_options: dict = field(default_factory=dict)
-    """options of the env config, e.g. {"object": "cube"} (JSON on the command line)"""
+    """Options of the env config, e.g. {"object": "cube"} (JSON on the command line)."""
     run_dir: str = "runs/ppo"
+    """Run directory: config, checkpoints, progress.csv, TensorBoard events."""
     seed: int = 0
+    """Seed of the envs, the agent's initialisation and the sampling."""
     total_steps: int = 1_000_000
-    """environment steps (all envs together)"""
+    """Environment steps (all envs together)."""
     num_envs: int = 16
-    backend: str = "cpu"
-    """cpu: Gymnasium envs on CPU MuJoCo (see --vector); warp: one batched MuJoCo Warp env on --device"""
-    vector: str = "sync"
-    """backend cpu: sync = all envs in this process; async = one process per env"""
+    """Environments stepped together."""
+    backend: Literal["cpu", "warp"] = "cpu"
+    """cpu: Gymnasium envs on CPU MuJoCo (see --vector); warp: one batched MuJoCo Warp env on --device."""
+    vector: Literal["sync", "async"] = "sync"
+    """Backend cpu: sync = all envs in this process; async = one process per env."""
     device: str = "cpu"
-    """torch device of the agent and rollout buffers (and of the physics with --backend warp)"""
+    """Torch device of the agent and rollout buffers (and of the physics with --backend warp)."""
     warp_bank_size: int = 1024
-    """backend warp: settled start states made at construction (resets draw from them)"""
+    """Backend warp: settled start states made at construction (resets draw from them)."""
     num_steps: int = 128
-    """steps per env per rollout"""
+    """Steps per env per rollout."""
     lr: float = 3e-4
+    """Adam learning rate."""
     anneal_lr: bool = True
+    """Anneal the learning rate linearly to 0 over the run (--no-anneal-lr: constant)."""
     gamma: float = 0.99
+    """Discount factor."""
     gae_lambda: float = 0.95
+    """Lambda of generalised advantage estimation."""
     minibatch_size: int = 512
+    """Transitions per gradient step."""
     update_epochs: int = 5
+    """Passes over each rollout."""
     clip_coef: float = 0.2
+    """Clip range of the probability ratio (and of the value update)."""
     ent_coef: float = 0.0
+    """Weight of the entropy bonus."""
     vf_coef: float = 0.5
+    """Weight of the value loss."""
     max_grad_norm: float = 0.5
+    """Gradient norm clip."""
     target_kl: float = 0.05
+    """Stop a rollout's update epochs early when the approximate KL exceeds this."""
     hidden: int = 256
+    """Width of the actor's and critic's hidden layers."""
     init_log_std: float = -0.5
+    """Initial log standard deviation of the Gaussian policy."""
     init_from: str = ""
-    """warm start: a PPO checkpoint directory whose agent (weights, observation statistics,
-    action std) this run starts from, with a fresh optimiser (e.g. a curriculum stage)"""
+    """Warm start: a PPO checkpoint directory whose agent (weights, observation statistics, action std) this
+    run starts from, with a fresh optimiser (e.g. a curriculum stage)."""
     save_every: int = 20
-    """iterations between checkpoints"""
+    """Iterations between checkpoints."""
     threads: int = 1
-    """torch threads (the envs use the rest of the CPU)"""
+    """Torch threads (the envs use the rest of the CPU)."""
     progress: bool = True
+    """A progress bar (--no-progress: none)."""
 
     def __post_init__(self):
         for name in ("total_steps", "num_envs", "num_steps", "minibatch_size", "update_epochs", "hidden"):
@@ -398,31 +417,24 @@ def train(args: Args, resume: bool = False) -> dict:
 
 
 def parse_args(argv: list[str] | None = None) -> tuple[Args, bool]:
-    """Flags from the fields of :class:`Args`; ``--resume RUN_DIR`` reloads that run's config."""
+    """Flags from the fields of :class:`Args`; ``--resume RUN_DIR`` reloads that run's config (strictly)."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR (its config.json wins)")
-    for f in fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
-        elif f.name == "env_options":
-            p.add_argument(flag, type=json.loads, default={}, help="JSON object of env options")
-        else:
-            typ = {"int": int, "float": float, "str": str}[f.type if isinstance(f.type, str) else f.type.__name__]
-            p.add_argument(flag, type=typ, default=f.default)
+    names = [f.name for f in fields(Args)]
+    add_config_arguments(p, Args, names, types_={"env_options": json.loads})
     ns = p.parse_args(argv)
+    base = None
     if ns.resume:
         cfg_file = Path(ns.resume) / "config.json"
         if not cfg_file.exists():
             p.exit(2, f"ppo_train: error: --resume {ns.resume}: no config.json there\n")
-        saved = json.loads(cfg_file.read_text())["args"]
-        saved.update(run_dir=ns.resume)
-        if ns.total_steps != Args.total_steps:  # allow extending a run
-            saved["total_steps"] = ns.total_steps
-        return Args(**saved), True
-    kwargs = {f.name: getattr(ns, f.name) for f in fields(Args)}
+        try:
+            base = load_config(Args, {**json.loads(cfg_file.read_text())["args"], "run_dir": ns.resume}, str(cfg_file))
+        except ValueError as exc:
+            p.exit(2, f"ppo_train: error: {exc}\n")
+        names = ["total_steps"]  # allow extending a run; every other setting is the run's own
     try:
-        return Args(**kwargs), False
+        return config_from_arguments(Args, ns, names, base=base), base is not None
     except ValueError as exc:
         p.exit(2, f"ppo_train: error: {exc}\n")
 

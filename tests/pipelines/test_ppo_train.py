@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 import torch
 
-from pipelines.ppo_train import RunningMeanStd, SetupError, load_agent, parse_args, save_agent, train
+from pipelines.ppo_train import Args, RunningMeanStd, SetupError, load_agent, parse_args, save_agent, train
 from tests.pipelines.conftest import tiny_args
 
 
@@ -87,10 +88,20 @@ def test_running_mean_std_matches_numpy():
     np.testing.assert_allclose(rms.var.numpy(), x.var(0), rtol=1e-3)
 
 
+def test_flags_default_to_the_fields_and_a_saved_run_loads_strictly(tmp_path, capsys):
+    assert parse_args([]) == (Args(), False)
+    args, _ = parse_args(["--no-anneal-lr", "--env-options", '{"object": "cube"}', "--lr", "0.001"])
+    assert args == Args(anneal_lr=False, env_options={"object": "cube"}, lr=0.001)
+    (tmp_path / "config.json").write_text(json.dumps({"args": {**dataclasses.asdict(Args()), "num_envz": 3}}))
+    with pytest.raises(SystemExit):
+        parse_args(["--resume", str(tmp_path)])
+    assert f"{tmp_path / 'config.json'}: unknown config field 'num_envz'" in capsys.readouterr().err
+
+
 def test_bad_flags_exit_with_one_line(capsys):
     with pytest.raises(SystemExit):
         parse_args(["--num-envs", "0"])
-    assert "Args.num_envs" in capsys.readouterr().err
+    assert "--num-envs must be >= 1" in capsys.readouterr().err
 
 
 def test_warp_backend_trains_and_saves_a_cpu_loadable_agent(tmp_path):
