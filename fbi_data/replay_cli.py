@@ -7,15 +7,13 @@ import json
 from pathlib import Path
 
 from fbi_data.cli import UserError, device_name, positive_int
-from fbi_data.config import add_config_arguments, config_from_arguments, load_config
+from fbi_data.config import add_config_arguments, config_from_arguments, field_docs, load_config
 from fbi_data.replay.config import ReplayConfig
 from fbi_data.vision.config import CameraConfig
 
 
 def _camera_arg(text: str):
     """``--camera`` value: a JSON object of CameraConfig fields, or a path to a JSON file holding one or a list."""
-    from fbi_data.config import load_config
-
     try:
         doc = json.loads(Path(text).read_text()) if Path(text).is_file() else json.loads(text)
     except json.JSONDecodeError as exc:
@@ -75,8 +73,8 @@ def register(sub) -> None:
                       help="MJCF / URDF path of the hand overriding the file's 'hand' (the same field as --hand)")
     add_config_arguments(p, ReplayConfig, SETTINGS, types_=TYPES)
     p.add_argument("--camera", action="append", metavar="JSON",
-                   help="camera as JSON (CameraConfig fields) or a JSON file of one or a list; repeat for several "
-                        "(default: ReplayConfig.cameras, one Azure-Kinect-like camera looking at the palm)")
+                   help=f"{field_docs(ReplayConfig)['cameras']} A camera as JSON (CameraConfig fields) or a JSON file "
+                        "of one or a list; repeat for several")
     add_config_arguments(p.add_mutually_exclusive_group(), ReplayConfig, MODE)
     add_config_arguments(p, ReplayConfig, STORE, types_=TYPES)
     p.add_argument("--config", metavar="FILE",
