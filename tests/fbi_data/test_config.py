@@ -4,27 +4,40 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib
+import re
+from pathlib import Path
 
 import pytest
 
+import fbi_data
 from fbi_data.config import add_config_arguments, apply_overrides, config_from_arguments, field_docs, load_config
 from fbi_data.sim.config import RolloutConfig
 from fbi_learn.config import RunConfig
 
 
-def _all_sections(cls) -> list[type]:
-    out = [cls]
-    for f in dataclasses.fields(cls):
-        if dataclasses.is_dataclass(f.type) or (isinstance(f.type, str) and f.type.endswith("Config")):
-            out += _all_sections(type(getattr(cls(), f.name)))
-    return out
+def _configs() -> list[type]:
+    """Every config dataclass of the toolkit: each ``class ...Config`` of fbi_data and fbi_learn."""
+    root = Path(fbi_data.__file__).resolve().parent.parent
+    found = []
+    for path in sorted([*root.glob("fbi_data/**/*.py"), *root.glob("fbi_learn/**/*.py")]):
+        for name in re.findall(r"^class (\w+Config)\b", path.read_text(), re.M):
+            module = importlib.import_module(".".join(path.relative_to(root).with_suffix("").parts))
+            if dataclasses.is_dataclass(getattr(module, name)):
+                found.append(getattr(module, name))
+    return found
 
 
-@pytest.mark.parametrize("cls", [RolloutConfig, *_all_sections(RunConfig)])
+def test_the_configs_are_found():
+    names = {cls.__name__ for cls in _configs()}
+    assert {"ReplayConfig", "VisionConfig", "CameraConfig", "ContactConfig", "LinkContactConfig", "SensorModelConfig",
+            "RolloutConfig", "RunConfig", "TrainConfig", "InHandConfig", "ServeConfig"} <= names, names
+
+
+@pytest.mark.parametrize("cls", _configs(), ids=lambda cls: cls.__name__)
 def test_every_field_is_documented_below_it(cls):
     docs = field_docs(cls)
-    plain = [f.name for f in dataclasses.fields(cls) if not dataclasses.is_dataclass(getattr(cls(), f.name))]
-    missing = [n for n in plain if not docs.get(n)]
+    missing = [f.name for f in dataclasses.fields(cls) if not docs.get(f.name)]
     assert not missing, f"{cls.__name__}: fields without a docstring: {missing}"
 
 
@@ -53,3 +66,26 @@ def test_options_come_from_the_fields():
     bad = p.parse_args(["--episodes", "0"])
     with pytest.raises(ValueError, match="^--episodes must be >= 1"):  # the option's name, not RolloutConfig.episodes
         config_from_arguments(RolloutConfig, bad, names)
+
+
+def _options_with_defaults(parser: argparse.ArgumentParser, prefix: str):
+    """(command, option, default) of every option whose default the parser itself holds."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _options_with_defaults(sub, f"{prefix} {name}")
+        elif (action.option_strings and action.default is not argparse.SUPPRESS and action.default is not None
+              and not isinstance(action, (argparse._HelpAction, argparse._VersionAction, argparse._StoreTrueAction,
+                                          argparse._StoreFalseAction))):
+            yield prefix, action.option_strings[0], action.default
+
+
+def test_no_command_line_holds_a_second_copy_of_a_default():
+    from fbi_data.cli import build_parser as fbi_data_parser
+    from fbi_learn.cli import build_parser as fbi_learn_parser
+
+    held = [*_options_with_defaults(fbi_data_parser(), "fbi-data"), *_options_with_defaults(fbi_learn_parser(), "fbi-learn")]
+    # what is left is not a setting of a config: the first episode shown, the device of a command, an empty list
+    assert {(cmd, opt) for cmd, opt, _ in held} == {
+        ("fbi-data inspect", "--episode"), ("fbi-data view", "--episode"), ("fbi-learn fit", "--set"),
+        ("fbi-learn fit", "--device"), ("fbi-learn eval", "--device"), ("fbi-learn bench", "--device")}, held
