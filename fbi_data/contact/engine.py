@@ -1,8 +1,10 @@
 """Dense contact at every hand keypoint against posed object meshes: the public entry point.
 
-``compute`` validates inputs, then runs :class:`ContactEngine` over frames in batches of
+``compute`` validates inputs, then runs a :class:`ContactEngine` over frames in batches of
 ``cfg.batch_frames``: each batch is one kernel launch over (frames, keypoints), with device
-buffers allocated once for the batch size and reused for every batch.
+buffers allocated once for the batch size and reused for every batch. A replay keeps its engines
+(one per object and layout) across calls: :meth:`ContactEngine.compute` grows the buffers only
+when a larger batch comes.
 """
 
 from __future__ import annotations
@@ -75,7 +77,8 @@ class _Staged:
 class ContactEngine:
     """Buffers for ``batch_frames`` frames of K keypoints against ``meshes``, and the launch.
 
-    Use :func:`compute`; this class is public so that benchmarks can time :meth:`launch` alone.
+    :meth:`compute` runs it over any number of frames (as :func:`compute` does, with the buffers
+    kept across calls); benchmarks time :meth:`launch` alone.
     ``per_frame``: the kernel's thread layout (see :func:`~fbi_data.contact.kernels.contact_kernel`);
     default one thread per frame on the CPU, one per (frame, keypoint) on CUDA.
     """
@@ -96,18 +99,31 @@ class ContactEngine:
         if str(self.device) != meshes.device:
             raise ValueError(f"compute: device {self.device} differs from the meshes' device {meshes.device}")
         self.meshes, self.cfg = meshes, cfg
-        B, K, M, L = batch_frames, num_keypoints, meshes.num_objects, num_links
-        self.batch_frames, self.num_keypoints, self.num_links = B, K, L
+        self.num_keypoints, self.num_links = num_keypoints, num_links
+        self._kp_link_host, self._kp_area_host = np.asarray(kp_link), np.asarray(kp_area, dtype=np.float64)
+        self.kp_link = wp.array(kp_link.astype(np.int32), dtype=wp.int32, device=self.device)
+        self.kp_area = wp.array(kp_area.astype(np.float64), dtype=wp.float64, device=self.device)
+        self.per_frame = self.device.is_cpu if per_frame is None else per_frame
+        self.kernel = contact_kernel(cfg.angular_weighting, cfg.sign_method == "winding", self.per_frame)
+        self.batch_frames = 0
+        self.allocations = 0  # times the batch buffers were (re)allocated: once, unless a larger batch came
+        self._inputs: tuple | None = None
+        self.reserve(batch_frames)
+
+    def reserve(self, batch_frames: int) -> None:
+        """Buffers for batches of up to ``batch_frames`` frames: kept when they are large enough, else
+        allocated again at that size (they never shrink)."""
+        if batch_frames <= self.batch_frames:
+            return
+        B, K, M, L = batch_frames, self.num_keypoints, self.meshes.num_objects, self.num_links
+        self.batch_frames = B
         dev = self.device
-        self.kp_link = wp.array(kp_link.astype(np.int32), dtype=wp.int32, device=dev)
-        self.kp_area = wp.array(kp_area.astype(np.float64), dtype=wp.float64, device=dev)
         # inputs: on CUDA staged batches (row 0: the frame before the batch, row B + 1 the one after: the
         # previous frames of slip lie there); on the CPU the kernel reads the caller's arrays in place (see stage)
         self._staged_inputs = None if dev.is_cpu else tuple(
             _Staged((B + 2, n), dtype, dev) for n, dtype in ((K, wp.vec3d), (K, wp.vec3d), (M, wp.mat33d), (M, wp.vec3d))
         )
         self._staged_prev = None if dev.is_cpu else _Staged((B,), wp.int32, dev)
-        self._inputs: tuple | None = None
         self.outputs = {
             "distance": _Staged((B, K), wp.float32, dev),
             "closest_point": _Staged((B, K), wp.vec3, dev),
@@ -120,11 +136,10 @@ class ContactEngine:
             "link_binary": _Staged((B, L), wp.uint8, dev),
             "link_force": _Staged((B, L), wp.float32, dev),
         }
-        self.contact_capacity = B * K if cfg.contact_capacity is None else cfg.contact_capacity
+        self.contact_capacity = B * K if self.cfg.contact_capacity is None else self.cfg.contact_capacity
         self.contacts = _Staged((self.contact_capacity,), wp.vec2i, dev)
         self.count = _Staged((1,), wp.int32, dev)
-        self.per_frame = self.device.is_cpu if per_frame is None else per_frame
-        self.kernel = contact_kernel(cfg.angular_weighting, cfg.sign_method == "winding", self.per_frame)
+        self.allocations += 1
 
     def stage(self, kp: np.ndarray, kpn: np.ndarray, rot: np.ndarray, pos: np.ndarray, prev: np.ndarray,
               start: int, stop: int) -> int:
@@ -208,6 +223,53 @@ class ContactEngine:
         return self.contacts.np[:kept].astype(np.int64), count - kept
 
 
+    def compute(self, kp_world: np.ndarray, kp_normal_world: np.ndarray, obj_poses: np.ndarray, dt: float,
+                episode_lengths: list[int] | None = None) -> ContactResult:
+        """:func:`compute` with this engine's meshes, layout and buffers (grown to ``min(cfg.batch_frames, T)``
+        frames when smaller): a replayer keeps one engine per object and calls this for every batch."""
+        kp_world, kp_normal_world, obj_poses, *_ = _validate(
+            kp_world, kp_normal_world, obj_poses, self.meshes, self._kp_link_host, self.num_links,
+            self._kp_area_host, dt, self.cfg)
+        T, K, _ = kp_world.shape
+        if K != self.num_keypoints:
+            raise ValueError(f"compute: kp_world has {K} keypoints, the engine's layout {self.num_keypoints}")
+        lengths = [T] if episode_lengths is None else list(episode_lengths)
+        if sum(lengths) != T or min(lengths) < 1:
+            raise ValueError(f"compute: episode_lengths must be >= 1 each and sum to T = {T}, got {lengths}")
+        prev = previous_frames(lengths)
+        rot_all = quat_to_matrix(obj_poses[..., 3:7])
+        pos_all = np.ascontiguousarray(obj_poses[..., :3])  # contiguous once: the CPU stage reads it in place
+        self.reserve(min(self.cfg.batch_frames, T))
+        B = self.batch_frames
+        L = self.num_links
+        # fresh host arrays per call: the caller keeps them (a replay's writer thread reads them later)
+        result = {
+            "distance": np.empty((T, K), np.float32),
+            "closest_point": np.empty((T, K, 3), np.float32),
+            "contact_normal": np.empty((T, K, 3), np.float32),
+            "object_id": np.empty((T, K), np.int32),
+            "face": np.empty((T, K), np.int32),
+            "force": np.empty((T, K), np.float32),
+            "slip_speed": np.empty((T, K), np.float32),
+            "binary": np.empty((T, K), np.uint8),
+            "link_binary": np.empty((T, L), np.uint8),
+            "link_force": np.empty((T, L), np.float32),
+        }
+        contacts, dropped = [], 0
+        for start in range(0, T, B):
+            stop = min(start + B, T)
+            n = self.stage(kp_world, kp_normal_world, rot_all, pos_all, prev, start, stop)
+            # on the CPU the kernel writes straight into the result (no device copy to make)
+            direct = self.device.is_cpu
+            self.launch(n, dt, start, into={k: v[start:stop] for k, v in result.items()} if direct else None)
+            batch_contacts, batch_dropped = self.fetch(n, None if direct else result, start)
+            contacts.append(batch_contacts)
+            dropped += batch_dropped
+        contacts_all = np.concatenate(contacts) if contacts else np.zeros((0, 2), np.int64)
+        contacts_all = contacts_all[np.lexsort((contacts_all[:, 1], contacts_all[:, 0]))]
+        return ContactResult(**result, contacts=contacts_all, overflow=dropped > 0, contacts_dropped=dropped)
+
+
 def previous_frames(episode_lengths: list[int] | np.ndarray) -> np.ndarray:
     """``prev (T,) int32``: the frame each frame's slip is measured against, for episodes of these lengths
     laid end to end: the frame before, and for an episode's first frame its second (the forward
@@ -288,37 +350,5 @@ def compute(
         kp_world, kp_normal_world, obj_poses, meshes, kp_link, num_links, kp_area, dt, cfg
     )
     T, K, _ = kp_world.shape
-    lengths = [T] if episode_lengths is None else list(episode_lengths)
-    if sum(lengths) != T or min(lengths) < 1:
-        raise ValueError(f"compute: episode_lengths must be >= 1 each and sum to T = {T}, got {lengths}")
-    prev = previous_frames(lengths)
-    rot_all = quat_to_matrix(obj_poses[..., 3:7])
-    pos_all = np.ascontiguousarray(obj_poses[..., :3])  # contiguous once: the CPU stage reads it in place
-    B = min(cfg.batch_frames, T)
-    engine = ContactEngine(meshes, cfg, K, kp_link, num_links, kp_area, B, device or meshes.device)
-
-    result = {
-        "distance": np.empty((T, K), np.float32),
-        "closest_point": np.empty((T, K, 3), np.float32),
-        "contact_normal": np.empty((T, K, 3), np.float32),
-        "object_id": np.empty((T, K), np.int32),
-        "face": np.empty((T, K), np.int32),
-        "force": np.empty((T, K), np.float32),
-        "slip_speed": np.empty((T, K), np.float32),
-        "binary": np.empty((T, K), np.uint8),
-        "link_binary": np.empty((T, num_links), np.uint8),
-        "link_force": np.empty((T, num_links), np.float32),
-    }
-    contacts, dropped = [], 0
-    for start in range(0, T, B):
-        stop = min(start + B, T)
-        n = engine.stage(kp_world, kp_normal_world, rot_all, pos_all, prev, start, stop)
-        # on the CPU the kernel writes straight into the result (no device copy to make)
-        direct = engine.device.is_cpu
-        engine.launch(n, dt, start, into={k: v[start:stop] for k, v in result.items()} if direct else None)
-        batch_contacts, batch_dropped = engine.fetch(n, None if direct else result, start)
-        contacts.append(batch_contacts)
-        dropped += batch_dropped
-    contacts_all = np.concatenate(contacts) if contacts else np.zeros((0, 2), np.int64)
-    contacts_all = contacts_all[np.lexsort((contacts_all[:, 1], contacts_all[:, 0]))]
-    return ContactResult(**result, contacts=contacts_all, overflow=dropped > 0, contacts_dropped=dropped)
+    engine = ContactEngine(meshes, cfg, K, kp_link, num_links, kp_area, min(cfg.batch_frames, T), device or meshes.device)
+    return engine.compute(kp_world, kp_normal_world, obj_poses, dt, episode_lengths)

@@ -34,6 +34,7 @@ import warp as wp
 
 from fbi_data.contact.meshes import ContactMeshes
 from fbi_data.transforms import matrix_to_pose, pose_to_xyzw, quat_to_matrix
+from fbi_data.warp_buffers import Buffer
 
 wp.set_module_options({"enable_backward": False})  # no gradient flows through these kernels: forward code only
 
@@ -317,6 +318,110 @@ def _bounding_spheres(points: np.ndarray, radius: np.ndarray, group: np.ndarray,
     return centre, rad
 
 
+class LinkContactEngine:
+    """Link contact of ``spheres`` against ``meshes``, built once and called per batch of frames.
+
+    Holds on the device what does not change between calls (the spheres, their chunks, the links'
+    primitives, the objects' boxes and their :class:`ObjectSamples`, built at the first call that
+    needs them unless given) and reuses its per-call buffers (poses, active pairs, distances),
+    grown only when a call has more frames or pairs than any before it. On CUDA the inputs go up
+    from pinned host mirrors and the distances come back into one, asynchronously."""
+
+    def __init__(self, spheres: LinkSpheres, meshes: ContactMeshes, cfg: LinkContactConfig | None = None,
+                 samples: ObjectSamples | None = None):
+        self.spheres, self.meshes, self.cfg, self.samples = spheres, meshes, cfg or LinkContactConfig(), samples
+        device = self.device = wp.get_device(meshes.device)
+        L = self.num_links = len(spheres.link_names)
+        self.bound_centre, self.bound_radius = _bounding_spheres(spheres.centre, spheres.radius, spheres.link, L)
+        self.box_lo = [v.min(axis=0) for v in meshes.vertices]
+        self.box_hi = [v.max(axis=0) for v in meshes.vertices]
+        start, size, self.chunk_link = _sphere_chunks(spheres.link)
+
+        def put(values, dtype):
+            return wp.array(values, dtype=dtype, device=device)
+
+        self.mesh_lower = put(np.array(self.box_lo, np.float32), wp.vec3)
+        self.mesh_upper = put(np.array(self.box_hi, np.float32), wp.vec3)
+        self.centre = put(spheres.centre.astype(np.float32), wp.vec3)
+        self.sphere_link = put(spheres.link.astype(np.int32), wp.int32)
+        self.radius = put(spheres.radius.astype(np.float32), float)
+        self.chunk_start, self.chunk_size = put(start, wp.int32), put(size, wp.int32)
+        self.prim_pose = put(pose_to_xyzw(spheres.prim_pose), wp.transform)
+        self.prim_kind = put(spheres.prim_kind, wp.int32)
+        self.prim_size = put(spheres.prim_size.astype(np.float32), wp.vec3)
+        self.prim_extent = put(primitive_extent(spheres.prim_kind, spheres.prim_size).astype(np.float32), wp.vec3)
+        self.prim_link = put(spheres.prim_link, wp.int32)
+        self.buffers = {name: Buffer(dtype, device, mirror=True) for name, dtype in (
+            ("obj_pose", wp.transform), ("link_pose", wp.transform), ("distance", float),
+            ("pair_frame", wp.int32), ("pair_chunk", wp.int32), ("prim_frame", wp.int32), ("prim_index", wp.int32))}
+
+    @property
+    def allocations(self) -> int:
+        """Device allocations of the per-call buffers so far (a reused engine makes none)."""
+        return sum(b.allocations for b in self.buffers.values())
+
+    def _near(self, link_world: np.ndarray, poses: np.ndarray) -> np.ndarray:
+        """(T, L) bool: the (frame, link) pairs whose bounding sphere can touch some object's box (in the
+        object frame): most links are far from the object most of the time, and a table is a thin slab."""
+        lc_world = np.einsum("tlij,lj->tli", link_world[..., :3, :3], self.bound_centre) + link_world[..., :3, 3]
+        near = np.zeros(link_world.shape[:2], dtype=bool)
+        for m, (lo, hi) in enumerate(zip(self.box_lo, self.box_hi, strict=True)):
+            rot = quat_to_matrix(poses[:, m, 3:7])  # (T, 3, 3) object to world
+            lc_obj = np.einsum("tji,tlj->tli", rot, lc_world - poses[:, None, m, :3])  # (T, L, 3) object frame
+            gap = np.maximum(np.maximum(lo - lc_obj, lc_obj - hi), 0.0)
+            near |= np.linalg.norm(gap, axis=-1) <= self.bound_radius + self.cfg.tolerance
+        return near
+
+    def compute(self, link_world: np.ndarray, obj_poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`link_contact` of these frames: ``distance (T, L) m`` (+inf beyond the tolerance) and
+        ``touch (T, L) uint8`` (fresh host arrays)."""
+        cfg, b, device = self.cfg, self.buffers, self.device
+        link_world = np.asarray(link_world, dtype=np.float64)
+        poses = np.asarray(obj_poses, dtype=np.float64)
+        T, L = link_world.shape[0], self.num_links
+        near = self._near(link_world, poses)
+        pair_frame, pair_chunk = np.nonzero(near[:, self.chunk_link])  # active (frame, chunk of spheres) pairs
+        prim_frame, prim_index = np.nonzero(near[:, self.spheres.prim_link])  # active (frame, primitive) pairs
+        out = b["distance"].view((T, L))
+        out.fill_(FAR_GAP)
+        obj_pose = b["obj_pose"].put(pose_to_xyzw(poses))
+        link_pose = b["link_pose"].put(pose_to_xyzw(matrix_to_pose(link_world)))
+        if len(pair_frame):
+            wp.launch(
+                _sphere_distance_kernel,
+                dim=(len(pair_frame), SPHERE_CHUNK),
+                inputs=[
+                    self.meshes.mesh_ids, self.mesh_lower, self.mesh_upper, obj_pose, link_pose, self.centre,
+                    self.sphere_link, self.radius, self.chunk_start, self.chunk_size,
+                    b["pair_frame"].put(pair_frame.astype(np.int32)), b["pair_chunk"].put(pair_chunk.astype(np.int32)),
+                    float(cfg.tolerance), float(cfg.max_depth),
+                ],
+                outputs=[out],
+                device=device,
+            )
+        if len(prim_frame):
+            if self.samples is None:
+                self.samples = ObjectSamples.build(self.meshes, cfg.edge_spacing)
+            s = self.samples
+            wp.launch(
+                _vertex_distance_kernel,
+                dim=len(prim_frame),
+                inputs=[
+                    obj_pose, link_pose, s.bvh_ids, s.points, s.offset, self.prim_pose, self.prim_kind,
+                    self.prim_size, self.prim_extent, self.prim_link,
+                    b["prim_frame"].put(prim_frame.astype(np.int32)), b["prim_index"].put(prim_index.astype(np.int32)),
+                    float(cfg.tolerance),
+                ],
+                outputs=[out],
+                device=device,
+            )
+        b["distance"].download(T * L)
+        wp.synchronize_device(device)  # the launches and the copy back are asynchronous on CUDA
+        dist = b["distance"].host((T, L)).copy()
+        dist[dist > 1e29] = np.inf
+        return dist, (dist <= cfg.tolerance).astype(np.uint8)
+
+
 def link_contact(
     link_world: np.ndarray,
     spheres: LinkSpheres,
@@ -325,81 +430,12 @@ def link_contact(
     cfg: LinkContactConfig | None = None,
     samples: ObjectSamples | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Per-link distance to the objects and binary contact.
+    """Per-link distance to the objects and binary contact (a :class:`LinkContactEngine` made for this
+    call; keep one engine to call it again with the same links and objects).
 
     link_world: (T, L, 4, 4) world transforms of ``spheres.link_names``; obj_poses: (T, M, 7).
     samples: the objects' :class:`ObjectSamples` (built from ``meshes`` when not given; pass them
     to reuse them across calls with the same objects).
     Returns ``distance (T, L) m`` (+inf beyond ``tolerance``) and ``touch (T, L) uint8``.
     """
-    cfg = cfg or LinkContactConfig()
-    device = meshes.device
-    link_world = np.asarray(link_world, dtype=np.float64)
-    poses = np.asarray(obj_poses, dtype=np.float64)
-    T, L = link_world.shape[0], len(spheres.link_names)
-    # Cull (frame, link) pairs whose bounding sphere cannot touch any object's box (in the object
-    # frame): most links are far from the object most of the time, and a table is a thin slab.
-    lc, lr = _bounding_spheres(spheres.centre, spheres.radius, spheres.link, L)
-    lc_world = np.einsum("tlij,lj->tli", link_world[..., :3, :3], lc) + link_world[..., :3, 3]  # (T, L, 3)
-    near = np.zeros((T, L), dtype=bool)
-    for m, v in enumerate(meshes.vertices):
-        rot = quat_to_matrix(poses[:, m, 3:7])  # (T, 3, 3) object to world
-        lc_obj = np.einsum("tji,tlj->tli", rot, lc_world - poses[:, None, m, :3])  # (T, L, 3) object frame
-        gap = np.maximum(np.maximum(v.min(axis=0) - lc_obj, lc_obj - v.max(axis=0)), 0.0)
-        near |= np.linalg.norm(gap, axis=-1) <= lr + cfg.tolerance
-    start, size, chunk_link = _sphere_chunks(spheres.link)
-    pair_frame, pair_chunk = np.nonzero(near[:, chunk_link])  # active (frame, chunk of spheres) pairs
-    out = wp.full((T, L), FAR_GAP, dtype=float, device=device)
-    obj_pose = wp.array(pose_to_xyzw(poses), dtype=wp.transform, device=device)
-    link_pose = wp.array(pose_to_xyzw(matrix_to_pose(link_world)), dtype=wp.transform, device=device)
-    if len(pair_frame):
-        wp.launch(
-            _sphere_distance_kernel,
-            dim=(len(pair_frame), SPHERE_CHUNK),
-            inputs=[
-                meshes.mesh_ids,
-                wp.array(np.array([v.min(axis=0) for v in meshes.vertices], np.float32), dtype=wp.vec3, device=device),
-                wp.array(np.array([v.max(axis=0) for v in meshes.vertices], np.float32), dtype=wp.vec3, device=device),
-                obj_pose,
-                link_pose,
-                wp.array(spheres.centre.astype(np.float32), dtype=wp.vec3, device=device),
-                wp.array(spheres.link.astype(np.int32), dtype=wp.int32, device=device),
-                wp.array(spheres.radius.astype(np.float32), dtype=float, device=device),
-                wp.array(start, dtype=wp.int32, device=device),
-                wp.array(size, dtype=wp.int32, device=device),
-                wp.array(pair_frame.astype(np.int32), dtype=wp.int32, device=device),
-                wp.array(pair_chunk.astype(np.int32), dtype=wp.int32, device=device),
-                float(cfg.tolerance),
-                float(cfg.max_depth),
-            ],
-            outputs=[out],
-            device=device,
-        )
-    prim_frame, prim_index = np.nonzero(near[:, spheres.prim_link])  # active (frame, primitive) pairs
-    if len(prim_frame):
-        if samples is None:
-            samples = ObjectSamples.build(meshes, cfg.edge_spacing)
-        wp.launch(
-            _vertex_distance_kernel,
-            dim=len(prim_frame),
-            inputs=[
-                obj_pose,
-                link_pose,
-                samples.bvh_ids,
-                samples.points,
-                samples.offset,
-                wp.array(pose_to_xyzw(spheres.prim_pose), dtype=wp.transform, device=device),
-                wp.array(spheres.prim_kind, dtype=wp.int32, device=device),
-                wp.array(spheres.prim_size.astype(np.float32), dtype=wp.vec3, device=device),
-                wp.array(primitive_extent(spheres.prim_kind, spheres.prim_size).astype(np.float32), dtype=wp.vec3, device=device),
-                wp.array(spheres.prim_link, dtype=wp.int32, device=device),
-                wp.array(prim_frame.astype(np.int32), dtype=wp.int32, device=device),
-                wp.array(prim_index.astype(np.int32), dtype=wp.int32, device=device),
-                float(cfg.tolerance),
-            ],
-            outputs=[out],
-            device=device,
-        )
-    dist = out.numpy()
-    dist[dist > 1e29] = np.inf
-    return dist, (dist <= cfg.tolerance).astype(np.uint8)
+    return LinkContactEngine(spheres, meshes, cfg, samples).compute(link_world, obj_poses)

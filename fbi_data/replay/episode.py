@@ -17,8 +17,8 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 import trimesh
 
-from fbi_data.contact import ContactConfig, ContactMeshes, box_mesh, compute
-from fbi_data.contact.link_contact import ObjectSamples, link_contact, link_spheres
+from fbi_data.contact import ContactConfig, ContactEngine, ContactMeshes, box_mesh
+from fbi_data.contact.link_contact import LinkContactEngine, ObjectSamples, link_spheres
 from fbi_data.contact.sensor_model import SensorModelConfig, apply_sensor_model
 from fbi_data.layouts.format import Layout
 from fbi_data.objects import get_object
@@ -26,7 +26,7 @@ from fbi_data.replay.plan import ReplayPlan
 from fbi_data.sim.scene import compile_model_xml
 from fbi_data.trajectory import Episode, TrajectoryReader
 from fbi_data.transforms import matrix_to_pose
-from fbi_data.vision import SceneMeshes, VisionConfig, render_point_clouds
+from fbi_data.vision import PointCloudRenderer, SceneMeshes, VisionConfig
 from fbi_data.vision.scene import SEGMENT_OBJECT, SEGMENT_STATIC
 
 #: half thickness of the box standing in for the table plane in contact queries (m)
@@ -35,15 +35,21 @@ TABLE_HALF_THICKNESS = 0.05
 
 @dataclass
 class _SceneStructures:
-    """Per-object Warp structures of a replayer: contact meshes (object, table), the link-contact
-    vertex test's samples of them, the camera scene (object, hand links, table), and the contact
-    parameters for this object (the winding-number sign when its mesh is not closed)."""
+    """Per-object Warp structures of a replayer, built once and reused by every batch of the object:
+    contact meshes (object, table), the link-contact vertex test's samples of them, the camera scene
+    (object, hand links, table), the contact parameters for this object (the winding-number sign when
+    its mesh is not closed), and the stage engines that own the device buffers of a batch (see
+    docs/replay.md, "Stage engines")."""
 
     contact_meshes: ContactMeshes
     samples: ObjectSamples | None  # None when the hand has no collision geometry (MANO)
     scene: SceneMeshes
     contact: ContactConfig
     object_surfaces: int  # contact meshes of the object (its convex parts, or 1), before the table
+    dense: ContactEngine  # the layout's keypoints
+    sensor: ContactEngine | None  # the sensor layout's taxels (None without one)
+    links: LinkContactEngine | None  # the sparse links' collision geometry (None for MANO)
+    renderer: PointCloudRenderer
 
 
 class EpisodeReplayer:
@@ -115,8 +121,18 @@ class EpisodeReplayer:
             # tolerates the small holes of a nearly closed visual mesh
             closed = p.cfg.contact_geometry == "collision" or vis_closed
             contact = p.cfg.contact if closed else replace(p.cfg.contact, sign_method="winding")
-            self._structures[key] = _SceneStructures(meshes, samples, SceneMeshes.build(bodies, segments, device=device),
-                                                     contact, num_surfaces)
+            scene = SceneMeshes.build(bodies, segments, device=device)
+            capacity = min(contact.batch_frames, p.cfg.frames_per_batch)  # grown by a longer episode alone
+
+            def engine(layout: Layout) -> ContactEngine:
+                return ContactEngine(meshes, contact, layout.num_keypoints, layout.kp_link, len(layout.link_names),
+                                     layout.kp_area, capacity, device)
+
+            self._structures[key] = _SceneStructures(
+                meshes, samples, scene, contact, num_surfaces, dense=engine(p.layout),
+                sensor=None if p.sensor_layout is None else engine(p.sensor_layout),
+                links=None if self.spheres is None else LinkContactEngine(self.spheres, meshes, p.cfg.link_contact, samples),
+                renderer=PointCloudRenderer(scene, p.cfg.cameras))
         return self._structures[key]
 
     def _keypoints(self, link_world, layout: Layout, hand_qpos, hand_root) -> tuple[np.ndarray, np.ndarray]:
@@ -165,17 +181,13 @@ class EpisodeReplayer:
 
         # 3. contact on the object (and the table when the scene has one)
         structures = self._scene_structures(eps[0])
-        meshes = structures.contact_meshes
         poses = [np.repeat(object_pose[:, None], structures.object_surfaces, axis=1)]  # (T, n, 7)
         if p.table_height is not None:
             table_pose = np.array([0.0, 0.0, p.table_height - TABLE_HALF_THICKNESS, 1.0, 0.0, 0.0, 0.0])
             poses.append(np.broadcast_to(table_pose, (T, 1, 7)))
         obj_poses = np.concatenate(poses, axis=1)
         dt = 1.0 / p.control_hz
-        layout = p.layout
-        res = compute(kp_world, kp_normal, obj_poses, meshes, structures.contact, kp_link=layout.kp_link,
-                      num_links=len(layout.link_names), kp_area=layout.kp_area, dt=dt, device=cfg.device,
-                      episode_lengths=lengths)
+        res = structures.dense.compute(kp_world, kp_normal, obj_poses, dt, lengths)
         if res.overflow:
             names = ", ".join(f"'{ep.name}'" for ep in eps)
             raise RuntimeError(f"episode {names}: contact buffer overflow ({res.contacts_dropped} contacts dropped)")
@@ -184,20 +196,15 @@ class EpisodeReplayer:
             "tactile_force": res.force.astype(np.float32),
             "tactile_link": (
                 p.sparse.reduce(res.binary).astype(np.uint8)
-                if self.spheres is None
-                else link_contact(link_world_host[:, self._sparse_cols], self.spheres, obj_poses, meshes,
-                                  cfg.link_contact, structures.samples)[1]
+                if structures.links is None
+                else structures.links.compute(link_world_host[:, self._sparse_cols], obj_poses)[1]
             ),
             "keypoints": kp_world.astype(np.float32),
         }
         sensor_force = None
         if p.sensor_layout is not None:
             s_world, s_normal = self._keypoints(link_world, p.sensor_layout, hand_qpos, hand_root)
-            s = p.sensor_layout
-            sres = compute(s_world, s_normal, obj_poses, meshes, structures.contact, kp_link=s.kp_link,
-                           num_links=len(s.link_names), kp_area=s.kp_area, dt=dt, device=cfg.device,
-                           episode_lengths=lengths)
-            sensor_force = sres.force
+            sensor_force = structures.sensor.compute(s_world, s_normal, obj_poses, dt, lengths).force
 
         # 4-6. point clouds, flow and goal cloud from Warp ray casts
         body_poses = [object_pose[:, None], link_pose]
@@ -206,9 +213,9 @@ class EpisodeReplayer:
         seeds = [cfg.vision.seed + index for index in indices]
         vision = VisionConfig(**{**asdict(cfg.vision), "seed": seeds[0]})
         one = len(eps) == 1
-        pc = render_point_clouds(np.concatenate(body_poses, axis=1), structures.scene, cfg.cameras, vision,
-                                 goal_pose=eps[0].goal_pose if one else [ep.goal_pose for ep in eps],
-                                 crop_points=kp_world, device=cfg.device, episode_lengths=lengths, episode_seeds=seeds)
+        pc = structures.renderer.render(np.concatenate(body_poses, axis=1), vision,
+                                        goal_pose=eps[0].goal_pose if one else [ep.goal_pose for ep in eps],
+                                        crop_points=kp_world, episode_lengths=lengths, episode_seeds=seeds)
         out.update(point_cloud=pc.points, point_segment=pc.segment, point_flow=pc.flow, goal_point_cloud=pc.goal_points)
 
         # split per episode; 7. state and actions, the sensor model (its filter and noise run per episode)

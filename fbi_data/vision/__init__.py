@@ -6,10 +6,10 @@ exact motion to the next frame. See ``render_point_clouds``.
 """
 
 from fbi_data.vision.config import CameraConfig, VisionConfig
-from fbi_data.vision.fps import farthest_point_sample
+from fbi_data.vision.fps import FarthestPointSampler, farthest_point_sample
 from fbi_data.vision.goal import goal_point_cloud, sample_surface_points
 from fbi_data.vision.raycast import RayCaster, pixel_rects
-from fbi_data.vision.render import PointCloudFrames, crop_boxes, render_point_clouds
+from fbi_data.vision.render import PointCloudFrames, PointCloudRenderer, crop_boxes, render_point_clouds
 from fbi_data.vision.scene import SEGMENT_OBJECT, SEGMENT_STATIC, SceneMeshes
 
 __all__ = [
@@ -19,6 +19,8 @@ __all__ = [
     "SEGMENT_OBJECT",
     "SEGMENT_STATIC",
     "PointCloudFrames",
+    "PointCloudRenderer",
+    "FarthestPointSampler",
     "RayCaster",
     "render_point_clouds",
     "crop_boxes",

@@ -14,6 +14,7 @@ import torch
 import warp as wp
 
 from fbi_data.vision.config import FPS_METHODS
+from fbi_data.warp_buffers import Buffer
 
 wp.set_module_options({"enable_backward": False})  # no gradient flows through these kernels: forward code only
 
@@ -158,11 +159,32 @@ def _as_warp(t: torch.Tensor, dtype) -> wp.array:
     return wp.from_torch(t.contiguous(), dtype=dtype)
 
 
-def _fps_block(points: torch.Tensor, num_samples: int, count: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
+class FarthestPointSampler:
+    """:func:`farthest_point_sample` with its Warp scratch and pick arrays kept between calls: buffers
+    grown only when a call has more frames, candidates or samples than any before it (a replay keeps
+    one sampler per scene, so a batch of episodes allocates nothing once the largest one has run)."""
+
+    def __init__(self, device: wp.Device | str):
+        self.device = wp.get_device(device)
+        self.buffers = {name: Buffer(dtype, self.device) for name, dtype in (
+            ("min_d2", wp.float32), ("cell_list", wp.int32), ("cell_max", wp.float32), ("cell_arg", wp.int32),
+            ("idx", wp.int32))}
+
+    @property
+    def allocations(self) -> int:
+        return sum(b.allocations for b in self.buffers.values())
+
+    def __call__(self, points: torch.Tensor, num_samples: int, count: torch.Tensor | None = None,
+                 start: torch.Tensor | None = None, method: str = "auto") -> torch.Tensor:
+        return farthest_point_sample(points, num_samples, count, start, method, sampler=self)
+
+
+def _fps_block(points: torch.Tensor, num_samples: int, count: torch.Tensor, start: torch.Tensor,
+               buffers: dict[str, Buffer]) -> torch.Tensor:
     device = _warp_device(points)
     num_frames, num_cand = points.shape[:2]
-    min_d2 = wp.empty((num_frames, num_cand), dtype=wp.float32, device=device)
-    idx = wp.empty((num_frames, num_samples), dtype=wp.int32, device=device)
+    min_d2 = buffers["min_d2"].view((num_frames, num_cand))
+    idx = buffers["idx"].view((num_frames, num_samples))
     wp.launch_tiled(
         _fps_block_kernel, dim=[num_frames],
         inputs=[_as_warp(points.detach().to(torch.float32), wp.vec3), _as_warp(count.to(torch.int32), wp.int32),
@@ -173,7 +195,8 @@ def _fps_block(points: torch.Tensor, num_samples: int, count: torch.Tensor, star
     return wp.to_torch(idx).long()
 
 
-def _fps_warp(points: torch.Tensor, num_samples: int, count: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
+def _fps_warp(points: torch.Tensor, num_samples: int, count: torch.Tensor, start: torch.Tensor,
+              buffers: dict[str, Buffer]) -> torch.Tensor:
     device = _warp_device(points)
     points = points.detach().to(torch.float32)
     num_frames, num_cand = points.shape[:2]
@@ -198,11 +221,11 @@ def _fps_warp(points: torch.Tensor, num_samples: int, count: torch.Tensor, start
         1, index3, sorted_pts, "amax", include_self=True)[:, :num_cells]
     start_pos = torch.argsort(order, dim=1).gather(1, start[:, None].long()).squeeze(1)
 
-    min_d2 = wp.empty((num_frames, max(num_cand, 1)), dtype=wp.float32, device=device)
-    cell_list = wp.empty((num_frames, num_cells), dtype=wp.int32, device=device)
-    cell_max = wp.empty((num_frames, num_cells), dtype=wp.float32, device=device)
-    cell_arg = wp.empty((num_frames, num_cells), dtype=wp.int32, device=device)
-    idx = wp.empty((num_frames, num_samples), dtype=wp.int32, device=device)
+    min_d2 = buffers["min_d2"].view((num_frames, max(num_cand, 1)))
+    cell_list = buffers["cell_list"].view((num_frames, num_cells))
+    cell_max = buffers["cell_max"].view((num_frames, num_cells))
+    cell_arg = buffers["cell_arg"].view((num_frames, num_cells))
+    idx = buffers["idx"].view((num_frames, num_samples))
     wp.launch(
         _fps_grid_kernel, dim=num_frames,
         inputs=[_as_warp(sorted_pts, wp.vec3), _as_warp(order.to(torch.int32), wp.int32),
@@ -240,7 +263,8 @@ def _fps_torch(points: torch.Tensor, num_samples: int, count: torch.Tensor, star
 
 
 def farthest_point_sample(points: torch.Tensor, num_samples: int, count: torch.Tensor | None = None,
-                          start: torch.Tensor | None = None, method: str = "auto") -> torch.Tensor:
+                          start: torch.Tensor | None = None, method: str = "auto",
+                          sampler: FarthestPointSampler | None = None) -> torch.Tensor:
     """Farthest-point sampling batched over frames.
 
     points: (T, M, 3); count: (T,) number of valid candidates, which are the
@@ -255,7 +279,8 @@ def farthest_point_sample(points: torch.Tensor, num_samples: int, count: torch.T
     after another unless ``wp.config.enable_cpu_blocks``), ``"torch"`` (vectorised over
     frames and points, a few launches per pick) or ``"auto"`` (warp on CPU, block on
     CUDA, 1.9x torch end to end in replay on an H100). All pick the first of equal distances,
-    so they agree.
+    so they agree. ``sampler``: the :class:`FarthestPointSampler` whose buffers the Warp methods use
+    (default a new one); the picks are the same.
     """
     num_frames, num_cand = points.shape[:2]
     if count is None:
@@ -266,10 +291,12 @@ def farthest_point_sample(points: torch.Tensor, num_samples: int, count: torch.T
         return torch.zeros(num_frames, num_samples, dtype=torch.long, device=points.device)
     if method == "auto":
         method = "warp" if points.device.type == "cpu" else "block"
-    if method == "warp":
-        return _fps_warp(points, num_samples, count, start)
     if method == "torch":
         return _fps_torch(points, num_samples, count, start)
-    if method == "block":
-        return _fps_block(points, num_samples, count, start)
-    raise ValueError(f"farthest_point_sample: method must be one of {FPS_METHODS}, got {method!r}")
+    if method not in ("warp", "block"):
+        raise ValueError(f"farthest_point_sample: method must be one of {FPS_METHODS}, got {method!r}")
+    if sampler is None:
+        sampler = FarthestPointSampler(wp.device_from_torch(points.device))
+    elif sampler.device != wp.device_from_torch(points.device):
+        raise ValueError(f"farthest_point_sample: the sampler is on {sampler.device}, the points on {points.device}")
+    return (_fps_warp if method == "warp" else _fps_block)(points, num_samples, count, start, sampler.buffers)

@@ -16,6 +16,7 @@ import warp as wp
 from fbi_data.transforms import pose_to_matrix, pose_to_xyzw, transform_points
 from fbi_data.vision.config import CameraConfig
 from fbi_data.vision.scene import SceneMeshes
+from fbi_data.warp_buffers import Buffer
 
 wp.set_module_options({"enable_backward": False})  # no gradient flows through these kernels: forward code only
 
@@ -189,11 +190,6 @@ def body_tile_masks(cam: CameraConfig, centers: np.ndarray, radii: np.ndarray) -
     return np.bitwise_or.reduce(np.where(cover, bits[None, :, None, None], np.int64(0)), axis=1)
 
 
-def poses_to_warp(poses: np.ndarray, device) -> wp.array:
-    """``poses (..., 7)`` [x, y, z, qw, qx, qy, qz] -> Warp transforms (Warp stores q as x, y, z, w)."""
-    return wp.array(pose_to_xyzw(poses), dtype=wp.transform, device=device)
-
-
 def pixel_rects(cam: CameraConfig, box_lo: np.ndarray, box_hi: np.ndarray) -> np.ndarray:
     """Pixel rectangles ``(T, 4) int32 [u0, v0, width, height]`` covering each frame's crop box.
 
@@ -226,20 +222,52 @@ def pixel_rects(cam: CameraConfig, box_lo: np.ndarray, box_hi: np.ndarray) -> np
 
 
 class RayCaster:
-    """Casts every camera's rays for batches of frames of one episode.
+    """Casts every camera's rays for batches of frames, of one episode or several laid end to end.
 
-    Owns the per-episode device arrays (poses, rectangles, crop boxes); one
-    kernel launch per camera per batch. ``body_poses (T, B, 7)`` world.
+    An engine: made once per scene and cameras, then :meth:`set_frames` per call (poses, crop boxes,
+    seeds) and :meth:`cast` per batch of frames, one kernel launch per camera. Its device arrays
+    (the per-frame inputs and the rays' outputs) are buffers reused by every call, grown only when
+    a call has more frames, or a batch more rays, than any before it; on CUDA the inputs go up from
+    pinned host mirrors asynchronously. Given ``body_poses (T, B, 7)`` world and the rest,
+    the constructor sets those frames too.
     """
 
-    def __init__(self, scene: SceneMeshes, cams: list[CameraConfig], body_poses: np.ndarray,
-                 box_lo: np.ndarray, box_hi: np.ndarray, seed: int | list[int],
+    def __init__(self, scene: SceneMeshes, cams: list[CameraConfig], body_poses: np.ndarray | None = None,
+                 box_lo: np.ndarray | None = None, box_hi: np.ndarray | None = None, seed: int | list[int] = 0,
                  episode_lengths: list[int] | None = None):
-        """``episode_lengths``: the frames are these episodes laid end to end (default one), ``seed``
-        one per episode: each episode's depth noise and flow are as if it were cast alone."""
         self.scene = scene
-        self.cams = cams
+        self.cams = list(cams)
         self.device = scene.device
+        self.cam_tf = []
+        for cam in self.cams:
+            pose = cam.cam_to_world()
+            self.cam_tf.append(wp.transform(wp.vec3(*pose[:3]), wp.quat(pose[4], pose[5], pose[6], pose[3])))
+
+        def buffers(*specs):
+            return {name: Buffer(dtype, self.device, mirror=True) for name, dtype in specs}
+
+        self.inputs = buffers(("frame_seed", wp.int32), ("episode_frame", wp.int32), ("next_frame", wp.int32),
+                              ("body_pose", wp.transform), ("body_sphere", wp.vec4), ("crop_lo", wp.vec3),
+                              ("crop_hi", wp.vec3))
+        self.per_camera = [buffers(("tile_mask", wp.int64), ("rect", wp.int32)) for _ in self.cams]
+        self.outputs = {name: Buffer(dtype, self.device) for name, dtype in
+                        (("point", wp.vec3), ("flow", wp.vec3), ("body", wp.int32))}
+        self.num_frames = 0
+        if body_poses is not None:
+            self.set_frames(body_poses, box_lo, box_hi, seed, episode_lengths)
+
+    @property
+    def allocations(self) -> int:
+        """Device allocations of the buffers so far (a reused caster makes none)."""
+        every = [*self.inputs.values(), *self.outputs.values(), *(b for c in self.per_camera for b in c.values())]
+        return sum(b.allocations for b in every)
+
+    def set_frames(self, body_poses: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, seed: int | list[int],
+                   episode_lengths: list[int] | None = None) -> None:
+        """The frames the next casts read: ``body_poses (T, B, 7)`` world, crop boxes ``box_lo, box_hi
+        (T, 3) m``. ``episode_lengths``: the frames are these episodes laid end to end (default one),
+        ``seed`` one per episode: each episode's depth noise and flow are as if it were cast alone."""
+        scene, b = self.scene, self.inputs
         self.num_frames = body_poses.shape[0]
         lengths = np.asarray([self.num_frames] if episode_lengths is None else episode_lengths, dtype=np.int64)
         seeds = np.atleast_1d(np.asarray(seed, dtype=np.int64))
@@ -250,47 +278,50 @@ class RayCaster:
         episode_frame = np.arange(self.num_frames) - first
         next_frame = np.arange(1, self.num_frames + 1)
         next_frame[episode_frame == np.repeat(lengths, lengths) - 1] = -1  # flow stops at each episode's end
-        as_int = lambda a: wp.array(a.astype(np.int32), dtype=wp.int32, device=self.device)  # noqa: E731
-        self.frame_seed, self.episode_frame = as_int(np.repeat(seeds, lengths)), as_int(episode_frame)
-        self.next_frame = as_int(next_frame)
-        self.body_pose = poses_to_warp(body_poses, self.device)
+        self.frame_seed = b["frame_seed"].put(np.repeat(seeds, lengths).astype(np.int32))
+        self.episode_frame = b["episode_frame"].put(episode_frame.astype(np.int32))
+        self.next_frame = b["next_frame"].put(next_frame.astype(np.int32))
+        self.body_pose = b["body_pose"].put(pose_to_xyzw(body_poses))
         frames_bodies = body_poses.shape[:2]
         centers = transform_points(body_poses, np.broadcast_to(scene.bound_center, frames_bodies + (3,))[:, :, None])
         radii = np.broadcast_to(scene.bound_radius, frames_bodies)[..., None]
         spheres = np.concatenate([centers[:, :, 0, :], radii], axis=-1)  # (T, B, 4) world centre + radius, m
-        self.body_sphere = wp.array(spheres.astype(np.float32), dtype=wp.vec4, device=self.device)
-        self.tile_masks = [wp.array(body_tile_masks(c, centers[:, :, 0, :], radii[..., 0]), dtype=wp.int64, device=self.device)
-                           for c in cams]
-        rects = [pixel_rects(c, box_lo, box_hi) for c in cams]
-        self.frame_rays = [r[:, 2].astype(np.int64) * r[:, 3] for r in rects]  # (T,) rays of each frame, per camera
-        self.rects = [wp.array(r, dtype=wp.int32, device=self.device) for r in rects]
-        self.crop_lo = wp.array(np.clip(box_lo, -1e30, 1e30).astype(np.float32), dtype=wp.vec3, device=self.device)
-        self.crop_hi = wp.array(np.clip(box_hi, -1e30, 1e30).astype(np.float32), dtype=wp.vec3, device=self.device)
+        self.body_sphere = b["body_sphere"].put(spheres.astype(np.float32))
+        self.tile_masks, self.rects, self.frame_rays = [], [], []
+        for cam, buf in zip(self.cams, self.per_camera, strict=True):
+            self.tile_masks.append(buf["tile_mask"].put(body_tile_masks(cam, centers[:, :, 0, :], radii[..., 0])))
+            rect = pixel_rects(cam, box_lo, box_hi)
+            self.frame_rays.append(rect[:, 2].astype(np.int64) * rect[:, 3])  # (T,) rays of each frame
+            self.rects.append(buf["rect"].put(rect))
+        self.crop_lo = b["crop_lo"].put(np.clip(box_lo, -1e30, 1e30).astype(np.float32))
+        self.crop_hi = b["crop_hi"].put(np.clip(box_hi, -1e30, 1e30).astype(np.float32))
 
     def cast(self, frame0: int, num: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Rays of frames ``frame0 : frame0 + num`` of all cameras.
 
         Returns torch views on the scene's device: ``point (num, R, 3) m world``,
-        ``flow (num, R, 3) m`` and ``body (num, R) int32`` (-1: no point).
+        ``flow (num, R, 3) m`` and ``body (num, R) int32`` (-1: no point). They are this caster's
+        buffers: the next cast overwrites them.
         """
+        if self.device.is_cuda:  # torch may still read the previous cast's outputs on its own stream
+            torch.cuda.current_stream(wp.device_to_torch(self.device)).synchronize()
         # each camera's rays: as many as its largest crop rectangle among these frames (a batch of many
         # episodes is not sized by its largest frame)
         rays = [int(r[frame0:frame0 + num].max()) for r in self.frame_rays]
         total = max(sum(rays), 1)
-        point = wp.empty((num, total), dtype=wp.vec3, device=self.device)
-        flow = wp.empty((num, total), dtype=wp.vec3, device=self.device)
-        body = wp.full((num, total), NO_HIT, dtype=wp.int32, device=self.device)
+        point = self.outputs["point"].view((num, total))
+        flow = self.outputs["flow"].view((num, total))
+        body = self.outputs["body"].view((num, total))
+        body.fill_(NO_HIT)
         offset = 0
         for c, cam in enumerate(self.cams):
             if rays[c] == 0:
                 continue
-            pose = cam.cam_to_world()
-            cam_tf = wp.transform(wp.vec3(*pose[:3]), wp.quat(pose[4], pose[5], pose[6], pose[3]))
             wp.launch(
                 _cast_rays_kernel,
                 dim=(num, rays[c]),
                 inputs=[
-                    self.scene.mesh_ids, self.body_pose, self.body_sphere, self.tile_masks[c], cam_tf,
+                    self.scene.mesh_ids, self.body_pose, self.body_sphere, self.tile_masks[c], self.cam_tf[c],
                     wp.vec4(cam.fx, cam.fy, cam.cx, cam.cy), wp.vec2(cam.near, cam.far),
                     float(cam.depth_noise_std), 1000 * c, wp.vec2i(cam.width, cam.height),
                     self.frame_seed, self.episode_frame, self.next_frame,

@@ -9,7 +9,7 @@ import torch
 import warp as wp
 
 from fbi_data.vision.config import CameraConfig, VisionConfig
-from fbi_data.vision.fps import farthest_point_sample
+from fbi_data.vision.fps import FarthestPointSampler, farthest_point_sample
 from fbi_data.vision.goal import goal_point_cloud
 from fbi_data.vision.raycast import RayCaster
 from fbi_data.vision.scene import SceneMeshes
@@ -61,13 +61,107 @@ def crop_boxes(num_frames: int, cfg: VisionConfig, crop_points: np.ndarray | Non
     return np.full((num_frames, 3), -np.inf), np.full((num_frames, 3), np.inf)
 
 
+class PointCloudRenderer:
+    """The point-cloud stage as an engine: one :class:`RayCaster` and one :class:`FarthestPointSampler`
+    for a scene and its cameras, made once and reused by every :meth:`render` (their device buffers
+    grow only for a larger call). On CUDA each batch's picks are copied into pinned host arrays
+    asynchronously, with one wait per call; on the CPU they are written into plain arrays."""
+
+    def __init__(self, scene: SceneMeshes, cams: list[CameraConfig] | None = None):
+        self.scene = scene
+        self.cams = list(cams) if cams is not None else [CameraConfig()]
+        if not self.cams:
+            raise ValueError("render_point_clouds: cams is empty")
+        self.caster = RayCaster(scene, self.cams)
+        self.sampler = FarthestPointSampler(scene.device)
+        self.tdev = wp.device_to_torch(scene.device)
+        self.seg_lut = torch.as_tensor(scene.segment_ids, device=self.tdev)
+
+    def _host_out(self, shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+        """A fresh host array the caller keeps: pinned on CUDA (the device copies into it asynchronously;
+        torch's caching host allocator makes it cheap), zeros on the CPU."""
+        if self.scene.device.is_cuda:
+            return torch.empty(shape, dtype=dtype, pin_memory=True)
+        return torch.zeros(shape, dtype=dtype)
+
+    def render(self, body_poses: np.ndarray, cfg: VisionConfig | None = None, goal_pose: np.ndarray | None = None,
+               object_mesh: tuple[np.ndarray, np.ndarray] | None = None, crop_points: np.ndarray | None = None,
+               episode_lengths: list[int] | None = None, episode_seeds: list[int] | None = None) -> PointCloudFrames:
+        """:func:`render_point_clouds` with this renderer's scene, cameras and buffers."""
+        cfg = cfg or VisionConfig()
+        scene, tdev = self.scene, self.tdev
+        body_poses, crop_points = (_host(x) for x in (body_poses, crop_points))
+        if body_poses.ndim != 3 or body_poses.shape[1:] != (scene.num_bodies, 7):
+            raise ValueError(f"body_poses: shape {body_poses.shape}, expected (T, {scene.num_bodies}, 7)")
+        num_frames = body_poses.shape[0]
+        lengths = [num_frames] if episode_lengths is None else [int(n) for n in episode_lengths]
+        seeds = [cfg.seed] if episode_seeds is None else [int(x) for x in episode_seeds]
+        if len(seeds) != len(lengths) or sum(lengths) != num_frames or min(lengths) < 1:
+            raise ValueError(f"render_point_clouds: episode_lengths {lengths} (>= 1 each, summing to T = {num_frames}) "
+                             f"and {len(seeds)} episode_seeds")
+        if len(lengths) > 1 and cfg.max_candidates is not None:
+            raise ValueError("render_point_clouds: several episodes per call need max_candidates None")
+        box_lo, box_hi = crop_boxes(num_frames, cfg, crop_points)
+        caster = self.caster
+        caster.set_frames(body_poses, box_lo, box_hi, seeds, lengths)
+        start_u = torch.as_tensor(np.concatenate([np.random.default_rng(seed).random(n)
+                                                  for seed, n in zip(seeds, lengths, strict=True)]), device=tdev)
+        gen = torch.Generator().manual_seed(cfg.seed)  # host generator: the same draws on every device
+
+        n_p = cfg.num_points
+        points = self._host_out((num_frames, n_p, 3), torch.float32)
+        flow = self._host_out((num_frames, n_p, 3), torch.float32)
+        segment = self._host_out((num_frames, n_p), torch.int16)
+        num_visible = self._host_out((num_frames,), torch.int32)
+        async_copy = scene.device.is_cuda
+        per_batch = cfg.frames_per_batch or (256 if scene.device.is_cuda else 32)
+        for frame0 in range(0, num_frames, per_batch):
+            num = min(per_batch, num_frames - frame0)
+            ray_point, ray_flow, ray_body = caster.cast(frame0, num)
+            # Pack each frame's hits to the front (stable: ray order kept) and drop the rest.
+            valid = ray_body >= 0
+            count = visible = valid.sum(1)
+            width = int(count.max())
+            order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :width]
+            if cfg.max_candidates is not None and width > cfg.max_candidates:
+                # Seeded random subset of each frame's hits, kept in ray order.
+                keys = torch.rand(num, width, generator=gen).to(tdev)
+                keys[torch.arange(width, device=tdev)[None, :] >= count[:, None]] = 2.0
+                keep = torch.sort(torch.argsort(keys, dim=1)[:, : cfg.max_candidates], dim=1).values
+                order = torch.gather(order, 1, keep)
+                count = count.clamp(max=cfg.max_candidates)
+                width = cfg.max_candidates
+            cand = torch.gather(ray_point, 1, order[..., None].expand(-1, -1, 3))
+            start = (start_u[frame0:frame0 + num] * count).long().clamp(max=max(width - 1, 0))
+            pick = farthest_point_sample(cand, n_p, count, start, method=cfg.fps_method, sampler=self.sampler)
+            ray_idx = torch.gather(order, 1, pick) if width else torch.zeros_like(pick)
+            has = (count > 0)[:, None]
+            sl = slice(frame0, frame0 + num)
+            gather3 = ray_idx[..., None].expand(-1, -1, 3)
+            body = torch.gather(ray_body, 1, ray_idx).long().clamp(min=0)
+            points[sl].copy_(torch.where(has[..., None], torch.gather(ray_point, 1, gather3), 0.0), non_blocking=async_copy)
+            flow[sl].copy_(torch.where(has[..., None], torch.gather(ray_flow, 1, gather3), 0.0), non_blocking=async_copy)
+            segment[sl].copy_(torch.where(has, self.seg_lut[body], 0), non_blocking=async_copy)
+            num_visible[sl].copy_(visible, non_blocking=async_copy)
+        if async_copy:
+            torch.cuda.current_stream(tdev).synchronize()  # the copies into the pinned arrays are done
+
+        goal_poses = goal_pose if len(lengths) > 1 else [goal_pose]
+        if len(goal_poses) != len(lengths):
+            raise ValueError(f"render_point_clouds: {len(goal_poses)} goal poses for {len(lengths)} episodes")
+        goal = np.concatenate([_goal_cloud(scene, cfg, g, object_mesh, n, seed)
+                               for g, n, seed in zip(goal_poses, lengths, seeds, strict=True)])
+        return PointCloudFrames(points.numpy(), segment.numpy(), flow.numpy(), goal, num_visible.numpy())
+
+
 def render_point_clouds(body_poses: np.ndarray, scene: SceneMeshes, cams: list[CameraConfig] | None = None,
                         cfg: VisionConfig | None = None, goal_pose: np.ndarray | None = None,
                         object_mesh: tuple[np.ndarray, np.ndarray] | None = None,
                         crop_points: np.ndarray | None = None, device=None,
                         episode_lengths: list[int] | None = None,
                         episode_seeds: list[int] | None = None) -> PointCloudFrames:
-    """Partial point clouds with ground-truth flow for one episode, or several laid end to end.
+    """Partial point clouds with ground-truth flow for one episode, or several laid end to end (a
+    :class:`PointCloudRenderer` made for this call; keep one renderer to call it again on the scene).
 
     body_poses: (T, B, 7) world poses of the scene's B bodies (numpy or torch; same order as
         ``SceneMeshes.build``). cams: cameras whose clouds are fused (default one
@@ -80,72 +174,10 @@ def render_point_clouds(body_poses: np.ndarray, scene: SceneMeshes, cams: list[C
         ``cfg.max_candidates``, whose subsets draw from one generator per call.
     Deterministic for ``cfg.seed``: FPS starts at a seeded random visible point.
     """
-    cfg = cfg or VisionConfig()
-    cams = list(cams) if cams is not None else [CameraConfig()]
-    if not cams:
-        raise ValueError("render_point_clouds: cams is empty")
     if device is not None and wp.get_device(device) != scene.device:
         raise ValueError(f"render_point_clouds: device {device} differs from the scene's device {scene.device}")
-    body_poses, crop_points = (_host(x) for x in (body_poses, crop_points))
-    if body_poses.ndim != 3 or body_poses.shape[1:] != (scene.num_bodies, 7):
-        raise ValueError(f"body_poses: shape {body_poses.shape}, expected (T, {scene.num_bodies}, 7)")
-    num_frames = body_poses.shape[0]
-    lengths = [num_frames] if episode_lengths is None else [int(n) for n in episode_lengths]
-    seeds = [cfg.seed] if episode_seeds is None else [int(x) for x in episode_seeds]
-    if len(seeds) != len(lengths) or sum(lengths) != num_frames or min(lengths) < 1:
-        raise ValueError(f"render_point_clouds: episode_lengths {lengths} (>= 1 each, summing to T = {num_frames}) "
-                         f"and {len(seeds)} episode_seeds")
-    if len(lengths) > 1 and cfg.max_candidates is not None:
-        raise ValueError("render_point_clouds: several episodes per call need max_candidates None")
-    box_lo, box_hi = crop_boxes(num_frames, cfg, crop_points)
-    caster = RayCaster(scene, cams, body_poses, box_lo, box_hi, seeds, lengths)
-    tdev = wp.device_to_torch(scene.device)
-    seg_lut = torch.as_tensor(scene.segment_ids, device=tdev)
-    start_u = torch.as_tensor(np.concatenate([np.random.default_rng(seed).random(n) for seed, n in zip(seeds, lengths, strict=True)]),
-                              device=tdev)
-    gen = torch.Generator().manual_seed(cfg.seed)  # host generator: the same draws on every device
-
-    n_p = cfg.num_points
-    points = np.zeros((num_frames, n_p, 3), np.float32)
-    flow = np.zeros((num_frames, n_p, 3), np.float32)
-    segment = np.zeros((num_frames, n_p), np.int16)
-    num_visible = np.zeros(num_frames, np.int32)
-    per_batch = cfg.frames_per_batch or (256 if scene.device.is_cuda else 32)
-    for frame0 in range(0, num_frames, per_batch):
-        num = min(per_batch, num_frames - frame0)
-        ray_point, ray_flow, ray_body = caster.cast(frame0, num)
-        # Pack each frame's hits to the front (stable: ray order kept) and drop the rest.
-        valid = ray_body >= 0
-        count = visible = valid.sum(1)
-        width = int(count.max())
-        order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :width]
-        if cfg.max_candidates is not None and width > cfg.max_candidates:
-            # Seeded random subset of each frame's hits, kept in ray order.
-            keys = torch.rand(num, width, generator=gen).to(tdev)
-            keys[torch.arange(width, device=tdev)[None, :] >= count[:, None]] = 2.0
-            keep = torch.sort(torch.argsort(keys, dim=1)[:, : cfg.max_candidates], dim=1).values
-            order = torch.gather(order, 1, keep)
-            count = count.clamp(max=cfg.max_candidates)
-            width = cfg.max_candidates
-        cand = torch.gather(ray_point, 1, order[..., None].expand(-1, -1, 3))
-        start = (start_u[frame0:frame0 + num] * count).long().clamp(max=max(width - 1, 0))
-        pick = farthest_point_sample(cand, n_p, count, start, method=cfg.fps_method)
-        ray_idx = torch.gather(order, 1, pick) if width else torch.zeros_like(pick)
-        has = (count > 0)[:, None]
-        sl = slice(frame0, frame0 + num)
-        gather3 = ray_idx[..., None].expand(-1, -1, 3)
-        points[sl] = torch.where(has[..., None], torch.gather(ray_point, 1, gather3), 0.0).cpu().numpy()
-        flow[sl] = torch.where(has[..., None], torch.gather(ray_flow, 1, gather3), 0.0).cpu().numpy()
-        body = torch.gather(ray_body, 1, ray_idx).long().clamp(min=0)
-        segment[sl] = torch.where(has, seg_lut[body], 0).cpu().numpy()
-        num_visible[sl] = visible.cpu().numpy()
-
-    goal_poses = goal_pose if len(lengths) > 1 else [goal_pose]
-    if len(goal_poses) != len(lengths):
-        raise ValueError(f"render_point_clouds: {len(goal_poses)} goal poses for {len(lengths)} episodes")
-    goal = np.concatenate([_goal_cloud(scene, cfg, g, object_mesh, n, seed)
-                           for g, n, seed in zip(goal_poses, lengths, seeds, strict=True)])
-    return PointCloudFrames(points, segment, flow, goal, num_visible)
+    return PointCloudRenderer(scene, cams).render(body_poses, cfg, goal_pose, object_mesh, crop_points,
+                                                  episode_lengths, episode_seeds)
 
 
 def _goal_cloud(scene: SceneMeshes, cfg: VisionConfig, goal_pose, object_mesh, num_frames: int, seed: int) -> np.ndarray:
