@@ -1,8 +1,11 @@
-"""``replay()``: plan, open the store, run the episodes where the executor runs them, write them in groups."""
+"""``replay()``: plan, open the store, run the episodes where the executor runs them, write them in groups
+(on a thread of their own, overlapping the next batch)."""
 
 from __future__ import annotations
 
 import contextlib
+import queue
+import threading
 import time
 
 from fbi_data.dataset import DatasetWriter
@@ -18,24 +21,64 @@ from fbi_data.replay.executors import (
 from fbi_data.replay.plan import ReplayPlan, plan
 from fbi_data.replay.summary import ReplayProgress, ReplaySummary
 
+#: groups of finished episodes waiting for the writer thread: the replay runs at most this many
+#: groups ahead of the store (memory: about ``write_frames`` frames each)
+WRITE_QUEUE_GROUPS = 2
 
-class GroupedWrites:
-    """Finished episodes held until they reach ``write_frames`` frames, then written in one group."""
+
+class BackgroundWrites:
+    """Finished episodes held until they reach ``write_frames`` frames, then written as one group by a
+    thread of their own, so the store's compression and writes overlap the next batch's replay.
+
+    The groups are written in order by that one thread through the writer's own commit protocol, so
+    the store is what a write in the loop would make. At most :data:`WRITE_QUEUE_GROUPS` groups wait.
+    A failed write stops the thread's writing (no later group is written after a missing one) and is
+    raised again, the same exception, by the next :meth:`add` or by :meth:`close`."""
 
     def __init__(self, writer: DatasetWriter, write_frames: int):
         self.writer, self.write_frames = writer, write_frames
         self.pending: list[tuple[str, dict]] = []
+        self.error: BaseException | None = None
+        self._queue: queue.Queue = queue.Queue(maxsize=WRITE_QUEUE_GROUPS)
+        self._closed = False
+        self._thread = threading.Thread(target=self._write_groups, name="fbi-store-writes")
+        self._thread.start()
+
+    def _write_groups(self) -> None:
+        while (group := self._queue.get()) is not None:
+            if self.error is None:  # after a failure the rest is dropped: the store keeps its committed prefix
+                try:
+                    self.writer.write_episodes(group)
+                except BaseException as exc:  # noqa: BLE001 - handed to the replay's thread, which raises it
+                    self.error = exc
+
+    def _raise_error(self) -> None:
+        if self.error is not None:
+            raise self.error
 
     def add(self, name: str, arrays: dict) -> None:
+        self._raise_error()
         self.pending.append((name, arrays))
         if sum(len(a["state"]) for _, a in self.pending) >= self.write_frames:
-            self.flush()
+            self._submit()
 
-    def flush(self) -> None:
+    def _submit(self) -> None:
         group = list(self.pending)
         self.pending.clear()  # before the write: a failed write is not retried on the way out
         if group:
-            self.writer.write_episodes(group)
+            self._queue.put(group)  # waits while WRITE_QUEUE_GROUPS groups wait: the replay keeps pace
+
+    def close(self, flush: bool = True) -> None:
+        """Write what is held (``flush``; not after a failed write), wait for the thread to finish every
+        group, and raise a write's failure. Once closed, later calls only wait."""
+        if not self._closed:
+            self._closed = True
+            if flush and self.error is None:
+                self._submit()
+            self._queue.put(None)
+        self._thread.join()
+        if flush:
+            self._raise_error()
 
 
 def open_store(cfg: ReplayConfig, p: ReplayPlan) -> DatasetWriter:
@@ -65,7 +108,7 @@ def replay(cfg: ReplayConfig) -> ReplaySummary:
     todo = list(enumerate(p.episode_names))[done:]
     batches = p.batches(todo)  # consecutive episodes, up to cfg.frames_per_batch frames each
     progress = ReplayProgress(p, len(todo), t0, enabled=cfg.progress)
-    writes = GroupedWrites(writer, cfg.write_frames)
+    writes = BackgroundWrites(writer, cfg.write_frames)
     try:
         try:
             executor = make_executor(cfg.executor, EpisodeReplayer, replay_items, p, workers=cfg.workers,
@@ -83,15 +126,16 @@ def replay(cfg: ReplayConfig) -> ReplaySummary:
                 + (" (or fewer --workers)" if cfg.executor == "process" else "")) from None
         finally:
             executor.close()
-        writes.flush()
+        writes.close()  # the last groups written; a failed write raised here
         writer.finalize()
     except BaseException:
         # the episodes finished before the failure are complete: keep them for --resume; the
         # failure itself is what the caller needs to see, not a second one from this write
         with contextlib.suppress(Exception):
-            writes.flush()
+            writes.close()
         raise
     finally:
+        writes.close(flush=False)  # the writer thread done before the store's lock is released
         writer.close()
         progress.close()
     return progress.summary(cfg.out, len(todo), done, cfg.workers)

@@ -123,3 +123,153 @@ def test_on_cuda_any_batch_size_writes_the_one_episode_store(mixed_traj, tmp_pat
         out = tmp_path / f"b{batch_frames}.zarr"
         replay(_config(mixed_traj, out, batch_frames=batch_frames, device="cuda"))
         _assert_same(_arrays(out), want)
+
+
+# --- stage engines kept across batches, and the store written on its own thread ---------------
+
+
+def _engine_state(structures) -> dict[str, tuple[int, int]]:
+    """(object id, device allocations so far) of every stage engine of one object's structures."""
+    engines = {"contact": structures.dense, "sensor": structures.sensor, "links": structures.links,
+               "ray cast": structures.renderer.caster, "fps": structures.renderer.sampler}
+    return {name: (id(e), e.allocations) for name, e in engines.items()}
+
+
+def test_the_stage_engines_are_built_once_per_object_and_reused_across_batches(mixed_traj, one_at_a_time, tmp_path):
+    """Three cube batches through one replayer: a large one, a smaller one (the same engines, not one
+    buffer allocated again) and a larger one than any before (the buffers grow); every episode's arrays
+    are still exactly the one-episode store's."""
+    from fbi_data.trajectory import TrajectoryReader
+
+    cfg = _config(mixed_traj, tmp_path / "unused.zarr", batch_frames=24)
+    replayer = EpisodeReplayer(plan(cfg))
+    assert replayer.p.sensor_layout is not None and replayer.spheres is not None  # every engine is exercised
+    with TrajectoryReader(mixed_traj) as r:
+        eps = {i: r.load_episode(f"ep{i:02d}") for i, (_, obj) in enumerate(EPISODES) if obj == "cube"}
+    ends = one_at_a_time["meta/episode_ends"]
+
+    def check(indices):
+        arrays = replayer.replay_batch([(i, eps[i]) for i in indices])
+        for i, got in zip(indices, arrays, strict=True):
+            lo, hi = (ends[i - 1] if i else 0), ends[i]
+            for key, value in got.items():
+                np.testing.assert_array_equal(value, one_at_a_time[f"data/{key}"][lo:hi], err_msg=f"ep{i:02d} {key}")
+
+    check([0, 2])  # 23 frames
+    structures = replayer._structures[("cube", 1.0)]
+    first = _engine_state(structures)
+    caster_point = structures.renderer.caster.outputs["point"]._dev.ptr
+    check([5, 4])  # 10 frames: nothing built or allocated again
+    assert replayer._structures[("cube", 1.0)] is structures
+    assert _engine_state(structures) == first
+    assert structures.renderer.caster.outputs["point"]._dev.ptr == caster_point
+    check([0, 2, 4, 5])  # 33 frames, more than the engines' capacity of 24: the buffers grow
+    grown = _engine_state(structures)
+    assert {name: ident for name, (ident, _) in grown.items()} == {name: ident for name, (ident, _) in first.items()}
+    assert grown["contact"][1] == first["contact"][1] + 1 and grown["sensor"][1] == first["sensor"][1] + 1
+    assert structures.dense.batch_frames == 33
+    assert grown["ray cast"][1] > first["ray cast"][1]
+
+
+def _plant_unwritable_chunk(store) -> tuple:
+    """Put a (non-empty) directory where the store's first ``tactile`` chunk is: the next write of that
+    chunk fails in the filesystem (IsADirectoryError). Returns what restores it."""
+    chunk = store / "data" / "tactile" / "0.0"
+    aside = store.parent / "tactile_chunk_aside"
+    chunk.rename(aside)
+    chunk.mkdir()
+    (chunk / "x").write_bytes(b"")
+    return chunk, aside
+
+
+def _cli_replay(traj, out, *extra) -> int:
+    from fbi_data.cli import main as cli_main
+
+    camera = {"width": 160, "height": 144, "fx": 126.0, "fy": 126.0, "cx": 80.0, "cy": 72.0, "depth_noise_std": 0.002}
+    return cli_main(["replay", "--traj", str(traj), "--out", str(out), "--quiet", "--points", "128",
+                     "--camera", json.dumps(camera), *extra])
+
+
+@pytest.fixture(scope="module")
+def cli_reference(mixed_traj, tmp_path_factory):
+    """The store of the CLI's one-episode path for ``mixed_traj`` (its own defaults: not ``one_at_a_time``'s)."""
+    out = tmp_path_factory.mktemp("cli_ref") / "one.zarr"
+    assert _cli_replay(mixed_traj, out, "--batch-frames", "1") == 0
+    return _arrays(out)
+
+
+def test_a_failed_store_write_on_the_writer_thread_fails_the_run_with_one_line(mixed_traj, cli_reference, tmp_path,
+                                                                             monkeypatch, capsys):
+    """The store's writes fail for real (a directory where a chunk file must go) in a resumed run: the
+    writer thread's error ends the run with the CLI's one line naming the chunk's file and exit 1, the committed
+    episodes are kept, and once the chunk is back --resume completes the one-episode store."""
+    from fbi_data.dataset import open_dataset
+    from fbi_data.dataset.verify import verify_store
+
+    out = tmp_path / "failing.zarr"
+    real = EpisodeReplayer.replay_batch
+    calls = []
+
+    def interrupted_in_second_batch(self, episodes):
+        calls.append(len(episodes))
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(self, episodes)
+
+    monkeypatch.setattr(EpisodeReplayer, "replay_batch", interrupted_in_second_batch)
+    assert _cli_replay(mixed_traj, out, "--batch-frames", "12", "--write-frames", "1") == 130
+    monkeypatch.setattr(EpisodeReplayer, "replay_batch", real)
+    assert open_dataset(out).num_episodes == 2
+    chunk, aside = _plant_unwritable_chunk(out)
+    capsys.readouterr()
+    assert _cli_replay(mixed_traj, out, "--resume") == 1
+    err = capsys.readouterr().err.strip()
+    # the line names the chunk's array (zarr writes a chunk as a temporary file renamed over the chunk)
+    assert len(err.splitlines()) == 1 and f"{chunk.parent}/" in err and "Is a directory" in err, err
+    ds = open_dataset(out)
+    assert ds.num_episodes == 2 and not ds.complete  # nothing lost, nothing half committed
+    (chunk / "x").unlink()
+    chunk.rmdir()
+    aside.rename(chunk)
+    assert _cli_replay(mixed_traj, out, "--resume") == 0
+    _assert_same(_arrays(out), cli_reference)
+    assert verify_store(out).ok
+
+
+def test_ctrl_c_during_a_threaded_run_leaves_a_store_resume_completes(mixed_traj, cli_reference, tmp_path):
+    """SIGINT to ``fbi-data replay`` once its first episode is committed, the writer thread busy with
+    the groups behind it: exit 130, a store whose only problem is being incomplete, and --resume makes
+    the one-episode store (nothing lost, nothing written twice), which verify accepts."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from fbi_data.dataset import open_dataset
+    from fbi_data.dataset.verify import verify_store
+
+    out = tmp_path / "interrupted.zarr"
+    camera = {"width": 160, "height": 144, "fx": 126.0, "fy": 126.0, "cx": 80.0, "cy": 72.0, "depth_noise_std": 0.002}
+    cmd = [sys.executable, "-m", "fbi_data.cli", "replay", "--traj", str(mixed_traj), "--out", str(out), "--quiet",
+           "--points", "128", "--camera", json.dumps(camera), "--batch-frames", "6", "--write-frames", "1"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            committed = bool(zarr.open_group(str(out), mode="r")["meta/episode_ends"][0] > 0)
+        except Exception:  # store or ends not created yet
+            committed = False
+        if committed:
+            break
+        time.sleep(0.01)
+    assert proc.poll() is None, "replay finished before it could be interrupted"
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    ds = open_dataset(out)
+    assert not ds.complete and 1 <= ds.num_episodes < len(EPISODES)
+    problems = verify_store(out).problems
+    assert len(problems) == 1 and problems[0].startswith("incomplete"), problems
+    assert _cli_replay(mixed_traj, out, "--resume") == 0
+    _assert_same(_arrays(out), cli_reference)
+    assert verify_store(out).ok
