@@ -26,7 +26,7 @@ from fbi_data.replay.plan import ReplayPlan
 from fbi_data.sim.scene import compile_model_xml
 from fbi_data.trajectory import Episode, TrajectoryReader
 from fbi_data.transforms import matrix_to_pose
-from fbi_data.vision import PointCloudRenderer, SceneMeshes, VisionConfig
+from fbi_data.vision import FarthestPointSampler, PointCloudRenderer, RayCaster, SceneMeshes, VisionConfig
 from fbi_data.vision.scene import SEGMENT_OBJECT, SEGMENT_STATIC
 
 #: half thickness of the box standing in for the table plane in contact queries (m)
@@ -67,6 +67,9 @@ class EpisodeReplayer:
         self._objects: dict[tuple[str, float], object] = {}
         self._structures: dict[tuple[str, float], _SceneStructures] = {}
         self._table = box_mesh([2.0, 2.0, TABLE_HALF_THICKNESS])  # stands in for the table plane
+        # the point-cloud stage's largest buffers (the rays of a cast, FPS scratch), shared by the objects' renderers
+        self._sampler = FarthestPointSampler(p.cfg.device)
+        self._ray_outputs = RayCaster.output_buffers(p.cfg.device)
 
     def _object(self, ep: Episode):
         key = (ep.object, ep.object_scale)
@@ -132,7 +135,7 @@ class EpisodeReplayer:
                 meshes, samples, scene, contact, num_surfaces, dense=engine(p.layout),
                 sensor=None if p.sensor_layout is None else engine(p.sensor_layout),
                 links=None if self.spheres is None else LinkContactEngine(self.spheres, meshes, p.cfg.link_contact, samples),
-                renderer=PointCloudRenderer(scene, p.cfg.cameras))
+                renderer=PointCloudRenderer(scene, p.cfg.cameras, self._sampler, self._ray_outputs))
         return self._structures[key]
 
     def _keypoints(self, link_world, layout: Layout, hand_qpos, hand_root) -> tuple[np.ndarray, np.ndarray]:

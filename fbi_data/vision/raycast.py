@@ -234,7 +234,9 @@ class RayCaster:
 
     def __init__(self, scene: SceneMeshes, cams: list[CameraConfig], body_poses: np.ndarray | None = None,
                  box_lo: np.ndarray | None = None, box_hi: np.ndarray | None = None, seed: int | list[int] = 0,
-                 episode_lengths: list[int] | None = None):
+                 episode_lengths: list[int] | None = None, outputs: dict[str, Buffer] | None = None):
+        """``outputs``: the rays' buffers (:meth:`output_buffers`) to share with other casters on the device
+        that are never used at the same time (a replayer's casters, one per object: the largest arrays)."""
         self.scene = scene
         self.cams = list(cams)
         self.device = scene.device
@@ -250,11 +252,15 @@ class RayCaster:
                               ("body_pose", wp.transform), ("body_sphere", wp.vec4), ("crop_lo", wp.vec3),
                               ("crop_hi", wp.vec3))
         self.per_camera = [buffers(("tile_mask", wp.int64), ("rect", wp.int32)) for _ in self.cams]
-        self.outputs = {name: Buffer(dtype, self.device) for name, dtype in
-                        (("point", wp.vec3), ("flow", wp.vec3), ("body", wp.int32))}
+        self.outputs = self.output_buffers(self.device) if outputs is None else outputs
         self.num_frames = 0
         if body_poses is not None:
             self.set_frames(body_poses, box_lo, box_hi, seed, episode_lengths)
+
+    @staticmethod
+    def output_buffers(device) -> dict[str, Buffer]:
+        """Buffers for the rays of a cast: points, flow, body ids."""
+        return {name: Buffer(dtype, device) for name, dtype in (("point", wp.vec3), ("flow", wp.vec3), ("body", wp.int32))}
 
     @property
     def allocations(self) -> int:

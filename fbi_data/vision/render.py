@@ -67,13 +67,16 @@ class PointCloudRenderer:
     grow only for a larger call). On CUDA each batch's picks are copied into pinned host arrays
     asynchronously, with one wait per call; on the CPU they are written into plain arrays."""
 
-    def __init__(self, scene: SceneMeshes, cams: list[CameraConfig] | None = None):
+    def __init__(self, scene: SceneMeshes, cams: list[CameraConfig] | None = None,
+                 sampler: FarthestPointSampler | None = None, ray_outputs: dict | None = None):
+        """``sampler``, ``ray_outputs`` (:meth:`RayCaster.output_buffers`): shared with the other renderers
+        of a replayer (one per object, used one at a time): the largest buffers then exist once."""
         self.scene = scene
         self.cams = list(cams) if cams is not None else [CameraConfig()]
         if not self.cams:
             raise ValueError("render_point_clouds: cams is empty")
-        self.caster = RayCaster(scene, self.cams)
-        self.sampler = FarthestPointSampler(scene.device)
+        self.caster = RayCaster(scene, self.cams, outputs=ray_outputs)
+        self.sampler = FarthestPointSampler(scene.device) if sampler is None else sampler
         self.tdev = wp.device_to_torch(scene.device)
         self.seg_lut = torch.as_tensor(scene.segment_ids, device=self.tdev)
 

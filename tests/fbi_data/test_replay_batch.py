@@ -169,6 +169,14 @@ def test_the_stage_engines_are_built_once_per_object_and_reused_across_batches(m
     assert grown["contact"][1] == first["contact"][1] + 1 and grown["sensor"][1] == first["sensor"][1] + 1
     assert structures.dense.batch_frames == 33
     assert grown["ray cast"][1] > first["ray cast"][1]
+    # the other object has its own engines, but the rays' and FPS buffers (the largest) are shared
+    with TrajectoryReader(mixed_traj) as r:
+        sphere = [(i, r.load_episode(f"ep{i:02d}")) for i in (1, 3)]
+    replayer.replay_batch(sphere)
+    other = replayer._structures[("sphere", 1.0)]
+    assert other.dense is not structures.dense and other.renderer.caster is not structures.renderer.caster
+    assert other.renderer.caster.outputs is structures.renderer.caster.outputs
+    assert other.renderer.sampler is structures.renderer.sampler
 
 
 def _plant_unwritable_chunk(store) -> tuple:
