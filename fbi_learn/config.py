@@ -300,10 +300,15 @@ class RunConfig:
     seed: int = 0
     """Seed of the run: initialisation, batches and noise are functions of (seed, step)."""
     data: DataConfig = field(default_factory=DataConfig)
+    """Windows read from the store."""
     gen: GenerativeConfig = field(default_factory=GenerativeConfig)
+    """How the velocity / noise network is trained and sampled (shared by both models)."""
     policy: PolicyConfig = field(default_factory=PolicyConfig)
+    """The visuotactile shortcut policy."""
     flow2tactile: Flow2TactileConfig = field(default_factory=Flow2TactileConfig)
+    """Flow2Tactile: shortcut flow model + transformer search module."""
     train: TrainConfig = field(default_factory=TrainConfig)
+    """The optimisation schedule (step based, so resume is exact)."""
 
     def __post_init__(self) -> None:
         _choice("model", self.model, MODELS)
@@ -332,6 +337,30 @@ class RunConfig:
 
 
 #: Built-in partial configs, usable as ``--config NAME``.
+@dataclass(frozen=True)
+class EvalConfig:
+    """``fbi-learn eval``'s settings; the defaults of :func:`fbi_learn.evaluate.evaluate` and
+    :func:`fbi_learn.closed_loop.closed_loop` too."""
+
+    batch_size: int = 64
+    """Held-out windows per forward pass."""
+    episodes: int = 20
+    """Closed-loop episodes per seed (with --env)."""
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """``fbi-learn bench``'s settings; the defaults of :func:`fbi_learn.bench.bench` and
+    :func:`fbi_learn.bench.make_untrained_runs` too."""
+
+    warmup: int = 20
+    """Untimed batch-1 calls before each component is timed."""
+    iters: int = 100
+    """Timed batch-1 calls per component (the table gives their median and mean)."""
+    preset: str = "paper"
+    """Preset or JSON file of the untrained runs --make-untrained writes."""
+
+
 PRESETS: dict[str, dict[str, Any]] = {
     # DP3-sized networks (NOTES §5): point MLP 64-128-256 -> 64, state 64-64, U-Net 512/1024/2048.
     "paper": {
