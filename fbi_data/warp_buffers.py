@@ -40,8 +40,12 @@ class Buffer:
         self.allocations += 1
 
     def _over(self, base: wp.array, shape: tuple[int, ...]) -> wp.array:
-        return wp.array(ptr=base.ptr, dtype=self.dtype, shape=shape, device=base.device,
+        view = wp.array(ptr=base.ptr, dtype=self.dtype, shape=shape, device=base.device,
                         capacity=math.prod(shape) * wp.types.type_size_in_bytes(self.dtype), copy=False)
+        # a view (and the numpy / torch arrays made from it) keeps its allocation alive, as Warp's own
+        # views do: results read after their engine is gone are not freed memory
+        view._ref = base
+        return view
 
     def view(self, shape: tuple[int, ...]) -> wp.array:
         """The device array of ``shape`` over this buffer (valid until the next :meth:`view` that grows it)."""
