@@ -30,13 +30,18 @@ from fbi_data.trajectory import Episode, TrajectoryHeader, TrajectoryWriter  # n
 Policy = Callable[[np.ndarray], np.ndarray]
 
 
-def record_episode(env: InHandEnv, policy: Policy, seed: int, name: str, min_frames: int = 0) -> tuple[Episode, dict]:
+def record_episode(env: InHandEnv, policy: Policy, seed: int, name: str, min_frames: int = 0,
+                   action_ema: float = 1.0) -> tuple[Episode, dict]:
     """Run one episode of ``policy`` in ``env`` and record it with its full state.
 
     An episode that ends early on success (not on a drop) is followed by a hold phase: the last
     action (the joint target that reached the goal) is held, the physics runs on and every step is
     recorded, until the episode has ``min_frames`` frames (a policy's action horizon: a push reaches
     1 mm in a few steps). The returned stats are those at the end of the task, before the hold.
+
+    ``action_ema`` < 1: the env runs (and the file records) an exponential moving average of the
+    policy's actions, ``a_t = ema * policy(obs_t) + (1 - ema) * a_{t-1}``, from the first action of
+    the episode: smoother demonstrations than a bang-bang agent's (docs/results.md says why).
     """
     obs, info = env.reset(seed=seed)
     d = env.data
@@ -45,7 +50,8 @@ def record_episode(env: InHandEnv, policy: Policy, seed: int, name: str, min_fra
     holding, hold_steps = False, 0
     while True:
         if not holding:
-            action = np.asarray(policy(obs), dtype=np.float64)
+            new = np.asarray(policy(obs), dtype=np.float64)
+            action = new if not rec["actions"] else action_ema * new + (1 - action_ema) * action
         ctrl = env.action_to_ctrl(action)
         rec["qpos"].append(d.qpos.copy())
         rec["qvel"].append(d.qvel.copy())
@@ -95,14 +101,17 @@ def record_episode(env: InHandEnv, policy: Policy, seed: int, name: str, min_fra
 
 def collect(policy: Policy, env_name: str, out: str | Path, episodes: int, env_options: dict | None = None,
             only_success: bool = False, seed: int = 0, max_attempts: int | None = None, progress: bool = True,
-            generator: str = "pipelines/collect.py", min_frames: int = 0) -> dict:
+            generator: str = "pipelines/collect.py", min_frames: int = 0, action_ema: float = 1.0) -> dict:
     """Write ``episodes`` episodes (successful ones only with ``only_success``) to ``out``.
 
     Seeds run ``seed, seed+1, ...`` up to ``max_attempts`` (default 10 x episodes) tries.
     ``min_frames``: episodes that end early on success hold their last target until they have this
-    many frames (:func:`record_episode`).
+    many frames (:func:`record_episode`). ``action_ema``: the recorded actions are a moving average
+    of the policy's (:func:`record_episode`).
     Returns a summary: attempts, kept, success rates over all attempts.
     """
+    if not 0 < action_ema <= 1:
+        raise ValueError(f"collect: action_ema must be in (0, 1], got {action_ema}")
     env = make_env(env_name, **(env_options or {}))
     if not isinstance(env, InHandEnv):
         raise ValueError(f"collect: {env_name!r} is not an in-hand environment on a toolkit scene")
@@ -113,12 +122,13 @@ def collect(policy: Policy, env_name: str, out: str | Path, episodes: int, env_o
     bar = tqdm(total=episodes, desc="collect", unit="ep", disable=not progress)
     with TrajectoryWriter(out, header) as w:
         while kept < episodes and attempts < max_attempts:
-            ep, st = record_episode(env, policy, seed + attempts, f"episode_{kept:05d}", min_frames)
+            ep, st = record_episode(env, policy, seed + attempts, f"episode_{kept:05d}", min_frames, action_ema)
             attempts += 1
             all_stats.append(st)
             if only_success and not ep.success:
                 continue
-            ep.extra_attrs.update(generator=generator, env=env_name, env_options=json.dumps(env.options()))
+            ep.extra_attrs.update(generator=generator, env=env_name, env_options=json.dumps(env.options()),
+                                  action_ema=float(action_ema))
             w.write_episode(ep)
             kept += 1
             bar.update(1)
@@ -144,6 +154,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-frames", type=int, default=0,
                    help="hold the last target after an early success until the episode has this many frames "
                         "(a policy's horizon, e.g. 16)")
+    p.add_argument("--action-ema", type=float, default=1.0,
+                   help="run and record a moving average of the agent's actions, weight of the newest (1: off)")
     p.add_argument("--stochastic", action="store_true", help="sample the policy's Gaussian (default: its mean)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
@@ -159,7 +171,8 @@ def main(argv: list[str] | None = None) -> int:
     options = a.env_options if a.env_options is not None else cfg["args"]["env_options"]
     rng = np.random.default_rng(a.seed) if a.stochastic else None
     summary = collect(lambda o: agent.act(o[None], rng)[0], env_name, a.out, a.episodes, options, a.only_success,
-                      a.seed, a.max_attempts, progress=not a.no_progress, min_frames=a.min_frames)
+                      a.seed, a.max_attempts, progress=not a.no_progress, min_frames=a.min_frames,
+                      action_ema=a.action_ema)
     print(json.dumps(summary))
     return 0
 

@@ -83,6 +83,8 @@ class TableConfig:
     eval_env_options: dict[str, Any] = field(default_factory=dict)
     """over the checkpoint's env options in closed loop (smoke: shorter episodes)"""
     max_attempts: int | None = None
+    demo_action_ema: float = 1.0
+    """demonstrations run and record a moving average of the agent's actions (``collect(action_ema=)``; 1: off)"""
 
 
 CONFIGS = {
@@ -160,7 +162,7 @@ def collect_demos(task: str, out: Path, cfg: TableConfig, horizon: int) -> dict:
     partial = out.with_name(out.stem + ".partial.h5")
     summary = collect(lambda o: agent.act(o[None])[0], task, partial, cfg.demos, acfg["args"]["env_options"],
                       only_success=True, seed=100_000, max_attempts=cfg.max_attempts, progress=True,
-                      generator="pipelines/paper_table.py", min_frames=horizon)
+                      generator="pipelines/paper_table.py", min_frames=horizon, action_ema=cfg.demo_action_ema)
     if summary["episodes"] < cfg.demos:
         raise RuntimeError(f"{task}: only {summary['episodes']}/{cfg.demos} successful demos in "
                            f"{summary['attempts']} attempts")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import mujoco
+import pytest
 import numpy as np
 
 from fbi_data.sim.scene import compile_model_xml
@@ -71,3 +72,20 @@ def test_early_success_holds_the_last_target_until_min_frames(tmp_path):
     collect(ZERO, "inhand-reorient", tmp_path / "t.h5", 1, {"max_steps": 4}, progress=False, min_frames=16)
     _, (ep,) = read_trajectory(tmp_path / "t.h5")
     assert ep.num_frames == 5 and not ep.success  # a failed (truncated) episode is not extended
+
+
+def test_action_ema_runs_and_records_a_moving_average_of_the_policy(tmp_path):
+    signs = iter(np.tile([1.0, -1.0], 10))  # a bang-bang policy: +1, -1, +1, ...
+    bang = lambda obs: np.full(20, next(signs))  # noqa: E731
+    collect(bang, "inhand-push", tmp_path / "s.h5", 1, {"max_steps": 5}, progress=False, action_ema=0.5)
+    _, (ep,) = read_trajectory(tmp_path / "s.h5")
+    # a_0 = +1, a_t = 0.5 * policy_t + 0.5 * a_{t-1}; the terminal frame repeats the last action
+    want = [1.0, 0.0, 0.5, -0.25, 0.375]
+    np.testing.assert_allclose(ep.actions[:5, 0], want)
+    np.testing.assert_allclose(ep.actions[5], ep.actions[4])
+    assert ep.extra_attrs["action_ema"] == 0.5
+    env_ctrl = ep.ctrl[:5, 0]  # the env ran the averaged actions, not the policy's
+    assert len(np.unique(np.round(env_ctrl, 6))) == 5
+    with pytest.raises(ValueError, match="action_ema"):
+        collect(ZERO, "inhand-push", tmp_path / "x.h5", 1, progress=False, action_ema=0.0)
+    assert not (tmp_path / "x.h5").exists()
