@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import mujoco
-import pytest
 import numpy as np
+import pytest
 
 from fbi_data.sim.scene import compile_model_xml
 from fbi_data.trajectory import read_trajectory, validate_file
