@@ -105,3 +105,22 @@ def test_failed_stage_is_named_and_leaves_no_record(tmp_path):
         st.run("replay x", broken)
     assert not list((tmp_path / "stages").iterdir())
     assert st.run("ok", lambda a: a + 1, 1) == 2 and st.run("ok", lambda a: a + 5, 1) == 2  # recorded once
+
+
+def test_diagnostics_measure_the_demos_and_the_policies_of_a_table(smoke_table, tmp_path):
+    from pipelines.table_diagnostics import main as diagnose
+
+    work, _ = smoke_table
+    assert diagnose(["demos", "--work", str(work), "--json", str(tmp_path / "d.json")]) == 0
+    demos = json.loads((tmp_path / "d.json").read_text())
+    for row in demos.values():
+        assert 0 < row["variance"] <= 1 and row["train-mean error"] >= row["variance"] - 1e-9
+        assert 0 <= row["at the bounds"] <= 1 and row["median frames per demo"] >= 16  # the policy horizon
+    assert diagnose(["samples", "--work", str(work), "--json", str(tmp_path / "s.json")]) == 0
+    rows = json.loads((tmp_path / "s.json").read_text())
+    assert {k.split()[-1] for k in rows} == {"fbi-no-tactile", "dp3"}
+    for row in rows.values():
+        for r in row.values():  # the mean of samples is never further off than a sample on average
+            assert 0 <= r["mean of 8"] <= r["one sample"] + r["spread"] + 1e-6
+    with pytest.raises(SystemExit):
+        diagnose(["demos", "--work", str(tmp_path)])

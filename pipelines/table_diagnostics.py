@@ -1,0 +1,167 @@
+"""Why the closed-loop table comes out as it does: the measurements of docs/results.md ("Why").
+
+    python pipelines/table_diagnostics.py demos      --work runs/table   # the demos' actions, numerically
+    python pipelines/table_diagnostics.py samples    --work runs/table   # held-out action error of the policies
+    python pipelines/table_diagnostics.py execution                      # the demonstrator under the closed loop's execution
+    python pipelines/table_diagnostics.py replan     --work runs/table --ema 1.0 --execute-steps 4
+
+``demos``: per task, the held-out demos' action variance (normalised to [-1, 1] as the policy sees
+them), the error of always predicting the training mean, of predicting the previous action, and the
+share of action values at the bounds. ``samples``: each main policy's held-out action error (128
+windows): one sample, the mean of 8 samples and the spread of the samples, by sampling steps.
+``execution``: the shipped PPO agents (the demos' generator) and random actions under the raw
+execution, the table's EMA 0.5, and 8-step chunks (the agent's action held) with EMA 0.5.
+``replan``: the table's policies in closed loop with another execution (EMA, steps per chunk).
+Every row uses the table's protocol otherwise: seeds 0, 1, 2 x 20 episodes, 0.1 rad / 1 mm.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from pipelines.paper_table import METHOD_ROWS, SHORT, TASKS, _checkpoint_options  # noqa: E402
+
+
+def _actions(work: Path, task: str) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
+    """Normalised actions (frames, A) and the train / held-out episodes' slices of a table's task."""
+    import zarr
+
+    tdir = work / SHORT[task]
+    root = zarr.open_group(str(tdir / "dataset.zarr"), mode="r")
+    run = next(tdir.glob("run_fbi*"))
+    norm = json.loads((run / "normalizer.json").read_text())["action"]
+    lo, hi = np.asarray(norm["min"]), np.asarray(norm["max"])
+    z = 2 * (root["data"]["action"][:] - lo) / np.maximum(hi - lo, 1e-12) - 1
+    ends = root["meta"]["episode_ends"][:]
+    starts = np.r_[0, ends[:-1]]
+    meta = json.loads((run / "meta.json").read_text())
+    part = lambda eps: [z[starts[e]:ends[e]] for e in eps]  # noqa: E731
+    return z, part(meta["train_episodes"]), part(meta["val_episodes"])
+
+
+def demos(work: Path) -> dict:
+    out = {}
+    for task in TASKS:
+        z, train, val = _actions(work, task)
+        zv, mean = np.concatenate(val), np.concatenate(train).mean(0)
+        out[task] = {"variance": float(zv.var(0).mean()), "train-mean error": float(((zv - mean) ** 2).mean()),
+                     "previous-action error": float(np.mean(np.concatenate([((e[1:] - e[:-1]) ** 2).ravel() for e in val]))),
+                     "at the bounds": float((np.abs(np.abs(z) - 1) < 1e-4).mean()),
+                     "frames": int(len(z)), "median frames per demo": float(np.median([len(e) for e in train + val]))}
+        print(task, {k: round(v, 3) for k, v in out[task].items()}, flush=True)
+    return out
+
+
+def samples(work: Path) -> dict:
+    import torch
+
+    from fbi_learn.dataset import required_keys
+    from fbi_learn.evaluate import _eval_windows
+    from fbi_learn.train import load_run
+
+    out = {}
+    for task in TASKS:
+        for name in ("fbi-no-tactile", "dp3"):
+            model, cfg, meta = load_run(work / SHORT[task] / f"run_{name}", "cpu")
+            ds, _ = _eval_windows(meta["data"], meta, required_keys("policy", cfg.policy.tactile), cfg.data.horizon)
+            idx = np.sort(np.random.default_rng(0).choice(len(ds), size=min(128, len(ds)), replace=False))
+            batch, n = ds.batch(idx), model.normalizer
+            gt = n.normalize("action", batch["action"])
+            gen = torch.Generator().manual_seed(0)
+            row = {}
+            for steps in (1, 4, 16) if cfg.gen.objective != "ddim" else (cfg.gen.ddim_inference_steps,):
+                pred = torch.stack([n.normalize("action", model.predict_action(batch, gen, steps=steps)["action_pred"])
+                                    for _ in range(8)])
+                row[f"{steps} steps"] = {"one sample": float((pred[0] - gt).pow(2).mean()),
+                                         "mean of 8": float((pred.mean(0) - gt).pow(2).mean()),
+                                         "spread": float(pred.var(0).mean())}
+            out[f"{task} {name}"] = row
+            print(task, name, json.dumps(row), flush=True)
+    return out
+
+
+class _Held:
+    """A one-action chunk policy's action repeated ``n`` times: the best a chunk can do without foresight."""
+
+    def __init__(self, policy, n: int):
+        self.policy, self.n = policy, n
+
+    def reset(self, seed: int) -> None:
+        self.policy.reset(seed)
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        return np.repeat(np.atleast_2d(self.policy(obs)), self.n, axis=0)
+
+
+def execution() -> dict:
+    from fbi_data.envs.closed_loop import SmoothingConfig, evaluate
+    from pipelines.evaluate import PPOPolicy, RandomPolicy
+    from pipelines.ppo_train import load_agent
+
+    raw, ema = SmoothingConfig(ema=1.0, execute_steps=1), SmoothingConfig(ema=0.5, execute_steps=1)
+    chunks = SmoothingConfig(ema=0.5, execute_steps=8)
+    out = {}
+    for task, ckpt in TASKS.items():
+        agent = load_agent(ckpt)[0]
+        act_dim = agent.log_std.shape[-1]
+        rows = {"PPO, raw": (PPOPolicy(agent), raw), "PPO, EMA 0.5": (PPOPolicy(agent), ema),
+                "PPO held 8 steps, EMA 0.5": (_Held(PPOPolicy(agent), 8), chunks),
+                "random, raw": (RandomPolicy(act_dim), raw), "random, 8-step chunks, EMA 0.5": (RandomPolicy(act_dim), chunks)}
+        for name, (policy, smoothing) in rows.items():
+            r = evaluate(policy, task, 20, (0, 1, 2), smoothing=smoothing, env_options=_checkpoint_options(task))
+            out[f"{task} | {name}"] = [r["success_mean"], r["success_std"]]
+            print(task, name, f"{100 * r['success_mean']:.1f} ± {100 * r['success_std']:.1f}", flush=True)
+    return out
+
+
+def replan(work: Path, ema: float, execute_steps: int) -> dict:
+    from fbi_data.dataset import open_dataset
+    from fbi_data.envs.closed_loop import SmoothingConfig, evaluate
+    from fbi_learn.closed_loop import FBIPolicy, ReplayObserver
+    from fbi_learn.train import load_run
+
+    smoothing = SmoothingConfig(ema=ema, execute_steps=execute_steps)
+    out = {}
+    for task in TASKS:
+        for label, (run_name, mode) in METHOD_ROWS.items():
+            run = work / SHORT[task] / f"run_{run_name}"
+            meta = load_run(run, "cpu")[2]
+            r = evaluate(FBIPolicy(run, mode, "cpu"), task, episodes=20, seeds=(0, 1, 2),
+                         obs_fn=ReplayObserver(dict(open_dataset(meta["data"]).attrs), "cpu"),
+                         smoothing=smoothing, env_options=_checkpoint_options(task))
+            out[f"{task} | {label}"] = [r["success_mean"], r["success_std"]]
+            print(task, label, f"{100 * r['success_mean']:.1f} ± {100 * r['success_std']:.1f}", flush=True)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("what", choices=("demos", "samples", "execution", "replan"))
+    p.add_argument("--work", type=Path, default=ROOT / "runs" / "table", help="the table's work folder")
+    p.add_argument("--ema", type=float, default=1.0, help="replan: weight of the newest action (1: off)")
+    p.add_argument("--execute-steps", type=int, default=4, help="replan: actions run from each chunk")
+    p.add_argument("--json", type=Path, help="write the figures here too")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    a = p.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(a.threads)
+    if a.what != "execution" and not (a.work / "stages").is_dir():
+        p.exit(1, f"table_diagnostics: error: {a.work}: not a paper_table work folder (no stages/)\n")
+    res = {"demos": lambda: demos(a.work), "samples": lambda: samples(a.work), "execution": execution,
+           "replan": lambda: replan(a.work, a.ema, a.execute_steps)}[a.what]()
+    if a.json:
+        a.json.write_text(json.dumps(res, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
