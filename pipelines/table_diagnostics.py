@@ -4,6 +4,7 @@
     python pipelines/table_diagnostics.py samples    --work runs/table   # held-out action error of the policies
     python pipelines/table_diagnostics.py execution                      # the demonstrator under the closed loop's execution
     python pipelines/table_diagnostics.py replan     --work runs/table --ema 1.0 --execute-steps 4
+    python pipelines/table_diagnostics.py smooth-demos --work runs/smooth   # demos at EMA 0.5, 3 methods (~16 min)
 
 ``demos``: per task, the held-out demos' action variance (normalised to [-1, 1] as the policy sees
 them), the error of always predicting the training mean, of predicting the previous action, and the
@@ -12,6 +13,8 @@ windows): one sample, the mean of 8 samples and the spread of the samples, by sa
 ``execution``: the shipped PPO agents (the demos' generator) and random actions under the raw
 execution, the table's EMA 0.5, and 8-step chunks (the agent's action held) with EMA 0.5.
 ``replan``: the table's policies in closed loop with another execution (EMA, steps per chunk).
+``smooth-demos``: medium's sizes with demos collected through a moving average of the agent's
+actions (``demo_action_ema=0.5``), for the methods that need no Flow2Tactile run (resumable stages).
 Every row uses the table's protocol otherwise: seeds 0, 1, 2 x 20 episodes, 0.1 rad / 1 mm.
 """
 
@@ -142,9 +145,33 @@ def replan(work: Path, ema: float, execute_steps: int) -> dict:
     return out
 
 
+def smooth_demos(work: Path) -> dict:
+    from dataclasses import replace
+
+    from fbi_learn.config import make_config
+    from pipelines.paper_table import CONFIGS, METHODS, Stages, closed_loop_run, collect_demos, fit_run, replay_demos
+
+    cfg = replace(CONFIGS["medium"], demo_action_ema=0.5)
+    st = Stages(work)
+    horizon = make_config(cfg.preset, [f"{k}={json.dumps(v)}" for k, v in cfg.learner.items()]).data.horizon
+    out = {}
+    for task in cfg.tasks:
+        tdir = work / SHORT[task]
+        tdir.mkdir(parents=True, exist_ok=True)
+        rl, store = tdir / "rl.h5", tdir / "dataset.zarr"
+        st.run(f"collect {task}", collect_demos, task, rl, cfg, horizon)
+        st.run(f"replay {task}", replay_demos, rl, store, cfg.points)
+        for name, overrides in METHODS.items():
+            st.run(f"fit {name} {task}", fit_run, store, tdir / f"run_{name}", "policy", cfg, overrides)
+            r = st.run(f"closed loop {name} {task}", closed_loop_run, tdir / f"run_{name}", task, cfg)["visuotactile"]
+            out[f"{task} | {name}"] = [r["success_mean"], r["success_std"]]
+            print(task, name, f"{100 * r['success_mean']:.1f} ± {100 * r['success_std']:.1f}", flush=True)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("what", choices=("demos", "samples", "execution", "replan"))
+    p.add_argument("what", choices=("demos", "samples", "execution", "replan", "smooth-demos"))
     p.add_argument("--work", type=Path, default=ROOT / "runs" / "table", help="the table's work folder")
     p.add_argument("--ema", type=float, default=1.0, help="replan: weight of the newest action (1: off)")
     p.add_argument("--execute-steps", type=int, default=4, help="replan: actions run from each chunk")
@@ -154,10 +181,10 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(a.threads)
-    if a.what != "execution" and not (a.work / "stages").is_dir():
+    if a.what not in ("execution", "smooth-demos") and not (a.work / "stages").is_dir():
         p.exit(1, f"table_diagnostics: error: {a.work}: not a paper_table work folder (no stages/)\n")
     res = {"demos": lambda: demos(a.work), "samples": lambda: samples(a.work), "execution": execution,
-           "replan": lambda: replan(a.work, a.ema, a.execute_steps)}[a.what]()
+           "replan": lambda: replan(a.work, a.ema, a.execute_steps), "smooth-demos": lambda: smooth_demos(a.work)}[a.what]()
     if a.json:
         a.json.write_text(json.dumps(res, indent=1) + "\n")
     return 0
