@@ -48,6 +48,19 @@ def _write_moments(mom: wp.array3d(dtype=float), b: int, i: int, w: float, x: wp
             mom[b, i, 16 + 3 * r + c] = w * x[r] * y[c]
 
 
+@wp.func
+def _write_match(mom: wp.array3d(dtype=float), b: int, i: int, x: wp.vec3, best: float, best_j: int, trim: float,
+                 p1: wp.array2d(dtype=wp.vec3), w0: wp.array2d(dtype=float), w1: wp.array2d(dtype=float),
+                 origin: wp.array(dtype=wp.vec3)):
+    """The moments of point i's match ``best_j`` at penalised distance ``best`` (none past ``trim``: weight 0)."""
+    w = float(0.0)
+    y = x
+    if best_j >= 0 and best < trim:
+        w = w0[b, i] * w1[b, best_j]
+        y = p1[b, best_j]
+    _write_moments(mom, b, i, w, x - origin[b], y - origin[b])
+
+
 @wp.kernel
 def pair_moments(a: wp.array2d(dtype=wp.vec3), target: wp.array2d(dtype=wp.vec3), w: wp.array2d(dtype=float),
                  rot: wp.array(dtype=wp.mat33), t: wp.array(dtype=wp.vec3), origin: wp.array(dtype=wp.vec3),
@@ -81,12 +94,7 @@ def match_moments(a: wp.array2d(dtype=wp.vec3), p1: wp.array2d(dtype=wp.vec3), w
         if d < best:
             best = d
             best_j = j
-    w = float(0.0)
-    y = x
-    if best_j >= 0 and best < trim:
-        w = w0[b, i] * w1[b, best_j]
-        y = p1[b, best_j]
-    _write_moments(mom, b, i, w, x - origin[b], y - origin[b])
+    _write_match(mom, b, i, x, best, best_j, trim, p1, w0, w1, origin)
 
 
 @wp.kernel
@@ -114,12 +122,7 @@ def match_moments_grid(a: wp.array2d(dtype=wp.vec3), p1: wp.array2d(dtype=wp.vec
         if d < best or (d == best and j < best_j):
             best = d
             best_j = j
-    w = float(0.0)
-    y = x
-    if best_j >= 0 and best < trim:
-        w = w0[b, i] * w1[b, best_j]
-        y = p1[b, best_j]
-    _write_moments(mom, b, i, w, x - origin[b], y - origin[b])
+    _write_match(mom, b, i, x, best, best_j, trim, p1, w0, w1, origin)
 
 
 @wp.kernel

@@ -64,6 +64,22 @@ def one_at_a_time(mixed_traj, tmp_path_factory):
     return _arrays(out)
 
 
+def _interrupt_in_second_batch(monkeypatch) -> tuple:
+    """``EpisodeReplayer.replay_batch`` raising KeyboardInterrupt at its second call; returns the real
+    method and the list of each call's episode count."""
+    real = EpisodeReplayer.replay_batch
+    calls = []
+
+    def interrupted_in_second_batch(self, episodes):
+        calls.append(len(episodes))
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(self, episodes)
+
+    monkeypatch.setattr(EpisodeReplayer, "replay_batch", interrupted_in_second_batch)
+    return real, calls
+
+
 def _assert_same(got: dict, want: dict) -> None:
     assert got.keys() == want.keys()
     for key, value in want.items():
@@ -94,16 +110,7 @@ def test_any_batch_size_writes_the_one_episode_store(mixed_traj, one_at_a_time, 
 
 def test_a_batched_run_interrupted_and_resumed_with_another_batch_size(mixed_traj, one_at_a_time, tmp_path, monkeypatch):
     out = tmp_path / "resumed.zarr"
-    real = EpisodeReplayer.replay_batch
-    calls = []
-
-    def interrupted_in_second_batch(self, episodes):
-        calls.append(len(episodes))
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-        return real(self, episodes)
-
-    monkeypatch.setattr(EpisodeReplayer, "replay_batch", interrupted_in_second_batch)
+    real, calls = _interrupt_in_second_batch(monkeypatch)
     with pytest.raises(KeyboardInterrupt):
         replay(_config(mixed_traj, out, batch_frames=12, write_frames=1))
     assert calls[0] == 2  # the first batch: episodes of 9 and 1 frames
@@ -215,16 +222,7 @@ def test_a_failed_store_write_on_the_writer_thread_fails_the_run_with_one_line(m
     from fbi_data.dataset.verify import verify_store
 
     out = tmp_path / "failing.zarr"
-    real = EpisodeReplayer.replay_batch
-    calls = []
-
-    def interrupted_in_second_batch(self, episodes):
-        calls.append(len(episodes))
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-        return real(self, episodes)
-
-    monkeypatch.setattr(EpisodeReplayer, "replay_batch", interrupted_in_second_batch)
+    real, _ = _interrupt_in_second_batch(monkeypatch)
     assert _cli_replay(mixed_traj, out, "--batch-frames", "12", "--write-frames", "1") == 130
     monkeypatch.setattr(EpisodeReplayer, "replay_batch", real)
     assert open_dataset(out).num_episodes == 2
