@@ -73,6 +73,8 @@ class TableConfig:
     """points per cloud (``fbi-data replay --points``)"""
     preset: str = "tiny"
     """``fbi-learn`` preset of both models, then ``learner`` overrides"""
+    policy_preset: str | None = None
+    """the policies' preset where it differs from ``preset`` (Flow2Tactile keeps ``preset``)"""
     learner: dict[str, Any] = field(default_factory=dict)
     f2t_steps: int = 1000
     policy_steps: int = 1000
@@ -99,6 +101,9 @@ CONFIGS = {
                                                         "train.ckpt_every": 250, "train.val_batches": 2,
                                                         "flow2tactile.calibration_windows": 300}),
 }
+# medium with the policies' networks of the `cpu` preset (U-Net 64/128/256 instead of tiny's 16/32): held-out
+# action error 0.26 / 0.57 (push / reorient) against tiny's 0.84 / 1.15 (docs/results.md); each policy fit ~330 s here
+CONFIGS["medium-cpu"] = replace(CONFIGS["medium"], policy_preset="cpu")
 # medium's sizes on 5 demos, 20 steps and one episode per seed: the unit costs of docs/results.md's estimate
 CONFIGS["probe"] = replace(CONFIGS["medium"], demos=5, f2t_steps=20, policy_steps=20, eval_episodes=1, data_scale=(2,))
 
@@ -180,6 +185,11 @@ def replay_demos(rl: Path, store: Path, points: int) -> dict:
     return {"store": str(store)}
 
 
+def preset_of(cfg: TableConfig, model: str) -> str:
+    """The ``fbi-learn`` preset a table fits ``model`` (``policy`` or ``flow2tactile``) with."""
+    return cfg.policy_preset or cfg.preset if model == "policy" else cfg.preset
+
+
 def fit_run(store: Path, run: Path, model: str, cfg: TableConfig, overrides: dict[str, Any]) -> dict:
     """``fbi-learn fit`` of one model, continuing from its last checkpoint when one is there."""
     from fbi_learn.config import make_config
@@ -187,7 +197,7 @@ def fit_run(store: Path, run: Path, model: str, cfg: TableConfig, overrides: dic
 
     steps = cfg.f2t_steps if model == "flow2tactile" else cfg.policy_steps
     sets = {**cfg.learner, **overrides, "train.steps": steps}
-    rc = make_config(cfg.preset, [f"{k}={json.dumps(v)}" for k, v in sets.items()], model=model)
+    rc = make_config(preset_of(cfg, model), [f"{k}={json.dumps(v)}" for k, v in sets.items()], model=model)
     fit(store, run, rc, resume=(run / "checkpoint.pt").exists(), progress=True)
     return {"run": str(run), "steps": steps, "overrides": sets}
 

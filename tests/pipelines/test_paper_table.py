@@ -124,3 +124,15 @@ def test_diagnostics_measure_the_demos_and_the_policies_of_a_table(smoke_table, 
             assert 0 <= r["mean of 8"] <= r["one sample"] + r["spread"] + 1e-6
     with pytest.raises(SystemExit):
         diagnose(["demos", "--work", str(tmp_path)])
+
+
+def test_the_policies_can_take_another_preset_than_flow2tactile():
+    from fbi_learn.config import make_config
+    from pipelines.paper_table import preset_of
+
+    cfg = CONFIGS["medium-cpu"]
+    assert preset_of(cfg, "policy") == "cpu" and preset_of(cfg, "flow2tactile") == "tiny"
+    assert preset_of(CONFIGS["medium"], "policy") == "tiny"
+    unet = {p: make_config(preset_of(c, "policy"), model="policy").policy.unet_dims
+            for p, c in (("medium", CONFIGS["medium"]), ("medium-cpu", cfg))}
+    assert list(unet["medium-cpu"]) == [64, 128, 256] and list(unet["medium"]) == [16, 32]
