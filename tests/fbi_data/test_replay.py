@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import signal
@@ -20,14 +19,9 @@ from fbi_data.dataset import open_dataset
 from fbi_data.replay import ReplayError
 from fbi_data.sim.rollout import RolloutConfig, rollout
 from fbi_data.transforms import quat_to_matrix
+from tests.fbi_data.conftest import replay_args
 
 #: a small camera and cloud so the suite stays fast; the defaults are exercised by benchmarks
-CAMERA = json.dumps({"width": 160, "height": 144, "fx": 126.0, "fy": 126.0, "cx": 80.0, "cy": 72.0})
-POINTS = "256"
-
-
-def _replay_args(traj, out, *extra):
-    return ["replay", "--traj", str(traj), "--out", str(out), "--camera", CAMERA, "--points", POINTS, "--quiet", *extra]
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +34,7 @@ def small_traj(tmp_path_factory):
 @pytest.fixture(scope="module")
 def reference_store(small_traj, tmp_path_factory):
     out = tmp_path_factory.mktemp("store") / "ref.zarr"
-    assert cli_main(_replay_args(small_traj, out)) == 0
+    assert cli_main(replay_args(small_traj, out)) == 0
     return out
 
 
@@ -132,10 +126,10 @@ def test_goal_cloud_is_the_object_at_the_goal_pose(reference_store, small_traj):
 
 def test_rerun_refuses_then_overwrite_replaces(reference_store, small_traj, tmp_path, capsys):
     out = tmp_path / "again.zarr"
-    assert cli_main(_replay_args(small_traj, out)) == 0
-    assert cli_main(_replay_args(small_traj, out)) == 1
+    assert cli_main(replay_args(small_traj, out)) == 0
+    assert cli_main(replay_args(small_traj, out)) == 1
     assert "already exists" in capsys.readouterr().err
-    assert cli_main(_replay_args(small_traj, out, "--overwrite")) == 0
+    assert cli_main(replay_args(small_traj, out, "--overwrite")) == 0
     assert open_dataset(out).complete
 
 
@@ -157,7 +151,7 @@ def test_killed_replay_resumes_without_loss(reference_store, small_traj, tmp_pat
     out = tmp_path / "killed.zarr"
     # every episode written as it finishes (the default groups them by 1000 frames: this file's three
     # would be one write); the resumed run below groups them again, and the data must not change
-    cmd = [sys.executable, "-m", "fbi_data.cli", *_replay_args(small_traj, out, "--write-frames", "1")]
+    cmd = [sys.executable, "-m", "fbi_data.cli", *replay_args(small_traj, out, "--write-frames", "1")]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 300
     while time.time() < deadline and proc.poll() is None:
@@ -182,7 +176,7 @@ def test_killed_replay_resumes_without_loss(reference_store, small_traj, tmp_pat
     assert all(arr.shape[0] >= ends[-1] for _, arr in root["data"].arrays())
     # a rerun without --resume refuses and changes nothing
     assert subprocess.run(cmd, capture_output=True).returncode == 1
-    assert cli_main(_replay_args(small_traj, out, "--resume")) == 0
+    assert cli_main(replay_args(small_traj, out, "--resume")) == 0
     _assert_same_store(out, reference_store)
     assert open_dataset(out).complete
 
@@ -202,17 +196,17 @@ def test_an_interrupted_replay_writes_its_finished_episodes_first(reference_stor
 
     out = tmp_path / "interrupted.zarr"
     monkeypatch.setattr(EpisodeReplayer, "replay", interrupted_at_third)
-    assert cli_main(_replay_args(small_traj, out, "--batch-frames", "1")) == 130  # the CLI reports the interrupt
+    assert cli_main(replay_args(small_traj, out, "--batch-frames", "1")) == 130  # the CLI reports the interrupt
     ds = open_dataset(out)
     assert ds.num_episodes == 2 and not ds.complete
     monkeypatch.setattr(EpisodeReplayer, "replay", real)
-    assert cli_main(_replay_args(small_traj, out, "--resume")) == 0
+    assert cli_main(replay_args(small_traj, out, "--resume")) == 0
     _assert_same_store(out, reference_store)
 
 
 def test_two_workers_write_the_same_dataset(reference_store, small_traj, tmp_path, capfd):
     out = tmp_path / "workers.zarr"
-    assert cli_main(_replay_args(small_traj, out, "--workers", "2", "--batch-frames", "16")) == 0
+    assert cli_main(replay_args(small_traj, out, "--workers", "2", "--batch-frames", "16")) == 0
     printed = "".join(capfd.readouterr())
     assert "load on device" not in printed  # the workers' Warp prints no line per kernel module
     got, _ = _arrays(out)
@@ -234,7 +228,7 @@ def test_a_dead_worker_fails_the_run_with_a_clear_error(reference_store, small_t
     """SIGKILL of one of two workers: the replay exits 1 naming the store and --resume (it does not
     hang on the lost episode), and --resume completes the same dataset."""
     out = tmp_path / "dead_worker.zarr"
-    cmd = [sys.executable, "-m", "fbi_data.cli", *_replay_args(small_traj, out, "--workers", "2", "--batch-frames", "16")]
+    cmd = [sys.executable, "-m", "fbi_data.cli", *replay_args(small_traj, out, "--workers", "2", "--batch-frames", "16")]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 120
     workers = []
@@ -253,7 +247,7 @@ def test_a_dead_worker_fails_the_run_with_a_clear_error(reference_store, small_t
     assert proc.returncode == 1
     assert "worker process died" in err.decode() and "--resume" in err.decode() and str(out) in err.decode()
     assert not open_dataset(out).complete
-    assert cli_main(_replay_args(small_traj, out, "--resume")) == 0
+    assert cli_main(replay_args(small_traj, out, "--resume")) == 0
     _assert_same_store(out, reference_store)
 
 
@@ -290,7 +284,7 @@ def _unknown_object_without_model(f):
 def test_bad_input_fails_before_any_work(small_traj, tmp_path, capsys, mutation, needle):
     bad = _broken_copy(small_traj, tmp_path / "bad.h5", mutation)
     out = tmp_path / "never.zarr"
-    assert cli_main(_replay_args(bad, out)) == 1
+    assert cli_main(replay_args(bad, out)) == 1
     err = capsys.readouterr().err
     assert "bad.h5" in err and all(n in err for n in needle), err
     assert "Traceback" not in err
@@ -326,7 +320,7 @@ def test_contact_on_the_simulated_collision_parts(tmp_path):
     rates = {}
     for geometry in ("collision", "visual"):
         out = tmp_path / f"{geometry}.zarr"
-        assert cli_main(_replay_args(traj, out, "--contact-geometry", geometry)) == 0
+        assert cli_main(replay_args(traj, out, "--contact-geometry", geometry)) == 0
         ds = open_dataset(out)
         assert ds.attrs["contact_geometry"] == geometry
         rates[geometry] = float(ds.get("tactile").any(axis=1).mean())
@@ -345,7 +339,7 @@ def test_the_files_model_defines_the_object_the_camera_sees(tmp_path):
 
     assert validate_file(traj).ok
     out = tmp_path / "block.zarr"
-    assert cli_main(_replay_args(traj, out)) == 0
+    assert cli_main(replay_args(traj, out)) == 0
     ds = open_dataset(out)
     assert ds.attrs["object_geometry"] == "model_xml" and ds.attrs["contact_parts"] == "model_xml"
     ep = ds.episode(0)
@@ -364,7 +358,7 @@ def test_the_files_model_defines_the_object_the_camera_sees(tmp_path):
 def test_a_replay_store_verifies_and_quiet_keeps_stderr_empty(reference_store, small_traj, tmp_path, capsys):
     """--quiet: nothing on stderr, not even Warp's notice that this machine has no CUDA driver."""
     out = tmp_path / "quiet.zarr"
-    r = subprocess.run([sys.executable, "-m", "fbi_data.cli", *_replay_args(small_traj, out)], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "fbi_data.cli", *replay_args(small_traj, out)], capture_output=True,
                        text=True, timeout=600)
     assert r.returncode == 0 and r.stderr == "", r.stderr
     assert cli_main(["verify", str(out), "--quiet"]) == 0
@@ -389,7 +383,7 @@ def test_a_second_replay_into_a_store_being_written_is_refused(reference_store, 
     before = open_dataset(out).attrs
     proc = _hold(out)
     try:
-        assert cli_main(_replay_args(small_traj, out, mode)) == 1
+        assert cli_main(replay_args(small_traj, out, mode)) == 1
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and f"another writer holds this store: pid {proc.pid}" in err
     finally:
@@ -403,7 +397,7 @@ def test_overwrite_and_resume_refuse_a_store_the_toolkit_did_not_write(small_tra
     root.create_array("weights", data=np.arange(4.0))
     root.attrs.update({"format": "diffusion_policy", "config": "x" * 3000})
     for mode in ("--overwrite", "--resume"):
-        assert cli_main(_replay_args(small_traj, out, mode)) == 1
+        assert cli_main(replay_args(small_traj, out, mode)) == 1
         err = capsys.readouterr().err.strip()
         assert "not written by this toolkit" in err and str(out) in err and len(err) < 400
     np.testing.assert_array_equal(zarr.open_group(str(out), mode="r")["weights"][:], np.arange(4.0))
@@ -411,7 +405,7 @@ def test_overwrite_and_resume_refuse_a_store_the_toolkit_did_not_write(small_tra
 
 def test_unknown_hand_lists_the_known_ones(small_traj, tmp_path, capsys):
     out = tmp_path / "never.zarr"
-    assert cli_main(_replay_args(small_traj, out, "--hand", "no_such_hand")) == 1
+    assert cli_main(replay_args(small_traj, out, "--hand", "no_such_hand")) == 1
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "unknown hand 'no_such_hand'" in err and "shadow" in err and "allegro" in err
     assert not out.exists()
@@ -420,14 +414,14 @@ def test_unknown_hand_lists_the_known_ones(small_traj, tmp_path, capsys):
 @pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="checks the refusal on a machine without CUDA")
 def test_cuda_on_a_machine_without_it_is_refused_before_any_store(small_traj, tmp_path, capsys):
     out = tmp_path / "never.zarr"
-    assert cli_main(_replay_args(small_traj, out, "--device", "cuda")) == 1
+    assert cli_main(replay_args(small_traj, out, "--device", "cuda")) == 1
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--device cuda" in err and "--device cpu" in err
     assert not out.exists()
 
 
 def test_replay_into_a_read_only_folder_is_one_line(small_traj, read_only_dir, capsys):
-    assert cli_main(_replay_args(small_traj, read_only_dir / "s.zarr")) == 1
+    assert cli_main(replay_args(small_traj, read_only_dir / "s.zarr")) == 1
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and str(read_only_dir) in err
 

@@ -18,13 +18,7 @@ import zarr
 from fbi_data.cli import main as cli_main
 from fbi_data.dataset import open_dataset
 from fbi_data.sim.rollout import RolloutConfig, rollout
-
-#: a small camera and cloud, as in test_replay.py
-CAMERA = '{"width": 160, "height": 144, "fx": 126.0, "fy": 126.0, "cx": 80.0, "cy": 72.0}'
-
-
-def _args(traj, out, *extra):
-    return ["replay", "--traj", str(traj), "--out", str(out), "--camera", CAMERA, "--points", "256", "--quiet", *extra]
+from tests.fbi_data.conftest import replay_args
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +32,7 @@ def traj(tmp_path_factory):
 def one_worker_store(traj, tmp_path_factory):
     """In this process, the four episodes in one batch; the Ray runs below give each episode a task."""
     out = tmp_path_factory.mktemp("ray_ref") / "ref.zarr"
-    assert cli_main(_args(traj, out)) == 0
+    assert cli_main(replay_args(traj, out)) == 0
     return out
 
 
@@ -53,7 +47,7 @@ def _assert_same_store(path, reference):
 
 def test_ray_tasks_write_the_one_worker_store(local_ray, traj, one_worker_store, tmp_path):
     out = tmp_path / "ray.zarr"
-    assert cli_main(_args(traj, out, "--executor", "ray", "--batch-frames", "12")) == 0  # the Ray this process joined
+    assert cli_main(replay_args(traj, out, "--executor", "ray", "--batch-frames", "12")) == 0  # the Ray this process joined
     _assert_same_store(out, one_worker_store)
 
 
@@ -74,7 +68,7 @@ def test_a_task_killed_mid_episode_is_retried(local_ray, traj, one_worker_store,
     """SIGKILL of the worker running an episode: Ray runs the task again, and the store is unchanged."""
     out = tmp_path / "retried.zarr"
     result = {}
-    run = threading.Thread(target=lambda: result.update(code=cli_main(_args(traj, out, "--executor", "ray", "--batch-frames", "12"))))
+    run = threading.Thread(target=lambda: result.update(code=cli_main(replay_args(traj, out, "--executor", "ray", "--batch-frames", "12"))))
     run.start()
     killed = None
     deadline = time.time() + 120
@@ -94,7 +88,7 @@ def test_a_task_killed_mid_episode_is_retried(local_ray, traj, one_worker_store,
 def test_a_killed_driver_leaves_a_store_that_resume_completes(local_ray, traj, one_worker_store, tmp_path):
     out = tmp_path / "driver_killed.zarr"
     cmd = [sys.executable, "-m", "fbi_data.cli",
-           *_args(traj, out, "--executor", "ray", "--batch-frames", "12", "--ray-address", local_ray, "--write-frames", "1")]
+           *replay_args(traj, out, "--executor", "ray", "--batch-frames", "12", "--ray-address", local_ray, "--write-frames", "1")]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 180
     while time.time() < deadline and proc.poll() is None:
@@ -109,20 +103,20 @@ def test_a_killed_driver_leaves_a_store_that_resume_completes(local_ray, traj, o
     proc.wait()
     ds = open_dataset(out)
     assert not ds.complete and 1 <= ds.num_episodes < 4
-    assert cli_main(_args(traj, out, "--executor", "ray", "--batch-frames", "12", "--resume")) == 0
+    assert cli_main(replay_args(traj, out, "--executor", "ray", "--batch-frames", "12", "--resume")) == 0
     _assert_same_store(out, one_worker_store)
 
 
 def test_ray_missing_or_misused_is_one_clear_line(local_ray, traj, tmp_path, capsys, monkeypatch):
-    assert cli_main(_args(traj, tmp_path / "g.zarr", "--executor", "ray", "--device", "cuda")) == 1
+    assert cli_main(replay_args(traj, tmp_path / "g.zarr", "--executor", "ray", "--device", "cuda")) == 1
     err = capsys.readouterr().err
     assert "has no GPU" in err and len(err.strip().splitlines()) == 1  # the local Ray has 2 CPUs, no GPU
-    assert cli_main(_args(traj, tmp_path / "w.zarr", "--executor", "ray", "--workers", "2")) == 1
+    assert cli_main(replay_args(traj, tmp_path / "w.zarr", "--executor", "ray", "--workers", "2")) == 1
     assert "workers is for the process executor" in capsys.readouterr().err
-    assert cli_main(_args(traj, tmp_path / "a.zarr", "--ray-address", "127.0.0.1:6379")) == 1
+    assert cli_main(replay_args(traj, tmp_path / "a.zarr", "--ray-address", "127.0.0.1:6379")) == 1
     assert "needs executor 'ray'" in capsys.readouterr().err
     monkeypatch.setitem(sys.modules, "ray", None)  # as if the extra were not installed
-    assert cli_main(_args(traj, tmp_path / "none.zarr", "--executor", "ray")) == 1
+    assert cli_main(replay_args(traj, tmp_path / "none.zarr", "--executor", "ray")) == 1
     err = capsys.readouterr().err
     assert "fbi-toolkit[ray]" in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert not (tmp_path / "none.zarr").exists()  # refused before the store is made
