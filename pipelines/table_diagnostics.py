@@ -39,7 +39,7 @@ def _actions(work: Path, task: str) -> tuple[np.ndarray, list[np.ndarray], list[
 
     tdir = work / SHORT[task]
     root = zarr.open_group(str(tdir / "dataset.zarr"), mode="r")
-    run = next(tdir.glob("run_fbi*"))
+    run = tdir / "run_fbi"  # the main table's split and normaliser (a data-scale run has fewer demos)
     norm = json.loads((run / "normalizer.json").read_text())["action"]
     lo, hi = np.asarray(norm["min"]), np.asarray(norm["max"])
     z = 2 * (root["data"]["action"][:] - lo) / np.maximum(hi - lo, 1e-12) - 1
