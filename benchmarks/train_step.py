@@ -15,6 +15,7 @@ per step is printed beside the wall time: on a shared machine it moves less with
     python benchmarks/train_step.py                                   # tiny / cpu / default, both models
     python benchmarks/train_step.py --peer before=/tmp/base --presets tiny,cpu --rounds 2
     python benchmarks/train_step.py --device cuda --presets paper     # H100 goal: >= 20 steps/s
+    python benchmarks/train_step.py --presets tiny,benchmarks/presets/tiny_wide.json   # tiny's former widths
 """
 
 from __future__ import annotations
@@ -160,7 +161,10 @@ def _median_run(runs: list[dict]) -> dict:
 
 
 def preset_file(work: Path, preset: str) -> Path:
-    """This tree's preset as a JSON file: a peer tree runs the same configuration, also one it lacks."""
+    """This tree's preset as a JSON file: a peer tree runs the same configuration, also one it lacks.
+    A ``preset`` that names a JSON file (a partial config, as ``fit --config`` takes) is that file."""
+    if preset.endswith(".json"):
+        return Path(preset).resolve()
     from fbi_learn.config import PRESETS
 
     path = work / f"preset_{preset}.json"
@@ -186,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", help="fbi-dataset store (default: examples/shadow_cube.h5 replayed into --work)")
     p.add_argument("--work", default="/tmp/fbi_train_step", help="folder for the replayed example store")
     p.add_argument("--models", default="flow2tactile,policy")
-    p.add_argument("--presets", default="tiny,cpu,default", help="comma-separated: tiny, cpu, default, paper")
+    p.add_argument("--presets", default="tiny,cpu,default", help="comma-separated: tiny, cpu, default, paper, or JSON config files")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--steps", type=int, default=3, help="steps per timing")
     p.add_argument("--repeats", type=int, default=3, help="timings per measurement (median reported)")
@@ -222,7 +226,8 @@ def main(argv: list[str] | None = None) -> int:
     print(header)
     for model in args.models.split(","):
         for preset in args.presets.split(","):
-            row = {"model": model, "preset": preset}
+            label = Path(preset).stem if preset.endswith(".json") else preset
+            row = {"model": model, "preset": label}
             runs: dict[str, list[dict]] = {name: [] for name, _ in trees}
             for r in range(args.rounds):  # interleaved, every other round in reverse order
                 for name, src in (trees if r % 2 == 0 else trees[::-1]):
@@ -236,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
             ratios = [f"{row[n]['s_per_step'] / this['s_per_step']:15.2f}x" if "error" not in row[n]
                       and "error" not in this else f"{'-':>16}" for n, _ in trees[1:]]
             fill = this.get("cache_fill_s")
-            print(f"{model:<13} {preset:<8} {this.get('batch_size', '-'):>5} " + " ".join(cells) + " " + " ".join(ratios)
+            print(f"{model:<13} {label:<8} {this.get('batch_size', '-'):>5} " + " ".join(cells) + " " + " ".join(ratios)
                   + f" {fill if fill is None else round(fill, 1)!s:>13}")
             if "error" not in this:
                 print("  process CPU time, s/step: " + ", ".join(

@@ -159,6 +159,11 @@ class Flow2TactileConfig:
     """Neighbours in P(t) of each point of P(t-1) for the flow embedding."""
     flow_width: int = 128
     """Width of the flow model's per-point network."""
+    input_hidden: int = 64
+    """Hidden width of the per-point input networks: the flow model's neighbourhood, point, global and
+    keypoint encoders (each 3 to 7 inputs -> ``input_hidden`` -> ``flow_width``) and the object
+    segmentation's. They run over every point (and every point's neighbours): at ``tiny`` size they are
+    most of a step's arithmetic."""
     embed_dim: int = 64
     """Width of the sinusoidal embeddings of t and d in the flow model."""
     search_knn: int = 16
@@ -168,7 +173,8 @@ class Flow2TactileConfig:
     search_heads: int = 4
     """Attention heads of the search module."""
     search_layers: int = 1
-    """Self-attention layers across keypoints after the local cross-attention."""
+    """Self-attention layers across keypoints after the local cross-attention (0: each keypoint's
+    logit from its own neighbourhood and query alone)."""
     search_radius: float = 0.02
     """Length scale (m) dividing keypoint-to-point offsets in the search module."""
     chamfer_weight: float = 1.0
@@ -234,10 +240,12 @@ class Flow2TactileConfig:
     them would cost as much as a long validation."""
 
     def __post_init__(self) -> None:
-        for name in ("flow_knn", "flow_width", "embed_dim", "search_knn", "search_dim",
-                     "search_heads", "search_layers", "search_radius", "tactile_weight", "pos_weight",
+        for name in ("flow_knn", "flow_width", "input_hidden", "embed_dim", "search_knn", "search_dim",
+                     "search_heads", "search_radius", "tactile_weight", "pos_weight",
                      "calibration_windows", "rigid_icp_iters", "segment_weight"):
             _positive(f"flow2tactile.{name}", getattr(self, name))
+        if self.search_layers < 0:
+            raise ValueError(f"config field 'flow2tactile.search_layers' must be >= 0, got {self.search_layers!r}")
         if self.search_dim % self.search_heads:
             raise ValueError("config field 'flow2tactile.search_heads' must divide flow2tactile.search_dim")
         if self.chamfer_weight < 0 or self.epe_weight < 0 or self.chamfer_weight + self.epe_weight == 0:
@@ -382,12 +390,14 @@ PRESETS: dict[str, dict[str, Any]] = {
         "train": {"batch_size": 8, "lr": 1e-3, "warmup_steps": 20, "steps": 300, "log_every": 10,
                   "val_every": 100, "ckpt_every": 100, "val_batches": 2},
     },
-    # Trains in seconds on a laptop CPU: smoke runs and tests.
+    # Trains in seconds on a laptop CPU: smoke runs and tests. Flow2Tactile's per-point input networks are 16
+    # wide and its searches attend with one head (docs/benchmarks.md: 2x faster than 64 wide / 2 heads,
+    # held-out F1 within 0.02 on the medium table's demos).
     "tiny": {
         "policy": {"point_hidden": [16, 16, 32], "visual_out": 16, "state_hidden": [16, 16], "state_out": 16,
                    "tactile_hidden": [16, 16, 16], "tactile_out": 16, "fusion_tokens": 2, "fusion_heads": 2,
                    "unet_dims": [16, 32], "embed_dim": 16, "n_groups": 4},
-        "flow2tactile": {"flow_width": 16, "embed_dim": 16, "search_dim": 16, "search_heads": 2,
+        "flow2tactile": {"flow_width": 16, "input_hidden": 16, "embed_dim": 16, "search_dim": 16, "search_heads": 1,
                          "flow_knn": 8, "search_knn": 8},
         "train": {"batch_size": 8, "lr": 1e-3, "warmup_steps": 5, "steps": 100, "log_every": 5,
                   "val_every": 50, "ckpt_every": 50},

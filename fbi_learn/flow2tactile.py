@@ -73,12 +73,12 @@ class FlowNet(nn.Module):
 
     def __init__(self, cfg: Flow2TactileConfig):
         super().__init__()
-        w = cfg.flow_width
+        w, h = cfg.flow_width, cfg.input_hidden
         self.k = cfg.flow_knn
-        self.local = mlp([7, 64, w], last_act=True)
-        self.point = mlp([3, 64, w], last_act=True)
-        self.glob = mlp([5, 64, w], last_act=True)
-        self.kin = mlp([7, 64, w], last_act=True) if cfg.flow_keypoints else None
+        self.local = mlp([7, h, w], last_act=True)
+        self.point = mlp([3, h, w], last_act=True)
+        self.glob = mlp([5, h, w], last_act=True)
+        self.kin = mlp([7, h, w], last_act=True) if cfg.flow_keypoints else None
         self.time = TimeEmbedding(cfg.embed_dim)
         kin_dim = (w + 3) if cfg.flow_keypoints else 0
         self.head = mlp([3 + 3 * w + kin_dim + self.time.out_dim, w, w, 3])
@@ -187,9 +187,10 @@ class ObjectSegment(nn.Module):
 
     KP_KNN = 4
 
-    def __init__(self, cfg: Flow2TactileConfig, width: int = 64):
+    def __init__(self, cfg: Flow2TactileConfig):
         super().__init__()
         self.radius = cfg.search_radius
+        width = cfg.input_hidden
         self.local = mlp([3 + 4 * self.KP_KNN, width, width], last_act=True)
         self.head = mlp([2 * width, width, 1])
 

@@ -11,10 +11,12 @@ For each task (in-hand reorientation, in-hand push) with its shipped PPO agent:
 3. ``fit f2t``: Flow2Tactile on the same demos, and its held-out report (``fbi-learn eval``'s table);
 4. ``fit``: one policy per method, same data, same steps, same seed (:data:`METHODS`);
 5. ``closed loop``: the paper's protocol (seeds 0, 1, 2 x ``eval_episodes``, the same smoothing for
-   every method), success at 0.1 rad / 1 mm, mean +- std over seeds.
+   every method), success at 0.1 rad / 1 mm, mean +- std over seeds; uniform random actions under
+   the same protocol are the reference row.
 
-Then the tactile-input ablation on reorientation (:data:`ABLATION`) and a data-scale row for the
-method with the best mean success over both tasks. Every stage writes ``WORK/stages/NAME.json``
+Then the tactile-input ablation on reorientation (:data:`ABLATION`), Flow2Tactile's held-out F1
+retrained on fewer demos per task, and a data-scale row for the method with the best mean success
+over both tasks. Every stage writes ``WORK/stages/NAME.json``
 (atomically) when it has finished; a rerun skips those and resumes the unfinished one from its
 complete parts (the store's complete episodes, the fit's last checkpoint). At the end the table is
 printed, written to ``WORK/table.md`` / ``table.json`` and drawn to ``WORK/table.png``.
@@ -50,6 +52,8 @@ METHODS: dict[str, dict[str, Any]] = {
 #: table label -> (run name, closed-loop mode of ``fbi_learn.closed_loop``)
 METHOD_ROWS = {"FBI visuotactile": ("fbi", "visuotactile"), "FBI vision-only": ("fbi", "vision-only"),
                "DP3-like": ("dp3", "visuotactile"), "FBI w/o tactile": ("fbi-no-tactile", "visuotactile")}
+#: the reference row of uniform random actions (same protocol and execution, :func:`random_run`)
+RANDOM_ROW = "random actions (reference)"
 #: tactile-input ablation (reorientation): label -> (run name, overrides); dense binary and none reuse
 #: the main table's runs
 ABLATION: dict[str, tuple[str, dict[str, Any]]] = {
@@ -225,6 +229,20 @@ def closed_loop_run(run: Path, task: str, cfg: TableConfig) -> dict:
     return out
 
 
+def random_run(task: str, cfg: TableConfig) -> dict:
+    """Uniform random actions under the same protocol and execution as the policies: the level a
+    policy that learnt nothing reaches (the shipped reorientation agent turns the cube by shaking it)."""
+    from fbi_data.envs import make_env
+    from fbi_data.envs.closed_loop import evaluate
+    from pipelines.evaluate import RandomPolicy
+
+    opts = {**_checkpoint_options(task), **cfg.eval_env_options}
+    act_dim = make_env(task, **opts).action_space.shape[0]
+    r = evaluate(RandomPolicy(act_dim), task, cfg.eval_episodes, cfg.seeds, env_options=opts)
+    (obj,) = r["objects"].values()
+    return {k: r[k] for k in ("success_mean", "success_std", "episodes", "seeds")} | {"per_seed": obj["per_seed"]}
+
+
 # --- the table ------------------------------------------------------------------------------
 
 
@@ -254,11 +272,43 @@ def run_table(cfg: TableConfig, work: Path) -> dict:
         results = {name: st.run(f"closed loop {name} {task}", closed_loop_run, runs[task, name], task, cfg)
                    for name in names}
         doc["main"][task] = {label: results[run][mode] for label, (run, mode) in METHOD_ROWS.items()}
+        doc.setdefault("random", {})[task] = st.run(f"closed loop random {task}", random_run, task, cfg)
         if task == ABLATION_TASK:
             doc["ablation"] = {label: results[run]["visuotactile"] for label, (run, _) in ABLATION.items()}
+    doc["flow2tactile_scale"] = _flow2tactile_scale(cfg, work, st, doc)
     doc["data_scale"] = _data_scale(cfg, work, st, doc)
     doc["times_s"] = st.times
     return doc
+
+
+#: rows of ``fbi-learn eval``'s contact table in the Flow2Tactile data-scale report (thresholds calibrated on
+#: each run's training episodes)
+F2T_SCALE_ROWS = {"vision-only": "Flow2Tactile (vision-only), calibrated",
+                  "GT-flow oracle": "Flow2Tactile (GT flow, oracle), calibrated",
+                  "PC->Tactile": "PC->Tactile, calibrated"}
+
+
+def _n_train(run: Path) -> int:
+    return len(json.loads((run / "meta.json").read_text())["train_episodes"])
+
+
+def _flow2tactile_scale(cfg: TableConfig, work: Path, st: Stages, doc: dict) -> dict:
+    """Held-out contact F1 of Flow2Tactile (and its baselines) per task, retrained on the first
+    ``cfg.data_scale`` training episodes: where F1 goes with more demos. The same held-out episodes."""
+    out = {}
+    for task in cfg.tasks:
+        tdir = work / SHORT[task]
+        n_train = _n_train(tdir / "run_flow2tactile")
+        reports = {}
+        for n in sorted(c for c in cfg.data_scale if c < n_train):
+            run = tdir / f"run_flow2tactile_{n}ep"  # the run the vision-only data-scale policies link to
+            st.run(f"fit f2t {task} {n}ep", fit_run, tdir / "dataset.zarr", run, "flow2tactile", cfg,
+                   {"data.episodes": n})
+            reports[n] = st.run(f"eval f2t {task} {n}ep", flow2tactile_report, run)
+        reports[n_train] = doc["flow2tactile"][task]
+        f1 = {m: {r["method"]: r["f1"] for r in rep["table"]} for m, rep in reports.items()}
+        out[task] = {str(n): {label: f1[n][name] for label, name in F2T_SCALE_ROWS.items()} for n in sorted(f1)}
+    return out
 
 
 def _data_scale(cfg: TableConfig, work: Path, st: Stages, doc: dict) -> dict:
@@ -268,17 +318,13 @@ def _data_scale(cfg: TableConfig, work: Path, st: Stages, doc: dict) -> dict:
     run_name, mode = METHOD_ROWS[best]
     tdir = work / SHORT[task]
     store = tdir / "dataset.zarr"
-    n_train = len(json.loads((tdir / f"run_{run_name}" / "meta.json").read_text())["train_episodes"])
+    n_train = _n_train(tdir / f"run_{run_name}")
     rows = {}
     for n in sorted(c for c in cfg.data_scale if c < n_train):
         overrides = dict(METHODS[run_name]) | {"data.episodes": n}
         if overrides["policy.tactile"] == "tactile":  # vision-only: its Flow2Tactile from the same episodes
-            f2t = tdir / f"run_flow2tactile_{n}ep"
-            if mode == "vision-only":
-                st.run(f"fit f2t {task} {n}ep", fit_run, store, f2t, "flow2tactile", cfg, {"data.episodes": n})
-            else:
-                f2t = tdir / "run_flow2tactile"
-            overrides["policy.flow2tactile_run"] = str(f2t)
+            f2t = tdir / (f"run_flow2tactile_{n}ep" if mode == "vision-only" else "run_flow2tactile")
+            overrides["policy.flow2tactile_run"] = str(f2t)  # fitted by _flow2tactile_scale
         run = tdir / f"run_{run_name}_{n}ep"
         st.run(f"fit {run_name} {task} {n}ep", fit_run, store, run, "policy", cfg, overrides)
         rows[str(n)] = st.run(f"closed loop {run_name} {task} {n}ep", closed_loop_run, run, task, cfg)[mode]
@@ -300,12 +346,21 @@ def format_table(doc: dict) -> str:
     for m in METHOD_ROWS:
         avg = sum(doc["main"][t][m]["success_mean"] for t in tasks) / len(tasks)
         out.append(f"| {m} | " + " | ".join(_pct(doc["main"][t][m]) for t in tasks) + f" | {100 * avg:.1f} |")
+    if doc.get("random"):
+        avg = sum(doc["random"][t]["success_mean"] for t in tasks) / len(tasks)
+        out.append(f"| {RANDOM_ROW} | " + " | ".join(_pct(doc["random"][t]) for t in tasks) + f" | {100 * avg:.1f} |")
     if "ablation" in doc:
         out += ["", f"Tactile input ({SHORT[ABLATION_TASK]}), FBI visuotactile", "", "| tactile | success (%) |",
                 "|---|---|"] + [f"| {k} | {_pct(r)} |" for k, r in doc["ablation"].items()]
     ds = doc["data_scale"]
     out += ["", f"Data scale ({SHORT[ds['task']]}), {ds['method']}", "", "| training demos | success (%) |", "|---|---|"]
     out += [f"| {n} | {_pct(r)} |" for n, r in sorted(ds["rows"].items(), key=lambda kv: int(kv[0]))]
+    if doc.get("flow2tactile_scale"):
+        out += ["", "Flow2Tactile contact F1 (calibrated) on the held-out demos by training demos", "",
+                "| task | training demos | " + " | ".join(F2T_SCALE_ROWS) + " |", "|---" * (len(F2T_SCALE_ROWS) + 2) + "|"]
+        for task, rows in doc["flow2tactile_scale"].items():
+            out += [f"| {SHORT[task]} | {n} | " + " | ".join(f"{r[k]:.3f}" for k in F2T_SCALE_ROWS) + " |"
+                    for n, r in rows.items()]
     for task, rep in doc["flow2tactile"].items():
         out += ["", f"Flow2Tactile, {SHORT[task]}: {rep['n_windows']} held-out windows of {len(rep['episodes'])} demos",
                 "", "| prediction | F1 | precision | recall | accuracy |", "|---|---|---|---|---|"]
@@ -323,7 +378,9 @@ def draw_table(doc: dict, path: Path) -> None:
     import numpy as np
 
     tasks = list(doc["main"])
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4.2), gridspec_kw={"width_ratios": [1.6, 1, 1]})
+    scale = doc.get("flow2tactile_scale")
+    ratios = [1.6, 1, 1] + ([1.1] if scale else [])
+    fig, axes = plt.subplots(1, len(ratios), figsize=(4.7 * sum(ratios) / 1.3, 4.2), gridspec_kw={"width_ratios": ratios})
     ax = axes[0]
     width = 0.8 / len(METHOD_ROWS)
     for i, m in enumerate(METHOD_ROWS):
@@ -332,6 +389,9 @@ def draw_table(doc: dict, path: Path) -> None:
         b = ax.bar(np.arange(len(tasks)) + (i - (len(METHOD_ROWS) - 1) / 2) * width, mean, width, yerr=std,
                    capsize=3, label=m)
         ax.bar_label(b, fmt="%.0f", fontsize=8)
+    for i, t in enumerate(tasks if doc.get("random") else []):
+        ax.hlines(100 * doc["random"][t]["success_mean"], i - 0.45, i + 0.45, colors="k", linestyles="--",
+                  label=RANDOM_ROW if i == 0 else None)
     ax.set_xticks(range(len(tasks)), [SHORT[t] for t in tasks])
     ax.set_title("closed-loop success")
     ax.legend(fontsize=8)
@@ -351,9 +411,24 @@ def draw_table(doc: dict, path: Path) -> None:
     bars(axes[2], dict(sorted(ds["rows"].items(), key=lambda kv: int(kv[0]))),
          f"data scale ({SHORT[ds['task']]}, {ds['method']})", "training demos")
     seeds, eps = doc["config"]["seeds"], doc["config"]["eval_episodes"]
-    for a in axes:
+    for a in axes[:3]:
         a.set_ylim(0, 105)
         a.set_ylabel("success (%)")
+    if scale:
+        ax = axes[3]
+        for i, (task, rows) in enumerate(scale.items()):
+            n = [int(k) for k in rows]
+            for label, style in zip(F2T_SCALE_ROWS, ("-o", ":^", "--s")):
+                ax.plot(n, [rows[k][label] for k in rows], style, color=f"C{i}", label=f"{SHORT[task]}: {label}")
+        ax.axhline(0.5, color="k", lw=0.8, ls=":")
+        ax.set_xscale("log")
+        ax.set_xticks(sorted({int(k) for rows in scale.values() for k in rows}))
+        ax.get_xaxis().set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        ax.set_ylim(0, 1)
+        ax.set_xlabel("training demos")
+        ax.set_ylabel("held-out contact F1 (calibrated)")
+        ax.set_title("Flow2Tactile data scale")
+        ax.legend(fontsize=6)
     fig.suptitle(f"mean ± std over {len(seeds)} seeds x {eps} episodes (0.1 rad / 1 mm)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=100)

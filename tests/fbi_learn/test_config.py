@@ -40,6 +40,8 @@ def test_overrides_and_file_are_applied_in_order(tmp_path):
     (["train.steps=abc"], "train.steps"),
     (["policy.tactile=none"], "policy.tactile"),
     (["flow2tactile.calibration_windows=0"], "flow2tactile.calibration_windows"),
+    (["flow2tactile.search_layers=-1"], "flow2tactile.search_layers"),
+    (["flow2tactile.input_hidden=0"], "flow2tactile.input_hidden"),
 ])
 def test_bad_fields_are_named(override, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):
@@ -69,3 +71,12 @@ def test_the_default_preset_is_the_dataclass_defaults_and_the_cpu_preset_is_name
     assert note.startswith("no GPU: using the 'cpu' preset (batch 8, 300 steps") and "--config default" in note
     assert "\n" not in note
     assert "(batch 8, 20 steps" in cpu_preset_note(make_config(CPU_PRESET, ["train.steps=20"]))
+
+
+def test_the_benchmarks_former_tiny_is_tiny_with_the_wide_input_networks_and_two_search_heads():
+    """benchmarks/presets/tiny_wide.json: the tiny preset before its Flow2Tactile was narrowed (issue 19)."""
+    from pathlib import Path
+
+    wide = make_config(Path(__file__).parents[2] / "benchmarks" / "presets" / "tiny_wide.json")
+    assert wide == make_config("tiny", ["flow2tactile.input_hidden=64", "flow2tactile.search_heads=2"])
+    assert make_config("tiny").flow2tactile.input_hidden < wide.flow2tactile.input_hidden

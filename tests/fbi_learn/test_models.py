@@ -6,6 +6,7 @@ import torch
 from fbi_data.rotation import rodrigues
 from fbi_learn.config import GenerativeConfig, make_config
 from fbi_learn.generative import alphas_cumprod, ddim_timesteps, make_targets, sample
+from fbi_learn.layers import knn
 from fbi_learn.train import build_model, model_dims
 
 
@@ -36,7 +37,8 @@ def test_policy_variants_predict_action_sequences(tiny_batch, tiny_overrides, ta
                                      ["flow2tactile.search_global=true"], ["flow2tactile.flow_keypoints=false"],
                                      ["flow2tactile.rigid_object_flow=false"],
                                      ["flow2tactile.rigid_object_flow=false", "flow2tactile.search_object_motion=false"],
-                                     ["flow2tactile.search_object_motion=false"]])
+                                     ["flow2tactile.search_object_motion=false"],
+                                     ["flow2tactile.search_layers=0", "flow2tactile.input_hidden=8"]])
 def test_flow2tactile_shapes(tiny_batch, tiny_overrides, variant):
     model, cfg = _model(tiny_batch, tiny_overrides + variant, "flow2tactile")
     batch = tiny_batch[3]
@@ -52,6 +54,26 @@ def test_flow2tactile_shapes(tiny_batch, tiny_overrides, variant):
     expected |= {"loss_sc"} if cfg.gen.objective == "shortcut" else set()
     assert expected | ({"loss_segment"} if cfg.flow2tactile.rigid_object_flow else set()) == set(losses)
     assert all(torch.isfinite(v) for v in losses.values())
+
+
+def test_input_hidden_sets_the_per_point_networks_width_and_search_layers_the_keypoint_mixing(tiny_batch,
+                                                                                               tiny_overrides):
+    model, _ = _model(tiny_batch, tiny_overrides + ["flow2tactile.input_hidden=8", "flow2tactile.search_layers=0"],
+                      "flow2tactile")
+    for net in (model.flow.local, model.flow.point, model.flow.glob, model.flow.kin, model.segment.local):
+        assert net[0].out_features == 8
+    assert len(model.search.mix) == 0 and len(model.pc_search.mix) == 0
+    wide, _ = _model(tiny_batch, tiny_overrides + ["flow2tactile.search_layers=2"], "flow2tactile")
+    assert wide.flow.local[0].out_features == 64 and len(wide.search.mix) == 2
+    # without the mixing layers, a keypoint's logit depends on its own neighbourhood only
+    nb = model.preprocess(tiny_batch[3])
+    flow = nb["flow"].clone().requires_grad_(True)
+    logits = model.search_logits(nb, flow)
+    near = knn(nb["keypoints"], nb["p_m"][:, 0] + model.normalizer.unnormalize("point_flow", flow.detach()),
+               model.search.k)
+    (grad,) = torch.autograd.grad(logits[0, 0], flow)
+    touched = grad[0].abs().sum(-1).nonzero().flatten()
+    assert set(touched.tolist()) <= set(near[0, 0].tolist())
 
 
 def test_flow_start_mean_is_the_sample_from_zero_noise_and_ignores_the_seed(tiny_batch, tiny_overrides):

@@ -14,7 +14,9 @@ from fbi_data.trajectory import read_trajectory
 from pipelines.paper_table import (
     ABLATION,
     CONFIGS,
+    F2T_SCALE_ROWS,
     METHOD_ROWS,
+    RANDOM_ROW,
     StageError,
     Stages,
     main,
@@ -44,6 +46,9 @@ def test_table_has_every_row_with_rates_over_three_seeds(smoke_table):
         assert list(rows) == list(METHOD_ROWS)
         for r in rows.values():
             _check_rate(r)
+    assert set(doc["random"]) == set(doc["main"])  # the random-actions reference, same protocol
+    for r in doc["random"].values():
+        _check_rate(r)
     assert list(doc["ablation"]) == list(ABLATION) == ["dense binary", "dense continuous", "sparse link-wise", "none"]
     for r in doc["ablation"].values():
         _check_rate(r)
@@ -52,8 +57,16 @@ def test_table_has_every_row_with_rates_over_three_seeds(smoke_table):
     assert sorted(int(n) for n in ds["rows"]) == [1, 3]  # 4 demos: 3 train, 1 held out
     for r in ds["rows"].values():
         _check_rate(r)
+    for task, rows in doc["flow2tactile_scale"].items():  # F1 of Flow2Tactile and its baselines by demos
+        assert sorted(int(n) for n in rows) == [1, 3]
+        assert rows["3"] == {label: next(r["f1"] for r in doc["flow2tactile"][task]["table"] if r["method"] == name)
+                             for label, name in F2T_SCALE_ROWS.items()}
+        assert all(0.0 <= f <= 1.0 for r in rows.values() for f in r.values())
+        run = work / ("reorient" if task == "inhand-reorient" else "push") / "run_flow2tactile_1ep"
+        assert len(json.loads((run / "meta.json").read_text())["train_episodes"]) == 1
     text = (work / "table.md").read_text()
-    for label in [*METHOD_ROWS, *ABLATION, "Data scale", "Flow2Tactile, reorient", "Flow2Tactile, push"]:
+    for label in [*METHOD_ROWS, *ABLATION, "Data scale", "Flow2Tactile, reorient", "Flow2Tactile, push",
+                  "by training demos", RANDOM_ROW]:
         assert label in text
     with Image.open(work / "table.png") as im:
         assert im.format == "PNG" and im.size[0] > 800 and im.size[1] > 300
