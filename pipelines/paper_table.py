@@ -421,9 +421,11 @@ def draw_table(doc: dict, path: Path) -> None:
             for label, style in zip(F2T_SCALE_ROWS, ("-o", ":^", "--s")):
                 ax.plot(n, [rows[k][label] for k in rows], style, color=f"C{i}", label=f"{SHORT[task]}: {label}")
         ax.axhline(0.5, color="k", lw=0.8, ls=":")
+        ax.text(ax.get_xlim()[0], 0.51, " goal (issue 19)", fontsize=7, va="bottom")
         ax.set_xscale("log")
-        ax.set_xticks(sorted({int(k) for rows in scale.values() for k in rows}))
-        ax.get_xaxis().set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        ticks = sorted({int(k) for rows in scale.values() for k in rows})
+        ax.set_xticks(ticks, [str(t) for t in ticks])
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_ylim(0, 1)
         ax.set_xlabel("training demos")
         ax.set_ylabel("held-out contact F1 (calibrated)")
