@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import socket
 from pathlib import Path
 
@@ -191,3 +192,17 @@ def read_only_dir(tmp_path):
     folder.chmod(0o555)
     yield folder
     folder.chmod(0o755)
+
+
+@pytest.fixture
+def interruptible_children():
+    """Children started during the test get SIGINT at its default, as from a terminal, so that Python in
+    them turns a SIGINT into KeyboardInterrupt. A pytest run as a background job of a shell (``cmd &``,
+    ``nohup``) has SIGINT ignored, and children inherit an ignored signal across exec: Python then
+    installs no handler, and a Ctrl-C test's SIGINT would be dropped."""
+    old = signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # a handler: reset to the default by exec
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old if old is not None else signal.SIG_DFL)

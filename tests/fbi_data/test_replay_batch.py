@@ -242,7 +242,8 @@ def test_a_failed_store_write_on_the_writer_thread_fails_the_run_with_one_line(m
     assert verify_store(out).ok
 
 
-def test_ctrl_c_during_a_threaded_run_leaves_a_store_resume_completes(mixed_traj, cli_reference, tmp_path):
+def test_ctrl_c_during_a_threaded_run_leaves_a_store_resume_completes(mixed_traj, cli_reference, tmp_path,
+                                                                      interruptible_children):
     """SIGINT to ``fbi-data replay`` once its first episode is committed, the writer thread busy with
     the groups behind it: exit 130, a store whose only problem is being incomplete, and --resume makes
     the one-episode store (nothing lost, nothing written twice), which verify accepts."""

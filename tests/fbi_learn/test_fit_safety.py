@@ -94,7 +94,7 @@ def test_fit_into_a_read_only_folder_is_one_line(tiny_store, read_only_dir, caps
     assert "Traceback" not in err
 
 
-def test_ctrl_c_says_which_checkpoint_was_kept_and_how_to_resume(tiny_store, tmp_path):
+def test_ctrl_c_says_which_checkpoint_was_kept_and_how_to_resume(tiny_store, tmp_path, interruptible_children):
     from tests.fbi_learn.conftest import TINY
 
     run = tmp_path / "run"
