@@ -219,14 +219,20 @@ def closed_loop_run(run: Path, task: str, cfg: TableConfig) -> dict:
     """``fbi-learn eval RUN --env TASK``: every mode of the run, the paper's protocol."""
     from fbi_learn.closed_loop import closed_loop
 
-    opts = {**_checkpoint_options(task), **cfg.eval_env_options}
-    res = closed_loop(run, task, episodes=cfg.eval_episodes, seeds=cfg.seeds, env_options=opts)
-    out = {}
-    for mode, r in res.items():
-        (obj,) = r["objects"].values()  # the task's own object
-        out[mode] = {k: r[k] for k in ("success_mean", "success_std", "episodes", "seeds")} | {
-            "per_seed": obj["per_seed"], "dropped": obj["dropped"]}
-    return out
+    res = closed_loop(run, task, episodes=cfg.eval_episodes, seeds=cfg.seeds, env_options=_eval_options(task, cfg))
+    return {mode: _rate(r) for mode, r in res.items()}
+
+
+def _eval_options(task: str, cfg: TableConfig) -> dict:
+    """The env options of the table's closed loops: the checkpoint's, then ``cfg.eval_env_options``."""
+    return {**_checkpoint_options(task), **cfg.eval_env_options}
+
+
+def _rate(r: dict) -> dict:
+    """The table's record of one ``evaluate`` result on the task's own object."""
+    (obj,) = r["objects"].values()
+    return {k: r[k] for k in ("success_mean", "success_std", "episodes", "seeds")} | {
+        "per_seed": obj["per_seed"], "dropped": obj["dropped"]}
 
 
 def random_run(task: str, cfg: TableConfig) -> dict:
@@ -236,11 +242,9 @@ def random_run(task: str, cfg: TableConfig) -> dict:
     from fbi_data.envs.closed_loop import evaluate
     from pipelines.evaluate import RandomPolicy
 
-    opts = {**_checkpoint_options(task), **cfg.eval_env_options}
+    opts = _eval_options(task, cfg)
     act_dim = make_env(task, **opts).action_space.shape[0]
-    r = evaluate(RandomPolicy(act_dim), task, cfg.eval_episodes, cfg.seeds, env_options=opts)
-    (obj,) = r["objects"].values()
-    return {k: r[k] for k in ("success_mean", "success_std", "episodes", "seeds")} | {"per_seed": obj["per_seed"]}
+    return _rate(evaluate(RandomPolicy(act_dim), task, cfg.eval_episodes, cfg.seeds, env_options=opts))
 
 
 # --- the table ------------------------------------------------------------------------------

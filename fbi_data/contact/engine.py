@@ -222,7 +222,6 @@ class ContactEngine:
             wp.synchronize_device(self.device)
         return self.contacts.np[:kept].astype(np.int64), count - kept
 
-
     def compute(self, kp_world: np.ndarray, kp_normal_world: np.ndarray, obj_poses: np.ndarray, dt: float,
                 episode_lengths: list[int] | None = None) -> ContactResult:
         """:func:`compute` with this engine's meshes, layout and buffers (grown to ``min(cfg.batch_frames, T)``
