@@ -9,7 +9,9 @@ each; the median is reported. ``--peer NAME=DIR`` times the same steps with the 
 another source tree (e.g. ``git archive <commit> fbi_learn fbi_data | tar -x -C DIR``) in the same
 run, and the table gives each peer's time over this tree's; ``--rounds N`` runs each tree N times,
 interleaved (every other round in reverse order), and reports the median round. The process CPU time
-per step is printed beside the wall time: on a shared machine it moves less with the other jobs.
+per step is printed beside the wall time: on a shared machine it moves less with the other jobs; so does
+the fastest single timing of all rounds, printed below them (this 2-core VM's speed drifts by 20 to 40 %
+over minutes with nothing else running).
 ``--profile`` adds the step's breakdown (forward time of each part, backward, optimiser, data).
 
     python benchmarks/train_step.py                                   # tiny / cpu / default, both models
@@ -234,6 +236,8 @@ def main(argv: list[str] | None = None) -> int:
                     runs[name].append(run_worker(src, args, model, preset))
             for name, _ in trees:
                 row[name] = _median_run(runs[name])
+                if "error" not in row[name]:  # the fastest timing of any round: the machine at its quietest
+                    row[name]["best_s_per_step"] = min(t for run in runs[name] for t in run["all"])
             results.append(row)
             this = row["this tree"]
             cells = [f"{r['s_per_step']:18.3f}" if "error" not in r else f"{'error':>18}"
@@ -246,6 +250,8 @@ def main(argv: list[str] | None = None) -> int:
             if "error" not in this:
                 print("  process CPU time, s/step: " + ", ".join(
                     f"{n} {row[n]['cpu_s_per_step']:.3f}" for n, _ in trees if "error" not in row[n]))
+                print(f"  fastest timing of {args.repeats * args.rounds}, s/step: " + ", ".join(
+                    f"{n} {row[n]['best_s_per_step']:.3f}" for n, _ in trees if "error" not in row[n]))
             for name, _ in trees:
                 if "error" in row[name]:
                     print(f"  {name}: {row[name]['error']}")

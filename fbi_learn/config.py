@@ -164,6 +164,12 @@ class Flow2TactileConfig:
     keypoint encoders (each 3 to 7 inputs -> ``input_hidden`` -> ``flow_width``) and the object
     segmentation's. They run over every point (and every point's neighbours): at ``tiny`` size they are
     most of a step's arithmetic."""
+    input_norm: bool = True
+    """LayerNorm between the layers of the per-point and per-neighbour networks: the flow model's four
+    input networks, the segmentation's neighbourhood network and the search modules' token (and scene)
+    networks. Off, they are Linear + ReLU, as PointNet's: at ``tiny`` size on a CPU the LayerNorms
+    over 16 channels are a fifth of a step (docs/benchmarks.md). The heads and the search's
+    transformer keep theirs."""
     embed_dim: int = 64
     """Width of the sinusoidal embeddings of t and d in the flow model."""
     search_knn: int = 16
@@ -391,14 +397,15 @@ PRESETS: dict[str, dict[str, Any]] = {
                   "val_every": 100, "ckpt_every": 100, "val_batches": 2},
     },
     # Trains in seconds on a laptop CPU: smoke runs and tests. Flow2Tactile's per-point input networks are 16
-    # wide and its searches attend with one head (docs/benchmarks.md: 2x faster than 64 wide / 2 heads,
-    # held-out F1 within 0.02 on the medium table's demos).
+    # wide without LayerNorm and its searches attend with one head (docs/benchmarks.md: 2.4x faster than
+    # 64 wide / 2 heads / LayerNorm; held-out F1 on the medium table's demos within 0.02 for the flow
+    # search, higher for PC->Tactile).
     "tiny": {
         "policy": {"point_hidden": [16, 16, 32], "visual_out": 16, "state_hidden": [16, 16], "state_out": 16,
                    "tactile_hidden": [16, 16, 16], "tactile_out": 16, "fusion_tokens": 2, "fusion_heads": 2,
                    "unet_dims": [16, 32], "embed_dim": 16, "n_groups": 4},
-        "flow2tactile": {"flow_width": 16, "input_hidden": 16, "embed_dim": 16, "search_dim": 16, "search_heads": 1,
-                         "flow_knn": 8, "search_knn": 8},
+        "flow2tactile": {"flow_width": 16, "input_hidden": 16, "input_norm": False, "embed_dim": 16, "search_dim": 16,
+                         "search_heads": 1, "flow_knn": 4, "search_knn": 8},
         "train": {"batch_size": 8, "lr": 1e-3, "warmup_steps": 5, "steps": 100, "log_every": 5,
                   "val_every": 50, "ckpt_every": 50},
     },

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .layers import mlp
+from .layers import mlp, pool_max
 
 
 class StateEncoder(nn.Module):
@@ -37,7 +37,7 @@ class PointEncoder(nn.Module):
         for i, pts in enumerate((clouds[:, 0], clouds[:, 1], goal)):
             tag = torch.zeros(*pts.shape[:2], 3, device=pts.device, dtype=pts.dtype)
             tag[..., i] = 1.0
-            pooled.append(self.per_point(torch.cat([pts, tag], dim=-1)).amax(dim=1))
+            pooled.append(pool_max(self.per_point(torch.cat([pts, tag], dim=-1)), 1))
         return self.out(torch.cat(pooled, dim=-1))
 
 

@@ -30,7 +30,7 @@ from torch.nn import functional as F
 
 from .config import Flow2TactileConfig, GenerativeConfig
 from .generative import Targets, alphas_cumprod, sample
-from .layers import Linear, TimeEmbedding, broadcast_linear, gather, knn, max_pool, mlp
+from .layers import Linear, TimeEmbedding, broadcast_linear, gather, knn, max_pool, mlp, nearest, pool_max
 from .metrics import best_f1_threshold, contact_metrics
 from .normalize import MinMaxNormalizer
 from .rigid import rigid_fit, rigid_icp
@@ -49,11 +49,11 @@ def chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Symmetric Chamfer distance (B,) of ``a (B, N, 3)`` and ``b (B, M, 3)``: mean squared nearest
     distance a->b plus b->a.
 
-    The nearest pairs are found without gradient (:func:`knn`: a k-d tree on a CPU) and only their
+    The nearest pairs are found without gradient (:func:`nearest`: a k-d tree on a CPU) and only their
     distances carry it: the gradient of a minimum is that of its argmin, and the backward pass of the
     whole (B, N, M) distance matrix (most of a CPU training step's backward) is spared.
     """
-    a_to_b, b_to_a = knn(a, b, 1), knn(b, a, 1)  # (B, N, 1), (B, M, 1)
+    a_to_b, b_to_a = nearest(a, b), nearest(b, a)  # (B, N, 1), (B, M, 1)
     near_b = gather(b, a_to_b)[:, :, 0]
     near_a = gather(a, b_to_a)[:, :, 0]
     return (a - near_b).pow(2).sum(-1).mean(1) + (b - near_a).pow(2).sum(-1).mean(1)
@@ -75,10 +75,11 @@ class FlowNet(nn.Module):
         super().__init__()
         w, h = cfg.flow_width, cfg.input_hidden
         self.k = cfg.flow_knn
-        self.local = mlp([7, h, w], last_act=True)
-        self.point = mlp([3, h, w], last_act=True)
-        self.glob = mlp([5, h, w], last_act=True)
-        self.kin = mlp([7, h, w], last_act=True) if cfg.flow_keypoints else None
+        norm = cfg.input_norm
+        self.local = mlp([7, h, w], norm, last_act=True)
+        self.point = mlp([3, h, w], norm, last_act=True)
+        self.glob = mlp([5, h, w], norm, last_act=True)
+        self.kin = mlp([7, h, w], norm, last_act=True) if cfg.flow_keypoints else None
         self.time = TimeEmbedding(cfg.embed_dim)
         kin_dim = (w + 3) if cfg.flow_keypoints else 0
         self.head = mlp([3 + 3 * w + kin_dim + self.time.out_dim, w, w, 3])
@@ -191,7 +192,7 @@ class ObjectSegment(nn.Module):
         super().__init__()
         self.radius = cfg.search_radius
         width = cfg.input_hidden
-        self.local = mlp([3 + 4 * self.KP_KNN, width, width], last_act=True)
+        self.local = mlp([3 + 4 * self.KP_KNN, width, width], cfg.input_norm, last_act=True)
         self.head = mlp([2 * width, width, 1])
 
     def forward(self, p_m: torch.Tensor, kp_m: torch.Tensor, point_scale: torch.Tensor,
@@ -202,7 +203,7 @@ class ObjectSegment(nn.Module):
         idx = knn(p_m, kp_m, self.KP_KNN) if idx is None else idx[..., :self.KP_KNN]
         off = (gather(kp_m, idx) - p_m[:, :, None]) / self.radius  # (B, N, k, 3)
         h = self.local(torch.cat([q, off.flatten(2), off.norm(dim=-1)], -1))
-        return self.head[1:](broadcast_linear(self.head[0], h, h.amax(1))).squeeze(-1)
+        return self.head[1:](broadcast_linear(self.head[0], h, pool_max(h, 1))).squeeze(-1)
 
 
 class TactileSearch(nn.Module):
@@ -225,8 +226,8 @@ class TactileSearch(nn.Module):
         self.point_motion = point_motion and cfg.keypoint_motion
         motion_dim = 3 * (int(cfg.keypoint_motion) + int(self.point_motion))
         self.query = nn.Parameter(torch.randn(n_keypoints, dm) * 0.02)
-        self.token = mlp([4 + feat_dim + motion_dim, dm, dm], last_act=True)
-        self.scene = mlp([3 + feat_dim, dm, dm], last_act=True) if cfg.search_global else None
+        self.token = mlp([4 + feat_dim + motion_dim, dm, dm], cfg.input_norm, last_act=True)
+        self.scene = mlp([3 + feat_dim, dm, dm], cfg.input_norm, last_act=True) if cfg.search_global else None
         self.place = mlp([3, dm, dm]) if cfg.search_global else None
         self.query_in = mlp([query_dim, dm, dm]) if query_dim else None
         self.cross = nn.MultiheadAttention(dm, cfg.search_heads, batch_first=True)
@@ -271,10 +272,10 @@ class TactileSearch(nn.Module):
             if self.point_motion:
                 parts.append((gather(motion, idx) - kp_motion[:, :, None]).clamp(-4, 4))
         tok = self.token(torch.cat(parts, dim=-1))
-        q = self.query[None] + tok.amax(2)
+        q = self.query[None] + pool_max(tok, 2)
         if self.scene is not None:  # contacts are mostly occluded: the object's pose, from the whole cloud
             centre = keypoints.mean(1, keepdim=True)
-            q = q + self.scene(torch.cat([(points - centre) / self.radius, feats], -1)).amax(1, keepdim=True)
+            q = q + pool_max(self.scene(torch.cat([(points - centre) / self.radius, feats], -1)), 1, keepdim=True)
             q = q + self.place((keypoints - centre) / self.radius)
         if self.query_in is not None:
             q = q + self.query_in(query_feats)

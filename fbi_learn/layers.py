@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import math
+import os
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -50,16 +53,30 @@ def mlp(dims: list[int] | tuple[int, ...], norm: bool = True, last_act: bool = F
         if i < len(dims) - 2 or last_act:
             if norm:
                 layers.append(nn.LayerNorm(dims[i + 1]))
-            layers.append(nn.ReLU(inplace=True))  # on a fresh Linear / LayerNorm output, which no backward reads
+            # in place on a LayerNorm's fresh output, which no backward reads (a Linear's may be a view)
+            layers.append(nn.ReLU(inplace=norm))
     return nn.Sequential(*layers)
 
 
 def max_pool(net: nn.Sequential, x: torch.Tensor, dim: int) -> torch.Tensor:
-    """``net(x).amax(dim)`` with ``net``'s trailing ReLU (if any) applied after the pooling: the
-    maximum and the ReLU commute, values and gradients alike, and the ReLU then runs on 1 / k of the rows."""
+    """``net(x)`` max-pooled over ``dim`` with ``net``'s trailing ReLU (if any) applied after the pooling:
+    the maximum and the ReLU commute, values and gradients alike, and the ReLU then runs on 1 / k of the rows.
+    The pooling is :func:`pool_max`."""
     if isinstance(net[-1], nn.ReLU):
-        return torch.relu(net[:-1](x).amax(dim))
-    return net(x).amax(dim)
+        return torch.relu(pool_max(net[:-1](x), dim))
+    return pool_max(net(x), dim)
+
+
+def pool_max(x: torch.Tensor, dim: int, keepdim: bool = False) -> torch.Tensor:
+    """``x``'s maximum over ``dim``. With a gradient to compute, ``max``, whose backward sends it to one
+    maximal element; otherwise ``amax``, whose forward is 1.5 to 3x faster on a CPU but whose backward
+    (a mask of the whole input, its count, a division, to share the gradient among tied elements) is
+    1.2 to 3x slower (docs/benchmarks.md). The values are the same. Tied elements that are copies of
+    one input (a point twice in a neighbourhood) give the same parameter gradients either way, and
+    ties between distinct inputs have probability zero."""
+    if x.requires_grad and torch.is_grad_enabled():
+        return x.max(dim, keepdim=keepdim).values
+    return x.amax(dim, keepdim=keepdim)
 
 
 def broadcast_linear(layer: nn.Linear, x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
@@ -97,38 +114,99 @@ class TimeEmbedding(nn.Module):
         return torch.cat([self.t_emb(t), self.d_emb(d)], dim=-1)
 
 
+_POOL: list = []  # [ThreadPoolExecutor, its size], made on first use; dropped in a forked child
+
+
+def _each_element(fn: Callable[[int], Any], n: int) -> list:
+    """``[fn(b) for b in range(n)]`` on up to ``torch.get_num_threads()`` threads: scipy's k-d tree
+    releases the GIL while it queries, so the batch elements' searches run side by side (1.6 to 1.9x
+    on 2 cores), and a process that asked torch for one thread gets one here too."""
+    threads = min(torch.get_num_threads(), n)
+    if threads < 2:
+        return [fn(b) for b in range(n)]
+    if not _POOL or _POOL[1] < threads:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL[:] = [ThreadPoolExecutor(threads, thread_name_prefix="fbi-knn"), threads]
+    return list(_POOL[0].map(fn, range(n)))
+
+
+os.register_at_fork(after_in_child=_POOL.clear)  # a child inherits the pool but not its threads
+
+
 @torch.no_grad()
 def knn(query: torch.Tensor, points: torch.Tensor, k: int) -> torch.Tensor:
     """Indices (B, Q, k) of the k nearest ``points (B, N, 3)`` to each ``query (B, Q, 3)``, nearest first.
 
-    On a CPU a k-d tree per batch element (scipy, float64 distances), points at the same distance in
-    index order (as a stable sort of the distances): a dense (B, Q, N) distance matrix and its ``topk``
-    cost 10 to 30x more there, and a static point is often at exactly the same place in P(t-1) and P(t).
-    On a GPU the dense search (``torch.cdist``, whose float32 expansion |q|^2 - 2 q.p + |p|^2 can order
-    points within its rounding of an equal distance differently, and ``topk`` breaks ties as it may)."""
+    On a CPU a k-d tree per batch element (scipy, float64 distances; :func:`_each_element`), points at
+    the same distance in index order (as a stable sort of the distances): a dense (B, Q, N) distance
+    matrix and its ``topk`` cost 10 to 30x more there, and a static point is often at exactly the same
+    place in P(t-1) and P(t). On a GPU the dense search (``torch.cdist``, whose float32 expansion
+    |q|^2 - 2 q.p + |p|^2 can order points within its rounding of an equal distance differently, and
+    ``topk`` breaks ties as it may)."""
     k = min(k, points.shape[1])
     if query.device.type != "cpu":
         return torch.cdist(query, points).topk(k, dim=-1, largest=False).indices
     from scipy.spatial import cKDTree  # imported late: only the CPU search needs it
 
     q, p = query.double().numpy(), points.double().numpy()
-    n = p.shape[1]
-    wide = min(k + 1, n)  # one more: is the k-th tied with a point past it?
-    out = np.empty((*q.shape[:2], k), np.int64)
-    for b in range(len(q)):
+    wide = min(k + 1, p.shape[1])  # one more: is the k-th tied with a point past it?
+
+    def element(b: int) -> np.ndarray:
         dist, idx = cKDTree(p[b]).query(q[b], k=wide)
         dist, idx = dist.reshape(len(q[b]), wide), idx.reshape(len(q[b]), wide)
         tied = np.flatnonzero((dist[:, 1:] == dist[:, :-1]).any(1))
         order = np.lexsort((idx[tied], dist[tied]), axis=-1)  # by distance, then index
         idx[tied] = np.take_along_axis(idx[tied], order, -1)
-        out[b] = idx[:, :k]
+        out = idx[:, :k]
         if wide > k:  # a tie across the k-th distance: the row from all points
             for r in np.flatnonzero(dist[:, k] == dist[:, k - 1]):
-                out[b, r] = np.argsort(np.linalg.norm(p[b] - q[b, r], axis=-1), kind="stable")[:k]
-    return torch.from_numpy(out)
+                out[r] = np.argsort(np.linalg.norm(p[b] - q[b, r], axis=-1), kind="stable")[:k]
+        return out
+
+    return _stack(_each_element(element, len(q)), (0, q.shape[1], k))
+
+
+@torch.no_grad()
+def nearest(query: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Index (B, Q, 1) of the nearest of ``points (B, N, 3)`` to each ``query (B, Q, 3)``, ties as the
+    search meets them: for a minimum distance (Chamfer) the tied points give the same value, and
+    :func:`knn`'s index order costs a second neighbour per query (30 % of a k-d tree's query time)."""
+    if query.device.type != "cpu":
+        return torch.cdist(query, points).argmin(-1, keepdim=True)
+    from scipy.spatial import cKDTree  # imported late: only the CPU search needs it
+
+    q, p = query.double().numpy(), points.double().numpy()
+    found = _each_element(lambda b: cKDTree(p[b]).query(q[b], k=[1])[1], len(q))
+    return _stack(found, (0, q.shape[1], 1))
+
+
+def _stack(rows: list[np.ndarray], empty: tuple[int, ...]) -> torch.Tensor:
+    """The batch elements' index arrays as one int64 tensor (of shape ``empty`` for an empty batch)."""
+    return torch.from_numpy(np.stack(rows).astype(np.int64, copy=False) if rows else np.empty(empty, np.int64))
+
+
+class _Gather(torch.autograd.Function):
+    """``x (B, N, C)`` at ``idx (B, Q, k)``: forward by ``index_select`` on the flattened rows, backward by
+    ``scatter_add`` into each batch element; 2 to 3x faster on a CPU than advanced indexing, whose
+    forward is slow and whose backward is an accumulating ``index_put``."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        b, n, c = x.shape
+        ctx.save_for_backward(idx)
+        ctx.x_shape = x.shape
+        flat = (idx + torch.arange(b, device=x.device).view(-1, *([1] * (idx.dim() - 1))) * n).flatten()
+        return x.reshape(b * n, c).index_select(0, flat).view(*idx.shape, c)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (idx,) = ctx.saved_tensors
+        b, n, c = ctx.x_shape
+        index = idx.long().reshape(b, -1, 1).expand(-1, -1, c)  # cached neighbours are int16
+        return grad.new_zeros(b, n, c).scatter_add_(1, index, grad.reshape(b, -1, c)), None
 
 
 def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """``x (B, N, C)`` gathered at ``idx (B, Q, k)`` -> (B, Q, k, C)."""
-    b = torch.arange(x.shape[0], device=x.device)[:, None, None]
-    return x[b, idx]
+    return _Gather.apply(x, idx)

@@ -74,9 +74,13 @@ def test_the_default_preset_is_the_dataclass_defaults_and_the_cpu_preset_is_name
 
 
 def test_the_benchmarks_former_tiny_is_tiny_with_the_wide_input_networks_and_two_search_heads():
-    """benchmarks/presets/tiny_wide.json: the tiny preset before its Flow2Tactile was narrowed (issue 19)."""
+    """benchmarks/presets/tiny_wide.json: the tiny preset before its Flow2Tactile was narrowed (issue 19);
+    tiny_third_pass.json: before its input networks lost their LayerNorms and half their flow neighbours."""
     from pathlib import Path
 
     wide = make_config(Path(__file__).parents[2] / "benchmarks" / "presets" / "tiny_wide.json")
-    assert wide == make_config("tiny", ["flow2tactile.input_hidden=64", "flow2tactile.search_heads=2"])
+    third = ["flow2tactile.input_norm=true", "flow2tactile.flow_knn=8"]
+    assert wide == make_config("tiny", ["flow2tactile.input_hidden=64", "flow2tactile.search_heads=2", *third])
     assert make_config("tiny").flow2tactile.input_hidden < wide.flow2tactile.input_hidden
+    before = make_config(Path(__file__).parents[2] / "benchmarks" / "presets" / "tiny_third_pass.json")
+    assert before == make_config("tiny", third) != make_config("tiny")

@@ -5,7 +5,7 @@ import pytest
 import torch
 from torch import nn
 
-from fbi_learn.layers import Linear, broadcast_linear, knn, max_pool, mlp
+from fbi_learn.layers import Linear, broadcast_linear, gather, knn, max_pool, mlp, nearest, pool_max
 
 
 def _dense_knn(query: torch.Tensor, points: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -104,3 +104,90 @@ def test_broadcast_linear_is_the_linear_of_the_expanded_concatenation():
     gr = torch.autograd.grad((ref * w).sum(), (x, g, layer.weight, layer.bias))
     gg = torch.autograd.grad((got * w).sum(), (x, g, layer.weight, layer.bias))
     assert all(torch.allclose(a, b, rtol=1e-5, atol=1e-5) for a, b in zip(gr, gg))
+
+
+def test_gather_is_advanced_indexing_in_values_and_gradient():
+    torch.manual_seed(0)
+    x = torch.randn(3, 50, 4, dtype=torch.float64, requires_grad=True)
+    idx = torch.randint(0, 50, (3, 20, 6))  # repeats: gradients accumulate
+    w = torch.randn(3, 20, 6, 4, dtype=torch.float64)
+    got = gather(x, idx)
+    want = x[torch.arange(3)[:, None, None], idx]
+    assert torch.equal(got, want)
+    g_got, = torch.autograd.grad((got * w).sum(), x)
+    g_want, = torch.autograd.grad((want * w).sum(), x)
+    assert torch.allclose(g_got, g_want, rtol=1e-12, atol=1e-12) and (g_want.abs().amax(-1) > 0).float().mean() < 1
+    assert torch.equal(gather(x.detach(), idx[:, :, 0]), want.detach()[:, :, 0])  # (B, Q) indices too
+
+
+def test_pool_max_has_amaxs_values_and_parameter_gradients_with_copied_rows():
+    """With a gradient, ``max``; rows that are copies of one input (a point twice in a neighbourhood)
+    tie, and the parameters' gradients equal amax's shared ones."""
+    torch.manual_seed(0)
+    net = mlp([5, 16, 8])
+    x = torch.randn(3, 40, 6, 5)
+    x[:, :, 3] = x[:, :, 1]  # every neighbourhood holds one input twice
+    grads = []
+    for pool in (lambda h: h.amax(2), lambda h: pool_max(h, 2)):
+        net.zero_grad()
+        y = pool(net(x))
+        (y * torch.arange(8.0)).sum().backward()
+        grads.append((y.detach(), [p.grad.clone() for p in net.parameters()]))
+    assert torch.equal(grads[0][0], grads[1][0])
+    assert all(torch.allclose(a, b, rtol=1e-5, atol=1e-6) for a, b in zip(grads[0][1], grads[1][1]))
+    with torch.no_grad():
+        assert torch.equal(pool_max(net(x), 1, keepdim=True), net(x).amax(1, keepdim=True))
+
+
+def test_nearest_finds_a_nearest_point_at_knns_distance():
+    torch.manual_seed(2)
+    p = torch.rand(2, 60, 3).repeat(1, 2, 1)  # every point twice: ties
+    q = torch.cat([p[:, :10], torch.rand(2, 30, 3)], 1)
+    got = nearest(q, p)
+    assert got.shape == (2, 40, 1) and got.dtype == torch.int64
+    d = (q[:, :, None] - p[:, None]).norm(dim=-1)
+    assert torch.equal(d.gather(-1, got), d.gather(-1, knn(q, p, 1)))
+
+
+def test_knn_on_threads_is_knn_on_one_and_survives_a_fork():
+    """Batch elements run on torch's threads; a forked child (which inherits the pool but not its
+    threads) searches on its own."""
+    import multiprocessing
+
+    torch.manual_seed(3)
+    p = torch.rand(6, 300, 3).repeat(1, 2, 1)  # ties
+    q = torch.rand(6, 100, 3)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        many = knn(q, p, 5), nearest(q, p)
+        torch.set_num_threads(1)
+        one = knn(q, p, 5), nearest(q, p)
+        torch.set_num_threads(2)
+        child = multiprocessing.get_context("fork").Process(target=_search_in_child, args=(q, p, many[0]))
+        child.start()
+        child.join(60)
+        if child.is_alive():  # hung on the parent's pool
+            child.kill()
+            child.join()
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(many[0], one[0])
+    d = (q[:, :, None] - p[:, None]).norm(dim=-1)
+    assert torch.equal(d.gather(-1, many[1]), d.gather(-1, one[1]))
+    assert child.exitcode == 0
+
+
+def _search_in_child(q: torch.Tensor, p: torch.Tensor, want: torch.Tensor) -> None:
+    raise SystemExit(0 if torch.equal(knn(q, p, 5), want) else 1)
+
+
+def test_searches_and_gather_take_empty_batches_and_int16_indices():
+    p, q = torch.rand(0, 30, 3), torch.rand(0, 7, 3)
+    assert knn(q, p, 4).shape == (0, 7, 4) and nearest(q, p).shape == (0, 7, 1)
+    x = torch.randn(2, 30, 3, requires_grad=True)
+    idx = knn(torch.rand(2, 7, 3), x.detach(), 4)
+    got = gather(x, idx.to(torch.int16))  # as the neighbour cache keeps them
+    (g16,) = torch.autograd.grad(got.sum(), x)
+    (g64,) = torch.autograd.grad(gather(x, idx).sum(), x)
+    assert torch.equal(got, gather(x, idx)) and torch.equal(g16, g64)

@@ -38,7 +38,8 @@ def test_policy_variants_predict_action_sequences(tiny_batch, tiny_overrides, ta
                                      ["flow2tactile.rigid_object_flow=false"],
                                      ["flow2tactile.rigid_object_flow=false", "flow2tactile.search_object_motion=false"],
                                      ["flow2tactile.search_object_motion=false"],
-                                     ["flow2tactile.search_layers=0", "flow2tactile.input_hidden=8"]])
+                                     ["flow2tactile.search_layers=0", "flow2tactile.input_hidden=8"],
+                                     ["flow2tactile.input_norm=false", "flow2tactile.search_global=true"]])
 def test_flow2tactile_shapes(tiny_batch, tiny_overrides, variant):
     model, cfg = _model(tiny_batch, tiny_overrides + variant, "flow2tactile")
     batch = tiny_batch[3]
@@ -74,6 +75,25 @@ def test_input_hidden_sets_the_per_point_networks_width_and_search_layers_the_ke
     (grad,) = torch.autograd.grad(logits[0, 0], flow)
     touched = grad[0].abs().sum(-1).nonzero().flatten()
     assert set(touched.tolist()) <= set(near[0, 0].tolist())
+
+
+def test_input_norm_off_takes_the_layernorms_out_of_the_per_point_networks_only(tiny_batch, tiny_overrides):
+    def norms(net):
+        return sum(isinstance(m, torch.nn.LayerNorm) for m in net)
+
+    over = tiny_overrides + ["flow2tactile.search_global=true"]
+    plain, _ = _model(tiny_batch, over + ["flow2tactile.input_norm=false"], "flow2tactile")
+    normed, _ = _model(tiny_batch, over, "flow2tactile")
+    inputs = ("flow.local", "flow.point", "flow.glob", "flow.kin", "segment.local", "search.token", "search.scene",
+              "pc_search.token")
+    for name in inputs:
+        a, b = plain.get_submodule(name), normed.get_submodule(name)
+        assert norms(a) == 0 and norms(b) == 2, name
+        assert [m.weight.shape for m in a if isinstance(m, torch.nn.Linear)] == \
+            [m.weight.shape for m in b if isinstance(m, torch.nn.Linear)]
+    for name in ("flow.head", "segment.head", "search.place"):
+        assert norms(plain.get_submodule(name)) == norms(normed.get_submodule(name)) > 0, name
+    assert isinstance(plain.search.norm1, torch.nn.LayerNorm)
 
 
 def test_flow_start_mean_is_the_sample_from_zero_noise_and_ignores_the_seed(tiny_batch, tiny_overrides):
