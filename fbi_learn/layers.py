@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
-from collections.abc import Callable
-from typing import Any
 
 import numpy as np
 import torch
@@ -114,36 +111,15 @@ class TimeEmbedding(nn.Module):
         return torch.cat([self.t_emb(t), self.d_emb(d)], dim=-1)
 
 
-_POOL: list = []  # [ThreadPoolExecutor, its size], made on first use; dropped in a forked child
-
-
-def _each_element(fn: Callable[[int], Any], n: int) -> list:
-    """``[fn(b) for b in range(n)]`` on up to ``torch.get_num_threads()`` threads: scipy's k-d tree
-    releases the GIL while it queries, so the batch elements' searches run side by side (1.6 to 1.9x
-    on 2 cores), and a process that asked torch for one thread gets one here too."""
-    threads = min(torch.get_num_threads(), n)
-    if threads < 2:
-        return [fn(b) for b in range(n)]
-    if not _POOL or _POOL[1] < threads:
-        from concurrent.futures import ThreadPoolExecutor
-
-        _POOL[:] = [ThreadPoolExecutor(threads, thread_name_prefix="fbi-knn"), threads]
-    return list(_POOL[0].map(fn, range(n)))
-
-
-os.register_at_fork(after_in_child=_POOL.clear)  # a child inherits the pool but not its threads
-
-
 @torch.no_grad()
 def knn(query: torch.Tensor, points: torch.Tensor, k: int) -> torch.Tensor:
     """Indices (B, Q, k) of the k nearest ``points (B, N, 3)`` to each ``query (B, Q, 3)``, nearest first.
 
-    On a CPU a k-d tree per batch element (scipy, float64 distances; :func:`_each_element`), points at
-    the same distance in index order (as a stable sort of the distances): a dense (B, Q, N) distance
-    matrix and its ``topk`` cost 10 to 30x more there, and a static point is often at exactly the same
-    place in P(t-1) and P(t). On a GPU the dense search (``torch.cdist``, whose float32 expansion
-    |q|^2 - 2 q.p + |p|^2 can order points within its rounding of an equal distance differently, and
-    ``topk`` breaks ties as it may)."""
+    On a CPU a k-d tree per batch element (scipy, float64 distances), points at the same distance in
+    index order (as a stable sort of the distances): a dense (B, Q, N) distance matrix and its ``topk``
+    cost 10 to 30x more there, and a static point is often at exactly the same place in P(t-1) and P(t).
+    On a GPU the dense search (``torch.cdist``, whose float32 expansion |q|^2 - 2 q.p + |p|^2 can order
+    points within its rounding of an equal distance differently, and ``topk`` breaks ties as it may)."""
     k = min(k, points.shape[1])
     if query.device.type != "cpu":
         return torch.cdist(query, points).topk(k, dim=-1, largest=False).indices
@@ -164,7 +140,7 @@ def knn(query: torch.Tensor, points: torch.Tensor, k: int) -> torch.Tensor:
                 out[r] = np.argsort(np.linalg.norm(p[b] - q[b, r], axis=-1), kind="stable")[:k]
         return out
 
-    return _stack(_each_element(element, len(q)), (0, q.shape[1], k))
+    return _stack([element(b) for b in range(len(q))], (0, q.shape[1], k))
 
 
 @torch.no_grad()
@@ -177,8 +153,7 @@ def nearest(query: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     from scipy.spatial import cKDTree  # imported late: only the CPU search needs it
 
     q, p = query.double().numpy(), points.double().numpy()
-    found = _each_element(lambda b: cKDTree(p[b]).query(q[b], k=[1])[1], len(q))
-    return _stack(found, (0, q.shape[1], 1))
+    return _stack([cKDTree(p[b]).query(q[b], k=[1])[1] for b in range(len(q))], (0, q.shape[1], 1))
 
 
 def _stack(rows: list[np.ndarray], empty: tuple[int, ...]) -> torch.Tensor:

@@ -149,39 +149,6 @@ def test_nearest_finds_a_nearest_point_at_knns_distance():
     assert torch.equal(d.gather(-1, got), d.gather(-1, knn(q, p, 1)))
 
 
-def test_knn_on_threads_is_knn_on_one_and_survives_a_fork():
-    """Batch elements run on torch's threads; a forked child (which inherits the pool but not its
-    threads) searches on its own."""
-    import multiprocessing
-
-    torch.manual_seed(3)
-    p = torch.rand(6, 300, 3).repeat(1, 2, 1)  # ties
-    q = torch.rand(6, 100, 3)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(2)
-    try:
-        many = knn(q, p, 5), nearest(q, p)
-        torch.set_num_threads(1)
-        one = knn(q, p, 5), nearest(q, p)
-        torch.set_num_threads(2)
-        child = multiprocessing.get_context("fork").Process(target=_search_in_child, args=(q, p, many[0]))
-        child.start()
-        child.join(60)
-        if child.is_alive():  # hung on the parent's pool
-            child.kill()
-            child.join()
-    finally:
-        torch.set_num_threads(threads)
-    assert torch.equal(many[0], one[0])
-    d = (q[:, :, None] - p[:, None]).norm(dim=-1)
-    assert torch.equal(d.gather(-1, many[1]), d.gather(-1, one[1]))
-    assert child.exitcode == 0
-
-
-def _search_in_child(q: torch.Tensor, p: torch.Tensor, want: torch.Tensor) -> None:
-    raise SystemExit(0 if torch.equal(knn(q, p, 5), want) else 1)
-
-
 def test_searches_and_gather_take_empty_batches_and_int16_indices():
     p, q = torch.rand(0, 30, 3), torch.rand(0, 7, 3)
     assert knn(q, p, 4).shape == (0, 7, 4) and nearest(q, p).shape == (0, 7, 1)
