@@ -10,8 +10,8 @@ another source tree (e.g. ``git archive <commit> fbi_learn fbi_data | tar -x -C 
 run, and the table gives each peer's time over this tree's; ``--rounds N`` runs each tree N times,
 interleaved (every other round in reverse order), and reports the median round. The process CPU time
 per step is printed beside the wall time: on a shared machine it moves less with the other jobs; so does
-the fastest single timing of all rounds, printed below them (this 2-core VM's speed drifts by 20 to 40 %
-over minutes with nothing else running).
+the fastest single timing of all rounds, printed below them (this 2-core VM's speed drifted by up to
+60 % over minutes with nothing else running, docs/benchmarks.md).
 ``--profile`` adds the step's breakdown (forward time of each part, backward, optimiser, data).
 
     python benchmarks/train_step.py                                   # tiny / cpu / default, both models

@@ -126,39 +126,36 @@ def knn(query: torch.Tensor, points: torch.Tensor, k: int) -> torch.Tensor:
     from scipy.spatial import cKDTree  # imported late: only the CPU search needs it
 
     q, p = query.double().numpy(), points.double().numpy()
-    wide = min(k + 1, p.shape[1])  # one more: is the k-th tied with a point past it?
-
-    def element(b: int) -> np.ndarray:
+    n = p.shape[1]
+    wide = min(k + 1, n)  # one more: is the k-th tied with a point past it?
+    out = np.empty((*q.shape[:2], k), np.int64)
+    for b in range(len(q)):
         dist, idx = cKDTree(p[b]).query(q[b], k=wide)
         dist, idx = dist.reshape(len(q[b]), wide), idx.reshape(len(q[b]), wide)
         tied = np.flatnonzero((dist[:, 1:] == dist[:, :-1]).any(1))
         order = np.lexsort((idx[tied], dist[tied]), axis=-1)  # by distance, then index
         idx[tied] = np.take_along_axis(idx[tied], order, -1)
-        out = idx[:, :k]
+        out[b] = idx[:, :k]
         if wide > k:  # a tie across the k-th distance: the row from all points
             for r in np.flatnonzero(dist[:, k] == dist[:, k - 1]):
-                out[r] = np.argsort(np.linalg.norm(p[b] - q[b, r], axis=-1), kind="stable")[:k]
-        return out
-
-    return _stack([element(b) for b in range(len(q))], (0, q.shape[1], k))
+                out[b, r] = np.argsort(np.linalg.norm(p[b] - q[b, r], axis=-1), kind="stable")[:k]
+    return torch.from_numpy(out)
 
 
 @torch.no_grad()
 def nearest(query: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """Index (B, Q, 1) of the nearest of ``points (B, N, 3)`` to each ``query (B, Q, 3)``, ties as the
     search meets them: for a minimum distance (Chamfer) the tied points give the same value, and
-    :func:`knn`'s index order costs a second neighbour per query (30 % of a k-d tree's query time)."""
+    :func:`knn`'s index order costs a second neighbour per query (a quarter of a k-d tree's query time)."""
     if query.device.type != "cpu":
         return torch.cdist(query, points).argmin(-1, keepdim=True)
     from scipy.spatial import cKDTree  # imported late: only the CPU search needs it
 
     q, p = query.double().numpy(), points.double().numpy()
-    return _stack([cKDTree(p[b]).query(q[b], k=[1])[1] for b in range(len(q))], (0, q.shape[1], 1))
-
-
-def _stack(rows: list[np.ndarray], empty: tuple[int, ...]) -> torch.Tensor:
-    """The batch elements' index arrays as one int64 tensor (of shape ``empty`` for an empty batch)."""
-    return torch.from_numpy(np.stack(rows).astype(np.int64, copy=False) if rows else np.empty(empty, np.int64))
+    out = np.empty((*q.shape[:2], 1), np.int64)
+    for b in range(len(q)):
+        out[b] = cKDTree(p[b]).query(q[b], k=[1])[1]
+    return torch.from_numpy(out)
 
 
 class _Gather(torch.autograd.Function):
