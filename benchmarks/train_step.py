@@ -11,11 +11,14 @@ run, and the table gives each peer's time over this tree's; ``--rounds N`` runs 
 interleaved (every other round in reverse order), and reports the median round. The process CPU time
 per step is printed beside the wall time: on a shared machine it moves less with the other jobs; so does
 the fastest single timing of all rounds, printed below them (this 2-core VM's speed drifted by up to
-60 % over minutes with nothing else running, docs/benchmarks.md).
+60 % over minutes with nothing else running, docs/benchmarks.md). ``--side-by-side`` runs the trees'
+workers of each round at the same time, one torch thread each, so that the drift reaches them alike and
+their ratio holds.
 ``--profile`` adds the step's breakdown (forward time of each part, backward, optimiser, data).
 
     python benchmarks/train_step.py                                   # tiny / cpu / default, both models
     python benchmarks/train_step.py --peer before=/tmp/base --presets tiny,cpu --rounds 2
+    python benchmarks/train_step.py --peer before=/tmp/base --presets tiny --side-by-side --rounds 3
     python benchmarks/train_step.py --device cuda --presets paper     # H100 goal: >= 20 steps/s
     python benchmarks/train_step.py --presets tiny,benchmarks/presets/tiny_wide.json   # tiny's former widths
 """
@@ -174,17 +177,29 @@ def preset_file(work: Path, preset: str) -> Path:
     return path
 
 
-def run_worker(src: Path, args: argparse.Namespace, model: str, preset: str) -> dict:
+def start_worker(src: Path, args: argparse.Namespace, model: str, preset: str) -> subprocess.Popen:
     config = preset_file(Path(args.work), preset)
     cmd = [sys.executable, __file__, "--worker", "--data", str(args.data), "--model", model, "--preset", str(config),
            "--device", args.device, "--steps", str(args.steps), "--repeats", str(args.repeats),
            "--warmup", str(args.warmup), "--threads", str(args.threads)]
     cmd += [a for o in args.overrides for a in ("--set", o)] + (["--profile"] if args.profile else [])
     env = dict(os.environ, PYTHONPATH=f"{src}{os.pathsep}{REPO}")
-    res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
-    if res.returncode:
-        return {"error": (res.stderr.strip().splitlines() or ["failed"])[-1]}
-    return json.loads(res.stdout.strip().splitlines()[-1])
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def finish_worker(proc: subprocess.Popen) -> dict:
+    out, err = proc.communicate()
+    if proc.returncode:
+        return {"error": (err.strip().splitlines() or ["failed"])[-1]}
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def run_round(trees: list[tuple[str, Path]], args: argparse.Namespace, model: str, preset: str) -> dict[str, dict]:
+    """One worker per tree, in turn, or with ``--side-by-side`` all at once (one thread each)."""
+    if args.side_by_side:
+        procs = [(name, start_worker(src, args, model, preset)) for name, src in trees]
+        return {name: finish_worker(proc) for name, proc in procs}
+    return {name: finish_worker(start_worker(src, args, model, preset)) for name, src in trees}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -201,6 +216,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="processes per tree and configuration, interleaved (every other round in reverse order); "
                         "the round with the median time is reported")
     p.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: torch's default)")
+    p.add_argument("--side-by-side", action="store_true",
+                   help="run the trees' workers of a round at the same time, one torch thread each: their ratio "
+                        "then holds while the machine's speed drifts")
     p.add_argument("--peer", action="append", default=[], metavar="NAME=DIR",
                    help="another source tree timed in the same run (repeatable)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
@@ -210,6 +228,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--model", help=argparse.SUPPRESS)
     p.add_argument("--preset", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    if args.side_by_side:
+        args.threads = 1
     if args.worker:
         print(json.dumps(worker(args)))
         return 0
@@ -221,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     load = os.getloadavg()
     print(f"{args.device}, {os.cpu_count()} cores, load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}; "
           f"store {args.data}; median of {args.repeats} x {args.steps} steps after {args.warmup} warm-up, "
-          f"{args.rounds} interleaved round(s)")
+          f"{args.rounds} interleaved round(s)" + (", trees side by side (one thread each)" if args.side_by_side else ""))
     results = []
     header = f"{'model':<13} {'preset':<8} {'batch':>5} " + " ".join(f"{n + ' s/step':>18}" for n, _ in trees)
     header += "".join(f" {n + ' / this':>16}" for n, _ in trees[1:]) + f" {'cache fill s':>13}"
@@ -232,8 +252,8 @@ def main(argv: list[str] | None = None) -> int:
             row = {"model": model, "preset": label}
             runs: dict[str, list[dict]] = {name: [] for name, _ in trees}
             for r in range(args.rounds):  # interleaved, every other round in reverse order
-                for name, src in (trees if r % 2 == 0 else trees[::-1]):
-                    runs[name].append(run_worker(src, args, model, preset))
+                for name, res in run_round(trees if r % 2 == 0 else trees[::-1], args, model, preset).items():
+                    runs[name].append(res)
             for name, _ in trees:
                 row[name] = _median_run(runs[name])
                 if "error" not in row[name]:  # the fastest timing of any round: the machine at its quietest

@@ -181,6 +181,10 @@ class Flow2TactileConfig:
     search_layers: int = 1
     """Self-attention layers across keypoints after the local cross-attention (0: each keypoint's
     logit from its own neighbourhood and query alone)."""
+    search_mix_stride: int = 1
+    """Keys and values of the self-attention across keypoints: every ``search_mix_stride``-th keypoint's
+    token (1: all of them, the transformer layer as written). Every keypoint still queries; at s > 1
+    the attention costs about 1 / s (docs/benchmarks.md: at ``tiny`` size, a fifth of a CPU step at s = 1)."""
     search_radius: float = 0.02
     """Length scale (m) dividing keypoint-to-point offsets in the search module."""
     chamfer_weight: float = 1.0
@@ -250,6 +254,8 @@ class Flow2TactileConfig:
                      "search_heads", "search_radius", "tactile_weight", "pos_weight",
                      "calibration_windows", "rigid_icp_iters", "segment_weight"):
             _positive(f"flow2tactile.{name}", getattr(self, name))
+        if self.search_mix_stride < 1:
+            raise ValueError(f"config field 'flow2tactile.search_mix_stride' must be >= 1, got {self.search_mix_stride!r}")
         if self.search_layers < 0:
             raise ValueError(f"config field 'flow2tactile.search_layers' must be >= 0, got {self.search_layers!r}")
         if self.search_dim % self.search_heads:
@@ -399,13 +405,14 @@ PRESETS: dict[str, dict[str, Any]] = {
     # Trains in seconds on a laptop CPU: smoke runs and tests. Flow2Tactile's per-point input networks are 16
     # wide without LayerNorm and its searches attend with one head (docs/benchmarks.md: 2.4x faster than
     # 64 wide / 2 heads / LayerNorm; held-out F1 on the medium table's demos within 0.02 for the flow
-    # search, higher for PC->Tactile).
+    # search, higher for PC->Tactile); their keypoint mixing attends to every fourth keypoint (a tenth off
+    # a step, F1 within one seed's noise).
     "tiny": {
         "policy": {"point_hidden": [16, 16, 32], "visual_out": 16, "state_hidden": [16, 16], "state_out": 16,
                    "tactile_hidden": [16, 16, 16], "tactile_out": 16, "fusion_tokens": 2, "fusion_heads": 2,
                    "unet_dims": [16, 32], "embed_dim": 16, "n_groups": 4},
         "flow2tactile": {"flow_width": 16, "input_hidden": 16, "input_norm": False, "embed_dim": 16, "search_dim": 16,
-                         "search_heads": 1, "flow_knn": 4, "search_knn": 8},
+                         "search_heads": 1, "flow_knn": 4, "search_knn": 8, "search_mix_stride": 4},
         "train": {"batch_size": 8, "lr": 1e-3, "warmup_steps": 5, "steps": 100, "log_every": 5,
                   "val_every": 50, "ckpt_every": 50},
     },

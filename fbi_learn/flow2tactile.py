@@ -41,7 +41,8 @@ SOURCES = ("flow", "gt_flow", "pc")
 #: (``Flow2Tactile.neighbours``; cached once per window by :func:`cache_neighbours`):
 #: ``nn_flow`` (Np, flow_knn) of P(t) around each point of P(t-1); ``nn_keypoints`` (2, Np, 4) of
 #: K(t-1) / K(t) around each point of P(t-1) / P(t); ``nn_pc`` (K, search_knn) of P(t-1) u P(t) around
-#: each keypoint of K(t); ``nn_search_gt`` (K, search_knn) of P(t-1) + GT flow around each keypoint
+#: each keypoint of K(t); ``nn_search_gt`` (K, search_knn) of the search's cloud with the GT flow
+#: (:meth:`Flow2Tactile.search_cloud`) around each keypoint
 NEIGHBOUR_KEYS = ("nn_flow", "nn_keypoints", "nn_pc", "nn_search_gt")
 
 
@@ -215,7 +216,8 @@ class TactileSearch(nn.Module):
     (``point_motion``) each point's motion relative to it. A learned per-keypoint query
     plus the max-pooled tokens (plus, with ``search_global``, a max-pooled feature of the
     whole cloud and the keypoint's offset from the keypoints' centroid) cross-attends to
-    them, then ``search_layers`` self-attention layers mix keypoints.
+    them, then ``search_layers`` self-attention layers mix keypoints (attending to every
+    ``search_mix_stride``-th one).
     """
 
     def __init__(self, n_keypoints: int, feat_dim: int, cfg: Flow2TactileConfig, point_motion: bool,
@@ -234,6 +236,7 @@ class TactileSearch(nn.Module):
         self.norm1 = nn.LayerNorm(dm)
         self.ffn = nn.Sequential(Linear(dm, 2 * dm), nn.GELU(), Linear(2 * dm, dm))
         self.norm2 = nn.LayerNorm(dm)
+        self.mix_stride = cfg.search_mix_stride
         self.mix = nn.ModuleList(
             nn.TransformerEncoderLayer(dm, cfg.search_heads, 2 * dm, dropout=0.0, batch_first=True, norm_first=True)
             for _ in range(cfg.search_layers))
@@ -282,8 +285,16 @@ class TactileSearch(nn.Module):
         h = self.norm1(q + self.attend(q, tok))
         h = self.norm2(h + self.ffn(h))
         for layer in self.mix:
-            h = layer(h)
+            h = layer(h) if self.mix_stride == 1 else self.mix_strided(layer, h)
         return self.head(h).squeeze(-1)
+
+    def mix_strided(self, layer: nn.TransformerEncoderLayer, h: torch.Tensor) -> torch.Tensor:
+        """``layer`` (pre-norm, ReLU, no dropout) on ``h (B, K, D)`` with every ``mix_stride``-th keypoint's
+        token as the keys and values of its self-attention."""
+        x = layer.norm1(h)
+        kv = x[:, ::self.mix_stride]
+        h = h + layer.self_attn(x, kv, kv, need_weights=False)[0]
+        return h + layer.linear2(F.relu(layer.linear1(layer.norm2(h))))
 
 
 class Flow2Tactile(nn.Module):
@@ -339,8 +350,8 @@ class Flow2Tactile(nn.Module):
             kp = nb["kp_m"]
             k = max(FlowNet.KIN_KNN, ObjectSegment.KP_KNN)
             out["nn_keypoints"] = torch.stack([knn(p0, kp[:, 0], k), knn(p1, kp[:, 1], k)], 1)
-        if "flow" in nb and not self.cfg.search_current_cloud:
-            out["nn_search_gt"] = knn(kp1, p0 + self.normalizer.unnormalize("point_flow", nb["flow"]), self.search.k)
+        if "flow" in nb:
+            out["nn_search_gt"] = knn(kp1, self.search_cloud(nb, nb["flow"]), self.search.k)
         return out
 
     def _scales(self, dev: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -387,11 +398,17 @@ class Flow2Tactile(nn.Module):
         w0 = w[:, 0, :, None]
         return self.normalizer.normalize("point_flow", w0 * rigid + (1.0 - w0) * flow_m)
 
+    def search_cloud(self, nb: dict[str, Any], flow_n: torch.Tensor) -> torch.Tensor:
+        """The points (B, N', 3) m the search gathers from, given a normalised flow ``(B, Np, 3)`` of P(t-1):
+        P(t-1) moved by it, then, with ``search_current_cloud``, the raw P(t)."""
+        moved = nb["p_m"][:, 0] + self.normalizer.unnormalize("point_flow", flow_n)
+        return torch.cat([moved, nb["p_m"][:, 1]], 1) if self.cfg.search_current_cloud else moved
+
     def search_logits(self, nb: dict[str, Any], flow_n: torch.Tensor, idx: torch.Tensor | None = None) -> torch.Tensor:
         """Flow2Tactile logits (B, K) from a normalised flow of the points of P(t-1); ``idx (B, K, search_knn)``:
-        the flowed points nearest each keypoint, if already known (``nn_search_gt`` for the GT flow)."""
+        the points of :meth:`search_cloud` nearest each keypoint, if already known (``nn_search_gt`` for the
+        GT flow)."""
         flow_m = self.normalizer.unnormalize("point_flow", flow_n)
-        moved = nb["p_m"][:, 0] + flow_m
         scale = self.normalizer.scale("point_flow", flow_m.device)
         motion = flow_m * scale  # same units as kp_motion
         w = self.object_probability(nb) if self.segment is not None else None  # (B, 2, Np)
@@ -407,8 +424,8 @@ class Flow2Tactile(nn.Module):
             if w is not None:
                 current[..., 3] = w[:, 1]
             feats = torch.cat([F.pad(feats, (0, 1)), F.pad(current, (0, 1), value=1.0)], 1)
-            moved, motion = torch.cat([moved, p1], 1), torch.cat([motion, torch.zeros_like(p1)], 1)
-        return self.search(nb["keypoints"], moved, feats, nb.get("kp_motion"), motion, query, idx)
+            motion = torch.cat([motion, torch.zeros_like(p1)], 1)
+        return self.search(nb["keypoints"], self.search_cloud(nb, flow_n), feats, nb.get("kp_motion"), motion, query, idx)
 
     def pc_logits(self, nb: dict[str, Any]) -> torch.Tensor:
         """PC->Tactile baseline logits (B, K) from the two raw clouds."""
@@ -470,8 +487,8 @@ class Flow2Tactile(nn.Module):
                     pred = self.refine_flow(tail, pred)
             search_flow = torch.cat([search_flow[:-n_pred], pred])
             if search_idx is not None:  # the GT rows' neighbours are cached, the predicted rows' are not
-                moved = nb["p_m"][-n_pred:, 0] + self.normalizer.unnormalize("point_flow", pred)
-                search_idx = torch.cat([search_idx[:-n_pred], knn(nb["keypoints"][-n_pred:], moved, self.search.k)])
+                cloud = self.search_cloud({"p_m": nb["p_m"][-n_pred:]}, pred)
+                search_idx = torch.cat([search_idx[:-n_pred], knn(nb["keypoints"][-n_pred:], cloud, self.search.k)])
         out["loss_tactile"] = self._tactile_loss(self.search_logits(nb, search_flow, search_idx), nb["tactile"])
         out["loss_pc_tactile"] = self._tactile_loss(self.pc_logits(nb), nb["tactile"])
         out["loss"] = loss + cfg.tactile_weight * (out["loss_tactile"] + out["loss_pc_tactile"])

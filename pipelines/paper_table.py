@@ -100,13 +100,16 @@ CONFIGS = {
                          eval_env_options={"max_steps": 12}),
     # about an hour on this 2-core CPU when other jobs leave it free (docs/results.md: unit costs, estimate).
     # Flow2Tactile's search also sees the raw P(t): its GT-flow oracle was below PC->Tactile without it
-    # (held-out F1 0.308 / 0.457 against 0.355 / 0.511), 0.395 / 0.466 with it (docs/benchmarks.md)
+    # (held-out F1 0.308 / 0.457 against 0.355 / 0.511), 0.395 / 0.466 with it (docs/benchmarks.md). Its keypoint
+    # mixing attends to every keypoint, as when the table was measured (tiny's stride 4 came out within one seed's
+    # noise of it on these demos, docs/benchmarks.md)
     "medium": TableConfig(demos=100, points=256, f2t_steps=1500, policy_steps=2000, eval_episodes=20,
                           data_scale=(20, 40), learner={"train.batch_size": 16, "train.lr": 1e-3,
                                                         "train.warmup_steps": 50, "train.val_every": 500,
                                                         "train.ckpt_every": 250, "train.val_batches": 2,
                                                         "flow2tactile.calibration_windows": 300,
-                                                        "flow2tactile.search_current_cloud": True}),
+                                                        "flow2tactile.search_current_cloud": True,
+                                                        "flow2tactile.search_mix_stride": 1}),
 }
 # medium with the policies' networks of the `cpu` preset (U-Net 64/128/256 instead of tiny's 16/32): held-out
 # action error 0.26 / 0.57 (push / reorient) against tiny's 0.84 / 1.15 (docs/results.md); each policy fit ~330 s here

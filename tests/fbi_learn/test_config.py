@@ -41,6 +41,7 @@ def test_overrides_and_file_are_applied_in_order(tmp_path):
     (["policy.tactile=none"], "policy.tactile"),
     (["flow2tactile.calibration_windows=0"], "flow2tactile.calibration_windows"),
     (["flow2tactile.search_layers=-1"], "flow2tactile.search_layers"),
+    (["flow2tactile.search_mix_stride=0"], "flow2tactile.search_mix_stride"),
     (["flow2tactile.input_hidden=0"], "flow2tactile.input_hidden"),
 ])
 def test_bad_fields_are_named(override, field):
@@ -75,12 +76,16 @@ def test_the_default_preset_is_the_dataclass_defaults_and_the_cpu_preset_is_name
 
 def test_the_benchmarks_former_tiny_is_tiny_with_the_wide_input_networks_and_two_search_heads():
     """benchmarks/presets/tiny_wide.json: the tiny preset before its Flow2Tactile was narrowed (issue 19);
-    tiny_third_pass.json: before its input networks lost their LayerNorms and half their flow neighbours."""
+    tiny_third_pass.json: before its input networks lost their LayerNorms and half their flow neighbours;
+    tiny_fourth_pass.json: before its keypoint mixing attended to every fourth keypoint."""
     from pathlib import Path
 
-    wide = make_config(Path(__file__).parents[2] / "benchmarks" / "presets" / "tiny_wide.json")
-    third = ["flow2tactile.input_norm=true", "flow2tactile.flow_knn=8"]
+    presets = Path(__file__).parents[2] / "benchmarks" / "presets"
+    fourth = make_config(presets / "tiny_fourth_pass.json")
+    assert fourth == make_config("tiny", ["flow2tactile.search_mix_stride=1"]) != make_config("tiny")
+    wide = make_config(presets / "tiny_wide.json")
+    third = ["flow2tactile.input_norm=true", "flow2tactile.flow_knn=8", "flow2tactile.search_mix_stride=1"]
     assert wide == make_config("tiny", ["flow2tactile.input_hidden=64", "flow2tactile.search_heads=2", *third])
     assert make_config("tiny").flow2tactile.input_hidden < wide.flow2tactile.input_hidden
-    before = make_config(Path(__file__).parents[2] / "benchmarks" / "presets" / "tiny_third_pass.json")
+    before = make_config(presets / "tiny_third_pass.json")
     assert before == make_config("tiny", third) != make_config("tiny")

@@ -362,13 +362,15 @@ def _loss_and_grads(model, cfg, nb):
     return {k: float(v.detach()) for k, v in losses.items()}, [p.grad.clone() for p in model.parameters() if p.grad is not None]
 
 
-def test_cached_neighbours_are_the_direct_search_and_train_the_same(replayed_store, tiny_overrides):
+@pytest.mark.parametrize("current", [False, True])
+def test_cached_neighbours_are_the_direct_search_and_train_the_same(replayed_store, tiny_overrides, current):
     import numpy as np
 
     from fbi_learn.flow2tactile import NEIGHBOUR_KEYS, cache_neighbours
     from fbi_learn.layers import knn
 
-    model, cfg, ds = _replayed_flow2tactile(replayed_store, tiny_overrides)
+    model, cfg, ds = _replayed_flow2tactile(
+        replayed_store, tiny_overrides + [f"flow2tactile.search_current_cloud={str(current).lower()}"])
     idx = np.linspace(0, len(ds) - 1, 16).astype(np.int64)  # 16 windows: 2 self-consistency rows, 8 searched on GT flow
     direct = ds.batch(idx)
     cache_neighbours(model, ds)
@@ -384,7 +386,9 @@ def test_cached_neighbours_are_the_direct_search_and_train_the_same(replayed_sto
     assert torch.equal(nb_cached["nn_flow"], knn(p0, p1, f2t.flow_knn))
     assert torch.equal(nb_cached["nn_keypoints"], torch.stack([knn(p0, kp0, 4), knn(p1, kp1, 4)], 1))
     assert torch.equal(nb_cached["nn_pc"], knn(kp1, nb_direct["p_m"].flatten(1, 2), f2t.search_knn))
-    assert torch.equal(nb_cached["nn_search_gt"], knn(kp1, gt_moved, f2t.search_knn))
+    search_cloud = torch.cat([gt_moved, p1], 1) if current else gt_moved  # the raw P(t) after the flowed P(t-1)
+    assert torch.equal(nb_cached["nn_search_gt"], knn(kp1, search_cloud, f2t.search_knn))
+    assert int(nb_cached["nn_search_gt"].max()) >= (p0.shape[1] if current else 0)
     loss_d, grads_d = _loss_and_grads(model, cfg, nb_direct)
     loss_c, grads_c = _loss_and_grads(model, cfg, nb_cached)
     assert loss_c == pytest.approx(loss_d, rel=1e-5, abs=1e-7)
@@ -421,6 +425,29 @@ def test_a_training_step_with_the_cpu_fast_paths_is_the_direct_computation(repla
     flat_fast, flat_ref = torch.cat([g.flatten() for g in fast_grads]), torch.cat([g.flatten() for g in ref_grads])
     assert float((flat_fast - flat_ref).norm() / flat_ref.norm()) < 1e-5
     assert all(float((a - b).norm()) <= 1e-3 * float(b.norm()) + 1e-9 for a, b in zip(fast_grads, ref_grads))
+
+
+@pytest.mark.parametrize("stride", [1, 3])
+def test_strided_keypoint_mixing_is_the_transformer_layer_with_the_other_keys_masked(tiny_overrides, stride):
+    from fbi_learn.flow2tactile import TactileSearch
+
+    cfg = make_config(None, tiny_overrides + [f"flow2tactile.search_mix_stride={stride}", "flow2tactile.search_heads=2"],
+                      model="flow2tactile").flow2tactile
+    torch.manual_seed(0)
+    search = TactileSearch(10, 3, cfg, point_motion=True)
+    layer = search.mix[0]
+    h = torch.randn(2, 10, cfg.search_dim)
+    masked = torch.ones(10, 10, dtype=torch.bool)
+    masked[:, ::stride] = False  # True: not attended
+    ref = layer(h, src_mask=masked)
+    got = search.mix_strided(layer, h)
+    assert got.shape == h.shape and torch.allclose(got, ref, atol=1e-5)
+    if stride > 1:  # a key it skips does not reach any keypoint; a key it keeps does
+        nudged = h.clone()
+        nudged[:, 1] += torch.randn(cfg.search_dim)  # not a constant shift, which the layer's LayerNorm removes
+        assert torch.allclose(search.mix_strided(layer, nudged)[:, 0], got[:, 0], atol=1e-6)
+        nudged[:, 3] += torch.randn(cfg.search_dim)
+        assert not torch.allclose(search.mix_strided(layer, nudged)[:, 0], got[:, 0], atol=1e-4)
 
 
 def test_chamfer_through_its_argmin_pairs_is_the_dense_minimum_in_value_and_gradient(replayed_store):

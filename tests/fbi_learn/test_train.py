@@ -96,7 +96,7 @@ def test_episodes_flag_limits_training_episodes(tiny_store, tmp_path, fit_tiny):
         fit_tiny(tiny_store, tmp_path / "many", "policy", 2, ["data.episodes=50"])
 
 
-def test_fits_multi_tensor_optimiser_and_ema_update_are_the_per_tensor_loops_bitwise(tiny_batch, tiny_overrides):
+def test_fits_fused_optimiser_is_the_per_tensor_loop_and_its_ema_update_bitwise(tiny_batch, tiny_overrides):
     import copy
 
     from fbi_learn.train import _ema_update, make_optimizer
@@ -121,6 +121,17 @@ def test_fits_multi_tensor_optimiser_and_ema_update_are_the_per_tensor_loops_bit
         with torch.no_grad():
             for pe, p in zip(ema_loop.parameters(), loop.parameters()):
                 pe.lerp_(p, 1.0 - decay)
-    assert all(torch.equal(p, q) for p, q in zip(fast.parameters(), loop.parameters()))
+    # the fused kernel's arithmetic is AdamW's in another order: the same to float rounding, not bitwise
+    assert all(torch.allclose(p, q, rtol=1e-6, atol=1e-9) for p, q in zip(fast.parameters(), loop.parameters()))
+    assert not all(torch.equal(p, q) for p, q in zip(loop.parameters(), build_model(
+        cfg, model_dims(cfg, store.arrays), norm).parameters()))  # it did step
+    with torch.no_grad():  # the EMA update from the same weights: bitwise the loop's
+        for p, q in zip(loop.parameters(), fast.parameters()):
+            p.copy_(q)
+        for pe, p in zip(ema_loop.parameters(), ema_fast.parameters()):
+            pe.copy_(p)
+        _ema_update(ema_fast, fast, 0.9)
+        for pe, p in zip(ema_loop.parameters(), loop.parameters()):
+            pe.lerp_(p, 0.1)
     assert all(torch.equal(p, q) for p, q in zip(ema_fast.parameters(), ema_loop.parameters()))
     assert not all(torch.equal(p, q) for p, q in zip(ema_fast.parameters(), fast.parameters()))  # it did average
