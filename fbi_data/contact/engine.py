@@ -88,9 +88,9 @@ class ContactEngine:
         meshes: ContactMeshes,
         cfg: ContactConfig,
         num_keypoints: int,
-        kp_link: np.ndarray,
-        num_links: int,
-        kp_area: np.ndarray,
+        kp_link: np.ndarray | None,
+        num_links: int | None,
+        kp_area: np.ndarray | None,
         batch_frames: int,
         device: str,
         per_frame: bool | None = None,
@@ -98,9 +98,9 @@ class ContactEngine:
         self.device = wp.get_device(device)
         if str(self.device) != meshes.device:
             raise ValueError(f"compute: device {self.device} differs from the meshes' device {meshes.device}")
+        kp_link, num_links, kp_area = _validate_layout(num_keypoints, kp_link, num_links, kp_area, cfg)
         self.meshes, self.cfg = meshes, cfg
         self.num_keypoints, self.num_links = num_keypoints, num_links
-        self._kp_link_host, self._kp_area_host = np.asarray(kp_link), np.asarray(kp_area, dtype=np.float64)
         self.kp_link = wp.array(kp_link.astype(np.int32), dtype=wp.int32, device=self.device)
         self.kp_area = wp.array(kp_area.astype(np.float64), dtype=wp.float64, device=self.device)
         self.per_frame = self.device.is_cpu if per_frame is None else per_frame
@@ -226,9 +226,12 @@ class ContactEngine:
                 episode_lengths: list[int] | None = None) -> ContactResult:
         """:func:`compute` with this engine's meshes, layout and buffers (grown to ``min(cfg.batch_frames, T)``
         frames when smaller): a replayer keeps one engine per object and calls this for every batch."""
-        kp_world, kp_normal_world, obj_poses, *_ = _validate(
-            kp_world, kp_normal_world, obj_poses, self.meshes, self._kp_link_host, self.num_links,
-            self._kp_area_host, dt, self.cfg)
+        return self._compute(*_validate_frames(kp_world, kp_normal_world, obj_poses, self.meshes, dt), dt,
+                             episode_lengths)
+
+    def _compute(self, kp_world: np.ndarray, kp_normal_world: np.ndarray, obj_poses: np.ndarray, dt: float,
+                 episode_lengths: list[int] | None) -> ContactResult:
+        """:meth:`compute` on frames :func:`_validate_frames` passed."""
         T, K, _ = kp_world.shape
         if K != self.num_keypoints:
             raise ValueError(f"compute: kp_world has {K} keypoints, the engine's layout {self.num_keypoints}")
@@ -280,7 +283,8 @@ def previous_frames(episode_lengths: list[int] | np.ndarray) -> np.ndarray:
     return prev.astype(np.int32)
 
 
-def _validate(kp_world, kp_normal_world, obj_poses, meshes, kp_link, num_links, kp_area, dt, cfg):
+def _validate_frames(kp_world, kp_normal_world, obj_poses, meshes, dt):
+    """The frames of a :func:`compute` as float64 arrays, obj_poses (T, M, 7), or a ValueError."""
     kp_world = np.asarray(kp_world, dtype=np.float64)
     kp_normal_world = np.asarray(kp_normal_world, dtype=np.float64)
     obj_poses = np.asarray(obj_poses, dtype=np.float64)
@@ -297,6 +301,13 @@ def _validate(kp_world, kp_normal_world, obj_poses, meshes, kp_link, num_links, 
     for name, arr in (("kp_world", kp_world), ("kp_normal_world", kp_normal_world), ("obj_poses", obj_poses)):
         if not np.all(np.isfinite(arr)):
             raise ValueError(f"compute: {name} contains non-finite values")
+    if not (dt > 0 and math.isfinite(dt)):
+        raise ValueError(f"compute: dt must be a positive time step in s, got {dt!r}")
+    return kp_world, kp_normal_world, obj_poses
+
+
+def _validate_layout(K, kp_link, num_links, kp_area, cfg):
+    """The layout of K keypoints with its defaults filled in (one link; ``cfg.default_area``), or a ValueError."""
     if kp_link is None:
         kp_link = np.zeros(K, dtype=np.int32)
         num_links = 1 if num_links is None else num_links
@@ -310,9 +321,7 @@ def _validate(kp_world, kp_normal_world, obj_poses, meshes, kp_link, num_links, 
     kp_area = np.full(K, cfg.default_area) if kp_area is None else np.asarray(kp_area, dtype=np.float64)
     if kp_area.shape != (K,) or not np.all(kp_area > 0):
         raise ValueError(f"compute: kp_area must be ({K},) with positive m^2 values, got {kp_area.shape}")
-    if not (dt > 0 and math.isfinite(dt)):
-        raise ValueError(f"compute: dt must be a positive time step in s, got {dt!r}")
-    return kp_world, kp_normal_world, obj_poses, kp_link, int(num_links), kp_area
+    return kp_link, int(num_links), kp_area
 
 
 def compute(
@@ -345,9 +354,7 @@ def compute(
             slip is never taken across an episode boundary (see :func:`previous_frames`).
     """
     cfg = ContactConfig() if cfg is None else cfg
-    kp_world, kp_normal_world, obj_poses, kp_link, num_links, kp_area = _validate(
-        kp_world, kp_normal_world, obj_poses, meshes, kp_link, num_links, kp_area, dt, cfg
-    )
-    T, K, _ = kp_world.shape
+    frames = _validate_frames(kp_world, kp_normal_world, obj_poses, meshes, dt)
+    T, K, _ = frames[0].shape
     engine = ContactEngine(meshes, cfg, K, kp_link, num_links, kp_area, min(cfg.batch_frames, T), device or meshes.device)
-    return engine.compute(kp_world, kp_normal_world, obj_poses, dt, episode_lengths)
+    return engine._compute(*frames, dt, episode_lengths)

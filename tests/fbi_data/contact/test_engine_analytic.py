@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from fbi_data.contact import ContactConfig, ContactMeshes, box_mesh, compute
+from fbi_data.contact import ContactConfig, ContactEngine, ContactMeshes, box_mesh, compute
 from fbi_data.contact.barrier import barrier_force
 from fbi_data.transforms import quat_from_axis_angle, rotate_vectors, transform_points
 from tests.fbi_data.contact.conftest import DEVICES, random_pose
@@ -202,6 +202,13 @@ def test_errors_name_the_field():
         compute(kp, kp, np.zeros((2, 2, 7)), meshes)
     with pytest.raises(ValueError, match="kp_link"):
         compute(kp, kp, np.tile([0, 0, 0, 1, 0, 0, 0.0], (2, 1, 1)), meshes, kp_link=np.array([0, 1, 5]), num_links=2)
+    pose = np.tile([0, 0, 0, 1, 0, 0, 0.0], (2, 1, 1))
+    with pytest.raises(ValueError, match="kp_area"):  # an engine built directly checks its layout too
+        ContactEngine(meshes, ContactConfig(), 3, np.zeros(3, np.int32), 1, np.array([1e-5, 0.0, 1e-5]), 2, "cpu")
+    with pytest.raises(ValueError, match="kp_world"):
+        ContactEngine(meshes, ContactConfig(), 3, None, None, None, 2, "cpu").compute(kp[:, :, :2], kp, pose, 0.04)
+    with pytest.raises(ValueError, match="dt"):
+        compute(kp, kp, pose, meshes, dt=0.0)
     with pytest.raises(ValueError, match="ContactConfig.d_ext"):
         ContactConfig(d_ext=2e-3)
     with pytest.raises(ValueError, match="ContactConfig.sign_method"):
@@ -216,3 +223,18 @@ def test_contact_kernel_cuda_layout_compiles_to_cuda_code(cuda_cubin, winding_si
 
     kernel = contact_kernel(angular_weighting=True, winding_sign=winding_sign, per_frame=False)
     assert cuda_cubin(kernel.module).stat().st_size > 1000
+
+
+def test_compute_checks_each_input_once(monkeypatch):
+    """The functional ``compute`` hands its checked frames to the engine, which checks the layout it builds."""
+    import fbi_data.contact.engine as engine_module
+
+    calls = []
+    for name in ("_validate_frames", "_validate_layout"):
+        real = getattr(engine_module, name)
+        monkeypatch.setattr(engine_module, name, lambda *a, _real=real, _name=name: calls.append(_name) or _real(*a))
+    meshes = ContactMeshes.build([box_mesh([0.01, 0.01, 0.01])])
+    kp = np.tile([[0.0, 0.0, 0.0105]], (2, 3, 1))
+    normals = np.tile([[0.0, 0.0, -1.0]], (2, 3, 1))
+    out = compute(kp, normals, np.tile([0, 0, 0, 1, 0, 0, 0.0], (2, 1, 1)), meshes)
+    assert sorted(calls) == ["_validate_frames", "_validate_layout"] and out.binary.shape == (2, 3)
