@@ -394,10 +394,12 @@ PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     # What ``fbi-learn fit`` runs without --config where no GPU is present (``CPU_PRESET``): networks between
     # tiny and default, a small batch and few steps, so that the README's fit takes minutes on a 2-core CPU.
+    # Its Flow2Tactile input networks have no LayerNorm: on the medium table's demos every contact source
+    # then learned better, to F1 0.516 on push (docs/results.md).
     "cpu": {
         "policy": {"point_hidden": [32, 64, 128], "visual_out": 64, "state_hidden": [64, 64], "state_out": 64,
                    "tactile_hidden": [64, 64, 64], "tactile_out": 64, "unet_dims": [64, 128, 256], "embed_dim": 64},
-        "flow2tactile": {"flow_width": 32, "embed_dim": 32, "search_dim": 32, "search_heads": 4,
+        "flow2tactile": {"flow_width": 32, "embed_dim": 32, "search_dim": 32, "search_heads": 4, "input_norm": False,
                          "flow_knn": 8, "search_knn": 8, "calibration_windows": 300},
         "train": {"batch_size": 8, "lr": 1e-3, "warmup_steps": 20, "steps": 300, "log_every": 10,
                   "val_every": 100, "ckpt_every": 100, "val_batches": 2},
