@@ -183,7 +183,8 @@ def start_worker(src: Path, args: argparse.Namespace, model: str, preset: str) -
            "--device", args.device, "--steps", str(args.steps), "--repeats", str(args.repeats),
            "--warmup", str(args.warmup), "--threads", str(args.threads)]
     cmd += [a for o in args.overrides for a in ("--set", o)] + (["--profile"] if args.profile else [])
-    env = dict(os.environ, PYTHONPATH=f"{src}{os.pathsep}{REPO}")
+    # the tree first, then whatever the caller's PYTHONPATH holds (on the GPU machine: the dependencies)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(src), str(REPO), os.environ.get("PYTHONPATH")])))
     return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 

@@ -45,7 +45,7 @@ def test_two_ranks_train_as_one_process_and_resume_with_one(model, tiny_store, t
     sets = [a for o in tiny_overrides + EXTRA + ["train.steps=4"] for a in ("--set", o)]
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
            "-m", "fbi_learn.cli", "fit", "--data", str(tiny_store), "--model", model, "--out", str(ddp),
-           "--no-progress", *sets]
+           "--config", "default", "--no-progress", *sets]  # the dataclass defaults, as fit_tiny's (not the cpu preset)
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.count("run written to") == 1
