@@ -251,11 +251,9 @@ class Flow2TactileConfig:
 
     def __post_init__(self) -> None:
         for name in ("flow_knn", "flow_width", "input_hidden", "embed_dim", "search_knn", "search_dim",
-                     "search_heads", "search_radius", "tactile_weight", "pos_weight",
+                     "search_heads", "search_mix_stride", "search_radius", "tactile_weight", "pos_weight",
                      "calibration_windows", "rigid_icp_iters", "segment_weight"):
             _positive(f"flow2tactile.{name}", getattr(self, name))
-        if self.search_mix_stride < 1:
-            raise ValueError(f"config field 'flow2tactile.search_mix_stride' must be >= 1, got {self.search_mix_stride!r}")
         if self.search_layers < 0:
             raise ValueError(f"config field 'flow2tactile.search_layers' must be >= 0, got {self.search_layers!r}")
         if self.search_dim % self.search_heads:

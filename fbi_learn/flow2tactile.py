@@ -351,7 +351,8 @@ class Flow2Tactile(nn.Module):
             k = max(FlowNet.KIN_KNN, ObjectSegment.KP_KNN)
             out["nn_keypoints"] = torch.stack([knn(p0, kp[:, 0], k), knn(p1, kp[:, 1], k)], 1)
         if "flow" in nb:
-            out["nn_search_gt"] = knn(kp1, self.search_cloud(nb, nb["flow"]), self.search.k)
+            gt_m = self.normalizer.unnormalize("point_flow", nb["flow"])
+            out["nn_search_gt"] = knn(kp1, self.search_cloud(nb["p_m"], gt_m), self.search.k)
         return out
 
     def _scales(self, dev: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -398,11 +399,12 @@ class Flow2Tactile(nn.Module):
         w0 = w[:, 0, :, None]
         return self.normalizer.normalize("point_flow", w0 * rigid + (1.0 - w0) * flow_m)
 
-    def search_cloud(self, nb: dict[str, Any], flow_n: torch.Tensor) -> torch.Tensor:
-        """The points (B, N', 3) m the search gathers from, given a normalised flow ``(B, Np, 3)`` of P(t-1):
-        P(t-1) moved by it, then, with ``search_current_cloud``, the raw P(t)."""
-        moved = nb["p_m"][:, 0] + self.normalizer.unnormalize("point_flow", flow_n)
-        return torch.cat([moved, nb["p_m"][:, 1]], 1) if self.cfg.search_current_cloud else moved
+    def search_cloud(self, p_m: torch.Tensor, flow_m: torch.Tensor) -> torch.Tensor:
+        """The points (B, N', 3) m the search gathers from, given ``p_m (B, 2, Np, 3)`` m (P(t-1), P(t)) and
+        a flow ``flow_m (B, Np, 3)`` m of P(t-1): P(t-1) moved by it, then, with ``search_current_cloud``,
+        the raw P(t)."""
+        moved = p_m[:, 0] + flow_m
+        return torch.cat([moved, p_m[:, 1]], 1) if self.cfg.search_current_cloud else moved
 
     def search_logits(self, nb: dict[str, Any], flow_n: torch.Tensor, idx: torch.Tensor | None = None) -> torch.Tensor:
         """Flow2Tactile logits (B, K) from a normalised flow of the points of P(t-1); ``idx (B, K, search_knn)``:
@@ -425,7 +427,8 @@ class Flow2Tactile(nn.Module):
                 current[..., 3] = w[:, 1]
             feats = torch.cat([F.pad(feats, (0, 1)), F.pad(current, (0, 1), value=1.0)], 1)
             motion = torch.cat([motion, torch.zeros_like(p1)], 1)
-        return self.search(nb["keypoints"], self.search_cloud(nb, flow_n), feats, nb.get("kp_motion"), motion, query, idx)
+        return self.search(nb["keypoints"], self.search_cloud(nb["p_m"], flow_m), feats, nb.get("kp_motion"), motion,
+                           query, idx)
 
     def pc_logits(self, nb: dict[str, Any]) -> torch.Tensor:
         """PC->Tactile baseline logits (B, K) from the two raw clouds."""
@@ -487,7 +490,7 @@ class Flow2Tactile(nn.Module):
                     pred = self.refine_flow(tail, pred)
             search_flow = torch.cat([search_flow[:-n_pred], pred])
             if search_idx is not None:  # the GT rows' neighbours are cached, the predicted rows' are not
-                cloud = self.search_cloud({"p_m": nb["p_m"][-n_pred:]}, pred)
+                cloud = self.search_cloud(nb["p_m"][-n_pred:], self.normalizer.unnormalize("point_flow", pred))
                 search_idx = torch.cat([search_idx[:-n_pred], knn(nb["keypoints"][-n_pred:], cloud, self.search.k)])
         out["loss_tactile"] = self._tactile_loss(self.search_logits(nb, search_flow, search_idx), nb["tactile"])
         out["loss_pc_tactile"] = self._tactile_loss(self.pc_logits(nb), nb["tactile"])
