@@ -245,16 +245,29 @@ class TactileSearch(nn.Module):
     def attend(self, q: torch.Tensor, tok: torch.Tensor) -> torch.Tensor:
         """``self.cross``'s multi-head attention from each keypoint's single query ``q (B, K, D)`` to
         its ``tok (B, K, k, D)`` -> (B, K, D), written out: with one query per sequence, nn.MultiheadAttention
-        spends most of its time reshaping B * K tiny sequences (3x slower forward and backward on a CPU)."""
+        spends most of its time reshaping B * K tiny sequences (3x slower forward and backward on a CPU).
+
+        The key and value projections act on the K queries, not the K * k tokens: head h's logit
+        q_h . (W_kh x + b_kh) is (W_kh^T q_h) . x + q_h . b_kh, and its output sum_n a_n (W_vh x_n + b_vh) is
+        W_vh (sum_n a_n x_n) + b_vh, the weights a_n summing to 1. The same function to float rounding; forward
+        and backward 1.2 to 1.8x faster on a CPU at the ``paper`` widths, level at ``tiny``'s
+        (``benchmarks/search_attention.py``)."""
         mha = self.cross
         heads, dim = mha.num_heads, q.shape[-1]
+        dh = dim // heads
         w_q, w_k, w_v = mha.in_proj_weight.chunk(3)
         b_q, b_k, b_v = mha.in_proj_bias.chunk(3)
-        qh = F.linear(q, w_q, b_q).unflatten(-1, (heads, dim // heads))[:, :, None]  # (B, K, 1, h, dh)
-        kh = F.linear(tok, w_k, b_k).unflatten(-1, (heads, dim // heads))  # (B, K, k, h, dh)
-        vh = F.linear(tok, w_v, b_v).unflatten(-1, (heads, dim // heads))
-        att = ((qh * kh).sum(-1) * (dim // heads) ** -0.5).softmax(2)  # (B, K, k, h)
-        return mha.out_proj((att[..., None] * vh).sum(2).flatten(-2))
+        qh = F.linear(q, w_q, b_q).unflatten(-1, (heads, dh)) * dh ** -0.5  # (B, K, h, dh), scaled
+        qk = torch.einsum("bkhd,hdc->bkhc", qh, w_k.view(heads, dh, dim))  # (B, K, h, D)
+        shift = (qh * b_k.view(heads, dh)).sum(-1)[:, :, None]  # (B, K, 1, h)
+        if heads == 1:  # a product and a sum: on a CPU faster than B * K matrix-vector products
+            att = ((tok * qk).sum(-1, keepdim=True) + shift).softmax(2)  # (B, K, k, 1)
+            mixed = (att * tok).sum(2, keepdim=True)  # (B, K, 1, D)
+        else:
+            att = (tok @ qk.transpose(-1, -2) + shift).softmax(2)  # (B, K, k, h)
+            mixed = att.transpose(-1, -2) @ tok  # (B, K, h, D)
+        out = torch.einsum("bkhc,hdc->bkhd", mixed, w_v.view(heads, dh, dim)) + b_v.view(heads, dh)
+        return mha.out_proj(out.flatten(-2))
 
     def forward(self, keypoints: torch.Tensor, points: torch.Tensor, feats: torch.Tensor,
                 kp_motion: torch.Tensor | None = None, motion: torch.Tensor | None = None,
@@ -333,9 +346,9 @@ class Flow2Tactile(nn.Module):
             nb["tactile"] = batch["tactile"][:, 1].to(dev)
         if "segment" in batch:
             nb["is_object"] = (batch["segment"] == 0).float().to(dev)  # (B, 2, Np)
-        for key in NEIGHBOUR_KEYS:  # cached by the dataset (``cache_neighbours``)
+        for key in NEIGHBOUR_KEYS:  # cached by the dataset (``cache_neighbours``), as int16 where they fit
             if key in batch:
-                nb[key] = batch[key].to(dev)
+                nb[key] = batch[key].to(dev).long()
         return nb
 
     @torch.no_grad()

@@ -240,22 +240,25 @@ class _Motion:
         self.device = wp.device_from_torch(device)
         self.stream = _warp_stream(device) if device.type == "cuda" else None
 
-    def launch(self, kernel: wp.Kernel, dim: tuple[int, ...], inputs: list) -> None:
-        wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, stream=self.stream)
-
-    def step(self, origin: wp.array, min_weight: float) -> None:
-        """Sum the per-point terms, take one Gauss-Newton step."""
-        torch.sum(self.terms, 1, out=self.moments)
-        self.launch(gauss_newton_step, (self.rot.shape[0],),
-                    [self.wp_moments, origin, min_weight, self.wp_rot, self.wp_t])
+    def iterate(self, kernel: wp.Kernel, dim: tuple[int, ...], inputs: list, origin: wp.array, min_weight: float,
+                steps: int) -> None:
+        """``steps`` times: ``kernel`` on ``inputs`` writes each point's moment terms, torch sums them, one
+        Gauss-Newton step updates (R, t) (:func:`gauss_newton_step`; a total weight <= ``min_weight`` leaves
+        them). Both launches are packed once and replayed: every step reads the same buffers, and packing
+        the arguments was most of a CPU launch's cost."""
+        terms = wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, record_cmd=True)
+        update = wp.launch(gauss_newton_step, dim=(self.rot.shape[0],), device=self.device, record_cmd=True,
+                           inputs=[self.wp_moments, origin, min_weight, self.wp_rot, self.wp_t])
+        for _ in range(steps):
+            terms.launch(self.stream)
+            torch.sum(self.terms, 1, out=self.moments)
+            update.launch(self.stream)
 
 
 def _fit(a: wp.array, b: torch.Tensor, w: wp.array, origin: wp.array, motion: _Motion, steps: int) -> None:
     """``steps`` Gauss-Newton steps of ``motion`` on the pairs (a, b) weighted ``w``, moments about ``origin``."""
-    inputs = [a, _vec3(b), w, motion.wp_rot, motion.wp_t, origin, motion.wp_terms]
-    for _ in range(steps):
-        motion.launch(pair_moments, a.shape, inputs)
-        motion.step(origin, 1e-9)
+    motion.iterate(pair_moments, a.shape, [a, _vec3(b), w, motion.wp_rot, motion.wp_t, origin, motion.wp_terms],
+                   origin, 1e-9, steps)
 
 
 @torch.no_grad()
@@ -300,7 +303,5 @@ def rigid_icp(p0: torch.Tensor, p1: torch.Tensor, w0: torch.Tensor, w1: torch.Te
     else:
         kernel, inputs = match_moments, [a, _vec3(p1), w, _scalar(w1), wp.from_torch(candidates, dtype=wp.int32),
                                          wp.from_torch(n_candidates, dtype=wp.int32), *tail]
-    for _ in range(iters):
-        motion.launch(kernel, tuple(p0.shape[:2]), inputs)
-        motion.step(origin, 3.0)
+    motion.iterate(kernel, tuple(p0.shape[:2]), inputs, origin, 3.0, iters)
     return motion.rot, motion.t

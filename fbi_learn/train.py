@@ -19,6 +19,8 @@ from __future__ import annotations
 import copy
 import csv
 import json
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -89,6 +91,57 @@ def batch_indices(n: int, batch_size: int, seed: int, step: int) -> np.ndarray:
     return stream[lo - (lo // n) * n: hi - (lo // n) * n]
 
 
+def prefetched(make: Callable[[int], dict[str, Any]], steps: Iterable[int], device: torch.device,
+               ahead: bool = True) -> Iterator[dict[str, Any]]:
+    """``make(step)`` (a preprocessed batch on ``device``) for each of ``steps``; with ``ahead``, the next one
+    is made by one background thread while the caller trains on this one.
+
+    Making a batch is numpy gathers and a host-to-device copy (on an H100, 23 ms of a 108 ms Flow2Tactile
+    step at batch 128, which the GPU spent idle); numpy and the copy release the GIL. On a GPU the
+    thread works on its own stream and the caller's stream waits for it, so the batch is complete
+    before any kernel reads it, and its memory is not reused while the caller's stream may still.
+    The batches are the same with or without the thread: a batch is a function of its step."""
+    cuda = device.type == "cuda"
+    side = torch.cuda.Stream(device) if cuda and ahead else None
+
+    def made(step: int) -> tuple[dict[str, Any], Any]:
+        if side is None:
+            return make(step), None
+        with torch.cuda.stream(side):
+            nb = make(step)
+            done = torch.cuda.Event()
+            done.record(side)
+        return nb, done
+
+    def used(nb: dict[str, Any], done: Any) -> dict[str, Any]:
+        if done is not None:
+            main = torch.cuda.current_stream(device)
+            main.wait_event(done)
+            for v in nb.values():
+                if isinstance(v, torch.Tensor) and v.device.type == "cuda":
+                    v.record_stream(main)
+        return nb
+
+    it = iter(steps)
+    if not ahead:
+        for step in it:
+            yield make(step)
+        return
+    with ThreadPoolExecutor(1, thread_name_prefix="fbi-batch") as pool:
+        step = next(it, None)
+        pending = pool.submit(made, step) if step is not None else None
+        while pending is not None:
+            nb, done = pending.result()
+            step = next(it, None)
+            pending = pool.submit(made, step) if step is not None else None
+            yield used(nb, done)
+
+
+def prefetches(tc: TrainConfig, device: torch.device) -> bool:
+    """Whether ``fit`` makes its batches ahead in a thread (``train.prefetch``, on a GPU only)."""
+    return tc.prefetch and device.type == "cuda"
+
+
 def _generator(device: torch.device, seed: int) -> torch.Generator:
     return torch.Generator(device=device).manual_seed(seed)
 
@@ -99,11 +152,20 @@ def make_optimizer(model: nn.Module, tc: TrainConfig) -> torch.optim.Optimizer:
     return torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay, fused=True)
 
 
-@torch.no_grad()
-def _ema_update(ema: nn.Module, model: nn.Module, decay: float) -> None:
-    torch._foreach_lerp_(list(ema.parameters()), list(model.parameters()), 1.0 - decay)  # one op, bitwise a loop's
-    for be, b in zip(ema.buffers(), model.buffers()):
-        be.copy_(b)
+class EmaUpdate:
+    """Moves ``ema``'s weights towards ``model``'s, ema += (1 - decay) (model - ema), in one op over all
+    parameters (bitwise a per-tensor loop's), and copies the buffers. The tensor lists are taken once:
+    listing a module's parameters walks its submodules, 4 ms of a ``tiny`` CPU step for this and the clip."""
+
+    def __init__(self, ema: nn.Module, model: nn.Module):
+        self.ema_params, self.params = list(ema.parameters()), list(model.parameters())
+        self.ema_buffers, self.buffers = list(ema.buffers()), list(model.buffers())
+
+    @torch.no_grad()
+    def __call__(self, decay: float) -> None:
+        torch._foreach_lerp_(self.ema_params, self.params, 1.0 - decay)
+        for be, b in zip(self.ema_buffers, self.buffers):
+            be.copy_(b)
 
 
 class _Logger:
@@ -209,6 +271,7 @@ def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distrib
                        f"{ctx.world_size} processes: a correct data-parallel run, but not the one-process run")
     ctx.barrier()  # the other ranks start once the run directory is there
     ema = copy.deepcopy(model).requires_grad_(False)
+    ema_update, params = EmaUpdate(ema, model), list(model.parameters())
     loss_fn = ctx.loss_fn(model)
     opt = make_optimizer(model, tc)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(tc.warmup_steps, 1)))
@@ -226,11 +289,13 @@ def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distrib
                desc=f"fit {cfg.model}")
     finite = torch.ones((), dtype=torch.bool, device=dev)  # every loss since the last check; read at log/ckpt steps
     checked = done = start
+    def make_batch(step: int) -> dict[str, Any]:
+        idx = batch_indices(len(train_ds), tc.batch_size, cfg.seed, step)
+        return model.preprocess(train_ds.batch(idx if rows is None else idx[rows]), dev)
+
+    batches = prefetched(make_batch, range(start, tc.steps), dev, prefetches(tc, dev))
     try:
-        for step in bar:
-            idx = batch_indices(len(train_ds), tc.batch_size, cfg.seed, step)
-            batch = train_ds.batch(idx if rows is None else idx[rows])
-            nb = model.preprocess(batch, dev)
+        for step, nb in zip(bar, batches):
             gen = _generator(dev, cfg.seed * _SEED_STRIDE + step + (1 << 40))
             targets = make_targets(ema if cfg.gen.targets_from_ema else model, nb, cfg.gen, gen, rows, tc.batch_size)
             losses = loss_fn(nb, targets)
@@ -238,10 +303,10 @@ def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distrib
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
             if tc.grad_clip > 0:
-                nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+                nn.utils.clip_grad_norm_(params, tc.grad_clip)
             opt.step()
             sched.step()
-            _ema_update(ema, model, min(tc.ema_decay, (1 + step) / (10 + step)))
+            ema_update(min(tc.ema_decay, (1 + step) / (10 + step)))
             done = step + 1
             if done % tc.log_every == 0 or done % tc.ckpt_every == 0 or done == tc.steps:
                 if not ctx.all_true(finite):  # every rank stops together
@@ -275,6 +340,7 @@ def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distrib
                if last_ckpt is not None else "rerun without --resume to start again")
         raise FitInterrupted(f"interrupted after step {done}; {_kept(run, last_ckpt)}; {how}") from None
     finally:
+        batches.close()  # waits for a batch the thread may still be making
         if logger is not None:
             logger.close()
     ctx.barrier()  # the run is complete when every rank returns

@@ -111,7 +111,7 @@ def test_cache_with_computes_each_window_once_from_its_first_batch(tiny_store):
     ds.cache_with(first_keypoint_index)
     b = ds.batch(np.array([3, 1, 3]))  # a window twice in a batch is computed once
     assert sorted(seen[0]) == sorted(ds.frames[[1, 3]]) and len(seen) == 1
-    assert b["nn_x"].dtype == torch.int64 and b["nn_x"][:, 0].tolist() == ds.frames[[3, 1, 3]].tolist()
+    assert b["nn_x"].dtype == torch.int16 and b["nn_x"][:, 0].tolist() == ds.frames[[3, 1, 3]].tolist()
     b = ds.batch(np.array([1, 2]))
     assert len(seen) == 2 and seen[1].tolist() == ds.frames[[2]].tolist()
     assert b["nn_x"][:, 1].tolist() == (2 * ds.frames[[1, 2]]).tolist()

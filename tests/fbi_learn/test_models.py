@@ -474,13 +474,28 @@ def test_chamfer_through_its_argmin_pairs_is_the_dense_minimum_in_value_and_grad
     assert torch.allclose(moved64.grad, ref_moved.grad, rtol=1e-9, atol=1e-15) and ref_moved.grad.abs().max() > 0
 
 
-def test_single_query_attention_is_the_modules_multihead_attention(tiny_batch, tiny_overrides):
-    model, _ = _model(tiny_batch, tiny_overrides + ["flow2tactile.search_dim=32", "flow2tactile.search_heads=4"],
+@pytest.mark.parametrize("heads", [1, 4])
+def test_single_query_attention_is_the_modules_multihead_attention_in_value_and_gradient(tiny_batch, tiny_overrides,
+                                                                                          heads):
+    model, _ = _model(tiny_batch, tiny_overrides + ["flow2tactile.search_dim=32", f"flow2tactile.search_heads={heads}"],
                       "flow2tactile")
-    search = model.search
-    q, tok = torch.randn(3, 7, 32), torch.randn(3, 7, 5, 32)
-    ref = search.cross(q.reshape(21, 1, 32), tok.reshape(21, 5, 32), tok.reshape(21, 5, 32), need_weights=False)[0]
-    assert torch.allclose(search.attend(q, tok), ref.view(3, 7, 32), atol=1e-6)
+    mha = model.search.cross
+    with torch.no_grad():  # biases away from zero, so that moving them onto the queries is tested
+        mha.in_proj_bias.normal_()
+    q, tok, grad = torch.randn(3, 7, 32), torch.randn(3, 7, 5, 32), torch.randn(3, 7, 32)
+
+    def run(fn):
+        mha.zero_grad()
+        qi, ti = q.clone().requires_grad_(True), tok.clone().requires_grad_(True)
+        out = fn(qi, ti)
+        out.backward(grad)
+        return [out, qi.grad, ti.grad] + [p.grad.clone() for p in mha.parameters()]
+
+    ref = run(lambda qi, ti: mha(qi.reshape(21, 1, 32), ti.reshape(21, 5, 32), ti.reshape(21, 5, 32),
+                                 need_weights=False)[0].view(3, 7, 32))
+    got = run(model.search.attend)
+    assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(got, ref))
+    assert ref[1].abs().max() > 1e-3 and ref[2].abs().max() > 1e-3  # the gradients compared are not zero
 
 
 @pytest.mark.parametrize("model_name", ["policy", "flow2tactile"])

@@ -99,7 +99,7 @@ def test_episodes_flag_limits_training_episodes(tiny_store, tmp_path, fit_tiny):
 def test_fits_fused_optimiser_is_the_per_tensor_loop_and_its_ema_update_bitwise(tiny_batch, tiny_overrides):
     import copy
 
-    from fbi_learn.train import _ema_update, make_optimizer
+    from fbi_learn.train import EmaUpdate, make_optimizer
 
     store, _, norm, _ = tiny_batch
     cfg = make_config(None, tiny_overrides, model="flow2tactile")
@@ -107,6 +107,7 @@ def test_fits_fused_optimiser_is_the_per_tensor_loop_and_its_ema_update_bitwise(
     fast = build_model(cfg, model_dims(cfg, store.arrays), norm)
     loop, ema_fast = copy.deepcopy(fast), copy.deepcopy(fast).requires_grad_(False)
     ema_loop = copy.deepcopy(ema_fast)
+    ema_update = EmaUpdate(ema_fast, fast)
     opt_fast = make_optimizer(fast, cfg.train)
     opt_loop = torch.optim.AdamW(loop.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay, foreach=False)
     gen = torch.Generator().manual_seed(1)
@@ -117,7 +118,7 @@ def test_fits_fused_optimiser_is_the_per_tensor_loop_and_its_ema_update_bitwise(
         opt_fast.step()
         opt_loop.step()
         decay = min(cfg.train.ema_decay, (1 + step) / (10 + step))
-        _ema_update(ema_fast, fast, decay)
+        ema_update(decay)
         with torch.no_grad():
             for pe, p in zip(ema_loop.parameters(), loop.parameters()):
                 pe.lerp_(p, 1.0 - decay)
@@ -130,8 +131,79 @@ def test_fits_fused_optimiser_is_the_per_tensor_loop_and_its_ema_update_bitwise(
             p.copy_(q)
         for pe, p in zip(ema_loop.parameters(), ema_fast.parameters()):
             pe.copy_(p)
-        _ema_update(ema_fast, fast, 0.9)
+        ema_update(0.9)
         for pe, p in zip(ema_loop.parameters(), loop.parameters()):
             pe.lerp_(p, 0.1)
     assert all(torch.equal(p, q) for p, q in zip(ema_fast.parameters(), ema_loop.parameters()))
     assert not all(torch.equal(p, q) for p, q in zip(ema_fast.parameters(), fast.parameters()))  # it did average
+
+
+def test_prefetched_makes_the_next_batch_in_a_thread_while_this_one_trains():
+    import threading
+
+    from fbi_learn.train import prefetched
+
+    made, next_started = [], threading.Event()
+
+    def make(step):
+        made.append((step, threading.current_thread().name))
+        if step == 1:
+            next_started.set()
+        return {"x": torch.full((2,), float(step))}
+
+    batches = prefetched(make, range(4), torch.device("cpu"))
+    first = next(batches)
+    assert next_started.wait(10)  # step 1 is being made while the caller holds step 0
+    rest = list(batches)
+    assert [float(b["x"][0]) for b in [first, *rest]] == [0.0, 1.0, 2.0, 3.0]
+    assert [s for s, _ in made] == [0, 1, 2, 3]  # in order, each once, none past the end
+    assert all(name.startswith("fbi-batch") for _, name in made)
+    inline = []
+    assert [float(b["x"][0]) for b in prefetched(lambda s: inline.append(s) or {"x": torch.full((2,), float(s))},
+                                                 range(3), torch.device("cpu"), ahead=False)] == [0.0, 1.0, 2.0]
+    assert inline == [0, 1, 2]
+
+
+def test_prefetched_raises_the_threads_error_and_stops_when_closed():
+    from fbi_learn.train import prefetched
+
+    def make(step):
+        if step == 2:
+            raise ValueError("dataset x.zarr: 'data/point_cloud' is not finite at frame 7")
+        return {"x": torch.zeros(1)}
+
+    batches = prefetched(make, range(5), torch.device("cpu"))
+    next(batches), next(batches)
+    with pytest.raises(ValueError, match="not finite at frame 7"):
+        next(batches)
+    made = []
+    batches = prefetched(lambda s: made.append(s) or {"x": torch.zeros(1)}, range(100), torch.device("cpu"))
+    next(batches)
+    batches.close()  # waits for the batch being made, starts no other
+    assert made == [0, 1]
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="the side stream needs a GPU"))])
+def test_prefetched_real_batches_with_the_neighbour_cache_are_the_inline_ones(tiny_batch, tiny_overrides, device):
+    from fbi_learn.config import TrainConfig
+    from fbi_learn.dataset import WindowDataset
+    from fbi_learn.flow2tactile import cache_neighbours
+    from fbi_learn.train import prefetched, prefetches
+
+    store, _, norm, _ = tiny_batch
+    ds = WindowDataset(store, np.arange(6), horizon=16)  # its own: the session's dataset keeps no cache
+    cfg = make_config(None, tiny_overrides, model="flow2tactile")
+    dev = torch.device(device)
+    model = build_model(cfg, model_dims(cfg, store.arrays), norm).to(dev)
+    batches = {}
+    for ahead in (True, False):
+        cache_neighbours(model, ds)  # filled afresh, by the thread in the first pass
+        make = lambda s: model.preprocess(ds.batch(batch_indices(len(ds), 8, 0, s)), dev)  # noqa: E731
+        # on a GPU each batch is used on the training stream as it will be: a kernel that reads it
+        batches[ahead] = [{k: v * 1 for k, v in nb.items()} for nb in prefetched(make, range(5), dev, ahead)]
+    assert "nn_flow" in batches[True][0]
+    for a, b in zip(batches[True], batches[False]):
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert prefetches(TrainConfig(), torch.device("cuda")) and not prefetches(TrainConfig(), torch.device("cpu"))
+    assert not prefetches(TrainConfig(prefetch=False), torch.device("cuda"))
