@@ -15,7 +15,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | 
 if [[ $part == tests || $part == all ]]; then
   python3 -m pytest -q -p no:cacheprovider -k cuda -rs \
     tests/fbi_data/contact tests/fbi_data/vision tests/fbi_data/hands/test_mano.py tests/fbi_data/test_replay_batch.py \
-    tests/fbi_learn/test_rigid.py tests/fbi_learn/test_pipeline.py tests/fbi_learn/test_models.py 2>&1 | tee "$OUT/cuda_tests.txt" | tail -15
+    tests/fbi_learn/test_rigid.py tests/fbi_learn/test_pipeline.py tests/fbi_learn/test_models.py tests/fbi_learn/test_train.py 2>&1 | tee "$OUT/cuda_tests.txt" | tail -15
 fi
 
 if [[ $part == replay || $part == all ]]; then
@@ -28,8 +28,9 @@ fi
 
 if [[ $part == learn || $part == all ]]; then
   # issue 19's goal: the paper preset at >= 20 steps/s
-  python3 benchmarks/train_step.py --device cuda --presets tiny,default,paper --threads 0 --work "$OUT/train_work" \
+  python3 benchmarks/train_step.py --device cuda --presets tiny,default,paper --threads 0 --work "$OUT/train_work" --trace "$OUT/train_trace" \
     2>&1 | tee "$OUT/train_step.txt" | tail -20
   python3 -m fbi_learn.cli bench "$OUT/learn_default" --make-untrained --config paper --device cuda \
     2>&1 | tee "$OUT/learn_bench.txt" | tail -10
+  python3 benchmarks/search_attention.py --device cuda 2>&1 | tee "$OUT/search_attention.txt" | tail -5
 fi

@@ -14,7 +14,10 @@ the fastest single timing of all rounds, printed below them (this 2-core VM's sp
 60 % over minutes with nothing else running, docs/benchmarks.md). ``--side-by-side`` runs the trees'
 workers of each round at the same time, one torch thread each, so that the drift reaches them alike and
 their ratio holds.
-``--profile`` adds the step's breakdown (forward time of each part, backward, optimiser, data).
+``--trace DIR`` runs three more steps of this tree under ``torch.profiler`` and writes its operator tables;
+on a GPU it prints the kernels' time per step beside the wall time (launch-bound or kernel-bound).
+``--profile`` adds the step's breakdown (forward time of each part, backward, optimiser, waiting for the
+batch); on a GPU it synchronises the device around each part, so its steps are slower than the unprofiled ones.
 
     python benchmarks/train_step.py                                   # tiny / cpu / default, both models
     python benchmarks/train_step.py --peer before=/tmp/base --presets tiny,cpu --rounds 2
@@ -56,6 +59,7 @@ def make_store(work: Path) -> Path:
 def worker(args: argparse.Namespace) -> dict:
     """Time ``args.steps`` x ``args.repeats`` training steps in this process (fbi_learn from sys.path)."""
     import copy
+    import itertools
 
     import numpy as np
     import torch
@@ -67,7 +71,7 @@ def worker(args: argparse.Namespace) -> dict:
     from fbi_learn.config import make_config
     from fbi_learn.dataset import WindowDataset, fit_normalizer, open_store, required_keys, split_episodes
     from fbi_learn.generative import make_targets
-    from fbi_learn.train import _ema_update, _generator, batch_indices, build_model, model_dims, resolve_device
+    from fbi_learn.train import _generator, batch_indices, build_model, model_dims, resolve_device
 
     wp.config.log_level = wp.LOG_WARNING
     if args.threads:
@@ -85,11 +89,20 @@ def worker(args: argparse.Namespace) -> dict:
         opt = train_module.make_optimizer(model, cfg.train)
     else:
         opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+    params = list(model.parameters())
+    if hasattr(train_module, "EmaUpdate"):
+        ema_update = train_module.EmaUpdate(ema, model)
+    else:  # a peer tree before it
+        def ema_update(decay: float) -> None:
+            train_module._ema_update(ema, model, decay)
     bs = cfg.train.batch_size
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     timers: dict[str, float] = {}
 
     def timed(name: str, fn):
+        if not args.profile:  # a device sync between the parts would stall the GPU's queue, as fit never does
+            return fn
+
         def run(*a, **k):
             sync()
             t0 = time.perf_counter()
@@ -99,9 +112,16 @@ def worker(args: argparse.Namespace) -> dict:
             return out
         return run
 
+    def make_batch(s: int) -> dict:
+        return model.preprocess(ds.batch(batch_indices(len(ds), bs, cfg.seed, s)), dev)
+
+    if hasattr(train_module, "prefetched"):  # fit's batches, made ahead by a thread (a peer tree may predate it)
+        batches = train_module.prefetched(make_batch, itertools.count(), dev, train_module.prefetches(cfg.train, dev))
+    else:
+        batches = map(make_batch, itertools.count())
+
     def step(s: int) -> None:
-        batch = timed("data (batch + preprocess)", lambda: model.preprocess(ds.batch(batch_indices(len(ds), bs, cfg.seed, s)), dev))()
-        nb = batch
+        nb = timed("data (wait for the batch)", lambda: next(batches))()
         targets = timed("targets (EMA)", make_targets)(ema if cfg.gen.targets_from_ema else model, nb, cfg.gen,
                                                        _generator(dev, cfg.seed * 1_000_003 + s + (1 << 40)))
         losses = timed("loss (forward)", model.compute_loss)(nb, targets)
@@ -112,9 +132,9 @@ def worker(args: argparse.Namespace) -> dict:
         timed("backward", backward)()
 
         def update():
-            nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
+            nn.utils.clip_grad_norm_(params, cfg.train.grad_clip)
             opt.step()
-            _ema_update(ema, model, min(cfg.train.ema_decay, (1 + s) / (10 + s)))
+            ema_update(min(cfg.train.ema_decay, (1 + s) / (10 + s)))
         timed("optimiser + EMA", update)()
 
     cached = cfg.model == "flow2tactile" and getattr(cfg.flow2tactile, "cache_neighbours", False)
@@ -149,11 +169,42 @@ def worker(args: argparse.Namespace) -> dict:
         sync()
         times.append((time.perf_counter() - t0) / args.steps)
         cpu_times.append((time.process_time() - c0) / args.steps)
+    trace = None
+    if args.trace:  # after the timings: the profiler's own cost stays out of them
+        trace = profiled_steps(step, s, 3, dev, Path(args.trace) / f"{cfg.model}_{Path(args.preset).stem}", sync)
+    if hasattr(batches, "close"):
+        batches.close()
     n = args.repeats * args.steps
     return {"s_per_step": statistics.median(times), "all": times, "cpu_s_per_step": statistics.median(cpu_times),
             "cache_fill_s": fill if cached else None,
             "batch_size": bs, "threads": torch.get_num_threads(), "windows": len(ds),
-            "profile": {k: v / n for k, v in timers.items()} if args.profile else None}
+            "profile": {k: v / n for k, v in timers.items()} if args.profile else None, "trace": trace}
+
+
+def profiled_steps(step, first: int, n: int, dev, out: Path, sync) -> dict:
+    """``n`` steps under ``torch.profiler``; writes the operator tables (by device and by CPU time) to
+    ``out``_device.txt / _cpu.txt and returns the kernels' time per step and the wall time per step: on a
+    GPU, kernels well below the wall time mean the step waits on the host (launches, copies, Python)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    cuda = dev.type == "cuda"
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    sync()
+    t0 = time.perf_counter()
+    with profile(activities=activities) as prof:
+        for s in range(first, first + n):
+            step(s)
+        sync()
+    wall = (time.perf_counter() - t0) / n
+    table = prof.key_averages()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_name(out.name + "_cpu.txt").write_text(table.table(sort_by="self_cpu_time_total", row_limit=50))
+    res = {"wall_s_per_step_profiled": wall, "tables": str(out) + "_*.txt"}
+    if cuda:
+        out.with_name(out.name + "_device.txt").write_text(table.table(sort_by="self_device_time_total", row_limit=50))
+        res["kernel_s_per_step"] = sum(e.self_device_time_total for e in table) / n / 1e6
+        res["kernels_per_step"] = sum(e.count for e in table if e.self_device_time_total > 0) / n
+    return res
 
 
 def _median_run(runs: list[dict]) -> dict:
@@ -183,6 +234,8 @@ def start_worker(src: Path, args: argparse.Namespace, model: str, preset: str) -
            "--device", args.device, "--steps", str(args.steps), "--repeats", str(args.repeats),
            "--warmup", str(args.warmup), "--threads", str(args.threads)]
     cmd += [a for o in args.overrides for a in ("--set", o)] + (["--profile"] if args.profile else [])
+    if args.trace and src == REPO:  # this tree's workers only
+        cmd += ["--trace", str(Path(args.trace).resolve())]
     # the tree first, then whatever the caller's PYTHONPATH holds (on the GPU machine: the dependencies)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(src), str(REPO), os.environ.get("PYTHONPATH")])))
     return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -224,6 +277,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="another source tree timed in the same run (repeatable)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--profile", action="store_true", help="also print each step's breakdown")
+    p.add_argument("--trace", metavar="DIR", help="after the timings, 3 steps of this tree under torch.profiler: "
+                   "operator tables into DIR, and on a GPU the kernels' time per step against the wall time")
     p.add_argument("--json", help="write all results to this file")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--model", help=argparse.SUPPRESS)
@@ -280,6 +335,12 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"  breakdown, {name} (s per step):")
                     for k, v in row[name]["profile"].items():
                         print(f"    {k:<28} {v:8.3f}")
+                if row[name].get("trace"):
+                    tr = row[name]["trace"]
+                    kernels = (f"GPU kernels {tr['kernel_s_per_step']:.3f} s per step ({tr['kernels_per_step']:.0f} "
+                               "kernels), " if "kernel_s_per_step" in tr else "")
+                    print(f"  trace, {name}: {kernels}wall {tr['wall_s_per_step_profiled']:.3f} s per step under the "
+                          f"profiler; tables {tr['tables']}")
     end = os.getloadavg()
     print(f"load average at the end {end[0]:.1f} / {end[1]:.1f} / {end[2]:.1f}")
     if args.json:
