@@ -297,7 +297,7 @@ class TrainConfig:
     prefetch: bool = True
     """On a GPU, assemble and copy the next batch in a background thread while this one trains (the same
     batches; off: in line, as a debugger may want). On a CPU batches are always made in line: there the
-    thread takes a core from torch's threads (13 to 17 % slower steps on 2 cores)."""
+    thread gained nothing measurable on 2 cores and competes with torch's own threads (docs/benchmarks.md)."""
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "lr", "log_every", "val_every", "val_batches", "ckpt_every"):

@@ -289,6 +289,7 @@ def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distrib
                desc=f"fit {cfg.model}")
     finite = torch.ones((), dtype=torch.bool, device=dev)  # every loss since the last check; read at log/ckpt steps
     checked = done = start
+
     def make_batch(step: int) -> dict[str, Any]:
         idx = batch_indices(len(train_ds), tc.batch_size, cfg.seed, step)
         return model.preprocess(train_ds.batch(idx if rows is None else idx[rows]), dev)
