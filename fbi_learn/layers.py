@@ -175,7 +175,7 @@ class _Gather(torch.autograd.Function):
     def backward(ctx, grad: torch.Tensor):
         (idx,) = ctx.saved_tensors
         b, n, c = ctx.x_shape
-        index = idx.long().reshape(b, -1, 1).expand(-1, -1, c)  # cached neighbours are int16
+        index = idx.long().reshape(b, -1, 1).expand(-1, -1, c)  # scatter_add_ takes int64 indices only
         return grad.new_zeros(b, n, c).scatter_add_(1, index, grad.reshape(b, -1, c)), None
 
 
