@@ -58,6 +58,7 @@ def make_store(work: Path) -> Path:
 
 def worker(args: argparse.Namespace) -> dict:
     """Time ``args.steps`` x ``args.repeats`` training steps in this process (fbi_learn from sys.path)."""
+    import contextlib
     import copy
     import itertools
 
@@ -78,6 +79,9 @@ def worker(args: argparse.Namespace) -> dict:
         torch.set_num_threads(args.threads)
     cfg = make_config(args.preset, args.overrides, model=args.model)
     dev = resolve_device(args.device)
+    amp = getattr(train_module, "autocast", lambda tc, d: contextlib.nullcontext())  # a peer tree may predate them
+    if hasattr(train_module, "matmul_precision"):  # train.precision's products for the worker's life, as fit has
+        contextlib.ExitStack().enter_context(train_module.matmul_precision(cfg.train, dev))
     store = open_store(args.data, required_keys(cfg.model, cfg.policy.tactile, cfg.flow2tactile.rigid_object_flow))
     train_eps, _ = split_episodes(store.n_episodes, cfg.data.val_fraction, cfg.seed)
     ds = WindowDataset(store, train_eps, cfg.data.horizon)
@@ -85,6 +89,9 @@ def worker(args: argparse.Namespace) -> dict:
     torch.manual_seed(cfg.seed)
     model = build_model(cfg, model_dims(cfg, store.arrays), norm).to(dev)
     ema = copy.deepcopy(model).requires_grad_(False)
+    if hasattr(train_module, "compile_parts"):  # train.compile, as fit does
+        for m in (model, ema):
+            train_module.compile_parts(m, cfg.train)
     if hasattr(train_module, "make_optimizer"):  # fit's optimiser (a peer tree may predate the function)
         opt = train_module.make_optimizer(model, cfg.train)
     else:
@@ -122,9 +129,10 @@ def worker(args: argparse.Namespace) -> dict:
 
     def step(s: int) -> None:
         nb = timed("data (wait for the batch)", lambda: next(batches))()
-        targets = timed("targets (EMA)", make_targets)(ema if cfg.gen.targets_from_ema else model, nb, cfg.gen,
-                                                       _generator(dev, cfg.seed * 1_000_003 + s + (1 << 40)))
-        losses = timed("loss (forward)", model.compute_loss)(nb, targets)
+        with amp(cfg.train, dev):
+            targets = timed("targets (EMA)", make_targets)(ema if cfg.gen.targets_from_ema else model, nb, cfg.gen,
+                                                           _generator(dev, cfg.seed * 1_000_003 + s + (1 << 40)))
+            losses = timed("loss (forward)", model.compute_loss)(nb, targets)
 
         def backward():
             opt.zero_grad(set_to_none=True)
@@ -205,6 +213,32 @@ def profiled_steps(step, first: int, n: int, dev, out: Path, sync) -> dict:
         res["kernel_s_per_step"] = sum(e.self_device_time_total for e in table) / n / 1e6
         res["kernels_per_step"] = sum(e.count for e in table if e.self_device_time_total > 0) / n
     return res
+
+
+def machine_reference() -> dict[str, float]:
+    """This CPU's speed at the moment, one torch thread: a 256 x 256 x 256 float32 matrix product (GFLOP/s)
+    and a small elementwise op (microseconds each). Printed at the start and the end of a run, so that
+    timings from the VM's fast and slow phases (up to 3x apart, docs/benchmarks.md) can be told apart."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    a, b, x = torch.randn(256, 256), torch.randn(256, 256), torch.randn(64)
+
+    def each(fn, n: int) -> float:
+        fn()
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        return (time.perf_counter() - t0) / n
+
+    ref = {"matmul_gflops": 2 * 256**3 / each(lambda: a @ b, 300) / 1e9, "small_op_us": each(lambda: x.add(1.0), 5000) * 1e6}
+    torch.set_num_threads(threads)
+    return ref
+
+
+def _reference_line(ref: dict[str, float]) -> str:
+    return f"machine reference (one thread): matmul {ref['matmul_gflops']:.1f} GFLOP/s, small op {ref['small_op_us']:.1f} us"
 
 
 def _median_run(runs: list[dict]) -> dict:
@@ -298,6 +332,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.device}, {os.cpu_count()} cores, load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}; "
           f"store {args.data}; median of {args.repeats} x {args.steps} steps after {args.warmup} warm-up, "
           f"{args.rounds} interleaved round(s)" + (", trees side by side (one thread each)" if args.side_by_side else ""))
+    ref = machine_reference()
+    print(_reference_line(ref))
     results = []
     header = f"{'model':<13} {'preset':<8} {'batch':>5} " + " ".join(f"{n + ' s/step':>18}" for n, _ in trees)
     header += "".join(f" {n + ' / this':>16}" for n, _ in trees[1:]) + f" {'cache fill s':>13}"
@@ -341,10 +377,11 @@ def main(argv: list[str] | None = None) -> int:
                                "kernels), " if "kernel_s_per_step" in tr else "")
                     print(f"  trace, {name}: {kernels}wall {tr['wall_s_per_step_profiled']:.3f} s per step under the "
                           f"profiler; tables {tr['tables']}")
-    end = os.getloadavg()
-    print(f"load average at the end {end[0]:.1f} / {end[1]:.1f} / {end[2]:.1f}")
+    end, ref_end = os.getloadavg(), machine_reference()
+    print(f"load average at the end {end[0]:.1f} / {end[1]:.1f} / {end[2]:.1f}; " + _reference_line(ref_end))
     if args.json:
-        Path(args.json).write_text(json.dumps({"load": load, "load_end": end, "results": results}, indent=1) + "\n")
+        Path(args.json).write_text(json.dumps({"load": load, "load_end": end, "reference": ref, "reference_end": ref_end,
+                                               "results": results}, indent=1) + "\n")
     return 0
 
 

@@ -22,6 +22,7 @@ FUSIONS = ("transformer", "mlp", "add", "none")
 TACTILE_INPUTS = ("tactile", "tactile_force", "tactile_link", "none")
 TACTILE_LOSSES = ("bce", "mse")
 FLOW_STARTS = ("mean", "noise")
+PRECISIONS = ("fp32", "tf32", "bf16")
 
 
 def _positive(name: str, value: float) -> None:
@@ -298,12 +299,22 @@ class TrainConfig:
     """On a GPU, assemble and copy the next batch in a background thread while this one trains (the same
     batches; off: in line, as a debugger may want). On a CPU batches are always made in line: there the
     thread gained nothing measurable on 2 cores and competes with torch's own threads (docs/benchmarks.md)."""
+    precision: str = "fp32"
+    """Arithmetic of the matrix products of a training step on a GPU: "fp32" (IEEE float32, as every
+    result in docs/ was measured), "tf32" (float32 products on TF32 tensor cores: inputs rounded to a
+    10-bit mantissa, float32 sums), "bf16" (autocast: products in bfloat16; weights, optimiser state,
+    solves, reductions and losses in float32). On a CPU a step is always float32."""
+    compile: bool = False
+    """``torch.compile`` the model's pure-torch parts (its ``COMPILED_PARTS``) for the run: fused kernels,
+    the same arithmetic to float rounding, weights and checkpoints unchanged; the first steps (and each
+    new batch shape: validation, calibration) pay for the compilation, a minute or more."""
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "lr", "log_every", "val_every", "val_batches", "ckpt_every"):
             _positive(f"train.{name}", getattr(self, name))
         if self.warmup_steps < 0 or self.weight_decay < 0 or self.grad_clip < 0:
             raise ValueError("config fields 'train.warmup_steps', 'weight_decay', 'grad_clip' must be >= 0")
+        _choice("train.precision", self.precision, PRECISIONS)
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"config field 'train.ema_decay' must be in [0, 1), got {self.ema_decay}")
 

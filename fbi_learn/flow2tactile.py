@@ -33,7 +33,7 @@ from .generative import Targets, alphas_cumprod, sample
 from .layers import Linear, TimeEmbedding, broadcast_linear, gather, knn, max_pool, mlp, nearest, pool_max
 from .metrics import best_f1_threshold, contact_metrics
 from .normalize import MinMaxNormalizer
-from .rigid import rigid_fit, rigid_icp
+from .rigid import displacement, rigid_fit, rigid_icp
 
 #: contact prediction sources: vision-only (predicted flow), search on GT flow (oracle), PC->Tactile
 SOURCES = ("flow", "gt_flow", "pc")
@@ -162,7 +162,7 @@ class ObjectMotion(nn.Module):
             if object_w is None:
                 raise ValueError("ObjectMotion with rigid_object_flow needs the object probabilities")
             rot, t = rigid_fit(p0_m, p0_m + flow_m, object_w)
-            rel = ((kp0_m @ rot.transpose(1, 2) + t[:, None] - kp0_m) * flow_scale - kp_motion_u).clamp(-4, 4)
+            rel = (displacement(kp0_m, rot, t) * flow_scale - kp_motion_u).clamp(-4, 4)
             return torch.cat([rel, rel.norm(dim=-1, keepdim=True)], -1)
         flow_u = flow_m * flow_scale
         centre = kp0_m.mean(1, keepdim=True)
@@ -170,10 +170,12 @@ class ObjectMotion(nn.Module):
         d_kp = torch.cdist(p0_m, kp0_m).amin(-1, keepdim=True) / self.radius
         w = torch.sigmoid(self.score(torch.cat([q, flow_u.clamp(-4, 4), d_kp], -1)))  # (B, N, 1)
         x = F.pad(q, (0, 1), value=1.0)  # (B, N, 4) homogeneous
-        normal = x.transpose(1, 2) @ (w * x)
-        normal = normal + self.RIDGE * w.sum(1, keepdim=True) * torch.eye(4, device=x.device)
-        coef = torch.linalg.solve_ex(normal, x.transpose(1, 2) @ (w * flow_u))[0]  # (B, 4, 3); no host sync
-        at_kp = F.pad((kp0_m - centre) / self.radius, (0, 1), value=1.0) @ coef  # (B, K, 3)
+        with torch.autocast(x.device.type, enabled=False):  # the normal equations in float32 (bf16 autocast)
+            w, flow_u = w.float(), flow_u.float()
+            normal = x.transpose(1, 2) @ (w * x)
+            normal = normal + self.RIDGE * w.sum(1, keepdim=True) * torch.eye(4, device=x.device)
+            coef = torch.linalg.solve_ex(normal, x.transpose(1, 2) @ (w * flow_u))[0]  # (B, 4, 3); no host sync
+            at_kp = F.pad((kp0_m - centre) / self.radius, (0, 1), value=1.0) @ coef  # (B, K, 3)
         rel = (at_kp - kp_motion_u).clamp(-4, 4)
         return torch.cat([rel, rel.norm(dim=-1, keepdim=True)], -1)
 
@@ -316,6 +318,9 @@ class Flow2Tactile(nn.Module):
     dims: ``n_keypoints`` K, ``n_points`` Np.
     """
 
+    #: the submodules ``train.compile`` compiles: pure torch, no Warp launches (``object_motion``'s rigid fit has)
+    COMPILED_PARTS = ("flow", "search", "pc_search", "segment")
+
     def __init__(self, cfg: Flow2TactileConfig, gen: GenerativeConfig, dims: dict[str, int],
                  normalizer: MinMaxNormalizer):
         super().__init__()
@@ -408,7 +413,7 @@ class Flow2Tactile(nn.Module):
         p0, p1 = nb["p_m"][:, 0], nb["p_m"][:, 1]
         flow_m = self.normalizer.unnormalize("point_flow", flow_n)
         rot, t = rigid_icp(p0, p1, w[:, 0], w[:, 1], flow_m, self.cfg.rigid_icp_iters)
-        rigid = p0 @ rot.transpose(1, 2) + t[:, None] - p0
+        rigid = displacement(p0, rot, t)
         w0 = w[:, 0, :, None]
         return self.normalizer.normalize("point_flow", w0 * rigid + (1.0 - w0) * flow_m)
 

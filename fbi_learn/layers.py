@@ -37,7 +37,7 @@ class Linear(nn.Linear):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.in_features < self.out_features and x.device.type == "cpu" and torch.is_grad_enabled() \
-                and self.weight.requires_grad:
+                and self.weight.requires_grad and not torch.is_autocast_enabled("cpu"):
             return _NarrowInputLinear.apply(x, self.weight, self.bias)
         return F.linear(x, self.weight, self.bias)
 

@@ -24,6 +24,9 @@ class VisuotactilePolicy(nn.Module):
     on the training split and saved beside the weights.
     """
 
+    #: the submodules ``train.compile`` compiles
+    COMPILED_PARTS = ("state_enc", "point_enc", "tactile_enc", "fusion", "unet")
+
     def __init__(self, cfg: PolicyConfig, gen: GenerativeConfig, dims: dict[str, int],
                  normalizer: MinMaxNormalizer):
         super().__init__()

@@ -261,6 +261,15 @@ def _fit(a: wp.array, b: torch.Tensor, w: wp.array, origin: wp.array, motion: _M
                    origin, 1e-9, steps)
 
 
+def displacement(p: torch.Tensor, rot: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """How far the rigid motion (``rot (B, 3, 3)``, ``t (B, 3)`` m) moves the points ``p (B, N, 3)`` m:
+    p R^T + t - p, (B, N, 3) m. Elementwise products and sums, not a matrix product, so that it stays
+    IEEE float32 under TF32 or bfloat16 products (``train.precision``): the displacement is millimetres of
+    points a tenth of a metre from the origin, which a 10-bit mantissa would round by about 0.1 mm."""
+    p, rot, t = p.float(), rot.float(), t.float()
+    return (p[:, :, None, :] * rot[:, None]).sum(-1) + t[:, None] - p
+
+
 @torch.no_grad()
 def rigid_fit(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor, rot: torch.Tensor | None = None,
               t: torch.Tensor | None = None, steps: int = 3) -> tuple[torch.Tensor, torch.Tensor]:

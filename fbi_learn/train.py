@@ -16,6 +16,7 @@ Under torchrun the run is data-parallel (``fbi_learn.distributed``); rank 0 alon
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import csv
 import json
@@ -142,6 +143,39 @@ def prefetches(tc: TrainConfig, device: torch.device) -> bool:
     return tc.prefetch and device.type == "cuda"
 
 
+@contextlib.contextmanager
+def matmul_precision(tc: TrainConfig, device: torch.device) -> Iterator[None]:
+    """TF32 float32 matrix products inside the block where ``train.precision`` is "tf32" on a GPU (torch's
+    setting is process-wide, so the one before is put back after). Convolutions take TF32 on a GPU by
+    torch's default whatever this says."""
+    if tc.precision != "tf32" or device.type != "cuda":
+        yield
+        return
+    before = torch.get_float32_matmul_precision()
+    torch.set_float32_matmul_precision("high")
+    try:
+        yield
+    finally:
+        torch.set_float32_matmul_precision(before)
+
+
+def autocast(tc: TrainConfig, device: torch.device) -> torch.autocast:
+    """bfloat16 autocast for a step's forward where ``train.precision`` is "bf16" on a GPU (else off); the
+    backward runs in the dtypes the forward recorded."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=tc.precision == "bf16" and device.type == "cuda")
+
+
+def compile_parts(model: nn.Module, tc: TrainConfig) -> None:
+    """With ``train.compile``, compile each of ``model.COMPILED_PARTS`` in place (``nn.Module.compile``:
+    the parameters and the state_dict stay as they are). The parts that launch Warp kernels (rigid fit,
+    ICP) are not among them."""
+    if tc.compile:
+        for name in model.COMPILED_PARTS:
+            part = getattr(model, name)
+            if part is not None:
+                part.compile()
+
+
 def _generator(device: torch.device, seed: int) -> torch.Generator:
     return torch.Generator(device=device).manual_seed(seed)
 
@@ -225,7 +259,8 @@ def fit(data: str | Path, out: str | Path, cfg: RunConfig, resume: bool = False,
         raise ValueError(f"{run}: exists and is not an fbi-learn run (it holds {held}); choose another --out")
     ctx = distributed.setup(resolve_device(device))
     try:
-        return _fit(data, run, cfg, resume, ctx, progress)
+        with matmul_precision(cfg.train, ctx.device):
+            return _fit(data, run, cfg, resume, ctx, progress)
     finally:
         ctx.close()
 
@@ -271,6 +306,8 @@ def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distrib
                        f"{ctx.world_size} processes: a correct data-parallel run, but not the one-process run")
     ctx.barrier()  # the other ranks start once the run directory is there
     ema = copy.deepcopy(model).requires_grad_(False)
+    for m in (model, ema):
+        compile_parts(m, tc)
     ema_update, params = EmaUpdate(ema, model), list(model.parameters())
     loss_fn = ctx.loss_fn(model)
     opt = make_optimizer(model, tc)
@@ -298,8 +335,10 @@ def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distrib
     try:
         for step, nb in zip(bar, batches):
             gen = _generator(dev, cfg.seed * _SEED_STRIDE + step + (1 << 40))
-            targets = make_targets(ema if cfg.gen.targets_from_ema else model, nb, cfg.gen, gen, rows, tc.batch_size)
-            losses = loss_fn(nb, targets)
+            with autocast(tc, dev):
+                targets = make_targets(ema if cfg.gen.targets_from_ema else model, nb, cfg.gen, gen, rows,
+                                       tc.batch_size)
+                losses = loss_fn(nb, targets)
             finite &= torch.isfinite(losses["loss"].detach())  # no host sync here
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()

@@ -91,6 +91,8 @@ class TableConfig:
     max_attempts: int | None = None
     demo_action_ema: float = 1.0
     """demonstrations run and record a moving average of the agent's actions (``collect(action_ema=)``; 1: off)"""
+    device: str = "cpu"
+    """torch device of the fits (closed loops and reports run on the CPU)"""
 
 
 CONFIGS = {
@@ -208,7 +210,7 @@ def fit_run(store: Path, run: Path, model: str, cfg: TableConfig, overrides: dic
     steps = cfg.f2t_steps if model == "flow2tactile" else cfg.policy_steps
     sets = {**cfg.learner, **overrides, "train.steps": steps}
     rc = make_config(preset_of(cfg, model), [f"{k}={json.dumps(v)}" for k, v in sets.items()], model=model)
-    fit(store, run, rc, resume=(run / "checkpoint.pt").exists(), progress=True)
+    fit(store, run, rc, resume=(run / "checkpoint.pt").exists(), device=cfg.device, progress=True)
     return {"run": str(run), "steps": steps, "overrides": sets}
 
 

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from fbi_data.rotation import rodrigues
-from fbi_learn.rigid import rigid_fit, rigid_icp
+from fbi_learn.rigid import displacement, rigid_fit, rigid_icp
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
@@ -23,6 +23,22 @@ def _kabsch(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np
     d = np.sign(np.linalg.det(vt.T @ u.T))
     rot = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
     return rot, cb - rot @ ca
+
+
+def test_displacement_is_the_motion_minus_the_points_to_float32_rounding_under_tf32():
+    gen = torch.Generator().manual_seed(0)
+    p = 0.1 + 0.05 * torch.randn(2, 50, 3, generator=gen)
+    rot = torch.stack([_rotation([1.0, 2.0, 0.5], 0.02), _rotation([0.0, 0.3, 1.0], -0.05)])
+    t = 1e-3 * torch.randn(2, 3, generator=gen)
+    exact = (p.double() @ rot.double().transpose(1, 2) + t.double()[:, None] - p.double())
+    torch.set_float32_matmul_precision("high")  # TF32 products, where a GPU has them: not used here
+    try:
+        d = displacement(p, rot, t)
+    finally:
+        torch.set_float32_matmul_precision("highest")
+    assert d.shape == (2, 50, 3) and d.dtype == torch.float32
+    assert torch.allclose(d.double(), exact, rtol=0, atol=2e-7)  # TF32 products would be off by ~1e-4
+    assert exact.abs().max() > 1e-3  # a motion of millimetres, resolved to 0.2 um
 
 
 @pytest.mark.parametrize("device", DEVICES)

@@ -207,3 +207,75 @@ def test_prefetched_real_batches_with_the_neighbour_cache_are_the_inline_ones(ti
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert prefetches(TrainConfig(), torch.device("cuda")) and not prefetches(TrainConfig(), torch.device("cpu"))
     assert not prefetches(TrainConfig(prefetch=False), torch.device("cuda"))
+
+
+@pytest.mark.parametrize("model_name", ["flow2tactile", "policy"])
+def test_a_step_under_bfloat16_autocast_is_near_its_float32_step(tiny_batch, tiny_overrides, model_name):
+    """``train.precision="bf16"`` autocasts the forward on a GPU; the CPU's autocast puts the same products
+    in bfloat16, so every part of a step must take them (the solves and the rigid geometry stay float32)."""
+    store, _, norm, raw = tiny_batch
+    cfg = make_config(None, tiny_overrides, model=model_name)
+    torch.manual_seed(0)
+    model = build_model(cfg, model_dims(cfg, store.arrays), norm)
+    loss, grads = {}, {}
+    for bf16 in (False, True):
+        nb = model.preprocess(raw)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            targets = make_targets(model, nb, cfg.gen, torch.Generator().manual_seed(3))
+            out = model.compute_loss(nb, targets)["loss"]
+        model.zero_grad(set_to_none=True)
+        out.backward()
+        loss[bf16] = float(out.detach())
+        grads[bf16] = torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None])
+    assert loss[True] != loss[False]  # bfloat16 products did run
+    assert abs(loss[True] - loss[False]) < 0.05 * abs(loss[False])
+    assert grads[True].dtype == torch.float32 and len(grads[True]) == len(grads[False])
+    assert torch.nn.functional.cosine_similarity(grads[True], grads[False], dim=0) > 0.98
+
+
+def test_precision_switches_act_on_a_gpu_only_and_put_torch_back():
+    from fbi_learn.config import TrainConfig
+    from fbi_learn.train import autocast, matmul_precision
+
+    assert torch.get_float32_matmul_precision() == "highest"
+    with matmul_precision(TrainConfig(precision="tf32"), torch.device("cpu")):
+        assert torch.get_float32_matmul_precision() == "highest"
+    with matmul_precision(TrainConfig(precision="tf32"), torch.device("cuda")):  # the flag needs no GPU to be set
+        assert torch.get_float32_matmul_precision() == "high"
+    assert torch.get_float32_matmul_precision() == "highest"
+    with matmul_precision(TrainConfig(precision="bf16"), torch.device("cuda")):
+        assert torch.get_float32_matmul_precision() == "highest"
+    assert not autocast(TrainConfig(precision="bf16"), torch.device("cpu"))._enabled
+    assert not autocast(TrainConfig(), torch.device("cpu"))._enabled
+    with pytest.raises(ValueError, match="train.precision"):
+        TrainConfig(precision="fp16")
+
+
+@pytest.mark.parametrize("model_name,device", [("policy", "cpu"), pytest.param("flow2tactile", "cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="compiling Flow2Tactile takes a minute on a CPU; the GPU suite runs it"))])
+def test_compiled_parts_give_the_eager_loss_and_gradients(tiny_batch, tiny_overrides, model_name, device):
+    """``train.compile`` in place: the same state_dict keys, the same loss and gradients to float rounding."""
+    import copy
+
+    from fbi_learn.train import compile_parts
+
+    store, _, norm, raw = tiny_batch
+    cfg = make_config(None, tiny_overrides + ["train.compile=true"], model=model_name)
+    torch.manual_seed(0)
+    eager = build_model(cfg, model_dims(cfg, store.arrays), norm).to(device)
+    compiled = copy.deepcopy(eager)
+    compile_parts(compiled, cfg.train)
+    compile_parts(eager, make_config(None, tiny_overrides, model=model_name).train)  # train.compile off: as it was
+    parts = [getattr(compiled, n) for n in compiled.COMPILED_PARTS if getattr(compiled, n) is not None]
+    assert parts and all(p._compiled_call_impl is not None for p in parts)
+    assert eager.unet._compiled_call_impl is None if model_name == "policy" else eager.flow._compiled_call_impl is None
+    assert list(compiled.state_dict()) == list(eager.state_dict())  # checkpoints load into an uncompiled model
+    out = {}
+    for name, m in (("eager", eager), ("compiled", compiled)):
+        nb = m.preprocess(raw, torch.device(device))
+        loss = m.compute_loss(nb, make_targets(m, nb, cfg.gen, torch.Generator(device).manual_seed(3)))["loss"]
+        loss.backward()
+        out[name] = loss.detach(), torch.cat([p.grad.flatten() for p in m.parameters() if p.grad is not None])
+    assert torch.allclose(out["eager"][0], out["compiled"][0], rtol=1e-5)
+    assert torch.allclose(out["eager"][1], out["compiled"][1], rtol=1e-4, atol=1e-6)
+    assert out["eager"][1].abs().max() > 1e-3
