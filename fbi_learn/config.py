@@ -23,6 +23,7 @@ TACTILE_INPUTS = ("tactile", "tactile_force", "tactile_link", "none")
 TACTILE_LOSSES = ("bce", "mse")
 FLOW_STARTS = ("mean", "noise")
 PRECISIONS = ("fp32", "tf32", "bf16")
+LR_SCHEDULES = ("constant", "cosine")
 
 
 def _positive(name: str, value: float) -> None:
@@ -283,6 +284,10 @@ class TrainConfig:
     """AdamW weight decay."""
     warmup_steps: int = 100
     """Steps of linear learning-rate warm-up."""
+    lr_schedule: str = "constant"
+    """After the warm-up: "constant" (a resumed run with more steps is then the longer run itself) or
+    "cosine" (half a cosine from ``lr`` to 0 at ``steps``, as diffusion_policy trains; it depends on
+    ``steps``, so a run resumed with other ``steps`` follows another curve from there)."""
     grad_clip: float = 1.0
     """Gradient-norm clip (0: none)."""
     ema_decay: float = 0.999
@@ -315,6 +320,7 @@ class TrainConfig:
         if self.warmup_steps < 0 or self.weight_decay < 0 or self.grad_clip < 0:
             raise ValueError("config fields 'train.warmup_steps', 'weight_decay', 'grad_clip' must be >= 0")
         _choice("train.precision", self.precision, PRECISIONS)
+        _choice("train.lr_schedule", self.lr_schedule, LR_SCHEDULES)
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"config field 'train.ema_decay' must be in [0, 1), got {self.ema_decay}")
 

@@ -20,6 +20,7 @@ import contextlib
 import copy
 import csv
 import json
+import math
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -186,6 +187,16 @@ def make_optimizer(model: nn.Module, tc: TrainConfig) -> torch.optim.Optimizer:
     return torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay, fused=True)
 
 
+def lr_factor(tc: TrainConfig, step: int) -> float:
+    """The learning rate of ``step`` (0-based) over ``train.lr``: a linear warm-up, then ``train.lr_schedule``."""
+    if step + 1 < tc.warmup_steps:
+        return (step + 1) / tc.warmup_steps
+    if tc.lr_schedule == "constant":
+        return 1.0
+    done = (step + 1 - tc.warmup_steps) / max(tc.steps - tc.warmup_steps, 1)
+    return 0.5 * (1.0 + math.cos(math.pi * min(done, 1.0)))
+
+
 class EmaUpdate:
     """Moves ``ema``'s weights towards ``model``'s, ema += (1 - decay) (model - ema), in one op over all
     parameters (bitwise a per-tensor loop's), and copies the buffers. The tensor lists are taken once:
@@ -311,7 +322,7 @@ def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distrib
     ema_update, params = EmaUpdate(ema, model), list(model.parameters())
     loss_fn = ctx.loss_fn(model)
     opt = make_optimizer(model, tc)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(tc.warmup_steps, 1)))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(tc, s))
     start, last_ckpt = 0, None
     if resume:
         ck = torch.load(run / "checkpoint.pt", map_location=dev, weights_only=True)

@@ -279,3 +279,21 @@ def test_compiled_parts_give_the_eager_loss_and_gradients(tiny_batch, tiny_overr
     assert torch.allclose(out["eager"][0], out["compiled"][0], rtol=1e-5)
     assert torch.allclose(out["eager"][1], out["compiled"][1], rtol=1e-4, atol=1e-6)
     assert out["eager"][1].abs().max() > 1e-3
+
+
+def test_lr_schedules_warm_up_then_hold_or_follow_half_a_cosine_to_zero():
+    import math
+
+    from fbi_learn.config import TrainConfig
+    from fbi_learn.train import lr_factor
+
+    for warmup in (0, 1, 5, 100):
+        tc = TrainConfig(steps=300, warmup_steps=warmup)
+        assert [lr_factor(tc, s) for s in range(300)] == [min(1.0, (s + 1) / max(warmup, 1)) for s in range(300)]
+    tc = TrainConfig(steps=110, warmup_steps=10, lr_schedule="cosine")
+    f = [lr_factor(tc, s) for s in range(110)]
+    assert f[:9] == [(s + 1) / 10 for s in range(9)] and f[9] == 1.0
+    assert all(a > b for a, b in zip(f[9:], f[10:])) and f[-1] == 0.0
+    assert f[59] == 0.5 and math.isclose(f[34], 0.5 * (1 + math.cos(math.pi * 0.25)))
+    with pytest.raises(ValueError, match="train.lr_schedule"):
+        TrainConfig(lr_schedule="linear")
