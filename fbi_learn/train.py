@@ -315,6 +315,8 @@ def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distrib
         if not distributed.exactly_one_process(cfg, ctx.world_size):
             tqdm.write(f"fit: the loss shares of train.batch_size {tc.batch_size} do not split evenly over "
                        f"{ctx.world_size} processes: a correct data-parallel run, but not the one-process run")
+        if tc.precision != "fp32" and dev.type != "cuda":
+            tqdm.write(f"fit: train.precision={tc.precision} acts on a GPU only; this {dev.type} run computes in float32")
     ctx.barrier()  # the other ranks start once the run directory is there
     ema = copy.deepcopy(model).requires_grad_(False)
     for m in (model, ema):

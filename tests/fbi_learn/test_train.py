@@ -297,3 +297,10 @@ def test_lr_schedules_warm_up_then_hold_or_follow_half_a_cosine_to_zero():
     assert f[59] == 0.5 and math.isclose(f[34], 0.5 * (1 + math.cos(math.pi * 0.25)))
     with pytest.raises(ValueError, match="train.lr_schedule"):
         TrainConfig(lr_schedule="linear")
+
+
+def test_a_cpu_fit_with_a_gpu_precision_says_so_and_trains_as_float32(tiny_store, tmp_path, fit_tiny, capsys):
+    runs = {p: fit_tiny(tiny_store, tmp_path / p, "policy", 3, [f"train.precision={p}"]) for p in ("fp32", "bf16")}
+    assert "train.precision=bf16 acts on a GPU only; this cpu run computes in float32" in capsys.readouterr().out
+    a, b = (torch.load(runs[p] / "model.pt", weights_only=True) for p in ("fp32", "bf16"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
