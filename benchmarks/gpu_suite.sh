@@ -2,7 +2,8 @@
 # Everything that only a CUDA GPU can show, in parts that each fit one device call:
 #   bash benchmarks/gpu_suite.sh tests     the CUDA parity tests (Warp kernels, batched replay, MANO, rigid fit)
 #   bash benchmarks/gpu_suite.sh replay    vision, contact and end-to-end replay throughput over batch sizes
-#   bash benchmarks/gpu_suite.sh learn     training steps per second (tiny / default / paper) and batch-1 latency
+#   bash benchmarks/gpu_suite.sh learn     training steps per second (tiny / default / paper; paper with each of
+#                                          train.precision=tf32 / bf16 and train.compile=true) and batch-1 latency
 #   bash benchmarks/gpu_suite.sh all       the three in turn
 # From the repository root, toolkit importable. Results go to ${OUT:-gpu_results}/ as text files.
 set -uo pipefail
@@ -30,6 +31,11 @@ if [[ $part == learn || $part == all ]]; then
   # issue 19's goal: the paper preset at >= 20 steps/s
   python3 benchmarks/train_step.py --device cuda --presets tiny,default,paper --threads 0 --work "$OUT/train_work" --trace "$OUT/train_trace" \
     2>&1 | tee "$OUT/train_step.txt" | tail -20
+  # the GPU switches of the paper preset, each against the fp32 rows above (train.precision, train.compile)
+  for set in train.precision=tf32 train.precision=bf16 train.compile=true; do
+    python3 benchmarks/train_step.py --device cuda --presets paper --threads 0 --work "$OUT/train_work" --set "$set" \
+      2>&1 | tee "$OUT/train_step_${set#train.}.txt" | tail -8
+  done
   python3 -m fbi_learn.cli bench "$OUT/learn_default" --make-untrained --config paper --device cuda \
     2>&1 | tee "$OUT/learn_bench.txt" | tail -10
   python3 benchmarks/search_attention.py --device cuda 2>&1 | tee "$OUT/search_attention.txt" | tail -5
