@@ -34,7 +34,7 @@ if [[ $part == learn || $part == all ]]; then
   # the GPU switches of the paper preset, each against the fp32 rows above (train.precision, train.compile)
   for set in train.precision=tf32 train.precision=bf16 train.compile=true; do
     python3 benchmarks/train_step.py --device cuda --presets paper --threads 0 --work "$OUT/train_work" --set "$set" \
-      2>&1 | tee "$OUT/train_step_${set#train.}.txt" | tail -8
+      2>&1 | tee "$OUT/train_step_${set//[.=]/_}.txt" | tail -8
   done
   python3 -m fbi_learn.cli bench "$OUT/learn_default" --make-untrained --config paper --device cuda \
     2>&1 | tee "$OUT/learn_bench.txt" | tail -10
