@@ -103,17 +103,22 @@ def load_config(cls: type, doc: dict[str, Any], source: str = "") -> Any:
     return _build(cls, doc, "", f"{source}: " if source else "")
 
 
+def override_value(raw: str) -> Any:
+    """The value of a ``key=value`` override: parsed as JSON, else the text itself."""
+    try:
+        return json.loads(raw)
+    except json.JSONDecodeError:
+        return raw
+
+
 def apply_overrides(doc: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
-    """Apply ``section.key=value`` strings to a config document (values parsed as JSON, else text)."""
+    """Apply ``section.key=value`` strings to a config document (values: :func:`override_value`)."""
     out = json.loads(json.dumps(doc))
     for item in overrides:
         key, sep, raw = item.partition("=")
         if not sep or not key:
             raise ValueError(f"--set expects key=value, got {item!r}")
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
+        value = override_value(raw)
         node = out
         parts = key.split(".")
         for p in parts[:-1]:

@@ -6,18 +6,17 @@
 Collects ``--demos`` successful demos of the shipped agent and replays them as the medium table does
 (``pipelines/paper_table.py``, ``--config medium``: same horizon, points, learner settings and seed, so the
 same 80/20 episode split rule), then fits Flow2Tactile with ``--preset`` to each of ``--steps`` in turn: each longer fit
-resumes the shorter one's last checkpoint (the schedule is a warm-up then a constant rate, so this is
-the longer run itself) and is calibrated and evaluated on the held-out demos when it reaches its count.
+resumes the shorter one's last checkpoint (with the default constant rate after the warm-up this is
+the longer run itself; a cosine schedule is fitted to one count at a time) and is calibrated and evaluated on the held-out demos when it reaches its count.
 Every stage is recorded in ``WORK/stages`` and skipped on a rerun; two presets can run at once in the
 same ``--work`` (one ``--threads 1`` process each) once the data stages have finished. Prints, and
-writes to ``WORK/f1_PRESET.md``, the calibrated F1 of vision-only, the GT-flow oracle and PC->Tactile
+writes to ``WORK/f1_NAME.md``, the calibrated F1 of vision-only, the GT-flow oracle and PC->Tactile
 and vision-only's lead over PC->Tactile, per step count.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -25,7 +24,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from fbi_learn.config import make_config  # noqa: E402
+from fbi_data.config import override_value  # noqa: E402
 from pipelines.paper_table import (  # noqa: E402
     CONFIGS,
     F2T_SCALE_ROWS,
@@ -33,16 +32,17 @@ from pipelines.paper_table import (  # noqa: E402
     StageError,
     Stages,
     collect_demos,
+    demo_horizon,
     fit_run,
     flow2tactile_report,
     replay_demos,
+    scale_f1,
 )
 
 
 def f1_rows(report: dict) -> dict[str, float]:
     """Calibrated held-out F1 per source of one ``flow2tactile_report``, and vision-only's lead."""
-    f1 = {r["method"]: r["f1"] for r in report["table"]}
-    row = {label: f1[name] for label, name in F2T_SCALE_ROWS.items()}
+    row = scale_f1(report)
     return row | {"lead": row["vision-only"] - row["PC->Tactile"]}
 
 
@@ -56,12 +56,9 @@ def format_rows(task: str, preset: str, rows: dict[int, dict[str, float]], n_win
 
 
 def _override(item: str) -> tuple[str, Any]:
-    """``KEY=VALUE`` with the value parsed as JSON, else taken as text (as ``fbi-learn fit --set``)."""
+    """``KEY=VALUE`` with the value as ``fbi-learn fit --set`` reads it."""
     key, _, raw = item.partition("=")
-    try:
-        return key, json.loads(raw)
-    except json.JSONDecodeError:
-        return key, raw
+    return key, override_value(raw)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -93,8 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     st = Stages(work)
     rl, store = work / "rl.h5", work / "dataset.zarr"
     try:
-        horizon = make_config(cfg.preset, [f"{k}={json.dumps(v)}" for k, v in cfg.learner.items()]).data.horizon
-        st.run(f"collect {a.task}", collect_demos, a.task, rl, cfg, horizon)
+        st.run(f"collect {a.task}", collect_demos, a.task, rl, cfg, demo_horizon(cfg))
         st.run(f"replay {a.task}", replay_demos, rl, store, cfg.points)
         if a.data_only:
             return 0

@@ -258,13 +258,18 @@ def random_run(task: str, cfg: TableConfig) -> dict:
 # --- the table ------------------------------------------------------------------------------
 
 
-def run_table(cfg: TableConfig, work: Path) -> dict:
-    """Every stage into ``work`` (skipping finished ones); returns the table document."""
+def demo_horizon(cfg: TableConfig) -> int:
+    """Frames a demo must have at least: the policy horizon of the table's learner settings."""
     from fbi_learn.config import make_config
 
+    return make_config(cfg.preset, [f"{k}={json.dumps(v)}" for k, v in cfg.learner.items()]).data.horizon
+
+
+def run_table(cfg: TableConfig, work: Path) -> dict:
+    """Every stage into ``work`` (skipping finished ones); returns the table document."""
     work.mkdir(parents=True, exist_ok=True)
     st = Stages(work)
-    horizon = make_config(cfg.preset, [f"{k}={json.dumps(v)}" for k, v in cfg.learner.items()]).data.horizon
+    horizon = demo_horizon(cfg)
     doc: dict[str, Any] = {"config": asdict(cfg), "horizon": horizon, "main": {}, "flow2tactile": {}}
     runs: dict[tuple[str, str], Path] = {}
     for task in cfg.tasks:
@@ -304,6 +309,12 @@ def _n_train(run: Path) -> int:
     return len(json.loads((run / "meta.json").read_text())["train_episodes"])
 
 
+def scale_f1(report: dict) -> dict[str, float]:
+    """Calibrated held-out F1 of each :data:`F2T_SCALE_ROWS` source in one :func:`flow2tactile_report`."""
+    f1 = {r["method"]: r["f1"] for r in report["table"]}
+    return {label: f1[name] for label, name in F2T_SCALE_ROWS.items()}
+
+
 def _flow2tactile_scale(cfg: TableConfig, work: Path, st: Stages, doc: dict) -> dict:
     """Held-out contact F1 of Flow2Tactile (and its baselines) per task, retrained on the first
     ``cfg.data_scale`` training episodes: where F1 goes with more demos. The same held-out episodes."""
@@ -318,8 +329,7 @@ def _flow2tactile_scale(cfg: TableConfig, work: Path, st: Stages, doc: dict) -> 
                    {"data.episodes": n})
             reports[n] = st.run(f"eval f2t {task} {n}ep", flow2tactile_report, run)
         reports[n_train] = doc["flow2tactile"][task]
-        f1 = {m: {r["method"]: r["f1"] for r in rep["table"]} for m, rep in reports.items()}
-        out[task] = {str(n): {label: f1[n][name] for label, name in F2T_SCALE_ROWS.items()} for n in sorted(f1)}
+        out[task] = {str(n): scale_f1(reports[n]) for n in sorted(reports)}
     return out
 
 
