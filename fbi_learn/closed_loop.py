@@ -18,6 +18,7 @@ import torch
 from fbi_data.config import load_config
 from fbi_data.contact import ContactConfig, LinkContactConfig, SensorModelConfig
 from fbi_data.dataset import open_dataset
+from fbi_data.envs.closed_loop import SmoothingConfig, TwoFrameHistory
 from fbi_data.replay import EpisodeReplayer, ReplayConfig, make_plan
 from fbi_data.trajectory import Episode
 from fbi_data.vision import CameraConfig, VisionConfig
@@ -26,18 +27,18 @@ from fbi_learn.dataset import _WINDOW_KEY, PAIR_KEYS
 from fbi_learn.train import load_run
 
 
-class ReplayObserver:
+class ReplayObserver(TwoFrameHistory):
     """``obs_fn(env)`` of :func:`fbi_data.envs.closed_loop.evaluate` that observes like replay.
 
     ``observe_step(env)`` is called after every reset and step, so the observation at t holds
-    the state of t-1 too (the policy's two observation frames).
+    the state of t-1 too (the policy's two observation frames); ``reset()`` at every episode's start.
     """
 
     def __init__(self, store_attrs: dict, device: str = "cpu"):
+        super().__init__()
         self.attrs = store_attrs
         self.device = device
         self._replayer: EpisodeReplayer | None = None
-        self._history: list[tuple[np.ndarray, np.ndarray]] = []
         self._count = 0
 
     def _build(self, env) -> EpisodeReplayer:
@@ -59,15 +60,14 @@ class ReplayObserver:
         plan = make_plan(cfg, hand, hand.name, list(hand.joint_names), float(a["control_hz"]), env.scene.xml, [])
         return EpisodeReplayer(plan)
 
-    def observe_step(self, env) -> None:
-        if self._replayer is None:
-            self._replayer = self._build(env)
-        if env.data.time == 0 or not self._history:  # a reset
-            self._history = []
-        self._history = (self._history + [(env.hand_qpos.copy(), env.object_pose.copy())])[-2:]
+    def frame(self, env) -> tuple[np.ndarray, np.ndarray]:
+        """(hand joint positions (J,) rad, object pose (7,) m + wxyz)."""
+        return env.hand_qpos.copy(), env.object_pose.copy()
 
     def __call__(self, env) -> dict[str, np.ndarray]:
-        prev, cur = (self._history[0], self._history[-1]) if self._history else ((env.hand_qpos, env.object_pose),) * 2
+        if self._replayer is None:
+            self._replayer = self._build(env)
+        prev, cur = self.frames(env)
         ep = Episode(
             name="live",
             object=env.config.object,
@@ -116,9 +116,10 @@ class FBIPolicy:
 
 
 def closed_loop(run_dir: str | Path, env_name: str, episodes: int = EvalConfig.episodes, seeds=(0, 1, 2), device: str = "cpu",
-                zero_shot: bool = False, env_options: dict | None = None) -> dict:
+                zero_shot: bool = False, env_options: dict | None = None, smoothing: SmoothingConfig | None = None) -> dict:
     """Success rates of a policy run in ``env_name`` in both modes (vision-only when it has a
-    linked Flow2Tactile run, visuotactile otherwise too), mean and std over ``seeds``."""
+    linked Flow2Tactile run, visuotactile otherwise too), mean and std over ``seeds``. Each
+    prediction's ``data.n_action_steps`` actions run before the next; ``smoothing``: none by default."""
     from fbi_data.envs.closed_loop import evaluate, zero_shot_objects
 
     _, cfg, meta = load_run(run_dir, device)
@@ -135,6 +136,7 @@ def closed_loop(run_dir: str | Path, env_name: str, episodes: int = EvalConfig.e
             seeds=tuple(seeds),
             objects=zero_shot_objects() if zero_shot else None,
             obs_fn=ReplayObserver(attrs, device),
+            smoothing=smoothing,
             env_options=env_options,
         )
     return results

@@ -24,6 +24,7 @@ from tqdm import tqdm
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from fbi_data.envs import make_env  # noqa: E402
 from fbi_data.envs.inhand import InHandEnv  # noqa: E402
+from fbi_data.envs.seeds import DEMO_SEED, check_training_seeds  # noqa: E402
 from fbi_data.trajectory import Episode, TrajectoryHeader, TrajectoryWriter  # noqa: E402
 
 #: policy(obs (O,) float32) -> action (A,) in [-1, 1]
@@ -112,10 +113,11 @@ def collect(policy: Policy, env_name: str, out: str | Path, episodes: int, env_o
     """
     if not 0 < action_ema <= 1:
         raise ValueError(f"collect: action_ema must be in (0, 1], got {action_ema}")
+    max_attempts = max_attempts or 10 * episodes
+    check_training_seeds(seed, max_attempts, "collect")
     env = make_env(env_name, **(env_options or {}))
     if not isinstance(env, InHandEnv):
         raise ValueError(f"collect: {env_name!r} is not an in-hand environment on a toolkit scene")
-    max_attempts = max_attempts or 10 * episodes
     header = TrajectoryHeader(hand=env.config.hand, control_hz=env.config.control_hz,
                               joint_names=list(env.scene.hand.joint_names), model_xml=env.scene.xml)
     kept, attempts, all_stats = 0, 0, []
@@ -149,7 +151,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only-success", action="store_true", help="keep successful episodes only")
     p.add_argument("--env", default=None, help="environment (default: the checkpoint's)")
     p.add_argument("--env-options", type=json.loads, default=None, help="JSON env options (default: the checkpoint's)")
-    p.add_argument("--seed", type=int, default=100_000, help="first episode seed (away from training seeds)")
+    p.add_argument("--seed", type=int, default=DEMO_SEED,
+                   help="first episode seed (below the evaluation seeds, fbi_data.envs.seeds)")
     p.add_argument("--max-attempts", type=int, default=None)
     p.add_argument("--min-frames", type=int, default=0,
                    help="hold the last target after an early success until the episode has this many frames "

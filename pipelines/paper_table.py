@@ -172,13 +172,14 @@ def _checkpoint_options(task: str) -> dict:
 
 def collect_demos(task: str, out: Path, cfg: TableConfig, horizon: int) -> dict:
     """Successful demos of the shipped agent, each >= ``horizon`` frames, into ``out`` (written whole)."""
+    from fbi_data.envs.seeds import DEMO_SEED
     from pipelines.collect import collect
     from pipelines.ppo_train import load_agent
 
     agent, acfg = load_agent(TASKS[task])
     partial = out.with_name(out.stem + ".partial.h5")
     summary = collect(lambda o: agent.act(o[None])[0], task, partial, cfg.demos, acfg["args"]["env_options"],
-                      only_success=True, seed=100_000, max_attempts=cfg.max_attempts, progress=True,
+                      only_success=True, seed=DEMO_SEED, max_attempts=cfg.max_attempts, progress=True,
                       generator="pipelines/paper_table.py", min_frames=horizon, action_ema=cfg.demo_action_ema)
     if summary["episodes"] < cfg.demos:
         raise RuntimeError(f"{task}: only {summary['episodes']}/{cfg.demos} successful demos in "

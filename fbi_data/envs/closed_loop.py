@@ -3,18 +3,22 @@
 A policy sees ``obs_fn(env) -> dict`` (pluggable, so the learner can build
 observations exactly as replay builds its dataset frames: point clouds, tactile)
 and returns an action chunk ``(H, A)`` in the env's action space (for the in-hand
-tasks: absolute joint targets normalised to [-1, 1]). The first
-``execute_steps`` actions of each chunk run before the policy is asked again.
-Each executed action is smoothed as the paper does on hardware:
+tasks: absolute joint targets normalised to [-1, 1]). The chunk's actions (its first
+``execute_steps``, default all of them) run before the policy is asked again.
+
+Smoothing is off by default: the paper smooths only on the real robot (its Sim-to-Real
+paragraph), and EMA 0.5 takes the PPO expert from 87 to 32 % on reorientation
+(docs/results.md). It stays an option for hardware-like execution:
 
 1. exponential moving average over consecutive actions,
    ``a_s(t) = ema * a(t) + (1 - ema) * a_s(t-1)`` (``ema = 1``: off);
 2. interpolation of the commanded joint target from the current actuated joint
    pose toward the target, ``ctrl = q + interp * (target - q)`` (``interp = 1``: off).
 
-Protocol: ``episodes`` episodes for each seed in ``seeds``; per-seed success
-rates, then their mean and standard deviation; optionally per object variant
-(zero-shot objects: :func:`zero_shot_objects`).
+Protocol: ``episodes`` episodes for each seed in ``seeds``, on seeds of their own
+(:func:`fbi_data.envs.seeds.eval_seed`, disjoint from every demonstration's); per-seed
+success rates (first touch and held, see :mod:`fbi_data.envs.inhand`), then their mean and
+standard deviation; optionally per object variant (zero-shot objects: :func:`zero_shot_objects`).
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from typing import Protocol
 import numpy as np
 
 from fbi_data.envs.registry import make_env
+from fbi_data.envs.seeds import eval_seed
 
 #: ``obs_fn(env) -> dict`` of observation arrays for the policy
 ObsFn = Callable[[object], dict]
@@ -33,7 +38,10 @@ ObsFn = Callable[[object], dict]
 
 class ChunkPolicy(Protocol):
     """``policy(obs: dict) -> (H, A)`` (or ``(A,)``) actions; an optional ``reset(seed)``
-    is called at the start of every episode (policies with observation history)."""
+    is called at the start of every episode (policies with observation history).
+
+    An ``obs_fn`` may have ``reset()`` (called after every env reset) and ``observe_step(env)``
+    (called after every reset and step): observers that keep the previous frame."""
 
     def __call__(self, obs: dict) -> np.ndarray: ...
 
@@ -42,19 +50,19 @@ class ChunkPolicy(Protocol):
 class SmoothingConfig:
     """How a policy's action chunks are executed."""
 
-    ema: float = 0.5
-    """Weight of the newest action in the moving average (1: off)."""
+    ema: float = 1.0
+    """Weight of the newest action in the moving average (1: off, the default in simulation)."""
     interp: float = 1.0
     """Fraction of the way from the current actuated pose to the target (1: off)."""
-    execute_steps: int = 8
-    """Actions run from each chunk before re-planning."""
+    execute_steps: int | None = None
+    """Actions run from each chunk before re-planning (None: every action the policy returns)."""
 
     def __post_init__(self):
         for name in ("ema", "interp"):
             v = getattr(self, name)
             if not 0 < v <= 1:
                 raise ValueError(f"SmoothingConfig.{name} must be in (0, 1], got {v}")
-        if self.execute_steps < 1:
+        if self.execute_steps is not None and self.execute_steps < 1:
             raise ValueError(f"SmoothingConfig.execute_steps must be >= 1, got {self.execute_steps}")
 
 
@@ -84,6 +92,32 @@ def privileged_observation(env) -> dict:
             "object_pose": env.object_pose, "goal_pose": env.goal_pose.copy()}
 
 
+class TwoFrameHistory:
+    """The last two observed frames of an episode, ``(prev, cur)``: the base of observers whose
+    policies see t-1 and t. ``reset()`` at every env reset, so no episode starts with the previous
+    episode's last frame as its t-1; at an episode's first step t-1 is t (as replay's first frame)."""
+
+    def __init__(self):
+        self._history: list = []
+
+    def reset(self) -> None:
+        self._history = []
+
+    def frame(self, env):
+        """What one frame keeps of the env (subclasses: the arrays they need)."""
+        raise NotImplementedError
+
+    def observe_step(self, env) -> None:
+        self._history = (self._history + [self.frame(env)])[-2:]
+
+    def frames(self, env) -> tuple:
+        """(prev, cur); before any ``observe_step``, the env's current frame twice."""
+        if not self._history:
+            cur = self.frame(env)
+            return cur, cur
+        return self._history[0], self._history[-1]
+
+
 class ActionSmoother:
     """Turns a stream of chunks into smoothed per-step env actions."""
 
@@ -100,7 +134,7 @@ class ActionSmoother:
 
     def push(self, chunk: np.ndarray) -> None:
         chunk = np.atleast_2d(np.asarray(chunk, dtype=np.float64))
-        self.queue = list(chunk[: self.cfg.execute_steps])
+        self.queue = list(chunk[: self.cfg.execute_steps] if self.cfg.execute_steps else chunk)
 
     def next_action(self, env) -> np.ndarray:
         """The next action to send: EMA-smoothed, then interpolated from the current pose."""
@@ -121,6 +155,8 @@ def run_episode(env, policy: ChunkPolicy, seed: int, obs_fn: ObsFn = privileged_
     # observers with history (two observation frames) see every state, not only those at re-planning
     observe_step = getattr(obs_fn, "observe_step", None)
     env.reset(seed=seed)
+    if hasattr(obs_fn, "reset"):  # a new episode: no frame of the last one may stay its t-1
+        obs_fn.reset()
     if observe_step:
         observe_step(env)
     if hasattr(policy, "reset"):
@@ -159,15 +195,16 @@ def evaluate(policy_fn: ChunkPolicy, env_name: str, episodes: int = 20, seeds=(0
         label = var.label if var is not None else getattr(getattr(env, "config", None), "object", env_name)
         rows = []  # (seed, episode) -> info
         for s in seeds:
-            rows.append([run_episode(env, policy_fn, 100_000 * int(s) + i, obs_fn, smoothing) for i in range(episodes)])
-        keys = ["is_success"] + sorted(k for k in rows[0][0] if k.startswith("success@"))
+            rows.append([run_episode(env, policy_fn, eval_seed(s, i), obs_fn, smoothing) for i in range(episodes)])
+        keys = ["is_success"] + [k for k in ("is_success_held",) if k in rows[0][0]]
+        keys += sorted(k for k in rows[0][0] if k.startswith("success@"))
         entry = {}
         for k in keys:
             rates = np.array([np.mean([info[k] for info in seed_rows]) for seed_rows in rows])
-            name = "success" if k == "is_success" else k
+            name = k.removeprefix("is_")
             entry[f"{name}_mean"], entry[f"{name}_std"] = float(rates.mean()), float(rates.std())
-            if k == "is_success":
-                entry["per_seed"] = rates.tolist()
+            if k in ("is_success", "is_success_held"):
+                entry["per_seed" + k.removeprefix("is_success")] = rates.tolist()
         entry["dropped"] = float(np.mean([info.get("dropped", False) for r in rows for info in r]))
         per_object[label] = entry
     first = next(iter(per_object.values()))
@@ -181,10 +218,11 @@ def evaluate(policy_fn: ChunkPolicy, env_name: str, episodes: int = 20, seeds=(0
 def format_table(result: dict) -> str:
     """Markdown table of an :func:`evaluate` result, one row per object."""
     thr = [k[: -len("_mean")] for k in next(iter(result["objects"].values())) if k.startswith("success@") and k.endswith("_mean")]
-    head = "| object | success | " + " | ".join(thr) + " | dropped |"
-    lines = [head, "|" + "---|" * (len(thr) + 3)]
+    held = ["success_held"] if "success_held_mean" in next(iter(result["objects"].values())) else []
+    head = "| object | success (first touch) | " + "".join(f"{h} | " for h in held) + " | ".join(thr) + " | dropped |"
+    lines = [head, "|" + "---|" * (len(thr) + len(held) + 3)]
     for label, e in result["objects"].items():
-        cells = [f"{e['success_mean'] * 100:.1f} ± {e['success_std'] * 100:.1f} %"]
+        cells = [f"{e[k + '_mean'] * 100:.1f} ± {e[k + '_std'] * 100:.1f} %" for k in ["success", *held]]
         cells += [f"{e[t + '_mean'] * 100:.1f} ± {e[t + '_std'] * 100:.1f} %" for t in thr]
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {e['dropped'] * 100:.0f} % |")
     return "\n".join(lines)

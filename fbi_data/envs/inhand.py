@@ -11,9 +11,12 @@ so an untrained Gaussian policy starts around a pose that holds the object.
 With ``relative_actions`` the target moves instead by ``a * relative_step``
 of the range per control step.
 
-Episode success is reaching the goal at some step (the episode then ends when
-``terminate_on_success``); the info dict also reports, for every threshold in
-``report_thresholds``, whether the error ever fell below it.
+Two successes are reported. ``is_success`` (first touch, the paper's): the error fell below
+the threshold at some step. ``is_success_held``: it stayed below for ``success_hold_steps``
+consecutive control steps (or was below at the episode's last step), a task a user would call
+solved; a policy that passes through the goal has the first and not the second. With
+``terminate_on_success`` the episode ends once the success has held. The info dict also
+reports, for every threshold in ``report_thresholds``, whether the error ever fell below it.
 """
 
 from __future__ import annotations
@@ -59,9 +62,11 @@ class InHandConfig:
     goal_mode: str = "z"
     """``z``: the goal is the start orientation rotated about the palm normal (world z) by an angle of magnitude
     in ``goal_angle`` and random sign; ``arbitrary``: a uniformly random orientation."""
-    goal_angle: tuple[float, float] = (0.3, np.pi / 2)
+    goal_angle: tuple[float, float] = (0.3, 0.75)
     """(min, max) magnitude (rad) of the goal rotation of goal_mode z.
 
+    The maximum stays below 45 degrees, half the cube's 90-degree symmetry about the palm normal: a goal
+    of +60 degrees looks like one of -30 in a point cloud but needs the opposite turn (docs/pipelines.md).
     The minimum goal distances exceed every report threshold, so no episode starts solved."""
     push_radius: tuple[float, float] = (0.012, 0.025)
     """(min, max) distance (m) of the push target from the settled object, sampled in the palm plane (world xy)."""
@@ -71,7 +76,9 @@ class InHandConfig:
     report_thresholds: tuple[float, ...] | None = None
     """Errors for which the info dict reports whether the episode ever got below them (None: the task's)."""
     terminate_on_success: bool = True
-    """End the episode when the goal is reached."""
+    """End the episode when the success has held for ``success_hold_steps`` steps."""
+    success_hold_steps: int = 5
+    """Consecutive control steps within the threshold that make ``is_success_held`` (1: the first touch)."""
     relative_actions: bool = False
     """Actions move the joint targets by ``a * relative_step`` of the range per control step, instead of
     setting them."""
@@ -108,6 +115,8 @@ class InHandConfig:
             raise ValueError(f"InHandConfig.goal_mode must be one of {GOAL_MODES}, got {self.goal_mode!r}")
         if self.max_steps < 1:
             raise ValueError(f"InHandConfig.max_steps must be >= 1, got {self.max_steps}")
+        if self.success_hold_steps < 1:
+            raise ValueError(f"InHandConfig.success_hold_steps must be >= 1, got {self.success_hold_steps}")
         substeps = 1.0 / (self.control_hz * self.timestep)
         if abs(substeps - round(substeps)) > 1e-6:
             raise ValueError(f"InHandConfig: 1/(control_hz*timestep) = {substeps:.4g} must be an integer")
@@ -183,6 +192,8 @@ class InHandEnv(gym.Env):
         self.prev_action = np.zeros(nu)
         self.steps = 0
         self.min_error = np.inf
+        self.within_steps = 0
+        self.held = False
         self._prev_error = 0.0
 
     # --- actions ----------------------------------------------------------------
@@ -285,6 +296,7 @@ class InHandEnv(gym.Env):
         self.steps = 0
         self._prev_error = self.error()
         self.min_error = self._prev_error
+        self.within_steps, self.held = 0, False
         return self.observation(), self._info(dropped=False)
 
     def step(self, action):
@@ -300,6 +312,8 @@ class InHandEnv(gym.Env):
         drift = float(np.linalg.norm(pos[:2] - self.start_pos[:2]))
         dropped = bool(pos[2] < self.start_pos[2] - cfg.drop_height or drift > cfg.drop_radius)
         success = err <= cfg.success_threshold
+        self.within_steps = self.within_steps + 1 if success else 0
+        self.held = self.held or self.within_steps >= cfg.success_hold_steps
         # scale push errors (m) to the order of rotation errors (rad)
         unit = 1.0 if cfg.task == "reorient" else 100.0
         reward = cfg.reward_progress * unit * (self._prev_error - err) - cfg.reward_error * unit * err
@@ -309,8 +323,10 @@ class InHandEnv(gym.Env):
         reward += cfg.reward_success * success - cfg.reward_drop * dropped
         self._prev_error = err
         self.prev_action = action
-        terminated = dropped or (success and cfg.terminate_on_success)
+        terminated = dropped or (self.held and cfg.terminate_on_success)
         truncated = self.steps >= cfg.max_steps and not terminated
+        if truncated and success:  # within the threshold at the episode's end: held as far as it could be
+            self.held = True
         return self.observation(), float(reward), terminated, truncated, self._info(dropped=dropped)
 
     def _info(self, dropped: bool) -> dict:
@@ -319,6 +335,7 @@ class InHandEnv(gym.Env):
             "error": self._prev_error,
             "min_error": self.min_error,
             "is_success": bool(self.min_error <= cfg.success_threshold),
+            "is_success_held": bool(self.held),
             "dropped": dropped,
         }
         for t in cfg.report_thresholds:

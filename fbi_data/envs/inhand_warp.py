@@ -165,6 +165,8 @@ class InHandWarpEnv:
         self.prev_error = torch.zeros(N, device=self.device)
         self.min_error = torch.zeros(N, device=self.device)
         self.steps = torch.zeros(N, dtype=torch.long, device=self.device)
+        self.within_steps = torch.zeros(N, dtype=torch.long, device=self.device)
+        self.held = torch.zeros(N, dtype=torch.bool, device=self.device)
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(wcfg.seed)
 
@@ -314,6 +316,8 @@ class InHandWarpEnv:
         err = self.error()
         self.prev_error = torch.where(mask, err, self.prev_error)
         self.min_error = torch.where(mask, err, self.min_error)
+        self.within_steps = torch.where(mask, 0, self.within_steps)
+        self.held = self.held & ~mask
 
     def _reset_worlds(self, mask: torch.Tensor) -> None:
         k = torch.randint(self.bank_qpos.shape[0], (self.num_envs,), generator=self.generator, device=self.device)
@@ -325,7 +329,8 @@ class InHandWarpEnv:
     def _info(self, dropped: torch.Tensor) -> dict[str, torch.Tensor]:
         cfg = self.config
         info = {"error": self.prev_error, "min_error": self.min_error,
-                "is_success": self.min_error <= cfg.success_threshold, "dropped": dropped}
+                "is_success": self.min_error <= cfg.success_threshold, "is_success_held": self.held.clone(),
+                "dropped": dropped}
         for thr in cfg.report_thresholds:
             info[f"success@{thr:g}"] = self.min_error <= thr
         return info
@@ -353,6 +358,8 @@ class InHandWarpEnv:
         drift = torch.linalg.vector_norm(pos[:, :2] - self.start_pos[:, :2], dim=-1)
         dropped = (pos[:, 2] < self.start_pos[:, 2] - cfg.drop_height) | (drift > cfg.drop_radius)
         success = err <= cfg.success_threshold
+        self.within_steps = torch.where(success, self.within_steps + 1, 0)
+        self.held = self.held | (self.within_steps >= cfg.success_hold_steps)
         # scale push errors (m) to the order of rotation errors (rad), as the CPU env
         unit = 1.0 if cfg.task == "reorient" else 100.0
         reward = cfg.reward_progress * unit * (self.prev_error - err) - cfg.reward_error * unit * err
@@ -361,8 +368,9 @@ class InHandWarpEnv:
             reward = reward - cfg.reward_drift * drift
         reward = reward + cfg.reward_success * success - cfg.reward_drop * dropped
         self.prev_error, self.prev_action = err, action
-        terminated = dropped | (success & cfg.terminate_on_success)
+        terminated = dropped | (self.held & cfg.terminate_on_success)
         truncated = (self.steps >= cfg.max_steps) & ~terminated
+        self.held = self.held | (truncated & success)  # within the threshold at the end, as the CPU env
         info = self._info(dropped)
         info["final_obs"] = self.observation()
         self._reset_worlds(terminated | truncated)

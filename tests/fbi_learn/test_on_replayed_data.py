@@ -56,3 +56,35 @@ def test_closed_loop_observes_like_replay_and_reports_success(replayed_store, tm
     res = closed_loop(run, "inhand-push", episodes=1, seeds=(0,))
     r = res["visuotactile"]
     assert 0.0 <= r["success_mean"] <= 1.0 and r["seeds"] == [0]
+
+
+def test_closed_loop_starts_every_episode_with_its_own_first_frame(replayed_store):
+    """Regression (issue 34): the observer detected a new episode by ``env.data.time == 0``, which is
+    never true after the reset's settle time, so every episode after the first saw the previous
+    episode's last frame as its t-1."""
+    from fbi_data.dataset import open_dataset
+    from fbi_data.envs.closed_loop import SmoothingConfig, run_episode
+    from fbi_data.envs.inhand import InHandEnv
+    from fbi_learn.closed_loop import ReplayObserver
+
+    firsts = []
+
+    class FirstStates:
+        def reset(self, seed):
+            self.first = True
+
+        def __call__(self, obs):
+            if self.first:
+                firsts.append(obs["state"].copy())
+                self.first = False
+            return np.zeros((1, 20))
+
+    env = InHandEnv(task="push", max_steps=3)
+    obs_fn = ReplayObserver(dict(open_dataset(replayed_store).attrs))
+    for seed in (7, 8):
+        run_episode(env, FirstStates(), seed, obs_fn, SmoothingConfig())
+    env.reset(seed=8)
+    assert env.data.time > 0  # the settle time: what the old test for a reset missed
+    for state in firsts:  # (2, J): t-1 and t of the first observation are the same settled frame
+        np.testing.assert_array_equal(state[0], state[1])
+    np.testing.assert_allclose(firsts[1][1], env.hand_qpos, atol=1e-6)

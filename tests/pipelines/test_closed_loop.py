@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from fbi_data.envs import make_env
+from fbi_data.envs.seeds import eval_seed
 from fbi_data.envs.closed_loop import (
     ActionSmoother,
     ObjectVariant,
@@ -27,15 +28,15 @@ def test_ppo_chunk_policy_matches_direct_rollout(tiny_run):
     errors = []
     for s in (0, 1):
         for i in range(2):
-            obs, _ = env.reset(seed=100_000 * s + i)
+            obs, _ = env.reset(seed=eval_seed(s, i))
             done = False
             while not done:
                 obs, _, term, trunc, info = env.step(agent.act(obs[None])[0])
                 done = term or trunc
             errors.append(info["min_error"])
-    direct = np.array([e <= 0.01 for e in errors]).reshape(2, 2).mean(1)
+    direct = np.array([e <= 0.005 for e in errors]).reshape(2, 2).mean(1)
     entry = res["objects"]["cube"]
-    assert entry["success@0.01_mean"] == pytest.approx(direct.mean())
+    assert entry["success@0.005_mean"] == pytest.approx(direct.mean())
     assert len(entry["per_seed"]) == 2 and res["seeds"] == [0, 1]
     assert {"success_mean", "success_std", "success@0.005_mean"} <= set(res)
     assert "| cube |" in format_table(res)

@@ -86,14 +86,30 @@ def test_goals_start_unsolved_and_z_goals_rotate_about_palm_normal(name, request
             np.testing.assert_allclose(env.goal_pose[:3], env.object_pose[:3])
 
 
-def test_success_terminates_and_reports_thresholds(push):
+def test_success_terminates_once_held_and_reports_thresholds(push):
     env = push
     env.reset(seed=0)
     env.goal_pose = env.object_pose  # goal reached on the next step if the object stays put
-    _, r, term, trunc, info = env.step(np.zeros(env.model.nu))
-    assert info["error"] < env.config.success_threshold
-    assert term and info["is_success"] and info["success@0.001"] and info["success@0.01"]
-    assert r > env.config.reward_success / 2
+    hold = env.config.success_hold_steps
+    assert hold == 5
+    for step in range(1, hold + 1):
+        _, r, term, trunc, info = env.step(np.zeros(env.model.nu))
+        assert info["error"] < env.config.success_threshold
+        assert info["is_success"] and info["success@0.001"] and info["success@0.01"]
+        assert term == info["is_success_held"] == (step == hold)  # ends once the success has held
+        assert r > env.config.reward_success / 2
+
+
+def test_a_pass_through_the_goal_is_a_first_touch_not_a_held_success(push):
+    env = push
+    env.reset(seed=0)
+    env.goal_pose = env.object_pose
+    _, _, term, _, info = env.step(np.zeros(env.model.nu))
+    assert info["is_success"] and not info["is_success_held"] and not term
+    env.goal_pose = env.object_pose + np.r_[0.01, 0, 0, 0, 0, 0, 0]  # the object is now 10 mm off
+    for _ in range(6):
+        _, _, term, trunc, info = env.step(np.zeros(env.model.nu))
+    assert info["is_success"] and not info["is_success_held"] and not term
 
 
 def test_drop_terminates_with_penalty(reorient):
