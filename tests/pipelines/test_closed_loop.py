@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from fbi_data.envs import make_env
-from fbi_data.envs.seeds import eval_seed
 from fbi_data.envs.closed_loop import (
     ActionSmoother,
     ObjectVariant,
@@ -15,6 +14,7 @@ from fbi_data.envs.closed_loop import (
     format_table,
     zero_shot_objects,
 )
+from fbi_data.envs.seeds import eval_seed
 from pipelines.evaluate import RAW, PPOPolicy, ScriptedChunkPolicy
 from pipelines.ppo_train import load_agent
 
