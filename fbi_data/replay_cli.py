@@ -43,7 +43,7 @@ SETTINGS = {
     "executor": "--executor",
     "ray_address": "--ray-address",
 }
-MODE = {"resume": "--resume", "overwrite": "--overwrite"}
+MODE = {"resume": "--resume", "append": "--append", "overwrite": "--overwrite"}
 STORE = {
     "zarr_format": "--zarr-format",
     "contact_geometry": "--contact-geometry",

@@ -41,6 +41,34 @@ class PPOPolicy:
         return self.agent.act(obs["obs"][None], self.rng if self.stochastic else None)
 
 
+def simulator_state(env) -> dict:
+    """``obs_fn`` of :class:`ExpertPlanner`: the live env itself, which the planner copies and never steps."""
+    return {"env": env}
+
+
+class ExpertPlanner:
+    """The PPO expert's own next ``chunk`` actions (mean action), planned open loop on a twin of
+    the env whose state is copied from the live one at each call: the expert under the same
+    chunked execution as a learned policy (``obs_fn``: :func:`simulator_state`)."""
+
+    def __init__(self, agent, env_name: str, chunk: int, env_options: dict | None = None):
+        if chunk < 1:
+            raise ValueError(f"ExpertPlanner: chunk must be >= 1, got {chunk}")
+        self.agent, self.chunk = agent, chunk
+        self.twin = make_env(env_name, **(env_options or {}))
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        twin = self.twin
+        twin.copy_state(obs["env"])
+        actions = []
+        for _ in range(self.chunk):
+            actions.append(self.agent.act(twin.observation()[None])[0])
+            _, _, term, trunc, _ = twin.step(actions[-1])
+            if term or trunc:
+                break
+        return np.asarray(actions)
+
+
 class RandomPolicy:
     """Uniform actions in [-1, 1], reseeded per episode."""
 

@@ -342,6 +342,16 @@ class InHandEnv(gym.Env):
             info[f"success@{t:g}"] = bool(self.min_error <= t)
         return info
 
+    def copy_state(self, src: InHandEnv) -> None:
+        """Make this env a twin of ``src`` (same config): its physics state, its episode's
+        randomised object and its goal and counters, so that a planner can step it ahead."""
+        m, sm = self.model, src.model
+        m.body_mass[:], m.body_inertia[:], m.geom_friction[:] = sm.body_mass, sm.body_inertia, sm.geom_friction
+        mujoco.mj_copyData(self.data, m, src.data)
+        self.goal_pose, self.start_pos, self.prev_action = src.goal_pose.copy(), src.start_pos.copy(), src.prev_action.copy()
+        self.steps, self.min_error, self._prev_error = src.steps, src.min_error, src._prev_error
+        self.within_steps, self.held = src.within_steps, src.held
+
     def options(self) -> dict:
         """The config as a plain dict (stored with checkpoints and trajectory files)."""
         return asdict(self.config)

@@ -66,6 +66,9 @@ class ReplayConfig:
     joined)."""
     resume: bool = False
     """Continue an interrupted replay into the same store."""
+    append: bool = False
+    """Add this file's episodes to the end of an existing store made with the same settings (corrective data:
+    ``pipelines/dagger.py``); its episodes already in the store are skipped, so a rerun continues a cut-off one."""
     overwrite: bool = False
     """Delete an existing store (one this toolkit wrote) and start again."""
     zarr_format: Literal[2, 3] = 2
@@ -112,8 +115,8 @@ class ReplayConfig:
             raise ValueError(f"ReplayConfig.batch_frames must be >= 1, got {self.batch_frames}")
         if self.zarr_format not in (2, 3):
             raise ValueError(f"ReplayConfig.zarr_format must be 2 or 3, got {self.zarr_format}")
-        if self.resume and self.overwrite:
-            raise ValueError("ReplayConfig: resume and overwrite exclude each other")
+        if self.resume + self.append + self.overwrite > 1:
+            raise ValueError("ReplayConfig: resume, append and overwrite exclude each other")
 
     @property
     def frames_per_batch(self) -> int:

@@ -82,16 +82,53 @@ class BackgroundWrites:
 
 
 def open_store(cfg: ReplayConfig, p: ReplayPlan) -> DatasetWriter:
-    """The store to write (new, resumed or overwritten); refuses one whose episodes are not this file's."""
+    """The store to write (new, resumed, appended to or overwritten); refuses one whose episodes are not
+    this file's (resume) or whose settings are not this run's (append)."""
+    attrs = p.attrs()
+    if cfg.append:
+        attrs = _append_attrs(cfg, attrs)
     try:
-        writer = DatasetWriter(cfg.out, p.attrs(), resume=cfg.resume, overwrite=cfg.overwrite, zarr_format=cfg.zarr_format)
+        writer = DatasetWriter(cfg.out, attrs, resume=cfg.resume or cfg.append, overwrite=cfg.overwrite,
+                               zarr_format=cfg.zarr_format)
     except DatasetError as exc:
         raise ReplayError(str(exc)) from None
     done = writer.num_episodes
-    if done and list(writer.episode_names) != p.episode_names[:done]:
+    if not cfg.append and done and list(writer.episode_names) != p.episode_names[:done]:
         writer.close()
         raise ReplayError(f"{cfg.out}: its episodes do not match the first {done} of {cfg.traj}; use --overwrite")
     return writer
+
+
+def _append_attrs(cfg: ReplayConfig, attrs: dict) -> dict:
+    """The attributes of a store that ``cfg.traj`` is appended to: its own source (the writer's
+    provenance check then compares every setting that shapes the data), this file in ``appended``."""
+    from fbi_data.dataset import open_dataset
+
+    if not cfg.out.exists():
+        raise ReplayError(f"{cfg.out}: no store to append to (replay the first file without --append)")
+    try:
+        stored = dict(open_dataset(cfg.out).attrs)
+    except (DatasetError, ValueError) as exc:
+        raise ReplayError(f"{cfg.out}: cannot append: {exc}") from None
+    source = {"file": attrs["source_file"], "sha256": attrs["source_sha256"]}
+    appended = [s for s in stored.get("appended", []) if s["sha256"] != source["sha256"]] + [source]
+    return {**attrs, "source_file": stored.get("source_file"), "source_sha256": stored.get("source_sha256"),
+            "appended": appended}
+
+
+def episodes_to_do(cfg: ReplayConfig, p: ReplayPlan, writer: DatasetWriter) -> list[tuple[int, str]]:
+    """(index in the file, name) of the episodes this run replays: those after the store's last complete one
+    (new store, resume), or the file's episodes the store lacks (append; their names must be new to it)."""
+    if not cfg.append:
+        return list(enumerate(p.episode_names))[writer.num_episodes:]
+    have = set(writer.episode_names)
+    todo = [(i, n) for i, n in enumerate(p.episode_names) if n not in have]
+    done = len(p.episode_names) - len(todo)
+    if done and [n for _, n in todo] != p.episode_names[done:]:  # a cut-off append has written a prefix
+        writer.close()
+        raise ReplayError(f"{cfg.out}: holds some episodes of {cfg.traj} but not its first {done}: "
+                          "episode names must be new to the store (rename them in the file)")
+    return todo
 
 
 def replay(cfg: ReplayConfig) -> ReplaySummary:
@@ -105,7 +142,7 @@ def replay(cfg: ReplayConfig) -> ReplaySummary:
             raise ReplayError(str(exc)) from None
     writer = open_store(cfg, p)
     done = writer.num_episodes
-    todo = list(enumerate(p.episode_names))[done:]
+    todo = episodes_to_do(cfg, p, writer)
     batches = p.batches(todo)  # consecutive episodes, up to cfg.frames_per_batch frames each
     progress = ReplayProgress(p, len(todo), t0, enabled=cfg.progress)
     writes = BackgroundWrites(writer, cfg.write_frames)

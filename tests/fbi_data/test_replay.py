@@ -450,3 +450,39 @@ def test_inspect_into_a_closed_pipe_ends_quietly(reference_store):
                           stderr=subprocess.PIPE, text=True, timeout=120)
     os.close(w)
     assert proc.returncode == 141 and proc.stderr == "", proc.stderr
+
+
+def _renamed_copy(src, dst, prefix):
+    """The episodes of ``src`` under new names (a corrective round's file), same header."""
+    from fbi_data.trajectory import read_trajectory, write_trajectory
+
+    header, episodes = read_trajectory(src)
+    for i, ep in enumerate(episodes):
+        ep.name = f"{prefix}_{i:03d}"
+    return write_trajectory(dst, header, episodes)
+
+
+def test_append_adds_another_files_episodes_with_the_same_frames(reference_store, small_traj, tmp_path, capsys):
+    more = _renamed_copy(small_traj, tmp_path / "more.h5", "zz_round1")
+    store = tmp_path / "grown.zarr"
+    shutil.copytree(reference_store, store)
+    alone = tmp_path / "alone.zarr"
+    assert cli_main(replay_args(more, alone)) == 0
+    assert cli_main(replay_args(more, store) + ["--append"]) == 0
+    grown, ref, only = open_dataset(store), open_dataset(reference_store), open_dataset(alone)
+    assert grown.complete and grown.num_episodes == 6
+    assert list(grown.episode_names) == list(ref.episode_names) + [f"zz_round1_{i:03d}" for i in range(3)]
+    assert grown.attrs["source_sha256"] == ref.attrs["source_sha256"]  # the store's own source stays
+    assert [a["file"] for a in grown.attrs["appended"]] == [str(more.resolve())]
+    for key in ("state", "keypoints", "tactile_force", "object_pose"):
+        np.testing.assert_array_equal(grown.get(key)[:48], ref.get(key)[:])
+        np.testing.assert_allclose(grown.get(key)[48:], only.get(key)[:], atol=1e-6)
+    # a rerun finds every episode there and adds none
+    assert cli_main(replay_args(more, store) + ["--append"]) == 0
+    assert open_dataset(store).num_episodes == 6
+    # other settings are refused, naming the field; a missing store too
+    capsys.readouterr()
+    assert cli_main(replay_args(more, store) + ["--append", "--points", "64"]) != 0
+    assert "num_points" in capsys.readouterr().err
+    assert cli_main(replay_args(more, tmp_path / "none.zarr") + ["--append"]) != 0
+    assert "no store to append to" in capsys.readouterr().err

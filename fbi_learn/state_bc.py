@@ -1,0 +1,150 @@
+"""A state-MLP behaviour-cloning baseline: the reference row that says whether demos can be imitated.
+
+It sees privileged state, not clouds: the hand joints at t-1 and t and the object and goal poses,
+and predicts the next ``n_action_steps`` actions from the demonstrations of an ``fbi-rl`` file. A
+cloud policy that trails it on the same demos under the same execution is losing information in its
+encoders, not in the data (docs/results.md). Trained in seconds on a CPU.
+
+    run = fit_state_bc("rl.h5", "runs/state_bc", StateBCConfig())
+    policy, observer = StateBCPolicy(run), StateObserver()   # a ChunkPolicy and its obs_fn
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from fbi_data.envs.closed_loop import TwoFrameHistory
+from fbi_data.trajectory import TrajectoryReader
+from fbi_data.transforms import quat_conj, quat_mul
+
+from .layers import mlp
+
+
+@dataclass
+class StateBCConfig:
+    """Settings of :func:`fit_state_bc` (defaults in one place)."""
+
+    n_action_steps: int = 8
+    """Actions predicted (and executed) per call: a_t .. a_{t+n-1}."""
+    hidden: tuple[int, ...] = (256, 256)
+    """Hidden widths of the MLP."""
+    steps: int = 3000
+    """Adam steps."""
+    batch_size: int = 256
+    lr: float = 1e-3
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("n_action_steps", "steps", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"StateBCConfig.{name} must be >= 1, got {getattr(self, name)}")
+        self.hidden = tuple(self.hidden)
+
+
+def _canonical(q: np.ndarray) -> np.ndarray:
+    """Quaternions (..., 4) wxyz with w >= 0 (q and -q are one rotation)."""
+    return np.where(q[..., :1] < 0, -q, q)
+
+
+def state_features(qpos_prev: np.ndarray, qpos: np.ndarray, object_pose: np.ndarray, goal_pose: np.ndarray) -> np.ndarray:
+    """(..., 2J + 11) float32: joints (rad) at t, their change since t-1, goal minus object position (cm),
+    the object's quaternion and the goal relative to it (wxyz, w >= 0)."""
+    rel = _canonical(quat_mul(goal_pose[..., 3:7], quat_conj(object_pose[..., 3:7])))
+    parts = [qpos, qpos - qpos_prev, 100.0 * (goal_pose[..., :3] - object_pose[..., :3]),
+             _canonical(object_pose[..., 3:7]), rel]
+    return np.concatenate(parts, axis=-1).astype(np.float32)
+
+
+def demo_windows(rl_path: str | Path, n_action_steps: int, episodes: list[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Features (N, F) and action targets (N, n, A) of every frame of the file's episodes (or of the
+    named ones); targets past an episode's end repeat its last action."""
+    xs, ys = [], []
+    with TrajectoryReader(rl_path) as r:
+        for name in episodes if episodes is not None else r.episode_names:
+            ep = r.load_episode(name)
+            if ep.actions is None or ep.goal_pose is None:
+                raise ValueError(f"{rl_path}: episode {name}: state BC needs fields 'actions' and 'goal_pose'")
+            T = len(ep.hand_qpos)
+            prev = ep.hand_qpos[np.maximum(np.arange(T) - 1, 0)]
+            goal = np.broadcast_to(ep.goal_pose, (T, 7))
+            xs.append(state_features(prev, ep.hand_qpos, ep.object_pose, goal))
+            steps = np.minimum(np.arange(T)[:, None] + np.arange(n_action_steps)[None], T - 1)
+            ys.append(ep.actions[steps].astype(np.float32))
+    return np.concatenate(xs), np.concatenate(ys)
+
+
+class StateMLP(nn.Module):
+    """Standardised features -> n_action_steps actions in [-1, 1] (tanh)."""
+
+    def __init__(self, n_features: int, action_dim: int, cfg: StateBCConfig, mean: np.ndarray, std: np.ndarray):
+        super().__init__()
+        self.n, self.a = cfg.n_action_steps, action_dim
+        self.net = mlp([n_features, *cfg.hidden, cfg.n_action_steps * action_dim])
+        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32))
+        self.register_buffer("std", torch.as_tensor(std, dtype=torch.float32))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net((x - self.mean) / self.std)).view(-1, self.n, self.a)
+
+
+def fit_state_bc(rl_path: str | Path, out: str | Path, cfg: StateBCConfig, episodes: list[str] | None = None) -> Path:
+    """Train the baseline on the demos of ``rl_path`` (or the named ``episodes``), write ``out/``
+    (``model.pt`` state_dict, ``config.json``) and return ``out``."""
+    x, y = demo_windows(rl_path, cfg.n_action_steps, episodes)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    mean, std = x.mean(0), x.std(0) + 1e-3
+    model = StateMLP(x.shape[1], y.shape[2], cfg, mean, std)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
+    xt, yt = torch.from_numpy(x), torch.from_numpy(y)
+    for _ in range(cfg.steps):
+        idx = torch.randint(len(xt), (cfg.batch_size,), generator=gen)
+        loss = (model(xt[idx]) - yt[idx]).pow(2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.save(model.state_dict(), out / "model.pt")
+    meta = {"kind": "fbi-state-bc", "config": asdict(cfg), "n_features": int(x.shape[1]), "action_dim": int(y.shape[2]),
+            "data": str(rl_path), "frames": int(len(x)), "final_loss": float(loss)}
+    (out / "config.json").write_text(json.dumps(meta, indent=1) + "\n")
+    return out
+
+
+class StateObserver(TwoFrameHistory):
+    """``obs_fn`` of :class:`StateBCPolicy`: the state features of the env's last two frames."""
+
+    def frame(self, env) -> tuple[np.ndarray, np.ndarray]:
+        return env.hand_qpos.copy(), env.object_pose.copy()
+
+    def __call__(self, env) -> dict[str, np.ndarray]:
+        (q0, _), (q1, pose) = self.frames(env)
+        return {"features": state_features(q0, q1, pose, env.goal_pose)}
+
+
+class StateBCPolicy:
+    """A trained baseline as a chunk policy: ``policy(obs) -> (n_action_steps, A)``."""
+
+    def __init__(self, run_dir: str | Path):
+        run_dir = Path(run_dir)
+        meta = json.loads((run_dir / "config.json").read_text())
+        if meta.get("kind") != "fbi-state-bc":
+            raise ValueError(f"{run_dir}: not a state-BC run (its config.json has no kind 'fbi-state-bc')")
+        cfg = StateBCConfig(**meta["config"])
+        self.model = StateMLP(meta["n_features"], meta["action_dim"], cfg, np.zeros(meta["n_features"]),
+                              np.ones(meta["n_features"]))
+        self.model.load_state_dict(torch.load(run_dir / "model.pt", map_location="cpu", weights_only=True))
+        self.model.eval()
+
+    @torch.no_grad()
+    def __call__(self, obs: dict) -> np.ndarray:
+        return self.model(torch.from_numpy(obs["features"])[None])[0].numpy()
