@@ -164,6 +164,10 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  on the object's points: {res['object_flow_epe_mm']:.3f} mm "
                       f"(predicting no motion: {res['object_flow_zero_epe_mm']:.3f} mm)")
             print(res["text"])
+            for mode, sm in res.get("summary", {}).items():
+                if sm.get("input_reliance"):
+                    print(f"{mode}: executed-action error with one input taken from another window, over the "
+                          "error with its own: " + ", ".join(f"{g} x{r:.2f}" for g, r in sm["input_reliance"].items()))
             print(f"written: {args.run_dir}/eval.json, eval.csv, eval.png")
         else:
             from .bench import bench, make_untrained_runs

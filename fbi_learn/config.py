@@ -128,6 +128,21 @@ class PolicyConfig:
     """Width of the sinusoidal embeddings of t and d."""
     flow2tactile_run: str | None = None
     """A trained flow2tactile run dir: enables vision-only eval / bench (tactile predicted)."""
+    goal_frame: bool = False
+    """Express P(t-1), P(t) and the goal cloud relative to the goal cloud's centroid (after normalisation), so
+    that a point's feature says where it lies with respect to the goal. Off: the paper's world-frame clouds."""
+    object_tag: bool = False
+    """Tag each point of P(t-1), P(t) as object or not (``point_segment`` 0, the rendered segmentation, as
+    Flow2Tactile's rigid object flow reads it), so that the encoder can pool the object apart from the hand.
+    Off: the paper's xyz clouds."""
+    object_goal: bool = False
+    """Also condition on the rigid motion from the object's visible points to the goal cloud
+    (:mod:`fbi_learn.object_goal`, ICP), through an MLP of its own. Off: the paper's inputs."""
+
+    @property
+    def uses_segment(self) -> bool:
+        """Whether the policy reads ``point_segment``."""
+        return self.object_tag or self.object_goal
 
     def __post_init__(self) -> None:
         _choice("policy.tactile", self.tactile, TACTILE_INPUTS)
@@ -351,6 +366,11 @@ class RunConfig:
 
     def __post_init__(self) -> None:
         _choice("model", self.model, MODELS)
+
+    @property
+    def segment_needed(self) -> bool:
+        """Whether the model reads the store's ``point_segment``."""
+        return self.flow2tactile.rigid_object_flow if self.model == "flow2tactile" else self.policy.uses_segment
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -55,12 +55,13 @@ PAIR_KEYS = ("state", "point_cloud", "point_segment", "keypoints", "tactile", "t
 
 
 def required_keys(model: str, tactile: str = "tactile", object_segment: bool = False) -> tuple[str, ...]:
-    """Store keys under ``data/`` that ``model`` needs (policy: plus its tactile input; Flow2Tactile
-    trained with ``rigid_object_flow``: plus ``point_segment``)."""
+    """Store keys under ``data/`` that ``model`` needs (policy: plus its tactile input; both: plus
+    ``point_segment`` with ``object_segment``: Flow2Tactile's ``rigid_object_flow``, the policy's
+    ``uses_segment``)."""
     if model == "flow2tactile":
         return ("point_cloud", "point_flow", "keypoints", "tactile") + (("point_segment",) if object_segment else ())
     keys = ("state", "action", "point_cloud", "goal_point_cloud")
-    return keys + ((tactile,) if tactile != "none" else ())
+    return keys + ((tactile,) if tactile != "none" else ()) + (("point_segment",) if object_segment else ())
 
 
 @dataclass

@@ -22,21 +22,26 @@ class StateEncoder(nn.Module):
 class PointEncoder(nn.Module):
     """DP3-like encoder of P(t-1), P(t) and the goal cloud.
 
-    A shared 3-layer per-point MLP (xyz + one-hot of the cloud) is max-pooled per
-    cloud; the three pooled features go through an output MLP to ``(B, out)``.
+    A shared 3-layer per-point MLP (xyz + one-hot of the cloud, + an object flag with
+    ``object_tag``) is max-pooled per cloud; the three pooled features go through an output
+    MLP to ``(B, out)``.
     """
 
-    def __init__(self, hidden: tuple[int, ...], out: int):
+    def __init__(self, hidden: tuple[int, ...], out: int, object_tag: bool = False):
         super().__init__()
-        self.per_point = mlp([6, *hidden], last_act=False)
+        self.object_tag = object_tag
+        self.per_point = mlp([6 + object_tag, *hidden], last_act=False)
         self.out = nn.Sequential(nn.Linear(3 * hidden[-1], out), nn.LayerNorm(out))
 
-    def forward(self, clouds: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        """clouds (B, 2, Np, 3) and goal (B, Ng, 3), normalised -> (B, out)."""
+    def forward(self, clouds: torch.Tensor, goal: torch.Tensor, is_object: torch.Tensor | None = None) -> torch.Tensor:
+        """clouds (B, 2, Np, 3) and goal (B, Ng, 3), normalised; ``is_object (B, 2, Np)`` 0/1 with
+        ``object_tag`` (every goal point is the object's) -> (B, out)."""
         pooled = []
         for i, pts in enumerate((clouds[:, 0], clouds[:, 1], goal)):
-            tag = torch.zeros(*pts.shape[:2], 3, device=pts.device, dtype=pts.dtype)
+            tag = torch.zeros(*pts.shape[:2], 3 + self.object_tag, device=pts.device, dtype=pts.dtype)
             tag[..., i] = 1.0
+            if self.object_tag:
+                tag[..., 3] = is_object[:, i] if i < 2 else 1.0
             pooled.append(pool_max(self.per_point(torch.cat([pts, tag], dim=-1)), 1))
         return self.out(torch.cat(pooled, dim=-1))
 

@@ -129,7 +129,7 @@ def _eval_flow2tactile(model, cfg, meta, data, dev, batch_size, seed) -> dict[st
 @torch.no_grad()
 def _eval_policy(model, cfg, meta, data, dev, batch_size, seed) -> dict[str, Any]:
     f2t = None
-    keys = required_keys("policy", cfg.policy.tactile)
+    keys = required_keys("policy", cfg.policy.tactile, cfg.policy.uses_segment)
     if cfg.policy.flow2tactile_run and cfg.policy.tactile == "tactile":
         f2t, _, _ = load_run(cfg.policy.flow2tactile_run, dev)
         keys = tuple(dict.fromkeys(keys + required_keys("flow2tactile")))
@@ -139,9 +139,22 @@ def _eval_policy(model, cfg, meta, data, dev, batch_size, seed) -> dict[str, Any
     sq: dict[str, list[torch.Tensor]] = {"visuotactile": []} if cfg.policy.tactile != "none" else {"vision": []}
     if f2t is not None:
         sq["vision-only"] = []
+    first = next(iter(sq))
+    groups = {"clouds and goal": ("point_cloud", "goal", "segment"), "state": ("state",)}
+    if cfg.policy.tactile != "none":
+        groups["tactile"] = (cfg.policy.tactile,)
+    shuffled: dict[str, list[torch.Tensor]] = {g: [] for g in groups}
     for s in range(0, len(ds), batch_size):
         batch = ds.batch(np.arange(s, min(s + batch_size, len(ds))))
         gt = norm.normalize("action", batch["action"].to(dev))
+        b = len(gt)
+        other = torch.roll(torch.arange(b), b // 2)  # another window's inputs for every window (b >= 2)
+        for g, keys_g in groups.items():
+            if b < 2:
+                continue
+            mixed = {k: v[other] if k in keys_g else v for k, v in batch.items()}
+            pred = model.predict_action(mixed, gen)["action_pred"]
+            shuffled[g].append((norm.normalize("action", pred) - gt).pow(2).mean(-1).cpu())
         for mode in sq:
             tactile = None
             if mode == "vision-only":
@@ -154,6 +167,10 @@ def _eval_policy(model, cfg, meta, data, dev, batch_size, seed) -> dict[str, Any
     columns = ["step", *per_step]
     summary = {m: {"mse_all": float(v.mean()), "mse_executed": float(v[1:1 + n_exec].mean())}
                for m, v in per_step.items()}
+    # how much each input matters: the executed actions' error with that input taken from another window
+    summary[first]["input_reliance"] = {
+        g: float(torch.cat(v).mean(0)[1:1 + n_exec].mean()) / max(summary[first]["mse_executed"], 1e-12)
+        for g, v in shuffled.items() if v}
 
     def plot(path: Path) -> None:
         import matplotlib

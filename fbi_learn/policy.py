@@ -12,7 +12,9 @@ from .config import GenerativeConfig, PolicyConfig
 from .encoders import PointEncoder, StateEncoder, TactileEncoder
 from .fusion import make_fusion
 from .generative import Targets, sample
+from .layers import mlp
 from .normalize import MinMaxNormalizer
+from .object_goal import N_FEATURES, object_to_goal
 from .unet import ConditionalUnet1D
 
 
@@ -25,7 +27,7 @@ class VisuotactilePolicy(nn.Module):
     """
 
     #: the submodules ``train.compile`` compiles
-    COMPILED_PARTS = ("state_enc", "point_enc", "tactile_enc", "fusion", "unet")
+    COMPILED_PARTS = ("state_enc", "point_enc", "tactile_enc", "fusion", "unet", "goal_enc")
 
     def __init__(self, cfg: PolicyConfig, gen: GenerativeConfig, dims: dict[str, int],
                  normalizer: MinMaxNormalizer):
@@ -34,11 +36,13 @@ class VisuotactilePolicy(nn.Module):
         if dims["horizon"] % 2 ** (len(cfg.unet_dims) - 1):
             raise ValueError("config field 'data.horizon' must be divisible by 2 ** (len(policy.unet_dims) - 1)")
         self.state_enc = StateEncoder(dims["state_dim"], cfg.state_hidden, cfg.state_out)
-        self.point_enc = PointEncoder(cfg.point_hidden, cfg.visual_out)
+        self.point_enc = PointEncoder(cfg.point_hidden, cfg.visual_out, cfg.object_tag)
+        self.goal_enc = mlp([N_FEATURES, cfg.state_hidden[0], cfg.state_out]) if cfg.object_goal else None
         self.tactile_enc = (TactileEncoder(dims["tactile_dim"], cfg.tactile_hidden, cfg.tactile_out)
                             if cfg.tactile != "none" else None)
         self.fusion = make_fusion(cfg.fusion, cfg.visual_out, cfg.tactile_out, cfg.fusion_tokens, cfg.fusion_heads)
-        self.unet = ConditionalUnet1D(dims["action_dim"], cfg.state_out + self.fusion.out_dim, cfg.unet_dims,
+        cond_dim = cfg.state_out * (1 + cfg.object_goal) + self.fusion.out_dim
+        self.unet = ConditionalUnet1D(dims["action_dim"], cond_dim, cfg.unet_dims,
                                       cfg.kernel_size, cfg.n_groups, cfg.embed_dim)
 
     # --- data -------------------------------------------------------------------------
@@ -53,6 +57,15 @@ class VisuotactilePolicy(nn.Module):
             "point_cloud": n.normalize("point_cloud", batch["point_cloud"].to(dev)),
             "goal": n.normalize("point_cloud", batch["goal"].to(dev)),
         }
+        if self.cfg.goal_frame:  # the normaliser is affine per axis: a shift after it is a shift before it
+            centre = nb["goal"].mean(1)
+            nb["point_cloud"] = nb["point_cloud"] - centre[:, None, None]
+            nb["goal"] = nb["goal"] - centre[:, None]
+        if self.cfg.object_tag:
+            nb["is_object"] = (batch["segment"].to(dev) == 0).to(nb["point_cloud"].dtype)
+        if self.cfg.object_goal:
+            nb["object_goal"] = object_to_goal(batch["point_cloud"][:, 1].to(dev), batch["segment"][:, 1].to(dev),
+                                               batch["goal"].to(dev))
         if "action" in batch:
             nb["action"] = n.normalize("action", batch["action"].to(dev))
         if self.cfg.tactile != "none":
@@ -69,12 +82,14 @@ class VisuotactilePolicy(nn.Module):
     def target(self, nb: dict[str, torch.Tensor]) -> torch.Tensor:
         return nb["action"]
 
-    def features(self, nb: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """(F_s, F_fuse): the state feature and the fused visuotactile feature."""
+    def features(self, nb: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
+        """(F_s, F_fuse[, F_goal]): the state feature, the fused visuotactile feature and, with
+        ``object_goal``, the feature of the object's motion to the goal."""
         f_s = self.state_enc(nb["state"])
-        f_v = self.point_enc(nb["point_cloud"], nb["goal"])
+        f_v = self.point_enc(nb["point_cloud"], nb["goal"], nb.get("is_object"))
         f_tac = self.tactile_enc(nb["tactile"]) if self.tactile_enc is not None else None
-        return f_s, self.fusion(f_v, f_tac)
+        f_goal = (self.goal_enc(nb["object_goal"]),) if self.goal_enc is not None else ()
+        return (f_s, self.fusion(f_v, f_tac), *f_goal)
 
     def condition(self, nb: dict[str, torch.Tensor]) -> torch.Tensor:
         return torch.cat(self.features(nb), dim=-1)

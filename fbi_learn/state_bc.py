@@ -93,10 +93,15 @@ class StateMLP(nn.Module):
         return torch.tanh(self.net((x - self.mean) / self.std)).view(-1, self.n, self.a)
 
 
-def fit_state_bc(rl_path: str | Path, out: str | Path, cfg: StateBCConfig, episodes: list[str] | None = None) -> Path:
-    """Train the baseline on the demos of ``rl_path`` (or the named ``episodes``), write ``out/``
-    (``model.pt`` state_dict, ``config.json``) and return ``out``."""
-    x, y = demo_windows(rl_path, cfg.n_action_steps, episodes)
+def fit_state_bc(rl_paths: str | Path | list, out: str | Path, cfg: StateBCConfig, episodes: list[str] | None = None
+                 ) -> Path:
+    """Train the baseline on the episodes of one ``fbi-rl`` file or a list of them (the named ``episodes``
+    of a single file), write ``out/`` (``model.pt`` state_dict, ``config.json``) and return ``out``."""
+    files = [rl_paths] if isinstance(rl_paths, str | Path) else list(rl_paths)
+    if episodes is not None and len(files) != 1:
+        raise ValueError("fit_state_bc: episodes names the episodes of a single file")
+    parts = [demo_windows(f, cfg.n_action_steps, episodes) for f in files]
+    x, y = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
     gen = torch.Generator().manual_seed(cfg.seed)
     torch.manual_seed(cfg.seed)
     mean, std = x.mean(0), x.std(0) + 1e-3
@@ -115,7 +120,7 @@ def fit_state_bc(rl_path: str | Path, out: str | Path, cfg: StateBCConfig, episo
     out.mkdir(parents=True, exist_ok=True)
     torch.save(model.state_dict(), out / "model.pt")
     meta = {"kind": "fbi-state-bc", "config": asdict(cfg), "n_features": int(x.shape[1]), "action_dim": int(y.shape[2]),
-            "data": str(rl_path), "frames": int(len(x)), "final_loss": float(loss)}
+            "data": [str(f) for f in files], "frames": int(len(x)), "final_loss": float(loss.detach())}
     (out / "config.json").write_text(json.dumps(meta, indent=1) + "\n")
     return out
 

@@ -289,7 +289,7 @@ def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distrib
                              "only train.* may change when resuming")
     elif (run / "checkpoint.pt").exists():
         raise ValueError(f"{run} already holds a run; pass --resume or choose another --out")
-    store = open_store(data, required_keys(cfg.model, cfg.policy.tactile, cfg.flow2tactile.rigid_object_flow))
+    store = open_store(data, required_keys(cfg.model, cfg.policy.tactile, cfg.segment_needed))
     train_eps, val_eps = split_episodes(store.n_episodes, cfg.data.val_fraction, cfg.seed)
     if cfg.data.episodes is not None:
         if cfg.data.episodes > len(train_eps):

@@ -76,28 +76,44 @@ def record_episode(env: InHandEnv, policy: Policy, seed: int, name: str, min_fra
     rec["actions"].append(action)
     rec["rewards"].append(0.0)
     rec["success"].append(rec["success"][-1])
-    qpos = np.asarray(rec["qpos"])
+    ep = episode_from_frames(env, name, rec["qpos"], rec["qvel"], rec["ctrl"], rec["actions"], success_of(info),
+                             rewards=np.asarray(rec["rewards"], dtype=np.float32),
+                             step_success=np.asarray(rec["success"], dtype=bool))
+    stats = {k: v for k, v in info.items()
+             if k.startswith("success@") or k in ("min_error", "error", "dropped", "is_success", "is_success_held")}
+    ep.extra_attrs.update(seed=int(seed), min_error=float(info["min_error"]), final_error=float(info["error"]),
+                          dropped=bool(info["dropped"]), object_mass=env.object_mass, hold_steps=hold_steps,
+                          first_touch=bool(info["is_success"]))
+    return ep, stats
+
+
+def success_of(info: dict) -> bool:
+    """An episode's success as demonstrations count it: the goal reached and held (``is_success_held``),
+    not a pass through it."""
+    return bool(info.get("is_success_held", info["is_success"]))
+
+
+def episode_from_frames(env: InHandEnv, name: str, qpos, qvel, ctrl, actions, success: bool, **fields) -> Episode:
+    """An ``fbi-rl`` episode of ``env``'s task from per-frame full states ``qpos (T, nq)``, ``qvel (T, nv)``,
+    ``ctrl (T, nu)`` and ``actions (T, A)`` (frame t: the state before action t); ``fields``: optional
+    Episode arrays (rewards, step_success)."""
+    qpos = np.asarray(qpos)
     oq = env.scene.object_qpos_adr
     cfg = env.config
-    ep = Episode(
+    return Episode(
         name=name,
         object=cfg.object,
         object_scale=cfg.object_scale,
-        success=bool(info["is_success"]),
+        success=bool(success),
         hand_qpos=qpos[:, env.hand_qpos_adr],
         object_pose=qpos[:, oq : oq + 7],
-        actions=np.asarray(rec["actions"], dtype=np.float32),
+        actions=np.asarray(actions, dtype=np.float32),
         goal_pose=env.goal_pose.copy(),
         qpos=qpos,
-        qvel=np.asarray(rec["qvel"]),
-        ctrl=np.asarray(rec["ctrl"]),
-        rewards=np.asarray(rec["rewards"], dtype=np.float32),
-        step_success=np.asarray(rec["success"], dtype=bool),
+        qvel=np.asarray(qvel),
+        ctrl=np.asarray(ctrl),
+        **fields,
     )
-    stats = {k: v for k, v in info.items() if k.startswith("success@") or k in ("min_error", "error", "dropped")}
-    ep.extra_attrs.update(seed=int(seed), min_error=float(info["min_error"]), final_error=float(info["error"]),
-                          dropped=bool(info["dropped"]), object_mass=env.object_mass, hold_steps=hold_steps)
-    return ep, stats
 
 
 def collect(policy: Policy, env_name: str, out: str | Path, episodes: int, env_options: dict | None = None,
@@ -137,7 +153,7 @@ def collect(policy: Policy, env_name: str, out: str | Path, episodes: int, env_o
     bar.close()
     if only_success and kept < episodes:
         print(f"collect: only {kept}/{episodes} successful episodes in {attempts} attempts", file=sys.stderr)
-    keys = [k for k in all_stats[0] if k.startswith("success@")]
+    keys = [k for k in all_stats[0] if k.startswith("success@") or k.startswith("is_success")]
     return {"file": str(out), "episodes": kept, "attempts": attempts,
             **{k: float(np.mean([s[k] for s in all_stats])) for k in keys},
             "dropped": float(np.mean([s["dropped"] for s in all_stats]))}

@@ -149,8 +149,10 @@ class ActionSmoother:
 
 
 def run_episode(env, policy: ChunkPolicy, seed: int, obs_fn: ObsFn = privileged_observation,
-                smoothing: SmoothingConfig | None = None) -> dict:
-    """One closed-loop episode; returns the env's final info (``is_success``, thresholds...)."""
+                smoothing: SmoothingConfig | None = None, on_step: Callable[[object, np.ndarray], None] | None = None
+                ) -> dict:
+    """One closed-loop episode; returns the env's final info (``is_success``, thresholds...).
+    ``on_step(env, action)`` sees every action just before it is sent (recorders: pipelines/dagger.py)."""
     smoother = ActionSmoother(smoothing or SmoothingConfig())
     # observers with history (two observation frames) see every state, not only those at re-planning
     observe_step = getattr(obs_fn, "observe_step", None)
@@ -165,7 +167,10 @@ def run_episode(env, policy: ChunkPolicy, seed: int, obs_fn: ObsFn = privileged_
     while not done:
         if smoother.needs_chunk():
             smoother.push(policy(obs_fn(env)))
-        _, _, term, trunc, info = env.step(smoother.next_action(env))
+        action = smoother.next_action(env)
+        if on_step:
+            on_step(env, action)
+        _, _, term, trunc, info = env.step(action)
         if observe_step:
             observe_step(env)
         done = term or trunc

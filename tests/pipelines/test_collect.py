@@ -56,7 +56,7 @@ def test_only_success_keeps_successful_episodes(tmp_path):
 
 
 def test_early_success_holds_the_last_target_until_min_frames(tmp_path):
-    solved = {"max_steps": 4, "goal_angle": (0.0, 0.0)}  # success on the first step
+    solved = {"max_steps": 4, "goal_angle": (0.0, 0.0), "success_hold_steps": 1}  # success on the first step
     seq = iter(np.linspace(-0.2, 0.2, 20)[None].repeat(50, 0))  # a new action per policy call
     s = collect(lambda obs: next(seq), "inhand-reorient", tmp_path / "h.h5", 1, solved, only_success=True,
                 progress=False, min_frames=16)

@@ -1,0 +1,219 @@
+"""Corrective data (DAgger): the learner drives, the PPO expert labels, replay adds the episodes.
+
+    python pipelines/dagger.py --store runs/table/push/dataset.zarr --run runs/table/push/run_fbi \\
+        --expert pipelines/checkpoints/inhand-push --work runs/dagger_push --rounds 3 --episodes 40
+
+A policy trained on demonstrations sees, in closed loop, states no demonstration visited and drifts
+(Ross et al. 2011). Each round here runs the current learner in the task on corrective seeds of
+their own (:func:`fbi_data.envs.seeds.dagger_seed`), records every state it visits with the expert's
+action there as the label (the expert's mean action on the env's observation), writes those
+episodes as an ``fbi-rl`` file, adds them to a copy of the store with ``fbi-data replay --append``
+(the same layout, cameras and contact as the demos) and refits the learner from scratch on the
+grown store with the first run's settings. Every stage is recorded in ``WORK/stages/`` (the
+table's :class:`~pipelines.paper_table.Stages`): a rerun skips finished ones and resumes the cut-off
+one (the round's file is written whole, the append continues, the fit resumes).
+
+Learners: an ``fbi-learn`` policy run (observed as replay observes, :mod:`fbi_learn.closed_loop`)
+or, with ``--state-bc``, the state-MLP baseline of :mod:`fbi_learn.state_bc` (retrained on the
+demos' file and every round's file).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+from fbi_data.envs import make_env  # noqa: E402
+from fbi_data.envs.closed_loop import SmoothingConfig, run_episode  # noqa: E402
+from fbi_data.envs.seeds import dagger_seed  # noqa: E402
+from fbi_data.trajectory import TrajectoryHeader, TrajectoryWriter  # noqa: E402
+from pipelines.collect import episode_from_frames, success_of  # noqa: E402
+
+#: expert(obs (O,) float32) -> action (A,) in [-1, 1]
+Expert = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass
+class DaggerConfig:
+    """Sizes of a DAgger run (defaults in one place)."""
+
+    rounds: int = 3
+    """Corrective rounds after the first learner."""
+    episodes: int = 40
+    """Learner episodes per round."""
+
+    def __post_init__(self) -> None:
+        if self.rounds < 1 or self.episodes < 1:
+            raise ValueError(f"DaggerConfig: rounds and episodes must be >= 1, got {self.rounds} / {self.episodes}")
+
+
+class _Recorder:
+    """``on_step`` of :func:`run_episode`: the full state before each action and the expert's label there."""
+
+    def __init__(self, expert: Expert):
+        self.expert = expert
+        self.frames: dict[str, list] = {k: [] for k in ("qpos", "qvel", "ctrl", "labels")}
+
+    def __call__(self, env, action: np.ndarray) -> None:
+        f = self.frames
+        f["qpos"].append(env.data.qpos.copy())
+        f["qvel"].append(env.data.qvel.copy())
+        f["ctrl"].append(env.action_to_ctrl(action))
+        f["labels"].append(np.asarray(self.expert(env.observation()), np.float64))
+
+    def episode(self, env, name: str, info: dict, seed: int):
+        f = self.frames
+        f["qpos"].append(env.data.qpos.copy())  # the terminal state, labelled like the last one
+        f["qvel"].append(env.data.qvel.copy())
+        f["ctrl"].append(env.data.ctrl.copy())
+        f["labels"].append(np.asarray(self.expert(env.observation()), np.float64))
+        ep = episode_from_frames(env, name, f["qpos"], f["qvel"], f["ctrl"], f["labels"], success_of(info))
+        ep.extra_attrs.update(seed=int(seed), generator="pipelines/dagger.py", min_error=float(info["min_error"]),
+                              first_touch=bool(info["is_success"]), dropped=bool(info["dropped"]))
+        return ep
+
+
+def collect_corrections(learner, obs_fn, expert: Expert, task: str, env_options: dict, out: Path, round_: int,
+                        episodes: int, smoothing: SmoothingConfig | None = None) -> dict:
+    """``episodes`` learner episodes labelled by ``expert``, written whole to ``out`` (names
+    ``dagger_rRR_EEEE``); returns the learner's success rates on them."""
+    from tqdm import tqdm
+
+    env = make_env(task, **env_options)
+    header = TrajectoryHeader(hand=env.config.hand, control_hz=env.config.control_hz,
+                              joint_names=list(env.scene.hand.joint_names), model_xml=env.scene.xml)
+    partial = out.with_name(out.stem + ".partial.h5")
+    infos = []
+    with TrajectoryWriter(partial, header) as w:
+        for i in tqdm(range(episodes), desc=f"dagger round {round_}", unit="ep"):
+            seed = dagger_seed(round_, i)
+            rec = _Recorder(expert)
+            info = run_episode(env, learner, seed, obs_fn, smoothing, on_step=rec)
+            infos.append(info)
+            ep = rec.episode(env, f"dagger_r{round_:02d}_{i:04d}", info, seed)
+            ep.extra_attrs.update(env=task, env_options=json.dumps(env.options()), dagger_round=round_)
+            w.write_episode(ep)
+    os.replace(partial, out)
+    return {"file": str(out), "episodes": episodes,
+            "learner_success": float(np.mean([i["is_success"] for i in infos])),
+            "learner_success_held": float(np.mean([i["is_success_held"] for i in infos]))}
+
+
+def append_to_store(rl: Path, store: Path) -> dict:
+    """``fbi-data replay --append`` of a round's file into the store (continuing a cut-off append)."""
+    from fbi_data.dataset import open_dataset
+
+    attrs = dict(open_dataset(store).attrs)
+    cmd = [sys.executable, "-m", "fbi_data.cli", "replay", "--traj", str(rl), "--out", str(store), "--append",
+           "--points", str(attrs["num_points"]), "--layout", attrs["layout_name"], "--quiet"]
+    cmd += [a for cam in attrs["cameras"] for a in ("--camera", json.dumps(cam))]
+    print("$ " + " ".join(cmd[:9]) + " ...", flush=True)
+    if subprocess.run(cmd, cwd=ROOT, check=False).returncode != 0:
+        raise RuntimeError(f"fbi-data replay --append of {rl} into {store} failed")
+    return {"store": str(store), "episodes": open_dataset(store).num_episodes}
+
+
+def refit(store: Path, first_run: Path, run: Path) -> dict:
+    """The learner of ``first_run`` trained again from scratch on ``store`` (resuming a cut-off fit)."""
+    from fbi_learn.config import RunConfig
+    from fbi_learn.train import fit
+
+    cfg = RunConfig.load(first_run / "config.json")
+    fit(store, run, cfg, resume=(run / "checkpoint.pt").exists(), device="cpu", progress=True)
+    return {"run": str(run)}
+
+
+def refit_state_bc(files: list[str], first_run: Path, run: Path) -> dict:
+    """The state-BC baseline of ``first_run`` trained again on the demos and every round's file."""
+    from fbi_learn.state_bc import StateBCConfig, fit_state_bc
+
+    meta = json.loads((first_run / "config.json").read_text())
+    fit_state_bc(files, run, StateBCConfig(**meta["config"]))
+    return {"run": str(run)}
+
+
+def learner_of(run: Path, store: Path | None):
+    """(chunk policy, obs_fn) of a policy run or a state-BC run."""
+    meta = json.loads((run / "config.json").read_text())
+    if meta.get("kind") == "fbi-state-bc":
+        from fbi_learn.state_bc import StateBCPolicy, StateObserver
+
+        return StateBCPolicy(run), StateObserver()
+    from fbi_data.dataset import open_dataset
+    from fbi_learn.closed_loop import FBIPolicy, ReplayObserver
+
+    return FBIPolicy(run, "visuotactile"), ReplayObserver(dict(open_dataset(store).attrs))
+
+
+def run_dagger(expert_dir: Path, first_run: Path, work: Path, cfg: DaggerConfig, store: Path | None = None,
+               demos: Path | None = None, stages=None) -> dict:
+    """Every round into ``work``; returns ``{"runs": [first, round 1, ...], "rounds": [...]}``. A policy
+    learner needs ``store`` (copied to ``work/dataset.zarr`` once, then grown); a state-BC learner
+    needs ``demos`` (the ``fbi-rl`` file it was trained on)."""
+    from pipelines.paper_table import Stages
+    from pipelines.ppo_train import load_agent
+
+    work.mkdir(parents=True, exist_ok=True)
+    st = stages or Stages(work)
+    agent, acfg = load_agent(expert_dir)
+    task, options = acfg["args"]["env"], acfg["args"]["env_options"]
+    state_bc = json.loads((first_run / "config.json").read_text()).get("kind") == "fbi-state-bc"
+    if state_bc and demos is None or not state_bc and store is None:
+        raise ValueError("run_dagger: a policy learner needs its store, a state-BC learner its demos file")
+    grown = work / "dataset.zarr"
+    if not state_bc and not grown.exists():
+        tmp = work / "dataset.copying.zarr"
+        shutil.rmtree(tmp, ignore_errors=True)  # this function's own half-made copy
+        shutil.copytree(store, tmp)
+        os.replace(tmp, grown)
+    tag = work.name
+    runs, rounds, files = [first_run], [], [str(demos)] if state_bc else []
+    for r in range(1, cfg.rounds + 1):
+        learner, obs_fn = learner_of(runs[-1], grown)
+        rl = work / f"round{r}.h5"
+        rounds.append(st.run(f"dagger {tag} collect {r}", collect_corrections, learner, obs_fn,
+                             lambda o: agent.act(o[None])[0], task, options, rl, r, cfg.episodes))
+        run = work / f"run_round{r}"
+        files.append(str(rl))
+        if state_bc:
+            st.run(f"dagger {tag} fit {r}", refit_state_bc, list(files), first_run, run)
+        else:
+            st.run(f"dagger {tag} append {r}", append_to_store, rl, grown)
+            st.run(f"dagger {tag} fit {r}", refit, grown, first_run, run)
+        runs.append(run)
+    return {"task": task, "runs": [str(r) for r in runs], "rounds": rounds}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--expert", required=True, help="PPO checkpoint directory of the task (labels the states)")
+    p.add_argument("--run", required=True, help="the first learner: an fbi-learn policy run or a state-BC run")
+    p.add_argument("--store", help="the store the policy run was trained on (copied into WORK, then grown)")
+    p.add_argument("--demos", help="the fbi-rl file a state-BC run was trained on")
+    p.add_argument("--work", required=True, help="working directory of every round (a rerun resumes it)")
+    p.add_argument("--rounds", type=int, default=DaggerConfig.rounds)
+    p.add_argument("--episodes", type=int, default=DaggerConfig.episodes)
+    a = p.parse_args(argv)
+    try:
+        res = run_dagger(Path(a.expert), Path(a.run), Path(a.work), DaggerConfig(a.rounds, a.episodes),
+                         Path(a.store) if a.store else None, Path(a.demos) if a.demos else None)
+    except (ValueError, RuntimeError, FileNotFoundError) as exc:
+        print(f"dagger: error: {exc}", file=sys.stderr)
+        return 1
+    print(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,55 @@
+"""The state-MLP behaviour-cloning baseline: features, training on an fbi-rl file, closed loop."""
+
+import json
+
+import numpy as np
+import pytest
+
+from fbi_data.envs.closed_loop import evaluate
+from fbi_data.trajectory import read_trajectory
+from fbi_learn.state_bc import StateBCConfig, StateBCPolicy, StateObserver, demo_windows, fit_state_bc, state_features
+from pipelines.collect import collect
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    rng = np.random.default_rng(0)
+    out = tmp_path_factory.mktemp("bc") / "rl.h5"
+    collect(lambda o: rng.uniform(-0.3, 0.3, 20), "inhand-push", out, episodes=3, env_options={"max_steps": 6},
+            progress=False)
+    return out
+
+
+def test_features_say_where_the_goal_is():
+    q0, q1 = np.zeros(3), np.array([0.1, 0.2, 0.3])
+    pose, goal = np.r_[0.0, 0, 0.05, 1, 0, 0, 0], np.r_[0.01, -0.02, 0.05, 0, 0, 0, 1]
+    f = state_features(q0, q1, pose, goal)
+    assert f.shape == (2 * 3 + 11,)
+    np.testing.assert_allclose(f[:6], [0.1, 0.2, 0.3, 0.1, 0.2, 0.3], atol=1e-7)
+    np.testing.assert_allclose(f[6:9], [1.0, -2.0, 0.0], atol=1e-6)  # goal minus object, cm
+    np.testing.assert_allclose(f[13:], [0, 0, 0, 1], atol=1e-7)  # the goal is a half turn about z
+
+
+def test_windows_hold_the_next_actions_of_each_frame(demos):
+    _, eps = read_trajectory(demos)
+    x, y = demo_windows(demos, 3)
+    assert len(x) == sum(ep.num_frames for ep in eps) and y.shape == (len(x), 3, 20)
+    first = eps[0]
+    np.testing.assert_array_equal(y[0], first.actions[:3])
+    np.testing.assert_array_equal(y[first.num_frames - 1], np.repeat(first.actions[-1:], 3, 0))  # past the end
+
+
+def test_fit_learns_the_demos_and_runs_in_closed_loop(demos, tmp_path):
+    run = fit_state_bc(demos, tmp_path / "bc", StateBCConfig(n_action_steps=2, steps=400, batch_size=32))
+    meta = json.loads((run / "config.json").read_text())
+    x, y = demo_windows(demos, 2)
+    policy = StateBCPolicy(run)
+    pred = np.stack([policy({"features": xi}) for xi in x])
+    assert np.mean((pred - y) ** 2) < 0.5 * np.mean((y - y.mean(0)) ** 2)  # better than the mean action
+    assert meta["kind"] == "fbi-state-bc" and meta["frames"] == len(x)
+    res = evaluate(policy, "inhand-push", episodes=1, seeds=(0,), obs_fn=StateObserver(), env_options={"max_steps": 4})
+    assert 0.0 <= res["success_mean"] <= 1.0 and "success_held_mean" in res
+    with pytest.raises(ValueError, match="not a state-BC run"):
+        (tmp_path / "other").mkdir()
+        (tmp_path / "other" / "config.json").write_text("{}")
+        StateBCPolicy(tmp_path / "other")
