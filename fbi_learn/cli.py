@@ -37,7 +37,7 @@ def _positive_int(s: str) -> int:
 
 POSITIVE = {"batch_size": _positive_int, "episodes": _positive_int, "warmup": _positive_int, "iters": _positive_int}
 #: the EvalConfig / BenchConfig fields the command line sets (their defaults live in the dataclasses)
-EVAL_OPTIONS = ["batch_size", "episodes"]
+EVAL_OPTIONS = ["batch_size", "episodes", "seeds"]
 BENCH_OPTIONS = {"warmup": "--warmup", "iters": "--iters", "preset": "--config"}
 
 
@@ -88,6 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--env", help="closed-loop success rate in an environment (inhand-reorient, inhand-push, ...): "
                    "observations made as replay makes them, 3 seeds x --episodes")
     add_config_arguments(e, EvalConfig, ["episodes"], types_=POSITIVE)
+    add_config_arguments(e, EvalConfig, ["seeds"])
     e.add_argument("--zero-shot", action="store_true", help="closed loop on the unseen objects (scaled and chamfered cubes)")
 
     b = sub.add_parser("bench", help="batch-1 latency per component and end to end")
@@ -146,12 +147,18 @@ def main(argv: list[str] | None = None) -> int:
                 from .closed_loop import closed_loop
 
                 try:
-                    results = closed_loop(args.run_dir, args.env, episodes=ev.episodes, device=args.device,
-                                          zero_shot=args.zero_shot)
+                    results = closed_loop(args.run_dir, args.env, episodes=ev.episodes, seeds=ev.seeds,
+                                          device=args.device, zero_shot=args.zero_shot, reference=True)
                 except KeyError as exc:
                     raise ValueError(exc.args[0]) from None
                 for mode, res in results.items():
-                    print(f"{mode}: success over {len(res['seeds'])} seeds x {res['episodes']} episodes in {args.env}")
+                    print(f"{mode}: success over {len(res['seeds'])} seeds x {res['episodes']} episodes in {args.env} "
+                          "(first touch / held)")
+                    for obj, e in res["objects"].items():
+                        for seed, first, held in zip(res["seeds"], e["per_seed"], e["per_seed_held"]):
+                            print(f"  {obj}, seed {seed}: {100 * first:.1f} / {100 * held:.1f} %")
+                    print(f"  mean ± std: {100 * res['success_mean']:.1f} ± {100 * res['success_std']:.1f} / "
+                          f"{100 * res['success_held_mean']:.1f} ± {100 * res['success_held_std']:.1f} %")
                     print(format_table(res))
                 (Path(args.run_dir) / f"closed_loop_{args.env}.json").write_text(json.dumps(results, indent=1) + "\n")
                 return 0

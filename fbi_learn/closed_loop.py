@@ -18,7 +18,7 @@ import torch
 from fbi_data.config import load_config
 from fbi_data.contact import ContactConfig, LinkContactConfig, SensorModelConfig
 from fbi_data.dataset import open_dataset
-from fbi_data.envs.closed_loop import SmoothingConfig, TwoFrameHistory
+from fbi_data.envs.closed_loop import RandomPolicy, SmoothingConfig, TwoFrameHistory
 from fbi_data.replay import EpisodeReplayer, ReplayConfig, make_plan
 from fbi_data.trajectory import Episode
 from fbi_data.vision import CameraConfig, VisionConfig
@@ -116,10 +116,12 @@ class FBIPolicy:
 
 
 def closed_loop(run_dir: str | Path, env_name: str, episodes: int = EvalConfig.episodes, seeds=(0, 1, 2), device: str = "cpu",
-                zero_shot: bool = False, env_options: dict | None = None, smoothing: SmoothingConfig | None = None) -> dict:
+                zero_shot: bool = False, env_options: dict | None = None, smoothing: SmoothingConfig | None = None,
+                reference: bool = False) -> dict:
     """Success rates of a policy run in ``env_name`` in both modes (vision-only when it has a
     linked Flow2Tactile run, visuotactile otherwise too), mean and std over ``seeds``. Each
-    prediction's ``data.n_action_steps`` actions run before the next; ``smoothing``: none by default."""
+    prediction's ``data.n_action_steps`` actions run before the next; ``smoothing``: none by default.
+    ``reference``: also uniform random actions in chunks of the same length (``random actions``)."""
     from fbi_data.envs.closed_loop import evaluate, zero_shot_objects
 
     _, cfg, meta = load_run(run_dir, device)
@@ -139,4 +141,11 @@ def closed_loop(run_dir: str | Path, env_name: str, episodes: int = EvalConfig.e
             smoothing=smoothing,
             env_options=env_options,
         )
+    if reference:
+        from fbi_data.envs import make_env
+
+        act_dim = make_env(env_name, **(env_options or {})).action_space.shape[0]
+        results["random actions"] = evaluate(
+            RandomPolicy(act_dim, cfg.data.n_action_steps), env_name, episodes=episodes, seeds=tuple(seeds),
+            objects=zero_shot_objects() if zero_shot else None, smoothing=smoothing, env_options=env_options)
     return results

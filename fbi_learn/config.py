@@ -405,6 +405,8 @@ class EvalConfig:
     """Held-out windows per forward pass."""
     episodes: int = 20
     """Closed-loop episodes per seed (with --env)."""
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """Closed-loop evaluation seeds (with --env): each its own range of env seeds, disjoint from the demos'."""
 
 
 @dataclass(frozen=True)

@@ -157,10 +157,11 @@ def learner_of(run: Path, store: Path | None):
 
 
 def run_dagger(expert_dir: Path, first_run: Path, work: Path, cfg: DaggerConfig, store: Path | None = None,
-               demos: Path | None = None, stages=None) -> dict:
+               demos: Path | None = None, stages=None, tag: str | None = None) -> dict:
     """Every round into ``work``; returns ``{"runs": [first, round 1, ...], "rounds": [...]}``. A policy
     learner needs ``store`` (copied to ``work/dataset.zarr`` once, then grown); a state-BC learner
-    needs ``demos`` (the ``fbi-rl`` file it was trained on)."""
+    needs ``demos`` (the ``fbi-rl`` file it was trained on). ``stages``: a :class:`Stages` to record the
+    rounds in (default: ``work/stages``), their names told apart by ``tag`` (default: the folder's name)."""
     from pipelines.paper_table import Stages
     from pipelines.ppo_train import load_agent
 
@@ -177,7 +178,7 @@ def run_dagger(expert_dir: Path, first_run: Path, work: Path, cfg: DaggerConfig,
         shutil.rmtree(tmp, ignore_errors=True)  # this function's own half-made copy
         shutil.copytree(store, tmp)
         os.replace(tmp, grown)
-    tag = work.name
+    tag = tag or work.name
     runs, rounds, files = [first_run], [], [str(demos)] if state_bc else []
     for r in range(1, cfg.rounds + 1):
         learner, obs_fn = learner_of(runs[-1], grown)

@@ -19,7 +19,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from fbi_data.envs import make_env  # noqa: E402
-from fbi_data.envs.closed_loop import SmoothingConfig, evaluate, format_table, zero_shot_objects  # noqa: E402
+from fbi_data.envs.closed_loop import RandomPolicy, SmoothingConfig, evaluate, format_table, zero_shot_objects  # noqa: E402
 from fbi_data.sim.rollout import RolloutConfig, ScriptedPolicy  # noqa: E402
 
 #: no smoothing, one action per call: the policy acts exactly as it was trained
@@ -67,19 +67,6 @@ class ExpertPlanner:
             if term or trunc:
                 break
         return np.asarray(actions)
-
-
-class RandomPolicy:
-    """Uniform actions in [-1, 1], reseeded per episode."""
-
-    def __init__(self, act_dim: int):
-        self.act_dim, self.rng = act_dim, np.random.default_rng(0)
-
-    def reset(self, seed: int) -> None:
-        self.rng = np.random.default_rng(seed)
-
-    def __call__(self, obs: dict) -> np.ndarray:
-        return self.rng.uniform(-1, 1, size=(1, self.act_dim))
 
 
 class ScriptedChunkPolicy:

@@ -1,7 +1,8 @@
 """The paper's closed-loop table, measured with the toolkit's own data (issue 19, part 2).
 
     python pipelines/paper_table.py --config smoke --work /tmp/table      # CI: the same code path, ~2 min
-    python pipelines/paper_table.py --config medium --work runs/table     # ~90 min on a 2-core CPU
+    python pipelines/paper_table.py --config quick --work runs/quick      # push only, <= 25 min on a 2-core CPU
+    python pipelines/paper_table.py --config medium --work runs/table     # both tasks, every row, ~2 h
 
 For each task (in-hand reorientation, in-hand push) with its shipped PPO agent:
 
@@ -10,13 +11,18 @@ For each task (in-hand reorientation, in-hand push) with its shipped PPO agent:
 2. ``replay``: ``fbi-data replay`` with the default layout and camera;
 3. ``fit f2t``: Flow2Tactile on the same demos, and its held-out report (``fbi-learn eval``'s table);
 4. ``fit``: one policy per method, same data, same steps, same seed (:data:`METHODS`);
-5. ``closed loop``: the paper's protocol (seeds 0, 1, 2 x ``eval_episodes``, the same smoothing for
-   every method), success at 0.1 rad / 1 mm, mean +- std over seeds; uniform random actions under
-   the same protocol are the reference row.
+5. ``closed loop``: the paper's protocol (seeds 0, 1, 2 x ``eval_episodes`` on evaluation seeds
+   disjoint from the demos', no smoothing as the paper in simulation, each prediction's
+   ``data.n_action_steps`` actions run), success at 0.1 rad / 1 mm at first touch and held for
+   ``success_hold_steps``, mean +- std over seeds. Reference rows run under the same execution: the
+   expert (its own plan of the same chunk length, on a twin of the env), a state-MLP
+   behaviour-cloning baseline on the same training demos, and uniform random actions;
+6. ``dagger`` (``dagger_rounds`` > 0): corrective rounds of ``pipelines/dagger.py`` for the
+   learners of ``dagger_rows``, each round's learner in closed loop.
 
-Then the tactile-input ablation on reorientation (:data:`ABLATION`), Flow2Tactile's held-out F1
-retrained on fewer demos per task, and a data-scale row for the method with the best mean success
-over both tasks. Every stage writes ``WORK/stages/NAME.json``
+Then (where the config asks) the tactile-input ablation on reorientation (:data:`ABLATION`),
+Flow2Tactile's held-out F1 retrained on fewer demos per task, and a data-scale row for the method with
+the best mean success over the tasks. Every stage writes ``WORK/stages/NAME.json``
 (atomically) when it has finished; a rerun skips those and resumes the unfinished one from its
 complete parts (the store's complete episodes, the fit's last checkpoint). At the end the table is
 printed, written to ``WORK/table.md`` / ``table.json`` and drawn to ``WORK/table.png``.
@@ -44,16 +50,24 @@ TASKS = {"inhand-reorient": ROOT / "pipelines" / "checkpoints" / "inhand-reorien
 
 #: policy runs of the main table: run name -> config overrides. The ``fbi`` run gives two methods:
 #: visuotactile (contact engine on the live state) and vision-only (its linked Flow2Tactile run).
+#: ``fbi-goal`` departs from the paper (docs/results.md): the clouds in the goal's frame, an object flag per point
+#: and the object's ICP motion to the goal as inputs
+GOAL_INPUTS = {"policy.goal_frame": True, "policy.object_tag": True, "policy.object_goal": True}
 METHODS: dict[str, dict[str, Any]] = {
     "fbi": {"policy.tactile": "tactile", "policy.fusion": "transformer"},
+    "fbi-goal": {"policy.tactile": "tactile", "policy.fusion": "transformer", **GOAL_INPUTS},
     "dp3": {"policy.tactile": "none", "policy.fusion": "none", "gen.objective": "ddim", "gen.ddim_inference_steps": 10},
     "fbi-no-tactile": {"policy.tactile": "none", "policy.fusion": "none"},
 }
 #: table label -> (run name, closed-loop mode of ``fbi_learn.closed_loop``)
 METHOD_ROWS = {"FBI visuotactile": ("fbi", "visuotactile"), "FBI vision-only": ("fbi", "vision-only"),
+               "FBI visuotactile, object-goal inputs": ("fbi-goal", "visuotactile"),
                "DP3-like": ("dp3", "visuotactile"), "FBI w/o tactile": ("fbi-no-tactile", "visuotactile")}
-#: the reference row of uniform random actions (same protocol and execution, :func:`random_run`)
+#: the reference rows, under the same protocol and execution as the policies
+EXPERT_ROW = "expert (PPO, its own plan in chunks)"
+STATE_BC_ROW = "state-MLP BC (privileged state)"
 RANDOM_ROW = "random actions (reference)"
+REFERENCE_ROWS = (EXPERT_ROW, STATE_BC_ROW, RANDOM_ROW)
 #: tactile-input ablation (reorientation): label -> (run name, overrides); dense binary and none reuse
 #: the main table's runs
 ABLATION: dict[str, tuple[str, dict[str, Any]]] = {
@@ -93,13 +107,39 @@ class TableConfig:
     """demonstrations run and record a moving average of the agent's actions (``collect(action_ema=)``; 1: off)"""
     device: str = "cpu"
     """torch device of the fits (closed loops and reports run on the CPU)"""
+    methods: tuple[str, ...] = tuple(METHOD_ROWS)
+    """rows of :data:`METHOD_ROWS` to run"""
+    ablation: bool = True
+    """the tactile-input ablation on reorientation"""
+    data_scale_rows: bool = True
+    """the data-scale row of the best method and Flow2Tactile's F1 by demos"""
+    state_bc_steps: int = 3000
+    """training steps of the state-MLP baseline"""
+    dagger_rounds: int = 0
+    """corrective rounds (``pipelines/dagger.py``) of the learners of ``dagger_rows``; 0: none"""
+    dagger_episodes: int = 40
+    """learner episodes per corrective round"""
+    dagger_rows: tuple[str, ...] = ("FBI visuotactile", STATE_BC_ROW)
+    """learners given corrective rounds: rows of the table"""
+
+    def __post_init__(self) -> None:
+        unknown = [m for m in (*self.methods, *self.dagger_rows) if m not in METHOD_ROWS and m != STATE_BC_ROW]
+        if unknown:
+            raise ValueError(f"TableConfig: unknown rows {unknown}; rows: {[*METHOD_ROWS, STATE_BC_ROW]}")
+        self.methods, self.dagger_rows, self.tasks = tuple(self.methods), tuple(self.dagger_rows), tuple(self.tasks)
+
+    @property
+    def needs_flow2tactile(self) -> bool:
+        """Whether a row reads Flow2Tactile (vision-only) or its F1 is reported."""
+        return "FBI vision-only" in self.methods or self.data_scale_rows
 
 
 CONFIGS = {
-    # CI: every stage, method, ablation and data-scale row on a few demos and steps
+    # CI: every stage, method, reference, ablation, DAgger and data-scale row on a few demos and steps
     "smoke": TableConfig(demos=4, points=64, f2t_steps=4, policy_steps=4, eval_episodes=1, data_scale=(1,),
                          learner={"train.batch_size": 4, "train.val_batches": 1, "flow2tactile.calibration_windows": 20},
-                         eval_env_options={"max_steps": 12}),
+                         eval_env_options={"max_steps": 12}, state_bc_steps=20, dagger_rounds=1, dagger_episodes=1,
+                         dagger_rows=("FBI visuotactile, object-goal inputs", STATE_BC_ROW)),
     # about an hour on this 2-core CPU when other jobs leave it free (docs/results.md: unit costs, estimate).
     # Flow2Tactile's search also sees the raw P(t): its GT-flow oracle was below PC->Tactile without it
     # (held-out F1 0.308 / 0.457 against 0.355 / 0.511), 0.395 / 0.466 with it (docs/benchmarks.md). Its keypoint
@@ -116,6 +156,12 @@ CONFIGS = {
 # medium with the policies' networks of the `cpu` preset (U-Net 64/128/256 instead of tiny's 16/32): held-out
 # action error 0.26 / 0.57 (push / reorient) against tiny's 0.84 / 1.15 (docs/results.md); each policy fit ~330 s here
 CONFIGS["medium-cpu"] = replace(CONFIGS["medium"], policy_preset="cpu")
+CONFIGS["medium-cpu"] = replace(CONFIGS["medium-cpu"], dagger_rounds=3,
+                                dagger_rows=("FBI visuotactile", "FBI visuotactile, object-goal inputs", STATE_BC_ROW))
+# push only, the rows a first look needs, <= 25 min on this 2-core CPU (docs/results.md)
+CONFIGS["quick"] = replace(CONFIGS["medium-cpu"], tasks=("inhand-push",), demos=80,
+                           methods=("FBI visuotactile", "FBI visuotactile, object-goal inputs", "DP3-like"),
+                           ablation=False, data_scale_rows=False, dagger_rounds=0)
 # medium's sizes on 5 demos, 20 steps and one episode per seed: the unit costs of docs/results.md's estimate
 CONFIGS["probe"] = replace(CONFIGS["medium"], demos=5, f2t_steps=20, policy_steps=20, eval_episodes=1, data_scale=(2,))
 
@@ -238,32 +284,90 @@ def _eval_options(task: str, cfg: TableConfig) -> dict:
 
 
 def _rate(r: dict) -> dict:
-    """The table's record of one ``evaluate`` result on the task's own object."""
+    """The table's record of one ``evaluate`` result on the task's own object: first-touch and held success."""
     (obj,) = r["objects"].values()
-    return {k: r[k] for k in ("success_mean", "success_std", "episodes", "seeds")} | {
-        "per_seed": obj["per_seed"], "dropped": obj["dropped"]}
+    keys = ("success_mean", "success_std", "success_held_mean", "success_held_std", "episodes", "seeds")
+    return {k: r[k] for k in keys} | {"per_seed": obj["per_seed"], "per_seed_held": obj["per_seed_held"],
+                                      "dropped": obj["dropped"]}
+
+
+def _evaluate(policy, task: str, cfg: TableConfig, obs_fn=None) -> dict:
+    from fbi_data.envs.closed_loop import evaluate
+
+    kw = {"obs_fn": obs_fn} if obs_fn is not None else {}
+    return _rate(evaluate(policy, task, cfg.eval_episodes, cfg.seeds, env_options=_eval_options(task, cfg), **kw))
 
 
 def random_run(task: str, cfg: TableConfig) -> dict:
     """Uniform random actions under the same protocol and execution as the policies: the level a
     policy that learnt nothing reaches (the shipped reorientation agent turns the cube by shaking it)."""
     from fbi_data.envs import make_env
-    from fbi_data.envs.closed_loop import evaluate
-    from pipelines.evaluate import RandomPolicy
+    from fbi_data.envs.closed_loop import RandomPolicy
 
-    opts = _eval_options(task, cfg)
-    act_dim = make_env(task, **opts).action_space.shape[0]
-    return _rate(evaluate(RandomPolicy(act_dim), task, cfg.eval_episodes, cfg.seeds, env_options=opts))
+    act_dim = make_env(task, **_eval_options(task, cfg)).action_space.shape[0]
+    return _evaluate(RandomPolicy(act_dim, policy_chunk(cfg)), task, cfg)
+
+
+def expert_run(task: str, cfg: TableConfig) -> dict:
+    """The demos' PPO expert executing its own plan of the policies' chunk length (planned on a twin
+    of the env): what the table's execution leaves of the demonstrator."""
+    from pipelines.evaluate import ExpertPlanner, simulator_state
+    from pipelines.ppo_train import load_agent
+
+    agent = load_agent(TASKS[task])[0]
+    return _evaluate(ExpertPlanner(agent, task, policy_chunk(cfg), _eval_options(task, cfg)), task, cfg, simulator_state)
+
+
+def fit_state_bc_run(rl: Path, run: Path, policy_run: Path, cfg: TableConfig) -> dict:
+    """The state-MLP baseline on the training demos of ``policy_run`` (the same split), the same chunk."""
+    from fbi_data.trajectory import TrajectoryReader
+    from fbi_learn.state_bc import StateBCConfig, fit_state_bc
+
+    with TrajectoryReader(rl) as r:
+        names = [r.episode_names[i] for i in json.loads((policy_run / "meta.json").read_text())["train_episodes"]]
+    fit_state_bc(rl, run, StateBCConfig(n_action_steps=policy_chunk(cfg), steps=cfg.state_bc_steps), names)
+    return {"run": str(run), "episodes": len(names)}
+
+
+def state_bc_closed_loop(run: Path, task: str, cfg: TableConfig) -> dict:
+    from fbi_learn.state_bc import StateBCPolicy, StateObserver
+
+    return _evaluate(StateBCPolicy(run), task, cfg, StateObserver())
+
+
+def dagger_runs(task: str, tdir: Path, first: Path, cfg: TableConfig, st: Stages, name: str) -> dict:
+    """Corrective rounds of ``pipelines/dagger.py`` for one learner, each round's learner in closed loop."""
+    from pipelines.dagger import DaggerConfig, run_dagger
+
+    state_bc = name == "state-bc"
+    work = tdir / f"dagger_{name}"
+    res = run_dagger(TASKS[task], first, work, DaggerConfig(cfg.dagger_rounds, cfg.dagger_episodes),
+                     store=None if state_bc else tdir / "dataset.zarr", demos=tdir / "rl.h5" if state_bc else None,
+                     stages=st, tag=f"{name} {task}")
+    rows = {}
+    for r, run in enumerate(res["runs"][1:], start=1):
+        fn = state_bc_closed_loop if state_bc else (lambda *a: closed_loop_run(*a)["visuotactile"])
+        rows[str(r)] = st.run(f"closed loop dagger {name} {task} round {r}", fn, Path(run), task, cfg)
+    return {"rounds": res["rounds"], "rows": rows, "episodes_per_round": cfg.dagger_episodes}
 
 
 # --- the table ------------------------------------------------------------------------------
 
 
-def demo_horizon(cfg: TableConfig) -> int:
-    """Frames a demo must have at least: the policy horizon of the table's learner settings."""
+def _learner_config(cfg: TableConfig):
     from fbi_learn.config import make_config
 
-    return make_config(cfg.preset, [f"{k}={json.dumps(v)}" for k, v in cfg.learner.items()]).data.horizon
+    return make_config(cfg.preset, [f"{k}={json.dumps(v)}" for k, v in cfg.learner.items()])
+
+
+def demo_horizon(cfg: TableConfig) -> int:
+    """Frames a demo must have at least: the policy horizon of the table's learner settings."""
+    return _learner_config(cfg).data.horizon
+
+
+def policy_chunk(cfg: TableConfig) -> int:
+    """Actions each prediction runs (``data.n_action_steps``): the execution of every row."""
+    return _learner_config(cfg).data.n_action_steps
 
 
 def run_table(cfg: TableConfig, work: Path) -> dict:
@@ -271,8 +375,8 @@ def run_table(cfg: TableConfig, work: Path) -> dict:
     work.mkdir(parents=True, exist_ok=True)
     st = Stages(work)
     horizon = demo_horizon(cfg)
-    doc: dict[str, Any] = {"config": asdict(cfg), "horizon": horizon, "main": {}, "flow2tactile": {}}
-    runs: dict[tuple[str, str], Path] = {}
+    doc: dict[str, Any] = {"config": asdict(cfg), "horizon": horizon, "chunk": policy_chunk(cfg), "main": {},
+                           "references": {}, "flow2tactile": {}, "dagger": {}}
     for task in cfg.tasks:
         tdir = work / SHORT[task]
         tdir.mkdir(exist_ok=True)
@@ -280,21 +384,36 @@ def run_table(cfg: TableConfig, work: Path) -> dict:
         doc.setdefault("collect", {})[task] = st.run(f"collect {task}", collect_demos, task, rl, cfg, horizon)
         st.run(f"replay {task}", replay_demos, rl, store, cfg.points)
         f2t = tdir / "run_flow2tactile"
-        st.run(f"fit f2t {task}", fit_run, store, f2t, "flow2tactile", cfg, {})
-        doc["flow2tactile"][task] = st.run(f"eval f2t {task}", flow2tactile_report, f2t)
-        names = dict(METHODS) | ({n: o for n, o in ABLATION.values()} if task == ABLATION_TASK else {})
+        if cfg.needs_flow2tactile:
+            st.run(f"fit f2t {task}", fit_run, store, f2t, "flow2tactile", cfg, {})
+            doc["flow2tactile"][task] = st.run(f"eval f2t {task}", flow2tactile_report, f2t)
+        names = dict.fromkeys(METHOD_ROWS[m][0] for m in cfg.methods)
+        names = {n: METHODS[n] for n in names}
+        if cfg.ablation and task == ABLATION_TASK:
+            names |= {n: o for n, o in ABLATION.values()}
+        runs = {name: tdir / f"run_{name}" for name in names}
         for name, overrides in names.items():
-            runs[task, name] = tdir / f"run_{name}"
-            link = {"policy.flow2tactile_run": str(f2t)} if overrides["policy.tactile"] == "tactile" else {}
-            st.run(f"fit {name} {task}", fit_run, store, runs[task, name], "policy", cfg, overrides | link)
-        results = {name: st.run(f"closed loop {name} {task}", closed_loop_run, runs[task, name], task, cfg)
-                   for name in names}
-        doc["main"][task] = {label: results[run][mode] for label, (run, mode) in METHOD_ROWS.items()}
-        doc.setdefault("random", {})[task] = st.run(f"closed loop random {task}", random_run, task, cfg)
-        if task == ABLATION_TASK:
+            link = ({"policy.flow2tactile_run": str(f2t)}
+                    if overrides["policy.tactile"] == "tactile" and "FBI vision-only" in cfg.methods else {})
+            st.run(f"fit {name} {task}", fit_run, store, runs[name], "policy", cfg, overrides | link)
+        results = {name: st.run(f"closed loop {name} {task}", closed_loop_run, runs[name], task, cfg) for name in names}
+        doc["main"][task] = {label: results[METHOD_ROWS[label][0]][METHOD_ROWS[label][1]] for label in cfg.methods}
+        bc = tdir / "run_state_bc"
+        st.run(f"fit state-bc {task}", fit_state_bc_run, rl, bc, next(iter(runs.values())), cfg)
+        doc["references"][task] = {
+            EXPERT_ROW: st.run(f"closed loop expert {task}", expert_run, task, cfg),
+            STATE_BC_ROW: st.run(f"closed loop state-bc {task}", state_bc_closed_loop, bc, task, cfg),
+            RANDOM_ROW: st.run(f"closed loop random {task}", random_run, task, cfg)}
+        if cfg.ablation and task == ABLATION_TASK:
             doc["ablation"] = {label: results[run]["visuotactile"] for label, (run, _) in ABLATION.items()}
-    doc["flow2tactile_scale"] = _flow2tactile_scale(cfg, work, st, doc)
-    doc["data_scale"] = _data_scale(cfg, work, st, doc)
+        if cfg.dagger_rounds:
+            doc["dagger"][task] = {
+                label: dagger_runs(task, tdir, bc if label == STATE_BC_ROW else runs[METHOD_ROWS[label][0]], cfg, st,
+                                   "state-bc" if label == STATE_BC_ROW else METHOD_ROWS[label][0])
+                for label in cfg.dagger_rows}
+    if cfg.data_scale_rows:
+        doc["flow2tactile_scale"] = _flow2tactile_scale(cfg, work, st, doc)
+        doc["data_scale"] = _data_scale(cfg, work, st, doc)
     doc["times_s"] = st.times
     return doc
 
@@ -337,7 +456,7 @@ def _flow2tactile_scale(cfg: TableConfig, work: Path, st: Stages, doc: dict) -> 
 def _data_scale(cfg: TableConfig, work: Path, st: Stages, doc: dict) -> dict:
     """The best method of the main table (mean success over the tasks) retrained on fewer episodes."""
     task = ABLATION_TASK if ABLATION_TASK in cfg.tasks else cfg.tasks[0]
-    best = max(METHOD_ROWS, key=lambda m: sum(doc["main"][t][m]["success_mean"] for t in cfg.tasks))
+    best = max(cfg.methods, key=lambda m: sum(doc["main"][t][m]["success_mean"] for t in cfg.tasks))
     run_name, mode = METHOD_ROWS[best]
     tdir = work / SHORT[task]
     store = tdir / "dataset.zarr"
@@ -359,25 +478,51 @@ def _pct(r: dict) -> str:
     return f"{100 * r['success_mean']:.1f} ± {100 * r['success_std']:.1f}"
 
 
+def _cell(r: dict) -> str:
+    """First-touch and held success of a row, ``first / held``."""
+    return f"{_pct(r)} / {100 * r['success_held_mean']:.1f} ± {100 * r['success_held_std']:.1f}"
+
+
+def table_rows(doc: dict) -> dict[str, dict[str, dict]]:
+    """label -> task -> rate of the main table: the methods, then the reference rows."""
+    tasks = list(doc["main"])
+    rows = {m: {t: doc["main"][t][m] for t in tasks} for m in next(iter(doc["main"].values()))}
+    return rows | {ref: {t: doc["references"][t][ref] for t in tasks} for ref in REFERENCE_ROWS}
+
+
 def format_table(doc: dict) -> str:
     """Markdown: the main table, the ablation, the data-scale row and the Flow2Tactile report."""
     tasks = list(doc["main"])
     seeds, eps = doc["config"]["seeds"], doc["config"]["eval_episodes"]
-    title = f"Closed-loop success (%), mean ± std over {len(seeds)} seeds x {eps} episodes (0.1 rad / 1 mm)"
-    out = [title, "",
-           "| method | " + " | ".join(SHORT[t] for t in tasks) + " | average |", "|---" * (len(tasks) + 2) + "|"]
-    for m in METHOD_ROWS:
-        avg = sum(doc["main"][t][m]["success_mean"] for t in tasks) / len(tasks)
-        out.append(f"| {m} | " + " | ".join(_pct(doc["main"][t][m]) for t in tasks) + f" | {100 * avg:.1f} |")
-    if doc.get("random"):
-        avg = sum(doc["random"][t]["success_mean"] for t in tasks) / len(tasks)
-        out.append(f"| {RANDOM_ROW} | " + " | ".join(_pct(doc["random"][t]) for t in tasks) + f" | {100 * avg:.1f} |")
+    title = (f"Closed-loop success (%), mean ± std over {len(seeds)} seeds x {eps} episodes (0.1 rad / 1 mm): first touch / "
+             f"held (within the threshold for 5 control steps); every row runs {doc['chunk']} actions per prediction, "
+             "no smoothing")
+    out = [title, "", "| method | " + " | ".join(SHORT[t] for t in tasks) + " | average (first touch) |",
+           "|---" * (len(tasks) + 2) + "|"]
+    for m, by_task in table_rows(doc).items():
+        avg = sum(r["success_mean"] for r in by_task.values()) / len(tasks)
+        out.append(f"| {m} | " + " | ".join(_cell(by_task[t]) for t in tasks) + f" | {100 * avg:.1f} |")
+    for task, learners in doc.get("dagger", {}).items():
+        out += ["", f"Corrective rounds (DAgger), {SHORT[task]}: each round adds "
+                f"{doc['config']['dagger_episodes']} learner episodes labelled by the expert", "",
+                "| learner | round 0 (demos only) | " + " | ".join(f"round {r}" for r in next(iter(learners.values()))["rows"])
+                + " |", "|---" * (len(next(iter(learners.values()))["rows"]) + 2) + "|"]
+        for label, d in learners.items():
+            first = table_rows(doc)[label][task]
+            out.append(f"| {label} | {_cell(first)} | " + " | ".join(_cell(r) for r in d["rows"].values()) + " |")
     if "ablation" in doc:
         out += ["", f"Tactile input ({SHORT[ABLATION_TASK]}), FBI visuotactile", "", "| tactile | success (%) |",
-                "|---|---|"] + [f"| {k} | {_pct(r)} |" for k, r in doc["ablation"].items()]
-    ds = doc["data_scale"]
-    out += ["", f"Data scale ({SHORT[ds['task']]}), {ds['method']}", "", "| training demos | success (%) |", "|---|---|"]
-    out += [f"| {n} | {_pct(r)} |" for n, r in sorted(ds["rows"].items(), key=lambda kv: int(kv[0]))]
+                "|---|---|"] + [f"| {k} | {_cell(r)} |" for k, r in doc["ablation"].items()]
+    if "data_scale" in doc:
+        ds = doc["data_scale"]
+        out += ["", f"Data scale ({SHORT[ds['task']]}), {ds['method']}", "", "| training demos | success (%) |",
+                "|---|---|"]
+        out += [f"| {n} | {_cell(r)} |" for n, r in sorted(ds["rows"].items(), key=lambda kv: int(kv[0]))]
+        dg = doc.get("dagger", {}).get(ds["task"], {}).get(ds["method"])
+        if dg:
+            n = max(int(k) for k in ds["rows"])
+            out += [f"| {n} + {int(r) * dg['episodes_per_round']} corrective (DAgger round {r}) | {_cell(x)} |"
+                    for r, x in dg["rows"].items()]
     if doc.get("flow2tactile_scale"):
         out += ["", "Flow2Tactile contact F1 (calibrated) on the held-out demos by training demos", "",
                 "| task | training demos | " + " | ".join(F2T_SCALE_ROWS) + " |", "|---" * (len(F2T_SCALE_ROWS) + 2) + "|"]
@@ -393,7 +538,8 @@ def format_table(doc: dict) -> str:
 
 
 def draw_table(doc: dict, path: Path) -> None:
-    """Bar charts with error bars (std over seeds): methods per task, the ablation, the data scale."""
+    """Bar charts with error bars (std over seeds): every row per task (first touch, and held as the
+    darker inner bar), then the ablation, the data scale and Flow2Tactile's F1 where the table has them."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -401,60 +547,71 @@ def draw_table(doc: dict, path: Path) -> None:
     import numpy as np
 
     tasks = list(doc["main"])
+    rows = table_rows(doc)
     scale = doc.get("flow2tactile_scale")
-    ratios = [1.6, 1, 1] + ([1.1] if scale else [])
-    fig, axes = plt.subplots(1, len(ratios), figsize=(4.7 * sum(ratios) / 1.3, 4.2), gridspec_kw={"width_ratios": ratios})
+    panels = ["main"] + [k for k in ("ablation", "data_scale") if k in doc] + (["f2t"] if scale else [])
+    ratios = [1.2 + 0.25 * len(rows) * len(tasks) / 2] + [1.0] * (len(panels) - 1)
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * sum(ratios) / 1.3 + 1.5, 4.6),
+                             gridspec_kw={"width_ratios": ratios}, squeeze=False)
+    axes = list(axes[0])
     ax = axes[0]
-    width = 0.8 / len(METHOD_ROWS)
-    for i, m in enumerate(METHOD_ROWS):
-        mean = [100 * doc["main"][t][m]["success_mean"] for t in tasks]
-        std = [100 * doc["main"][t][m]["success_std"] for t in tasks]
-        b = ax.bar(np.arange(len(tasks)) + (i - (len(METHOD_ROWS) - 1) / 2) * width, mean, width, yerr=std,
-                   capsize=3, label=m)
-        ax.bar_label(b, fmt="%.0f", fontsize=8)
-    for i, t in enumerate(tasks if doc.get("random") else []):
-        ax.hlines(100 * doc["random"][t]["success_mean"], i - 0.45, i + 0.45, colors="k", linestyles="--",
-                  label=RANDOM_ROW if i == 0 else None)
+    width = 0.8 / len(rows)
+    for i, (m, by_task) in enumerate(rows.items()):
+        x = np.arange(len(tasks)) + (i - (len(rows) - 1) / 2) * width
+        colour = "0.55" if m in REFERENCE_ROWS else f"C{i}"
+        b = ax.bar(x, [100 * by_task[t]["success_mean"] for t in tasks], width,
+                   yerr=[100 * by_task[t]["success_std"] for t in tasks], capsize=2, label=m, color=colour,
+                   alpha=0.45 if m in REFERENCE_ROWS else 0.6, hatch="//" if m == RANDOM_ROW else None)
+        ax.bar_label(b, fmt="%.0f", fontsize=7)
+        ax.bar(x, [100 * by_task[t]["success_held_mean"] for t in tasks], width * 0.45, color=colour)
     ax.set_xticks(range(len(tasks)), [SHORT[t] for t in tasks])
-    ax.set_title("closed-loop success")
-    ax.legend(fontsize=8)
+    ax.set_title("closed-loop success: first touch (bar), held (inner bar)", fontsize=9)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0) if len(panels) == 1 else None)
 
     def bars(ax, rows: dict, title: str, xlabel: str | None = None) -> None:
         b = ax.bar(range(len(rows)), [100 * r["success_mean"] for r in rows.values()],
                    yerr=[100 * r["success_std"] for r in rows.values()], capsize=3, color="tab:gray")
+        ax.bar(range(len(rows)), [100 * r["success_held_mean"] for r in rows.values()], 0.35, color="0.25")
         ax.bar_label(b, fmt="%.0f", fontsize=8)
         ax.set_xticks(range(len(rows)), [k.replace(" ", "\n") for k in rows], fontsize=8)
-        ax.set_title(title)
+        ax.set_title(title, fontsize=9)
         if xlabel:
             ax.set_xlabel(xlabel)
 
+    k = 1
     if "ablation" in doc:
-        bars(axes[1], doc["ablation"], f"tactile input ({SHORT[ABLATION_TASK]})")
-    ds = doc["data_scale"]
-    bars(axes[2], dict(sorted(ds["rows"].items(), key=lambda kv: int(kv[0]))),
-         f"data scale ({SHORT[ds['task']]}, {ds['method']})", "training demos")
+        bars(axes[k], doc["ablation"], f"tactile input ({SHORT[ABLATION_TASK]})")
+        k += 1
+    if "data_scale" in doc:
+        ds = doc["data_scale"]
+        series = dict(sorted(ds["rows"].items(), key=lambda kv: int(kv[0])))
+        dg = doc.get("dagger", {}).get(ds["task"], {}).get(ds["method"])
+        series |= {f"+DAgger {r}": x for r, x in (dg["rows"].items() if dg else [])}
+        bars(axes[k], series, f"data scale ({SHORT[ds['task']]}, {ds['method']})", "training demos")
+        k += 1
     seeds, eps = doc["config"]["seeds"], doc["config"]["eval_episodes"]
-    for a in axes[:3]:
+    for a in axes[:k]:
         a.set_ylim(0, 105)
         a.set_ylabel("success (%)")
     if scale:
-        ax = axes[3]
-        for i, (task, rows) in enumerate(scale.items()):
-            n = [int(k) for k in rows]
+        ax = axes[k]
+        for i, (task, rows_f1) in enumerate(scale.items()):
+            n = [int(key) for key in rows_f1]
             for label, style in zip(F2T_SCALE_ROWS, ("-o", ":^", "--s")):
-                ax.plot(n, [rows[k][label] for k in rows], style, color=f"C{i}", label=f"{SHORT[task]}: {label}")
+                ax.plot(n, [rows_f1[key][label] for key in rows_f1], style, color=f"C{i}", label=f"{SHORT[task]}: {label}")
         ax.axhline(0.5, color="k", lw=0.8, ls=":")
         ax.text(ax.get_xlim()[0], 0.51, " goal (issue 19)", fontsize=7, va="bottom")
         ax.set_xscale("log")
-        ticks = sorted({int(k) for rows in scale.values() for k in rows})
+        ticks = sorted({int(key) for rows_f1 in scale.values() for key in rows_f1})
         ax.set_xticks(ticks, [str(t) for t in ticks])
         ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_ylim(0, 1)
         ax.set_xlabel("training demos")
         ax.set_ylabel("held-out contact F1 (calibrated)")
-        ax.set_title("Flow2Tactile data scale")
+        ax.set_title("Flow2Tactile data scale", fontsize=9)
         ax.legend(fontsize=6)
-    fig.suptitle(f"mean ± std over {len(seeds)} seeds x {eps} episodes (0.1 rad / 1 mm)", fontsize=10)
+    fig.suptitle(f"mean ± std over {len(seeds)} seeds x {eps} episodes (0.1 rad / 1 mm), "
+                 f"{doc['chunk']} actions per prediction, no smoothing", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -11,7 +11,8 @@ them), the error of always predicting the training mean, of predicting the previ
 share of action values at the bounds. ``samples``: each main policy's held-out action error (128
 windows): one sample, the mean of 8 samples and the spread of the samples, by sampling steps.
 ``execution``: the shipped PPO agents (the demos' generator) and random actions under the raw
-execution, the table's EMA 0.5, and 8-step chunks (the agent's action held) with EMA 0.5.
+execution, EMA 0.5 (the paper's smoothing on hardware), and the agent's own plan of 8 actions
+executed open loop (planned on a twin of the env), with and without EMA 0.5.
 ``replan``: the table's policies in closed loop with another execution (EMA, steps per chunk).
 ``smooth-demos``: medium's sizes with demos collected through a moving average of the agent's
 actions (``demo_action_ema=0.5``), for the methods that need no Flow2Tactile run (resumable stages).
@@ -91,37 +92,28 @@ def samples(work: Path) -> dict:
     return out
 
 
-class _Held:
-    """A one-action chunk policy's action repeated ``n`` times: the best a chunk can do without foresight."""
-
-    def __init__(self, policy, n: int):
-        self.policy, self.n = policy, n
-
-    def reset(self, seed: int) -> None:
-        self.policy.reset(seed)
-
-    def __call__(self, obs: dict) -> np.ndarray:
-        return np.repeat(np.atleast_2d(self.policy(obs)), self.n, axis=0)
-
-
 def execution() -> dict:
-    from fbi_data.envs.closed_loop import SmoothingConfig, evaluate
-    from pipelines.evaluate import PPOPolicy, RandomPolicy
+    from fbi_data.envs.closed_loop import RandomPolicy, SmoothingConfig, evaluate, privileged_observation
+    from pipelines.evaluate import ExpertPlanner, PPOPolicy, simulator_state
     from pipelines.ppo_train import load_agent
 
-    raw, ema = SmoothingConfig(ema=1.0, execute_steps=1), SmoothingConfig(ema=0.5, execute_steps=1)
-    chunks = SmoothingConfig(ema=0.5, execute_steps=8)
+    raw, ema = SmoothingConfig(), SmoothingConfig(ema=0.5)
     out = {}
     for task, ckpt in TASKS.items():
         agent = load_agent(ckpt)[0]
         act_dim = agent.log_std.shape[-1]
-        rows = {"PPO, raw": (PPOPolicy(agent), raw), "PPO, EMA 0.5": (PPOPolicy(agent), ema),
-                "PPO held 8 steps, EMA 0.5": (_Held(PPOPolicy(agent), 8), chunks),
-                "random, raw": (RandomPolicy(act_dim), raw), "random, 8-step chunks, EMA 0.5": (RandomPolicy(act_dim), chunks)}
-        for name, (policy, smoothing) in rows.items():
-            r = evaluate(policy, task, 20, (0, 1, 2), smoothing=smoothing, env_options=_checkpoint_options(task))
-            out[f"{task} | {name}"] = [r["success_mean"], r["success_std"]]
-            print(task, name, f"{100 * r['success_mean']:.1f} ± {100 * r['success_std']:.1f}", flush=True)
+        opts = _checkpoint_options(task)
+        plan = ExpertPlanner(agent, task, 8, opts)
+        rows = {"PPO, raw": (PPOPolicy(agent), raw, privileged_observation),
+                "PPO, EMA 0.5": (PPOPolicy(agent), ema, privileged_observation),
+                "PPO's own 8-step plan": (plan, raw, simulator_state),
+                "PPO's own 8-step plan, EMA 0.5": (plan, ema, simulator_state),
+                "random, raw": (RandomPolicy(act_dim), raw, privileged_observation)}
+        for name, (policy, smoothing, obs_fn) in rows.items():
+            r = evaluate(policy, task, 20, (0, 1, 2), obs_fn=obs_fn, smoothing=smoothing, env_options=opts)
+            out[f"{task} | {name}"] = {k: r[k] for k in ("success_mean", "success_std", "success_held_mean", "success_held_std")}
+            print(task, name, f"first touch {100 * r['success_mean']:.1f} ± {100 * r['success_std']:.1f}, held "
+                  f"{100 * r['success_held_mean']:.1f} ± {100 * r['success_held_std']:.1f}", flush=True)
     return out
 
 

@@ -82,6 +82,20 @@ def zero_shot_objects() -> list[ObjectVariant]:
     return scaled + chamfered
 
 
+class RandomPolicy:
+    """Chunks of ``chunk`` uniform actions in [-1, 1], reseeded per episode: the reference row of a
+    policy that learnt nothing (the same draws whatever the chunk length)."""
+
+    def __init__(self, act_dim: int, chunk: int = 1):
+        self.act_dim, self.chunk, self.rng = act_dim, chunk, np.random.default_rng(0)
+
+    def reset(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        return self.rng.uniform(-1, 1, size=(self.chunk, self.act_dim))
+
+
 def privileged_observation(env) -> dict:
     """Default ``obs_fn``: the env's state vector and the robot state.
 

@@ -14,11 +14,15 @@ from fbi_data.trajectory import read_trajectory
 from pipelines.paper_table import (
     ABLATION,
     CONFIGS,
+    EXPERT_ROW,
     F2T_SCALE_ROWS,
     METHOD_ROWS,
     RANDOM_ROW,
+    REFERENCE_ROWS,
+    STATE_BC_ROW,
     StageError,
     Stages,
+    TableConfig,
     main,
 )
 
@@ -33,10 +37,12 @@ def smoke_table(tmp_path_factory):
 
 
 def _check_rate(r: dict) -> None:
-    assert len(r["per_seed"]) == len(SMOKE.seeds) == 3 and r["episodes"] == SMOKE.eval_episodes
-    for v in (r["success_mean"], r["success_std"], *r["per_seed"]):
+    assert len(r["per_seed"]) == len(r["per_seed_held"]) == len(SMOKE.seeds) == 3 and r["episodes"] == SMOKE.eval_episodes
+    for v in (r["success_mean"], r["success_std"], *r["per_seed"], r["success_held_mean"], *r["per_seed_held"]):
         assert math.isfinite(v) and 0.0 <= v <= 1.0
     assert r["success_mean"] == pytest.approx(np.mean(r["per_seed"]))
+    assert r["success_held_mean"] == pytest.approx(np.mean(r["per_seed_held"]))
+    assert all(h <= f for h, f in zip(r["per_seed_held"], r["per_seed"]))  # a held success touched first
 
 
 def test_table_has_every_row_with_rates_over_three_seeds(smoke_table):
@@ -46,9 +52,19 @@ def test_table_has_every_row_with_rates_over_three_seeds(smoke_table):
         assert list(rows) == list(METHOD_ROWS)
         for r in rows.values():
             _check_rate(r)
-    assert set(doc["random"]) == set(doc["main"])  # the random-actions reference, same protocol
-    for r in doc["random"].values():
-        _check_rate(r)
+    assert set(doc["references"]) == set(doc["main"])  # expert, state BC and random: the same protocol
+    for rows in doc["references"].values():
+        assert tuple(rows) == REFERENCE_ROWS == (EXPERT_ROW, STATE_BC_ROW, RANDOM_ROW)
+        for r in rows.values():
+            _check_rate(r)
+    for task, learners in doc["dagger"].items():  # one corrective round of each learner, in closed loop
+        assert list(learners) == list(SMOKE.dagger_rows)
+        for d in learners.values():
+            assert list(d["rows"]) == ["1"] and d["rounds"][0]["episodes"] == 1
+            _check_rate(d["rows"]["1"])
+    grown = open_dataset(work / "push" / "dagger_fbi-goal" / "dataset.zarr")
+    assert grown.num_episodes == open_dataset(work / "push" / "dataset.zarr").num_episodes + 1
+    assert list(grown.episode_names)[-1] == "dagger_r01_0000"
     assert list(doc["ablation"]) == list(ABLATION) == ["dense binary", "dense continuous", "sparse link-wise", "none"]
     for r in doc["ablation"].values():
         _check_rate(r)
@@ -65,8 +81,8 @@ def test_table_has_every_row_with_rates_over_three_seeds(smoke_table):
         run = work / ("reorient" if task == "inhand-reorient" else "push") / "run_flow2tactile_1ep"
         assert len(json.loads((run / "meta.json").read_text())["train_episodes"]) == 1
     text = (work / "table.md").read_text()
-    for label in [*METHOD_ROWS, *ABLATION, "Data scale", "Flow2Tactile, reorient", "Flow2Tactile, push",
-                  "by training demos", RANDOM_ROW]:
+    for label in [*METHOD_ROWS, *ABLATION, *REFERENCE_ROWS, "Data scale", "Flow2Tactile, reorient", "Flow2Tactile, push",
+                  "by training demos", "Corrective rounds (DAgger), push", "first touch / held"]:
         assert label in text
     with Image.open(work / "table.png") as im:
         assert im.format == "PNG" and im.size[0] > 800 and im.size[1] > 300
@@ -149,3 +165,11 @@ def test_the_policies_can_take_another_preset_than_flow2tactile():
     unet = {p: make_config(preset_of(c, "policy"), model="policy").policy.unet_dims
             for p, c in (("medium", CONFIGS["medium"]), ("medium-cpu", cfg))}
     assert list(unet["medium-cpu"]) == [64, 128, 256] and list(unet["medium"]) == [16, 32]
+
+
+def test_configs_name_only_known_rows_and_quick_is_push_with_its_rows():
+    quick = CONFIGS["quick"]
+    assert quick.tasks == ("inhand-push",) and "FBI visuotactile" in quick.methods and "DP3-like" in quick.methods
+    assert not quick.needs_flow2tactile  # no vision-only row, no F1 by demos: no Flow2Tactile fit
+    with pytest.raises(ValueError, match="unknown rows"):
+        TableConfig(methods=("FBI telepathic",))
