@@ -57,7 +57,7 @@ def test_table_has_every_row_with_rates_over_three_seeds(smoke_table):
         assert tuple(rows) == REFERENCE_ROWS == (EXPERT_ROW, STATE_BC_ROW, RANDOM_ROW)
         for r in rows.values():
             _check_rate(r)
-    for task, learners in doc["dagger"].items():  # one corrective round of each learner, in closed loop
+    for learners in doc["dagger"].values():  # one corrective round of each learner, in closed loop
         assert list(learners) == list(SMOKE.dagger_rows)
         for d in learners.values():
             assert list(d["rows"]) == ["1"] and d["rounds"][0]["episodes"] == 1
