@@ -15,13 +15,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fbi_data.config import load_config
-from fbi_data.contact import ContactConfig, LinkContactConfig, SensorModelConfig
 from fbi_data.dataset import open_dataset
 from fbi_data.envs.closed_loop import RandomPolicy, SmoothingConfig, TwoFrameHistory
 from fbi_data.replay import EpisodeReplayer, ReplayConfig, make_plan
 from fbi_data.trajectory import Episode
-from fbi_data.vision import CameraConfig, VisionConfig
 from fbi_learn.config import EvalConfig
 from fbi_learn.dataset import _WINDOW_KEY, PAIR_KEYS
 from fbi_learn.train import load_run
@@ -43,19 +40,8 @@ class ReplayObserver(TwoFrameHistory):
 
     def _build(self, env) -> EpisodeReplayer:
         a = self.attrs
-        cfg = ReplayConfig(
-            traj=Path("closed-loop"),
-            out=Path("closed-loop.zarr"),
-            layout=a["layout_name"],
-            sensor_layout=a.get("sensor_layout_name") or "",
-            cameras=[CameraConfig.from_dict(c, "store attribute 'cameras'") for c in a["cameras"]],
-            vision=load_config(VisionConfig, a["vision"]),
-            contact=load_config(ContactConfig, a["contact"]),
-            link_contact=load_config(LinkContactConfig, a.get("link_contact", {})),
-            sensor=load_config(SensorModelConfig, a.get("sensor_model", {})),
-            device=self.device,
-            progress=False,
-        )
+        cfg = ReplayConfig.from_store_attrs(a, Path("closed-loop"), Path("closed-loop.zarr"), device=self.device,
+                                            progress=False)
         hand = env.scene.hand
         plan = make_plan(cfg, hand, hand.name, list(hand.joint_names), float(a["control_hz"]), env.scene.xml, [])
         return EpisodeReplayer(plan)

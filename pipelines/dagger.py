@@ -24,7 +24,6 @@ import argparse
 import json
 import os
 import shutil
-import subprocess
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -111,17 +110,14 @@ def collect_corrections(learner, obs_fn, expert: Expert, task: str, env_options:
 
 
 def append_to_store(rl: Path, store: Path) -> dict:
-    """``fbi-data replay --append`` of a round's file into the store (continuing a cut-off append)."""
+    """``fbi-data replay --append`` of a round's file into the store, with the store's own settings
+    (continuing a cut-off append)."""
     from fbi_data.dataset import open_dataset
+    from fbi_data.replay import ReplayConfig, replay
 
-    attrs = dict(open_dataset(store).attrs)
-    cmd = [sys.executable, "-m", "fbi_data.cli", "replay", "--traj", str(rl), "--out", str(store), "--append",
-           "--points", str(attrs["num_points"]), "--layout", attrs["layout_name"], "--quiet"]
-    cmd += [a for cam in attrs["cameras"] for a in ("--camera", json.dumps(cam))]
-    print("$ " + " ".join(cmd[:9]) + " ...", flush=True)
-    if subprocess.run(cmd, cwd=ROOT, check=False).returncode != 0:
-        raise RuntimeError(f"fbi-data replay --append of {rl} into {store} failed")
-    return {"store": str(store), "episodes": open_dataset(store).num_episodes}
+    cfg = ReplayConfig.from_store_attrs(dict(open_dataset(store).attrs), rl, store, append=True, progress=False)
+    summary = replay(cfg)
+    return {"store": str(store), "episodes": open_dataset(store).num_episodes, "frames_added": summary.frames}
 
 
 def refit(store: Path, first_run: Path, run: Path) -> dict:

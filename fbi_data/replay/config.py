@@ -118,6 +118,21 @@ class ReplayConfig:
         if self.resume + self.append + self.overwrite > 1:
             raise ValueError("ReplayConfig: resume, append and overwrite exclude each other")
 
+    @classmethod
+    def from_store_attrs(cls, attrs: dict, traj: Path, out: Path, **fields) -> ReplayConfig:
+        """The settings a store was replayed with (its root attributes), for ``traj`` into ``out``;
+        ``fields`` override (device, append, progress...): what makes more frames exactly like the store's."""
+        from fbi_data.config import load_config
+
+        return cls(traj=Path(traj), out=Path(out), layout=attrs["layout_name"],
+                   sensor_layout=attrs.get("sensor_layout_name") or "",
+                   cameras=[CameraConfig.from_dict(c, "store attribute 'cameras'") for c in attrs["cameras"]],
+                   vision=load_config(VisionConfig, attrs["vision"]),
+                   contact=load_config(ContactConfig, attrs["contact"]),
+                   link_contact=load_config(LinkContactConfig, attrs.get("link_contact", {})),
+                   sensor=load_config(SensorModelConfig, attrs.get("sensor_model", {})),
+                   contact_geometry=attrs.get("contact_geometry", "collision"), **fields)
+
     @property
     def frames_per_batch(self) -> int:
         """``batch_frames``, or the device's default (:data:`BATCH_FRAMES`)."""

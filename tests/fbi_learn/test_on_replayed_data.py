@@ -88,3 +88,17 @@ def test_closed_loop_starts_every_episode_with_its_own_first_frame(replayed_stor
     for state in firsts:  # (2, J): t-1 and t of the first observation are the same settled frame
         np.testing.assert_array_equal(state[0], state[1])
     np.testing.assert_allclose(firsts[1][1], env.hand_qpos, atol=1e-6)
+
+
+def test_eval_env_from_the_command_line_prints_each_seed_and_a_random_reference(replayed_store, tmp_path, fit_tiny,
+                                                                                  capsys):
+    from fbi_learn.cli import main
+
+    run = fit_tiny(replayed_store, tmp_path / "policy", "policy", 4)
+    assert main(["eval", str(run), "--env", "inhand-push", "--seeds", "3", "4", "--episodes", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "visuotactile: success over 2 seeds x 1 episodes in inhand-push (first touch / held)" in out
+    assert "cube, seed 3:" in out and "cube, seed 4:" in out and out.count("mean ± std:") == 2
+    assert "random actions: success over 2 seeds" in out
+    saved = json.loads((run / "closed_loop_inhand-push.json").read_text())
+    assert set(saved) == {"visuotactile", "random actions"} and saved["visuotactile"]["seeds"] == [3, 4]

@@ -1,0 +1,64 @@
+"""The object's motion to its goal from a partial cloud (policy.object_goal) and the policy's goal inputs."""
+
+import numpy as np
+import torch
+
+from fbi_data.transforms import quat_from_axis_angle, quat_to_matrix
+from fbi_learn.object_goal import N_FEATURES, object_to_goal
+
+
+def _cube_surface(rng, n, half=0.0125):
+    """Points on a cube's surface (m), uniform over the faces."""
+    p = rng.uniform(-half, half, (n, 3))
+    axis = rng.integers(0, 3, n)
+    p[np.arange(n), axis] = half * rng.choice([-1.0, 1.0], n)
+    return p
+
+
+def test_a_partial_view_fitted_onto_the_goal_gives_the_motion_of_its_centroid():
+    rng = np.random.default_rng(0)
+    goal_rot, goal_pos = quat_to_matrix(quat_from_axis_angle([0, 0, 1], 0.3)), np.array([0.02, -0.01, 0.05])
+    full = _cube_surface(rng, 4000)
+    goal = full[rng.choice(4000, 256, replace=False)] @ goal_rot.T + goal_pos  # the whole goal surface
+    now_pos = np.array([0.005, 0.003, 0.05])
+    now = full @ quat_to_matrix(quat_from_axis_angle([0, 0, 1], 0.1)).T + now_pos
+    seen = now[(now[:, 2] > now_pos[2] + 0.012) | (now[:, 0] > now_pos[0] + 0.012)][:120]  # top and one side
+    hand = rng.uniform(-0.05, 0.05, (136, 3))  # other bodies' points: segment 1
+    cloud = np.concatenate([seen, hand])
+    segment = np.r_[np.zeros(len(seen)), np.ones(len(hand))]
+    f = object_to_goal(torch.tensor(cloud[None], dtype=torch.float32), torch.tensor(segment[None]),
+                       torch.tensor(goal[None], dtype=torch.float32))[0].numpy()
+    assert f.shape == (N_FEATURES,)
+    # truth: the rigid motion now -> goal applied to the visible centroid
+    r = goal_rot @ quat_to_matrix(quat_from_axis_angle([0, 0, 1], 0.1)).T
+    c = seen.mean(0)
+    truth = (r @ (c - now_pos) + goal_pos) - c
+    assert np.linalg.norm(f[:3] / 100.0 - truth) < 0.001  # within 1 mm
+    c0, c1 = f[3:6], f[6:9]
+    np.testing.assert_allclose([c0 @ c0, c1 @ c1, c0 @ c1], [1, 1, 0], atol=1e-5)  # two columns of a rotation
+    # the 0.2 rad yaw is found only in part (about 0.09 rad: point-to-point ICP onto 43 goal points a face
+    # stops early, docs/learning.md), but on the right side
+    assert 0.05 < np.arctan2(f[4], f[3]) <= 0.2
+
+
+def test_a_frame_without_object_points_gives_no_motion():
+    cloud, goal = torch.rand(2, 64, 3) * 0.05, torch.rand(2, 32, 3) * 0.05
+    segment = torch.ones(2, 64, dtype=torch.int64)
+    segment[1, :10] = 0
+    f = object_to_goal(cloud, segment, goal)
+    np.testing.assert_array_equal(f[0].numpy(), [0, 0, 0, 1, 0, 0, 0, 1, 0])
+    assert torch.isfinite(f).all() and f[1, :3].abs().sum() > 0
+
+
+def test_the_policy_trains_and_predicts_with_every_goal_input(tiny_store, tmp_path, fit_tiny):
+    from fbi_learn.evaluate import evaluate
+    from fbi_learn.train import load_run
+
+    sets = ["policy.goal_frame=true", "policy.object_tag=true", "policy.object_goal=true"]
+    run = fit_tiny(tiny_store, tmp_path / "goal", "policy", 6, sets)
+    model, cfg, meta = load_run(run)
+    assert cfg.policy.uses_segment and model.goal_enc is not None
+    assert model.point_enc.per_point[0].in_features == 7  # xyz, three cloud tags, the object flag
+    report = evaluate(run, tiny_store)
+    reliance = report["summary"]["visuotactile"]["input_reliance"]
+    assert set(reliance) == {"clouds and goal", "state", "tactile"} and all(np.isfinite(list(reliance.values())))
