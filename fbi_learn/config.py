@@ -18,6 +18,7 @@ from fbi_data.config import apply_overrides, load_config
 
 MODELS = ("policy", "flow2tactile")
 OBJECTIVES = ("shortcut", "ddim")
+DDIM_PREDICTIONS = ("epsilon", "sample")
 FUSIONS = ("transformer", "mlp", "add", "none")
 TACTILE_INPUTS = ("tactile", "tactile_force", "tactile_link", "none")
 TACTILE_LOSSES = ("bce", "mse")
@@ -80,6 +81,9 @@ class GenerativeConfig:
     """Diffusion steps of the DDIM baseline's training noise schedule."""
     ddim_inference_steps: int = 10
     """DDIM sampling steps at inference (the paper's DP3 baseline: 10)."""
+    ddim_prediction: str = "epsilon"
+    """What the DDIM network predicts: the noise ``epsilon`` or, as DP3's release (``prediction_type: sample``),
+    the clean action ``sample``."""
 
     def __post_init__(self) -> None:
         _choice("gen.objective", self.objective, OBJECTIVES)
@@ -90,6 +94,7 @@ class GenerativeConfig:
             raise ValueError("config field 'gen.sample_steps' must be a power of two <= 2**gen.log2_sections")
         _positive("gen.ddim_train_steps", self.ddim_train_steps)
         _positive("gen.ddim_inference_steps", self.ddim_inference_steps)
+        _choice("gen.ddim_prediction", self.ddim_prediction, DDIM_PREDICTIONS)
         if self.ddim_inference_steps > self.ddim_train_steps:
             raise ValueError("config field 'gen.ddim_inference_steps' must be <= gen.ddim_train_steps")
 

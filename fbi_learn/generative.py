@@ -11,7 +11,8 @@ Shortcut models (Frans et al. 2024) flow from noise x0 (t = 0) to data x1 (t = 1
 x_t = (1 - (1 - 1e-5) t) x0 + t x1. The first B // bootstrap_every rows of a batch get
 self-consistency targets (two half steps d/2 of the target model, d = 2^-k, k < log2_sections);
 the others flow-matching targets x1 - (1 - 1e-5) x0 at the smallest step 2^-log2_sections.
-DDIM (DP3 baseline): epsilon prediction on a squared-cosine schedule, deterministic sampling.
+DDIM (DP3 baseline): epsilon prediction (or, ``ddim_prediction="sample"``, the clean action as DP3's
+release predicts it) on a squared-cosine schedule, deterministic sampling.
 """
 
 from __future__ import annotations
@@ -74,7 +75,8 @@ def make_targets(model: Any, nb: dict[str, torch.Tensor], cfg: GenerativeConfig,
         k = torch.randint(0, cfg.ddim_train_steps, (b,), generator=generator, device=dev)[sel]
         ab = _bcast(alphas_cumprod(cfg.ddim_train_steps, dev)[k], x1)
         x_t = ab.sqrt() * x1 + (1 - ab).sqrt() * x0
-        return Targets(x_t, k.float() / cfg.ddim_train_steps, torch.zeros(len(k), device=dev), x0, 0, x0, x1)
+        target = x1 if cfg.ddim_prediction == "sample" else x0
+        return Targets(x_t, k.float() / cfg.ddim_train_steps, torch.zeros(len(k), device=dev), target, 0, x0, x1)
 
     n_sc = b // cfg.bootstrap_every
     n_min = 2 ** cfg.log2_sections
@@ -137,10 +139,15 @@ def sample(model: Any, cond: Any, shape: tuple[int, ...], cfg: GenerativeConfig,
         ts = ddim_timesteps(cfg)
         zeros = torch.zeros(b, device=x.device)
         for i, k in enumerate(ts):
-            eps = model.velocity(x, torch.full((b,), k / cfg.ddim_train_steps, device=x.device), zeros, cond)
+            out = model.velocity(x, torch.full((b,), k / cfg.ddim_train_steps, device=x.device), zeros, cond)
             a_t = ab[k]
             a_prev = ab[ts[i + 1]] if i + 1 < len(ts) else torch.ones((), device=x.device)
-            x1 = ((x - (1 - a_t).sqrt() * eps) / a_t.sqrt()).clamp(-1, 1)
+            if cfg.ddim_prediction == "sample":  # DP3's release: the network predicts the clean action
+                x1 = out.clamp(-1, 1)
+                eps = (x - a_t.sqrt() * x1) / (1 - a_t).sqrt()
+            else:
+                eps = out
+                x1 = ((x - (1 - a_t).sqrt() * eps) / a_t.sqrt()).clamp(-1, 1)
             x = a_prev.sqrt() * x1 + (1 - a_prev).sqrt() * eps
         return x
     n = steps or cfg.sample_steps

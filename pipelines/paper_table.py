@@ -56,7 +56,9 @@ GOAL_INPUTS = {"policy.goal_frame": True, "policy.object_tag": True, "policy.obj
 METHODS: dict[str, dict[str, Any]] = {
     "fbi": {"policy.tactile": "tactile", "policy.fusion": "transformer"},
     "fbi-goal": {"policy.tactile": "tactile", "policy.fusion": "transformer", **GOAL_INPUTS},
-    "dp3": {"policy.tactile": "none", "policy.fusion": "none", "gen.objective": "ddim", "gen.ddim_inference_steps": 10},
+    # DP3's release: DDIM, 10 inference steps, the network predicting the clean action (prediction_type: sample)
+    "dp3": {"policy.tactile": "none", "policy.fusion": "none", "gen.objective": "ddim", "gen.ddim_inference_steps": 10,
+            "gen.ddim_prediction": "sample"},
     "fbi-no-tactile": {"policy.tactile": "none", "policy.fusion": "none"},
 }
 #: table label -> (run name, closed-loop mode of ``fbi_learn.closed_loop``)
@@ -162,6 +164,12 @@ CONFIGS["medium-cpu"] = replace(CONFIGS["medium-cpu"], dagger_rounds=3,
 CONFIGS["quick"] = replace(CONFIGS["medium-cpu"], tasks=("inhand-push",), demos=80,
                            methods=("FBI visuotactile", "FBI visuotactile, object-goal inputs", "DP3-like"),
                            ablation=False, data_scale_rows=False, dagger_rounds=0)
+# the paper's scale on one GPU (docs/results.md: the command, the steps and the time at the measured steps/s):
+# 1,000 demos per task, 1,024 points, the `paper` preset's DP3-sized networks, 50k steps of batch 128 per fit
+CONFIGS["paper-gpu"] = TableConfig(demos=1000, points=1024, preset="paper", f2t_steps=50_000, policy_steps=50_000,
+                                   eval_episodes=20, data_scale=(100, 300), device="cuda", dagger_rounds=3,
+                                   dagger_episodes=200, state_bc_steps=10_000,
+                                   learner={"train.val_every": 5000, "train.ckpt_every": 2000})
 # medium's sizes on 5 demos, 20 steps and one episode per seed: the unit costs of docs/results.md's estimate
 CONFIGS["probe"] = replace(CONFIGS["medium"], demos=5, f2t_steps=20, policy_steps=20, eval_episodes=1, data_scale=(2,))
 

@@ -297,6 +297,26 @@ def test_ddim_targets_and_schedule(tiny_batch, tiny_overrides):
     ab = alphas_cumprod(100)
     assert ab.shape == (100,) and torch.all(ab[1:] < ab[:-1]) and ab[0] > 0.99 and ab[-1] < 1e-3
     assert ddim_timesteps(cfg.gen) == [90, 80, 70, 60, 50, 40, 30, 20, 10, 0]
+    model, cfg = _model(tiny_batch, tiny_overrides + ["gen.objective=ddim", "gen.ddim_prediction=sample"])
+    tg = make_targets(model, model.preprocess(tiny_batch[3]), cfg.gen, torch.Generator().manual_seed(0))
+    assert torch.equal(tg.v_target, tg.x1)  # DP3's release: the clean action is the target
+
+
+@pytest.mark.parametrize("prediction", ["epsilon", "sample"])
+def test_ddim_sampling_with_an_exact_network_returns_the_clean_sample(prediction):
+    """A network that knows the clean sample x1* (in [-1, 1]) predicts it, or the noise that goes with it,
+    exactly: DDIM must then land on x1* whatever it predicts."""
+    x1 = torch.rand(3, 4, 2) * 2 - 1
+    cfg = GenerativeConfig(objective="ddim", ddim_prediction=prediction)
+    ab = alphas_cumprod(cfg.ddim_train_steps)
+
+    class Exact(torch.nn.Module):
+        def velocity(self, x, t, d, cond):
+            a = ab[(t * cfg.ddim_train_steps).round().long()].view(-1, 1, 1)
+            return x1 if prediction == "sample" else (x - a.sqrt() * x1) / (1 - a).sqrt()
+
+    out = sample(Exact(), None, x1.shape, cfg, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(out, x1, atol=1e-4, rtol=0)
 
 
 class _Counting(torch.nn.Module):
