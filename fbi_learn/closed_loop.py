@@ -46,10 +46,6 @@ class ReplayObserver(TwoFrameHistory):
         plan = make_plan(cfg, hand, hand.name, list(hand.joint_names), float(a["control_hz"]), env.scene.xml, [])
         return EpisodeReplayer(plan)
 
-    def frame(self, env) -> tuple[np.ndarray, np.ndarray]:
-        """(hand joint positions (J,) rad, object pose (7,) m + wxyz)."""
-        return env.hand_qpos.copy(), env.object_pose.copy()
-
     def __call__(self, env) -> dict[str, np.ndarray]:
         if self._replayer is None:
             self._replayer = self._build(env)

@@ -128,9 +128,6 @@ def fit_state_bc(rl_paths: str | Path | list, out: str | Path, cfg: StateBCConfi
 class StateObserver(TwoFrameHistory):
     """``obs_fn`` of :class:`StateBCPolicy`: the state features of the env's last two frames."""
 
-    def frame(self, env) -> tuple[np.ndarray, np.ndarray]:
-        return env.hand_qpos.copy(), env.object_pose.copy()
-
     def __call__(self, env) -> dict[str, np.ndarray]:
         (q0, _), (q1, pose) = self.frames(env)
         return {"features": state_features(q0, q1, pose, env.goal_pose)}

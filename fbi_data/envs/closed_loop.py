@@ -117,9 +117,9 @@ class TwoFrameHistory:
     def reset(self) -> None:
         self._history = []
 
-    def frame(self, env):
-        """What one frame keeps of the env (subclasses: the arrays they need)."""
-        raise NotImplementedError
+    def frame(self, env) -> tuple[np.ndarray, np.ndarray]:
+        """What one frame keeps of the env: hand joint positions (J,) rad, object pose (7,) m + wxyz."""
+        return env.hand_qpos.copy(), env.object_pose.copy()
 
     def observe_step(self, env) -> None:
         self._history = (self._history + [self.frame(env)])[-2:]
