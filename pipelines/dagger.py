@@ -38,6 +38,7 @@ from fbi_data.envs.closed_loop import SmoothingConfig, run_episode  # noqa: E402
 from fbi_data.envs.seeds import dagger_seed  # noqa: E402
 from fbi_data.trajectory import TrajectoryHeader, TrajectoryWriter  # noqa: E402
 from pipelines.collect import episode_from_frames, success_of  # noqa: E402
+from pipelines.stages import Stages  # noqa: E402
 
 #: expert(obs (O,) float32) -> action (A,) in [-1, 1]
 Expert = Callable[[np.ndarray], np.ndarray]
@@ -158,7 +159,6 @@ def run_dagger(expert_dir: Path, first_run: Path, work: Path, cfg: DaggerConfig,
     learner needs ``store`` (copied to ``work/dataset.zarr`` once, then grown); a state-BC learner
     needs ``demos`` (the ``fbi-rl`` file it was trained on). ``stages``: a :class:`Stages` to record the
     rounds in (default: ``work/stages``), their names told apart by ``tag`` (default: the folder's name)."""
-    from pipelines.paper_table import Stages
     from pipelines.ppo_train import load_agent
 
     work.mkdir(parents=True, exist_ok=True)
