@@ -169,9 +169,10 @@ def _validate_open(h5: h5py.File, path: Path, report: ValidationReport, check_mo
 
 def _hand_joints(hand: str, path: Path, report: ValidationReport) -> set[str] | None:
     from fbi_data.hands import get_hand
+    from fbi_data.hands.registry import MODEL_SUFFIXES
 
     candidate = hand
-    if ("/" in hand or hand.endswith(".xml")) and not Path(hand).is_absolute():
+    if ("/" in hand or hand.endswith(MODEL_SUFFIXES)) and not Path(hand).is_absolute():  # beside the file
         candidate = str(path.parent / hand)
     try:
         return set(get_hand(candidate).joint_names)

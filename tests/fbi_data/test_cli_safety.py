@@ -4,11 +4,14 @@ and end every bad argument or path in one line before the heavy imports."""
 from __future__ import annotations
 
 import os
+import pickle
+import shutil
 import signal
 import subprocess
 import sys
 import time
 
+import h5py
 import pytest
 
 from fbi_data.cli import main
@@ -103,3 +106,24 @@ def test_argument_errors_name_the_option_before_heavy_imports(argv, needle):
 def test_replay_of_a_directory_is_one_line(tmp_path, capsys):
     err = _one_line_error(capsys, main(["replay", "--traj", str(tmp_path), "--out", str(tmp_path / "s.zarr")]))
     assert f"{tmp_path}: is a directory" in err and not (tmp_path / "s.zarr").exists()
+
+
+class _RunsCode:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return os.system, (f"touch {self.marker}",)
+
+
+def test_validate_a_shared_trajectory_whose_hand_pickle_would_run_code(rollout_file, tmp_path, capsys):
+    traj = tmp_path / "rl.h5"
+    shutil.copy(rollout_file[0], traj)
+    with h5py.File(traj, "r+") as f:
+        f.attrs["hand"] = "./hand.pkl"  # the pickle lying beside the trajectory it came with
+    marker = tmp_path / "ran"
+    (tmp_path / "hand.pkl").write_bytes(pickle.dumps(_RunsCode(marker), protocol=2))
+    code = main(["validate", str(traj)])
+    out = capsys.readouterr()
+    assert code == 1 and not marker.exists()
+    assert f"{tmp_path / 'hand.pkl'}: cannot read as a MANO pickle: refused: it asks for " in out.out + out.err

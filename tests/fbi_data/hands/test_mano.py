@@ -1,3 +1,4 @@
+import os
 import pickle
 import sys
 import types
@@ -154,6 +155,49 @@ def test_bad_files_give_clear_errors(tmp_path):
         load_mano_pkl(p)
     with pytest.raises(FileNotFoundError):
         load_mano_pkl(tmp_path / "missing.pkl")
+
+
+class _RunsCode:
+    """What a hostile ``.pkl`` holds: unpickling it calls ``os.system``."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return os.system, (f"touch {self.marker}",)
+
+
+@pytest.mark.parametrize("where", ["top", "inside_an_array_field"])
+def test_a_pickle_that_would_run_code_is_refused_naming_file_and_class(tmp_path, where):
+    marker = tmp_path / "ran"
+    a = _synthetic_arrays()
+    payload = _RunsCode(marker) if where == "top" else {**a, "weights": _RunsCode(marker)}
+    p = tmp_path / "MANO_RIGHT.pkl"
+    p.write_bytes(pickle.dumps(payload, protocol=2))
+    with pytest.raises(ValueError) as info:
+        load_mano_pkl(p)
+    message = str(info.value)
+    assert message.startswith(f"{p}: ") and f"{os.system.__module__}.system" in message and "\n" not in message
+    assert not marker.exists()
+    with pytest.raises(ValueError, match="system"):
+        get_hand(str(p))  # the path every --hand / hand attribute takes
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("protocol", [0, 2, pickle.HIGHEST_PROTOCOL])
+def test_the_allow_list_reads_plain_numpy_and_scipy_pickles_of_every_protocol(tmp_path, protocol):
+    a = _synthetic_arrays(seed=4)
+    a["J_regressor"] = scipy.sparse.csr_matrix(a["J_regressor"]) if protocol else a["J_regressor"]
+    p = tmp_path / f"p{protocol}.pkl"
+    p.write_bytes(pickle.dumps(a, protocol=protocol))
+    model = load_mano_pkl(p)
+    np.testing.assert_array_equal(model.J_regressor, a["J_regressor"].toarray())
+    np.testing.assert_array_equal(model.shapedirs, a["shapedirs"])
+
+
+def test_the_embedded_default_model_still_loads():
+    hand = get_hand("mano")
+    assert len(hand.joint_names) == 48 and hand.faces.shape[1] == 3
 
 
 def test_default_model_is_deterministic_and_hand_sized():
