@@ -206,3 +206,32 @@ def test_a_store_cut_off_while_being_created_is_created_again(tmp_path):
     with DatasetWriter(started, ATTRS, resume=True) as w:
         w.write_episode("a0", {"x": np.ones((3, 3), np.float32)})
     assert open_dataset(started).episode_names == ["a0"] and open_dataset(started).complete
+
+
+@pytest.mark.parametrize("resume", [False, True])
+def test_a_symlinked_lock_file_is_refused_and_its_target_kept(tmp_path, resume):
+    store = tmp_path / "s.zarr"
+    if resume:
+        with DatasetWriter(store, ATTRS) as w:
+            w.write_episode("a0", {"x": np.ones((3, 3), np.float32)})
+    else:
+        store.mkdir()
+    precious = tmp_path / "thesis.tex"
+    precious.write_text("years of work")
+    (store / LOCK_NAME).symlink_to(precious)
+    with pytest.raises(DatasetError) as info:
+        DatasetWriter(store, ATTRS, resume=resume)
+    assert str(info.value).startswith(f"{store / LOCK_NAME}: is a symbolic link") and "\n" not in str(info.value)
+    assert precious.read_text() == "years of work" and (store / LOCK_NAME).is_symlink()
+    assert writer_holding(store) is None
+
+
+def test_a_finished_store_holds_no_lock_file_and_lists_without_warnings(tmp_path, recwarn):
+    store = tmp_path / "s.zarr"
+    with DatasetWriter(store, ATTRS, zarr_format=3) as w:
+        w.write_episode("a0", {"x": np.ones((3, 3), np.float32)})
+        assert (store / LOCK_NAME).is_file()  # held while writing
+    assert not (store / LOCK_NAME).exists()
+    members = dict(zarr.open_group(str(store), mode="r").members(max_depth=None))
+    assert "data/x" in members
+    assert not [w for w in recwarn if "not recognized" in str(w.message)], [str(w.message) for w in recwarn]
