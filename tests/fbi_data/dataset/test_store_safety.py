@@ -235,3 +235,28 @@ def test_a_finished_store_holds_no_lock_file_and_lists_without_warnings(tmp_path
     members = dict(zarr.open_group(str(store), mode="r").members(max_depth=None))
     assert "data/x" in members
     assert not [w for w in recwarn if "not recognized" in str(w.message)], [str(w.message) for w in recwarn]
+
+
+@pytest.mark.parametrize("zarr_format", [2, 3])
+@pytest.mark.parametrize("planted", ["data/notes.txt", "meta/notes.txt", "data/x/notes.txt",
+                                     "data/theirs.zarr/.zgroup", "data/x/c/0/notes.txt"])
+def test_overwrite_refuses_a_foreign_file_anywhere_in_the_store(tmp_path, zarr_format, planted):
+    store = tmp_path / "s.zarr"
+    with DatasetWriter(store, ATTRS, zarr_format=zarr_format, chunk_frames=4) as w:
+        w.write_episode("a0", {"x": np.ones((10, 3), np.float32)})
+    if planted.startswith("data/x/c/") and zarr_format == 2:
+        planted = "data/x/0.0.notes"  # zarr 2 keeps chunk files flat in the array's folder
+    (store / planted).parent.mkdir(parents=True, exist_ok=True)
+    mine = '{"zarr_format": 2}' if planted.endswith(".zgroup") else "mine"  # a whole store of theirs, nested
+    (store / planted).write_text(mine)
+    with pytest.raises(DatasetError) as info:
+        DatasetWriter(store, ATTRS, zarr_format=zarr_format, overwrite=True)
+    top = planted.split("/")[:2] if planted.startswith("data/theirs") else planted.split("/")
+    assert f"({'/'.join(top)})" in str(info.value) and "refusing to delete it" in str(info.value)
+    assert (store / planted).read_text() == mine and open_dataset(store).episode_names == ["a0"]
+    (store / planted).unlink()
+    if planted.startswith("data/theirs"):
+        (store / planted).parent.rmdir()
+    with DatasetWriter(store, ATTRS, zarr_format=zarr_format, overwrite=True) as w:  # the store alone: deleted
+        w.write_episode("b0", {"x": np.ones((4, 3), np.float32)})
+    assert open_dataset(store).episode_names == ["b0"]
