@@ -1,4 +1,4 @@
-"""Constants of the ``fbi-dataset`` Zarr layout, version 2 (docs/dataset-format.md)."""
+"""Constants of the ``fbi-dataset`` Zarr layout, version 3 (docs/dataset-format.md)."""
 
 from __future__ import annotations
 
@@ -8,10 +8,13 @@ import numcodecs
 import zarr.codecs
 
 FORMAT_NAME = "fbi-dataset"
-#: 2: every chunk stored (a missing one is damage) and ``meta/episode_ends`` never longer than the
-#: committed episodes; 1: the same arrays, written before these guarantees (still read)
-FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+#: 3: every chunk carries a checksum of its stored bytes (:func:`chunk_codecs`); 2: every chunk stored (a
+#: missing one is damage) and ``meta/episode_ends`` never longer than the committed episodes; 1: the same
+#: arrays, written before these guarantees (1 and 2 are still read and verified, without checksums)
+FORMAT_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
+#: the first version whose chunks carry checksums
+CHECKSUM_VERSION = 3
 #: Frames per chunk along the time axis (whole extent along the other axes).
 CHUNK_FRAMES = 100
 DATA_GROUP = "data"
@@ -46,6 +49,24 @@ def compressor(zarr_format: int):
     if zarr_format == 3:
         return zarr.codecs.BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")
     raise DatasetError(f"zarr_format: must be 2 or 3, got {zarr_format!r}")
+
+
+def chunk_codecs(zarr_format: int) -> dict:
+    """``create_array`` keywords of a data array: Blosc (:func:`compressor`), then a checksum of the compressed
+    bytes, so that any changed byte of a chunk file fails its read. Zarr 2: Blosc as the filter and numcodecs'
+    CRC32 as the last codec (in numcodecs since 0.6, so zarr 2.12 readers decode it); zarr 3: the core
+    ``crc32c`` codec after Blosc."""
+    if zarr_format == 2:
+        return {"filters": [compressor(2)], "compressors": numcodecs.CRC32()}
+    return {"compressors": [compressor(zarr_format), zarr.codecs.Crc32cCodec()]}
+
+
+def has_checksum(arr) -> bool:
+    """Whether the last codec of the Zarr array ``arr`` checks its chunks' bytes (as :func:`chunk_codecs`)."""
+    meta = arr.metadata
+    if meta.zarr_format == 2:
+        return meta.compressor is not None and meta.compressor.codec_id in ("crc32", "crc32c")
+    return bool(meta.codecs) and isinstance(meta.codecs[-1], zarr.codecs.Crc32cCodec)
 
 
 def json_normalized(value):

@@ -58,7 +58,11 @@ class DatasetReader:
         self.zarr_format = self.root.metadata.zarr_format
         self._arrays = {name: arr for name, arr in self.root[DATA_GROUP].arrays()}
         self.keys = sorted(self._arrays)
-        self.raw_episode_ends = np.asarray(self.root[EPISODE_ENDS][:], dtype=np.int64)  # as stored
+        try:
+            self.raw_episode_ends = np.asarray(self.root[EPISODE_ENDS][:], dtype=np.int64)  # as stored
+        except Exception as exc:  # noqa: BLE001 - a damaged chunk raises whatever its codec raises
+            raise DatasetError(f"{self.path}: {EPISODE_ENDS} cannot be read ({type(exc).__name__}: {exc}); the store "
+                               f"is damaged: run fbi-data verify {self.path}") from None
         shortest = min((a.shape[0] for a in self._arrays.values()), default=0)
         self.episode_ends = self.raw_episode_ends[: committed_episodes(self.raw_episode_ends, shortest)]
         self.episode_names = list(self.attrs.get("episode_names", []))[: len(self.episode_ends)]

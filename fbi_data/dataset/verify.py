@@ -5,7 +5,9 @@ increasing, matches ``episode_names`` and the arrays' lengths; every ``data/`` a
 documented dtype and a trailing shape consistent with the others (``point_flow`` like
 ``point_cloud``, ``tactile`` like ``keypoints``, ...) and with the provenance attributes
 (``keypoint_link``, ``link_names``, ``num_points``, ``segment_names``); every chunk of the committed
-frames is on disk and decodes; every float is finite; binary arrays hold 0 or 1.
+frames is on disk and decodes; every float is finite; binary arrays hold 0 or 1. In a store of format
+version 3 every array carries a checksum of each chunk's stored bytes, so a changed byte anywhere in a
+chunk file fails its read; stores of versions 1-2 carry none, and the report says so.
 """
 
 from __future__ import annotations
@@ -18,10 +20,12 @@ import numpy as np
 from tqdm import tqdm
 
 from fbi_data.dataset.format import (
+    CHECKSUM_VERSION,
     DATA_GROUP,
     EPISODE_ENDS,
     PROVENANCE_KEYS,
     DatasetError,
+    has_checksum,
 )
 from fbi_data.dataset.reader import DatasetReader, missing_chunks
 
@@ -50,6 +54,8 @@ class VerifyReport:
     episodes: int = 0
     frames: int = 0
     chunks_read: int = 0
+    #: the store's format version when it predates chunk checksums (1 or 2), else None
+    unchecksummed_version: int | None = None
 
     @property
     def ok(self) -> bool:
@@ -57,7 +63,11 @@ class VerifyReport:
 
     def format(self) -> str:
         if self.ok:
-            return f"{self.path}: ok, {self.episodes} episodes, {self.frames} frames, {self.chunks_read} chunks read"
+            note = "" if self.unchecksummed_version is None else (
+                f" (format version {self.unchecksummed_version}: its chunks carry no checksum, so a changed byte "
+                "inside a chunk that still decodes is not detected; replay it again for checksums)")
+            return (f"{self.path}: ok, {self.episodes} episodes, {self.frames} frames, {self.chunks_read} chunks "
+                    f"read{note}")
         return "\n".join(f"{self.path}: {p}" for p in self.problems)
 
 
@@ -103,8 +113,22 @@ def verify_store(path: str | Path, progress: bool = False) -> VerifyReport:
             else:
                 sizes.setdefault(want, (size, key))
     _check_sizes_against_attrs(ds.attrs, sizes, problems)
+    _check_checksums(ds, report)
     _read_chunks(ds, report, progress)
     return report
+
+
+def _check_checksums(ds: DatasetReader, report: VerifyReport) -> None:
+    """Stores of version 3 on: every array's last codec is a checksum (a store rewritten without one would
+    pass for checked); older stores: noted in the report."""
+    version = ds.attrs.get("format_version")
+    if not isinstance(version, int) or version < CHECKSUM_VERSION:
+        report.unchecksummed_version = version
+        return
+    for name, arr in [(f"{DATA_GROUP}/{key}", ds.array(key)) for key in ds.keys] + [(EPISODE_ENDS, ds.root[EPISODE_ENDS])]:
+        if not has_checksum(arr):
+            report.problems.append(f"{name}: its codecs end without a chunk checksum (crc32 / crc32c), which format "
+                                   f"version {version} requires")
 
 
 def _check_attrs(ds: DatasetReader, problems: list[str]) -> None:
@@ -161,14 +185,16 @@ def _read_chunks(ds: DatasetReader, report: VerifyReport, progress: bool) -> Non
         if i in lost[key]:
             report.problems.append(f"{where}: missing (it reads as zeros)")
             continue
-        short = _truncated_blosc(ds.path, arr, i)
+        checked = has_checksum(arr)  # the checksum covers every byte: a cut-off chunk fails it too
+        short = None if checked else _truncated_blosc(ds.path, arr, i)
         if short:
             report.problems.append(f"{where}: truncated ({short})")
             continue
         try:
             values = np.asarray(arr[lo:hi])
         except Exception as exc:  # noqa: BLE001 - a damaged chunk raises whatever its codec raises
-            report.problems.append(f"{where}: cannot be decoded ({type(exc).__name__}: {exc})")
+            what = "checksum mismatch, its bytes changed on disk" if "checksum" in str(exc) else "cannot be decoded"
+            report.problems.append(f"{where}: {what} ({type(exc).__name__}: {exc})")
             continue
         report.chunks_read += 1
         if values.dtype.kind == "f":

@@ -38,6 +38,7 @@ from fbi_data.dataset.format import (
     PROVENANCE_KEYS,
     READABLE_VERSIONS,
     DatasetError,
+    chunk_codecs,
     compressor,
     json_normalized,
 )
@@ -213,7 +214,7 @@ class DatasetWriter:
         meta = self.root.create_group("meta")
         self.ends = meta.create_array(
             "episode_ends", shape=(0,), chunks=(1000,), dtype="int64", fill_value=0,
-            compressors=compressor(self.zarr_format), config=ARRAY_CONFIG,
+            **chunk_codecs(self.zarr_format), config=ARRAY_CONFIG,
         )
         self.arrays: dict[str, zarr.Array] = {}
         self.episode_names: list[str] = []
@@ -228,6 +229,12 @@ class DatasetWriter:
                 f"zarr_format={self.zarr_format} was asked"
             )
         stored = dict(self.root.attrs)
+        if DATA_GROUP not in self.root or EPISODE_ENDS not in self.root:
+            if "episode_names" in stored and not stored["episode_names"]:  # cut off while being created
+                self._clear()
+                self._create(attrs)
+                return
+            raise DatasetError(f"{self.path}: cannot resume, '{DATA_GROUP}' or '{EPISODE_ENDS}' is missing")
         if stored.get("format_version") != FORMAT_VERSION and stored.get("format_version") in READABLE_VERSIONS:
             raise DatasetError(
                 f"{self.path}: cannot resume, it is format version {stored.get('format_version')} and this toolkit "
@@ -242,12 +249,6 @@ class DatasetWriter:
             raise DatasetError(
                 f"{self.path}: cannot resume, provenance differs (--overwrite to start again): " + "; ".join(diffs)
             )
-        if DATA_GROUP not in self.root or EPISODE_ENDS not in self.root:
-            if "episode_names" in stored and not stored["episode_names"]:  # cut off while being created
-                self._clear()
-                self._create(attrs)
-                return
-            raise DatasetError(f"{self.path}: cannot resume, '{DATA_GROUP}' or '{EPISODE_ENDS}' is missing")
         self.data = self.root[DATA_GROUP]
         self.ends = self.root[EPISODE_ENDS].with_config(ARRAY_CONFIG)
         self.arrays = {name: arr.with_config(ARRAY_CONFIG) for name, arr in self.data.arrays()}
@@ -317,7 +318,7 @@ class DatasetWriter:
                 for key, value in arrays.items():
                     self.arrays[key] = self.data.create_array(
                         key, shape=(0,) + value.shape[1:], chunks=(self.chunk_frames,) + value.shape[1:],
-                        dtype=value.dtype, fill_value=0, compressors=compressor(self.zarr_format),
+                        dtype=value.dtype, fill_value=0, **chunk_codecs(self.zarr_format),
                         config=ARRAY_CONFIG,
                     )
             checked.append((num, arrays))

@@ -56,7 +56,7 @@ def test_round_trip(tmp_path, zarr_format):
     reader = open_dataset(path)
     assert reader.zarr_format == zarr_format
     assert reader.attrs["layout_hash"] == "abc123" and reader.attrs["format"] == "fbi-dataset"
-    assert reader.attrs["format_version"] == 2 and reader.attrs["toolkit_version"]
+    assert reader.attrs["format_version"] == 3 and reader.attrs["toolkit_version"]
     assert reader.keys == ["point_cloud", "point_segment", "state", "tactile"]
     summary = reader.summary()
     assert summary["episodes"] == 3 and summary["frames"] == sum(LENGTHS)
@@ -91,23 +91,25 @@ def test_grouped_writes_equal_episode_writes(tmp_path, zarr_format):
         np.testing.assert_array_equal(a.get(key), b.get(key))
 
 
-def test_format2_codec_and_chunks_on_disk(tmp_path):
+def test_zarr2_codecs_blosc_then_crc32_and_chunks_on_disk(tmp_path):
     path = tmp_path / "ds.zarr"
     write_store(path)
     meta = json.loads((path / "data" / "point_cloud" / ".zarray").read_text())
     assert meta["zarr_format"] == 2 and meta["chunks"] == [100, 8, 3] and meta["dtype"] == "<f4"
-    assert meta["compressor"] == {"id": "blosc", "cname": "zstd", "clevel": 3, "shuffle": 1, "blocksize": 0}
+    assert meta["filters"] == [{"id": "blosc", "cname": "zstd", "clevel": 3, "shuffle": 1, "blocksize": 0}]
+    assert meta["compressor"] == {"id": "crc32"}  # the last codec: a checksum of the compressed bytes
     ends = json.loads((path / "meta" / "episode_ends" / ".zarray").read_text())
-    assert ends["dtype"] == "<i8"
+    assert ends["dtype"] == "<i8" and ends["compressor"] == {"id": "crc32"}
 
 
-def test_format3_uses_blosc_codec(tmp_path):
+def test_zarr3_codecs_blosc_then_crc32c(tmp_path):
     path = tmp_path / "ds.zarr"
     write_store(path, zarr_format=3)
     meta = json.loads((path / "data" / "point_cloud" / "zarr.json").read_text())
     blosc = [c for c in meta["codecs"] if c["name"] == "blosc"]
     assert blosc and blosc[0]["configuration"]["cname"] == "zstd" and blosc[0]["configuration"]["clevel"] == 3
     assert blosc[0]["configuration"]["shuffle"] == "shuffle"
+    assert meta["codecs"][-1] == {"name": "crc32c"}
     assert meta["chunk_grid"]["configuration"]["chunk_shape"] == [100, 8, 3]
 
 

@@ -202,7 +202,7 @@ def test_a_store_cut_off_while_being_created_is_created_again(tmp_path):
     assert open_dataset(bare).episode_names == ["a0"]
     started = tmp_path / "started.zarr"
     root = zarr.open_group(str(started), mode="w", zarr_format=2)
-    root.attrs.update({**ATTRS, "format": "fbi-dataset", "format_version": 2, "episode_names": [], "complete": False})
+    root.attrs.update({**ATTRS, "format": "fbi-dataset", "format_version": 3, "episode_names": [], "complete": False})
     with DatasetWriter(started, ATTRS, resume=True) as w:
         w.write_episode("a0", {"x": np.ones((3, 3), np.float32)})
     assert open_dataset(started).episode_names == ["a0"] and open_dataset(started).complete

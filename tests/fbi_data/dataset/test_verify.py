@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import zarr
 
 from fbi_data.cli import main
 from fbi_data.dataset import PROVENANCE_KEYS, DatasetWriter
+from fbi_data.dataset.format import compressor
 from fbi_data.dataset.verify import verify_store
 
 K, NP = 6, 8
@@ -67,10 +70,74 @@ def test_deleted_chunk(store, capsys):
 def test_truncated_chunk(store, capsys):
     chunk = store / "data" / "tactile" / "2.0"
     data = chunk.read_bytes()
-    chunk.write_bytes(data[: len(data) // 2])  # Blosc decodes this one into garbage without an error
+    chunk.write_bytes(data[: len(data) // 2])
     code, text = _verify(store, capsys)
-    assert code == 1 and f"data/tactile chunk 2 (frames 20-29): truncated ({len(data) // 2} bytes on disk" in text
+    assert code == 1 and "data/tactile chunk 2 (frames 20-29): checksum mismatch, its bytes changed on disk" in text
     assert len(text.strip().splitlines()) == 1
+
+
+@pytest.fixture
+def legacy_store(tmp_path, monkeypatch):
+    """A store as format version 2 wrote it: Blosc alone, no chunk checksum."""
+    from fbi_data.dataset import writer
+
+    monkeypatch.setattr(writer, "FORMAT_VERSION", 2)
+    monkeypatch.setattr(writer, "chunk_codecs", lambda zarr_format: {"compressors": compressor(zarr_format)})
+    path = tmp_path / "v2.zarr"
+    with DatasetWriter(path, ATTRS, chunk_frames=10) as w:
+        w.write_episodes([("e0", _episode(0, 17)), ("e1", _episode(1, 25))])
+    monkeypatch.undo()
+    return path
+
+
+def test_a_store_of_version_2_still_verifies_saying_it_has_no_checksums(legacy_store, capsys):
+    assert zarr.open_group(str(legacy_store), mode="r").attrs["format_version"] == 2
+    code, text = _verify(legacy_store, capsys)
+    assert code == 0 and text.startswith(f"{legacy_store}: ok, 2 episodes, 42 frames, 35 chunks read (format version 2:")
+    assert "carry no checksum" in text and len(text.strip().splitlines()) == 1
+    chunk = legacy_store / "data" / "tactile" / "2.0"
+    data = chunk.read_bytes()
+    chunk.write_bytes(data[: len(data) // 2])  # Blosc decodes this one into garbage without an error
+    code, text = _verify(legacy_store, capsys)
+    assert code == 1 and f"data/tactile chunk 2 (frames 20-29): truncated ({len(data) // 2} bytes on disk" in text
+
+
+@pytest.mark.parametrize("zarr_format", [2, 3])
+def test_every_changed_byte_of_a_chunk_fails_verify(tmp_path, zarr_format):
+    path = tmp_path / "ds.zarr"
+    with DatasetWriter(path, ATTRS, chunk_frames=10, zarr_format=zarr_format) as w:  # one array: a quick verify
+        w.write_episodes([(f"e{i}", {"tactile": _episode(i, 12)["tactile"]}) for i in range(2)])
+    key = "1.0" if zarr_format == 2 else "c/1/0"
+    chunk = path / "data" / "tactile" / key
+    data = chunk.read_bytes()
+    for i in range(len(data)):  # header, payload and checksum alike
+        flipped = bytearray(data)
+        flipped[i] ^= 0x10
+        chunk.write_bytes(bytes(flipped))
+        problems = verify_store(path).problems
+        assert any(p.startswith("data/tactile chunk 1 (frames 10-19): ") for p in problems), (i, problems)
+    chunk.write_bytes(data)
+    assert verify_store(path).ok
+
+
+def test_eight_flipped_bytes_inside_a_point_cloud_chunk(store, capsys):
+    chunk = store / "data" / "point_cloud" / "3.0.0"
+    data = bytearray(chunk.read_bytes())
+    mid = len(data) // 2
+    data[mid:mid + 8] = bytes(b ^ 0xFF for b in data[mid:mid + 8])
+    chunk.write_bytes(bytes(data))
+    code, text = _verify(store, capsys)
+    assert code == 1 and f"{store}: data/point_cloud chunk 3 (frames 30-39): checksum mismatch" in text
+    assert len(text.strip().splitlines()) == 1
+
+
+def test_an_array_stripped_of_its_checksum_is_named(store):
+    meta = store / "data" / "state" / ".zarray"
+    doc = json.loads(meta.read_text())
+    doc["compressor"], doc["filters"] = doc["filters"][0], None
+    meta.write_text(json.dumps(doc))
+    problems = verify_store(store).problems
+    assert any(p.startswith("data/state: its codecs end without a chunk checksum") for p in problems), problems
 
 
 def test_garbled_chunk(store, capsys):
@@ -134,3 +201,17 @@ def test_incomplete_and_foreign_stores(tmp_path, capsys):
     zarr.open_group(str(tmp_path / "x.zarr"), mode="w", zarr_format=2)
     code, text = _verify(tmp_path / "x.zarr", capsys)
     assert code == 1 and "'format' is None" in text and len(text.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("which", ["store", "legacy_store"])
+def test_a_flipped_episode_ends_chunk_is_one_line_in_inspect_and_verify(which, request, capsys):
+    path = request.getfixturevalue(which)
+    chunk = path / "meta" / "episode_ends" / "0"
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    chunk.write_bytes(bytes(data))
+    code, err = _inspect(path, capsys)
+    assert code == 1 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert str(path) in err and "meta/episode_ends" in err
+    code, text = _verify(path, capsys)
+    assert code == 1 and "meta/episode_ends" in text and "Traceback" not in text
