@@ -124,6 +124,9 @@ def main(argv: list[str] | None = None) -> int:
             if args.episodes is not None:
                 overrides.append(f"data.episodes={args.episodes}")
             if args.resume:  # the run's own config; only train.* may be overridden
+                from .train import require_run
+
+                require_run(Path(args.out))
                 saved = RunConfig.load(Path(args.out) / "config.json")
                 cfg = make_config(None, overrides, base=saved, model=args.model, seed=args.seed)
             else:

@@ -33,6 +33,9 @@ import numpy as np
 import torch
 import zarr
 
+from fbi_data.dataset.format import READABLE_VERSIONS, DatasetError
+from fbi_data.dataset.reader import DatasetReader
+
 from .normalize import MinMaxNormalizer
 
 #: store key (under data/) -> window key
@@ -97,11 +100,12 @@ def open_store(path: str | Path, keys: tuple[str, ...], optional: tuple[str, ...
         raise ValueError(f"dataset {path} is not a Zarr store: {e}") from None
     attrs = dict(root.attrs)
     version = attrs.get("format_version", 1)
-    if attrs.get("format", "fbi-dataset") != "fbi-dataset" or int(version) > 2:
+    if attrs.get("format", "fbi-dataset") != "fbi-dataset" or version not in READABLE_VERSIONS:
         raise ValueError(f"dataset {path}: unsupported format {attrs.get('format')!r} version {version}")
     if attrs.get("complete", True) is False:  # a store without the attribute (DP3's) is taken as it is
         raise ValueError(f"dataset {path} is incomplete (its replay was interrupted, or is still running): finish it "
                          f"with fbi-data replay --traj {attrs.get('source_file', 'SOURCE.h5')} --out {path} --resume")
+    _refuse_damaged(path, attrs)
     try:
         ends = np.asarray(root["meta/episode_ends"][:], np.int64)
     except KeyError:
@@ -120,9 +124,26 @@ def open_store(path: str | Path, keys: tuple[str, ...], optional: tuple[str, ...
             raise ValueError(f"dataset {path} lacks required key 'data/{k}'") from None
         if arr.shape[0] < n:
             raise ValueError(f"dataset {path}: 'data/{k}' has {arr.shape[0]} frames, episode_ends needs {n}")
-        arrays[k] = np.asarray(arr[:n])
+        try:
+            arrays[k] = np.asarray(arr[:n])
+        except Exception as exc:  # noqa: BLE001 - a damaged chunk raises whatever its codec raises
+            raise ValueError(f"dataset {path}: 'data/{k}' cannot be read ({type(exc).__name__}: {exc}): the store is "
+                             f"damaged, run fbi-data verify {path}") from None
         _check_finite(path, k, arrays[k], ends)
     return ReplayStore(path, arrays, ends, attrs)
+
+
+def _refuse_damaged(path: str, attrs: dict) -> None:
+    """ValueError for a store of this toolkit that the cheap checks of ``fbi-data verify`` fail (a chunk
+    missing on disk reads as zeros; lengths that disagree): a model would train on it silently."""
+    if "format" not in attrs:  # DP3's and diffusion_policy's stores: nothing of ours to check
+        return
+    try:
+        problems = DatasetReader(path).cheap_problems()
+    except DatasetError as exc:
+        problems = [str(exc).removeprefix(f"{path}: ")]
+    if problems:
+        raise ValueError(f"dataset {path} is damaged ({problems[0]}): run fbi-data verify {path}")
 
 
 def _check_finite(path: str, key: str, values: np.ndarray, ends: np.ndarray) -> None:

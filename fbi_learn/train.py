@@ -2,6 +2,7 @@
 
 Run directory layout::
 
+    fbi-learn-run.json  the marker that tells a run of this toolkit from a folder that holds a config.json
     config.json       RunConfig (JSON)
     normalizer.json   min/max statistics of the training split
     meta.json         network dims, data path, train / val episodes
@@ -32,6 +33,7 @@ from torch import nn
 from tqdm import tqdm
 
 from . import distributed
+from .checkpoint import load_state, load_weights
 from .config import RunConfig, TrainConfig
 from .dataset import WindowDataset, fit_normalizer, open_store, required_keys, split_episodes
 from .flow2tactile import Flow2Tactile, cache_neighbours, calibrate_thresholds, flow2tactile_dims
@@ -40,6 +42,30 @@ from .normalize import MinMaxNormalizer
 from .policy import VisuotactilePolicy, policy_dims
 
 _SEED_STRIDE = 1_000_003
+#: written into every run directory: only a folder holding it is taken for a run (resumed, written into)
+RUN_MARKER = "fbi-learn-run.json"
+#: the train.* fields a resumed run may change: how long it runs and how often it logs, validates and saves.
+#: The others shape the optimisation from the checkpoint on, and the checkpoint's optimiser and scheduler
+#: state carries the learning rate and schedule: a change there would be recorded but not take effect.
+RESUMABLE_TRAIN_FIELDS = ("steps", "log_every", "val_every", "val_batches", "ckpt_every", "prefetch", "compile")
+#: meta.json fields that a resumed run's --data must give again
+_RESUMED_META = ("data", "train_episodes", "val_episodes", "shapes", "dims")
+
+
+def is_run(run: Path) -> bool:
+    """Whether the directory ``run`` holds this toolkit's run marker."""
+    try:
+        return json.loads((run / RUN_MARKER).read_text()).get("format") == "fbi-learn-run"
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def require_run(run: Path) -> None:
+    """ValueError unless ``run`` is a run directory of ``fit`` (its marker, not merely a config.json)."""
+    if not is_run(run):
+        held = ", ".join(sorted(p.name for p in run.iterdir())[:5]) if run.is_dir() else "nothing"
+        raise ValueError(f"{run}: is not an fbi-learn run (it has no {RUN_MARKER}, it holds {held or 'nothing'}); "
+                         "--resume takes the --out of an earlier fit")
 
 
 def resolve_device(device: str) -> torch.device:
@@ -74,11 +100,9 @@ def load_run(run_dir: str | Path, device: str | torch.device = "cpu", weights: s
     meta = json.loads((run / "meta.json").read_text())
     norm = MinMaxNormalizer.load(run / "normalizer.json")
     model = build_model(cfg, meta["dims"], norm)
-    if weights == "ema":
-        state = torch.load(run / "model.pt", map_location="cpu", weights_only=True)
-    else:
-        state = torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=True)["model"]
-    model.load_state_dict(state)
+    file = run / ("model.pt" if weights == "ema" else "checkpoint.pt")
+    state = load_weights(file) if weights == "ema" else load_weights(file, ("model",))["model"]
+    load_state(model, state, file)
     if cfg.model == "flow2tactile" and (run / "calibration.json").exists():
         model.thresholds.update(json.loads((run / "calibration.json").read_text())["threshold"])
         model.calibrated = True
@@ -265,7 +289,7 @@ def fit(data: str | Path, out: str | Path, cfg: RunConfig, resume: bool = False,
     run = Path(out)
     if run.exists() and not run.is_dir():
         raise ValueError(f"{run}: exists and is not a directory; --out takes a run directory")
-    if run.is_dir() and any(run.iterdir()) and not (run / "config.json").exists():
+    if run.is_dir() and any(run.iterdir()) and not is_run(run):
         held = ", ".join(sorted(p.name for p in run.iterdir())[:5])
         raise ValueError(f"{run}: exists and is not an fbi-learn run (it holds {held}); choose another --out")
     ctx = distributed.setup(resolve_device(device))
@@ -280,13 +304,20 @@ def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distrib
          progress: bool) -> Path:
     dev = ctx.device
     if resume:
+        require_run(run)
         if not (run / "checkpoint.pt").exists():
             raise ValueError(f"--resume: {run} holds no checkpoint.pt")
         stored = RunConfig.load(run / "config.json").to_dict()
         changed = [k for k, v in cfg.to_dict().items() if k != "train" and v != stored[k]]
         if changed:
             raise ValueError(f"--resume: config section '{changed[0]}' differs from {run}/config.json; "
-                             "only train.* may change when resuming")
+                             f"only train.{', train.'.join(RESUMABLE_TRAIN_FIELDS)} may change when resuming")
+        new_train = cfg.to_dict()["train"]
+        fixed = [k for k, v in stored["train"].items() if k not in RESUMABLE_TRAIN_FIELDS and new_train.get(k) != v]
+        if fixed:
+            raise ValueError(f"--resume: train.{fixed[0]} is {new_train.get(fixed[0])!r} here and {stored['train'][fixed[0]]!r} "
+                             f"in {run}/config.json; the checkpoint's optimiser and schedule carry it, so it cannot "
+                             f"change when resuming (only train.{', train.'.join(RESUMABLE_TRAIN_FIELDS)} may)")
     elif (run / "checkpoint.pt").exists():
         raise ValueError(f"{run} already holds a run; pass --resume or choose another --out")
     store = open_store(data, required_keys(cfg.model, cfg.policy.tactile, cfg.flow2tactile.rigid_object_flow))
@@ -303,6 +334,8 @@ def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distrib
             "val_episodes": val_eps.tolist(), "n_train_windows": len(train_ds), "n_val_windows": len(val_ds),
             "shapes": {k: list(v.shape[1:]) for k, v in store.arrays.items()},
             "layout_name": store.attrs.get("layout_name"), "link_names": store.attrs.get("link_names")}
+    if resume:
+        _check_same_data(run, meta)
     torch.manual_seed(cfg.seed)
     model = build_model(cfg, dims, norm).to(dev)
     if cfg.model == "flow2tactile" and cfg.flow2tactile.cache_neighbours:  # same indices, searched once per window
@@ -327,11 +360,12 @@ def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distrib
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(tc, s))
     start, last_ckpt = 0, None
     if resume:
-        ck = torch.load(run / "checkpoint.pt", map_location=dev, weights_only=True)
-        model.load_state_dict(ck["model"])
-        ema.load_state_dict(ck["ema"])
-        opt.load_state_dict(ck["optim"])
-        sched.load_state_dict(ck["sched"])
+        file = run / "checkpoint.pt"
+        ck = load_weights(file, ("model", "ema", "optim", "sched", "step"), map_location=dev)
+        load_state(model, ck["model"], file)
+        load_state(ema, ck["ema"], file, "EMA weights")
+        load_state(opt, ck["optim"], file, "optimiser state")
+        load_state(sched, ck["sched"], file, "scheduler state")
         start = last_ckpt = int(ck["step"])
     logger = _Logger(run, resume) if ctx.is_main else None
     val_idx = np.linspace(0, len(val_ds) - 1, min(len(val_ds), tc.val_batches * tc.batch_size)).astype(np.int64)
@@ -388,7 +422,7 @@ def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distrib
                                                  for src, v in cal[name].items()})
     except KeyboardInterrupt:
         if (run / "checkpoint.pt").exists():  # the interrupt may have come inside _save: ask the file
-            last_ckpt = int(torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=True)["step"])
+            last_ckpt = int(load_weights(run / "checkpoint.pt", ("step",))["step"])
         how = (f"continue with: fbi-learn fit --data {data} --model {cfg.model} --out {run} --resume"
                if last_ckpt is not None else "rerun without --resume to start again")
         raise FitInterrupted(f"interrupted after step {done}; {_kept(run, last_ckpt)}; {how}") from None
@@ -417,9 +451,24 @@ def validate(model: nn.Module, ds: WindowDataset, idx: np.ndarray, cfg: RunConfi
     return sums
 
 
+def _check_same_data(run: Path, meta: dict[str, Any]) -> None:
+    """ValueError naming the first meta.json field that this run's --data gives otherwise than the run's own."""
+    try:
+        stored = json.loads((run / "meta.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"--resume: {run}/meta.json cannot be read ({exc})") from None
+    for key in _RESUMED_META:
+        if json.loads(json.dumps(meta[key])) != stored.get(key):
+            raise ValueError(f"--resume: {key} of --data {meta['data']} differs from the run's ({run}/meta.json: "
+                             f"{str(stored.get(key))[:80]}); resume with the data the run trained on")
+
+
 def save_run_files(run: Path, cfg: RunConfig, norm: MinMaxNormalizer, meta: dict[str, Any]) -> None:
-    """config.json, normalizer.json and meta.json of a run directory."""
+    """The run marker, config.json, normalizer.json and meta.json of a run directory."""
+    from fbi_data import __version__
+
     run.mkdir(parents=True, exist_ok=True)
+    (run / RUN_MARKER).write_text(json.dumps({"format": "fbi-learn-run", "toolkit_version": __version__}) + "\n")
     cfg.save(run / "config.json")
     norm.save(run / "normalizer.json")
     (run / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")

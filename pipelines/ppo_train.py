@@ -37,6 +37,7 @@ from tqdm import tqdm
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from fbi_data.config import add_config_arguments, config_from_arguments, load_config  # noqa: E402
 from fbi_data.envs import make_env  # noqa: E402
+from fbi_learn.checkpoint import load_state, load_weights  # noqa: E402
 
 
 @dataclass
@@ -194,7 +195,7 @@ def load_agent(path: str | Path) -> tuple[Agent, dict]:
             raise FileNotFoundError(f"{path}: not a PPO checkpoint (missing {f.name})")
     cfg = json.loads(cfg_file.read_text())
     agent = Agent(cfg["obs_dim"], cfg["act_dim"], cfg["args"]["hidden"], cfg["args"]["init_log_std"])
-    agent.load_state_dict(torch.load(weights, map_location="cpu", weights_only=True))
+    load_state(agent, load_weights(weights), weights)
     agent.eval()
     return agent, cfg
 
@@ -267,10 +268,14 @@ def train(args: Args, resume: bool = False) -> dict:
     ret_rms = RunningMeanStd(()).to(device)  # reward scaling by the std of discounted returns
     state = {"global_step": 0, "iteration": 0, "wall_s": 0.0}
     if resume:
-        agent.load_state_dict(torch.load(run_dir / "agent.pt", map_location=device, weights_only=True))
-        ts = torch.load(run_dir / "train_state.pt", map_location=device, weights_only=False)
-        optimizer.load_state_dict(ts["optimizer"])
-        ret_rms.load_state_dict(ts["ret_rms"])
+        try:
+            agent_file, state_file = run_dir / "agent.pt", run_dir / "train_state.pt"
+            load_state(agent, load_weights(agent_file, map_location=device), agent_file)
+            ts = load_weights(state_file, ("optimizer", "ret_rms", "state"), map_location=device)
+            load_state(optimizer, ts["optimizer"], state_file, "optimiser state")
+            load_state(ret_rms, ts["ret_rms"], state_file, "return statistics")
+        except ValueError as exc:
+            raise SetupError(f"--resume: {exc}") from None
         state = ts["state"]
     elif args.init_from:
         init, init_cfg = load_agent(args.init_from)
@@ -443,5 +448,5 @@ if __name__ == "__main__":
     a, resume = parse_args()
     try:
         print(json.dumps(train(a, resume=resume)))
-    except (SetupError, FileNotFoundError) as exc:  # FileNotFoundError: load_agent's "not a PPO checkpoint"
+    except (ValueError, FileNotFoundError) as exc:  # SetupError; a checkpoint that cannot be read; "not a PPO checkpoint"
         sys.exit(f"ppo_train: error: {exc}")

@@ -62,7 +62,7 @@ def test_errors_from_the_api_are_one_clear_line(tmp_path, tiny_store, capsys):
     assert code == 1 and "not a finished fbi-learn run" in err
     code, _, err = _run(["fit", "--data", str(tiny_store), "--model", "policy", "--out", str(tmp_path / "r"),
                          "--resume"], capsys)
-    assert code == 1 and "config.json" in err
+    assert code == 1 and "is not an fbi-learn run (it has no fbi-learn-run.json" in err
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")

@@ -129,3 +129,109 @@ def test_eval_on_a_killed_store_says_it_is_incomplete(f2t_run, tiny_store, tmp_p
     code = main(["eval", str(f2t_run), "--data", str(store)])
     err = capsys.readouterr().err
     assert code == 1 and "is incomplete" in err and "--resume" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.fixture
+def written_store(tiny_store, tmp_path):
+    """The tiny store's episodes as the toolkit's writer stores them (every chunk on disk, checksummed)."""
+    from fbi_data.dataset import DatasetWriter, open_dataset
+
+    src = open_dataset(tiny_store)
+    path = tmp_path / "written.zarr"
+    attrs = {k: v for k, v in src.attrs.items() if k not in ("episode_names", "complete")}
+    with DatasetWriter(path, attrs, chunk_frames=20) as w:
+        w.write_episodes([(name, src.episode(i)) for i, name in enumerate(src.episode_names)])
+    return path
+
+
+def test_fit_refuses_a_store_with_a_missing_chunk(written_store, tmp_path, capsys):
+    (written_store / "data" / "tactile" / "2.0").unlink()  # it would read as zeros: no contact at all
+    code, err = _fit_cli(written_store, tmp_path / "run", capsys)
+    assert code == 1 and len(err.strip().splitlines()) == 1
+    assert f"dataset {written_store} is damaged (data/tactile: chunk 2 is missing)" in err
+    assert f"run fbi-data verify {written_store}" in err and not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("damage", ["truncated", "flipped"])
+def test_fit_on_a_damaged_chunk_is_one_line(written_store, tmp_path, capsys, damage):
+    chunk = written_store / "data" / "point_flow" / "1.0.0"
+    data = bytearray(chunk.read_bytes())
+    if damage == "truncated":
+        del data[len(data) // 2:]
+    else:
+        data[len(data) // 2] ^= 0x04
+    chunk.write_bytes(bytes(data))
+    code, err = _fit_cli(written_store, tmp_path / "run", capsys)
+    assert code == 1 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert "'data/point_flow' cannot be read" in err and f"run fbi-data verify {written_store}" in err
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.fixture
+def short_run(tiny_store, tmp_path, capsys):
+    """A 4-step Flow2Tactile run to resume."""
+    run = tmp_path / "run"
+    code, err = _fit_cli(tiny_store, run, capsys)
+    assert code == 0, err
+    return run
+
+
+def test_resume_with_other_data_is_refused_naming_the_field(short_run, tiny_store, store_factory, tmp_path, capsys):
+    other = store_factory(tmp_path / "other.zarr", n_episodes=6)
+    meta = (short_run / "meta.json").read_text()
+    code, err = _fit_cli(other, short_run, capsys, "--resume", overrides=["train.steps=6"])
+    assert code == 1 and len(err.strip().splitlines()) == 1
+    assert f"--resume: data of --data {other.resolve()} differs from the run's" in err
+    assert (short_run / "meta.json").read_text() == meta
+    code, err = _fit_cli(tiny_store, short_run, capsys, "--resume", overrides=["train.steps=6"])
+    assert code == 0, err  # its own data: resumes
+
+
+def test_resume_refuses_a_train_setting_the_checkpoint_carries(short_run, tiny_store, capsys):
+    config = (short_run / "config.json").read_text()
+    code, err = _fit_cli(tiny_store, short_run, capsys, "--resume", overrides=["train.steps=6", "train.lr=1e30"])
+    assert code == 1 and len(err.strip().splitlines()) == 1
+    assert "--resume: train.lr is 1e+30 here and 0.001 in" in err and "cannot change when resuming" in err
+    assert (short_run / "config.json").read_text() == config
+
+
+def test_a_folder_with_someone_elses_config_json_is_not_taken_for_a_run(tiny_store, tmp_path, capsys):
+    theirs = tmp_path / "bert-base"
+    theirs.mkdir()
+    hf_config = '{"architectures": ["BertModel"], "hidden_size": 768}'
+    (theirs / "config.json").write_text(hf_config)
+    (theirs / "model.safetensors").write_bytes(b"\0" * 64)
+    for extra in ((), ("--resume",)):
+        code, err = _fit_cli(tiny_store, theirs, capsys, *extra)
+        assert code == 1 and len(err.strip().splitlines()) == 1 and "is not an fbi-learn run" in err, err
+        assert (theirs / "config.json").read_text() == hf_config
+        assert sorted(p.name for p in theirs.iterdir()) == ["config.json", "model.safetensors"]
+
+
+class _RunsCode:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return os.system, (f"touch {self.marker}",)
+
+
+@pytest.mark.parametrize("damage", ["truncated", "not_a_checkpoint", "runs_code"])
+def test_a_damaged_checkpoint_is_one_line_in_resume_and_eval(short_run, tiny_store, tmp_path, capsys, damage):
+    marker = tmp_path / "ran"
+    for name in ("checkpoint.pt", "model.pt"):
+        file = short_run / name
+        if damage == "truncated":
+            file.write_bytes(file.read_bytes()[:1000])
+        elif damage == "not_a_checkpoint":
+            torch.save({"weights": torch.zeros(3)}, file)
+        else:
+            torch.save({"model": _RunsCode(marker)}, file)
+    code, err = _fit_cli(tiny_store, short_run, capsys, "--resume", overrides=["train.steps=6"])
+    assert code == 1 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert f"{short_run / 'checkpoint.pt'}: not a" in err
+    code = main(["eval", str(short_run), "--data", str(tiny_store)])
+    err = capsys.readouterr().err
+    assert code == 1 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert f"{short_run / 'model.pt'}: " in err
+    assert not marker.exists()
