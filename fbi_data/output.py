@@ -13,10 +13,22 @@ class OutputError(ValueError):
     """An output path that cannot or must not be written; the message names it."""
 
 
+def plain_name(name: str, what: str) -> str:
+    """``name`` when it can name a file inside a folder: not empty, no path separator, not ``.`` / ``..``,
+    no NUL (a name read from a file a stranger wrote must not lead a write outside the folder)."""
+    if not isinstance(name, str) or not name or name in (".", "..") or any(c in name for c in ("/", "\\", "\0")):
+        raise ValueError(f"{what} {name!r}: must be a plain name (no '/', '\\' or '..'): it names a file")
+    return name
+
+
 def check_output_file(path: str | Path, overwrite: bool = False) -> Path:
     """``path`` as a file this command may write, checked before any work: not a directory, not an
-    existing file (unless ``overwrite``), in a folder that exists or can be made and is writable."""
+    existing file (unless ``overwrite``), not a link to nothing, in a folder that exists or can be made and
+    is writable."""
     p = Path(path)
+    if p.is_symlink() and not p.exists():
+        raise OutputError(f"{p}: is a symbolic link to {os.readlink(p)}, which does not exist; remove the link "
+                          "or give another path")
     if p.is_dir():
         raise OutputError(f"{p}: is a directory; give the path of a file to write")
     if p.exists() and not overwrite:

@@ -170,6 +170,9 @@ class DatasetWriter:
     def _existing(self, resume: bool, overwrite: bool) -> bool:
         """Whether ``path`` holds a store of this toolkit; raises for what must not be touched."""
         p = self.path
+        if p.is_symlink() and not p.exists():
+            raise DatasetError(f"{p}: is a symbolic link to {os.readlink(p)}, which does not exist; remove the link "
+                               "or give another path")
         if not p.exists():
             return False
         if not p.is_dir():

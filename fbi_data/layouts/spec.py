@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fbi_data.output import plain_name
+
 AXES = {"x": 0, "y": 1, "z": 2}
 
 
@@ -112,6 +114,7 @@ class LayoutSpec:
     regions_file: str | None = None  # where regions came from, kept so save() writes it back
 
     def __post_init__(self):
+        plain_name(self.name, "spec field 'name'")  # it names the layout file written into keypoint_layouts/
         if self.min_spacing < 0:
             raise ValueError(f"spec {self.name!r}: field 'min_spacing' must be >= 0")
         names = [r.name for r in self.regions]

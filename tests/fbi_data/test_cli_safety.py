@@ -3,6 +3,7 @@ and end every bad argument or path in one line before the heavy imports."""
 
 from __future__ import annotations
 
+import json
 import os
 import pickle
 import shutil
@@ -127,3 +128,28 @@ def test_validate_a_shared_trajectory_whose_hand_pickle_would_run_code(rollout_f
     out = capsys.readouterr()
     assert code == 1 and not marker.exists()
     assert f"{tmp_path / 'hand.pkl'}: cannot read as a MANO pickle: refused: it asks for " in out.out + out.err
+
+
+@pytest.mark.parametrize("name", ["../../x", "sub/x", "..", "a\\b", ""])
+def test_layout_generate_refuses_a_spec_name_that_is_a_path(tmp_path, capsys, monkeypatch, name):
+    layouts = tmp_path / "toolkit" / "keypoint_layouts"  # "../../x" would land in tmp_path
+    layouts.mkdir(parents=True)
+    monkeypatch.setattr("fbi_data.layouts.generate.LAYOUT_DIR", layouts)
+    specs = os.path.join(ROOT, "keypoint_layouts", "specs")
+    doc = json.loads(open(os.path.join(specs, "shadow_456.spec.json")).read())
+    doc["name"] = name
+    if isinstance(doc["regions"], str):
+        doc["regions"] = os.path.join(specs, doc["regions"])
+    spec = tmp_path / "evil.spec.json"
+    spec.write_text(json.dumps(doc))
+    err = _one_line_error(capsys, main(["layout", "generate", str(spec)]))
+    assert f"{spec}: spec field 'name' {name!r}: must be a plain name" in err
+    assert sorted(p.name for p in tmp_path.rglob("*.json")) == ["evil.spec.json"]
+
+
+def test_rollout_to_a_dangling_symlink_is_one_clear_line(tmp_path, capsys):
+    out = tmp_path / "rl.h5"
+    out.symlink_to(tmp_path / "gone" / "rl.h5")
+    err = _one_line_error(capsys, main(["rollout", "--episodes", "1", "--steps", "5", "--quiet", "--out", str(out)]))
+    assert f"{out}: is a symbolic link to {tmp_path / 'gone' / 'rl.h5'}, which does not exist" in err
+    assert out.is_symlink() and not (tmp_path / "gone").exists()

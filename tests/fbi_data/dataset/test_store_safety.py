@@ -260,3 +260,11 @@ def test_overwrite_refuses_a_foreign_file_anywhere_in_the_store(tmp_path, zarr_f
     with DatasetWriter(store, ATTRS, zarr_format=zarr_format, overwrite=True) as w:  # the store alone: deleted
         w.write_episode("b0", {"x": np.ones((4, 3), np.float32)})
     assert open_dataset(store).episode_names == ["b0"]
+
+
+def test_a_store_path_that_is_a_dangling_symlink_is_one_clear_line(tmp_path):
+    store = tmp_path / "s.zarr"
+    store.symlink_to(tmp_path / "gone.zarr")
+    with pytest.raises(DatasetError, match=r"s.zarr: is a symbolic link to .*gone.zarr, which does not exist"):
+        DatasetWriter(store, ATTRS)
+    assert store.is_symlink() and not (tmp_path / "gone.zarr").exists()
