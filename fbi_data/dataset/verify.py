@@ -45,6 +45,10 @@ ARRAY_SPEC = {
     "object_pose": ("float32", (7,)),
 }
 BINARY = ("tactile", "tactile_link")
+#: the largest magnitude an array may hold and still be a hand on a table (m, or rad for ``state``); a
+#: trajectory of 1e30 m is refused by validate, and a store holding one is damaged or hostile
+PLAUSIBLE_MAGNITUDE = {key: 100.0 for key in
+                       ("point_cloud", "point_flow", "keypoints", "goal_point_cloud", "object_pose", "state")}
 
 
 @dataclass
@@ -202,8 +206,22 @@ def _read_chunks(ds: DatasetReader, report: VerifyReport, progress: bool) -> Non
             if bad.any():
                 report.problems.append(f"{where}: non-finite value at frame {lo + int(np.argmax(bad))} "
                                        f"({int(bad.sum())} frames of the chunk)")
+            else:
+                _check_magnitude(key, values, lo, where, report)
         elif key in BINARY and values.size and values.max() > 1:
             report.problems.append(f"{where}: value {int(values.max())}, expected 0 or 1")
         elif key == "point_segment" and segments and values.size and (values.min() < -1 or values.max() >= segments):
             report.problems.append(f"{where}: segment {int(values.max())} outside -1..{segments - 1} "
                                    "(root attribute 'segment_names')")
+
+
+def _check_magnitude(key: str, values: np.ndarray, lo: int, where: str, report: VerifyReport) -> None:
+    """A problem line when ``values`` (frames ``lo``...) exceed :data:`PLAUSIBLE_MAGNITUDE` for ``key``."""
+    bound = PLAUSIBLE_MAGNITUDE.get(key)
+    if bound is None or not values.size:
+        return
+    big = np.abs(values.reshape(len(values), -1)).max(axis=1) > bound
+    if big.any():
+        i = int(np.argmax(big))
+        report.problems.append(f"{where}: value {float(np.abs(values[i]).max()):.3g} at frame {lo + i} is beyond the "
+                               f"plausible +-{bound:g} ({int(big.sum())} frames of the chunk)")

@@ -33,6 +33,18 @@ OPTIONAL_FIELDS: dict[str, tuple[int | str, ...]] = {
 POSE_FIELDS = ("object_pose", "hand_root", "goal_pose")
 #: Tolerance on | |q| - 1 | for quaternions in pose fields.
 QUAT_NORM_TOL = 1e-3
+#: The largest magnitude a field's columns may hold and still be a hand on a table: field -> (columns,
+#: bound, unit). Beyond it a file is corrupt or hostile (1e30 m would reach the store as point flow).
+PLAUSIBLE_BOUNDS: dict[str, tuple[slice, float, str]] = {
+    "hand_qpos": (slice(None), 4 * np.pi, "rad (m for a slide joint)"),  # a hinge turned twice around
+    "object_pose": (slice(0, 3), 100.0, "m"),
+    "hand_root": (slice(0, 3), 100.0, "m"),
+    "goal_pose": (slice(0, 3), 100.0, "m"),
+    "qpos": (slice(None), 100.0, "m or rad"),
+    "qvel": (slice(None), 1e4, "m/s or rad/s"),
+}
+#: Frames an episode may have (9 h at 30 Hz): a file declaring more is refused before it is read.
+MAX_EPISODE_FRAMES = 1_000_000
 
 
 @dataclass

@@ -11,7 +11,9 @@ import numpy as np
 from fbi_data.trajectory.format import (
     FORMAT_NAME,
     FORMAT_VERSION,
+    MAX_EPISODE_FRAMES,
     OPTIONAL_FIELDS,
+    PLAUSIBLE_BOUNDS,
     POSE_FIELDS,
     QUAT_NORM_TOL,
     REQUIRED_FIELDS,
@@ -206,6 +208,10 @@ def _validate_episode(g, name, J, model_dims, path, report, optional_counts, obj
         T = g["object_pose"].shape[0] if g["object_pose"].ndim >= 1 else None
     if T == 0:
         report.add("empty-episode", "hand_qpos", "episode has zero frames", name)
+    if T is not None and T > MAX_EPISODE_FRAMES:
+        report.add("too-long", "hand_qpos", f"declares {T:,} frames, more than the {MAX_EPISODE_FRAMES:,} an episode "
+                   "may have (split it into episodes)", name)
+        return T
     widths = {"J": J, "nq": model_dims[0] if model_dims else None, "nv": model_dims[1] if model_dims else None,
               "nu": model_dims[2] if model_dims else None}
     for fld, shape in {**REQUIRED_FIELDS, **OPTIONAL_FIELDS}.items():
@@ -228,6 +234,8 @@ def _validate_episode(g, name, J, model_dims, path, report, optional_counts, obj
             bad = np.argwhere(~np.isfinite(np.atleast_1d(data)))
             report.add("non-finite", fld, f"{len(bad)} NaN/inf value(s), first at index {tuple(bad[0])}", name)
             continue
+        if _implausible(data, fld, name, report):
+            continue
         if fld in POSE_FIELDS:
             q = np.atleast_2d(data)[:, 3:7]
             err = np.abs(np.linalg.norm(q, axis=1) - 1.0)
@@ -244,6 +252,21 @@ def _validate_episode(g, name, J, model_dims, path, report, optional_counts, obj
         if fld in g and model_dims is None:
             report.add("state-without-model", fld, "full MuJoCo state needs the root attribute 'model_xml'", name)
     return T
+
+
+def _implausible(data: np.ndarray, fld: str, episode: str, report: ValidationReport) -> bool:
+    """Reports (and says whether) ``fld`` holds values beyond :data:`PLAUSIBLE_BOUNDS`."""
+    if fld not in PLAUSIBLE_BOUNDS:
+        return False
+    cols, bound, unit = PLAUSIBLE_BOUNDS[fld]
+    values = np.abs(np.atleast_2d(data)[:, cols].astype(np.float64))
+    beyond = values > bound
+    if not beyond.any():
+        return False
+    frame, col = np.argwhere(beyond)[0]
+    report.add("implausible", fld, f"{int(beyond.sum())} value(s) beyond +-{bound:g} {unit}, first "
+               f"{float(np.atleast_2d(data)[frame, cols][col]):.6g} at frame {frame}, column {col}", episode)
+    return True
 
 
 def _dim_ok(actual: int, want, T, widths) -> bool:

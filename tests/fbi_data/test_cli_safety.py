@@ -153,3 +153,18 @@ def test_rollout_to_a_dangling_symlink_is_one_clear_line(tmp_path, capsys):
     err = _one_line_error(capsys, main(["rollout", "--episodes", "1", "--steps", "5", "--quiet", "--out", str(out)]))
     assert f"{out}: is a symbolic link to {tmp_path / 'gone' / 'rl.h5'}, which does not exist" in err
     assert out.is_symlink() and not (tmp_path / "gone").exists()
+
+
+@pytest.mark.parametrize("field, index", [("object_pose", (3, 0)), ("hand_qpos", (2, 1))])
+def test_replay_refuses_implausible_positions_and_angles_before_the_store(rollout_file, tmp_path, capsys, field, index):
+    traj = tmp_path / "rl.h5"
+    shutil.copy(rollout_file[0], traj)
+    with h5py.File(traj, "r+") as f:
+        episode = sorted(f["data"])[0]
+        f[f"data/{episode}/{field}"][index] = 1e30
+    store = tmp_path / "s.zarr"
+    code = main(["replay", "--traj", str(traj), "--out", str(store), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 1 and "Traceback" not in err  # the validation report: its count, then one line per problem
+    assert f"{traj}: episode '{episode}', field '{field}': 1 value(s) beyond" in err and "first 1e+30" in err
+    assert not store.exists()

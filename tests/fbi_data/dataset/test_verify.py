@@ -215,3 +215,11 @@ def test_a_flipped_episode_ends_chunk_is_one_line_in_inspect_and_verify(which, r
     assert str(path) in err and "meta/episode_ends" in err
     code, text = _verify(path, capsys)
     assert code == 1 and "meta/episode_ends" in text and "Traceback" not in text
+
+
+def test_implausible_magnitudes_are_named(store, capsys):
+    arr = zarr.open_group(str(store), mode="r+")["data/point_flow"]
+    arr[31, 0, 0] = 1e30  # 1e30 m of flow: what a trajectory of 1e30 m positions would make
+    code, text = _verify(store, capsys)
+    assert code == 1 and len(text.strip().splitlines()) == 1
+    assert "data/point_flow chunk 3 (frames 30-39): value 1e+30 at frame 31 is beyond the plausible +-100" in text

@@ -70,6 +70,15 @@ def test_rollout_file_is_valid_and_summarised(rollout_file):
     assert set(s["optional_fields"]) >= {"qpos", "qvel", "ctrl", "actions", "goal_pose"}
 
 
+def _declare_frames(f, T):
+    """Episode ep0 declaring ``T`` frames in a file of a few kB (chunked, nothing written: HDF5's fill value)."""
+    for name, width in (("hand_qpos", 24), ("object_pose", 7)):
+        del f[f"data/ep0/{name}"]
+        f["data/ep0"].create_dataset(name, shape=(T, width), dtype="f8", chunks=(1024, width))
+    for name in ("actions", "rewards", "success"):
+        del f[f"data/ep0/{name}"]
+
+
 def _kinds(report):
     return {p.kind for p in report.problems}
 
@@ -106,6 +115,10 @@ def _mutate(path, fn):
         ("duplicate-joint", lambda f: f.attrs.__setitem__("joint_names", np.array(["robot0:WRJ1"] * 24, dtype=h5py.string_dtype()))),
         ("bad-dtype", lambda f: (f["data/ep0"].__delitem__("rewards"), f["data/ep0"].create_dataset("rewards", data=np.array(["x"] * 5, dtype=h5py.string_dtype())))),
         ("not-a-group", lambda f: f["data"].create_dataset("stray", data=np.zeros(3))),
+        ("implausible", lambda f: f["data/ep0/object_pose"].__setitem__((2, 0), 1e30)),
+        ("implausible", lambda f: f["data/ep0/hand_qpos"].__setitem__((1, 2), 1e30)),
+        ("implausible", lambda f: f["data/ep0/goal_pose"].__setitem__(1, -1e30)),
+        ("too-long", lambda f: _declare_frames(f, 300_000_000)),
     ],
 )
 def test_each_validation_error_is_reported_with_episode_and_field(tmp_path, shadow_joints, kind, mutation):
@@ -148,3 +161,15 @@ def test_validate_cli_exit_codes(tmp_path, shadow_joints):
     bad = subprocess.run([sys.executable, "-m", "fbi_data.cli", "validate", str(good)], capture_output=True, text=True)
     assert bad.returncode == 1
     assert "episode 'ep0', field 'object_pose'" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_a_file_declaring_300_million_frames_is_one_line_in_validate_and_replay(tmp_path, shadow_joints):
+    path = _write(tmp_path / "huge.h5", shadow_joints)
+    with h5py.File(path, "a") as f:
+        _declare_frames(f, 300_000_000)
+    assert path.stat().st_size < 1_000_000
+    for argv in (["validate", str(path)], ["replay", "--traj", str(path), "--out", str(tmp_path / "s.zarr"), "--quiet"]):
+        r = subprocess.run([sys.executable, "-m", "fbi_data.cli", *argv], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 1 and "Traceback" not in r.stderr and "MemoryError" not in r.stderr, r.stderr[-2000:]
+        assert "episode 'ep0', field 'hand_qpos': declares 300,000,000 frames" in r.stderr
+    assert not (tmp_path / "s.zarr").exists()
