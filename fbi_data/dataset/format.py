@@ -37,6 +37,32 @@ PROVENANCE_KEYS = (
     "source_sha256",
 )
 
+#: Root attributes that must match as well for a run to resume into an existing store (what else a replay
+#: setting changes in the store: a resumed run that differed would mix two kinds of episode); not required
+#: of a store by ``verify``, as older stores may lack some
+RESUME_KEYS = PROVENANCE_KEYS + (
+    "sensor_layout_name", "sensor_layout_hash", "segment_names", "contact_parts", "object_geometry",
+    "link_contact", "sensor_model", "vision",
+)
+#: fields of those attributes that change only the speed of a replay (may differ on resume)
+SPEED_ONLY = {"vision": ("frames_per_batch", "fps_method")}
+
+
+def resume_differences(stored: dict, new: dict) -> list[tuple[str, object, object]]:
+    """``(field, stored value, new value)`` for every :data:`RESUME_KEYS` field (``vision.seed`` for a
+    section's field) where the store's attributes and a resuming run's differ."""
+    out = []
+    for key in RESUME_KEYS:
+        if key not in stored and key not in new:
+            continue
+        a, b = stored.get(key), new.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += [(f"{key}.{sub}", a.get(sub), b.get(sub)) for sub in sorted(set(a) | set(b))
+                    if sub not in SPEED_ONLY.get(key, ()) and a.get(sub) != b.get(sub)]
+        elif a != b:
+            out.append((key, a, b))
+    return out
+
 
 class DatasetError(ValueError):
     """A store that cannot be created, resumed or read; the message names the store and field."""

@@ -35,12 +35,12 @@ from fbi_data.dataset.format import (
     EPISODE_ENDS,
     FORMAT_NAME,
     FORMAT_VERSION,
-    PROVENANCE_KEYS,
     READABLE_VERSIONS,
     DatasetError,
     chunk_codecs,
     compressor,
     json_normalized,
+    resume_differences,
 )
 from fbi_data.dataset.lock import LOCK_NAME, StoreLock
 
@@ -243,11 +243,8 @@ class DatasetWriter:
                 f"{self.path}: cannot resume, it is format version {stored.get('format_version')} and this toolkit "
                 f"writes version {FORMAT_VERSION}; --overwrite to replay it again"
             )
-        diffs = [
-            f"{key}: store has {_short(stored.get(key))}, this run has {_short(attrs.get(key))}"
-            for key in PROVENANCE_KEYS
-            if (key in stored or key in attrs) and stored.get(key) != attrs.get(key)
-        ]
+        diffs = [f"{key}: store has {_short(old)}, this run has {_short(new)}"
+                 for key, old, new in resume_differences(stored, attrs)]
         if diffs:
             raise DatasetError(
                 f"{self.path}: cannot resume, provenance differs (--overwrite to start again): " + "; ".join(diffs)

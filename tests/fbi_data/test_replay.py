@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -450,3 +451,40 @@ def test_inspect_into_a_closed_pipe_ends_quietly(reference_store):
                           stderr=subprocess.PIPE, text=True, timeout=120)
     os.close(w)
     assert proc.returncode == 141 and proc.stderr == "", proc.stderr
+
+
+def test_resume_refuses_a_setting_that_changes_what_is_written(reference_store, small_traj, tmp_path, monkeypatch,
+                                                               capsys):
+    """Two episodes written, then --resume with another link-contact, vision, crop or sensor-model setting:
+    refused naming the field (the store unchanged); the same settings finish the same store."""
+    from fbi_data.replay import EpisodeReplayer
+
+    real = EpisodeReplayer.replay
+
+    def interrupted_at_third(self, ep, index):
+        if index == 2:
+            raise KeyboardInterrupt
+        return real(self, ep, index)
+
+    out = tmp_path / "interrupted.zarr"
+    monkeypatch.setattr(EpisodeReplayer, "replay", interrupted_at_third)
+    assert cli_main(replay_args(small_traj, out, "--batch-frames", "1")) == 130
+    monkeypatch.setattr(EpisodeReplayer, "replay", real)
+    capsys.readouterr()
+    attrs = dict(zarr.open_group(str(out), mode="r").attrs)
+    for section, change, field in [
+        ("link_contact", {"tolerance": 1e-4}, "link_contact.tolerance"),
+        ("vision", {"seed": 5}, "vision.seed"),
+        ("vision", {"crop_margin": 0.2}, "vision.crop_margin"),
+        ("sensor", {"noise_std": 0.5}, "sensor_model.noise_std"),
+    ]:
+        config = tmp_path / "config.json"
+        config.write_text(json.dumps({section: change}))
+        assert cli_main(replay_args(small_traj, out, "--resume", "--config", str(config))) == 1
+        err = capsys.readouterr().err
+        assert "cannot resume, provenance differs" in err and f"{field}: store has " in err, err
+        assert len(err.strip().splitlines()) == 1
+        assert dict(zarr.open_group(str(out), mode="r").attrs) == attrs and open_dataset(out).num_episodes == 2
+    config.write_text(json.dumps({"vision": {"frames_per_batch": 7}}))  # speed only: may differ
+    assert cli_main(replay_args(small_traj, out, "--resume", "--config", str(config))) == 0
+    _assert_same_store(out, reference_store)
