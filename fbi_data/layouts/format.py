@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -250,6 +251,11 @@ def load_layout(name_or_path: str | Path, check_hash: bool = True) -> Layout:
     return layout
 
 
+def _finite_number(x) -> bool:
+    """A JSON number that is finite (``true`` is no coordinate, though Python counts it an int)."""
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
 def layout_from_json(doc: dict, source: str = "<layout>") -> Layout:
     """Parse and schema-check a layout document (see module docstring)."""
     if not isinstance(doc, dict):
@@ -279,10 +285,10 @@ def layout_from_json(doc: dict, source: str = "<layout>") -> Layout:
             raise ValueError(f"{where} misses field(s) {', '.join(missing)}")
         for key, n in (("pos", 3), ("normal", 3), ("uv", 2)):
             v = kp[key]
-            if not (isinstance(v, list) and len(v) == n and all(isinstance(x, (int, float)) for x in v)):
-                raise ValueError(f"{where}.{key} must be a list of {n} numbers, got {v!r}")
-        if not isinstance(kp["area"], (int, float)) or not kp["area"] > 0:
-            raise ValueError(f"{where}.area must be a positive number (m^2), got {kp['area']!r}")
+            if not (isinstance(v, list) and len(v) == n and all(_finite_number(x) for x in v)):
+                raise ValueError(f"{where}.{key} must be a list of {n} finite numbers, got {v!r}")
+        if not _finite_number(kp["area"]) or not kp["area"] > 0:
+            raise ValueError(f"{where}.area must be a positive finite number (m^2), got {kp['area']!r}")
         for key in ("id", "region"):
             if not isinstance(kp[key], int) or isinstance(kp[key], bool):
                 raise ValueError(f"{where}.{key} must be an integer, got {kp[key]!r}")

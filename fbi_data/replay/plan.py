@@ -12,6 +12,7 @@ import numpy as np
 from fbi_data.hands import Hand, get_hand
 from fbi_data.layouts.format import Layout, load_layout
 from fbi_data.layouts.sparse import SparseLayout, sparse_from_dense
+from fbi_data.layouts.validate import validate_layout
 from fbi_data.objects import get_object
 from fbi_data.objects.registry import ObjectError
 from fbi_data.replay.config import ReplayConfig, ReplayError
@@ -228,4 +229,8 @@ def _load_layout(name: str | None, hand: Hand, fld: str) -> Layout:
     missing = [n for n in layout.link_names if n not in hand.link_names]
     if missing:
         raise ReplayError(f"{fld} {layout.name!r}: links not in hand {hand.name!r}: {', '.join(missing)}")
+    report = validate_layout(layout, hand)  # what `fbi-data layout validate` refuses, replay refuses
+    if not report.ok:
+        raise ReplayError(f"{fld} {name!r}: {report.errors[0]} ({len(report.errors)} problem(s): fbi-data layout "
+                          f"validate {layout.path or name} lists them)")
     return layout

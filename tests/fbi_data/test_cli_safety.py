@@ -168,3 +168,29 @@ def test_replay_refuses_implausible_positions_and_angles_before_the_store(rollou
     assert code == 1 and "Traceback" not in err  # the validation report: its count, then one line per problem
     assert f"{traj}: episode '{episode}', field '{field}': 1 value(s) beyond" in err and "first 1e+30" in err
     assert not store.exists()
+
+
+def _edited_layout(tmp_path, edit):
+    doc = json.loads(open(os.path.join(ROOT, "keypoint_layouts", "shadow_456.json")).read())
+    doc.pop("hash")  # a stranger's file need not carry one
+    edit(doc["keypoints"])
+    path = tmp_path / "theirs.json"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+@pytest.mark.parametrize("edit, needle", [
+    (lambda kps: kps.append({**kps[0], "id": 99999}), "from a neighbour"),
+    (lambda kps: kps[3].__setitem__("area", float("inf")), "keypoints[3].area must be a positive finite number"),
+    (lambda kps: kps[5].__setitem__("pos", [True, False, True]), "keypoints[5].pos must be a list of 3 finite numbers"),
+])
+def test_replay_validates_the_layout_it_is_given_before_the_store(rollout_file, tmp_path, capsys, edit, needle):
+    layout = _edited_layout(tmp_path, edit)
+    code = main(["layout", "validate", str(layout)])
+    printed = capsys.readouterr()
+    assert code == 1 and needle in printed.out + printed.err  # as layout validate refuses it
+    store = tmp_path / "s.zarr"
+    err = _one_line_error(capsys, main(["replay", "--traj", str(rollout_file[0]), "--out", str(store), "--layout",
+                                        str(layout), "--quiet"]))
+    assert needle in err and "layout" in err
+    assert not store.exists()
