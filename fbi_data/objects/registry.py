@@ -181,6 +181,9 @@ def check_mesh(mesh: trimesh.Trimesh, name: str) -> trimesh.Trimesh:
         mesh.merge_vertices()
         mesh.update_faces(mesh.nondegenerate_faces())
         mesh.update_faces(mesh.unique_faces())
+        if len(mesh.faces) == 0:
+            raise ObjectError(f"object {name!r}: every face of the mesh is degenerate (zero area: collinear or "
+                              "repeated vertices); signed distance needs a closed surface")
         trimesh.repair.fill_holes(mesh)
         trimesh.repair.fix_normals(mesh)
         if not mesh.is_watertight:

@@ -114,3 +114,10 @@ def test_coacd_decomposition_is_cached_by_mesh_hash(tmp_path, monkeypatch):
     np.testing.assert_allclose(again[0].vertices, parts[0].vertices)
     # the parts cover the torus: the summed hull volume is close to (at least) the torus volume
     assert sum(p.volume for p in parts) > 0.9 * torus.volume
+
+
+def test_a_mesh_of_collinear_triangles_is_one_clear_error(tmp_path):
+    mesh = tmp_path / "flat.obj"
+    mesh.write_text("v 0 0 0\nv 0.01 0 0\nv 0.02 0 0\nv 0.03 0 0\nf 1 2 3\nf 1 3 4\n")
+    with pytest.raises(ObjectError, match="'flat.obj': every face of the mesh is degenerate"):
+        get_object("flat.obj", base_dir=tmp_path)
