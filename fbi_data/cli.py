@@ -91,6 +91,10 @@ def main(argv: list[str] | None = None) -> int:
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"fbi-data {args.command}: error: {msg}", file=sys.stderr)
         return 1
+    except MemoryError:
+        print(f"fbi-data {args.command}: error: out of memory; ask for less at once (fewer --points, a smaller "
+              "camera, fewer --batch-frames or --workers)", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"fbi-data {args.command}: interrupted", file=sys.stderr)
         return 130

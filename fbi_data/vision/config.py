@@ -40,6 +40,14 @@ def _vec3(value, name: str) -> tuple[float, float, float]:
     return tuple(float(x) for x in arr)
 
 
+#: the widest / tallest camera image (px) replay ray-casts (depth sensors give about 1024 x 1024 at most):
+#: a batch of frames of a larger one would not fit in memory
+MAX_IMAGE_SIDE = 4096
+#: the most points per frame a store holds (the paper uses 1024): farthest-point sampling costs candidates x
+#: points, and a frame of 65,536 points is 768 kB
+MAX_POINTS = 65_536
+
+
 @dataclass
 class CameraConfig:
     """One pinhole depth camera (OpenCV axes: x right, y down, z forward)."""
@@ -77,8 +85,9 @@ class CameraConfig:
 
     def __post_init__(self):
         for key in ("width", "height"):
-            if int(getattr(self, key)) <= 0:
-                raise ValueError(f"CameraConfig.{key}: must be a positive pixel count, got {getattr(self, key)}")
+            if not 0 < int(getattr(self, key)) <= MAX_IMAGE_SIDE:
+                raise ValueError(f"CameraConfig.{key}: must be a pixel count in 1..{MAX_IMAGE_SIDE}, got "
+                                 f"{getattr(self, key)}")
             setattr(self, key, int(getattr(self, key)))
         for key in ("fx", "fy"):
             if not float(getattr(self, key)) > 0:
@@ -169,8 +178,8 @@ class VisionConfig:
     """Makes the FPS start points, depth noise and goal samples reproducible."""
 
     def __post_init__(self):
-        if self.num_points <= 0:
-            raise ValueError(f"VisionConfig.num_points: must be > 0, got {self.num_points}")
+        if not 0 < self.num_points <= MAX_POINTS:
+            raise ValueError(f"VisionConfig.num_points: must be in 1..{MAX_POINTS}, got {self.num_points}")
         if self.goal_points < 0:
             raise ValueError(f"VisionConfig.goal_points: must be >= 0, got {self.goal_points}")
         if (self.crop_box_center is None) != (self.crop_box_size is None):

@@ -488,3 +488,30 @@ def test_resume_refuses_a_setting_that_changes_what_is_written(reference_store, 
     config.write_text(json.dumps({"vision": {"frames_per_batch": 7}}))  # speed only: may differ
     assert cli_main(replay_args(small_traj, out, "--resume", "--config", str(config))) == 0
     _assert_same_store(out, reference_store)
+
+
+@pytest.mark.parametrize("option", [
+    ["--points", "100000000"],
+    ["--camera", json.dumps({"width": 100000, "height": 100000, "fx": 1e5, "fy": 1e5, "cx": 5e4, "cy": 5e4})],
+])
+def test_a_camera_or_point_count_beyond_memory_is_one_line_before_the_store(small_traj, tmp_path, capsys, option):
+    out = tmp_path / "s.zarr"
+    code = cli_main(["replay", "--traj", str(small_traj), "--out", str(out), "--quiet", *option])
+    err = capsys.readouterr().err
+    assert code == 1 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert ("--points: must be in 1..65536" if option[0] == "--points" else "width: must be a pixel count in 1..4096") in err
+    assert not out.exists()
+
+
+def test_running_out_of_memory_in_the_first_episode_leaves_no_store(small_traj, tmp_path, monkeypatch, capsys):
+    from fbi_data.replay import EpisodeReplayer
+
+    def out_of_memory(self, ep, index):
+        raise MemoryError
+
+    monkeypatch.setattr(EpisodeReplayer, "replay", out_of_memory)
+    out = tmp_path / "s.zarr"
+    assert cli_main(replay_args(small_traj, out, "--batch-frames", "1")) == 1  # one episode at a time: replay()
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "out of memory" in err and "Traceback" not in err
+    assert not out.exists()
