@@ -4,9 +4,7 @@
 from __future__ import annotations
 
 import contextlib
-import os
 import queue
-import shutil
 import threading
 import time
 
@@ -105,7 +103,6 @@ def replay(cfg: ReplayConfig) -> ReplaySummary:
             import_ray()
         except ModuleNotFoundError as exc:
             raise ReplayError(str(exc)) from None
-    fresh = not os.path.lexists(cfg.out)
     writer = open_store(cfg, p)
     done = writer.num_episodes
     todo = list(enumerate(p.episode_names))[done:]
@@ -141,6 +138,4 @@ def replay(cfg: ReplayConfig) -> ReplaySummary:
         writes.close(flush=False)  # the writer thread done before the store's lock is released
         writer.close()
         progress.close()
-        if fresh and not writer.root.attrs.get("complete") and writer.num_episodes == 0:
-            shutil.rmtree(cfg.out, ignore_errors=True)  # this run's own store, holding nothing: none left behind
     return progress.summary(cfg.out, len(todo), done, cfg.workers)

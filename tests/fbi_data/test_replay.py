@@ -503,7 +503,7 @@ def test_a_camera_or_point_count_beyond_memory_is_one_line_before_the_store(smal
     assert not out.exists()
 
 
-def test_running_out_of_memory_in_the_first_episode_leaves_no_store(small_traj, tmp_path, monkeypatch, capsys):
+def test_running_out_of_memory_is_one_line_and_the_store_says_incomplete(small_traj, tmp_path, monkeypatch, capsys):
     from fbi_data.replay import EpisodeReplayer
 
     def out_of_memory(self, ep, index):
@@ -514,4 +514,4 @@ def test_running_out_of_memory_in_the_first_episode_leaves_no_store(small_traj, 
     assert cli_main(replay_args(small_traj, out, "--batch-frames", "1")) == 1  # one episode at a time: replay()
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "out of memory" in err and "Traceback" not in err
-    assert not out.exists()
+    assert not open_dataset(out).complete  # nothing that looks complete; --resume continues it
