@@ -4,7 +4,9 @@ under its name only once complete (written to a temporary name in the same folde
 from __future__ import annotations
 
 import contextlib
+import glob
 import os
+import socket
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -50,13 +52,34 @@ def check_writable_folder(folder: str | Path, target: str | Path | None = None) 
         raise OutputError(f"{folder}: folder is not writable, cannot write {what}")
 
 
+_HOST = socket.gethostname().replace("/", "_")
+
+
+def _remove_stale_partials(p: Path) -> None:
+    """Delete the temporary files of ``p`` that a killed command of this host left (its pid is gone); a
+    live command's, another host's and every other file stay."""
+    prefix, suffix = f".{p.stem}.{_HOST}-", f".partial{p.suffix}"
+    for tmp in p.parent.glob(f"{glob.escape(prefix)}*{glob.escape(suffix)}"):
+        pid = tmp.name[len(prefix):-len(suffix)]
+        if not pid.isdigit() or tmp.is_symlink() or not tmp.is_file():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+        except PermissionError:  # alive, another user's
+            pass
+
+
 @contextlib.contextmanager
 def atomic_output(path: str | Path, overwrite: bool = False) -> Iterator[Path]:
     """Yield a temporary path beside ``path`` (same suffix) to write; on success it is renamed to
     ``path``, on any error deleted, so a killed or failed command leaves no half file under the name."""
     p = check_output_file(path, overwrite)
     p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.stem}.{os.getpid()}.partial{p.suffix}")
+    _remove_stale_partials(p)
+    tmp = p.with_name(f".{p.stem}.{_HOST}-{os.getpid()}.partial{p.suffix}")
     try:
         open(tmp, "wb").close()  # the folder takes a file (root passes os.access checks a read-only mount fails)
         yield tmp

@@ -8,6 +8,7 @@ import os
 import pickle
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -58,6 +59,13 @@ def test_a_killed_rollout_leaves_no_file_under_its_name(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert not out.exists()
+    # the next rollout to that name removes what the killed one left, and only that
+    live = tmp_path / f".rl.{socket.gethostname()}-{os.getppid()}.partial.h5"  # a running command's (our parent)
+    live.write_bytes(b"in progress")
+    mine = tmp_path / ".rl.notes.partial.h5"
+    mine.write_bytes(b"mine")
+    assert main(["rollout", "--episodes", "1", "--steps", "5", "--quiet", "--out", str(out)]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([out.name, live.name, mine.name])
 
 
 def test_layout_generate_refuses_an_existing_file_unless_overwrite(tmp_path, capsys):
