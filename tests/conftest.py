@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import socket
 from pathlib import Path
@@ -9,6 +10,23 @@ from pathlib import Path
 import pytest
 
 from fbi_data.sim.rollout import RolloutConfig, rollout
+
+
+class RunsCode:
+    """What a hostile pickle holds: unpickling it calls ``os.system("touch MARKER")``, so a test sees
+    whether a loader ran it (``MARKER`` exists) or refused it."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return os.system, (f"touch {self.marker}",)
+
+
+@pytest.fixture(scope="session")
+def runs_code():
+    """:class:`RunsCode`: ``runs_code(marker)`` is an object whose unpickling would run a command."""
+    return RunsCode
 
 
 @pytest.fixture(scope="session")

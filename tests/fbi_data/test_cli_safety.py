@@ -117,21 +117,15 @@ def test_replay_of_a_directory_is_one_line(tmp_path, capsys):
     assert f"{tmp_path}: is a directory" in err and not (tmp_path / "s.zarr").exists()
 
 
-class _RunsCode:
-    def __init__(self, marker):
-        self.marker = marker
-
-    def __reduce__(self):
-        return os.system, (f"touch {self.marker}",)
 
 
-def test_validate_a_shared_trajectory_whose_hand_pickle_would_run_code(rollout_file, tmp_path, capsys):
+def test_validate_a_shared_trajectory_whose_hand_pickle_would_run_code(rollout_file, tmp_path, capsys, runs_code):
     traj = tmp_path / "rl.h5"
     shutil.copy(rollout_file[0], traj)
     with h5py.File(traj, "r+") as f:
         f.attrs["hand"] = "./hand.pkl"  # the pickle lying beside the trajectory it came with
     marker = tmp_path / "ran"
-    (tmp_path / "hand.pkl").write_bytes(pickle.dumps(_RunsCode(marker), protocol=2))
+    (tmp_path / "hand.pkl").write_bytes(pickle.dumps(runs_code(marker), protocol=2))
     code = main(["validate", str(traj)])
     out = capsys.readouterr()
     assert code == 1 and not marker.exists()

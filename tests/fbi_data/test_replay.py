@@ -182,10 +182,8 @@ def test_killed_replay_resumes_without_loss(reference_store, small_traj, tmp_pat
     assert open_dataset(out).complete
 
 
-def test_an_interrupted_replay_writes_its_finished_episodes_first(reference_store, small_traj, tmp_path, monkeypatch):
-    """Ctrl-C in the third episode, replayed one at a time: the two finished ones, still waiting for
-    their group write (1000 frames by default), are written before the interrupt propagates; --resume
-    (in one batch) completes it."""
+def _interrupted_at_third(traj, out, monkeypatch):
+    """``out`` replayed one episode at a time with Ctrl-C in the third (the CLI reports the interrupt)."""
     from fbi_data.replay import EpisodeReplayer
 
     real = EpisodeReplayer.replay
@@ -195,12 +193,19 @@ def test_an_interrupted_replay_writes_its_finished_episodes_first(reference_stor
             raise KeyboardInterrupt
         return real(self, ep, index)
 
-    out = tmp_path / "interrupted.zarr"
-    monkeypatch.setattr(EpisodeReplayer, "replay", interrupted_at_third)
-    assert cli_main(replay_args(small_traj, out, "--batch-frames", "1")) == 130  # the CLI reports the interrupt
+    with monkeypatch.context() as patch:
+        patch.setattr(EpisodeReplayer, "replay", interrupted_at_third)
+        assert cli_main(replay_args(traj, out, "--batch-frames", "1")) == 130
+    return out
+
+
+def test_an_interrupted_replay_writes_its_finished_episodes_first(reference_store, small_traj, tmp_path, monkeypatch):
+    """Ctrl-C in the third episode, replayed one at a time: the two finished ones, still waiting for
+    their group write (1000 frames by default), are written before the interrupt propagates; --resume
+    (in one batch) completes it."""
+    out = _interrupted_at_third(small_traj, tmp_path / "interrupted.zarr", monkeypatch)
     ds = open_dataset(out)
     assert ds.num_episodes == 2 and not ds.complete
-    monkeypatch.setattr(EpisodeReplayer, "replay", real)
     assert cli_main(replay_args(small_traj, out, "--resume")) == 0
     _assert_same_store(out, reference_store)
 
@@ -457,19 +462,7 @@ def test_resume_refuses_a_setting_that_changes_what_is_written(reference_store, 
                                                                capsys):
     """Two episodes written, then --resume with another link-contact, vision, crop or sensor-model setting:
     refused naming the field (the store unchanged); the same settings finish the same store."""
-    from fbi_data.replay import EpisodeReplayer
-
-    real = EpisodeReplayer.replay
-
-    def interrupted_at_third(self, ep, index):
-        if index == 2:
-            raise KeyboardInterrupt
-        return real(self, ep, index)
-
-    out = tmp_path / "interrupted.zarr"
-    monkeypatch.setattr(EpisodeReplayer, "replay", interrupted_at_third)
-    assert cli_main(replay_args(small_traj, out, "--batch-frames", "1")) == 130
-    monkeypatch.setattr(EpisodeReplayer, "replay", real)
+    out = _interrupted_at_third(small_traj, tmp_path / "interrupted.zarr", monkeypatch)
     capsys.readouterr()
     attrs = dict(zarr.open_group(str(out), mode="r").attrs)
     for section, change, field in [

@@ -208,16 +208,11 @@ def test_a_folder_with_someone_elses_config_json_is_not_taken_for_a_run(tiny_sto
         assert sorted(p.name for p in theirs.iterdir()) == ["config.json", "model.safetensors"]
 
 
-class _RunsCode:
-    def __init__(self, marker):
-        self.marker = marker
-
-    def __reduce__(self):
-        return os.system, (f"touch {self.marker}",)
 
 
 @pytest.mark.parametrize("damage", ["truncated", "not_a_checkpoint", "runs_code"])
-def test_a_damaged_checkpoint_is_one_line_in_resume_and_eval(short_run, tiny_store, tmp_path, capsys, damage):
+def test_a_damaged_checkpoint_is_one_line_in_resume_and_eval(short_run, tiny_store, tmp_path, capsys, damage,
+                                                             runs_code):
     marker = tmp_path / "ran"
     for name in ("checkpoint.pt", "model.pt"):
         file = short_run / name
@@ -226,7 +221,7 @@ def test_a_damaged_checkpoint_is_one_line_in_resume_and_eval(short_run, tiny_sto
         elif damage == "not_a_checkpoint":
             torch.save({"weights": torch.zeros(3)}, file)
         else:
-            torch.save({"model": _RunsCode(marker)}, file)
+            torch.save({"model": runs_code(marker)}, file)
     code, err = _fit_cli(tiny_store, short_run, capsys, "--resume", overrides=["train.steps=6"])
     assert code == 1 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
     assert f"{short_run / 'checkpoint.pt'}: not a" in err

@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import os
 import shutil
 
 import numpy as np
@@ -121,22 +120,16 @@ def test_warp_backend_trains_and_saves_a_cpu_loadable_agent(tmp_path):
         parse_args(["--backend", "jax"])
 
 
-class _RunsCode:
-    def __init__(self, marker):
-        self.marker = marker
-
-    def __reduce__(self):
-        return os.system, (f"touch {self.marker}",)
 
 
 @pytest.mark.parametrize("damage", ["runs_code", "truncated"])
-def test_resume_refuses_a_train_state_that_is_not_plain_tensors(tiny_run, tmp_path, damage):
+def test_resume_refuses_a_train_state_that_is_not_plain_tensors(tiny_run, tmp_path, damage, runs_code):
     run_dir = tmp_path / "run"
     shutil.copytree(tiny_run[0], run_dir)
     marker = tmp_path / "ran"
     state = run_dir / "train_state.pt"
     if damage == "runs_code":
-        torch.save({"optimizer": _RunsCode(marker), "ret_rms": {}, "state": {}}, state)
+        torch.save({"optimizer": runs_code(marker), "ret_rms": {}, "state": {}}, state)
     else:
         state.write_bytes(state.read_bytes()[:200])
     with pytest.raises(SetupError) as info:

@@ -157,21 +157,13 @@ def test_bad_files_give_clear_errors(tmp_path):
         load_mano_pkl(tmp_path / "missing.pkl")
 
 
-class _RunsCode:
-    """What a hostile ``.pkl`` holds: unpickling it calls ``os.system``."""
-
-    def __init__(self, marker):
-        self.marker = marker
-
-    def __reduce__(self):
-        return os.system, (f"touch {self.marker}",)
 
 
 @pytest.mark.parametrize("where", ["top", "inside_an_array_field"])
-def test_a_pickle_that_would_run_code_is_refused_naming_file_and_class(tmp_path, where):
+def test_a_pickle_that_would_run_code_is_refused_naming_file_and_class(tmp_path, where, runs_code):
     marker = tmp_path / "ran"
     a = _synthetic_arrays()
-    payload = _RunsCode(marker) if where == "top" else {**a, "weights": _RunsCode(marker)}
+    payload = runs_code(marker) if where == "top" else {**a, "weights": runs_code(marker)}
     p = tmp_path / "MANO_RIGHT.pkl"
     p.write_bytes(pickle.dumps(payload, protocol=2))
     with pytest.raises(ValueError) as info:
