@@ -196,3 +196,15 @@ def test_replay_validates_the_layout_it_is_given_before_the_store(rollout_file, 
                                         str(layout), "--quiet"]))
     assert needle in err and "layout" in err
     assert not store.exists()
+
+
+def test_layout_validate_of_a_layout_whose_hand_pickle_would_run_code(tmp_path, capsys, runs_code):
+    marker = tmp_path / "ran"
+    (tmp_path / "hand.pkl").write_bytes(pickle.dumps(runs_code(marker), protocol=2))
+    layout = _edited_layout(tmp_path, lambda kps: None)
+    doc = json.loads(layout.read_text())
+    doc["hand"] = str(tmp_path / "hand.pkl")
+    layout.write_text(json.dumps(doc))
+    code = main(["layout", "validate", str(layout)])
+    printed = capsys.readouterr()
+    assert code == 1 and "refused: it asks for" in printed.out + printed.err and not marker.exists()

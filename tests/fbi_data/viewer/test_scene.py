@@ -43,3 +43,21 @@ def test_without_its_source_file_the_store_still_shows_the_hand(small_store, tmp
     scene = load_episode_scene(copy, 0)
     assert scene.object_mesh is None and "not found" in scene.notes[0]
     assert scene.hand_fit_error < 1e-5 and scene.hand_meshes(0)
+
+
+def test_a_store_whose_hand_is_a_pickle_that_would_run_code_draws_no_hand(small_store, tmp_path, runs_code):
+    import pickle
+    import shutil
+
+    import zarr
+
+    from fbi_data.viewer.scene import load_episode_scene
+
+    store = tmp_path / "shared.zarr"
+    shutil.copytree(small_store, store)
+    marker = tmp_path / "ran"
+    (tmp_path / "hand.pkl").write_bytes(pickle.dumps(runs_code(marker), protocol=2))
+    zarr.open_group(str(store), mode="r+").attrs["hand"] = str(tmp_path / "hand.pkl")
+    scene = load_episode_scene(store, 0)
+    assert not marker.exists()
+    assert any("hand" in note and "not available" in note for note in scene.notes), scene.notes
