@@ -19,7 +19,6 @@ least as long as ``episode_ends[-1]`` (longer only by the frames of a group kill
 from __future__ import annotations
 
 import os
-import re
 import shutil
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -43,6 +42,7 @@ from fbi_data.dataset.format import (
     resume_differences,
 )
 from fbi_data.dataset.lock import LOCK_NAME, StoreLock
+from fbi_data.dataset.ownership import foreign_paths
 
 #: entries of a store's root directory that the writer makes (all it deletes on overwrite)
 STORE_ENTRIES = frozenset({".zgroup", ".zattrs", ".zmetadata", "zarr.json", DATA_GROUP, "meta", LOCK_NAME})
@@ -55,49 +55,6 @@ ARRAY_CONFIG = {"write_empty_chunks": True}
 def is_zarr_store(path: Path) -> bool:
     """True when ``path`` is the root of a Zarr group (format 2 or 3)."""
     return (path / ".zgroup").is_file() or (path / "zarr.json").is_file()
-
-
-_METADATA = frozenset({".zgroup", ".zattrs", ".zarray", ".zmetadata", "zarr.json"})
-_CHUNK_KEY = re.compile(r"\d+(\.\d+)*")  # a zarr 2 chunk file ("3.0.0"); zarr 3 nests "c/3/0/0"
-
-
-def foreign_paths(path: Path) -> list[str]:
-    """Paths under the store ``path`` (relative, first few) that this toolkit's writer does not make: anything
-    but Zarr metadata and the chunks of the arrays of ``data/`` and ``meta/episode_ends``; a link is foreign."""
-    arrays = {f"{DATA_GROUP}/{name}" for name in _array_names(path / DATA_GROUP)} | {EPISODE_ENDS}
-    found: list[str] = []
-    for top, dirs, files in os.walk(path):
-        rel = Path(top).relative_to(path).as_posix()
-        in_array = next((a for a in arrays if rel == a or rel.startswith(a + "/c")), None)
-        for name in sorted(dirs) + sorted(files):
-            entry = Path(top) / name
-            sub = f"{rel}/{name}" if rel != "." else name
-            if entry.is_symlink():
-                ok = False
-            elif name in _METADATA or (rel == "." and name in STORE_ENTRIES):
-                ok = in_array is None or rel == in_array
-            elif in_array is not None:
-                ok = bool(_CHUNK_KEY.fullmatch(name)) or (rel == in_array and name == "c" and entry.is_dir())
-            else:
-                ok = rel in (".", DATA_GROUP, "meta") and entry.is_dir() and (sub in arrays or rel == ".")
-            if not ok:
-                found.append(sub)
-        dirs[:] = [d for d in dirs if not (Path(top) / d).is_symlink() and f"{rel}/{d}".removeprefix("./") not in found]
-        if len(found) >= 5:
-            break
-    return found[:5]
-
-
-def _array_names(group: Path) -> list[str]:
-    """Names of the entries of ``group`` that hold Zarr array metadata."""
-    if not group.is_dir() or group.is_symlink():
-        return []
-    names = []
-    for entry in group.iterdir():
-        meta = entry / "zarr.json"
-        if (entry / ".zarray").is_file() or (meta.is_file() and '"array"' in meta.read_text(errors="replace")):
-            names.append(entry.name)
-    return names
 
 
 def committed_episodes(ends: np.ndarray, num_frames: int) -> int:
