@@ -34,13 +34,15 @@ from fbi_data.dataset.format import (
     EPISODE_ENDS,
     FORMAT_NAME,
     FORMAT_VERSION,
-    PROVENANCE_KEYS,
     READABLE_VERSIONS,
     DatasetError,
+    chunk_codecs,
     compressor,
     json_normalized,
+    resume_differences,
 )
 from fbi_data.dataset.lock import LOCK_NAME, StoreLock
+from fbi_data.dataset.ownership import foreign_paths
 
 #: entries of a store's root directory that the writer makes (all it deletes on overwrite)
 STORE_ENTRIES = frozenset({".zgroup", ".zattrs", ".zmetadata", "zarr.json", DATA_GROUP, "meta", LOCK_NAME})
@@ -125,6 +127,9 @@ class DatasetWriter:
     def _existing(self, resume: bool, overwrite: bool) -> bool:
         """Whether ``path`` holds a store of this toolkit; raises for what must not be touched."""
         p = self.path
+        if p.is_symlink() and not p.exists():
+            raise DatasetError(f"{p}: is a symbolic link to {os.readlink(p)}, which does not exist; remove the link "
+                               "or give another path")
         if not p.exists():
             return False
         if not p.is_dir():
@@ -145,7 +150,7 @@ class DatasetWriter:
         if not resume and not overwrite:
             raise DatasetError(f"{p}: already exists; rerun with --resume (continue after its last complete "
                                "episode) or --overwrite (delete it and start again)")
-        foreign = [e for e in entries if e not in STORE_ENTRIES]
+        foreign = [e for e in entries if e not in STORE_ENTRIES] or foreign_paths(p)
         if overwrite and foreign:
             raise DatasetError(f"{p}: holds files this toolkit did not write ({', '.join(foreign[:5])}); "
                                "refusing to delete it")
@@ -169,7 +174,7 @@ class DatasetWriter:
         meta = self.root.create_group("meta")
         self.ends = meta.create_array(
             "episode_ends", shape=(0,), chunks=(1000,), dtype="int64", fill_value=0,
-            compressors=compressor(self.zarr_format), config=ARRAY_CONFIG,
+            **chunk_codecs(self.zarr_format), config=ARRAY_CONFIG,
         )
         self.arrays: dict[str, zarr.Array] = {}
         self.episode_names: list[str] = []
@@ -184,26 +189,23 @@ class DatasetWriter:
                 f"zarr_format={self.zarr_format} was asked"
             )
         stored = dict(self.root.attrs)
-        if stored.get("format_version") != FORMAT_VERSION and stored.get("format_version") in READABLE_VERSIONS:
-            raise DatasetError(
-                f"{self.path}: cannot resume, it is format version {stored.get('format_version')} and this toolkit "
-                f"writes version {FORMAT_VERSION}; --overwrite to replay it again"
-            )
-        diffs = [
-            f"{key}: store has {_short(stored.get(key))}, this run has {_short(attrs.get(key))}"
-            for key in PROVENANCE_KEYS
-            if (key in stored or key in attrs) and stored.get(key) != attrs.get(key)
-        ]
-        if diffs:
-            raise DatasetError(
-                f"{self.path}: cannot resume, provenance differs (--overwrite to start again): " + "; ".join(diffs)
-            )
         if DATA_GROUP not in self.root or EPISODE_ENDS not in self.root:
             if "episode_names" in stored and not stored["episode_names"]:  # cut off while being created
                 self._clear()
                 self._create(attrs)
                 return
             raise DatasetError(f"{self.path}: cannot resume, '{DATA_GROUP}' or '{EPISODE_ENDS}' is missing")
+        if stored.get("format_version") != FORMAT_VERSION and stored.get("format_version") in READABLE_VERSIONS:
+            raise DatasetError(
+                f"{self.path}: cannot resume, it is format version {stored.get('format_version')} and this toolkit "
+                f"writes version {FORMAT_VERSION}; --overwrite to replay it again"
+            )
+        diffs = [f"{key}: store has {_short(old)}, this run has {_short(new)}"
+                 for key, old, new in resume_differences(stored, attrs)]
+        if diffs:
+            raise DatasetError(
+                f"{self.path}: cannot resume, provenance differs (--overwrite to start again): " + "; ".join(diffs)
+            )
         self.data = self.root[DATA_GROUP]
         self.ends = self.root[EPISODE_ENDS].with_config(ARRAY_CONFIG)
         self.arrays = {name: arr.with_config(ARRAY_CONFIG) for name, arr in self.data.arrays()}
@@ -273,7 +275,7 @@ class DatasetWriter:
                 for key, value in arrays.items():
                     self.arrays[key] = self.data.create_array(
                         key, shape=(0,) + value.shape[1:], chunks=(self.chunk_frames,) + value.shape[1:],
-                        dtype=value.dtype, fill_value=0, compressors=compressor(self.zarr_format),
+                        dtype=value.dtype, fill_value=0, **chunk_codecs(self.zarr_format),
                         config=ARRAY_CONFIG,
                     )
             checked.append((num, arrays))

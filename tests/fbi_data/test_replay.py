@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -74,8 +75,8 @@ def test_store_is_zarr_format_2_with_dp3_chunks_and_blosc(reference_store):
     assert g.metadata.zarr_format == 2
     arr = g["data/point_cloud"]
     assert arr.chunks[0] == 100 or arr.chunks[0] >= arr.shape[0]
-    comp = arr.metadata.compressor
-    assert comp.codec_id == "blosc" and comp.cname == "zstd" and comp.clevel == 3
+    (comp,), check = arr.metadata.filters, arr.metadata.compressor
+    assert comp.codec_id == "blosc" and comp.cname == "zstd" and comp.clevel == 3 and check.codec_id == "crc32"
     assert g["meta/episode_ends"].dtype == np.int64
 
 
@@ -181,10 +182,8 @@ def test_killed_replay_resumes_without_loss(reference_store, small_traj, tmp_pat
     assert open_dataset(out).complete
 
 
-def test_an_interrupted_replay_writes_its_finished_episodes_first(reference_store, small_traj, tmp_path, monkeypatch):
-    """Ctrl-C in the third episode, replayed one at a time: the two finished ones, still waiting for
-    their group write (1000 frames by default), are written before the interrupt propagates; --resume
-    (in one batch) completes it."""
+def _interrupted_at_third(traj, out, monkeypatch):
+    """``out`` replayed one episode at a time with Ctrl-C in the third (the CLI reports the interrupt)."""
     from fbi_data.replay import EpisodeReplayer
 
     real = EpisodeReplayer.replay
@@ -194,12 +193,19 @@ def test_an_interrupted_replay_writes_its_finished_episodes_first(reference_stor
             raise KeyboardInterrupt
         return real(self, ep, index)
 
-    out = tmp_path / "interrupted.zarr"
-    monkeypatch.setattr(EpisodeReplayer, "replay", interrupted_at_third)
-    assert cli_main(replay_args(small_traj, out, "--batch-frames", "1")) == 130  # the CLI reports the interrupt
+    with monkeypatch.context() as patch:
+        patch.setattr(EpisodeReplayer, "replay", interrupted_at_third)
+        assert cli_main(replay_args(traj, out, "--batch-frames", "1")) == 130
+    return out
+
+
+def test_an_interrupted_replay_writes_its_finished_episodes_first(reference_store, small_traj, tmp_path, monkeypatch):
+    """Ctrl-C in the third episode, replayed one at a time: the two finished ones, still waiting for
+    their group write (1000 frames by default), are written before the interrupt propagates; --resume
+    (in one batch) completes it."""
+    out = _interrupted_at_third(small_traj, tmp_path / "interrupted.zarr", monkeypatch)
     ds = open_dataset(out)
     assert ds.num_episodes == 2 and not ds.complete
-    monkeypatch.setattr(EpisodeReplayer, "replay", real)
     assert cli_main(replay_args(small_traj, out, "--resume")) == 0
     _assert_same_store(out, reference_store)
 
@@ -486,3 +492,55 @@ def test_append_adds_another_files_episodes_with_the_same_frames(reference_store
     assert "num_points" in capsys.readouterr().err
     assert cli_main(replay_args(more, tmp_path / "none.zarr") + ["--append"]) != 0
     assert "no store to append to" in capsys.readouterr().err
+
+
+def test_resume_refuses_a_setting_that_changes_what_is_written(reference_store, small_traj, tmp_path, monkeypatch,
+                                                               capsys):
+    """Two episodes written, then --resume with another link-contact, vision, crop or sensor-model setting:
+    refused naming the field (the store unchanged); the same settings finish the same store."""
+    out = _interrupted_at_third(small_traj, tmp_path / "interrupted.zarr", monkeypatch)
+    capsys.readouterr()
+    attrs = dict(zarr.open_group(str(out), mode="r").attrs)
+    for section, change, field in [
+        ("link_contact", {"tolerance": 1e-4}, "link_contact.tolerance"),
+        ("vision", {"seed": 5}, "vision.seed"),
+        ("vision", {"crop_margin": 0.2}, "vision.crop_margin"),
+        ("sensor", {"noise_std": 0.5}, "sensor_model.noise_std"),
+    ]:
+        config = tmp_path / "config.json"
+        config.write_text(json.dumps({section: change}))
+        assert cli_main(replay_args(small_traj, out, "--resume", "--config", str(config))) == 1
+        err = capsys.readouterr().err
+        assert "cannot resume, provenance differs" in err and f"{field}: store has " in err, err
+        assert len(err.strip().splitlines()) == 1
+        assert dict(zarr.open_group(str(out), mode="r").attrs) == attrs and open_dataset(out).num_episodes == 2
+    config.write_text(json.dumps({"vision": {"frames_per_batch": 7}}))  # speed only: may differ
+    assert cli_main(replay_args(small_traj, out, "--resume", "--config", str(config))) == 0
+    _assert_same_store(out, reference_store)
+
+
+@pytest.mark.parametrize("option", [
+    ["--points", "100000000"],
+    ["--camera", json.dumps({"width": 100000, "height": 100000, "fx": 1e5, "fy": 1e5, "cx": 5e4, "cy": 5e4})],
+])
+def test_a_camera_or_point_count_beyond_memory_is_one_line_before_the_store(small_traj, tmp_path, capsys, option):
+    out = tmp_path / "s.zarr"
+    code = cli_main(["replay", "--traj", str(small_traj), "--out", str(out), "--quiet", *option])
+    err = capsys.readouterr().err
+    assert code == 1 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert ("--points: must be in 1..65536" if option[0] == "--points" else "width: must be a pixel count in 1..4096") in err
+    assert not out.exists()
+
+
+def test_running_out_of_memory_is_one_line_and_the_store_says_incomplete(small_traj, tmp_path, monkeypatch, capsys):
+    from fbi_data.replay import EpisodeReplayer
+
+    def out_of_memory(self, ep, index):
+        raise MemoryError
+
+    monkeypatch.setattr(EpisodeReplayer, "replay", out_of_memory)
+    out = tmp_path / "s.zarr"
+    assert cli_main(replay_args(small_traj, out, "--batch-frames", "1")) == 1  # one episode at a time: replay()
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "out of memory" in err and "Traceback" not in err
+    assert not open_dataset(out).complete  # nothing that looks complete; --resume continues it

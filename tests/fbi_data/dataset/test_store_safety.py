@@ -202,7 +202,69 @@ def test_a_store_cut_off_while_being_created_is_created_again(tmp_path):
     assert open_dataset(bare).episode_names == ["a0"]
     started = tmp_path / "started.zarr"
     root = zarr.open_group(str(started), mode="w", zarr_format=2)
-    root.attrs.update({**ATTRS, "format": "fbi-dataset", "format_version": 2, "episode_names": [], "complete": False})
+    root.attrs.update({**ATTRS, "format": "fbi-dataset", "format_version": 3, "episode_names": [], "complete": False})
     with DatasetWriter(started, ATTRS, resume=True) as w:
         w.write_episode("a0", {"x": np.ones((3, 3), np.float32)})
     assert open_dataset(started).episode_names == ["a0"] and open_dataset(started).complete
+
+
+@pytest.mark.parametrize("resume", [False, True])
+def test_a_symlinked_lock_file_is_refused_and_its_target_kept(tmp_path, resume):
+    store = tmp_path / "s.zarr"
+    if resume:
+        with DatasetWriter(store, ATTRS) as w:
+            w.write_episode("a0", {"x": np.ones((3, 3), np.float32)})
+    else:
+        store.mkdir()
+    precious = tmp_path / "thesis.tex"
+    precious.write_text("years of work")
+    (store / LOCK_NAME).symlink_to(precious)
+    with pytest.raises(DatasetError) as info:
+        DatasetWriter(store, ATTRS, resume=resume)
+    assert str(info.value).startswith(f"{store / LOCK_NAME}: is a symbolic link") and "\n" not in str(info.value)
+    assert precious.read_text() == "years of work" and (store / LOCK_NAME).is_symlink()
+    assert writer_holding(store) is None
+
+
+def test_a_finished_store_holds_no_lock_file_and_lists_without_warnings(tmp_path, recwarn):
+    store = tmp_path / "s.zarr"
+    with DatasetWriter(store, ATTRS, zarr_format=3) as w:
+        w.write_episode("a0", {"x": np.ones((3, 3), np.float32)})
+        assert (store / LOCK_NAME).is_file()  # held while writing
+    assert not (store / LOCK_NAME).exists()
+    members = dict(zarr.open_group(str(store), mode="r").members(max_depth=None))
+    assert "data/x" in members
+    assert not [w for w in recwarn if "not recognized" in str(w.message)], [str(w.message) for w in recwarn]
+
+
+@pytest.mark.parametrize("zarr_format", [2, 3])
+@pytest.mark.parametrize("planted", ["data/notes.txt", "meta/notes.txt", "data/x/notes.txt",
+                                     "data/theirs.zarr/.zgroup", "data/x/c/0/notes.txt"])
+def test_overwrite_refuses_a_foreign_file_anywhere_in_the_store(tmp_path, zarr_format, planted):
+    store = tmp_path / "s.zarr"
+    with DatasetWriter(store, ATTRS, zarr_format=zarr_format, chunk_frames=4) as w:
+        w.write_episode("a0", {"x": np.ones((10, 3), np.float32)})
+    if planted.startswith("data/x/c/") and zarr_format == 2:
+        planted = "data/x/0.0.notes"  # zarr 2 keeps chunk files flat in the array's folder
+    (store / planted).parent.mkdir(parents=True, exist_ok=True)
+    mine = '{"zarr_format": 2}' if planted.endswith(".zgroup") else "mine"  # a whole store of theirs, nested
+    (store / planted).write_text(mine)
+    with pytest.raises(DatasetError) as info:
+        DatasetWriter(store, ATTRS, zarr_format=zarr_format, overwrite=True)
+    top = planted.split("/")[:2] if planted.startswith("data/theirs") else planted.split("/")
+    assert f"({'/'.join(top)})" in str(info.value) and "refusing to delete it" in str(info.value)
+    assert (store / planted).read_text() == mine and open_dataset(store).episode_names == ["a0"]
+    (store / planted).unlink()
+    if planted.startswith("data/theirs"):
+        (store / planted).parent.rmdir()
+    with DatasetWriter(store, ATTRS, zarr_format=zarr_format, overwrite=True) as w:  # the store alone: deleted
+        w.write_episode("b0", {"x": np.ones((4, 3), np.float32)})
+    assert open_dataset(store).episode_names == ["b0"]
+
+
+def test_a_store_path_that_is_a_dangling_symlink_is_one_clear_line(tmp_path):
+    store = tmp_path / "s.zarr"
+    store.symlink_to(tmp_path / "gone.zarr")
+    with pytest.raises(DatasetError, match=r"s.zarr: is a symbolic link to .*gone.zarr, which does not exist"):
+        DatasetWriter(store, ATTRS)
+    assert store.is_symlink() and not (tmp_path / "gone.zarr").exists()
