@@ -23,6 +23,7 @@ from fbi_data.envs.closed_loop import TwoFrameHistory
 from fbi_data.trajectory import TrajectoryReader
 from fbi_data.transforms import quat_conj, quat_mul
 
+from .checkpoint import load_state, load_weights
 from .layers import mlp
 
 
@@ -144,7 +145,7 @@ class StateBCPolicy:
         cfg = StateBCConfig(**meta["config"])
         self.model = StateMLP(meta["n_features"], meta["action_dim"], cfg, np.zeros(meta["n_features"]),
                               np.ones(meta["n_features"]))
-        self.model.load_state_dict(torch.load(run_dir / "model.pt", map_location="cpu", weights_only=True))
+        load_state(self.model, load_weights(run_dir / "model.pt"), run_dir / "model.pt")
         self.model.eval()
 
     @torch.no_grad()
