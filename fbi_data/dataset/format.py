@@ -40,11 +40,11 @@ class DatasetError(ValueError):
 
 
 def compressor(zarr_format: int):
-    """Blosc zstd level 3 with byte shuffle, as the format's codec object."""
+    """Blosc lz4 level 5 with byte shuffle, as the format's codec object (docs/dataset-format.md: why lz4)."""
     if zarr_format == 2:
-        return numcodecs.Blosc(cname="zstd", clevel=3, shuffle=numcodecs.Blosc.SHUFFLE)
+        return numcodecs.Blosc(cname="lz4", clevel=5, shuffle=numcodecs.Blosc.SHUFFLE)
     if zarr_format == 3:
-        return zarr.codecs.BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")
+        return zarr.codecs.BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")
     raise DatasetError(f"zarr_format: must be 2 or 3, got {zarr_format!r}")
 
 

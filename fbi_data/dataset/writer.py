@@ -18,6 +18,7 @@ least as long as ``episode_ends[-1]`` (longer only by the frames of a group kill
 
 from __future__ import annotations
 
+import asyncio
 import os
 import shutil
 from concurrent.futures import ThreadPoolExecutor
@@ -26,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import zarr
 from zarr.core.array import AsyncArray
+from zarr.core.sync import sync
 
 from fbi_data import __version__
 from fbi_data.dataset.format import (
@@ -74,6 +76,10 @@ def root_format(path: Path) -> object:
         return None
 
 
+async def _gathered(coroutines: list) -> None:
+    await asyncio.gather(*coroutines)
+
+
 def _short(value, limit: int = 60) -> str:
     text = repr(value)
     return text if len(text) <= limit else text[: limit - 3] + "..."
@@ -89,16 +95,20 @@ class DatasetWriter:
     provenance must match ``attrs``); a missing store is created.
     overwrite: delete an existing store of this toolkit and start again (anything else is refused).
     Without either, an existing store is refused. ``zarr_format``: 2 (default,
-    readable by zarr 2.x) or 3. The writer holds the store's lock until ``close()`` (``finalize()``
+    readable by zarr 2.x) or 3. ``threads``: that encode and write the chunks (default: one per core).
+    The writer holds the store's lock until ``close()`` (``finalize()``
     closes; or use ``with``: a clean exit finalises, an exception leaves ``complete = False``).
     """
 
     def __init__(self, path: str | Path, attrs: dict | None = None, *, resume: bool = False,
-                 overwrite: bool = False, zarr_format: int = 2, chunk_frames: int = CHUNK_FRAMES):
+                 overwrite: bool = False, zarr_format: int = 2, chunk_frames: int = CHUNK_FRAMES,
+                 threads: int | None = None):
         self.path = Path(path)
         self.zarr_format = int(zarr_format)
         self.chunk_frames = int(chunk_frames)
-        self._pool: ThreadPoolExecutor | None = None  # writes the arrays in parallel (write_episodes)
+        self.threads = threads or os.cpu_count() or 1
+        self._pool: ThreadPoolExecutor | None = None  # encodes and writes the chunks in parallel (write_episodes)
+        self._tails: dict[str, tuple[int, np.ndarray] | None] = {}  # key: (first frame, frames) of a partial last chunk
         self._lock = StoreLock(self.path)
         compressor(self.zarr_format)  # validates zarr_format
         if resume and overwrite:
@@ -250,7 +260,7 @@ class DatasetWriter:
 
         Faster than one call per episode: each array gets one write spanning all the episodes, so a
         chunk that two episodes share is compressed once instead of written, read back and written
-        again, and the arrays are written in parallel threads (the compressor releases the GIL). The
+        again, and the chunks are encoded and written in parallel threads (see :meth:`_write_frames`). The
         commit protocol is the same, applied to the whole group: a run killed during the call keeps
         the episodes committed before it and none of the group.
         """
@@ -283,23 +293,74 @@ class DatasetWriter:
         start = self.num_frames
         ends = start + np.cumsum([num for num, _ in checked])
         stop = int(ends[-1])
-        for arr in self.arrays.values():
-            if arr.shape[0] < stop:
-                arr.resize((stop,) + arr.shape[1:])
-
-        def write(item: tuple[str, zarr.Array]) -> None:
-            key, arr = item
-            parts = [arrays[key] for _, arrays in checked]
-            value = parts[0] if len(parts) == 1 else np.concatenate(parts)
-            arr[start:stop] = value.astype(arr.dtype, copy=False)
-
-        if self._pool is None:
-            self._pool = ThreadPoolExecutor(min(len(self.arrays), os.cpu_count() or 1), thread_name_prefix="fbi-writer")
-        list(self._pool.map(write, self.arrays.items()))
+        sync(_gathered([arr.async_array.resize((stop,) + arr.shape[1:])  # one round trip to zarr's event loop
+                        for arr in self.arrays.values() if arr.shape[0] < stop]))
+        self._write_frames([arrays for _, arrays in checked], start, stop)
         self.root.attrs["episode_names"] = self.episode_names + names
         self._commit_ends(ends)
         self.episode_names.extend(names)
         self.num_frames = stop
+
+    def _write_frames(self, groups: list[dict[str, np.ndarray]], start: int, stop: int) -> None:
+        """Write frames ``start:stop`` of every data array: the episodes ``groups`` laid end to end.
+
+        Format 2: each chunk is encoded here with the array's own filters and compressor (what zarr
+        would write, byte for byte) and written as one file (temporary file + rename: a chunk that
+        already holds committed frames is never half written). The frames of a chunk that an earlier
+        group began are kept from that write (:attr:`_tails`), so nothing is read back. The chunks of
+        all arrays are spread over the writer's threads (the codecs release the GIL); zarr's own
+        path costs about 4x this in per-chunk overhead. Format 3 goes through zarr."""
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="fbi-writer")
+        values = {}
+        for key, arr in self.arrays.items():
+            parts = [arrays[key] for arrays in groups]
+            value = parts[0] if len(parts) == 1 else np.concatenate(parts)
+            values[key] = value.astype(arr.dtype, copy=False)
+        if self.zarr_format != 2:
+            def write(key: str) -> None:
+                self.arrays[key][start:stop] = values[key]
+            list(self._pool.map(write, values))
+            return
+        cf = self.chunk_frames
+        first = start // cf
+        tasks = []
+        for key, value in values.items():
+            if start > first * cf:  # the first chunk holds frames of an earlier group
+                value = np.concatenate([self._tail(key, first * cf, start), value])
+            tasks += [(key, first + i // cf, value[i:i + cf]) for i in range(0, len(value), cf)]
+            end = len(value) % cf
+            self._tails[key] = (stop - end, value[len(value) - end:].copy()) if end else None
+        tasks.sort(key=lambda t: -t[2].nbytes)  # largest first: the threads finish together
+        list(self._pool.map(self._put_chunk, tasks))
+
+    def _tail(self, key: str, begin: int, end: int) -> np.ndarray:
+        """Frames ``begin:end`` of ``data/key`` (a partial last chunk): kept from the last write, else read."""
+        kept = self._tails.get(key)
+        if kept is not None and kept[0] == begin and len(kept[1]) == end - begin:
+            return kept[1]
+        return self.arrays[key][begin:end]
+
+    def _put_chunk(self, task: tuple[str, int, np.ndarray]) -> None:
+        """Encode chunk ``index`` of ``data/key`` from ``frames`` (padded with the fill value to a whole
+        chunk, as zarr stores an edge chunk) and write it."""
+        key, index, frames = task
+        meta = self.arrays[key].metadata
+        if len(frames) < self.chunk_frames:
+            whole = np.full((self.chunk_frames,) + frames.shape[1:], meta.fill_value, dtype=frames.dtype)
+            whole[: len(frames)] = frames
+            frames = whole
+        data = np.ascontiguousarray(frames)
+        for codec in meta.filters or ():
+            data = codec.encode(data)
+        if meta.compressor is not None:
+            data = meta.compressor.encode(data)
+        path = self.path / DATA_GROUP / key / meta.encode_chunk_key((index,) + (0,) * (frames.ndim - 1))
+        if meta.dimension_separator == "/":
+            path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_bytes(memoryview(data))
+        tmp.replace(path)
 
     def _commit_ends(self, ends: np.ndarray) -> None:
         """Append ``ends`` to ``meta/episode_ends`` so that no reader ever sees an unwritten entry: the

@@ -75,7 +75,7 @@ def test_store_is_zarr_format_2_with_dp3_chunks_and_blosc(reference_store):
     arr = g["data/point_cloud"]
     assert arr.chunks[0] == 100 or arr.chunks[0] >= arr.shape[0]
     comp = arr.metadata.compressor
-    assert comp.codec_id == "blosc" and comp.cname == "zstd" and comp.clevel == 3
+    assert comp.codec_id == "blosc" and comp.cname == "lz4" and comp.clevel == 5
     assert g["meta/episode_ends"].dtype == np.int64
 
 

@@ -96,7 +96,7 @@ def test_format2_codec_and_chunks_on_disk(tmp_path):
     write_store(path)
     meta = json.loads((path / "data" / "point_cloud" / ".zarray").read_text())
     assert meta["zarr_format"] == 2 and meta["chunks"] == [100, 8, 3] and meta["dtype"] == "<f4"
-    assert meta["compressor"] == {"id": "blosc", "cname": "zstd", "clevel": 3, "shuffle": 1, "blocksize": 0}
+    assert meta["compressor"] == {"id": "blosc", "cname": "lz4", "clevel": 5, "shuffle": 1, "blocksize": 0}
     ends = json.loads((path / "meta" / "episode_ends" / ".zarray").read_text())
     assert ends["dtype"] == "<i8"
 
@@ -106,7 +106,7 @@ def test_format3_uses_blosc_codec(tmp_path):
     write_store(path, zarr_format=3)
     meta = json.loads((path / "data" / "point_cloud" / "zarr.json").read_text())
     blosc = [c for c in meta["codecs"] if c["name"] == "blosc"]
-    assert blosc and blosc[0]["configuration"]["cname"] == "zstd" and blosc[0]["configuration"]["clevel"] == 3
+    assert blosc and blosc[0]["configuration"]["cname"] == "lz4" and blosc[0]["configuration"]["clevel"] == 5
     assert blosc[0]["configuration"]["shuffle"] == "shuffle"
     assert meta["chunk_grid"]["configuration"]["chunk_shape"] == [100, 8, 3]
 

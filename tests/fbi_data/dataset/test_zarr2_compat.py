@@ -22,7 +22,7 @@ READER = textwrap.dedent(
     np.testing.assert_array_equal(root["meta/episode_ends"][:], expected["episode_ends"])
     assert root["meta/episode_ends"].dtype == np.int64
     assert root["data/point_cloud"].chunks == (100, 16, 3)
-    assert root["data/point_cloud"].compressor.cname == "zstd"
+    assert root["data/point_cloud"].compressor.cname == "lz4"
     assert root.attrs["format"] == "fbi-dataset" and root.attrs["complete"] is True
     assert list(root.attrs["episode_names"]) == ["a", "b"]
     print("zarr", zarr.__version__, "ok")
