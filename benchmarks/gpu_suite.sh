@@ -3,7 +3,8 @@
 #   bash benchmarks/gpu_suite.sh tests     the CUDA parity tests (Warp kernels, batched replay, MANO, rigid fit)
 #   bash benchmarks/gpu_suite.sh replay    vision, contact and end-to-end replay throughput over batch sizes
 #   bash benchmarks/gpu_suite.sh learn     training steps per second (tiny / default / paper; paper with each of
-#                                          train.precision=tf32 / bf16 and train.compile=true) and batch-1 latency
+#                                          train.cuda_graph=true, train.precision=tf32 / bf16 and train.compile=true)
+#                                          and batch-1 latency
 #   bash benchmarks/gpu_suite.sh all       the three in turn
 # From the repository root, toolkit importable. Results go to ${OUT:-gpu_results}/ as text files.
 set -uo pipefail
@@ -16,7 +17,8 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | 
 if [[ $part == tests || $part == all ]]; then
   python3 -m pytest -q -p no:cacheprovider -k cuda -rs \
     tests/fbi_data/contact tests/fbi_data/vision tests/fbi_data/hands/test_mano.py tests/fbi_data/test_replay_batch.py \
-    tests/fbi_learn/test_rigid.py tests/fbi_learn/test_pipeline.py tests/fbi_learn/test_models.py tests/fbi_learn/test_train.py 2>&1 | tee "$OUT/cuda_tests.txt" | tail -15
+    tests/fbi_learn/test_rigid.py tests/fbi_learn/test_pipeline.py tests/fbi_learn/test_models.py tests/fbi_learn/test_train.py \
+    tests/fbi_learn/test_step.py 2>&1 | tee "$OUT/cuda_tests.txt" | tail -15
 fi
 
 if [[ $part == replay || $part == all ]]; then
@@ -32,7 +34,7 @@ if [[ $part == learn || $part == all ]]; then
   python3 benchmarks/train_step.py --device cuda --presets tiny,default,paper --threads 0 --work "$OUT/train_work" --trace "$OUT/train_trace" \
     2>&1 | tee "$OUT/train_step.txt" | tail -20
   # the GPU switches of the paper preset, each against the fp32 rows above (train.precision, train.compile)
-  for set in train.precision=tf32 train.precision=bf16 train.compile=true; do
+  for set in train.cuda_graph=true train.precision=tf32 train.precision=bf16 train.compile=true; do
     python3 benchmarks/train_step.py --device cuda --presets paper --threads 0 --work "$OUT/train_work" --set "$set" \
       2>&1 | tee "$OUT/train_step_${set//[.=]/_}.txt" | tail -8
   done

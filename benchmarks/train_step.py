@@ -79,7 +79,12 @@ def worker(args: argparse.Namespace) -> dict:
         torch.set_num_threads(args.threads)
     cfg = make_config(args.preset, args.overrides, model=args.model)
     dev = resolve_device(args.device)
-    amp = getattr(train_module, "autocast", lambda tc, d: contextlib.nullcontext())  # a peer tree may predate them
+    try:  # the step's machinery (a peer tree may predate the module: then train's, or none)
+        import fbi_learn.step as step_module
+    except ImportError:
+        step_module = None
+    lib = step_module or train_module
+    amp = getattr(lib, "autocast", lambda tc, d: contextlib.nullcontext())
     if hasattr(train_module, "matmul_precision"):  # train.precision's products for the worker's life, as fit has
         contextlib.ExitStack().enter_context(train_module.matmul_precision(cfg.train, dev))
     store = open_store(args.data, required_keys(cfg.model, cfg.policy.tactile, cfg.flow2tactile.rigid_object_flow))
@@ -92,13 +97,13 @@ def worker(args: argparse.Namespace) -> dict:
     if hasattr(train_module, "compile_parts"):  # train.compile, as fit does
         for m in (model, ema):
             train_module.compile_parts(m, cfg.train)
-    if hasattr(train_module, "make_optimizer"):  # fit's optimiser (a peer tree may predate the function)
-        opt = train_module.make_optimizer(model, cfg.train)
+    if hasattr(lib, "make_optimizer"):  # fit's optimiser (a peer tree may predate the function)
+        opt = lib.make_optimizer(model, cfg.train)
     else:
         opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     params = list(model.parameters())
-    if hasattr(train_module, "EmaUpdate"):
-        ema_update = train_module.EmaUpdate(ema, model)
+    if hasattr(lib, "EmaUpdate"):
+        ema_update = lib.EmaUpdate(ema, model)
     else:  # a peer tree before it
         def ema_update(decay: float) -> None:
             train_module._ema_update(ema, model, decay)
@@ -145,6 +150,15 @@ def worker(args: argparse.Namespace) -> dict:
             ema_update(min(cfg.train.ema_decay, (1 + s) / (10 + s)))
         timed("optimiser + EMA", update)()
 
+    fit_step = None
+    if step_module is not None and not args.profile:  # fit's own step (train.cuda_graph: captured on a GPU)
+        graph = step_module.graphs(cfg.train, dev)
+        step_module.set_graph_mode(opt, graph)
+        fit_step = step_module.TrainStep(model, ema, model.compute_loss, opt, cfg, dev, None, graph)
+
+        def step(s: int) -> None:  # noqa: F811 - fit's step replaces the timed parts above
+            fit_step(s, next(batches))
+
     cached = cfg.model == "flow2tactile" and getattr(cfg.flow2tactile, "cache_neighbours", False)
     if cached:
         f2t_module.cache_neighbours(model, ds)
@@ -186,7 +200,9 @@ def worker(args: argparse.Namespace) -> dict:
     return {"s_per_step": statistics.median(times), "all": times, "cpu_s_per_step": statistics.median(cpu_times),
             "cache_fill_s": fill if cached else None,
             "batch_size": bs, "threads": torch.get_num_threads(), "windows": len(ds),
-            "profile": {k: v / n for k, v in timers.items()} if args.profile else None, "trace": trace}
+            "profile": {k: v / n for k, v in timers.items()} if args.profile else None, "trace": trace,
+            "cuda_graph": None if fit_step is None or not getattr(cfg.train, "cuda_graph", False) else
+            ("captured" if fit_step._captured is not None else fit_step.graph_error)}
 
 
 def profiled_steps(step, first: int, n: int, dev, out: Path, sync) -> dict:
@@ -371,6 +387,8 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"  breakdown, {name} (s per step):")
                     for k, v in row[name]["profile"].items():
                         print(f"    {k:<28} {v:8.3f}")
+                if row[name].get("cuda_graph"):
+                    print(f"  train.cuda_graph, {name}: {row[name]['cuda_graph']}")
                 if row[name].get("trace"):
                     tr = row[name]["trace"]
                     kernels = (f"GPU kernels {tr['kernel_s_per_step']:.3f} s per step ({tr['kernels_per_step']:.0f} "

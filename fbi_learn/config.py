@@ -313,6 +313,11 @@ class TrainConfig:
     """``torch.compile`` the model's pure-torch parts (its ``COMPILED_PARTS``) for the run: fused kernels,
     the same arithmetic to float rounding, weights and checkpoints unchanged; the first steps (and each
     new batch shape: validation, calibration) pay for the compilation, a minute or more."""
+    cuda_graph: bool = False
+    """On a GPU, capture the whole training step (targets, loss, backward, clip, AdamW, EMA) once as a CUDA
+    graph and replay it (``fbi_learn.step``): one launch a step instead of hundreds, the same arithmetic to
+    float rounding. A step that cannot be captured runs eagerly, with one line saying why; off on a CPU
+    and in data-parallel runs."""
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "lr", "log_every", "val_every", "val_batches", "ckpt_every"):

@@ -38,8 +38,7 @@ from .flow2tactile import Flow2Tactile, cache_neighbours, calibrate_thresholds, 
 from .generative import make_targets
 from .normalize import MinMaxNormalizer
 from .policy import VisuotactilePolicy, policy_dims
-
-_SEED_STRIDE = 1_000_003
+from .step import GRAPH_WARMUP, SEED_STRIDE, TrainStep, graphs, make_optimizer, set_graph_mode
 
 
 def resolve_device(device: str) -> torch.device:
@@ -88,7 +87,7 @@ def load_run(run_dir: str | Path, device: str | torch.device = "cpu", weights: s
 def batch_indices(n: int, batch_size: int, seed: int, step: int) -> np.ndarray:
     """Indices of the batch at ``step``: a slice of an endless stream of seeded epoch permutations."""
     lo, hi = step * batch_size, (step + 1) * batch_size
-    perms = [np.random.default_rng(seed * _SEED_STRIDE + e).permutation(n) for e in range(lo // n, (hi - 1) // n + 1)]
+    perms = [np.random.default_rng(seed * SEED_STRIDE + e).permutation(n) for e in range(lo // n, (hi - 1) // n + 1)]
     stream = np.concatenate(perms)
     return stream[lo - (lo // n) * n: hi - (lo // n) * n]
 
@@ -160,12 +159,6 @@ def matmul_precision(tc: TrainConfig, device: torch.device) -> Iterator[None]:
         torch.set_float32_matmul_precision(before)
 
 
-def autocast(tc: TrainConfig, device: torch.device) -> torch.autocast:
-    """bfloat16 autocast for a step's forward where ``train.precision`` is "bf16" on a GPU (else off); the
-    backward runs in the dtypes the forward recorded."""
-    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=tc.precision == "bf16" and device.type == "cuda")
-
-
 def compile_parts(model: nn.Module, tc: TrainConfig) -> None:
     """With ``train.compile``, compile each of ``model.COMPILED_PARTS`` in place (``nn.Module.compile``:
     the parameters and the state_dict stay as they are). The parts that launch Warp kernels (rigid fit,
@@ -181,12 +174,6 @@ def _generator(device: torch.device, seed: int) -> torch.Generator:
     return torch.Generator(device=device).manual_seed(seed)
 
 
-def make_optimizer(model: nn.Module, tc: TrainConfig) -> torch.optim.Optimizer:
-    """AdamW of ``fit``, all parameters in one fused kernel per tensor (``fused``: on a CPU 6x faster than
-    the multi-tensor ops, which loop over the tensors there; AdamW's arithmetic to float rounding)."""
-    return torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay, fused=True)
-
-
 def lr_factor(tc: TrainConfig, step: int) -> float:
     """The learning rate of ``step`` (0-based) over ``train.lr``: a linear warm-up, then ``train.lr_schedule``."""
     if step + 1 < tc.warmup_steps:
@@ -195,22 +182,6 @@ def lr_factor(tc: TrainConfig, step: int) -> float:
         return 1.0
     done = (step + 1 - tc.warmup_steps) / max(tc.steps - tc.warmup_steps, 1)
     return 0.5 * (1.0 + math.cos(math.pi * min(done, 1.0)))
-
-
-class EmaUpdate:
-    """Moves ``ema``'s weights towards ``model``'s, ema += (1 - decay) (model - ema), in one op over all
-    parameters (bitwise a per-tensor loop's), and copies the buffers. The tensor lists are taken once:
-    listing a module's parameters walks its submodules, 4 ms of a ``tiny`` CPU step for this and the clip."""
-
-    def __init__(self, ema: nn.Module, model: nn.Module):
-        self.ema_params, self.params = list(ema.parameters()), list(model.parameters())
-        self.ema_buffers, self.buffers = list(ema.buffers()), list(model.buffers())
-
-    @torch.no_grad()
-    def __call__(self, decay: float) -> None:
-        torch._foreach_lerp_(self.ema_params, self.params, 1.0 - decay)
-        for be, b in zip(self.ema_buffers, self.buffers):
-            be.copy_(b)
 
 
 class _Logger:
@@ -321,7 +292,6 @@ def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distrib
     ema = copy.deepcopy(model).requires_grad_(False)
     for m in (model, ema):
         compile_parts(m, tc)
-    ema_update, params = EmaUpdate(ema, model), list(model.parameters())
     loss_fn = ctx.loss_fn(model)
     opt = make_optimizer(model, tc)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(tc, s))
@@ -333,11 +303,12 @@ def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distrib
         opt.load_state_dict(ck["optim"])
         sched.load_state_dict(ck["sched"])
         start = last_ckpt = int(ck["step"])
+    set_graph_mode(opt, graphs(tc, dev))
+    train_step = TrainStep(model, ema, loss_fn, opt, cfg, dev, rows, graphs(tc, dev))
     logger = _Logger(run, resume) if ctx.is_main else None
     val_idx = np.linspace(0, len(val_ds) - 1, min(len(val_ds), tc.val_batches * tc.batch_size)).astype(np.int64)
     bar = tqdm(range(start, tc.steps), initial=start, total=tc.steps, disable=not (progress and ctx.is_main),
                desc=f"fit {cfg.model}")
-    finite = torch.ones((), dtype=torch.bool, device=dev)  # every loss since the last check; read at log/ckpt steps
     checked = done = start
 
     def make_batch(step: int) -> dict[str, Any]:
@@ -347,22 +318,13 @@ def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distrib
     batches = prefetched(make_batch, range(start, tc.steps), dev, prefetches(tc, dev))
     try:
         for step, nb in zip(bar, batches):
-            gen = _generator(dev, cfg.seed * _SEED_STRIDE + step + (1 << 40))
-            with autocast(tc, dev):
-                targets = make_targets(ema if cfg.gen.targets_from_ema else model, nb, cfg.gen, gen, rows,
-                                       tc.batch_size)
-                losses = loss_fn(nb, targets)
-            finite &= torch.isfinite(losses["loss"].detach())  # no host sync here
-            opt.zero_grad(set_to_none=True)
-            losses["loss"].backward()
-            if tc.grad_clip > 0:
-                nn.utils.clip_grad_norm_(params, tc.grad_clip)
-            opt.step()
+            losses = train_step(step, nb)
             sched.step()
-            ema_update(min(tc.ema_decay, (1 + step) / (10 + step)))
+            if train_step.graph_error and ctx.is_main and step == start + GRAPH_WARMUP:
+                tqdm.write(f"fit: train.cuda_graph: {cfg.model}'s step runs eagerly: {train_step.graph_error}")
             done = step + 1
             if done % tc.log_every == 0 or done % tc.ckpt_every == 0 or done == tc.steps:
-                if not ctx.all_true(finite):  # every rank stops together
+                if not ctx.all_true(train_step.finite):  # every rank stops together
                     raise NonFiniteLoss(
                         f"{run}: the training loss became non-finite between steps {checked + 1} and {done}; stopped, "
                         f"{_kept(run, last_ckpt)} (lower train.lr, or check the data with fbi-data verify)")

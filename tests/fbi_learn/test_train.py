@@ -99,7 +99,7 @@ def test_episodes_flag_limits_training_episodes(tiny_store, tmp_path, fit_tiny):
 def test_fits_fused_optimiser_is_the_per_tensor_loop_and_its_ema_update_bitwise(tiny_batch, tiny_overrides):
     import copy
 
-    from fbi_learn.train import EmaUpdate, make_optimizer
+    from fbi_learn.step import EmaUpdate, make_optimizer
 
     store, _, norm, _ = tiny_batch
     cfg = make_config(None, tiny_overrides, model="flow2tactile")
@@ -235,7 +235,8 @@ def test_a_step_under_bfloat16_autocast_is_near_its_float32_step(tiny_batch, tin
 
 def test_precision_switches_act_on_a_gpu_only_and_put_torch_back():
     from fbi_learn.config import TrainConfig
-    from fbi_learn.train import autocast, matmul_precision
+    from fbi_learn.step import autocast
+    from fbi_learn.train import matmul_precision
 
     assert torch.get_float32_matmul_precision() == "highest"
     with matmul_precision(TrainConfig(precision="tf32"), torch.device("cpu")):
