@@ -23,6 +23,8 @@ Warp runs float32: observations and errors here are float32, the CPU env's float
 from __future__ import annotations
 
 import math
+import os
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -123,6 +125,9 @@ class InHandWarpEnv:
         import mujoco_warp as mjw
         import warp as wp
 
+        t0 = time.perf_counter()
+        #: seconds of each part of the construction (benchmarks/env_throughput.py prints them)
+        self.setup_s: dict[str, float] = {}
         self._wp, self._mjw = wp, mjw
         self.cpu_env = InHandEnv(config or InHandConfig(**options))
         self.config, self.warp_config = self.cpu_env.config, warp or WarpConfig()
@@ -138,9 +143,11 @@ class InHandWarpEnv:
         self.device = torch.device(wp.device_to_torch(self.wp_device))
         randomise = cfg.mass_range is not None or cfg.friction_range is not None
         batched = {"body_mass": N, "body_inertia": N, "geom_friction": N} if randomise else {}
+        t0 = self._timed("scene", t0)  # the CPU env's model and Warp's start
         with wp.ScopedDevice(self.wp_device):
             self.wp_model = mjw.put_model(m, batch_sizes=batched)
             self.wp_data = mjw.make_data(m, nworld=N, nconmax=wcfg.nconmax, njmax=wcfg.njmax)
+        t0 = self._timed("model", t0)
         d = self.wp_data
         # zero-copy views (N, .) of the Warp state; writes go straight to the simulation
         self.qpos, self.qvel, self.ctrl = wp.to_torch(d.qpos), wp.to_torch(d.qvel), wp.to_torch(d.ctrl)
@@ -169,13 +176,30 @@ class InHandWarpEnv:
         self.generator.manual_seed(wcfg.seed)
 
         self._graph = None
+        self._load_kernels()
+        with wp.ScopedDevice(self.wp_device):
+            mjw.step(self.wp_model, d)  # load every kernel (the per-model closures too) before any capture
+        wp.synchronize_device(self.wp_device)
+        t0 = self._timed("kernels", t0)
         if wcfg.cuda_graph and self.wp_device.is_cuda:
-            mjw.step(self.wp_model, d)  # load every kernel before capturing them
             with wp.ScopedCapture(device=self.wp_device) as capture:
                 for _ in range(cfg.substeps):
                     mjw.step(self.wp_model, d)
             self._graph = capture.graph
+            t0 = self._timed("capture", t0)
         self.bank_qpos, self.bank_qvel, self.bank_warmstart = self._settle_bank()
+        self._timed("bank", t0)
+
+    def _timed(self, part: str, t0: float) -> float:
+        now = time.perf_counter()
+        self.setup_s[part] = now - t0
+        return now
+
+    def _load_kernels(self) -> None:
+        """Compile (or load from Warp's kernel cache) mujoco_warp's modules in parallel threads, one per core:
+        compiled one after another at the first step they took minutes on an H200 (docs/benchmarks.md,
+        "MuJoCo Warp env"). The per-model closures the first step makes are compiled then."""
+        self._wp.load_module("mujoco_warp", self.wp_device, recursive=True, max_workers=os.cpu_count() or 1)
 
     # --- physics ------------------------------------------------------------------
 

@@ -118,3 +118,11 @@ def test_torch_quaternion_ops_match_numpy():
     a, b = torch.from_numpy(q[0]), torch.from_numpy(q[1])
     np.testing.assert_allclose(quat_mul(a, b).numpy(), np_mul(q[0], q[1]), atol=1e-12)
     np.testing.assert_allclose(quat_angle_between(a, b).numpy(), np_angle(q[0], q[1]), atol=1e-9)
+
+
+def test_setup_is_timed_by_part(warp_env):
+    """What benchmarks/env_throughput.py prints: the scene, model upload, kernel loads, the settled bank (no CUDA
+    graph on a CPU)."""
+    parts = warp_env.setup_s
+    assert set(parts) == {"scene", "model", "kernels", "bank"}
+    assert all(v > 0 for v in parts.values())
