@@ -460,7 +460,7 @@ class Flow2Tactile(nn.Module):
 
     def _tactile_loss(self, logits: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
         if self.cfg.tactile_loss == "bce":
-            pos = torch.as_tensor(self.cfg.pos_weight, dtype=logits.dtype, device=logits.device)
+            pos = torch.full((), self.cfg.pos_weight, dtype=logits.dtype, device=logits.device)  # no host copy: capturable
             return F.binary_cross_entropy_with_logits(logits, label, pos_weight=pos)
         return F.mse_loss(torch.sigmoid(logits), label)
 

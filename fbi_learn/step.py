@@ -69,8 +69,14 @@ class EmaUpdate:
 
     @torch.no_grad()
     def lerp(self, weight: float | torch.Tensor) -> None:
-        """ema += weight (model - ema); ``weight`` a float or a 0-d tensor on the weights' device."""
-        torch._foreach_lerp_(self.ema_params, self.params, weight)
+        """ema += weight (model - ema); ``weight`` a float or a 0-d tensor on the weights' device (a captured step's:
+        ``_foreach_lerp_`` would read a tensor weight back to the host, which a capture forbids)."""
+        if isinstance(weight, torch.Tensor):
+            step = torch._foreach_sub(self.params, self.ema_params)
+            torch._foreach_mul_(step, weight)
+            torch._foreach_add_(self.ema_params, step)
+        else:
+            torch._foreach_lerp_(self.ema_params, self.params, weight)
         for be, b in zip(self.ema_buffers, self.buffers):
             be.copy_(b)
 
@@ -170,7 +176,8 @@ class TrainStep:
             with torch.cuda.graph(graph, stream=self._stream):
                 self._out = self._body(self._static, self._gen, self._weight, zero=False)
         except Exception as exc:  # noqa: BLE001 - capture is an optimisation: say why, keep training eagerly
-            self.graph_error = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"[:200]
+            first = exc.__context__ or exc  # the error inside the capture, not the failed end of it
+            self.graph_error = f"{type(first).__name__}: {str(first).splitlines()[0] if str(first) else ''}"[:240]
             torch.cuda.synchronize(self.device)
             self.opt.zero_grad(set_to_none=True)
             return

@@ -159,35 +159,96 @@ def _cast_rays_kernel(
     body_out[i, col] = best_b
 
 
-def body_tile_masks(cam: CameraConfig, centers: np.ndarray, radii: np.ndarray) -> np.ndarray:
-    """Per frame and ``TILE_PX``-pixel image tile, the bodies whose bounding sphere can project
-    into it: ``(T, tiles_v, tiles_u) int64`` with bit b set for body b (all bits from body 63 on).
+@wp.func
+def _tile_span(lo: wp.float64, hi: wp.float64, tiles: int) -> wp.vec2i:
+    """First and last tile (clipped to [0, tiles] and [-1, tiles - 1]) of the pixel span ``lo..hi``, one pixel of slack."""
+    px = wp.float64(TILE_PX)
+    first = wp.floor(wp.floor(lo - wp.float64(1.0)) / px)
+    last = wp.floor(wp.floor(hi + wp.float64(1.0)) / px)
+    first = wp.min(wp.max(first, wp.float64(0.0)), wp.float64(tiles))
+    last = wp.min(wp.max(last, wp.float64(-1.0)), wp.float64(tiles - 1))
+    return wp.vec2i(int(first), int(last))
 
-    centers (T, B, 3) m world, radii (T, B) m. The image of a sphere lies within the projections
-    of its bounding box's corners (nearest and farthest depth); a sphere reaching behind the camera
-    covers the whole image.
+
+@wp.kernel
+def _sphere_tiles_kernel(
+    center_in: wp.array2d(dtype=wp.vec3d),
+    radius_in: wp.array2d(dtype=wp.float64),
+    world_to_cam: wp.mat44d,
+    intrinsics: wp.vec4d,
+    tiles: wp.vec2i,
+    tile_range_out: wp.array2d(dtype=wp.vec4i),
+):
+    """Per (frame, body): the tiles ``[u0, u1, v0, v1]`` (inclusive) its bounding sphere can project into."""
+    f, b = wp.tid()
+    w = world_to_cam
+    p = center_in[f, b]
+    r = radius_in[f, b]
+    x = p[0] * w[0, 0] + p[1] * w[0, 1] + p[2] * w[0, 2] + w[0, 3]
+    y = p[0] * w[1, 0] + p[1] * w[1, 1] + p[2] * w[1, 2] + w[1, 3]
+    z = p[0] * w[2, 0] + p[1] * w[2, 1] + p[2] * w[2, 2] + w[2, 3]
+    if not (z - r > wp.float64(1.0e-6)):  # reaches behind the camera: the whole image
+        tile_range_out[f, b] = wp.vec4i(0, tiles[0], 0, tiles[1])
+        return
+    # the image of a sphere lies within the projections of its box's corners at the nearest and farthest depth
+    u_lo = wp.float64(1.0e300)
+    u_hi = wp.float64(-1.0e300)
+    v_lo = wp.float64(1.0e300)
+    v_hi = wp.float64(-1.0e300)
+    for k in range(2):
+        zz = z - r
+        if k == 1:
+            zz = z + r
+        for side in range(2):
+            s = wp.float64(2 * side - 1)
+            u = intrinsics[0] * (x + s * r) / zz + intrinsics[2]
+            v = intrinsics[1] * (y + s * r) / zz + intrinsics[3]
+            u_lo = wp.min(u_lo, u)
+            u_hi = wp.max(u_hi, u)
+            v_lo = wp.min(v_lo, v)
+            v_hi = wp.max(v_hi, v)
+    su = _tile_span(u_lo, u_hi, tiles[0])
+    sv = _tile_span(v_lo, v_hi, tiles[1])
+    tile_range_out[f, b] = wp.vec4i(su[0], su[1], sv[0], sv[1])
+
+
+@wp.kernel
+def _tile_mask_kernel(tile_range_in: wp.array2d(dtype=wp.vec4i), mask_out: wp.array3d(dtype=wp.int64)):
+    """Per (frame, tile row, tile column): bit b set for each body b whose span covers the tile (all bits from
+    body 63 on)."""
+    f, tv, tu = wp.tid()
+    mask = wp.int64(0)
+    for b in range(tile_range_in.shape[1]):
+        r = tile_range_in[f, b]
+        if tu >= r[0] and tu <= r[1] and tv >= r[2] and tv <= r[3]:
+            if b < 63:
+                mask = mask | (wp.int64(1) << wp.int64(b))
+            else:
+                mask = wp.int64(-1)
+    mask_out[f, tv, tu] = mask
+
+
+def tile_grid(cam: CameraConfig) -> tuple[int, int]:
+    """Tiles ``(tiles_v, tiles_u)`` of ``TILE_PX`` pixels covering the image of ``cam``."""
+    return -(-cam.height // TILE_PX), -(-cam.width // TILE_PX)
+
+
+def body_tile_masks(cam: CameraConfig, center: wp.array, radius: wp.array, ranges: wp.array, out: wp.array) -> wp.array:
+    """Per frame and ``TILE_PX``-pixel image tile, the bodies whose bounding sphere can project
+    into it: ``out (T, tiles_v, tiles_u) int64`` with bit b set for body b (all bits from body 63 on).
+
+    center (T, B) vec3d m world, radius (T, B) float64 m, ranges (T, B) vec4i scratch, all on one device
+    (two launches, no host work). The image of a sphere lies within the projections of its bounding box's
+    corners (nearest and farthest depth); a sphere reaching behind the camera covers the whole image.
     """
-    T, B = radii.shape
+    tiles_v, tiles_u = tile_grid(cam)
     world_to_cam = np.linalg.inv(pose_to_matrix(cam.cam_to_world()))
-    c = centers @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]  # (T, B, 3) camera frame
-    x, y, z, r = c[..., 0], c[..., 1], c[..., 2], radii
-    front = z - r > 1e-6
-    z0, z1 = np.where(front, z - r, 1.0), np.where(front, z + r, 1.0)
-    u = np.stack([cam.fx * (x + sx * r) / zz + cam.cx for sx in (-1, 1) for zz in (z0, z1)])
-    v = np.stack([cam.fy * (y + sy * r) / zz + cam.cy for sy in (-1, 1) for zz in (z0, z1)])
-    tiles_u, tiles_v = -(-cam.width // TILE_PX), -(-cam.height // TILE_PX)
-    # tile index ranges, one pixel of slack; whole image where the sphere is not in front
-    tu0 = np.where(front, np.floor(u.min(0) - 1) // TILE_PX, 0).clip(0, tiles_u)
-    tu1 = np.where(front, np.floor(u.max(0) + 1) // TILE_PX, tiles_u).clip(-1, tiles_u - 1)
-    tv0 = np.where(front, np.floor(v.min(0) - 1) // TILE_PX, 0).clip(0, tiles_v)
-    tv1 = np.where(front, np.floor(v.max(0) + 1) // TILE_PX, tiles_v).clip(-1, tiles_v - 1)
-    ju, jv = np.arange(tiles_u), np.arange(tiles_v)
-    in_u = (ju >= tu0[..., None]) & (ju <= tu1[..., None])  # (T, B, tiles_u)
-    in_v = (jv >= tv0[..., None]) & (jv <= tv1[..., None])  # (T, B, tiles_v)
-    bits = np.left_shift(np.int64(1), np.minimum(np.arange(B), 63).astype(np.int64))
-    bits[63:] = -1  # from body 63 on no bit is free: every tile tests every body
-    cover = in_v[:, :, :, None] & in_u[:, :, None, :]  # (T, B, tiles_v, tiles_u)
-    return np.bitwise_or.reduce(np.where(cover, bits[None, :, None, None], np.int64(0)), axis=1)
+    wp.launch(_sphere_tiles_kernel, dim=center.shape, device=center.device,
+              inputs=[center, radius, wp.mat44d(*world_to_cam.ravel()), wp.vec4d(cam.fx, cam.fy, cam.cx, cam.cy),
+                      wp.vec2i(tiles_u, tiles_v)], outputs=[ranges])
+    wp.launch(_tile_mask_kernel, dim=(center.shape[0], tiles_v, tiles_u), device=center.device, inputs=[ranges],
+              outputs=[out])
+    return out
 
 
 def pixel_rects(cam: CameraConfig, box_lo: np.ndarray, box_hi: np.ndarray) -> np.ndarray:
@@ -250,8 +311,10 @@ class RayCaster:
 
         self.inputs = buffers(("frame_seed", wp.int32), ("episode_frame", wp.int32), ("next_frame", wp.int32),
                               ("body_pose", wp.transform), ("body_sphere", wp.vec4), ("crop_lo", wp.vec3),
-                              ("crop_hi", wp.vec3))
-        self.per_camera = [buffers(("tile_mask", wp.int64), ("rect", wp.int32)) for _ in self.cams]
+                              ("crop_hi", wp.vec3), ("sphere_center", wp.vec3d), ("sphere_radius", wp.float64))
+        self.tile_ranges = Buffer(wp.vec4i, self.device)
+        self.per_camera = [{"tile_mask": Buffer(wp.int64, self.device), "rect": Buffer(wp.int32, self.device, mirror=True)}
+                           for _ in self.cams]
         self.outputs = self.output_buffers(self.device) if outputs is None else outputs
         self.num_frames = 0
         if body_poses is not None:
@@ -293,9 +356,12 @@ class RayCaster:
         radii = np.broadcast_to(scene.bound_radius, frames_bodies)[..., None]
         spheres = np.concatenate([centers[:, :, 0, :], radii], axis=-1)  # (T, B, 4) world centre + radius, m
         self.body_sphere = b["body_sphere"].put(spheres.astype(np.float32))
+        center, radius = b["sphere_center"].put(centers[:, :, 0, :]), b["sphere_radius"].put(radii[..., 0])
+        ranges = self.tile_ranges.view(frames_bodies)
         self.tile_masks, self.rects, self.frame_rays = [], [], []
         for cam, buf in zip(self.cams, self.per_camera, strict=True):
-            self.tile_masks.append(buf["tile_mask"].put(body_tile_masks(cam, centers[:, :, 0, :], radii[..., 0])))
+            mask = buf["tile_mask"].view((self.num_frames, *tile_grid(cam)))
+            self.tile_masks.append(body_tile_masks(cam, center, radius, ranges, mask))
             rect = pixel_rects(cam, box_lo, box_hi)
             self.frame_rays.append(rect[:, 2].astype(np.int64) * rect[:, 3])  # (T,) rays of each frame
             self.rects.append(buf["rect"].put(rect))

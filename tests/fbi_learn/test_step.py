@@ -100,7 +100,7 @@ def test_cuda_graph_step_follows_the_eager_step(tiny_batch, tiny_overrides, mode
         train_step = TrainStep(model, ema, model.compute_loss, opt, cfg, dev, None, graph)
         losses = []
         for step, nb in enumerate(batches):
-            losses.append(float(train_step(step, nb)["loss"]))
+            losses.append(float(train_step(step, nb)["loss"].detach()))
             sched.step()
         if graph:
             assert train_step._captured is not None, train_step.graph_error
@@ -109,3 +109,14 @@ def test_cuda_graph_step_follows_the_eager_step(tiny_batch, tiny_overrides, mode
     assert all(torch.allclose(a, b, rtol=1e-4, atol=1e-6) for a, b in zip(runs[True][1], runs[False][1]))
     initial = _state(*_setup(tiny_batch, overrides, model_name, "cuda")[1:3])
     assert not all(torch.equal(a, b) for a, b in zip(runs[True][1], initial))
+
+
+def test_ema_update_with_a_tensor_weight_is_the_lerp():
+    """The captured step's EMA update (a device-tensor weight) against the eager one (a float): float rounding."""
+    torch.manual_seed(0)
+    model, ema = nn.Linear(4, 3), nn.Linear(4, 3)
+    other = copy.deepcopy(ema)
+    EmaUpdate(ema, model)(0.9)
+    EmaUpdate(other, model).lerp(torch.tensor(0.1))
+    assert all(torch.allclose(a, b, rtol=1e-6, atol=1e-7) for a, b in zip(ema.parameters(), other.parameters()))
+    assert not all(torch.equal(a, b) for a, b in zip(ema.parameters(), nn.Linear(4, 3).parameters()))

@@ -244,7 +244,7 @@ def test_tile_masks_never_drop_a_body_a_ray_can_hit():
     """Every pixel whose ray enters a body's bounding sphere lies in a tile listing that body,
     including spheres partly outside the image and one reaching behind the camera."""
     from fbi_data.transforms import pose_to_matrix
-    from fbi_data.vision.raycast import TILE_PX, body_tile_masks
+    from fbi_data.vision.raycast import TILE_PX
 
     cam = CameraConfig()
     to_world = pose_to_matrix(cam.cam_to_world())
@@ -254,7 +254,7 @@ def test_tile_masks_never_drop_a_body_a_ray_can_hit():
                             [[0.55, 0.0, 0.6], [0.0, 0.0, 0.02], [0.0, -0.5, 0.5]]])
     radii = np.concatenate([rng.uniform(0.005, 0.08, 40), [0.05, 0.1, 0.08]])
     centers = local @ to_world[:3, :3].T + to_world[:3, 3]
-    masks = body_tile_masks(cam, centers[None], radii[None])[0]
+    masks = tile_masks(cam, centers[None], radii[None], "cpu")[0]
     u, v = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
     d = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones(u.shape)], -1).reshape(-1, 3)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
@@ -270,6 +270,62 @@ def test_tile_masks_never_drop_a_body_a_ray_can_hit():
     assert np.all((masks >> 41) & 1)
     small = int(np.argmin(np.where(np.abs(local[:40, :2]).max(1) < 0.1, radii[:40], 1.0)))
     assert ((masks >> small) & 1).sum() < masks.size / 4
+
+
+def tile_masks(cam, centers: np.ndarray, radii: np.ndarray, device: str) -> np.ndarray:
+    """``body_tile_masks`` of ``centers (T, B, 3)``, ``radii (T, B)`` on ``device``, back on the host."""
+    import warp as wp
+
+    from fbi_data.vision.raycast import body_tile_masks, tile_grid
+
+    T, B = radii.shape
+    out = wp.empty((T, *tile_grid(cam)), dtype=wp.int64, device=device)
+    body_tile_masks(cam, wp.array(centers, dtype=wp.vec3d, device=device), wp.array(radii, dtype=wp.float64, device=device),
+                    wp.empty((T, B), dtype=wp.vec4i, device=device), out)
+    return out.numpy()
+
+
+def numpy_tile_masks(cam, centers: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """The host version the kernels replaced (fbi_data/vision/raycast.py at 79db959), as the reference."""
+    from fbi_data.transforms import pose_to_matrix
+    from fbi_data.vision.raycast import TILE_PX
+
+    T, B = radii.shape
+    world_to_cam = np.linalg.inv(pose_to_matrix(cam.cam_to_world()))
+    c = centers @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
+    x, y, z, r = c[..., 0], c[..., 1], c[..., 2], radii
+    front = z - r > 1e-6
+    z0, z1 = np.where(front, z - r, 1.0), np.where(front, z + r, 1.0)
+    u = np.stack([cam.fx * (x + sx * r) / zz + cam.cx for sx in (-1, 1) for zz in (z0, z1)])
+    v = np.stack([cam.fy * (y + sy * r) / zz + cam.cy for sy in (-1, 1) for zz in (z0, z1)])
+    tiles_u, tiles_v = -(-cam.width // TILE_PX), -(-cam.height // TILE_PX)
+    tu0 = np.where(front, np.floor(u.min(0) - 1) // TILE_PX, 0).clip(0, tiles_u)
+    tu1 = np.where(front, np.floor(u.max(0) + 1) // TILE_PX, tiles_u).clip(-1, tiles_u - 1)
+    tv0 = np.where(front, np.floor(v.min(0) - 1) // TILE_PX, 0).clip(0, tiles_v)
+    tv1 = np.where(front, np.floor(v.max(0) + 1) // TILE_PX, tiles_v).clip(-1, tiles_v - 1)
+    ju, jv = np.arange(tiles_u), np.arange(tiles_v)
+    in_u = (ju >= tu0[..., None]) & (ju <= tu1[..., None])
+    in_v = (jv >= tv0[..., None]) & (jv <= tv1[..., None])
+    bits = np.left_shift(np.int64(1), np.minimum(np.arange(B), 63).astype(np.int64))
+    bits[63:] = -1
+    cover = in_v[:, :, :, None] & in_u[:, :, None, :]
+    return np.bitwise_or.reduce(np.where(cover, bits[None, :, None, None], np.int64(0)), axis=1)
+
+
+def test_tile_mask_kernels_are_bitwise_the_host_version(device):
+    """Spheres in view, across the image border, behind and around the camera, with more than 63 bodies
+    (whose tiles test every body): the kernels' masks equal the numpy ones bit for bit."""
+    from fbi_data.transforms import pose_to_matrix
+
+    cam = CameraConfig(width=200, height=150)  # tiles that do not divide the image
+    to_world = pose_to_matrix(cam.cam_to_world())
+    rng = np.random.default_rng(1)
+    local = rng.uniform([-0.5, -0.5, -0.3], [0.5, 0.5, 1.5], (60, 70, 3))
+    radii = rng.uniform(0.005, 0.15, (60, 70))
+    centers = local @ to_world[:3, :3].T + to_world[:3, 3]
+    masks = tile_masks(cam, centers, radii, device)
+    np.testing.assert_array_equal(masks, numpy_tile_masks(cam, centers, radii))
+    assert (masks == -1).any() and ((masks >= 0) & (masks != 0)).any()  # both kinds of tile were made
 
 
 def test_raycast_kernels_compile_to_cuda_code(cuda_cubin):
