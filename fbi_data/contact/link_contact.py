@@ -296,6 +296,36 @@ def _bounding_spheres(points: np.ndarray, radius: np.ndarray, group: np.ndarray,
     return centre, rad
 
 
+@wp.kernel
+def _near_links_kernel(
+    link_world_in: wp.array2d(dtype=wp.mat44d),
+    bound_centre: wp.array(dtype=wp.vec3d),
+    bound_reach: wp.array(dtype=wp.float64),
+    obj_pos_in: wp.array2d(dtype=wp.vec3d),
+    obj_quat_in: wp.array2d(dtype=wp.vec4d),
+    box_lo: wp.array(dtype=wp.vec3d),
+    box_hi: wp.array(dtype=wp.vec3d),
+    near_out: wp.array2d(dtype=wp.int32),
+):
+    """Per (frame, link): 1 when the link's bounding sphere (radius plus tolerance: ``bound_reach``) can touch
+    some object's box, in the object's frame; else 0."""
+    t, l = wp.tid()
+    w = link_world_in[t, l]
+    c = bound_centre[l]
+    p = wp.vec3d(w[0, 0] * c[0] + w[0, 1] * c[1] + w[0, 2] * c[2] + w[0, 3],
+                 w[1, 0] * c[0] + w[1, 1] * c[1] + w[1, 2] * c[2] + w[1, 3],
+                 w[2, 0] * c[0] + w[2, 1] * c[1] + w[2, 2] * c[2] + w[2, 3])
+    near = int(0)
+    for m in range(box_lo.shape[0]):
+        q = obj_quat_in[t, m]  # w-x-y-z
+        rot = wp.quat_to_matrix(wp.normalize(wp.quatd(q[1], q[2], q[3], q[0])))  # object to world
+        local = wp.mul(wp.transpose(rot), p - obj_pos_in[t, m])
+        gap = wp.max(wp.max(box_lo[m] - local, local - box_hi[m]), wp.vec3d())
+        if wp.length(gap) <= bound_reach[l]:
+            near = 1
+    near_out[t, l] = near
+
+
 class LinkContactEngine:
     """Link contact of ``spheres`` against ``meshes``, built once and called per batch of frames.
 
@@ -329,6 +359,7 @@ class LinkContactEngine:
         self.prim_size = put(spheres.prim_size.astype(np.float32), wp.vec3)
         self.prim_extent = put(primitive_extent(spheres.prim_kind, spheres.prim_size).astype(np.float32), wp.vec3)
         self.prim_link = put(spheres.prim_link, wp.int32)
+        self._cull: dict | None = None  # the near-pair cull's constants and buffers, made at its first call
         self.buffers = {name: Buffer(dtype, device, mirror=True) for name, dtype in (
             ("obj_pose", wp.transform), ("link_pose", wp.transform), ("distance", float),
             ("pair_frame", wp.int32), ("pair_chunk", wp.int32), ("prim_frame", wp.int32), ("prim_index", wp.int32))}
@@ -340,15 +371,26 @@ class LinkContactEngine:
 
     def _near(self, link_world: np.ndarray, poses: np.ndarray) -> np.ndarray:
         """(T, L) bool: the (frame, link) pairs whose bounding sphere can touch some object's box (in the
-        object frame): most links are far from the object most of the time, and a table is a thin slab."""
-        lc_world = np.einsum("tlij,lj->tli", link_world[..., :3, :3], self.bound_centre) + link_world[..., :3, 3]
-        near = np.zeros(link_world.shape[:2], dtype=bool)
-        for m, (lo, hi) in enumerate(zip(self.box_lo, self.box_hi, strict=True)):
-            rot = quat_to_matrix(poses[:, m, 3:7])  # (T, 3, 3) object to world
-            lc_obj = np.einsum("tji,tlj->tli", rot, lc_world - poses[:, None, m, :3])  # (T, L, 3) object frame
-            gap = np.maximum(np.maximum(lo - lc_obj, lc_obj - hi), 0.0)
-            near |= np.linalg.norm(gap, axis=-1) <= self.bound_radius + self.cfg.tolerance
-        return near
+        object frame): most links are far from the object most of the time, and a table is a thin slab.
+        One launch over the pairs (float64, on the engine's device); the flags come back for the host's
+        compaction of the pairs into the distance kernels' launches."""
+        if self._cull is None:
+            put = lambda v, dtype: wp.array(np.asarray(v, np.float64), dtype=dtype, device=self.device)  # noqa: E731
+            self._cull = {"centre": put(self.bound_centre, wp.vec3d),
+                          "reach": put(self.bound_radius + self.cfg.tolerance, wp.float64),
+                          "lo": put(self.box_lo, wp.vec3d), "hi": put(self.box_hi, wp.vec3d),
+                          **{name: Buffer(dtype, self.device, mirror=True) for name, dtype in (
+                              ("link_world", wp.mat44d), ("obj_pos", wp.vec3d), ("obj_quat", wp.vec4d),
+                              ("near", wp.int32))}}
+        c = self._cull
+        T, L = link_world.shape[:2]
+        wp.launch(_near_links_kernel, dim=(T, L), device=self.device,
+                  inputs=[c["link_world"].put(link_world), c["centre"], c["reach"], c["obj_pos"].put(poses[..., :3]),
+                          c["obj_quat"].put(poses[..., 3:7]), c["lo"], c["hi"]],
+                  outputs=[c["near"].view((T, L))])
+        c["near"].download(T * L)
+        wp.synchronize_device(self.device)
+        return c["near"].host((T, L)).astype(bool)
 
     def compute(self, link_world: np.ndarray, obj_poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:func:`link_contact` of these frames: ``distance (T, L) m`` (+inf beyond the tolerance) and
