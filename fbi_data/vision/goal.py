@@ -10,9 +10,17 @@ from fbi_data.transforms import transform_points
 
 def sample_surface_points(vertices: np.ndarray, faces: np.ndarray, num_points: int, seed: int = 0) -> np.ndarray:
     """``num_points`` area-uniform samples ``(N, 3)`` on a mesh surface (its own frame, m), reproducible by seed."""
-    mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces), process=False)
-    points, _ = trimesh.sample.sample_surface(mesh, int(num_points), seed=int(seed))
-    return np.asarray(points, dtype=np.float64)
+    return _surface_samples(_mesh(vertices, faces), num_points, [seed])[0]
+
+
+def _mesh(vertices: np.ndarray, faces: np.ndarray) -> trimesh.Trimesh:
+    return trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces), process=False)
+
+
+def _surface_samples(mesh: trimesh.Trimesh, num_points: int, seeds: list[int]) -> list[np.ndarray]:
+    """One :func:`sample_surface_points` per seed on one mesh (its face areas computed once)."""
+    return [np.asarray(trimesh.sample.sample_surface(mesh, int(num_points), seed=int(s))[0], dtype=np.float64)
+            for s in seeds]
 
 
 def goal_point_cloud(vertices: np.ndarray, faces: np.ndarray, goal_pose: np.ndarray | None, num_frames: int,
@@ -23,12 +31,34 @@ def goal_point_cloud(vertices: np.ndarray, faces: np.ndarray, goal_pose: np.ndar
     dataset stores an episode without goal). The same body-frame samples are
     used for every frame, so a fixed goal gives an identical cloud each frame.
     """
-    if goal_pose is None or num_points == 0:
-        return np.zeros((num_frames, num_points, 3), dtype=np.float32)
-    goal_pose = np.asarray(goal_pose, dtype=np.float64)
-    if goal_pose.shape == (7,):
-        goal_pose = np.broadcast_to(goal_pose, (num_frames, 7))
-    if goal_pose.shape != (num_frames, 7):
-        raise ValueError(f"goal_pose: shape {goal_pose.shape}, expected (7,) or ({num_frames}, 7)")
-    local = sample_surface_points(vertices, faces, num_points, seed)
-    return transform_points(goal_pose, np.broadcast_to(local, (num_frames,) + local.shape)).astype(np.float32)
+    return goal_point_clouds(vertices, faces, [goal_pose], [num_frames], num_points, [seed])
+
+
+def goal_point_clouds(vertices: np.ndarray, faces: np.ndarray, goal_poses: list, lengths: list[int], num_points: int,
+                      seeds: list[int]) -> np.ndarray:
+    """:func:`goal_point_cloud` of episodes laid end to end, ``(sum(lengths), Ng, 3) float32 m``, each episode with
+    its goal pose (or None) and seed, as if made alone: the mesh's areas once and one transform of all frames."""
+    total = int(sum(lengths))
+    out = np.zeros((total, num_points, 3), dtype=np.float32)
+    poses, spans, with_goal = [], [], []
+    for goal_pose, n, start, seed in zip(goal_poses, lengths, np.cumsum([0, *lengths[:-1]]), seeds, strict=True):
+        if goal_pose is None or num_points == 0:
+            continue
+        goal_pose = np.asarray(goal_pose, dtype=np.float64)
+        if goal_pose.shape == (7,):
+            goal_pose = np.broadcast_to(goal_pose, (n, 7))
+        if goal_pose.shape != (n, 7):
+            raise ValueError(f"goal_pose: shape {goal_pose.shape}, expected (7,) or ({n}, 7)")
+        poses.append(goal_pose)
+        spans.append((int(start), int(n)))
+        with_goal.append(seed)
+    if not poses:
+        return out
+    local = _surface_samples(_mesh(vertices, faces), num_points, with_goal)
+    frames = np.concatenate([np.broadcast_to(x, (n,) + x.shape) for x, (_, n) in zip(local, spans)])
+    placed = transform_points(np.concatenate(poses), frames).astype(np.float32)
+    at = 0
+    for start, n in spans:
+        out[start:start + n] = placed[at:at + n]
+        at += n
+    return out

@@ -10,7 +10,7 @@ import warp as wp
 
 from fbi_data.vision.config import CameraConfig, VisionConfig
 from fbi_data.vision.fps import FarthestPointSampler, farthest_point_sample
-from fbi_data.vision.goal import goal_point_cloud
+from fbi_data.vision.goal import goal_point_clouds
 from fbi_data.vision.raycast import RayCaster
 from fbi_data.vision.scene import SceneMeshes
 
@@ -152,8 +152,7 @@ class PointCloudRenderer:
         goal_poses = goal_pose if len(lengths) > 1 else [goal_pose]
         if len(goal_poses) != len(lengths):
             raise ValueError(f"render_point_clouds: {len(goal_poses)} goal poses for {len(lengths)} episodes")
-        goal = np.concatenate([_goal_cloud(scene, cfg, g, object_mesh, n, seed)
-                               for g, n, seed in zip(goal_poses, lengths, seeds, strict=True)])
+        goal = _goal_clouds(scene, cfg, [_host(g) for g in goal_poses], object_mesh, lengths, seeds)
         return PointCloudFrames(points.numpy(), segment.numpy(), flow.numpy(), goal, num_visible.numpy())
 
 
@@ -183,13 +182,13 @@ def render_point_clouds(body_poses: np.ndarray, scene: SceneMeshes, cams: list[C
                                                   episode_lengths, episode_seeds)
 
 
-def _goal_cloud(scene: SceneMeshes, cfg: VisionConfig, goal_pose, object_mesh, num_frames: int, seed: int) -> np.ndarray:
-    """One episode's goal cloud (T, Ng, 3) m: zeros without a goal."""
-    if goal_pose is None:
-        return np.zeros((num_frames, cfg.goal_points, 3), np.float32)
-    if object_mesh is None:
+def _goal_clouds(scene: SceneMeshes, cfg: VisionConfig, goal_poses: list, object_mesh, lengths: list[int],
+                 seeds: list[int]) -> np.ndarray:
+    """The episodes' goal clouds (T, Ng, 3) m, laid end to end: zeros for an episode without a goal."""
+    if object_mesh is None and any(g is not None for g in goal_poses):
         objects = np.flatnonzero(scene.segment_ids == 0)
         if len(objects) == 0:
             raise ValueError("render_point_clouds: goal_pose given but no object_mesh and no segment-0 body")
         object_mesh = (scene.vertices[objects[0]], scene.faces[objects[0]])
-    return goal_point_cloud(object_mesh[0], object_mesh[1], _host(goal_pose), num_frames, cfg.goal_points, seed)
+    vertices, faces = object_mesh if object_mesh is not None else (None, None)
+    return goal_point_clouds(vertices, faces, goal_poses, lengths, cfg.goal_points, seeds)
