@@ -10,6 +10,7 @@ scheduler fills, and so does the EMA weight.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 from typing import Any
 
@@ -173,12 +174,14 @@ class TrainStep:
         graph = torch.cuda.CUDAGraph()
         try:
             graph.register_generator_state(self._gen)
-            with torch.cuda.graph(graph, stream=self._stream):
+            # thread_local: fit's prefetch thread copies the next batch meanwhile, which a global capture forbids
+            with torch.cuda.graph(graph, stream=self._stream, capture_error_mode="thread_local"):
                 self._out = self._body(self._static, self._gen, self._weight, zero=False)
         except Exception as exc:  # noqa: BLE001 - capture is an optimisation: say why, keep training eagerly
             first = exc.__context__ or exc  # the error inside the capture, not the failed end of it
             self.graph_error = f"{type(first).__name__}: {str(first).splitlines()[0] if str(first) else ''}"[:240]
-            torch.cuda.synchronize(self.device)
+            with contextlib.suppress(Exception):  # a failed capture's error may surface once more here
+                torch.cuda.synchronize(self.device)
             self.opt.zero_grad(set_to_none=True)
             return
         self._captured = graph

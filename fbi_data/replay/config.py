@@ -16,10 +16,12 @@ Executor = Literal["process", "ray"]
 EXECUTORS: tuple[str, ...] = typing.get_args(Executor)
 #: the object surface contact is measured against
 ContactGeometry = Literal["collision", "visual"]
-#: frames replayed per batch when ``ReplayConfig.batch_frames`` is None, per device kind: on CUDA enough
-#: to fill the GPU's threads; on the CPU, where a launch runs on one thread and batching saves only the
-#: per-launch and per-episode overheads, a few episodes, so that ``workers`` processes still share a run
-BATCH_FRAMES = {"cpu": 500, "cuda": 8192}
+#: frames replayed per batch when ``ReplayConfig.batch_frames`` is None, per device kind: on CUDA the fastest
+#: of a measured sweep (one H100, 2026-12-24: 1,024 frames 3,603 frames/s, 4,096 3,324, 8,192 3,285, 16,384
+#: 3,015, one episode 2,383; docs/benchmarks.md); on the CPU, where a launch runs on one thread and batching
+#: saves only the per-launch and per-episode overheads, a few episodes, so that ``workers`` processes still
+#: share a run
+BATCH_FRAMES = {"cpu": 500, "cuda": 1024}
 
 
 class ReplayError(ValueError):

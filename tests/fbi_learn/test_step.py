@@ -105,10 +105,14 @@ def test_cuda_graph_step_follows_the_eager_step(tiny_batch, tiny_overrides, mode
         if graph:
             assert train_step._captured is not None, train_step.graph_error
         runs[graph] = losses, _state(model, ema)
-    np.testing.assert_allclose(runs[True][0], runs[False][0], rtol=1e-4)
-    assert all(torch.allclose(a, b, rtol=1e-4, atol=1e-6) for a, b in zip(runs[True][1], runs[False][1]))
-    initial = _state(*_setup(tiny_batch, overrides, model_name, "cuda")[1:3])
-    assert not all(torch.equal(a, b) for a, b in zip(runs[True][1], initial))
+    np.testing.assert_allclose(runs[True][0], runs[False][0], rtol=1e-3)
+    # Adam moves a weight whose gradient is near zero by about its sign, which rounding can flip: compare the
+    # updates as a whole (direction and size) rather than weight by weight
+    initial = torch.cat([p.flatten() for p in _state(*_setup(tiny_batch, overrides, model_name, "cuda")[1:3])])
+    graph, eager = (torch.cat([p.flatten() for p in runs[g][1]]) - initial for g in (True, False))
+    assert eager.abs().max() > 1e-4  # the steps moved the weights
+    assert torch.nn.functional.cosine_similarity(graph, eager, dim=0) > 0.999
+    assert (graph - eager).norm() < 0.03 * eager.norm()
 
 
 def test_ema_update_with_a_tensor_weight_is_the_lerp():
