@@ -16,6 +16,9 @@ Rows, measured in the same run, all writing a format-2 store to ``--dir``:
   * ``zarr arrays``: plain ``zarr`` writes of each group (``array[a:b] = value``), one thread;
   * ``Blosc encode``: the codec alone over the same chunks in memory, one thread: the ceiling of one core.
 
+"frames per CPU s" is frames over the process's CPU time (all threads): on a shared machine it moves far less
+than the wall-clock rate, and a quiet machine's wall-clock rate is at most it times the cores.
+
     python benchmarks/writer_throughput.py                       # 10,000 made-up frames, zstd1 / zstd3 / lz4
     python benchmarks/writer_throughput.py --store /tmp/work/shadow_cube.zarr --frames 20000 --repeats 3
 """
@@ -182,10 +185,17 @@ def main(argv: list[str] | None = None) -> int:
     default = compressor(2)
     rows = []  # (name, codec, threads, seconds)
 
-    def best(fn, *a, **k) -> float:
-        return min(fn(*a, **k) for _ in range(args.repeats))
+    def best(fn, *a, **k) -> tuple[float, float]:
+        """(wall s, process CPU s) of the fastest of ``--repeats`` runs."""
+        runs = []
+        for _ in range(args.repeats):
+            c0 = time.process_time()
+            wall = fn(*a, **k)
+            runs.append((wall, time.process_time() - c0))
+        return min(runs)
 
     cores = os.cpu_count()
+    time_writer(DatasetWriter, out, groups, default, None)  # untimed: the first run pays the fresh memory's page faults
     rows.append(("writer (format default)", f"{default.cname}{default.clevel}", cores,
                  best(time_writer, DatasetWriter, out, groups, default, None)))
     for name in args.codecs:
@@ -206,12 +216,13 @@ def main(argv: list[str] | None = None) -> int:
     src = args.store or "made-up frames"
     print(f"{frames} frames of {frame_bytes:,.0f} bytes ({src}), groups of {args.group}, {os.cpu_count()} cores, "
           f"zarr {zarr.__version__}, numcodecs {numcodecs.__version__}, best of {args.repeats}")
-    print("| what | codec | threads | frames/s | MB/s | vs writer @ rev |")
-    print("|---|---|---:|---:|---:|---:|")
-    peers = {codec: s for name, codec, _, s in rows if name.startswith("writer @")}
-    for name, codec, n, s in rows:
+    print("| what | codec | threads | frames/s | MB/s | frames per CPU s | vs writer @ rev |")
+    print("|---|---|---:|---:|---:|---:|---:|")
+    peers = {codec: s for name, codec, _, (s, _) in rows if name.startswith("writer @")}
+    for name, codec, n, (s, cpu) in rows:
         ratio = f"{peers[codec] / s:.2f}x" if codec in peers else ""
-        print(f"| {name} | {codec} | {n} | {frames / s:,.0f} | {frames * frame_bytes / s / 1e6:,.0f} | {ratio} |")
+        print(f"| {name} | {codec} | {n} | {frames / s:,.0f} | {frames * frame_bytes / s / 1e6:,.0f} | "
+              f"{frames / cpu:,.0f} | {ratio} |")
     return 0
 
 
