@@ -96,7 +96,7 @@ def test_zarr2_codecs_blosc_then_crc32_and_chunks_on_disk(tmp_path):
     write_store(path)
     meta = json.loads((path / "data" / "point_cloud" / ".zarray").read_text())
     assert meta["zarr_format"] == 2 and meta["chunks"] == [100, 8, 3] and meta["dtype"] == "<f4"
-    assert meta["filters"] == [{"id": "blosc", "cname": "zstd", "clevel": 3, "shuffle": 1, "blocksize": 0}]
+    assert meta["filters"] == [{"id": "blosc", "cname": "lz4", "clevel": 5, "shuffle": 1, "blocksize": 0}]
     assert meta["compressor"] == {"id": "crc32"}  # the last codec: a checksum of the compressed bytes
     ends = json.loads((path / "meta" / "episode_ends" / ".zarray").read_text())
     assert ends["dtype"] == "<i8" and ends["compressor"] == {"id": "crc32"}
@@ -107,7 +107,7 @@ def test_zarr3_codecs_blosc_then_crc32c(tmp_path):
     write_store(path, zarr_format=3)
     meta = json.loads((path / "data" / "point_cloud" / "zarr.json").read_text())
     blosc = [c for c in meta["codecs"] if c["name"] == "blosc"]
-    assert blosc and blosc[0]["configuration"]["cname"] == "zstd" and blosc[0]["configuration"]["clevel"] == 3
+    assert blosc and blosc[0]["configuration"]["cname"] == "lz4" and blosc[0]["configuration"]["clevel"] == 5
     assert blosc[0]["configuration"]["shuffle"] == "shuffle"
     assert meta["codecs"][-1] == {"name": "crc32c"}
     assert meta["chunk_grid"]["configuration"]["chunk_shape"] == [100, 8, 3]
