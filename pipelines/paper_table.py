@@ -164,6 +164,9 @@ CONFIGS["medium-cpu"] = replace(CONFIGS["medium-cpu"], dagger_rounds=3,
 CONFIGS["quick"] = replace(CONFIGS["medium-cpu"], tasks=("inhand-push",), demos=80,
                            methods=("FBI visuotactile", "FBI visuotactile, object-goal inputs", "DP3-like"),
                            ablation=False, data_scale_rows=False, dagger_rounds=0)
+# quick with DP3's execution (horizon 4, 3 actions run per prediction) instead of diffusion_policy's 16 / 8
+CONFIGS["quick-h4"] = replace(CONFIGS["quick"], learner={**CONFIGS["quick"].learner, "data.horizon": 4,
+                                                         "data.n_action_steps": 3})
 # the paper's scale on one GPU (docs/results.md: the command, the steps and the time at the measured steps/s):
 # 1,000 demos per task, 1,024 points, the `paper` preset's DP3-sized networks, 50k steps of batch 128 per fit
 CONFIGS["paper-gpu"] = TableConfig(demos=1000, points=1024, preset="paper", f2t_steps=50_000, policy_steps=50_000,
