@@ -7,7 +7,7 @@ import numpy as np
 import zarr
 
 from fbi_data.dataset import DatasetWriter
-from fbi_data.dataset.format import compressor
+from fbi_data.dataset.format import chunk_codecs, compressor
 from fbi_data.dataset.writer import ARRAY_CONFIG
 
 from .test_dataset_store import ATTRS, make_episode
@@ -21,8 +21,10 @@ def chunk_files(path) -> dict[str, bytes]:
             if p.is_file() and not p.name.startswith(".")}
 
 
-def zarr_reference(path, episodes: list[dict[str, np.ndarray]], filters=None) -> None:
-    """The same frames written through zarr's own array writes, one group at a time."""
+def zarr_reference(path, episodes: list[dict[str, np.ndarray]], codecs: dict | None = None) -> None:
+    """The same frames written through zarr's own array writes, one group at a time, with the format's codecs
+    (Blosc, then the checksum) or ``codecs``."""
+    codecs = codecs or chunk_codecs(2)
     data = zarr.open_group(str(path), mode="w", zarr_format=2).create_group("data")
     start = 0
     arrays = {}
@@ -31,8 +33,7 @@ def zarr_reference(path, episodes: list[dict[str, np.ndarray]], filters=None) ->
             value = np.concatenate([e[key] for e in group])
             if key not in arrays:
                 arrays[key] = data.create_array(key, shape=(0,) + value.shape[1:], chunks=(100,) + value.shape[1:],
-                                                dtype=value.dtype, fill_value=0, filters=filters,
-                                                compressors=compressor(2), config=ARRAY_CONFIG)
+                                                dtype=value.dtype, fill_value=0, config=ARRAY_CONFIG, **codecs)
             arrays[key].resize((start + len(value),) + value.shape[1:])
             arrays[key][start:] = value
         start += sum(len(e["state"]) for e in group)
@@ -83,7 +84,7 @@ def test_filters_are_applied(tmp_path):
     for g, group in enumerate(groups):
         writer.write_episodes([(f"e{g}", group[0])])
     writer.finalize()
-    zarr_reference(tmp_path / "zarr.zarr", groups, filters=[numcodecs.CRC32C()])
+    zarr_reference(tmp_path / "zarr.zarr", groups, {"filters": [numcodecs.CRC32C()], "compressors": compressor(2)})
     theirs = chunk_files(tmp_path / "zarr.zarr")
     for key, blob in chunk_files(path).items():
         if not key.endswith((".zarray", ".zattrs")):
