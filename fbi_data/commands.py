@@ -8,7 +8,7 @@ import importlib
 COMMAND_MODULES = (
     "fbi_data.trajectory.cli",  # validate
     "fbi_data.sim.cli",  # rollout
-    "fbi_data.replay_cli",  # replay, inspect
+    "fbi_data.replay.cli",  # replay, inspect
     "fbi_data.dataset.cli",  # verify
     "fbi_data.layouts.cli",  # layout
     "fbi_data.viewer.cli",  # view

@@ -48,7 +48,7 @@ class AdroitConfig:
 
 
 def adroit_xml_path(task: str):
-    from fbi_data.hands.shadow import gymnasium_robotics_assets
+    from fbi_data.mjmodel.files import gymnasium_robotics_assets
 
     return gymnasium_robotics_assets() / "adroit_hand" / f"adroit_{task}.xml"
 
@@ -60,7 +60,7 @@ def _rotations():
     if _ROTATIONS is None:
         import importlib.util
 
-        from fbi_data.hands.shadow import gymnasium_robotics_assets
+        from fbi_data.mjmodel.files import gymnasium_robotics_assets
 
         path = gymnasium_robotics_assets().parent.parent / "utils" / "rotations.py"
         spec = importlib.util.spec_from_file_location("_gr_rotations", path)

@@ -25,8 +25,9 @@ import mujoco
 import numpy as np
 
 from fbi_data.hands import get_hand
+from fbi_data.mjmodel.bodies import OBJECT_BODY
 from fbi_data.objects import get_object
-from fbi_data.sim.scene import OBJECT_BODY, Scene, SceneConfig, build_scene
+from fbi_data.sim.scene import Scene, SceneConfig, build_scene
 from fbi_data.transforms import quat_angle_between, quat_conj, quat_from_axis_angle, quat_mul, quat_normalize
 
 TASKS = ("reorient", "push")

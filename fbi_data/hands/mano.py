@@ -455,6 +455,10 @@ class ManoHand:
         betas = torch.as_tensor(self.betas if betas is None else betas, dtype=torch.float64)
         return mano_forward(self.mano, pose, betas)[0]
 
+    def joint_transforms(self, pose: torch.Tensor, betas: torch.Tensor) -> torch.Tensor:
+        """(T, 16, 4, 4) rigid transforms of the joints (model frame) for pose (T, 16, 3) rad, betas (10,)."""
+        return mano_forward(self.mano, pose, betas)[2]
+
     def rest_vertices(self) -> np.ndarray:
         return self.mano.v_template + self.mano.shapedirs @ self.betas
 

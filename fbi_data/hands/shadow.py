@@ -2,21 +2,10 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from fbi_data.hands.mjcf import MjcfHand
+from fbi_data.mjmodel.files import gymnasium_robotics_assets
 
 ROOT_BODY = "robot0:hand mount"
-
-
-def gymnasium_robotics_assets() -> Path:
-    """Folder ``envs/assets`` of the installed gymnasium-robotics package."""
-    import importlib.util
-
-    spec = importlib.util.find_spec("gymnasium_robotics")
-    if spec is None or not spec.submodule_search_locations:
-        raise ModuleNotFoundError("gymnasium-robotics is not installed; it ships the Shadow Hand model")
-    return Path(list(spec.submodule_search_locations)[0]) / "envs" / "assets"
 
 
 def shadow_mjcf() -> str:

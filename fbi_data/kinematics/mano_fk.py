@@ -11,15 +11,15 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from fbi_data.hands.mano import ManoHand, mano_forward
 from fbi_data.transforms import pose_to_matrix
 
 
 class ManoKinematics:
-    """FK of a :class:`ManoHand`; ``hand_qpos (T, 48)`` in the trajectory's ``joint_names`` order
+    """FK of a MANO hand (``fbi_data.hands.mano.ManoHand``: its ``joint_names``, ``betas``,
+    ``joint_transforms`` and ``keypoints``); ``hand_qpos (T, 48)`` in the trajectory's ``joint_names`` order
     (axis-angle, rad), ``hand_root (T, 7)`` the world pose of the MANO model frame (default identity)."""
 
-    def __init__(self, hand: ManoHand, joint_names: list[str], device: str = "cpu", dtype: torch.dtype = torch.float64):
+    def __init__(self, hand, joint_names: list[str], device: str = "cpu", dtype: torch.dtype = torch.float64):
         missing = [j for j in hand.joint_names if j not in joint_names]
         if missing:
             raise ValueError(f"hand_qpos lacks MANO pose columns: {', '.join(missing[:6])}")
@@ -42,7 +42,7 @@ class ManoKinematics:
         """World transforms of the 16 joint frames, ``(T, 16, 4, 4)``."""
         pose = self._pose(hand_qpos)
         betas = torch.as_tensor(self.hand.betas, dtype=self.dtype, device=self.device)
-        _, _, G = mano_forward(self.hand.mano, pose, betas)
+        G = self.hand.joint_transforms(pose, betas)
         return self._root(len(pose), hand_root)[:, None] @ G
 
     def keypoints(self, layout, hand_qpos, hand_root=None, link_world=None) -> tuple[torch.Tensor, torch.Tensor]:

@@ -10,7 +10,7 @@ import numpy as np
 
 from fbi_data.config import add_config_arguments, config_from_arguments
 from fbi_data.layouts.config import AutoLayoutConfig
-from fbi_data.viewer.config import ServeConfig
+from fbi_data.serve_config import ServeConfig
 
 
 def register(subparsers) -> None:

@@ -27,8 +27,8 @@ from fbi_data.layouts.posing import joint_table, keypoints_world
 from fbi_data.layouts.render import region_colors
 from fbi_data.layouts.spec import GridSpec, spec_from_json
 from fbi_data.layouts.validate import validate_layout
+from fbi_data.serve_config import ServeConfig
 from fbi_data.transforms import matrix_to_quat
-from fbi_data.viewer.config import ServeConfig
 
 _CLICK_RADIUS = 0.006  # m, a remove-click picks the nearest keypoint within this distance of the ray
 

@@ -21,9 +21,9 @@ from fbi_data.contact import ContactConfig, ContactEngine, ContactMeshes, box_me
 from fbi_data.contact.link_contact import LinkContactEngine, ObjectSamples, link_spheres
 from fbi_data.contact.sensor_model import SensorModelConfig, apply_sensor_model
 from fbi_data.layouts.format import Layout
+from fbi_data.mjmodel.files import compile_model_xml
 from fbi_data.objects import get_object
 from fbi_data.replay.plan import ReplayPlan
-from fbi_data.sim.scene import compile_model_xml
 from fbi_data.trajectory import Episode, TrajectoryReader
 from fbi_data.transforms import matrix_to_pose
 from fbi_data.vision import FarthestPointSampler, PointCloudRenderer, RayCaster, SceneMeshes, VisionConfig

@@ -12,11 +12,11 @@ import numpy as np
 from fbi_data.hands import Hand, get_hand
 from fbi_data.layouts.format import Layout, load_layout
 from fbi_data.layouts.sparse import SparseLayout, sparse_from_dense
+from fbi_data.mjmodel.bodies import OBJECT_BODY, TABLE_GEOM, body_collision_meshes, body_visual_meshes
+from fbi_data.mjmodel.files import compile_model_xml
 from fbi_data.objects import get_object
 from fbi_data.objects.registry import ObjectError
 from fbi_data.replay.config import ReplayConfig, ReplayError
-from fbi_data.sim.body_geometry import body_collision_meshes, body_visual_meshes
-from fbi_data.sim.scene import OBJECT_BODY, TABLE_GEOM, compile_model_xml
 from fbi_data.trajectory import TrajectoryReader, validate_file
 from fbi_data.trajectory.io import file_sha256
 
@@ -38,7 +38,7 @@ class ReplayPlan:
     table_height: float | None
     link_names: list[str]  # hand links seen by the camera: segment 1 + i
     # surfaces of the object body in model_xml, body frame: [(V (n, 3) m, F (m, 3))], None without
-    # model_xml or when the body has no such geom (see fbi_data.sim.body_geometry)
+    # model_xml or when the body has no such geom (see fbi_data.mjmodel.bodies)
     model_object_parts: list[tuple[np.ndarray, np.ndarray]] | None = None  # collision geoms
     model_object_visual: list[tuple[np.ndarray, np.ndarray]] | None = None  # drawn geoms
     episode_frames: list[int] | None = None  # frames of each episode (None without a file: closed loop)

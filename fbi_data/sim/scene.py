@@ -7,18 +7,15 @@ of the ``fbi-rl`` format.
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import mujoco
 import numpy as np
 
 from fbi_data.hands import Hand
+from fbi_data.mjmodel.bodies import OBJECT_BODY, TABLE_GEOM
 from fbi_data.objects.registry import ObjectAsset
 
-OBJECT_BODY = "object"
-TABLE_GEOM = "table"
 #: rad, a palm normal further than this from +z is turned up (``SceneConfig.palm_up``)
 PALM_UP_TOL = np.deg2rad(30.0)
 #: m, gap between the palm surface and the object's bounding sphere at the start
@@ -180,44 +177,3 @@ def _index(scene: Scene) -> Scene:
         scene.object_qpos_adr = int(m.jnt_qposadr[j])
         scene.object_dof_adr = int(m.jnt_dofadr[j])
     return scene
-
-
-def _asset_dirs() -> list[Path]:
-    from fbi_data.hands.shadow import gymnasium_robotics_assets
-
-    dirs = []
-    try:
-        root = gymnasium_robotics_assets()
-        dirs += [root / "stls" / "hand", root / "textures"]
-    except ModuleNotFoundError:
-        pass
-    dirs.append(Path(__file__).resolve().parent.parent / "hands" / "assets")
-    return dirs
-
-
-def resolve_model_xml(xml: str) -> tuple[str, dict[str, bytes]]:
-    """A stored ``model_xml`` made compilable here: mesh and texture files missing at their
-    recorded absolute path (a file written on another machine) are looked up by name in the
-    installed hand assets and passed as MuJoCo assets. Returns ``(xml, assets)``."""
-    paths = set(re.findall(r'file="([^"]+)"', xml))
-    dirs = re.findall(r'(?:meshdir|texturedir)="([^"]*)"', xml)
-    if all(Path(p).is_file() or any((Path(d) / p).is_file() for d in dirs) for p in paths):
-        return xml, {}
-    fixed = re.sub(r'(meshdir|texturedir)="[^"]*"', "", xml)
-    assets = {}
-    for name in paths:
-        base = Path(name).name
-        for d in _asset_dirs():
-            if (d / base).exists():
-                assets[name] = (d / base).read_bytes()
-                break
-    return fixed, assets
-
-
-def compile_model_xml(xml: str, where: str = "model_xml") -> mujoco.MjModel:
-    """Compile a stored ``model_xml`` (see :func:`resolve_model_xml`); errors name ``where``."""
-    fixed, assets = resolve_model_xml(xml)
-    try:
-        return mujoco.MjModel.from_xml_string(fixed, assets=assets or None)
-    except ValueError as exc:
-        raise ValueError(f"{where}: MuJoCo cannot compile the stored model: {exc}") from None

@@ -117,8 +117,8 @@ def _validate_open(h5: h5py.File, path: Path, report: ValidationReport, check_mo
             )
     model_nq, model_object = None, False
     if "model_xml" in a and check_model:
-        from fbi_data.sim.body_geometry import body_collision_geoms
-        from fbi_data.sim.scene import OBJECT_BODY, compile_model_xml
+        from fbi_data.mjmodel.bodies import OBJECT_BODY, body_collision_geoms
+        from fbi_data.mjmodel.files import compile_model_xml
 
         try:
             m = compile_model_xml(str(_attr(a, "model_xml")))

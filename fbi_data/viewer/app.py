@@ -26,8 +26,8 @@ from fbi_data.pictures.tactile_map import (
     OBJECT,
     force_colors,
 )
+from fbi_data.serve_config import ServeConfig
 from fbi_data.transforms import matrix_to_quat
-from fbi_data.viewer.config import ServeConfig
 from fbi_data.viewer.scene import EpisodeScene, load_episode_scene
 
 LAYERS = ("hand mesh", "object mesh", "point cloud", "flow", "goal cloud", "tactile")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fbi_data.cli import UserError
 from fbi_data.config import add_config_arguments, config_from_arguments
-from fbi_data.viewer.config import ServeConfig
+from fbi_data.serve_config import ServeConfig
 
 
 def register(sub) -> None:

@@ -189,8 +189,8 @@ def _object_mesh(attrs: dict, source: dict | None, episode: str, notes: list[str
     if source is None:
         return None
     if attrs.get("object_geometry") == "model_xml" and source["model_xml"]:
-        from fbi_data.sim.body_geometry import body_collision_meshes, body_visual_meshes
-        from fbi_data.sim.scene import OBJECT_BODY, compile_model_xml
+        from fbi_data.mjmodel.bodies import OBJECT_BODY, body_collision_meshes, body_visual_meshes
+        from fbi_data.mjmodel.files import compile_model_xml
 
         model = compile_model_xml(source["model_xml"], where=f"{source['path']}: model_xml")
         meshes = body_visual_meshes(model, OBJECT_BODY) or body_collision_meshes(model, OBJECT_BODY)

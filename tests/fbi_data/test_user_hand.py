@@ -10,9 +10,10 @@ import zarr
 
 from fbi_data.cli import main
 from fbi_data.hands import get_hand
+from fbi_data.mjmodel.bodies import OBJECT_BODY
+from fbi_data.mjmodel.files import compile_model_xml
 from fbi_data.sim.config import RolloutConfig
 from fbi_data.sim.rollout import rollout
-from fbi_data.sim.scene import OBJECT_BODY, compile_model_xml
 from fbi_data.trajectory import TrajectoryReader
 
 

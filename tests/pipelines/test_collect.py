@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from fbi_data.sim.scene import compile_model_xml
+from fbi_data.mjmodel.files import compile_model_xml
 from fbi_data.trajectory import read_trajectory, validate_file
 from pipelines.collect import collect, main
 from pipelines.ppo_train import load_agent

@@ -14,8 +14,8 @@ from fbi_data.contact.link_contact import (
     link_spheres,
     surface_samples,
 )
+from fbi_data.mjmodel.files import compile_model_xml
 from fbi_data.replay import EpisodeReplayer, ReplayConfig, plan
-from fbi_data.sim.scene import compile_model_xml
 from fbi_data.trajectory import TrajectoryReader
 from fbi_data.transforms import matrix_to_pose
 
@@ -214,7 +214,7 @@ def _gymnasium_robotics_rollout(task: str, path: Path, episodes: int = 2, steps:
     import tempfile
 
     from fbi_data.hands import get_hand
-    from fbi_data.hands.shadow import gymnasium_robotics_assets
+    from fbi_data.mjmodel.files import gymnasium_robotics_assets
     from fbi_data.trajectory.format import Episode, TrajectoryHeader
     from fbi_data.trajectory.io import write_trajectory
 

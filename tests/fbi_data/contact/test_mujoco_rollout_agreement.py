@@ -54,8 +54,9 @@ def _box(half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _agreement(path) -> tuple[int, int, int]:
     from fbi_data.hands import get_hand
+    from fbi_data.mjmodel.bodies import OBJECT_BODY
+    from fbi_data.mjmodel.files import compile_model_xml
     from fbi_data.objects import get_object
-    from fbi_data.sim.scene import OBJECT_BODY, compile_model_xml
     from fbi_data.trajectory import TrajectoryReader
 
     with TrajectoryReader(path) as reader:

@@ -8,8 +8,9 @@ import pytest
 
 from fbi_data.hands import get_hand
 from fbi_data.hands.geometry import palm_frame
+from fbi_data.mjmodel.bodies import OBJECT_BODY
 from fbi_data.objects import get_object
-from fbi_data.sim.scene import OBJECT_BODY, build_scene
+from fbi_data.sim.scene import build_scene
 
 
 @pytest.mark.parametrize(("hand", "link", "normal"), [("shadow", "robot0:palm", [0, 0, 1]), ("allegro", "palm", [0, 0, 1]),

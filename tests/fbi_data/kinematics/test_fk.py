@@ -7,7 +7,7 @@ import torch
 
 from fbi_data.hands import get_hand
 from fbi_data.kinematics import HandKinematics, keypoints_world
-from fbi_data.sim.scene import compile_model_xml, resolve_model_xml
+from fbi_data.mjmodel.files import compile_model_xml, resolve_model_xml
 from fbi_data.trajectory import read_trajectory
 from fbi_data.transforms import pose_to_matrix, quat_from_axis_angle
 

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from fbi_data.hands import get_hand
+from fbi_data.mjmodel.files import compile_model_xml
 from fbi_data.sim.rollout import RolloutConfig, rollout
-from fbi_data.sim.scene import compile_model_xml
 from fbi_data.trajectory import read_trajectory
 
 #: MuJoCo's soft joint limits allow a small violation under load (rad)

@@ -20,8 +20,11 @@ import mujoco
 import numpy as np
 import trimesh
 
-from fbi_data.hands.mjcf import MESHABLE_GEOM_TYPES, geom_trimesh
+from fbi_data.mjmodel.geoms import MESHABLE_GEOM_TYPES, geom_trimesh
 
+#: the body of the manipulated object and the table geom in the toolkit's scenes (``fbi_data.sim.scene``)
+OBJECT_BODY = "object"
+TABLE_GEOM = "table"
 #: icosphere subdivisions for spheres and ellipsoids: 4 gives 2,562 vertices and faces at most
 #: 0.12 % of the radius inside the sphere (0.04 mm on a 3 cm sphere), far under the barrier's d_hat
 #: (the hand links' meshes use geom_trimesh's coarser defaults)

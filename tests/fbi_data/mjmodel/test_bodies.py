@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from fbi_data.hands import get_hand
+from fbi_data.mjmodel.bodies import OBJECT_BODY, body_collision_meshes, body_visual_meshes
 from fbi_data.objects import get_object
-from fbi_data.sim.body_geometry import body_collision_meshes, body_visual_meshes
-from fbi_data.sim.scene import OBJECT_BODY, SceneConfig, build_scene
+from fbi_data.sim.scene import SceneConfig, build_scene
 
 # posed primitives of one body; the visual-only geom (contype = conaffinity = 0) is not collision
 PRIMITIVES = """<mujoco><worldbody><body name="object" pos="0.3 0 0.1" quat="0.8 0.6 0 0">
@@ -97,7 +97,7 @@ def test_a_plane_on_the_object_is_refused_by_name():
 def test_gymnasium_robotics_objects_are_seen_as_they_collide(task, half_extent):
     """gymnasium-robotics' manipulation objects: a drawn, colliding primitive with a drawn but
     non-colliding ``object_hidden`` copy inside it (block, egg), which a camera never sees."""
-    from fbi_data.hands.shadow import gymnasium_robotics_assets
+    from fbi_data.mjmodel.files import gymnasium_robotics_assets
 
     model = mujoco.MjModel.from_xml_path(str(gymnasium_robotics_assets() / "hand" / f"manipulate_{task}.xml"))
     (collision,) = body_collision_meshes(model, OBJECT_BODY)

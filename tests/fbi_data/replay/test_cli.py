@@ -15,8 +15,8 @@ import zarr
 from fbi_data.cli import _Parser
 from fbi_data.cli import main as cli_main
 from fbi_data.config import field_docs
+from fbi_data.replay.cli import OPTIONS, register, replay_config
 from fbi_data.replay.config import ReplayConfig
-from fbi_data.replay_cli import OPTIONS, register, replay_config
 from fbi_data.sim.rollout import RolloutConfig, rollout
 
 #: ReplayConfig fields that have no option of their own: --camera sets ``cameras``, --config every field

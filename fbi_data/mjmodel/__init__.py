@@ -1,0 +1,1 @@
+"""MuJoCo models below every stage: model files (resolving, compiling), geom meshes, a body's surfaces."""
