@@ -101,6 +101,146 @@ def user_hand_file(tmp_path_factory):
     return path
 
 
+# --- a hand laid out like MuJoCo Menagerie's Allegro (right_hand.xml): collision boxes only, classes with
+# childclass defaults, the palm at the world origin turned by quat "0 1 0 1", finger tips as jointless
+# bodies. Written from the published v4 kinematics; no file of the toolkit's or Menagerie's is read.
+
+ALLEGRO_FINGER = """
+      <body name="{f}_base" pos="0 {y} 0.0007" quat="{q}">
+        <joint name="{f}j0" class="base"/>
+        <geom class="base_collision"/>
+        <body name="{f}_proximal" pos="0 0 0.0164">
+          <joint name="{f}j1" class="proximal"/>
+          <geom class="proximal_collision"/>
+          <body name="{f}_medial" pos="0 0 0.054">
+            <joint name="{f}j2" class="medial"/>
+            <geom class="medial_collision"/>
+            <body name="{f}_distal" pos="0 0 0.0384">
+              <joint name="{f}j3" class="distal"/>
+              <geom class="distal_collision"/>
+              <body name="{f}_tip" pos="0 0 0.0267">
+                <geom class="tip_collision"/>
+              </body>
+            </body>
+          </body>
+        </body>
+      </body>"""
+
+ALLEGRO_MJCF = """<mujoco model="allegro_right_like_menagerie">
+  <compiler angle="radian" autolimits="true"/>
+  <option cone="elliptic" impratio="10" integrator="implicitfast"/>
+  <default>
+    <default class="allegro_right">
+      <joint axis="0 1 0" damping="0.1" armature="0.002"/>
+      <position kp="2" forcerange="-1.5 1.5"/>
+      <geom density="800" condim="4" friction="1 0.005 0.0001"/>
+      <default class="collision">
+        <geom group="3" type="box" rgba="0.2 0.2 0.2 1"/>
+        <default class="palm_collision"><geom size="0.0204 0.0565 0.0475" pos="-0.0093 0 -0.0475"/></default>
+        <default class="base_collision"><geom size="0.0098 0.01375 0.0082" pos="0 0 0.0082"/></default>
+        <default class="proximal_collision"><geom size="0.0098 0.01375 0.027" pos="0 0 0.027"/></default>
+        <default class="medial_collision"><geom size="0.0098 0.01375 0.0192" pos="0 0 0.0192"/></default>
+        <default class="distal_collision"><geom size="0.0098 0.01375 0.008" pos="0 0 0.008"/></default>
+        <default class="tip_collision"><geom size="0.0098 0.01375 0.0095" pos="0 0 0.0045"/></default>
+        <default class="thumb_base_collision"><geom size="0.0179 0.017 0.02275" pos="-0.0179 0.009 0.0145"/></default>
+        <default class="thumb_proximal_collision"><geom size="0.0098 0.01375 0.00885" pos="0 0 0.00885"/></default>
+        <default class="thumb_medial_collision"><geom size="0.0098 0.01375 0.0257" pos="0 0 0.0257"/></default>
+        <default class="thumb_distal_collision"><geom size="0.0098 0.01375 0.0157" pos="0 0 0.0157"/></default>
+      </default>
+      <default class="base"><joint axis="0 0 1" range="-0.47 0.47"/><position ctrlrange="-0.47 0.47"/></default>
+      <default class="proximal"><joint range="-0.196 1.61"/><position ctrlrange="-0.196 1.61"/></default>
+      <default class="medial"><joint range="-0.174 1.709"/><position ctrlrange="-0.174 1.709"/></default>
+      <default class="distal"><joint range="-0.227 1.618"/><position ctrlrange="-0.227 1.618"/></default>
+      <default class="thumb_base"><joint axis="-1 0 0" range="0.263 1.396"/><position ctrlrange="0.263 1.396"/></default>
+      <default class="thumb_proximal"><joint axis="0 0 1" range="-0.105 1.163"/><position ctrlrange="-0.105 1.163"/></default>
+      <default class="thumb_medial"><joint range="-0.189 1.644"/><position ctrlrange="-0.189 1.644"/></default>
+      <default class="thumb_distal"><joint range="-0.162 1.719"/><position ctrlrange="-0.162 1.719"/></default>
+    </default>
+  </default>
+  <worldbody>
+    <body name="palm" quat="0 1 0 1" childclass="allegro_right">
+      <geom class="palm_collision"/>{fingers}
+      <body name="th_base" pos="-0.0182 0.019333 -0.045987" quat="0.477714 -0.521334 -0.521334 -0.477714">
+        <joint name="thj0" class="thumb_base"/>
+        <geom class="thumb_base_collision"/>
+        <body name="th_proximal" pos="-0.027 0.005 0.0399">
+          <joint name="thj1" class="thumb_proximal"/>
+          <geom class="thumb_proximal_collision"/>
+          <body name="th_medial" pos="0 0 0.0177">
+            <joint name="thj2" class="thumb_medial"/>
+            <geom class="thumb_medial_collision"/>
+            <body name="th_distal" pos="0 0 0.0514">
+              <joint name="thj3" class="thumb_distal"/>
+              <geom class="thumb_distal_collision"/>
+              <body name="th_tip" pos="0 0 0.0423">
+                <geom class="tip_collision"/>
+              </body>
+            </body>
+          </body>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>{actuators}
+  </actuator>
+</mujoco>
+"""
+
+ALLEGRO_CLASSES = {"j0": "base", "j1": "proximal", "j2": "medial", "j3": "distal"}
+
+
+def allegro_like_mjcf() -> str:
+    """A Menagerie-style Allegro right hand (see the comment above)."""
+    fingers = "".join(ALLEGRO_FINGER.format(f=f, y=y, q=q) for f, y, q in (
+        ("ff", 0.0435, "0.999048 -0.0436194 0 0"), ("mf", 0, "1 0 0 0"), ("rf", -0.0435, "0.999048 0.0436194 0 0")))
+    actuators = "".join(f'\n    <position name="{f}a{k}" joint="{f}j{k}" class="{"thumb_" if f == "th" else ""}'
+                        f'{ALLEGRO_CLASSES["j" + k]}"/>' for f in ("ff", "mf", "rf", "th") for k in "0123")
+    return ALLEGRO_MJCF.format(fingers=fingers, actuators=actuators)
+
+
+# --- a parallel gripper: two fingers that stand on the palm's face (+z) and close along x on slide joints
+
+GRIPPER_MJCF = """<mujoco model="test_gripper">
+  <compiler angle="radian"/>
+  <option timestep="0.002" integrator="implicitfast"/>
+  <default>
+    <joint damping="2" armature="0.01"/>
+    <geom condim="4" friction="1.2 0.005 0.0001" density="800" rgba="0.6 0.6 0.65 1"/>
+    <position kp="300" forcerange="-20 20"/>
+  </default>
+  <worldbody>
+    <body name="base" pos="0 0 0.2">
+      <geom name="base_box" type="box" size="0.06 0.02 0.01"/>
+      <body name="left_finger" pos="-0.05 0 0.01">
+        <joint name="left_slide" type="slide" axis="1 0 0" range="0 0.04"/>
+        <geom type="box" size="0.006 0.012 0.035" pos="0 0 0.035"/>
+      </body>
+      <body name="right_finger" pos="0.05 0 0.01">
+        <joint name="right_slide" type="slide" axis="-1 0 0" range="0 0.04"/>
+        <geom type="box" size="0.006 0.012 0.035" pos="0 0 0.035"/>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <position name="left" joint="left_slide" ctrlrange="0 0.04"/>
+    <position name="right" joint="right_slide" ctrlrange="0 0.04"/>
+  </actuator>
+</mujoco>
+"""
+
+
+@pytest.fixture(scope="session")
+def test_hands(tmp_path_factory):
+    """The hands the tests write (not the toolkit's): name -> MJCF file, in one folder."""
+    folder = tmp_path_factory.mktemp("test_hands")
+    files = {"user": user_hand_mjcf(), "allegro_like": allegro_like_mjcf(), "gripper": GRIPPER_MJCF}
+    out = {}
+    for name, text in files.items():
+        out[name] = folder / f"{name}.xml"
+        out[name].write_text(text)
+    return out
+
+
 @pytest.fixture(scope="session")
 def small_store(tmp_path_factory):
     """A small real replay store to look at (pictures, video, viewer): Shadow + cube, 2 episodes x 12 frames,

@@ -74,6 +74,9 @@ class Hand(Protocol):
     default_layout / default_sensor_layout: shipped layout names (None: give one, e.g. from
         ``fbi-data layout auto``).
     mjcf: the hand's MJCF (mesh paths absolute), None for a hand with no MuJoCo model.
+    camera_view: (camera position, look-at point) m of the hand's own scene, or None (replay aims its cameras).
+    identity: what layouts and stores record to name this hand whatever the path was spelt: the
+        registry name, or ``sha256:<hex>`` of a hand loaded from a model file (its bytes).
     skinned: keypoints live on a deforming mesh (face ids + barycentric coordinates), not on rigid links;
         such a hand also gives ``faces (F, 3)``, ``vertices(q (T, J)) -> (T, V, 3)`` m and
         ``link_face_ids`` (link -> the mesh faces of its ``links[link].surface``).
@@ -110,6 +113,12 @@ class Hand(Protocol):
 
     @property
     def mjcf(self) -> str | None: ...
+
+    @property
+    def identity(self) -> str: ...
+
+    @property
+    def camera_view(self) -> tuple[tuple[float, float, float], tuple[float, float, float]] | None: ...
 
     @property
     def skinned(self) -> bool: ...

@@ -455,6 +455,14 @@ class ManoHand:
         betas = torch.as_tensor(self.betas if betas is None else betas, dtype=torch.float64)
         return mano_forward(self.mano, pose, betas)[0]
 
+    #: replay aims its cameras at a MANO hand (``fbi_data.replay.aim``): it has no scene of its own
+    camera_view = None
+
+    @property
+    def identity(self) -> str:
+        """The name (registry name, or the official model's path): MANO layouts use face ids of that mesh."""
+        return self.name
+
     def joint_transforms(self, pose: torch.Tensor, betas: torch.Tensor) -> torch.Tensor:
         """(T, 16, 4, 4) rigid transforms of the joints (model frame) for pose (T, 16, 3) rad, betas (10,)."""
         return mano_forward(self.mano, pose, betas)[2]

@@ -8,6 +8,7 @@ from the tree, MuJoCo poses and pytorch-kinematics FK.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -42,8 +43,18 @@ class MjcfHand:
     default_sensor_layout: str | None = None
     #: finger-group labels by name prefix (Shadow: ``th`` -> ``thumb``); see ``base.group_by_prefix``
     group_labels: dict[str, str] = field(default_factory=dict)
+    #: sha256 (hex) of the model file the hand was read from; None for a built-in hand
+    file_sha256: str | None = None
+    #: (camera position, look-at point) m world of the hand's own scene, which replay's cameras keep when
+    #: given no pose (the Shadow's gymnasium-robotics view); None: replay aims them (``fbi_data.replay.aim``)
+    camera_view: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
 
     skinned = False
+
+    @property
+    def identity(self) -> str:
+        """``sha256:<hex>`` of the model file, or the registry name (see ``Hand``)."""
+        return f"sha256:{self.file_sha256}" if self.file_sha256 else self.name
 
     def spec(self) -> mujoco.MjSpec:
         """A fresh MjSpec of the hand (callers may edit it)."""
@@ -93,9 +104,18 @@ class MjcfHand:
 
     @cached_property
     def contact_links(self) -> list[str]:
-        """Links moved by a joint that carry geometry (the sparse link-wise reading's columns)."""
+        """Links moved by a joint that carry geometry (the sparse link-wise reading's columns): a body
+        with a joint of its own or below one (a fingertip body welded to its distal link)."""
         m = self.model
-        return [n for n in self.link_names if m.body_jntnum[m.body(n).id] > 0]
+
+        def moved(b: int) -> bool:
+            while b > 0:
+                if m.body_jntnum[b] > 0:
+                    return True
+                b = int(m.body_parentid[b])
+            return False
+
+        return [n for n in self.link_names if moved(m.body(n).id)]
 
     @cached_property
     def link_parents(self) -> dict[str, str | None]:
@@ -200,4 +220,5 @@ def hand_from_file(path: Path, root_body: str | None = None) -> MjcfHand:
         root_body = roots[0]
     # Re-serialise with absolute mesh paths so the text compiles from anywhere.
     spec.meshdir = str(Path(path.parent, spec.meshdir or "").resolve())
-    return MjcfHand(name=str(path), mjcf=spec.to_xml(), root_body=root_body, description=f"user model {path}")
+    return MjcfHand(name=str(path), mjcf=spec.to_xml(), root_body=root_body, description=f"user model {path}",
+                    file_sha256=hashlib.sha256(path.read_bytes()).hexdigest())

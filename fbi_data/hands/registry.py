@@ -47,6 +47,8 @@ def _factory(name: str) -> Callable[[], Hand]:
 def get_hand(name_or_path: str) -> Hand:
     """A hand by registered name, or loaded from a model file (see module docstring)."""
     key = str(name_or_path)
+    if key not in BUILTIN_HANDS and key not in _USER and (os.path.sep in key or key.endswith(MODEL_SUFFIXES)):
+        key = str(Path(key).resolve())  # one hand however the path is spelt
     if key in _CACHE:
         return _CACHE[key]
     if key in BUILTIN_HANDS or key in _USER:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from fbi_data.hands.mjcf import MjcfHand
 from fbi_data.mjmodel.files import gymnasium_robotics_assets
+from fbi_data.vision.config import DEFAULT_CAMERA_POSITION, DEFAULT_CAMERA_TARGET
 
 ROOT_BODY = "robot0:hand mount"
 
@@ -31,5 +32,6 @@ def make_shadow() -> MjcfHand:
         default_layout="shadow_456",
         default_sensor_layout="shadow_sensor_148",
         group_labels={"th": "thumb", "ff": "index", "mf": "middle", "rf": "ring", "lf": "little"},
+        camera_view=(DEFAULT_CAMERA_POSITION, DEFAULT_CAMERA_TARGET),
     )
 

@@ -34,6 +34,13 @@ GRASP_CURL = 0.5
 MAX_TILT_DEG = 70.0
 #: a link longer than this ratio of its second extent counts as elongated (its side is made perpendicular to it)
 ELONGATED = 1.5
+#: ``sides``: ``all`` (every collision surface of a link), ``contact`` (its contact-facing side)
+SIDES = ("all", "contact")
+#: deg, with ``sides="all"`` each of a link's six faces (contact side, back, across, along) keeps the points
+#: within this of its direction (45 deg splits a box's faces and a capsule's round; a little more leaves no gaps)
+ALL_SIDES_TILT_DEG = 55.0
+#: region-name suffixes of the five faces besides the contact-facing side
+_FACE_NAMES = (":back", ":across+", ":across-", ":along+", ":along-")
 
 
 def _principal_axes(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -94,43 +101,79 @@ def _region_axes(side: np.ndarray, verts: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 def auto_spec(hand_name: str, pitch: float = AutoLayoutConfig.pitch, links: list[str] | None = None, palm_normal=None,
-              name: str | None = None, hand=None) -> LayoutSpec:
-    """The spec of a dense layout on ``hand_name`` (a registered hand or an MJCF / URDF path)."""
+              name: str | None = None, hand=None, sides: str = AutoLayoutConfig.sides) -> LayoutSpec:
+    """The spec of a dense layout on ``hand_name`` (a registered hand or an MJCF / URDF path); ``sides``:
+    ``all`` covers each link's whole collision surface, ``contact`` its contact-facing side only."""
+    from scipy.spatial import cKDTree
+
     from fbi_data.hands.geometry import palm_link
 
     if not pitch > 0:
         raise ValueError(f"pitch must be a positive length in m, got {pitch!r}")
+    if sides not in SIDES:
+        raise ValueError(f"sides must be one of {', '.join(SIDES)}, got {sides!r}")
     hand = hand if hand is not None else get_hand(hand_name)
     palm = palm_link(hand)
     links = list(links) if links else default_links(hand, palm)
     unknown = [n for n in links if n not in hand.links]
     if unknown:
         raise ValueError(f"hand {hand.name!r} has no link(s) {', '.join(unknown)}; links: {', '.join(hand.link_names)}")
-    sides = contact_sides(hand, links, palm_normal)
-    cos_max = np.cos(np.deg2rad(MAX_TILT_DEG))
+    contact = contact_sides(hand, links, palm_normal)
+    min_spacing = round(0.9 * pitch, 7)
     regions, grids = [], []
-    for rid, n in enumerate(links):
+    for n in links:
         surface = link_surface(hand, n)
-        side = sides[n]
+        kept = np.zeros((0, 3))  # keypoints of this link's earlier regions
+        side = contact[n]
         u, v = _region_axes(side, surface.vertices)
-        reg = resolve_region(RegionSpec(rid, n, n, _vec(side), _vec(u), _vec(v)), surface)
-        w, h = reg.u_range[1] - reg.u_range[0], reg.v_range[1] - reg.v_range[0]
-        cols, rows = max(int(w // pitch), 1), max(int(h // pitch), 1)
-        grid = GridSpec(n, rows, cols, margin=[round((w - (cols - 1) * pitch) / 2, 7), round((h - (rows - 1) * pitch) / 2, 7)])
-        if cols == 1 or rows == 1:  # a single row / column sits in the middle (grid_uv), no margin needed
-            grid.margin = [grid.margin[0] if cols > 1 else 0.0, grid.margin[1] if rows > 1 else 0.0]
-        uv, _ = grid_uv(reg, grid)
-        _, normal, face = cast_uv(reg, surface, uv)
-        keep = (face >= 0) & (np.nan_to_num(normal @ reg.frame[2], nan=-1.0) >= cos_max)
-        if not keep.any():
-            continue  # nothing of this link faces the grasp (a tiny knuckle seen edge-on)
-        grid.remove = [[int(i // cols), int(i % cols)] for i in np.flatnonzero(~keep)]
-        regions.append(reg)
-        grids.append(grid)
+        faces = [("", side)] if sides == "contact" else [("", side), *zip(_FACE_NAMES, (-side, u, -u, v, -v))]
+        for suffix, d in faces:
+            du, dv = (u, v) if suffix == "" else _region_axes(d, surface.vertices)
+            reg = resolve_region(RegionSpec(len(regions), n + suffix, n, _vec(d), _vec(du), _vec(dv)), surface)
+            grid, pos = _grid(reg, surface, pitch, MAX_TILT_DEG if sides == "contact" else ALL_SIDES_TILT_DEG)
+            if grid is None:
+                continue  # nothing of this link faces that way (a tiny knuckle seen edge-on)
+            if len(kept):  # where two faces' grids meet, keep the first's points
+                near = cKDTree(kept).query(pos)[0] < min_spacing
+                grid.remove += [[int(i // grid.cols), int(i % grid.cols)] for i in np.flatnonzero(near & _live(grid))]
+                grid.remove.sort()
+            live = _live(grid)
+            if not live.any():
+                continue
+            kept = np.concatenate([kept, pos[live]])
+            regions.append(reg)
+            grids.append(grid)
     if not grids:
         raise ValueError(f"hand {hand.name!r}: no link surface faces the palm side; give --palm-normal")
-    return LayoutSpec(name or f"auto_{pitch * 1e3:g}mm", hand_name, regions, grids, min_spacing=round(0.9 * pitch, 7),
-                      description=f"fbi-data layout auto --pitch {pitch:g}: one region per link on its contact-facing side")
+    what = "its whole collision surface" if sides == "all" else "its contact-facing side"
+    return LayoutSpec(name or f"auto_{pitch * 1e3:g}mm", hand_name, regions, grids, min_spacing=min_spacing,
+                      description=f"fbi-data layout auto --pitch {pitch:g} --sides {sides}: a grid on {what} of each link")
+
+
+def _grid(reg, surface, pitch: float, max_tilt_deg: float):
+    """The grid of about ``pitch`` centred on ``reg``, without the points whose ray misses the link or
+    meets it more than ``max_tilt_deg`` from the region's side; and the cast positions (N, 3) link frame.
+    (None, None) when no point is left."""
+    w, h = reg.u_range[1] - reg.u_range[0], reg.v_range[1] - reg.v_range[0]
+    cols, rows = max(int(w // pitch), 1), max(int(h // pitch), 1)
+    grid = GridSpec(reg.name, rows, cols, margin=[round((w - (cols - 1) * pitch) / 2, 7), round((h - (rows - 1) * pitch) / 2, 7)])
+    if cols == 1 or rows == 1:  # a single row / column sits in the middle (grid_uv), no margin needed
+        grid.margin = [grid.margin[0] if cols > 1 else 0.0, grid.margin[1] if rows > 1 else 0.0]
+    uv, _ = grid_uv(reg, grid)
+    pos, normal, face = cast_uv(reg, surface, uv)
+    keep = (face >= 0) & (np.nan_to_num(normal @ reg.frame[2], nan=-1.0) >= np.cos(np.deg2rad(max_tilt_deg)))
+    if not keep.any():
+        return None, None
+    grid.remove = [[int(i // cols), int(i % cols)] for i in np.flatnonzero(~keep)]
+    return grid, np.nan_to_num(pos, nan=1e9)
+
+
+def _live(grid) -> np.ndarray:
+    """(rows * cols,) bool: the grid's points not in its ``remove`` list."""
+    live = np.ones(grid.rows * grid.cols, dtype=bool)
+    for r, c in grid.remove:
+        live[r * grid.cols + c] = False
+    return live
 
 
 def _vec(a: np.ndarray) -> list[float]:
@@ -138,10 +181,10 @@ def _vec(a: np.ndarray) -> list[float]:
 
 
 def auto_layout(hand_name: str, pitch: float = AutoLayoutConfig.pitch, links: list[str] | None = None, palm_normal=None,
-                name: str | None = None, hand=None) -> Layout:
+                name: str | None = None, hand=None, sides: str = AutoLayoutConfig.sides) -> Layout:
     """A dense layout on any MJCF / URDF hand (see module docstring)."""
     hand = hand if hand is not None else get_hand(hand_name)
-    return generate_layout(auto_spec(hand_name, pitch, links, palm_normal, name, hand), hand)
+    return generate_layout(auto_spec(hand_name, pitch, links, palm_normal, name, hand, sides), hand)
 
 
 def coverage(layout: Layout, reference: Layout, radius: float) -> float:

@@ -42,12 +42,13 @@ def register(subparsers) -> None:
     s.add_argument("--overwrite", action="store_true", help="replace existing layout files")
     s.set_defaults(func=cmd_generate)
 
-    s = sub.add_parser("auto", help="dense layout for any MJCF/URDF hand: a grid on each link's contact-facing side",
-                       description="A dense layout for any MJCF / URDF hand: one region per link on its contact-facing "
-                       "side (palm normal for the palm, towards a point above the palm for the others), a grid of about "
-                       "--pitch spacing projected onto the link's collision surface, validated like the shipped layouts.")
+    s = sub.add_parser("auto", help="dense layout for any MJCF/URDF hand: grids over each link's collision surface",
+                       description="A dense layout for any MJCF / URDF hand: grids of about --pitch spacing cast onto "
+                       "each link's collision surface from its six sides (the contact-facing side first: palm normal for "
+                       "the palm, towards a point above the palm for the others; --sides contact: that side only), "
+                       "validated like the shipped layouts.")
     s.add_argument("--hand", required=True, help="hand registry name or MJCF / URDF file")
-    add_config_arguments(s, AutoLayoutConfig, ["pitch"])
+    add_config_arguments(s, AutoLayoutConfig, ["pitch", "sides"])
     s.add_argument("--out", required=True, help="output layout file (.json)")
     s.add_argument("--links", help="comma-separated links to cover (default: the palm and every link below it)")
     s.add_argument("--palm-normal", help="x,y,z world direction out of the palm at the open pose (default: from the geometry)")
@@ -151,7 +152,8 @@ def cmd_auto(args) -> int:
     if out.suffix != ".json":
         raise UserError(f"--out {out}: a layout file ends in .json")
     check_output_file(out, args.overwrite)  # before the layout is built
-    pitch = config_from_arguments(AutoLayoutConfig, args, ["pitch"]).pitch
+    auto = config_from_arguments(AutoLayoutConfig, args, ["pitch", "sides"])
+    pitch = auto.pitch
     if not pitch > 0:
         raise UserError(f"--pitch {pitch}: must be a positive length in m")
     normal = None
@@ -166,7 +168,10 @@ def cmd_auto(args) -> int:
     from fbi_data.layouts.validate import validate_layout
 
     links = [n.strip() for n in args.links.split(",") if n.strip()] if args.links else None
-    layout = auto_layout(args.hand, pitch, links, normal, args.name)
+    try:
+        layout = auto_layout(args.hand, pitch, links, normal, args.name, sides=auto.sides)
+    except (FileNotFoundError, ValueError) as exc:
+        raise UserError(str(exc)) from None
     rep = validate_layout(layout)
     if not rep.ok:
         raise UserError(f"the automatic layout on {args.hand} does not validate: {rep.errors[0]}")

@@ -11,8 +11,11 @@ A layout file (``keypoint_layouts/<name>.json``, format described in ``docs/layo
 
 ``pos``/``normal`` are in the link (body) frame; ``uv`` are region-local 2D coordinates
 (m, origin at the region's lower-left corner). MANO keypoints carry ``face`` and ``bary``
-(barycentric coordinates on the MANO mesh) as well. The hash is the sha256 of the canonical
-JSON of ``{"hand", "keypoints"}`` as stored in the file and is what datasets record.
+(barycentric coordinates on the MANO mesh) as well. A layout on a hand model file also records
+``"hand_sha256"``, the file's sha256, and is matched to a hand by it (``Hand.identity``), not by how
+the path is spelt. The hash is the sha256 of the canonical JSON of ``{"hand", "keypoints"}`` as
+stored in the file, with ``"hand"`` the hand's identity (``sha256:<hex>`` for a file), and is what
+datasets record.
 
 A layout regenerated from its spec reproduces the stored file only to float noise (another numpy,
 trimesh or BLAS moves a position by ~1e-8 m, which can flip the 7th decimal), so regeneration keeps
@@ -78,15 +81,27 @@ class Layout:
     min_spacing: float = 0.0
     spec: dict = field(default_factory=dict)
     path: Path | None = None
+    #: sha256 (hex) of the hand's model file when the hand is a file (``Hand.identity``), else None
+    hand_sha256: str | None = None
 
     @property
     def num_keypoints(self) -> int:
         return len(self.kp_id)
 
     @property
+    def hand_identity(self) -> str:
+        """The hand as ``Hand.identity`` names it: the model file's ``sha256:<hex>``, else ``hand``."""
+        return f"sha256:{self.hand_sha256}" if self.hand_sha256 else self.hand
+
+    def is_for(self, hand) -> bool:
+        """Whether this layout was made on ``hand`` (its identity; a path however it is spelt)."""
+        return self.hand_identity == hand.identity
+
+    @property
     def hash(self) -> str:
-        """sha256 of the canonical JSON of hand + keypoints; identifies the layout in datasets."""
-        return layout_hash(self.hand, self.keypoint_records())
+        """sha256 of the canonical JSON of hand identity + keypoints; identifies the layout in datasets
+        (the same for a hand file however its path is spelt)."""
+        return layout_hash(self.hand_identity, self.keypoint_records())
 
     def keypoint_records(self) -> list[dict]:
         """Keypoints as the JSON records of the file format (rounded as written)."""
@@ -114,13 +129,14 @@ class Layout:
             "version": FORMAT_VERSION,
             "name": self.name,
             "hand": self.hand,
+            **({"hand_sha256": self.hand_sha256} if self.hand_sha256 else {}),
             "units": {"length": "m", "area": "m^2"},
             "min_spacing": self.min_spacing,
             "num_keypoints": len(kps),
             "regions": self.regions,
             "spec": self.spec,
             "keypoints": kps,
-            "hash": layout_hash(self.hand, kps),
+            "hash": layout_hash(self.hand_identity, kps),
         }
 
     def save(self, path: str | Path) -> Path:
@@ -179,8 +195,8 @@ def reference_difference(layout: Layout, reference: Layout) -> str | None:
     (lengths in m, unit axes) within 1e-6.
     """
     tol = REGEN_TOL
-    if layout.hand != reference.hand:
-        return f"hand {layout.hand!r} != {reference.hand!r}"
+    if layout.hand_identity != reference.hand_identity:
+        return f"hand {layout.hand_identity!r} != {reference.hand_identity!r}"
     if layout.num_keypoints != reference.num_keypoints:
         return f"{layout.num_keypoints} keypoints != {reference.num_keypoints}"
     names = np.asarray(layout.link_names, dtype=object)[layout.kp_link]
@@ -324,4 +340,5 @@ def layout_from_json(doc: dict, source: str = "<layout>") -> Layout:
         regions=list(doc.get("regions", [])),
         min_spacing=float(doc.get("min_spacing", 0.0)),
         spec=dict(doc.get("spec", {})),
+        hand_sha256=str(doc["hand_sha256"]) if doc.get("hand_sha256") else None,
     )

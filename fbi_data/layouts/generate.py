@@ -154,6 +154,7 @@ def generate_layout(spec: LayoutSpec, hand=None, reference: Layout | None = None
         regions=region_docs,
         min_spacing=spec.min_spacing,
         spec=resolved.to_json(inline_regions=True),
+        hand_sha256=hand.identity.removeprefix("sha256:") if hand.identity.startswith("sha256:") else None,
     )
     return adopt_reference(generated, reference)
 

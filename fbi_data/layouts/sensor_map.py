@@ -62,7 +62,7 @@ def _unique_coords(values: np.ndarray, tol: float = 2e-4) -> np.ndarray:
 
 def build_sensor_map(sensors: Layout, keypoints: Layout) -> SensorMap:
     """The bilinear region map from ``sensors`` (e.g. shadow_sensor_148) to ``keypoints`` (shadow_456)."""
-    if sensors.hand != keypoints.hand:
+    if sensors.hand_identity != keypoints.hand_identity:
         raise ValueError(f"layouts are for different hands: {sensors.name} ({sensors.hand}) vs {keypoints.name} ({keypoints.hand})")
     K, S = keypoints.num_keypoints, sensors.num_keypoints
     W = np.zeros((K, S))

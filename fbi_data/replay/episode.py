@@ -36,7 +36,7 @@ TABLE_HALF_THICKNESS = 0.05
 @dataclass
 class _SceneStructures:
     """Per-object Warp structures of a replayer, built once and reused by every batch of the object:
-    contact meshes (object, table), the link-contact vertex test's samples of them, the camera scene
+    contact meshes (object, table), the link-contact vertex test's samples of the object's, the camera scene
     (object, hand links, table), the contact parameters for this object (the winding-number sign when
     its mesh is not closed), and the stage engines that own the device buffers of a batch (see
     docs/replay.md, "Stage engines")."""
@@ -119,7 +119,10 @@ class EpisodeReplayer:
                 bodies.append(self._table)
                 segments.append(SEGMENT_STATIC)
             meshes = ContactMeshes.build(contact_objects, device=device)
-            samples = None if self.spheres is None else ObjectSamples.build(meshes, p.cfg.link_contact.edge_spacing)
+            # a link touches the object, not the table (a hand mounted low rests on it in every frame)
+            object_meshes = meshes if p.table_height is None else ContactMeshes.build(contact_objects[:num_surfaces],
+                                                                                        device=device)
+            samples = None if self.spheres is None else ObjectSamples.build(object_meshes, p.cfg.link_contact.edge_spacing)
             # the pseudonormal inside test needs a closed surface (convex parts are); the winding number
             # tolerates the small holes of a nearly closed visual mesh
             closed = p.cfg.contact_geometry == "collision" or vis_closed
@@ -134,8 +137,9 @@ class EpisodeReplayer:
             self._structures[key] = _SceneStructures(
                 meshes, samples, scene, contact, num_surfaces, dense=engine(p.layout),
                 sensor=None if p.sensor_layout is None else engine(p.sensor_layout),
-                links=None if self.spheres is None else LinkContactEngine(self.spheres, meshes, p.cfg.link_contact, samples),
-                renderer=PointCloudRenderer(scene, p.cfg.cameras, self._sampler, self._ray_outputs))
+                links=None if self.spheres is None else LinkContactEngine(self.spheres, object_meshes, p.cfg.link_contact,
+                                                                          samples),
+                renderer=PointCloudRenderer(scene, p.aimed_cameras, self._sampler, self._ray_outputs))
         return self._structures[key]
 
     def _keypoints(self, link_world, layout: Layout, hand_qpos, hand_root) -> tuple[np.ndarray, np.ndarray]:
@@ -200,7 +204,8 @@ class EpisodeReplayer:
             "tactile_link": (
                 p.sparse.reduce(res.binary).astype(np.uint8)
                 if structures.links is None
-                else structures.links.compute(link_world_host[:, self._sparse_cols], obj_poses)[1]
+                else structures.links.compute(link_world_host[:, self._sparse_cols],
+                                              obj_poses[:, : structures.object_surfaces])[1]
             ),
             "keypoints": kp_world.astype(np.float32),
         }

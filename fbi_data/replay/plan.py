@@ -19,6 +19,7 @@ from fbi_data.objects.registry import ObjectError
 from fbi_data.replay.config import ReplayConfig, ReplayError
 from fbi_data.trajectory import TrajectoryReader, validate_file
 from fbi_data.trajectory.io import file_sha256
+from fbi_data.vision.config import CameraConfig
 
 
 @dataclass
@@ -42,6 +43,12 @@ class ReplayPlan:
     model_object_parts: list[tuple[np.ndarray, np.ndarray]] | None = None  # collision geoms
     model_object_visual: list[tuple[np.ndarray, np.ndarray]] | None = None  # drawn geoms
     episode_frames: list[int] | None = None  # frames of each episode (None without a file: closed loop)
+    cameras: list[CameraConfig] | None = None  # cfg.cameras, aimed (replay.aim); None: cfg.cameras as given
+
+    @property
+    def aimed_cameras(self) -> list[CameraConfig]:
+        """The cameras the point clouds are rendered with (and the store records)."""
+        return self.cameras if self.cameras is not None else list(self.cfg.cameras)
 
     def batches(self, todo: list[tuple[int, str]]) -> list[list[tuple[int, str]]]:
         """The ``(index, name)`` episodes ``todo`` (in order) in consecutive batches of at most
@@ -93,7 +100,7 @@ class ReplayPlan:
             "object_geometry": self.object_geometry,
             "link_contact": asdict(c.link_contact),
             "sensor_model": asdict(c.sensor),
-            "cameras": [cam.to_dict() for cam in c.cameras],
+            "cameras": [cam.to_dict() for cam in self.aimed_cameras],
             "vision": asdict(c.vision),
             "num_points": c.vision.num_points,
             "control_hz": self.control_hz,
@@ -116,13 +123,16 @@ def plan(cfg: ReplayConfig) -> ReplayPlan:
         frames = [r.episode_num_frames(n) for n in names]
     hand_name = cfg.hand or header.hand
     known = _registry_names()
-    if hand_name not in known and not _relative(cfg.traj, hand_name).exists() \
-            and Path(hand_name).suffix.lower() not in (".xml", ".urdf", ".mjcf"):
+    hand_file = None if hand_name in known else _hand_file(cfg.traj, hand_name)
+    if hand_name not in known and hand_file is None:
         where = "--hand" if cfg.hand else f"{cfg.traj}: field 'hand'"
+        if Path(hand_name).suffix.lower() in (".xml", ".urdf", ".mjcf"):
+            raise ReplayError(f"{where}: hand model file {hand_name!r} not found (looked here and beside {cfg.traj}); "
+                              "pass --hand-model FILE")
         raise ReplayError(f"{where}: unknown hand {hand_name!r}; known hands: {', '.join(known)} "
                           "(or an MJCF/URDF file with --hand-model)")
     try:
-        hand = get_hand(hand_name if hand_name in _registry_names() else str(_relative(cfg.traj, hand_name)))
+        hand = get_hand(hand_name if hand_file is None else str(hand_file))
     except (KeyError, FileNotFoundError, ValueError) as exc:
         raise ReplayError(f"{cfg.traj}: field 'hand': {exc.args[0] if exc.args else exc}") from None
     unknown = [j for j in header.joint_names if j not in hand.joint_names]
@@ -139,7 +149,26 @@ def plan(cfg: ReplayConfig) -> ReplayPlan:
                 get_object(obj, scale=scale, base_dir=cfg.traj.parent)
             except ObjectError as exc:
                 raise ReplayError(f"{cfg.traj}: episode '{ep}', field 'object': {exc}") from None
+    if names and not all(c.aimed for c in cfg.cameras):
+        p.cameras = _aim(p, names[0])
     return p
+
+
+def _aim(p: ReplayPlan, first: str) -> list[CameraConfig]:
+    """The cameras aimed at the first episode's first frame (``fbi_data.replay.aim``)."""
+    from fbi_data.replay.aim import aim_cameras
+
+    with TrajectoryReader(p.cfg.traj) as r:
+        ep = r.load_episode(first)
+    parts = p.model_object_visual or p.model_object_parts
+    if parts is not None:
+        vertices = np.concatenate([v for v, _ in parts])
+    else:
+        vertices = get_object(ep.object, scale=ep.object_scale, base_dir=p.cfg.traj.parent).mesh.vertices
+    radius = float(np.max(np.linalg.norm(vertices, axis=1)))
+    links = [n for n in p.layout.link_names if n in p.link_names]
+    return aim_cameras(p.cfg.cameras, p.hand, p.joint_names, p.model_xml, links, ep.hand_qpos[0],
+                       None if ep.hand_root is None else ep.hand_root[0], ep.object_pose[:, :3], radius)
 
 
 def check_device(device: str) -> None:
@@ -211,9 +240,14 @@ def _registry_names() -> list[str]:
     return list_hands()
 
 
-def _relative(traj: Path, path: str) -> Path:
+def _hand_file(traj: Path, path: str) -> Path | None:
+    """A hand model file named ``path``: as given (relative to here), else beside the trajectory file
+    (the path it was written with, then its name alone); None when none exists."""
     p = Path(path)
-    return p if p.is_absolute() else traj.parent / p
+    for candidate in (p, traj.parent / p, traj.parent / p.name):
+        if candidate.is_file():
+            return candidate
+    return None
 
 
 def _load_layout(name: str | None, hand: Hand, fld: str) -> Layout:
@@ -223,8 +257,10 @@ def _load_layout(name: str | None, hand: Hand, fld: str) -> Layout:
         layout = load_layout(name)
     except (FileNotFoundError, KeyError, ValueError) as exc:
         raise ReplayError(f"{fld} {name!r}: {exc.args[0] if exc.args else exc}") from None
-    if layout.hand != hand.name:
-        raise ReplayError(f"{fld} {layout.name!r} is for hand {layout.hand!r}, the trajectory is replayed on {hand.name!r}")
+    if not layout.is_for(hand):
+        raise ReplayError(f"{fld} {layout.name!r} is for hand {layout.hand!r} ({layout.hand_identity}), the trajectory "
+                          f"is replayed on {hand.name!r} ({hand.identity}): make the layout on this hand file "
+                          "(fbi-data layout auto)")
     missing = [n for n in layout.link_names if n not in hand.link_names]
     if missing:
         raise ReplayError(f"{fld} {layout.name!r}: links not in hand {hand.name!r}: {', '.join(missing)}")

@@ -20,6 +20,9 @@ from fbi_data.objects.registry import ObjectAsset
 PALM_UP_TOL = np.deg2rad(30.0)
 #: m, gap between the palm surface and the object's bounding sphere at the start
 OBJECT_CLEARANCE = 0.005
+#: m, the table sits at least this far below every moving part of the hand (a hand whose file places it
+#: at the world origin would otherwise stand in the table, and its links would touch it in every frame)
+TABLE_CLEARANCE = 0.02
 
 
 @dataclass
@@ -39,7 +42,8 @@ class SceneConfig:
     table: bool = True
     """Add a ground plane at ``table_height``."""
     table_height: float = 0.0
-    """Height (m, world z) of the ground plane."""
+    """Height (m, world z) of the ground plane; lowered to ``TABLE_CLEARANCE`` below the hand's palm and
+    fingers (open and flexed) where the hand reaches lower."""
     timestep: float = 0.002
     """Physics step (s)."""
     palm_up: bool = True
@@ -100,7 +104,7 @@ def build_scene(hand: Hand, obj: ObjectAsset | None, config: SceneConfig | None 
             name=TABLE_GEOM,
             type=mujoco.mjtGeom.mjGEOM_PLANE,
             size=[2.0, 2.0, 0.05],
-            pos=[0.0, 0.0, config.table_height],
+            pos=[0.0, 0.0, min(config.table_height, _lowest_moving_point(spec, hand) - TABLE_CLEARANCE)],
             rgba=[0.8, 0.8, 0.8, 1.0],
         )
     if obj is not None:
@@ -131,6 +135,28 @@ def build_scene(hand: Hand, obj: ObjectAsset | None, config: SceneConfig | None 
             )
     model = spec.compile()
     return _index(Scene(spec=spec, model=model, hand=hand, obj=obj, config=config))
+
+
+def _lowest_moving_point(spec: mujoco.MjSpec, hand: Hand) -> float:
+    """m, the lowest world z of the palm's and fingers' geoms (their boxes), open and flexed: the links
+    that can touch a table (a forearm welded to the world cannot)."""
+    from fbi_data.hands.geometry import FLEX_CURL, links_above, palm_link
+
+    m = spec.compile()
+    d = mujoco.MjData(m)
+    above = links_above(hand, palm_link(hand))
+    bodies = [m.body(n).id for n in hand.link_names if n not in above]
+    geoms = np.concatenate([np.arange(m.body_geomadr[b], m.body_geomadr[b] + m.body_geomnum[b]) for b in bodies])
+    low = np.inf
+    for curl in (0.0, FLEX_CURL):
+        for name, q in zip(hand.joint_names, hand.readable_pose(curl)):
+            d.qpos[m.jnt_qposadr[m.joint(name).id]] = q
+        mujoco.mj_kinematics(m, d)
+        aabb = m.geom_aabb[geoms].reshape(-1, 2, 3)  # centre and half sizes, geom frame
+        rz = d.geom_xmat[geoms].reshape(-1, 3, 3)[:, 2]  # world z row of each geom's rotation
+        z = d.geom_xpos[geoms, 2] + np.sum(rz * aabb[:, 0], axis=1) - np.sum(np.abs(rz) * aabb[:, 1], axis=1)
+        low = min(low, float(z.min()))
+    return low
 
 
 def _object_start(config: SceneConfig, hand: Hand, obj: ObjectAsset, palm) -> np.ndarray:

@@ -18,15 +18,16 @@ cx = 160, cy = 144, range 0.5 to 5.46 m), a real Kinect mode and 4x fewer rays;
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
 from fbi_data.transforms import matrix_to_pose, quat_normalize
 
-#: Default view: about 0.7 m from a point just above the Shadow palm in the
+#: The Shadow scene's view: about 0.7 m from a point just above the Shadow palm in the
 #: gymnasium-robotics ``HandManipulate*`` world (hand mount at (1, 1.25, 0.15),
-#: palm facing +z), looking down from the fingertip side.
+#: palm facing +z), looking down from the fingertip side. The Shadow hand declares it as its own
+#: view (``MjcfHand.camera_view``); replay aims a camera given without a pose at any other hand.
 DEFAULT_CAMERA_POSITION = (1.0, 0.55, 0.8)
 DEFAULT_CAMERA_TARGET = (1.0, 0.9, 0.2)
 #: methods of ``fbi_data.vision.fps.farthest_point_sample`` (all pick the same points)
@@ -57,10 +58,12 @@ class CameraConfig:
     """Principal point, x (px)."""
     cy: float = 144.0
     """Principal point, y (px)."""
-    position: tuple[float, float, float] = DEFAULT_CAMERA_POSITION
-    """Camera centre in the world (m), when ``pose`` is None."""
-    look_at: tuple[float, float, float] = DEFAULT_CAMERA_TARGET
-    """World point (m) the camera looks at, when ``pose`` is None."""
+    position: tuple[float, float, float] | None = None
+    """Camera centre in the world (m), when ``pose`` is None. None (with ``look_at`` None): replay aims the
+    camera at the hand and the object (``aimed_at``) and stores where; used unaimed, the Shadow scene's
+    view ``DEFAULT_CAMERA_POSITION``."""
+    look_at: tuple[float, float, float] | None = None
+    """World point (m) the camera looks at, when ``pose`` is None (None: see ``position``)."""
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)
     """World direction that appears up in the image (minus the image's y axis), when ``pose`` is None."""
     pose: tuple[float, ...] | None = None
@@ -87,8 +90,11 @@ class CameraConfig:
             raise ValueError(f"CameraConfig.near/far: need 0 <= near < far, got near={self.near}, far={self.far}")
         if self.depth_noise_std < 0:
             raise ValueError(f"CameraConfig.depth_noise_std: must be >= 0 m, got {self.depth_noise_std}")
-        self.position = _vec3(self.position, "position")
-        self.look_at = _vec3(self.look_at, "look_at")
+        if (self.position is None) != (self.look_at is None):
+            raise ValueError("CameraConfig.position/look_at: give both or neither (neither: aimed by replay)")
+        if self.position is not None:
+            self.position = _vec3(self.position, "position")
+            self.look_at = _vec3(self.look_at, "look_at")
         self.up = _vec3(self.up, "up")
         if self.pose is not None:
             pose = np.asarray(self.pose, dtype=np.float64)
@@ -97,7 +103,7 @@ class CameraConfig:
             pose[3:] = quat_normalize(pose[3:])
             self.pose = tuple(float(x) for x in pose)
         else:
-            forward = np.subtract(self.look_at, self.position)
+            forward = np.subtract(self.target, self.centre)
             if np.linalg.norm(forward) == 0:
                 raise ValueError("CameraConfig.look_at: must differ from position")
             if np.linalg.norm(np.cross(forward, self.up)) < 1e-9 * np.linalg.norm(forward):
@@ -111,18 +117,49 @@ class CameraConfig:
         params.update(overrides)
         return cls(**params)
 
+    @property
+    def aimed(self) -> bool:
+        """Whether the pose is given (``pose``, or ``position`` and ``look_at``); else replay aims it."""
+        return self.pose is not None or self.position is not None
+
+    @property
+    def centre(self) -> tuple[float, float, float]:
+        """Camera centre (m, world) when ``pose`` is None: ``position``, or the Shadow scene's default."""
+        return self.position if self.position is not None else DEFAULT_CAMERA_POSITION
+
+    @property
+    def target(self) -> tuple[float, float, float]:
+        """``look_at``, or the Shadow scene's default target."""
+        return self.look_at if self.look_at is not None else DEFAULT_CAMERA_TARGET
+
+    def aimed_at(self, points: np.ndarray, toward: np.ndarray, margin: float = 1.15) -> CameraConfig:
+        """This camera looking at the middle of ``points (N, 3) m`` (world) from direction ``toward``
+        (world, from the points to the camera), as close as the near plane allows and far enough that the
+        points' bounding sphere, times ``margin``, fills no more than the narrower field of view."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        toward = np.asarray(toward, dtype=np.float64) / np.linalg.norm(toward)
+        lo, hi = points.min(axis=0), points.max(axis=0)
+        centre, radius = (lo + hi) / 2, max(float(np.linalg.norm(hi - lo)) / 2, 1e-3) * margin
+        half_fov = min(np.arctan2(self.width / 2, self.fx), np.arctan2(self.height / 2, self.fy))
+        distance = max(radius / np.sin(half_fov), self.near + radius)
+        up = np.asarray(self.up, dtype=np.float64)
+        if np.linalg.norm(np.cross(toward, up / np.linalg.norm(up))) < 0.1:  # looking along up: another axis
+            up = np.eye(3)[int(np.argmin(np.abs(toward)))]
+        return replace(self, position=tuple(float(x) for x in centre + distance * toward),
+                       look_at=tuple(float(x) for x in centre), up=tuple(float(x) for x in up), pose=None)
+
     def cam_to_world(self) -> np.ndarray:
         """Camera-to-world pose (7,) with OpenCV axes (z = viewing direction)."""
         if self.pose is not None:
             return np.asarray(self.pose, dtype=np.float64)
-        z = np.subtract(self.look_at, self.position)
+        z = np.subtract(self.target, self.centre)
         z /= np.linalg.norm(z)
         x = np.cross(z, self.up)
         x /= np.linalg.norm(x)
         y = np.cross(z, x)
         m = np.eye(4)
         m[:3, :3] = np.stack([x, y, z], axis=1)
-        m[:3, 3] = self.position
+        m[:3, 3] = self.centre
         return matrix_to_pose(m)
 
     def to_dict(self) -> dict:
