@@ -33,6 +33,11 @@ class ContactConfig:
     """Scale the force by cos(angle) inside the gate (normal component on the taxel)."""
     binary_threshold: float = 0.1
     """Binary contact where force > this (N)."""
+    taxel_footprint: bool = True
+    """Each keypoint reads the object's nearest approach over its taxel, a disc of its area around it in its
+    tangent plane (centre and two rings of samples), not only at its centre: an object's corner or edge
+    pressing between keypoints (a point contact, as MuJoCo's are) registers on the taxels it lies in
+    (``docs/contact-model.md``, "Taxel footprint"). False: the keypoint reads at its centre alone."""
     batch_frames: int = 2048
     """Frames per kernel launch; bounds device memory to about 110 bytes * batch_frames * K."""
     contact_capacity: int | None = None
@@ -81,8 +86,6 @@ class LinkContactConfig:
     """Spacing of the spheres along capsule and cylinder axes (m)."""
     box_spacing: float = 2.0e-3
     """Spacing of the points on box faces (m)."""
-    edge_spacing: float = 0.5e-3
-    """Spacing of the points along the object's mesh edges (m)."""
     max_depth: float = 5.0e-3
     """Deepest penetration of a link sphere into an object that the BVH query sees (m); replayed MuJoCo
     states penetrate by up to a few millimetres."""
@@ -90,6 +93,6 @@ class LinkContactConfig:
     def __post_init__(self):
         if not self.tolerance >= 0:
             raise ValueError(f"LinkContactConfig.tolerance must be >= 0 m, got {self.tolerance}")
-        for name in ("sphere_spacing", "box_spacing", "edge_spacing", "max_depth"):
+        for name in ("sphere_spacing", "box_spacing", "max_depth"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"LinkContactConfig.{name} must be > 0 m, got {getattr(self, name)}")

@@ -104,7 +104,7 @@ class ContactEngine:
         self.kp_link = wp.array(kp_link.astype(np.int32), dtype=wp.int32, device=self.device)
         self.kp_area = wp.array(kp_area.astype(np.float64), dtype=wp.float64, device=self.device)
         self.per_frame = self.device.is_cpu if per_frame is None else per_frame
-        self.kernel = contact_kernel(cfg.angular_weighting, cfg.sign_method == "winding", self.per_frame)
+        self.kernel = contact_kernel(cfg.angular_weighting, cfg.sign_method == "winding", self.per_frame, cfg.taxel_footprint)
         self.batch_frames = 0
         self.allocations = 0  # times the batch buffers were (re)allocated: once, unless a larger batch came
         self._inputs: tuple | None = None

@@ -56,9 +56,19 @@ def closest_point_triangle_wp(p: wp.vec3d, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d
     return a + ab * (vb * denom) + ac * (vc * denom), 0
 
 
+#: points on each of the two rings (half and full radius) of a taxel's footprint (``ContactConfig.taxel_footprint``)
+FOOTPRINT_RING = 6
+
+
 @functools.cache
-def contact_kernel(angular_weighting: bool, winding_sign: bool, per_frame: bool) -> wp.Kernel:
-    """The contact kernel, specialised on the angular weighting, the sign method and the thread layout.
+def contact_kernel(angular_weighting: bool, winding_sign: bool, per_frame: bool, footprint: bool = False) -> wp.Kernel:
+    """The contact kernel, specialised on the angular weighting, the sign method, the thread layout and the
+    taxel footprint.
+
+    ``footprint``: a keypoint reads the object's nearest approach over its taxel, a disc of its area
+    (radius ``sqrt(area / pi)``) in its tangent plane, sampled at its centre and on two rings of
+    ``FOOTPRINT_RING`` points (half and full radius); the rings are queried only where the centre finds
+    the object within the query distance plus that radius. Otherwise the keypoint reads at its centre.
 
     ``per_frame``: one thread per frame looping over its keypoints (launch dim ``(n,)``; on the CPU,
     where a launch runs its threads in sequence, this is 1.5x faster); otherwise one thread per
@@ -122,38 +132,64 @@ def contact_kernel(angular_weighting: bool, winding_sign: bool, per_frame: bool)
         prev = prev_in[t]
         for k in range(k_begin, k_end):
             p = kp_in[row, k]
+            kn = kpn_in[row, k]
+            radius = wp.float64(0.0)
+            e1 = wp.vec3d()
+            e2 = wp.vec3d()
+            if wp.static(footprint):
+                radius = wp.sqrt(kp_area[k] / wp.float64(3.141592653589793))
+                a = wp.vec3d(wp.float64(1.0), wp.float64(0.0), wp.float64(0.0))
+                if wp.abs(kn[0]) > wp.float64(0.9):
+                    a = wp.vec3d(wp.float64(0.0), wp.float64(1.0), wp.float64(0.0))
+                e1 = wp.normalize(wp.cross(kn, a))
+                e2 = wp.cross(kn, e1)
 
-            # nearest object surface within the query distance (culled by each BVH), refined in float64
+            # nearest object surface within the query distance (culled by each BVH), refined in float64,
+            # at the keypoint and (footprint) over its taxel's disc
             best_d = wp.float64(FAR)
             best_m = int(-1)  # noqa: UP018, RUF046 (a dynamic Warp variable, reassigned in the loop)
             best_face = int(-1)  # noqa: UP018, RUF046
             best_pl = wp.vec3d()
             best_cp = wp.vec3d()
-            for m in range(mesh_ids.shape[0]):
-                pl = wp.transpose(rot_in[row, m]) @ (p - pos_in[row, m])
-                if wp.static(winding_sign):
-                    q = wp.mesh_query_point_sign_winding_number(
-                        mesh_ids[m], wp.vec3(pl), query_distance, winding_accuracy, 0.5
-                    )
+            near = bool(False)
+            for s in range(wp.static(1 + 2 * FOOTPRINT_RING if footprint else 1)):
+                ps = p
+                reach = query_distance
+                if s == 0:
+                    reach = query_distance + wp.float32(radius)
                 else:
-                    q = wp.mesh_query_point_no_sign(mesh_ids[m], wp.vec3(pl), query_distance)
-                if q.result:
-                    face = face_offset[m] + q.face
-                    tri = tris[face]
-                    cp, feature = closest_point_triangle_wp(pl, verts[tri[0]], verts[tri[1]], verts[tri[2]])
-                    d = wp.length(pl - cp)
-                    if wp.static(winding_sign):
-                        if q.sign < 0.0:
-                            d = -d
-                    else:
-                        if wp.dot(pl - cp, pseudonormals[face, feature]) < wp.float64(0.0):
-                            d = -d
-                    if d < best_d:
-                        best_d = d
-                        best_m = m
-                        best_face = q.face
-                        best_pl = pl
-                        best_cp = cp
+                    ring = (s - 1) // FOOTPRINT_RING
+                    angle = wp.float64(6.283185307179586) * (wp.float64((s - 1) % FOOTPRINT_RING) + wp.float64(0.5) * wp.float64(ring)) / wp.float64(FOOTPRINT_RING)
+                    r = radius * (wp.float64(0.5) + wp.float64(0.5) * wp.float64(ring))
+                    ps = p + (e1 * wp.cos(angle) + e2 * wp.sin(angle)) * r
+                if s == 0 or near:
+                    for m in range(mesh_ids.shape[0]):
+                        pl = wp.transpose(rot_in[row, m]) @ (ps - pos_in[row, m])
+                        if wp.static(winding_sign):
+                            q = wp.mesh_query_point_sign_winding_number(
+                                mesh_ids[m], wp.vec3(pl), reach, winding_accuracy, 0.5
+                            )
+                        else:
+                            q = wp.mesh_query_point_no_sign(mesh_ids[m], wp.vec3(pl), reach)
+                        if q.result:
+                            near = True
+                            face = face_offset[m] + q.face
+                            tri = tris[face]
+                            cp, feature = closest_point_triangle_wp(pl, verts[tri[0]], verts[tri[1]], verts[tri[2]])
+                            d = wp.length(pl - cp)
+                            within = d <= wp.float64(query_distance)  # the centre looked further (the disc)
+                            if wp.static(winding_sign):
+                                if q.sign < 0.0:
+                                    d = -d
+                            else:
+                                if wp.dot(pl - cp, pseudonormals[face, feature]) < wp.float64(0.0):
+                                    d = -d
+                            if within and d < best_d:
+                                best_d = d
+                                best_m = m
+                                best_face = q.face
+                                best_pl = pl
+                                best_cp = cp
 
             if best_m < 0:
                 distance_out[t, k] = wp.inf

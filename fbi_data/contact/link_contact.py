@@ -16,10 +16,12 @@ A link's distance to the objects is the smaller of two one-sided measures:
   ``radius + max(tolerance, max_depth)`` (a centre inside the object lies up to ``max_depth``
   from its surface) after a cull by the object's box, so far spheres cost little; exact for a
   face or edge of the object touching the link, up to the sampling of the link;
-* over the object's vertices and points along its edges (``edge_spacing`` apart), the analytic
-  signed distance to each primitive geom of the link (sphere, capsule, cylinder, box): exact for
-  a corner of the object pressing into a link face between the sampled points (a cube's corner
-  in the palm), and, up to the edge sampling, for an edge of the object across a link face.
+* over the object's mesh edges, the least analytic signed distance of each primitive geom of the
+  link (sphere, capsule, cylinder, box) along the edge (a golden-section search: a convex shape's
+  signed distance is convex along a line): exact for a corner of the object pressing into a link
+  face between the sampled points (a cube's corner in the palm), an edge of the object across a
+  link face, and an edge of the object across an edge of a box link (which no sampling catches at
+  the 10 um penetrations of MuJoCo's soft contacts).
 
 The link touches when that distance is at most ``tolerance``.
 """
@@ -43,7 +45,7 @@ wp.set_module_options({"enable_backward": False})  # no gradient flows through t
 FAR_GAP = 1.0e30
 
 
-#: analytic primitives of the vertex test (``_primitive_sdf``'s ``kind``)
+#: analytic primitives of the edge test (``_primitive_sdf``'s ``kind``)
 PRIMITIVE_KIND = {
     int(mujoco.mjtGeom.mjGEOM_SPHERE): 0,
     int(mujoco.mjtGeom.mjGEOM_CAPSULE): 1,
@@ -185,13 +187,46 @@ def _primitive_sdf(kind: int, size: wp.vec3, p: wp.vec3) -> float:
     return wp.length(outside) + wp.min(wp.max(q[0], wp.max(q[1], q[2])), 0.0)
 
 
+#: golden-section steps of the edge test: the bracket shrinks to 0.618^40 = 4e-9 of an edge's length
+EDGE_STEPS = 40
+
+
+@wp.func
+def _edge_min_sdf(kind: int, size: wp.vec3, a: wp.vec3, b: wp.vec3) -> float:
+    """The least signed distance (m) of a primitive over the segment ``a``-``b`` (geom frame): a convex
+    shape's signed distance is convex along a line, so a golden-section search finds its minimum."""
+    lo = float(0.0)
+    hi = float(1.0)
+    g = float(0.6180339887)
+    x1 = hi - g * (hi - lo)
+    x2 = lo + g * (hi - lo)
+    f1 = _primitive_sdf(kind, size, a + (b - a) * x1)
+    f2 = _primitive_sdf(kind, size, a + (b - a) * x2)
+    for _ in range(EDGE_STEPS):
+        if f1 < f2:
+            hi = x2
+            x2 = x1
+            f2 = f1
+            x1 = hi - g * (hi - lo)
+            f1 = _primitive_sdf(kind, size, a + (b - a) * x1)
+        else:
+            lo = x1
+            x1 = x2
+            f1 = f2
+            x2 = lo + g * (hi - lo)
+            f2 = _primitive_sdf(kind, size, a + (b - a) * x2)
+    ends = wp.min(_primitive_sdf(kind, size, a), _primitive_sdf(kind, size, b))
+    return wp.min(wp.min(f1, f2), ends)
+
+
 @wp.kernel
-def _vertex_distance_kernel(
+def _edge_distance_kernel(
     obj_pose: wp.array2d(dtype=wp.transform),
     link_pose: wp.array2d(dtype=wp.transform),
-    sample_bvh: wp.array(dtype=wp.uint64),
-    sample: wp.array(dtype=wp.vec3),
-    sample_offset: wp.array(dtype=wp.int32),
+    edge_bvh: wp.array(dtype=wp.uint64),
+    edge_a: wp.array(dtype=wp.vec3),
+    edge_b: wp.array(dtype=wp.vec3),
+    edge_offset: wp.array(dtype=wp.int32),
     prim_pose: wp.array(dtype=wp.transform),
     prim_kind: wp.array(dtype=wp.int32),
     prim_size: wp.array(dtype=wp.vec3),
@@ -207,57 +242,56 @@ def _vertex_distance_kernel(
     g = pair_prim[i]
     l = prim_link[g]
     geom = link_pose[t, l] * prim_pose[g]
-    for m in range(sample_bvh.shape[0]):
+    for m in range(edge_bvh.shape[0]):
         obj_from_geom = wp.transform_inverse(obj_pose[t, m]) * geom
         c = wp.transform_get_translation(obj_from_geom)
-        # the geom's box in the object frame: only the object's samples inside it can touch the geom
+        # the geom's box in the object frame: only the object's edges whose boxes meet it can touch the geom
         r = wp.quat_to_matrix(wp.transform_get_rotation(obj_from_geom))
         e = prim_extent[g]
         reach = wp.vec3(tolerance)
-        for a in range(3):
-            reach[a] += wp.abs(r[a, 0]) * e[0] + wp.abs(r[a, 1]) * e[1] + wp.abs(r[a, 2]) * e[2]
+        for k in range(3):
+            reach[k] += wp.abs(r[k, 0]) * e[0] + wp.abs(r[k, 1]) * e[1] + wp.abs(r[k, 2]) * e[2]
         geom_from_obj = wp.transform_inverse(obj_from_geom)
-        query = wp.bvh_query_aabb(sample_bvh[m], c - reach, c + reach)
+        query = wp.bvh_query_aabb(edge_bvh[m], c - reach, c + reach)
         j = int(0)  # noqa: UP018, RUF046 (a dynamic Warp variable, written by the query)
         while wp.bvh_query_next(query, j):
-            d = _primitive_sdf(prim_kind[g], prim_size[g], wp.transform_point(geom_from_obj, sample[sample_offset[m] + j]))
+            a = wp.transform_point(geom_from_obj, edge_a[edge_offset[m] + j])
+            b = wp.transform_point(geom_from_obj, edge_b[edge_offset[m] + j])
+            d = _edge_min_sdf(prim_kind[g], prim_size[g], a, b)
             if d <= tolerance:
                 wp.atomic_min(link_distance_out, t, l, d)
 
 
-def surface_samples(vertices: np.ndarray, faces: np.ndarray, spacing: float) -> np.ndarray:
-    """The vertices ``(V, 3)`` of a mesh and points along each of its edges at most ``spacing`` apart."""
-    edges = np.unique(np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
-    a, b = vertices[edges[:, 0]], vertices[edges[:, 1]]
-    n = np.ceil(np.linalg.norm(b - a, axis=1) / spacing).astype(int)  # segments per edge
-    e = np.repeat(np.arange(len(edges)), np.maximum(n - 1, 0))
-    if not len(e):
-        return vertices
-    k = np.arange(len(e)) - np.repeat(np.cumsum(n - 1) - (n - 1), np.maximum(n - 1, 0)) + 1  # 1 .. n-1 per edge
-    w = (k / n[e])[:, None]
-    return np.concatenate([vertices, a[e] * (1 - w) + b[e] * w])
+def mesh_edges(faces: np.ndarray) -> np.ndarray:
+    """(E, 2) vertex indices of the unique edges of a triangle mesh."""
+    return np.unique(np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
 
 
 @dataclass
-class ObjectSamples:
-    """The vertex test's points of M objects (:func:`surface_samples`, object frames) and a BVH per object.
+class ObjectEdges:
+    """The edge test's segments of M objects (their mesh edges, object frames) and a BVH of their boxes per object.
 
-    points: (N,) vec3 m, object m's from ``offset[m]``; bvh_ids: (M,) uint64 ids of ``bvhs``."""
+    a, b: (E,) vec3 m, the ends of each edge, object m's from ``offset[m]``; bvh_ids: (M,) uint64 ids of ``bvhs``."""
 
-    points: wp.array
+    a: wp.array
+    b: wp.array
     offset: wp.array
     bvhs: list
     bvh_ids: wp.array
 
     @classmethod
-    def build(cls, meshes: ContactMeshes, spacing: float) -> ObjectSamples:
+    def build(cls, meshes: ContactMeshes) -> ObjectEdges:
         device = meshes.device
-        per_object = [surface_samples(v, f, spacing).astype(np.float32) for v, f in zip(meshes.vertices, meshes.faces)]
-        arrays = [wp.array(x, dtype=wp.vec3, device=device) for x in per_object]
-        bvhs = [wp.Bvh(a, a) for a in arrays]  # zero-size boxes: one per sample point
+        ends = []
+        for v, f in zip(meshes.vertices, meshes.faces):
+            e = mesh_edges(np.asarray(f))
+            ends.append((np.asarray(v, np.float32)[e[:, 0]], np.asarray(v, np.float32)[e[:, 1]]))
+        bvhs = [wp.Bvh(wp.array(np.minimum(a, b), dtype=wp.vec3, device=device),
+                       wp.array(np.maximum(a, b), dtype=wp.vec3, device=device)) for a, b in ends]
         return cls(
-            points=wp.array(np.concatenate(per_object), dtype=wp.vec3, device=device),
-            offset=wp.array(np.cumsum([0] + [len(x) for x in per_object[:-1]]).astype(np.int32), dtype=wp.int32, device=device),
+            a=wp.array(np.concatenate([a for a, _ in ends]), dtype=wp.vec3, device=device),
+            b=wp.array(np.concatenate([b for _, b in ends]), dtype=wp.vec3, device=device),
+            offset=wp.array(np.cumsum([0] + [len(a) for a, _ in ends[:-1]]).astype(np.int32), dtype=wp.int32, device=device),
             bvhs=bvhs,
             bvh_ids=wp.array(np.array([b.id for b in bvhs], dtype=np.uint64), dtype=wp.uint64, device=device),
         )
@@ -300,14 +334,14 @@ class LinkContactEngine:
     """Link contact of ``spheres`` against ``meshes``, built once and called per batch of frames.
 
     Holds on the device what does not change between calls (the spheres, their chunks, the links'
-    primitives, the objects' boxes and their :class:`ObjectSamples`, built at the first call that
+    primitives, the objects' boxes and their :class:`ObjectEdges`, built at the first call that
     needs them unless given) and reuses its per-call buffers (poses, active pairs, distances),
     grown only when a call has more frames or pairs than any before it. On CUDA the inputs go up
     from pinned host mirrors and the distances come back into one, asynchronously."""
 
     def __init__(self, spheres: LinkSpheres, meshes: ContactMeshes, cfg: LinkContactConfig | None = None,
-                 samples: ObjectSamples | None = None):
-        self.spheres, self.meshes, self.cfg, self.samples = spheres, meshes, cfg or LinkContactConfig(), samples
+                 edges: ObjectEdges | None = None):
+        self.spheres, self.meshes, self.cfg, self.edges = spheres, meshes, cfg or LinkContactConfig(), edges
         device = self.device = wp.get_device(meshes.device)
         L = self.num_links = len(spheres.link_names)
         self.bound_centre, self.bound_radius = _bounding_spheres(spheres.centre, spheres.radius, spheres.link, L)
@@ -378,14 +412,14 @@ class LinkContactEngine:
                 device=device,
             )
         if len(prim_frame):
-            if self.samples is None:
-                self.samples = ObjectSamples.build(self.meshes, cfg.edge_spacing)
-            s = self.samples
+            if self.edges is None:
+                self.edges = ObjectEdges.build(self.meshes)
+            s = self.edges
             wp.launch(
-                _vertex_distance_kernel,
+                _edge_distance_kernel,
                 dim=len(prim_frame),
                 inputs=[
-                    obj_pose, link_pose, s.bvh_ids, s.points, s.offset, self.prim_pose, self.prim_kind,
+                    obj_pose, link_pose, s.bvh_ids, s.a, s.b, s.offset, self.prim_pose, self.prim_kind,
                     self.prim_size, self.prim_extent, self.prim_link,
                     b["prim_frame"].put(prim_frame.astype(np.int32)), b["prim_index"].put(prim_index.astype(np.int32)),
                     float(cfg.tolerance),
@@ -406,14 +440,14 @@ def link_contact(
     obj_poses: np.ndarray,
     meshes: ContactMeshes,
     cfg: LinkContactConfig | None = None,
-    samples: ObjectSamples | None = None,
+    edges: ObjectEdges | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-link distance to the objects and binary contact (a :class:`LinkContactEngine` made for this
     call; keep one engine to call it again with the same links and objects).
 
     link_world: (T, L, 4, 4) world transforms of ``spheres.link_names``; obj_poses: (T, M, 7).
-    samples: the objects' :class:`ObjectSamples` (built from ``meshes`` when not given; pass them
+    edges: the objects' :class:`ObjectEdges` (built from ``meshes`` when not given; pass them
     to reuse them across calls with the same objects).
     Returns ``distance (T, L) m`` (+inf beyond ``tolerance``) and ``touch (T, L) uint8``.
     """
-    return LinkContactEngine(spheres, meshes, cfg, samples).compute(link_world, obj_poses)
+    return LinkContactEngine(spheres, meshes, cfg, edges).compute(link_world, obj_poses)

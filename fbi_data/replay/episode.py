@@ -18,7 +18,7 @@ import numpy as np
 import trimesh
 
 from fbi_data.contact import ContactConfig, ContactEngine, ContactMeshes, box_mesh
-from fbi_data.contact.link_contact import LinkContactEngine, ObjectSamples, link_spheres
+from fbi_data.contact.link_contact import LinkContactEngine, ObjectEdges, link_spheres
 from fbi_data.contact.sensor_model import SensorModelConfig, apply_sensor_model
 from fbi_data.layouts.format import Layout
 from fbi_data.mjmodel.files import compile_model_xml
@@ -36,13 +36,13 @@ TABLE_HALF_THICKNESS = 0.05
 @dataclass
 class _SceneStructures:
     """Per-object Warp structures of a replayer, built once and reused by every batch of the object:
-    contact meshes (object, table), the link-contact vertex test's samples of the object's, the camera scene
+    contact meshes (object, table), the link-contact edge test's edges of the object, the camera scene
     (object, hand links, table), the contact parameters for this object (the winding-number sign when
     its mesh is not closed), and the stage engines that own the device buffers of a batch (see
     docs/replay.md, "Stage engines")."""
 
     contact_meshes: ContactMeshes
-    samples: ObjectSamples | None  # None when the hand has no collision geometry (MANO)
+    edges: ObjectEdges | None  # None when the hand has no collision geometry (MANO)
     scene: SceneMeshes
     contact: ContactConfig
     object_surfaces: int  # contact meshes of the object (its convex parts, or 1), before the table
@@ -122,7 +122,7 @@ class EpisodeReplayer:
             # a link touches the object, not the table (a hand mounted low rests on it in every frame)
             object_meshes = meshes if p.table_height is None else ContactMeshes.build(contact_objects[:num_surfaces],
                                                                                         device=device)
-            samples = None if self.spheres is None else ObjectSamples.build(object_meshes, p.cfg.link_contact.edge_spacing)
+            edges = None if self.spheres is None else ObjectEdges.build(object_meshes)
             # the pseudonormal inside test needs a closed surface (convex parts are); the winding number
             # tolerates the small holes of a nearly closed visual mesh
             closed = p.cfg.contact_geometry == "collision" or vis_closed
@@ -135,10 +135,10 @@ class EpisodeReplayer:
                                      layout.kp_area, capacity, device)
 
             self._structures[key] = _SceneStructures(
-                meshes, samples, scene, contact, num_surfaces, dense=engine(p.layout),
+                meshes, edges, scene, contact, num_surfaces, dense=engine(p.layout),
                 sensor=None if p.sensor_layout is None else engine(p.sensor_layout),
                 links=None if self.spheres is None else LinkContactEngine(self.spheres, object_meshes, p.cfg.link_contact,
-                                                                          samples),
+                                                                          edges),
                 renderer=PointCloudRenderer(scene, p.aimed_cameras, self._sampler, self._ray_outputs))
         return self._structures[key]
 

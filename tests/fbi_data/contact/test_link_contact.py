@@ -12,7 +12,6 @@ from fbi_data.contact.link_contact import (
     LinkContactConfig,
     link_contact,
     link_spheres,
-    surface_samples,
 )
 from fbi_data.mjmodel.files import compile_model_xml
 from fbi_data.replay import EpisodeReplayer, ReplayConfig, plan
@@ -109,18 +108,46 @@ def test_deep_box_penetration_is_measured(two_links):
     assert dist[0, 1] == pytest.approx(-0.003, abs=2e-5) and touch[0, 1] == 1
 
 
-def test_surface_samples_cover_every_edge():
-    v, f = box_mesh([0.01, 0.02, 0.03])
-    pts = surface_samples(v, f, 0.001)
-    assert len(pts) > len(v)
-    edges = np.unique(np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
-    for a, b in edges:
-        # the samples on edge ab are spaced <= 1 mm, endpoints included
-        ab = v[b] - v[a]
-        s = (pts - v[a]) @ ab / (ab @ ab)
-        on = (s >= -1e-9) & (s <= 1 + 1e-9) & (np.linalg.norm(pts - v[a] - s[:, None] * ab, axis=1) < 1e-9)
-        gaps = np.diff(np.sort(s[on])) * np.linalg.norm(ab)
-        assert gaps.max() <= 0.001 + 1e-12
+def _crossing_cube(gap: float) -> np.ndarray:
+    """(4, 4) pose of a 10 mm cube whose edge crosses the box link's top edge (x direction, at y = 0.11,
+    z = 0.02) at right angles, ridge against ridge, ``gap`` m apart along their common normal (< 0: inside)."""
+    n = np.array([0.0, 1.0, 1.0]) / np.sqrt(2)  # the link edge's outward bisector
+    d = np.cross([1.0, 0.0, 0.0], n)  # the cube's edge direction, across the link's edge
+    b0 = np.array([1.0, 1.0, 0.0]) / np.sqrt(2)  # the cube's edge along z at corner (+h, +h) points along b0
+    source = np.stack([[0, 0, 1.0], b0, np.cross([0, 0, 1.0], b0)], axis=1)
+    target = np.stack([d, -n, np.cross(d, -n)], axis=1)
+    M = np.eye(4)
+    M[:3, :3] = target @ source.T
+    M[:3, 3] = np.array([0.0, 0.11, 0.02]) + gap * n - M[:3, :3] @ [0.005, 0.005, 0.0]
+    return M
+
+
+@pytest.mark.parametrize("gap", [-2e-5, -5e-6, 2e-5])
+def test_object_edge_across_a_box_edge_agrees_with_mujoco(two_links, gap):
+    """A cube's edge across the box link's edge, ridge against ridge, penetrating by microns (MuJoCo's soft
+    contacts): no point of either sampling lies inside the other; the edge test finds the penetration.
+    Its distance is the deepest edge point's depth under the nearest face, gap / sqrt(2) here, where
+    MuJoCo (mj_geomDistance) gives the gap itself."""
+    _, sp = two_links
+    links = np.stack([np.eye(4), np.eye(4)], 0)[None]
+    links[0, 1, :3, 3] = [0.0, 0.1, 0.0]
+    links[0, 0, :3, 3] = [0.0, 0.0, -1.0]  # the capsule far away
+    M = _crossing_cube(gap)
+    pose = matrix_to_pose(M)
+    dist, touch = link_contact(links, sp, pose[None, None], ContactMeshes.build([box_mesh([0.005] * 3)]),
+                               LinkContactConfig(tolerance=0.0))
+    m = mujoco.MjModel.from_xml_string(f"""<mujoco><worldbody>
+      <body pos="0 0.1 0"><geom type="box" size="0.03 0.01 0.02"/></body>
+      <body pos="{' '.join(map(str, pose[:3]))}" quat="{' '.join(map(str, pose[3:]))}">
+        <geom type="box" size="0.005 0.005 0.005"/></body></worldbody></mujoco>""")
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    theirs = mujoco.mj_geomDistance(m, d, 0, 1, 0.01, None)
+    assert theirs == pytest.approx(gap, abs=1e-6)
+    if gap < 0:
+        assert touch[0, 1] == 1 and dist[0, 1] == pytest.approx(theirs / np.sqrt(2), abs=1e-6)
+    else:
+        assert touch[0, 1] == 0
 
 
 def _agreement(traj: Path, surfaces_of=None) -> tuple[float, float]:
