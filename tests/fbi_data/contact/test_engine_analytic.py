@@ -13,7 +13,7 @@ from fbi_data.contact.barrier import barrier_force
 from fbi_data.transforms import quat_from_axis_angle, rotate_vectors, transform_points
 from tests.fbi_data.contact.conftest import DEVICES, random_pose
 
-CFG = ContactConfig()
+CFG = ContactConfig(taxel_footprint=False)  # point readings: the analytic answers are at the keypoint itself
 
 
 def _box_reference(p: np.ndarray, h: np.ndarray):
@@ -133,8 +133,9 @@ def test_angular_gate_and_weighting(device):
     kp = np.tile([0.0, 0.0, 0.0502], (1, len(angles), 1))  # 0.2 mm above the top face
     pose = np.array([[[0, 0, 0, 1, 0, 0, 0.0]]])
     full = barrier_force(np.array(2e-4), CFG.d_hat, CFG.d_ext, CFG.kappa, CFG.default_area)
-    weighted = compute(kp, normals, pose, meshes, dt=0.04, device=device).force[0]
-    gate_only = compute(kp, normals, pose, meshes, cfg=ContactConfig(angular_weighting=False), dt=0.04, device=device).force[0]
+    weighted = compute(kp, normals, pose, meshes, cfg=CFG, dt=0.04, device=device).force[0]
+    gate_only = compute(kp, normals, pose, meshes, cfg=ContactConfig(angular_weighting=False, taxel_footprint=False), dt=0.04,
+                        device=device).force[0]
     gate = angles <= CFG.max_angle
     np.testing.assert_allclose(weighted, np.where(gate, full * np.cos(angles), 0.0), rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(gate_only, np.where(gate, full, 0.0), rtol=1e-6, atol=1e-9)
@@ -218,10 +219,11 @@ def test_errors_name_the_field():
 
 
 @pytest.mark.parametrize("winding_sign", [False, True])
-def test_contact_kernel_cuda_layout_compiles_to_cuda_code(cuda_cubin, winding_sign):
+@pytest.mark.parametrize("footprint", [False, True])
+def test_contact_kernel_cuda_layout_compiles_to_cuda_code(cuda_cubin, winding_sign, footprint):
     from fbi_data.contact.kernels import contact_kernel
 
-    kernel = contact_kernel(angular_weighting=True, winding_sign=winding_sign, per_frame=False)
+    kernel = contact_kernel(angular_weighting=True, winding_sign=winding_sign, per_frame=False, footprint=footprint)
     assert cuda_cubin(kernel.module).stat().st_size > 1000
 
 
@@ -238,3 +240,45 @@ def test_compute_checks_each_input_once(monkeypatch):
     normals = np.tile([[0.0, 0.0, -1.0]], (2, 3, 1))
     out = compute(kp, normals, np.tile([0, 0, 0, 1, 0, 0, 0.0], (2, 1, 1)), meshes)
     assert sorted(calls) == ["_validate_frames", "_validate_layout"] and out.binary.shape == (2, 3)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("where", ["centre", "half ring", "full ring", "outside"])
+def test_taxel_footprint_reads_a_corner_under_its_samples(device, where):
+    """A cube's corner 0.2 mm into the plane of a keypoint's taxel (area 16 mm^2, disc radius 2.26 mm):
+    under the centre or under a sample of the footprint's rings (e1 = +y, e2 = -x for a +z normal) the
+    keypoint reads the depth of that sample inside the cube (0.2 mm / sqrt(3) under its three faces)
+    and registers contact; point readings register it under the centre only; beyond the disc, nothing."""
+    area = 16e-6
+    radius = np.sqrt(area / np.pi)
+    e1, e2 = np.array([0.0, 1.0, 0.0]), np.array([-1.0, 0.0, 0.0])
+    corner = {"centre": np.zeros(3), "half ring": 0.5 * radius * e1,
+              "full ring": radius * (np.cos(np.pi / 6) * e1 + np.sin(np.pi / 6) * e2), "outside": 1.5 * radius * e1}[where]
+    v, f = box_mesh([0.005, 0.005, 0.005])
+    a = np.array([1.0, 1.0, 1.0]) / np.sqrt(3)  # the body diagonal turned onto -z: a corner points down
+    axis = np.cross(a, [0, 0, -1.0])
+    R = _rotation(axis / np.linalg.norm(axis), np.arccos(-a[2]))
+    pose = np.array([[[corner[0], corner[1], 0.005 * np.sqrt(3) - 0.0002, *_quat(R)]]])
+    meshes = ContactMeshes.build([(v, f)], device=device)
+    kp, normal = np.zeros((1, 1, 3)), np.array([[[0.0, 0.0, 1.0]]])
+    on = compute(kp, normal, pose, meshes, cfg=ContactConfig(), kp_area=np.array([area]), device=device)
+    off = compute(kp, normal, pose, meshes, cfg=ContactConfig(taxel_footprint=False), kp_area=np.array([area]),
+                  device=device)
+    if where == "outside":
+        assert on.binary[0, 0] == 0 and off.binary[0, 0] == 0
+        return
+    assert on.distance[0, 0] == pytest.approx(-0.0002 / np.sqrt(3), abs=2e-6) and on.binary[0, 0] == 1
+    assert off.binary[0, 0] == (1 if where == "centre" else 0)
+
+
+def _rotation(k: np.ndarray, angle: float) -> np.ndarray:
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def _quat(R: np.ndarray) -> np.ndarray:
+    from fbi_data.transforms import matrix_to_pose
+
+    M = np.eye(4)
+    M[:3, :3] = R
+    return matrix_to_pose(M)[3:]

@@ -41,7 +41,7 @@ def _points_around(mesh: trimesh.Trimesh, n: int, rng: np.random.Generator, reac
 def test_squared_distance_and_sign_match_ipctk_and_trimesh(name, sign_method, device, request):
     mesh: trimesh.Trimesh = request.getfixturevalue(name)
     rng = np.random.default_rng(5)
-    cfg = ContactConfig(sign_method=sign_method)
+    cfg = ContactConfig(sign_method=sign_method, taxel_footprint=False)  # point readings, as ipctk measures
     local = _points_around(mesh, 300, rng, reach=0.0015)
     pose = random_pose(rng)
     meshes = ContactMeshes.build([(mesh.vertices, mesh.faces)], device=device)
@@ -78,8 +78,9 @@ def test_matches_cpu_reference(device, torus_mesh):
     poses, local, kp, normals = _posed_frames(torus_mesh, 3, 200, np.random.default_rng(6))
     meshes_cpu = ContactMeshes.build([(torus_mesh.vertices, torus_mesh.faces)], device="cpu")
     meshes_dev = ContactMeshes.build([(torus_mesh.vertices, torus_mesh.faces)], device=device)
-    ref = compute(kp, normals, poses, meshes_cpu, dt=0.04, device="cpu")
-    got = compute(kp, normals, poses, meshes_dev, dt=0.04, device=device)
+    point = ContactConfig(taxel_footprint=False)  # point readings: the ipctk distance below is at the keypoint
+    ref = compute(kp, normals, poses, meshes_cpu, point, dt=0.04, device="cpu")
+    got = compute(kp, normals, poses, meshes_dev, point, dt=0.04, device=device)
     np.testing.assert_array_equal(got.object_id, ref.object_id)
     hit = ref.object_id >= 0
     np.testing.assert_allclose(got.distance[hit], ref.distance[hit], atol=1e-7)

@@ -102,7 +102,9 @@ def test_link_contact_precision_recall(rollout_frames, device):
     kp_link = np.repeat(np.arange(3), K1)
     meshes = ContactMeshes.build([box_mesh(BOX_HALF)], device=device)
     poses = np.tile([0, 0, 0, 1, 0, 0, 0.0], (len(pos), 1, 1))
-    res = compute(kp, normals, poses, meshes, kp_link=kp_link, num_links=3, dt=0.01, device=device)
+    # each keypoint's taxel is its share of the capsule's surface (its footprint: ContactConfig.taxel_footprint)
+    area = np.full(3 * K1, (4 * np.pi * RADIUS * HALF_LEN + 4 * np.pi * RADIUS**2) / K1)
+    res = compute(kp, normals, poses, meshes, kp_link=kp_link, num_links=3, kp_area=area, dt=0.01, device=device)
 
     ours = res.link_binary.astype(bool)
     theirs = mujoco_touch.astype(bool)

@@ -2,7 +2,8 @@
 
 Keypoints are sampled densely (2 mm) on the analytic collision geoms (capsules, boxes) of every hand
 link, so this measures the engine, not a layout's coverage. MuJoCo has no sensing side, so the angular
-gate is opened and the weighting switched off; distances, barrier and threshold are the defaults.
+gate is opened, the weighting and the taxel footprint switched off; distances, barrier and threshold
+are the defaults.
 The figures are printed (``pytest -s``) and recorded in docs/contact-model.md.
 """
 
@@ -85,7 +86,8 @@ def _agreement(path) -> tuple[int, int, int]:
     p_geom, n_geom, geom = np.concatenate(pts), np.concatenate(nrm), np.concatenate(geom)
     kp_link = np.array([link_of[model.geom_bodyid[g]] for g in geom])
     obj_root = model.body_rootid[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, OBJECT_BODY)]
-    cfg = ContactConfig(max_angle=math.pi, angular_weighting=False)
+    # keypoints 2 mm apart read at their centres (a 5 mm taxel's footprint would overlap its neighbours')
+    cfg = ContactConfig(max_angle=math.pi, angular_weighting=False, taxel_footprint=False)
     tp = fp = fn = 0
     for ep in episodes:
         obj = get_object(ep.object, scale=ep.object_scale)
