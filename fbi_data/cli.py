@@ -30,6 +30,17 @@ def positive_int(text: str) -> int:
     return value
 
 
+def direction(text: str) -> tuple[float, float, float]:
+    """argparse type: a direction ``x,y,z`` (three numbers, not all zero)."""
+    try:
+        value = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        value = ()
+    if len(value) != 3 or not any(value):
+        raise argparse.ArgumentTypeError(f"give three numbers x,y,z, not all zero, got {text!r}")
+    return value
+
+
 def device_name(text: str) -> str:
     """argparse type: ``cpu``, ``cuda`` or ``cuda:N``."""
     kind, _, index = text.partition(":")

@@ -81,6 +81,9 @@ class ContactEngine:
     kept across calls); benchmarks time :meth:`launch` alone.
     ``per_frame``: the kernel's thread layout (see :func:`~fbi_data.contact.kernels.contact_kernel`);
     default one thread per frame on the CPU, one per (frame, keypoint) on CUDA.
+    ``kp_footprint``: (K,) m radius of each taxel's footprint (``ContactConfig.taxel_footprint``); default
+    ``sqrt(kp_area / pi)``, the disc of the taxel's area (replay gives the flat part of it on the link,
+    ``fbi_data.layouts.footprint``).
     """
 
     def __init__(
@@ -94,6 +97,7 @@ class ContactEngine:
         batch_frames: int,
         device: str,
         per_frame: bool | None = None,
+        kp_footprint: np.ndarray | None = None,
     ):
         self.device = wp.get_device(device)
         if str(self.device) != meshes.device:
@@ -103,6 +107,10 @@ class ContactEngine:
         self.num_keypoints, self.num_links = num_keypoints, num_links
         self.kp_link = wp.array(kp_link.astype(np.int32), dtype=wp.int32, device=self.device)
         self.kp_area = wp.array(kp_area.astype(np.float64), dtype=wp.float64, device=self.device)
+        footprint = np.sqrt(kp_area / np.pi) if kp_footprint is None else np.asarray(kp_footprint, dtype=np.float64)
+        if footprint.shape != (num_keypoints,) or not np.all(footprint >= 0):
+            raise ValueError(f"compute: kp_footprint must be ({num_keypoints},) radii >= 0 m, got shape {footprint.shape}")
+        self.kp_footprint = wp.array(footprint, dtype=wp.float64, device=self.device)
         self.per_frame = self.device.is_cpu if per_frame is None else per_frame
         self.kernel = contact_kernel(cfg.angular_weighting, cfg.sign_method == "winding", self.per_frame, cfg.taxel_footprint)
         self.batch_frames = 0
@@ -195,7 +203,7 @@ class ContactEngine:
             dim=(n,) if self.per_frame else (n, self.num_keypoints),
             inputs=[
                 m.mesh_ids, m.verts64, m.tris, m.pseudonormals, m.face_offset, self.kp_link, self.kp_area,
-                cfg.query_distance, cfg.winding_accuracy, cfg.d_hat, cfg.d_ext, cfg.kappa,
+                self.kp_footprint, cfg.query_distance, cfg.winding_accuracy, cfg.d_hat, cfg.d_ext, cfg.kappa,
                 math.cos(cfg.max_angle), 1.0 / dt, cfg.binary_threshold, frame_offset, self.contact_capacity,
                 row0, prev_rows, kp, kpn, rot, pos,
             ],

@@ -65,10 +65,10 @@ def contact_kernel(angular_weighting: bool, winding_sign: bool, per_frame: bool,
     """The contact kernel, specialised on the angular weighting, the sign method, the thread layout and the
     taxel footprint.
 
-    ``footprint``: a keypoint reads the object's nearest approach over its taxel, a disc of its area
-    (radius ``sqrt(area / pi)``) in its tangent plane, sampled at its centre and on two rings of
-    ``FOOTPRINT_RING`` points (half and full radius); the rings are queried only where the centre finds
-    the object within the query distance plus that radius. Otherwise the keypoint reads at its centre.
+    ``footprint``: a keypoint reads the object's nearest approach over its taxel, a disc of radius
+    ``kp_footprint`` in its tangent plane, sampled at its centre and on two rings of ``FOOTPRINT_RING``
+    points (half and full radius); the rings are queried only where the centre finds the object within
+    the query distance plus that radius. Otherwise the keypoint reads at its centre.
 
     ``per_frame``: one thread per frame looping over its keypoints (launch dim ``(n,)``; on the CPU,
     where a launch runs its threads in sequence, this is 1.5x faster); otherwise one thread per
@@ -89,6 +89,7 @@ def contact_kernel(angular_weighting: bool, winding_sign: bool, per_frame: bool,
         face_offset: wp.array(dtype=wp.int32),
         kp_link: wp.array(dtype=wp.int32),
         kp_area: wp.array(dtype=wp.float64),
+        kp_footprint: wp.array(dtype=wp.float64),
         query_distance: wp.float32,
         winding_accuracy: wp.float32,
         d_hat: wp.float64,
@@ -137,7 +138,7 @@ def contact_kernel(angular_weighting: bool, winding_sign: bool, per_frame: bool,
             e1 = wp.vec3d()
             e2 = wp.vec3d()
             if wp.static(footprint):
-                radius = wp.sqrt(kp_area[k] / wp.float64(3.141592653589793))
+                radius = kp_footprint[k]
                 a = wp.vec3d(wp.float64(1.0), wp.float64(0.0), wp.float64(0.0))
                 if wp.abs(kn[0]) > wp.float64(0.9):
                     a = wp.vec3d(wp.float64(0.0), wp.float64(1.0), wp.float64(0.0))

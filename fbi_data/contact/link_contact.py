@@ -7,7 +7,7 @@ it. Every collision geom of a link is represented by spheres in the link frame:
 * capsule: spheres of its radius along its axis, ``sphere_spacing`` apart;
 * sphere: itself; cylinder: like a capsule (its flat ends are rounded);
 * box: points (spheres of radius 0) on a grid over its six faces, edges included;
-* mesh: its vertices as spheres of radius 0.
+* mesh: its vertices as spheres of radius 0 (and, for the edge test, the planes of its convex hull).
 
 A link's distance to the objects is the smaller of two one-sided measures:
 
@@ -17,7 +17,7 @@ A link's distance to the objects is the smaller of two one-sided measures:
   from its surface) after a cull by the object's box, so far spheres cost little; exact for a
   face or edge of the object touching the link, up to the sampling of the link;
 * over the object's mesh edges, the least analytic signed distance of each primitive geom of the
-  link (sphere, capsule, cylinder, box) along the edge (a golden-section search: a convex shape's
+  link (sphere, capsule, cylinder, box, a mesh's convex hull) along the edge (a golden-section search: a convex shape's
   signed distance is convex along a line): exact for a corner of the object pressing into a link
   face between the sampled points (a cube's corner in the palm), an edge of the object across a
   link face, and an edge of the object across an edge of a box link (which no sampling catches at
@@ -51,6 +51,7 @@ PRIMITIVE_KIND = {
     int(mujoco.mjtGeom.mjGEOM_CAPSULE): 1,
     int(mujoco.mjtGeom.mjGEOM_CYLINDER): 2,
     int(mujoco.mjtGeom.mjGEOM_BOX): 3,
+    int(mujoco.mjtGeom.mjGEOM_MESH): 4,  # its convex hull, which MuJoCo collides: the planes of its faces
 }
 
 
@@ -62,6 +63,9 @@ class LinkSpheres:
     (non-decreasing: the spheres of each link are contiguous).
     prim_kind: (G,) int (``PRIMITIVE_KIND``); prim_size: (G, 3) m as MuJoCo's ``geom_size``;
     prim_pose: (G, 7) geom pose in its link frame (position m, quaternion w-x-y-z); prim_link: (G,) int.
+    prim_planes: (G, 2) int, first and number of rows of ``planes`` of a mesh geom (0, 0 for the others);
+    planes: (P, 4) outward unit normal and offset of each hull face, geom frame (``n . p + offset <= 0`` inside).
+    A mesh geom's ``prim_size`` is the half extent of its vertices about the geom origin, m.
     """
 
     link_names: list[str]
@@ -72,6 +76,16 @@ class LinkSpheres:
     prim_size: np.ndarray
     prim_pose: np.ndarray
     prim_link: np.ndarray
+    prim_planes: np.ndarray
+    planes: np.ndarray
+
+
+def hull_planes(vertices: np.ndarray) -> np.ndarray:
+    """(P, 4) the face planes of the convex hull of ``vertices (V, 3)``: outward unit normal, offset (m)."""
+    from scipy.spatial import ConvexHull
+
+    eq = ConvexHull(vertices).equations
+    return np.unique(eq.round(9), axis=0)
 
 
 def _axis_samples(half_length: float, spacing: float) -> np.ndarray:
@@ -97,7 +111,7 @@ def link_spheres(model: mujoco.MjModel, link_names: list[str], cfg: LinkContactC
     cfg = cfg or LinkContactConfig()
     spacing = cfg.sphere_spacing
 
-    centres, radii, links, prims = [], [], [], []
+    centres, radii, links, prims, planes = [], [], [], [], []
     for li, name in enumerate(link_names):
         b = model.body(name).id
         for g in range(model.body_geomadr[b], model.body_geomadr[b] + model.body_geomnum[b]):
@@ -117,19 +131,26 @@ def link_spheres(model: mujoco.MjModel, link_names: list[str], cfg: LinkContactC
                 mid = model.geom_dataid[g]
                 local = model.mesh_vert[model.mesh_vertadr[mid] : model.mesh_vertadr[mid] + model.mesh_vertnum[mid]]
                 r = np.zeros(len(local))
+                size = np.abs(local).max(axis=0)  # the hull's box about the geom origin (the edge test's cull)
             else:
                 continue
             if t in PRIMITIVE_KIND:
-                prims.append((PRIMITIVE_KIND[t], size[:3], np.r_[model.geom_pos[g], model.geom_quat[g]], li))
+                start = sum(len(x) for x in planes)
+                if t == int(mujoco.mjtGeom.mjGEOM_MESH):
+                    planes.append(hull_planes(local))
+                span = (start, sum(len(x) for x in planes) - start)
+                prims.append((PRIMITIVE_KIND[t], size[:3], np.r_[model.geom_pos[g], model.geom_quat[g]], li, span))
             rot = quat_to_matrix(model.geom_quat[g])
             centres.append(local @ rot.T + model.geom_pos[g])
             radii.append(r)
             links.append(np.full(len(local), li))
     if not centres:
         raise ValueError("link_spheres: the links have no collision geoms")
-    kind, size, pose, plink = zip(*prims) if prims else ((), np.zeros((0, 3)), np.zeros((0, 7)), ())
+    kind, size, pose, plink, span = zip(*prims) if prims else ((), np.zeros((0, 3)), np.zeros((0, 7)), (), np.zeros((0, 2)))
     return LinkSpheres(list(link_names), np.concatenate(centres), np.concatenate(radii), np.concatenate(links),
-                       np.array(kind, np.int32), np.reshape(size, (-1, 3)), np.reshape(pose, (-1, 7)), np.array(plink, np.int32))
+                       np.array(kind, np.int32), np.reshape(size, (-1, 3)), np.reshape(pose, (-1, 7)), np.array(plink, np.int32),
+                       np.reshape(np.array(span, np.int32), (-1, 2)),
+                       np.concatenate(planes) if planes else np.zeros((1, 4)))
 
 
 @wp.kernel
@@ -172,8 +193,16 @@ def _sphere_distance_kernel(
 
 
 @wp.func
-def _primitive_sdf(kind: int, size: wp.vec3, p: wp.vec3) -> float:
-    """Signed distance (m) from ``p`` (geom frame) to a sphere, z-capsule, z-cylinder or box."""
+def _primitive_sdf(kind: int, size: wp.vec3, planes: wp.array(dtype=wp.vec4), span: wp.vec2i, p: wp.vec3) -> float:
+    """Signed distance (m) from ``p`` (geom frame) to a sphere, z-capsule, z-cylinder, box or convex hull
+    (``planes[span[0] : span[0] + span[1]]``: the largest plane distance, exact inside and on the faces,
+    at most the true distance beyond an edge or corner)."""
+    if kind == 4:
+        d = float(-1.0e30)
+        for i in range(span[1]):
+            h = planes[span[0] + i]
+            d = wp.max(d, h[0] * p[0] + h[1] * p[1] + h[2] * p[2] + h[3])
+        return d
     if kind == 0:
         return wp.length(p) - size[0]
     if kind == 1:
@@ -192,7 +221,8 @@ EDGE_STEPS = 40
 
 
 @wp.func
-def _edge_min_sdf(kind: int, size: wp.vec3, a: wp.vec3, b: wp.vec3) -> float:
+def _edge_min_sdf(kind: int, size: wp.vec3, planes: wp.array(dtype=wp.vec4), span: wp.vec2i, a: wp.vec3,
+                  b: wp.vec3) -> float:
     """The least signed distance (m) of a primitive over the segment ``a``-``b`` (geom frame): a convex
     shape's signed distance is convex along a line, so a golden-section search finds its minimum."""
     lo = float(0.0)
@@ -200,22 +230,22 @@ def _edge_min_sdf(kind: int, size: wp.vec3, a: wp.vec3, b: wp.vec3) -> float:
     g = float(0.6180339887)
     x1 = hi - g * (hi - lo)
     x2 = lo + g * (hi - lo)
-    f1 = _primitive_sdf(kind, size, a + (b - a) * x1)
-    f2 = _primitive_sdf(kind, size, a + (b - a) * x2)
+    f1 = _primitive_sdf(kind, size, planes, span, a + (b - a) * x1)
+    f2 = _primitive_sdf(kind, size, planes, span, a + (b - a) * x2)
     for _ in range(EDGE_STEPS):
         if f1 < f2:
             hi = x2
             x2 = x1
             f2 = f1
             x1 = hi - g * (hi - lo)
-            f1 = _primitive_sdf(kind, size, a + (b - a) * x1)
+            f1 = _primitive_sdf(kind, size, planes, span, a + (b - a) * x1)
         else:
             lo = x1
             x1 = x2
             f1 = f2
             x2 = lo + g * (hi - lo)
-            f2 = _primitive_sdf(kind, size, a + (b - a) * x2)
-    ends = wp.min(_primitive_sdf(kind, size, a), _primitive_sdf(kind, size, b))
+            f2 = _primitive_sdf(kind, size, planes, span, a + (b - a) * x2)
+    ends = wp.min(_primitive_sdf(kind, size, planes, span, a), _primitive_sdf(kind, size, planes, span, b))
     return wp.min(wp.min(f1, f2), ends)
 
 
@@ -232,6 +262,8 @@ def _edge_distance_kernel(
     prim_size: wp.array(dtype=wp.vec3),
     prim_extent: wp.array(dtype=wp.vec3),
     prim_link: wp.array(dtype=wp.int32),
+    prim_planes: wp.array(dtype=wp.vec2i),
+    planes: wp.array(dtype=wp.vec4),
     pair_frame: wp.array(dtype=wp.int32),
     pair_prim: wp.array(dtype=wp.int32),
     tolerance: float,
@@ -257,7 +289,7 @@ def _edge_distance_kernel(
         while wp.bvh_query_next(query, j):
             a = wp.transform_point(geom_from_obj, edge_a[edge_offset[m] + j])
             b = wp.transform_point(geom_from_obj, edge_b[edge_offset[m] + j])
-            d = _edge_min_sdf(prim_kind[g], prim_size[g], a, b)
+            d = _edge_min_sdf(prim_kind[g], prim_size[g], planes, prim_planes[g], a, b)
             if d <= tolerance:
                 wp.atomic_min(link_distance_out, t, l, d)
 
@@ -363,6 +395,8 @@ class LinkContactEngine:
         self.prim_size = put(spheres.prim_size.astype(np.float32), wp.vec3)
         self.prim_extent = put(primitive_extent(spheres.prim_kind, spheres.prim_size).astype(np.float32), wp.vec3)
         self.prim_link = put(spheres.prim_link, wp.int32)
+        self.prim_planes = put(spheres.prim_planes, wp.vec2i)
+        self.planes = put(spheres.planes.astype(np.float32), wp.vec4)
         self.buffers = {name: Buffer(dtype, device, mirror=True) for name, dtype in (
             ("obj_pose", wp.transform), ("link_pose", wp.transform), ("distance", float),
             ("pair_frame", wp.int32), ("pair_chunk", wp.int32), ("prim_frame", wp.int32), ("prim_index", wp.int32))}
@@ -420,7 +454,7 @@ class LinkContactEngine:
                 dim=len(prim_frame),
                 inputs=[
                     obj_pose, link_pose, s.bvh_ids, s.a, s.b, s.offset, self.prim_pose, self.prim_kind,
-                    self.prim_size, self.prim_extent, self.prim_link,
+                    self.prim_size, self.prim_extent, self.prim_link, self.prim_planes, self.planes,
                     b["prim_frame"].put(prim_frame.astype(np.int32)), b["prim_index"].put(prim_index.astype(np.int32)),
                     float(cfg.tolerance),
                 ],

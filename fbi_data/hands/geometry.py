@@ -8,7 +8,9 @@ come from the model, not from one hand's numbers, so a user's hand works as the 
   largest contact surface;
 - the palm normal: fingers flex towards the palm side, so the mean displacement of the finger
   links between the open pose and a flexed pose (``readable_pose`` curl 0 -> 0.6), with its
-  component along the fingers removed, points out of the palm;
+  component along the fingers removed, points out of the palm; fingers whose motions cancel
+  (a gripper's, closing against each other) stand on the palm's face, and the normal points
+  from the palm towards them;
 - the palm centre: the palm link's surface point furthest out along that normal, above the
   middle of the palm surface.
 
@@ -24,6 +26,10 @@ import trimesh
 
 #: curl of the flexed pose whose finger motion gives the palm normal (fraction of each flexion range)
 FLEX_CURL = 0.6
+#: fingers whose mean motion is less than this fraction of their motions close against each other (a gripper)
+OPPOSED = 0.25
+#: fingers stand on the palm's face when the palm-to-finger direction is within 45 deg of the normal
+STANDING_COS = np.cos(np.deg2rad(45.0))
 
 
 @dataclass(frozen=True)
@@ -33,8 +39,13 @@ class PalmFrame:
     link: name of the palm link.
     centre: (3,) m, point on the palm-side surface of the palm link, at the middle of the palm.
     normal: (3,) unit vector out of the palm side (where a held object lies).
-    finger_axis: (3,) unit vector from the palm towards the fingertips, perpendicular to ``normal``.
-    length: m, extent of the hand (palm centre to the furthest finger link) along ``finger_axis``.
+    finger_axis: (3,) unit vector from the palm towards the fingertips, perpendicular to ``normal``; for
+        fingers that stand on the palm's face (``fingers_stand``, a gripper), the palm-plane direction
+        across their closing motion.
+    length: m, extent of the hand (palm centre to the furthest finger link) along ``finger_axis``, or
+        along ``normal`` for standing fingers.
+    fingers_stand: the fingers rise from the palm's face along ``normal`` (a gripper), rather than
+        lying along the palm and flexing towards its side (a hand).
     """
 
     link: str
@@ -42,6 +53,7 @@ class PalmFrame:
     normal: np.ndarray
     finger_axis: np.ndarray
     length: float
+    fingers_stand: bool = False
 
     def grasp_point(self, fraction: float = 0.3) -> np.ndarray:
         """(3,) m, a point above the palm a ``fraction`` of the hand's length out along the normal."""
@@ -73,7 +85,8 @@ def _link_centroids(T: dict[str, np.ndarray], hand, names: list[str], palm: str)
 
 def palm_frame(hand, palm: str | None = None, normal=None) -> PalmFrame:
     """The :class:`PalmFrame` of ``hand``; ``palm`` and ``normal`` (world, at the open pose) override
-    what the geometry gives (for a hand whose fingers do not flex towards its palm)."""
+    what the geometry gives (for a hand whose fingers do not flex towards its palm). A given normal is
+    kept as it is; the finger axis is made perpendicular to it."""
 
     palm = palm or palm_link(hand)
     if palm not in hand.links:
@@ -90,26 +103,46 @@ def palm_frame(hand, palm: str | None = None, normal=None) -> PalmFrame:
     verts = np.asarray(trimesh.sample.sample_surface(hand.links[palm].contact_surface, 4000, seed=0)[0])
     mid = verts.mean(axis=0)
     open_c = _link_centroids(T_open, hand, fingers, palm)
-    axis = open_c.mean(axis=0) - mid
-    axis /= np.linalg.norm(axis)
-    if normal is None:
-        flexed = hand.link_transforms(hand.readable_pose(FLEX_CURL))
-        move = (_link_centroids(flexed, hand, fingers, palm) - open_c).mean(axis=0)
-        move -= (move @ axis) * axis
-        if np.linalg.norm(move) < 1e-4:
-            raise ValueError(f"hand {hand.name!r}: its fingers do not flex towards a side; give the palm normal")
-        n = move / np.linalg.norm(move)
-    else:
+    out = open_c.mean(axis=0) - mid  # from the palm's middle towards the fingers
+    out /= np.linalg.norm(out)
+    flexed = hand.link_transforms(hand.readable_pose(FLEX_CURL))
+    moves = _link_centroids(flexed, hand, fingers, palm) - open_c  # (N, 3) each finger link's motion
+    if normal is not None:
         n = R.T @ np.asarray(normal, dtype=np.float64)
-        n = n - (n @ axis) * axis
         n /= np.linalg.norm(n)
+    else:
+        n = _flex_normal(hand, moves, out)
+    stand = abs(out @ n) > STANDING_COS
+    if stand:  # fingers on the palm face: the palm's in-plane axis is across their closing motion
+        close = moves - np.outer(moves @ n, n)
+        spread = np.linalg.svd(close if np.abs(close).max() > 1e-6 else open_c - open_c.mean(axis=0))[2][0]
+        axis = np.cross(n, spread)
+    else:
+        axis = out - (out @ n) * n
+    axis /= np.linalg.norm(axis)
     # the palm-side surface above the palm's middle: the furthest vertex along n within the middle band
     along = (verts - mid) @ axis
     band = np.abs(along) <= 0.25 * np.ptp(along) + 1e-9
     top = float(np.max(verts[band] @ n))
     centre = mid + (top - mid @ n) * n
-    length = float(np.max((open_c - centre) @ axis))
-    return PalmFrame(link=palm, centre=R @ centre + p, normal=R @ n, finger_axis=R @ axis, length=length)
+    length = float(np.max((open_c - centre) @ (n if stand else axis)))
+    return PalmFrame(link=palm, centre=R @ centre + p, normal=R @ n, finger_axis=R @ axis, length=length,
+                     fingers_stand=bool(stand))
+
+
+def _flex_normal(hand, moves: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Unit palm normal (palm frame) from the fingers' flexing motion ``moves (N, 3)``: fingers flex towards
+    the palm side; fingers that close against each other (a gripper's, whose motions cancel) stand on the
+    palm's face, and the normal is the direction ``out`` towards them."""
+    move = moves.mean(axis=0)
+    move -= (move @ out) * out
+    size = float(np.mean(np.linalg.norm(moves, axis=1)))
+    if size < 1e-4:
+        raise ValueError(f"hand {hand.name!r}: its fingers do not move between its open and flexed poses; "
+                         "give the palm normal (--palm-normal x,y,z)")
+    if np.linalg.norm(move) < OPPOSED * size:
+        return out
+    return move / np.linalg.norm(move)
 
 
 def links_above(hand, palm: str) -> set[str]:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fbi_data.cli import direction
 from fbi_data.config import add_config_arguments, config_from_arguments
 from fbi_data.layouts.config import AutoLayoutConfig
 from fbi_data.serve_config import ServeConfig
@@ -51,7 +52,8 @@ def register(subparsers) -> None:
     add_config_arguments(s, AutoLayoutConfig, ["pitch", "sides"])
     s.add_argument("--out", required=True, help="output layout file (.json)")
     s.add_argument("--links", help="comma-separated links to cover (default: the palm and every link below it)")
-    s.add_argument("--palm-normal", help="x,y,z world direction out of the palm at the open pose (default: from the geometry)")
+    s.add_argument("--palm-normal", type=direction, help="x,y,z world direction out of the palm at the open pose, "
+                   "e.g. 0,0,1 (default: from the geometry: the side the fingers flex towards, or where they stand)")
     s.add_argument("--name", help="layout name (default auto_<pitch>mm)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     s.set_defaults(func=cmd_auto)
@@ -156,14 +158,7 @@ def cmd_auto(args) -> int:
     pitch = auto.pitch
     if not pitch > 0:
         raise UserError(f"--pitch {pitch}: must be a positive length in m")
-    normal = None
-    if args.palm_normal:
-        try:
-            normal = [float(x) for x in args.palm_normal.split(",")]
-        except ValueError:
-            normal = []
-        if len(normal) != 3 or not any(normal):
-            raise UserError(f"--palm-normal {args.palm_normal!r}: give three numbers x,y,z, not all zero")
+    normal = args.palm_normal
     from fbi_data.layouts.auto import auto_layout
     from fbi_data.layouts.validate import validate_layout
 

@@ -20,6 +20,7 @@ import trimesh
 from fbi_data.contact import ContactConfig, ContactEngine, ContactMeshes, box_mesh
 from fbi_data.contact.link_contact import LinkContactEngine, ObjectEdges, link_spheres
 from fbi_data.contact.sensor_model import SensorModelConfig, apply_sensor_model
+from fbi_data.layouts.footprint import footprint_radii
 from fbi_data.layouts.format import Layout
 from fbi_data.mjmodel.files import compile_model_xml
 from fbi_data.objects import get_object
@@ -66,6 +67,7 @@ class EpisodeReplayer:
         self._sparse_cols = np.array([p.link_names.index(n) for n in p.sparse.link_names])
         self._objects: dict[tuple[str, float], object] = {}
         self._structures: dict[tuple[str, float], _SceneStructures] = {}
+        self._footprint: dict[str, np.ndarray] = {}  # layout hash -> (K,) m
         self._table = box_mesh([2.0, 2.0, TABLE_HALF_THICKNESS])  # stands in for the table plane
         # the point-cloud stage's largest buffers (the rays of a cast, FPS scratch), shared by the objects' renderers
         self._sampler = FarthestPointSampler(p.cfg.device)
@@ -132,7 +134,7 @@ class EpisodeReplayer:
 
             def engine(layout: Layout) -> ContactEngine:
                 return ContactEngine(meshes, contact, layout.num_keypoints, layout.kp_link, len(layout.link_names),
-                                     layout.kp_area, capacity, device)
+                                     layout.kp_area, capacity, device, kp_footprint=self._footprints(layout))
 
             self._structures[key] = _SceneStructures(
                 meshes, edges, scene, contact, num_surfaces, dense=engine(p.layout),
@@ -141,6 +143,15 @@ class EpisodeReplayer:
                                                                           edges),
                 renderer=PointCloudRenderer(scene, p.aimed_cameras, self._sampler, self._ray_outputs))
         return self._structures[key]
+
+    def _footprints(self, layout: Layout) -> np.ndarray | None:
+        """(K,) m each keypoint's footprint on its link (``fbi_data.layouts.footprint``), once per layout;
+        None when the footprint is off."""
+        if not self.p.cfg.contact.taxel_footprint:
+            return None
+        if layout.hash not in self._footprint:
+            self._footprint[layout.hash] = footprint_radii(layout, self.p.hand)
+        return self._footprint[layout.hash]
 
     def _keypoints(self, link_world, layout: Layout, hand_qpos, hand_root) -> tuple[np.ndarray, np.ndarray]:
         """kp_world (T, K, 3) m and outward normals of a layout, world frame."""

@@ -5,8 +5,8 @@ from __future__ import annotations
 import json
 import time
 
-from fbi_data.cli import positive_int
-from fbi_data.config import add_config_arguments, config_from_arguments
+from fbi_data.cli import direction, positive_int
+from fbi_data.config import add_config_arguments, config_from_arguments, field_docs
 from fbi_data.sim.config import RolloutConfig
 
 #: the RolloutConfig fields the command line sets (the others keep their defaults)
@@ -22,6 +22,7 @@ def register(sub) -> None:
         "(hand_qpos, object_pose, qpos/qvel/ctrl, actions, goal_pose, model_xml). Deterministic for a seed.",
     )
     add_config_arguments(p, RolloutConfig, OPTIONS, types_={"episodes": positive_int, "steps": positive_int})
+    p.add_argument("--palm-normal", type=direction, help=f"{field_docs(RolloutConfig)['palm_normal']} E.g. 0,0,1.")
     p.add_argument("--out", required=True, help="output .h5 path")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -33,7 +34,7 @@ def run(args) -> int:
     from fbi_data.output import check_output_file
 
     check_output_file(args.out, args.overwrite)  # before the simulation, not after it
-    cfg = config_from_arguments(RolloutConfig, args, OPTIONS)
+    cfg = config_from_arguments(RolloutConfig, args, OPTIONS, palm_normal=args.palm_normal)
     from fbi_data.sim.rollout import rollout
     from fbi_data.trajectory.validate import validate_file
 

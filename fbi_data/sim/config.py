@@ -35,6 +35,9 @@ class RolloutConfig:
     """Simulated time before recording, so the object rests in the palm (s)."""
     table: bool = True
     """A ground plane under the hand (--no-table: none)."""
+    palm_normal: tuple[float, float, float] | None = None
+    """World direction out of the palm at the hand's open pose (x,y,z), for a hand whose geometry does not
+    give it; None: from the geometry (``fbi_data.hands.geometry.palm_frame``)."""
 
     def __post_init__(self):
         for name in ("episodes", "steps"):
@@ -47,6 +50,10 @@ class RolloutConfig:
             raise ValueError(
                 f"RolloutConfig.control_hz: 1/(control_hz*timestep) = {substeps:.4g} must be an integer number of physics steps"
             )
+        if self.palm_normal is not None:
+            self.palm_normal = tuple(float(x) for x in self.palm_normal)
+            if len(self.palm_normal) != 3 or not any(self.palm_normal):
+                raise ValueError(f"RolloutConfig.palm_normal must be 3 numbers, not all zero, got {self.palm_normal}")
         if not 0 <= self.amplitude <= 0.5:
             raise ValueError(f"RolloutConfig.amplitude must be in [0, 0.5], got {self.amplitude}")
 

@@ -47,7 +47,7 @@ class ScriptedPolicy:
 def make_scene(cfg: RolloutConfig) -> Scene:
     hand = get_hand(cfg.hand)
     obj = get_object(cfg.object, scale=cfg.object_scale)
-    return build_scene(hand, obj, SceneConfig(timestep=cfg.timestep, table=cfg.table))
+    return build_scene(hand, obj, SceneConfig(timestep=cfg.timestep, table=cfg.table, palm_normal=cfg.palm_normal))
 
 
 def wrist_actuators(scene: Scene) -> np.ndarray:

@@ -32,7 +32,8 @@ class SceneConfig:
     object_pos: tuple[float, float, float] | None = None
     """Initial object position (m, world); None: the hand's ``object_rest`` where it defines one (the
     Shadow's gymnasium-robotics scene), else above its palm as the hand's geometry finds it
-    (``hands.geometry.palm_frame``), clear of the palm by the object's size."""
+    (``hands.geometry.palm_frame``), clear of the palm by the object's size; for a gripper, whose fingers
+    stand on the palm's face, on that face between them."""
     object_quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
     """Initial object orientation (w, x, y, z), world."""
     object_density: float = 463.0
@@ -46,6 +47,9 @@ class SceneConfig:
     fingers (open and flexed) where the hand reaches lower."""
     timestep: float = 0.002
     """Physics step (s)."""
+    palm_normal: tuple[float, float, float] | None = None
+    """World direction out of the palm at the hand's open pose, for a hand whose geometry does not give it
+    (``hands.geometry.palm_frame``); None: found from the geometry."""
     palm_up: bool = True
     """Turn a hand whose palm (at the open pose) faces more than ``PALM_UP_TOL`` away from +z about its palm
     centre, so that it faces up and holds the object against gravity."""
@@ -96,7 +100,7 @@ def build_scene(hand: Hand, obj: ObjectAsset | None, config: SceneConfig | None 
     if (config.object_pos is None and hand.object_rest is None and obj is not None) or config.palm_up:
         from fbi_data.hands.geometry import palm_frame
 
-        palm = palm_frame(hand)
+        palm = palm_frame(hand, normal=config.palm_normal)
         if config.palm_up and np.arccos(np.clip(palm.normal[2], -1, 1)) > PALM_UP_TOL:
             palm = _turn_palm_up(spec, hand, palm)
     if config.table:
@@ -166,6 +170,8 @@ def _object_start(config: SceneConfig, hand: Hand, obj: ObjectAsset, palm) -> np
     if hand.object_rest is not None:
         return np.asarray(hand.object_rest, dtype=np.float64)
     radius = float(np.max(np.linalg.norm(obj.mesh.vertices, axis=1)))
+    if palm.fingers_stand:  # a gripper: on the palm's face, between the fingers that rise from it
+        return palm.centre + (radius + OBJECT_CLEARANCE) * palm.normal
     # over the palm between its centre and the finger bases, where the fingers close on it
     return palm.centre + 0.25 * palm.length * palm.finger_axis + (radius + OBJECT_CLEARANCE) * palm.normal
 
