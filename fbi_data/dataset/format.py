@@ -24,6 +24,7 @@ PROVENANCE_KEYS = (
     "hand",
     "layout_name",
     "layout_hash",
+    "hand_identity",
     "link_names",
     "keypoint_link",
     "contact",

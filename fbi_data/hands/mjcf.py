@@ -204,7 +204,10 @@ def _link_geometry(m: mujoco.MjModel, body_name: str) -> LinkGeometry:
 
 
 def hand_from_file(path: Path, root_body: str | None = None) -> MjcfHand:
-    """A hand from a user MJCF (or URDF, which MuJoCo also reads); meshes resolve relative to the file."""
+    """A hand from a user MJCF (or URDF, which MuJoCo also reads); meshes and textures resolve as MuJoCo
+    resolves them (relative to the file, its ``meshdir`` and ``texturedir``). The root is the first body
+    under the worldbody whose subtree has a hinge or slide joint (a scene's floor, free objects and mocap
+    targets are skipped), unless ``root_body`` names it."""
     path = Path(path).resolve()
     if not path.exists():
         raise FileNotFoundError(f"{path}: hand model file not found")
@@ -214,11 +217,27 @@ def hand_from_file(path: Path, root_body: str | None = None) -> MjcfHand:
     except Exception as exc:  # mujoco raises ValueError with the parser message
         raise ValueError(f"{path}: MuJoCo cannot load this hand model: {exc}") from None
     if root_body is None:
-        roots = [model.body(b).name for b in range(1, model.nbody) if model.body_parentid[b] == 0]
-        if not roots:
-            raise ValueError(f"{path}: the model has no body under the worldbody")
-        root_body = roots[0]
-    # Re-serialise with absolute mesh paths so the text compiles from anywhere.
+        root_body = _root_body(model, path)
+    elif mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, root_body) < 0:
+        raise ValueError(f"{path}: no body {root_body!r}")
+    # Re-serialise with absolute asset folders so the text compiles from anywhere (MuJoCo resolves a
+    # file against meshdir / texturedir, which are relative to the model file).
     spec.meshdir = str(Path(path.parent, spec.meshdir or "").resolve())
+    spec.texturedir = str(Path(path.parent, spec.texturedir or "").resolve())
     return MjcfHand(name=str(path), mjcf=spec.to_xml(), root_body=root_body, description=f"user model {path}",
                     file_sha256=hashlib.sha256(path.read_bytes()).hexdigest())
+
+
+def _root_body(model: mujoco.MjModel, path: Path) -> str:
+    """The first worldbody child with a hinge or slide joint below it (see :func:`hand_from_file`)."""
+    moving = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
+    roots = [b for b in range(1, model.nbody) if model.body_parentid[b] == 0]
+    if not roots:
+        raise ValueError(f"{path}: the model has no body under the worldbody")
+    for r in roots:
+        if any(int(model.jnt_type[j]) in moving and _is_descendant(model, int(model.jnt_bodyid[j]), r)
+               for j in range(model.njnt)):
+            return model.body(r).name
+    names = ", ".join(model.body(r).name or f"body {r}" for r in roots)
+    raise ValueError(f"{path}: no body under the worldbody has a hinge or slide joint (a hand moves its fingers); "
+                     f"bodies: {names}")

@@ -132,15 +132,15 @@ def grid_map(num_keypoints: int) -> TactileMap:
     return TactileMap(xy=xy, radius=np.full(num_keypoints, 0.0018), cells=[])
 
 
-def store_map(attrs: dict, num_keypoints: int) -> TactileMap:
-    """The per-link map of the layout a store names (its root ``attrs``), or a grid when that layout is not
-    available here with the store's hash."""
-    from fbi_data.viewer.scene import stored_layout
+def store_map(attrs: dict, num_keypoints: int, stored=None) -> TactileMap:
+    """The per-link map of a store's layout (its root ``attrs``; ``stored``: its ``store_hand`` when already
+    found), or a grid when neither the layout nor its hand can be found."""
+    from fbi_data.store_hand import store_hand
 
-    layout = stored_layout(attrs, [])
-    if layout is None or layout.num_keypoints != num_keypoints:
+    stored = stored if stored is not None else store_hand(attrs)
+    if stored.layout is None or stored.hand is None or stored.layout.num_keypoints != num_keypoints:
         return grid_map(num_keypoints)
-    return tactile_map(layout)
+    return tactile_map(stored.layout, stored.hand)
 
 
 def _uv_axes(layout, kp_world: np.ndarray, region: int) -> tuple[np.ndarray, np.ndarray]:

@@ -17,6 +17,7 @@ from fbi_data.mjmodel.files import compile_model_xml
 from fbi_data.objects import get_object
 from fbi_data.objects.registry import ObjectError
 from fbi_data.replay.config import ReplayConfig, ReplayError
+from fbi_data.store_hand import hand_attrs
 from fbi_data.trajectory import TrajectoryReader, validate_file
 from fbi_data.trajectory.io import file_sha256
 from fbi_data.vision.config import CameraConfig
@@ -89,6 +90,7 @@ class ReplayPlan:
             "hand": self.hand_name,
             "layout_name": self.layout.name,
             "layout_hash": self.layout.hash,
+            **hand_attrs(self.hand, self.layout),
             "sensor_layout_name": self.sensor_layout.name if self.sensor_layout else None,
             "sensor_layout_hash": self.sensor_layout.hash if self.sensor_layout else None,
             "link_names": list(self.sparse.link_names),

@@ -1,7 +1,7 @@
 """The scene of a stored episode: hand and object meshes posed frame by frame, from what the store records.
 
 A store records the hand joint positions (``state``), the keypoints in the world frame, the object
-pose, the hand and layout names and the trajectory it was replayed from. The hand is posed with the
+pose, its hand and layout (``fbi_data.store_hand``) and the trajectory it was replayed from. The hand is posed with the
 toolkit's own forward kinematics (``fbi_data.kinematics``) at the model's root placement, then moved
 by the one rigid motion per frame that lays its keypoints on the stored ones (the hand root of the
 trajectory is not stored; a rigid hand's keypoints fix it exactly). A hand whose keypoints miss the
@@ -21,6 +21,7 @@ import torch
 import trimesh
 
 from fbi_data.dataset import DatasetReader, open_dataset
+from fbi_data.store_hand import store_hand
 
 #: m, largest keypoint distance between the posed hand and the stored keypoints for the hand to be drawn
 MAX_FIT_ERROR = 2e-3
@@ -84,8 +85,9 @@ def load_episode_scene(store: str | Path | DatasetReader, episode: int) -> Episo
     scene = EpisodeScene(store=ds.path, episode=index, name=ds.episode_names[index] if index < len(ds.episode_names)
                          else str(index), arrays=arrays, attrs=ds.attrs)
     source = _source_trajectory(ds.attrs, scene.notes)
-    scene.layout = stored_layout(ds.attrs, scene.notes)
-    hand = _hand(ds.attrs, source, scene.notes)
+    stored = store_hand(ds.attrs, source["path"].parent if source else None)
+    scene.layout, hand = stored.layout, stored.hand
+    scene.notes += stored.notes
     if hand is not None and scene.layout is not None:
         _pose_hand(scene, hand, source)
     scene.object_mesh = _object_mesh(ds.attrs, source, scene.name, scene.notes)
@@ -108,36 +110,6 @@ def _source_trajectory(attrs: dict, notes: list[str]) -> dict | None:
         objects = {n: r.episode_object(n) for n in r.episode_names}
         return {"path": path, "joint_names": list(r.header.joint_names), "model_xml": r.header.model_xml,
                 "objects": objects}
-
-
-def stored_layout(attrs: dict, notes: list[str]):
-    """The layout a store names, if it is available here with the store's hash (else None and a note)."""
-    from fbi_data.layouts.format import load_layout
-
-    try:
-        layout = load_layout(attrs["layout_name"])
-    except (FileNotFoundError, KeyError, ValueError) as exc:
-        notes.append(f"layout {attrs.get('layout_name')!r} not available here ({exc}): no hand mesh, no per-link map")
-        return None
-    if layout.hash != attrs.get("layout_hash"):
-        notes.append(f"layout {layout.name!r} here differs from the store's (hash): no hand mesh, no per-link map")
-        return None
-    return layout
-
-
-def _hand(attrs: dict, source: dict | None, notes: list[str]):
-    from fbi_data.hands import get_hand
-
-    name = str(attrs.get("hand"))
-    for candidate in (name, str(Path(source["path"]).parent / name) if source else None):
-        if candidate is None:
-            continue
-        try:
-            return get_hand(candidate)
-        except (KeyError, FileNotFoundError, ValueError):
-            continue
-    notes.append(f"hand {name!r} not available here: no hand mesh")
-    return None
 
 
 def _pose_hand(scene: EpisodeScene, hand, source: dict | None) -> None:
