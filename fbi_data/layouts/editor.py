@@ -30,7 +30,20 @@ from fbi_data.layouts.validate import validate_layout
 from fbi_data.serve_config import ServeConfig
 from fbi_data.transforms import matrix_to_quat
 
-_CLICK_RADIUS = 0.006  # m, a remove-click picks the nearest keypoint within this distance of the ray
+#: discs and clicks in units of the layout's keypoint spacing (a small hand's 2 mm grid gets small discs)
+DISC, SELECTED_DISC, LIFT, CLICK = 0.6, 1.0, 0.4, 1.5
+
+
+def keypoint_spacing(layout: Layout) -> float:
+    """m, the median distance from a keypoint to its nearest neighbour on its link (the grid's pitch)."""
+    from scipy.spatial import cKDTree
+
+    d = []
+    for li in np.unique(layout.kp_link):
+        pts = layout.kp_pos_link[layout.kp_link == li]
+        if len(pts) > 1:
+            d.append(cKDTree(pts).query(pts, k=2)[0][:, 1])
+    return float(np.median(np.concatenate(d))) if d else 0.004
 
 
 class LayoutEditor:
@@ -48,6 +61,7 @@ class LayoutEditor:
         self._stored = layout  # the file as loaded: regenerations that reproduce it keep its hash
         self.save_path = Path(save_path) if save_path else layout.path
         self._lock = threading.RLock()
+        self.spacing = keypoint_spacing(layout)
         self.names, self.limits = joint_table(self.hand)
         self.q = self.hand.readable_pose()
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
@@ -162,14 +176,14 @@ class LayoutEditor:
     def _update_points(self) -> None:
         L = self.layout
         kp, nrm = keypoints_world(L, self.T)
-        kp = kp + 1.5e-3 * nrm  # drawn just above the surface so the mesh does not hide them
+        kp = kp + LIFT * self.spacing * nrm  # drawn just above the surface so the mesh does not hide them
         cmap = region_colors(L.kp_region)
         colors = np.array([cmap[int(r)][:3] for r in L.kp_region]) * 255
         sel_id = self.spec.region(self.g_region.value).id
         sel = L.kp_region == sel_id
-        self.server.scene.add_point_cloud("/keypoints", kp[~sel].astype(np.float32), colors[~sel].astype(np.uint8), point_size=0.0025, point_shape="circle", point_shading="flat")
+        self.server.scene.add_point_cloud("/keypoints", kp[~sel].astype(np.float32), colors[~sel].astype(np.uint8), point_size=DISC * self.spacing, point_shape="circle", point_shading="flat")
         self.server.scene.add_point_cloud("/selected", kp[sel].astype(np.float32) if sel.any() else np.zeros((0, 3), np.float32),
-                                          colors[sel].astype(np.uint8) if sel.any() else np.zeros((0, 3), np.uint8), point_size=0.004, point_shape="circle", point_shading="flat")
+                                          colors[sel].astype(np.uint8) if sel.any() else np.zeros((0, 3), np.uint8), point_size=SELECTED_DISC * self.spacing, point_shape="circle", point_shading="flat")
 
     def _frame_camera(self) -> None:
         kp, nrm = keypoints_world(self.layout, self.T)
@@ -272,7 +286,7 @@ class LayoutEditor:
         rel = kp - o
         dist = np.linalg.norm(rel - (rel @ d)[:, None] * d, axis=1)
         k = int(np.argmin(dist))
-        if dist[k] > _CLICK_RADIUS:
+        if dist[k] > CLICK * self.spacing:
             return
         self.remove_keypoint(k)
 

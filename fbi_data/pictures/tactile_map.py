@@ -3,8 +3,8 @@
 Each region of the layout is drawn in its own region coordinates ``uv`` (m, the grid it was generated
 on), so no two keypoints coincide; the regions of a link sit side by side in the link's cell. Cells are
 arranged like an opened hand: one column per finger (the links below each child of the palm link in the
-kinematic tree, ordered across the palm), fingertips in the top row, the palm link's cell below all
-columns. Regions are turned so that ``v`` points towards the fingertips at the hand's zero pose.
+kinematic tree, ordered across the palm, headed by the finger's name in ``Hand.link_groups``, as the
+replay summary names it), fingertips in the top row, the palm link's cell below all columns. Regions are turned so that ``v`` points towards the fingertips at the hand's zero pose.
 """
 
 from __future__ import annotations
@@ -112,7 +112,9 @@ def tactile_map(layout, hand=None) -> TactileMap:
         prefix = os.path.commonprefix(names) if len(names) > 1 else ""
         top = row_y[min(row_of[k] for k in links)] + max(cell_size[k][1] for k in links if row_of[k] == min(
             row_of[j] for j in links))
-        heads.append((prefix.rstrip("_:") or names[0], x_col[col] + widths[col] / 2, top + label_h + 0.002))
+        # the finger's name as the hand groups it (the replay summary's: index, not ff, on the Shadow)
+        group = hand.link_groups.get(layout.link_names[links[0]]) or prefix.rstrip("_:") or names[0]
+        heads.append((group, x_col[col] + widths[col] / 2, top + label_h + 0.002))
         for k, name in zip(links, names):
             w, h = cell_size[k]
             off = np.array([x_col[col] + (widths[col] - w) / 2, row_y[row_of[k]]])
