@@ -104,7 +104,46 @@ def verify_store(path: str | Path, progress: bool = False) -> VerifyReport:
                 sizes.setdefault(want, (size, key))
     _check_sizes_against_attrs(ds.attrs, sizes, problems)
     _read_chunks(ds, report, progress)
+    _check_clouds(ds, problems)
     return report
+
+
+#: below this fraction of frames whose cloud has a point on the object, a store's clouds miss the object
+MIN_OBJECT_SEEN = 0.95
+
+
+def _check_clouds(ds: DatasetReader, problems: list[str]) -> None:
+    """Empty point clouds (all zeros: the camera saw nothing in the crop) and clouds without the object
+    (segment 0) in more than ``1 - MIN_OBJECT_SEEN`` of the frames: the camera looked elsewhere."""
+    if not {"point_cloud", "point_segment"} <= set(ds.keys) or ds.num_frames == 0:
+        return
+    cloud, segment = ds.array("point_cloud"), ds.array("point_segment")
+    step = cloud.chunks[0]
+    empty, unseen, first = 0, 0, None
+    for lo in range(0, ds.num_frames, step):
+        pts, seg = np.asarray(cloud[lo : lo + step]), np.asarray(segment[lo : lo + step])
+        blank = ~np.any(pts != 0, axis=(1, 2))
+        missing = blank | ~np.any(seg == 0, axis=1)
+        empty += int(blank.sum())
+        unseen += int(missing.sum())
+        if first is None and missing.any():
+            first = lo + int(np.argmax(missing))
+    fix = "aim the camera at the hand (fbi-data replay --camera, or leave its position out to let replay aim it)"
+    if empty:
+        problems.append(f"{DATA_GROUP}/point_cloud: {empty} of {ds.num_frames} frames are empty (all zeros; first at "
+                        f"{_frame_name(ds, first)}): {fix}")
+    if unseen > (1 - MIN_OBJECT_SEEN) * ds.num_frames:
+        problems.append(f"{DATA_GROUP}/point_segment: the object (segment 0) is in no point of {unseen} of "
+                        f"{ds.num_frames} frames (first at {_frame_name(ds, first)}): {fix}")
+
+
+def _frame_name(ds: DatasetReader, frame: int) -> str:
+    """``episode 'name' frame f`` of a global frame index."""
+    ends = np.asarray(ds.episode_ends)
+    e = int(np.searchsorted(ends, frame, side="right"))
+    start = int(ends[e - 1]) if e else 0
+    name = ds.episode_names[e] if e < len(ds.episode_names) else str(e)
+    return f"episode {name!r} frame {frame - start}"
 
 
 def _check_attrs(ds: DatasetReader, problems: list[str]) -> None:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fbi_data.dataset.verify import MIN_OBJECT_SEEN
 from fbi_data.replay.plan import ReplayPlan
 
 
@@ -44,14 +45,11 @@ class ReplaySummary:
 
     def unseen_warning(self) -> str:
         """The loud line for clouds that miss the object, with the fix."""
-        where = "; ".join(f"position {list(np.round(c.centre, 3))} look_at {list(np.round(c.target, 3))}" for c in self.cameras)
+        where = "; ".join(f"position {[round(float(x), 3) for x in c.centre]} look_at {[round(float(x), 3) for x in c.target]}"
+                          for c in self.cameras)
         return (f"WARNING: the camera sees the object in only {100 * self.object_seen:.1f} % of frames "
                 f"({where}): aim it with --camera '{{\"position\": [x, y, z], \"look_at\": [x, y, z]}}' "
                 "(m, world) at the hand, or leave position and look_at out to let replay aim it")
-
-
-#: below this fraction of frames whose cloud sees the object, the summary warns (``unseen_warning``)
-MIN_OBJECT_SEEN = 0.95
 
 
 def object_seen(points: np.ndarray, segment: np.ndarray) -> np.ndarray:
