@@ -112,6 +112,8 @@ def palm_frame(hand, palm: str | None = None, normal=None) -> PalmFrame:
         n /= np.linalg.norm(n)
     else:
         n = _flex_normal(hand, moves, out)
+        if n is out:  # standing fingers: the palm face they stand on, its area-weighted normal
+            n = _face_normal(hand.links[palm].contact_surface, out)
     stand = abs(out @ n) > STANDING_COS
     if stand:  # fingers on the palm face: the palm's in-plane axis is across their closing motion
         close = moves - np.outer(moves @ n, n)
@@ -128,6 +130,16 @@ def palm_frame(hand, palm: str | None = None, normal=None) -> PalmFrame:
     length = float(np.max((open_c - centre) @ (n if stand else axis)))
     return PalmFrame(link=palm, centre=R @ centre + p, normal=R @ n, finger_axis=R @ axis, length=length,
                      fingers_stand=bool(stand))
+
+
+def _face_normal(surface, direction: np.ndarray) -> np.ndarray:
+    """Unit area-weighted normal of the faces of ``surface`` within 45 deg of ``direction`` (else it)."""
+    normals, areas = np.asarray(surface.face_normals), np.asarray(surface.area_faces)
+    facing = normals @ direction > STANDING_COS
+    if not facing.any():
+        return direction
+    n = (areas[facing, None] * normals[facing]).sum(axis=0)
+    return n / np.linalg.norm(n)
 
 
 def _flex_normal(hand, moves: np.ndarray, out: np.ndarray) -> np.ndarray:
