@@ -16,7 +16,8 @@ from fbi_data.layouts.validate import SURFACE_TOL, validate_layout
 
 @pytest.fixture(scope="module")
 def auto_layouts():
-    return {h: auto_layout(h, 0.004) for h in ("shadow", "allegro")}
+    """Palm-side layouts (``sides="contact"``), the kind the hand-written ones are."""
+    return {h: auto_layout(h, 0.004, sides="contact") for h in ("shadow", "allegro")}
 
 
 @pytest.mark.parametrize(("hand", "written"), [("shadow", "shadow_456"), ("allegro", "allegro_558")])
@@ -60,8 +61,9 @@ def test_links_option_and_errors(tmp_path, capsys):
     assert main(["layout", "auto", "--hand", "allegro", "--links", "nope", "--out", str(tmp_path / "b.json")]) == 1
     err = capsys.readouterr().err.strip()
     assert "no link(s) nope" in err and "ff_distal" in err and len(err.splitlines()) == 1
-    assert main(["layout", "auto", "--hand", "allegro", "--palm-normal", "1,0", "--out", str(tmp_path / "c.json")]) == 1
-    assert "--palm-normal" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:  # an argument error: argparse's exit 2, one line naming the option
+        main(["layout", "auto", "--hand", "allegro", "--palm-normal", "1,0", "--out", str(tmp_path / "c.json")])
+    assert exc.value.code == 2 and "--palm-normal" in capsys.readouterr().err
     assert not (tmp_path / "b.json").exists() and not (tmp_path / "c.json").exists()
 
 
@@ -70,6 +72,22 @@ def test_user_hand_gets_a_layout_on_every_link(user_hand_file):
     hand = get_hand(str(user_hand_file))
     assert set(L.link_names) == set(hand.link_names)
     assert validate_layout(L, hand).ok
-    # its palm faces -y in the file: the palm keypoints face -y
-    palm = L.link_names.index("mount")
-    assert np.mean(L.kp_normal_link[L.kp_link == palm] @ np.array([0.0, -1.0, 0.0])) > 0.95
+    # its palm faces -y in the file: the palm's first region (its contact-facing side) faces -y
+    palm = [r for r in L.regions if r["link"] == "mount"][0]
+    assert palm["name"] == "mount" and np.dot(palm["side"], [0.0, -1.0, 0.0]) > 0.95
+
+
+def test_by_default_every_side_of_every_link_gets_keypoints():
+    # the default covers each link's whole collision surface: keypoints face every way, the contact-facing
+    # side first, no two closer than the layout's min_spacing where two faces' grids meet
+    hand = get_hand("allegro")
+    L = auto_layout("allegro", 0.004)
+    side = auto_layout("allegro", 0.004, sides="contact")
+    rep = validate_layout(L)
+    assert rep.ok and np.min(rep.nn_spacing) >= L.min_spacing
+    assert L.num_keypoints > 2 * side.num_keypoints
+    sides = contact_sides(hand, L.link_names)
+    for i, n in enumerate(L.link_names):
+        facing = L.kp_normal_link[L.kp_link == i] @ sides[n]
+        assert facing.max() > 0.7 and facing.min() < -0.7, n  # the pad and the back
+    assert coverage(L, side, 0.004) >= 0.99  # and it covers the palm-side layout's points

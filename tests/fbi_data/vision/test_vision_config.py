@@ -27,7 +27,8 @@ def test_default_camera_is_kinect_nfov_binned_looking_at_the_palm():
     assert (full.width, full.height, full.fx, full.fy, full.cx, full.cy) == (640, 576, 504.0, 504.0, 320.0, 288.0)
     assert np.isclose(np.degrees(2 * np.arctan(full.width / 2 / full.fx)), 64.8, atol=0.1)
     m = pose_to_matrix(cam.cam_to_world())
-    to_target = np.subtract(cam.look_at, cam.position)
+    assert not cam.aimed and cam.position is None  # replay aims it; unaimed it looks at the Shadow's palm
+    to_target = np.subtract(cam.target, cam.centre)
     np.testing.assert_allclose(m[:3, 2], to_target / np.linalg.norm(to_target), atol=1e-12)
     assert cam.near < np.linalg.norm(to_target) < cam.far
     assert cam.to_dict()["cam_to_world"] == pytest.approx(list(cam.cam_to_world()))
@@ -39,7 +40,8 @@ def test_default_camera_is_kinect_nfov_binned_looking_at_the_palm():
         ({"width": 0}, "CameraConfig.width"),
         ({"fx": -1.0}, "CameraConfig.fx"),
         ({"near": 2.0, "far": 1.0}, "CameraConfig.near/far"),
-        ({"look_at": (1.0, 0.55, 0.8)}, "CameraConfig.look_at"),
+        ({"position": (1.0, 0.55, 0.8), "look_at": (1.0, 0.55, 0.8)}, "CameraConfig.look_at"),
+        ({"look_at": (1.0, 0.55, 0.8)}, "CameraConfig.position/look_at"),
         ({"up": (0.0, -0.35, 0.6)}, "CameraConfig.up"),
         ({"pose": (0, 0, 0, 0, 0, 0, 0)}, "CameraConfig.pose"),
         ({"depth_noise_std": -0.1}, "CameraConfig.depth_noise_std"),
@@ -75,3 +77,20 @@ def test_pixel_rects_cover_the_projected_box():
     behind = pixel_rects(cam, np.array([[-1, -1, -1.0]]), np.array([[1, 1, 2.0]]))[0]
     assert behind.tolist() == [0, 0, 320, 288]  # box reaches behind the camera: whole image
     assert pixel_rects(cam, np.full((2, 3), -np.inf), np.full((2, 3), np.inf)).tolist() == [[0, 0, 320, 288]] * 2
+
+
+@pytest.mark.parametrize("toward", [(0.0, -0.5, 0.866), (0.0, 0.0, 1.0), (1.0, 0.0, 0.0)])
+def test_an_aimed_camera_sees_every_point(toward):
+    """aimed_at: the points' middle on the optical axis, every point in the image and beyond the near
+    plane, from the given side; looking straight down the up axis is handled."""
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-0.08, 0.08, size=(200, 3)) + [0.3, -0.2, 0.1]
+    cam = CameraConfig(width=160, height=144, fx=126.0, fy=126.0, cx=80.0, cy=72.0).aimed_at(points, toward)
+    assert cam.aimed
+    m = np.linalg.inv(pose_to_matrix(cam.cam_to_world()))
+    local = points @ m[:3, :3].T + m[:3, 3]
+    assert np.all(local[:, 2] > cam.near)
+    u, v = cam.fx * local[:, 0] / local[:, 2] + cam.cx, cam.fy * local[:, 1] / local[:, 2] + cam.cy
+    assert np.all((u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height))
+    to_cam = np.subtract(cam.position, cam.look_at)
+    np.testing.assert_allclose(to_cam / np.linalg.norm(to_cam), np.asarray(toward) / np.linalg.norm(toward), atol=1e-9)
