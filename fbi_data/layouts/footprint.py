@@ -12,6 +12,7 @@ ring of ``DIRECTIONS`` points in the tangent plane lies within ``FLAT_TOL`` of t
 from __future__ import annotations
 
 import numpy as np
+import trimesh
 
 #: fractions of the taxel's disc radius tried, largest first
 FRACTIONS = (1.0, 0.75, 0.5, 0.25)
@@ -35,7 +36,9 @@ def footprint_radii(layout, hand) -> np.ndarray:
         ids = np.flatnonzero(layout.kp_link == li)
         if not len(ids):
             continue
-        surface = link_surface(hand, name)
+        # a fresh mesh: a cached search tree does not survive the pickling that takes a hand to a worker
+        mesh = link_surface(hand, name)
+        surface = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
         p, n = layout.kp_pos_link[ids], layout.kp_normal_link[ids]
         a = np.where(np.abs(n[:, :1]) > 0.9, [[0.0, 1.0, 0.0]], [[1.0, 0.0, 0.0]])
         e1 = np.cross(n, a)

@@ -134,3 +134,29 @@ def test_incomplete_and_foreign_stores(tmp_path, capsys):
     zarr.open_group(str(tmp_path / "x.zarr"), mode="w", zarr_format=2)
     code, text = _verify(tmp_path / "x.zarr", capsys)
     assert code == 1 and "'format' is None" in text and len(text.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("blank", ["camera saw nothing", "camera missed the object"])
+def test_clouds_that_miss_the_object_are_flagged(tmp_path, capsys, blank):
+    """Empty clouds (all zeros) and clouds without a point on the object (segment 0) are problems with the fix."""
+    eps = []
+    for i, n in enumerate((17, 25)):
+        ep = _episode(i, n)
+        ep["point_segment"] = np.zeros((n, NP), np.int16)  # every point on the object
+        eps.append((f"e{i}", ep))
+    ep = eps[1][1]
+    if blank == "camera saw nothing":
+        ep["point_cloud"][4:9] = 0.0
+    else:
+        ep["point_segment"][4:] = 1  # from frame 4 of e1 on, only the hand is seen: 21 of 42 frames
+    good, bad = tmp_path / "good.zarr", tmp_path / "bad.zarr"
+    for path, episodes in ((good, [eps[0]]), (bad, eps)):
+        with DatasetWriter(path, {**ATTRS, "segment_names": ["object", "l0", "l1"]}, chunk_frames=10) as w:
+            w.write_episodes(episodes)
+    assert verify_store(good).ok
+    code, text = _verify(bad, capsys)
+    assert code == 1 and "first at episode 'e1' frame 4" in text and "--camera" in text
+    if blank == "camera saw nothing":
+        assert f"{bad}: data/point_cloud: 5 of 42 frames are empty" in text
+    else:
+        assert f"{bad}: data/point_segment: the object (segment 0) is in no point of 21 of 42 frames" in text

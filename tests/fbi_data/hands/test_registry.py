@@ -61,3 +61,18 @@ def test_unknown_hand_and_broken_file(tmp_path):
         hand_from_file(bad)
     with pytest.raises(FileNotFoundError, match="missing.xml"):
         hand_from_file(tmp_path / "missing.xml")
+
+
+def test_hands_import_nothing_above_them():
+    """The room every stage asks asks nobody above it: importing the hands (and making one, its kinematics
+    included) loads no stage of the pipeline."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom fbi_data.hands import get_hand\nh = get_hand('allegro')\nh.kinematics(h.joint_names)\n"
+            "import fbi_data.hands.mano, fbi_data.kinematics.mano_fk\n"
+            "above = ('sim', 'replay', 'layouts', 'viewer', 'pictures', 'envs', 'dataset', 'trajectory', 'contact')\n"
+            "print(sorted(m for m in sys.modules if m.startswith('fbi_data.') and m.split('.')[1] in above))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "[]"
