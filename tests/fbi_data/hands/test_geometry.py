@@ -96,6 +96,5 @@ def test_the_table_stands_below_a_hand_its_file_places_at_the_origin(test_hands)
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
     table = m.geom_pos[m.geom("table").id][2]
-    hand = [g for g in range(m.ngeom) if m.geom_bodyid[g] not in (0, m.body(OBJECT_BODY).id)]
     assert table < -0.02  # the palm box reaches 2 cm below the origin
     assert not any(m.geom_bodyid[c.geom1] == 0 or m.geom_bodyid[c.geom2] == 0 for c in d.contact[: d.ncon])
