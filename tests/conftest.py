@@ -106,25 +106,33 @@ def user_hand_file(tmp_path_factory):
 # bodies. Written from the published v4 kinematics; no file of the toolkit's or Menagerie's is read.
 
 ALLEGRO_FINGER = """
-      <body name="{f}_base" pos="0 {y} 0.0007" quat="{q}">
-        <joint name="{f}j0" class="base"/>
-        <geom class="base_collision"/>
-        <body name="{f}_proximal" pos="0 0 0.0164">
-          <joint name="{f}j1" class="proximal"/>
-          <geom class="proximal_collision"/>
-          <body name="{f}_medial" pos="0 0 0.054">
-            <joint name="{f}j2" class="medial"/>
-            <geom class="medial_collision"/>
-            <body name="{f}_distal" pos="0 0 0.0384">
-              <joint name="{f}j3" class="distal"/>
-              <geom class="distal_collision"/>
-              <body name="{f}_tip" pos="0 0 0.0267">
+      <body name="{f}_base" pos="{pos}" quat="{q}">
+        <joint name="{f}j0" class="{c}base"/>
+        <geom class="{c}base_collision"/>
+        <body name="{f}_proximal" pos="{p1}">
+          <joint name="{f}j1" class="{c}proximal"/>
+          <geom class="{c}proximal_collision"/>
+          <body name="{f}_medial" pos="0 0 {p2}">
+            <joint name="{f}j2" class="{c}medial"/>
+            <geom class="{c}medial_collision"/>
+            <body name="{f}_distal" pos="0 0 {p3}">
+              <joint name="{f}j3" class="{c}distal"/>
+              <geom class="{c}distal_collision"/>
+              <body name="{f}_tip" pos="0 0 {p4}">
                 <geom class="tip_collision"/>
               </body>
             </body>
           </body>
         </body>
       </body>"""
+#: name, base pos, base quat, class prefix, link offsets (Allegro v4 right)
+ALLEGRO_CHAINS = [
+    ("ff", "0 0.0435 0.0007", "0.999048 -0.0436194 0 0", "", "0 0 0.0164", 0.054, 0.0384, 0.0267),
+    ("mf", "0 0 0.0007", "1 0 0 0", "", "0 0 0.0164", 0.054, 0.0384, 0.0267),
+    ("rf", "0 -0.0435 0.0007", "0.999048 0.0436194 0 0", "", "0 0 0.0164", 0.054, 0.0384, 0.0267),
+    ("th", "-0.0182 0.019333 -0.045987", "0.477714 -0.521334 -0.521334 -0.477714", "thumb_", "-0.027 0.005 0.0399",
+     0.0177, 0.0514, 0.0423),
+]
 
 ALLEGRO_MJCF = """<mujoco model="allegro_right_like_menagerie">
   <compiler angle="radian" autolimits="true"/>
@@ -160,25 +168,6 @@ ALLEGRO_MJCF = """<mujoco model="allegro_right_like_menagerie">
   <worldbody>
     <body name="palm" quat="0 1 0 1" childclass="allegro_right">
       <geom class="palm_collision"/>{fingers}
-      <body name="th_base" pos="-0.0182 0.019333 -0.045987" quat="0.477714 -0.521334 -0.521334 -0.477714">
-        <joint name="thj0" class="thumb_base"/>
-        <geom class="thumb_base_collision"/>
-        <body name="th_proximal" pos="-0.027 0.005 0.0399">
-          <joint name="thj1" class="thumb_proximal"/>
-          <geom class="thumb_proximal_collision"/>
-          <body name="th_medial" pos="0 0 0.0177">
-            <joint name="thj2" class="thumb_medial"/>
-            <geom class="thumb_medial_collision"/>
-            <body name="th_distal" pos="0 0 0.0514">
-              <joint name="thj3" class="thumb_distal"/>
-              <geom class="thumb_distal_collision"/>
-              <body name="th_tip" pos="0 0 0.0423">
-                <geom class="tip_collision"/>
-              </body>
-            </body>
-          </body>
-        </body>
-      </body>
     </body>
   </worldbody>
   <actuator>{actuators}
@@ -191,8 +180,8 @@ ALLEGRO_CLASSES = {"j0": "base", "j1": "proximal", "j2": "medial", "j3": "distal
 
 def allegro_like_mjcf() -> str:
     """A Menagerie-style Allegro right hand (see the comment above)."""
-    fingers = "".join(ALLEGRO_FINGER.format(f=f, y=y, q=q) for f, y, q in (
-        ("ff", 0.0435, "0.999048 -0.0436194 0 0"), ("mf", 0, "1 0 0 0"), ("rf", -0.0435, "0.999048 0.0436194 0 0")))
+    fingers = "".join(ALLEGRO_FINGER.format(f=f, pos=pos, q=q, c=c, p1=p1, p2=p2, p3=p3, p4=p4)
+                      for f, pos, q, c, p1, p2, p3, p4 in ALLEGRO_CHAINS)
     actuators = "".join(f'\n    <position name="{f}a{k}" joint="{f}j{k}" class="{"thumb_" if f == "th" else ""}'
                         f'{ALLEGRO_CLASSES["j" + k]}"/>' for f in ("ff", "mf", "rf", "th") for k in "0123")
     return ALLEGRO_MJCF.format(fingers=fingers, actuators=actuators)
