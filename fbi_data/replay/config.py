@@ -43,7 +43,9 @@ class ReplayConfig:
     """Real-sensor layout name or file (None: the hand's, shadow_sensor_148 for the Shadow; "", or 'none' on
     the command line: no sensor readings)."""
     cameras: list[CameraConfig] = field(default_factory=lambda: [CameraConfig()])
-    """Depth cameras (default: one Azure-Kinect-like camera looking at the palm)."""
+    """Depth cameras (default: one Azure-Kinect-like camera). A camera without a pose or position / look_at is
+    aimed at the hand and the object of the file (fbi_data.replay.aim; the Shadow keeps its scene's view),
+    and the store records where."""
     vision: VisionConfig = field(default_factory=VisionConfig)
     """The point-cloud stage."""
     contact: ContactConfig = field(default_factory=ContactConfig)
