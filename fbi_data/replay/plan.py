@@ -125,7 +125,7 @@ def plan(cfg: ReplayConfig) -> ReplayPlan:
         frames = [r.episode_num_frames(n) for n in names]
     hand_name = cfg.hand or header.hand
     known = _registry_names()
-    hand_file = None if hand_name in known else _hand_file(cfg.traj, hand_name)
+    hand_file = None if hand_name in known else _hand_file(cfg.traj, hand_name, given=cfg.hand is not None)
     if hand_name not in known and hand_file is None:
         where = "--hand" if cfg.hand else f"{cfg.traj}: field 'hand'"
         if Path(hand_name).suffix.lower() in (".xml", ".urdf", ".mjcf"):
@@ -242,11 +242,13 @@ def _registry_names() -> list[str]:
     return list_hands()
 
 
-def _hand_file(traj: Path, path: str) -> Path | None:
-    """A hand model file named ``path``: as given (relative to here), else beside the trajectory file
-    (the path it was written with, then its name alone); None when none exists."""
+def _hand_file(traj: Path, path: str, given: bool) -> Path | None:
+    """A hand model file named ``path``: one given on the command line is looked for here first, one the
+    trajectory names (relative to its own folder, as ``rollout`` writes it) beside the file first, then
+    by its name alone beside the file; None when none exists."""
     p = Path(path)
-    for candidate in (p, traj.parent / p, traj.parent / p.name):
+    here, beside = (p, traj.parent / p) if given else (traj.parent / p, p)
+    for candidate in (here, beside, traj.parent / p.name):
         if candidate.is_file():
             return candidate
     return None

@@ -8,7 +8,9 @@ the palm. Deterministic for a seed.
 
 from __future__ import annotations
 
+import os
 from dataclasses import asdict
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -139,6 +141,16 @@ def simulate_episode(scene: Scene, cfg: RolloutConfig, rng: np.random.Generator,
     return ep, stats
 
 
+def _hand_record(hand: str, out_path) -> str:
+    """The trajectory's ``hand``: a registry name as it is; a model file relative to the output file's
+    folder, where validation and replay look for it (the command may run elsewhere)."""
+    from fbi_data.hands import list_hands
+
+    if hand in list_hands() or not Path(hand).is_file():
+        return hand
+    return os.path.relpath(Path(hand).resolve(), Path(out_path).resolve().parent)
+
+
 def rollout(cfg: RolloutConfig, out_path, progress: bool = True, overwrite: bool = False) -> dict:
     """Simulate ``cfg.episodes`` episodes into an ``fbi-rl`` file; returns a summary dict.
 
@@ -147,7 +159,8 @@ def rollout(cfg: RolloutConfig, out_path, progress: bool = True, overwrite: bool
     check_output_file(out_path, overwrite)
     scene = make_scene(cfg)
     header = TrajectoryHeader(
-        hand=cfg.hand, control_hz=cfg.control_hz, joint_names=list(scene.hand.joint_names), model_xml=scene.xml
+        hand=_hand_record(cfg.hand, out_path), control_hz=cfg.control_hz, joint_names=list(scene.hand.joint_names),
+        model_xml=scene.xml,
     )
     rng = np.random.default_rng(cfg.seed)
     stats = []

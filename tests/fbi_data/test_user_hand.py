@@ -206,3 +206,19 @@ def test_gymnasium_robotics_shadow_scenes_take_an_automatic_layout(scene, tmp_pa
     assert hand.root_body == "robot0:hand mount" and len(hand.joint_names) == 24
     assert main(["layout", "auto", "--hand", str(path), "--links", "robot0:palm,robot0:ffdistal", "--out",
                  str(tmp_path / "l.json")]) == 0
+
+
+def test_a_trajectory_written_elsewhere_finds_its_hand(test_hands, tmp_path):
+    # rollout from the hand's folder into runs/: the file names the hand relative to itself, so
+    # validation and replay find it from anywhere
+    shutil.copy(test_hands["user"], tmp_path / "my_hand.xml")
+    with _inside(tmp_path):
+        assert main(["rollout", "--hand", "my_hand.xml", "--episodes", "1", "--steps", "8", "--out", "runs/rl.h5",
+                     "--quiet"]) == 0
+        with TrajectoryReader("runs/rl.h5") as reader:
+            assert reader.header.hand == "../my_hand.xml"
+        assert main(["layout", "auto", "--hand", "my_hand.xml", "--sides", "contact", "--out", "my_layout.json"]) == 0
+    with _inside(tmp_path / "runs"):
+        assert main(["validate", "rl.h5"]) == 0
+        assert main(["replay", "--traj", "rl.h5", "--layout", "../my_layout.json", "--out", "data.zarr", "--points",
+                     "64", "--quiet"]) == 0
