@@ -16,9 +16,12 @@ import numpy as np
 import warp as wp
 
 from fbi_data.contact.config import ContactConfig
-from fbi_data.contact.kernels import contact_kernel
+from fbi_data.contact.kernels import FOOTPRINT_RING, contact_kernel
 from fbi_data.contact.meshes import ContactMeshes
 from fbi_data.transforms import quat_to_matrix
+
+#: samples on a footprint's two rings
+FOOTPRINT_SAMPLES = 2 * FOOTPRINT_RING
 
 
 @dataclass
@@ -74,6 +77,23 @@ class _Staged:
             wp.copy(self.host, self.dev)
 
 
+@dataclass
+class Footprint:
+    """Where each of K keypoints samples its taxel (the kernel's ``footprint``): radius (K,) m; neighbour (K,)
+    int, the keypoint its tangent axis points to (-1: a world axis); drop (K, FOOTPRINT_SAMPLES) m, how far
+    each ring sample lies below the tangent plane on the link (above ``NO_SAMPLE``: off the link)."""
+
+    radius: np.ndarray
+    neighbour: np.ndarray
+    drop: np.ndarray
+
+    @classmethod
+    def flat(cls, kp_area: np.ndarray) -> Footprint:
+        """The disc of each taxel's area, ``sqrt(area / pi)``, in a flat tangent plane."""
+        K = len(kp_area)
+        return cls(np.sqrt(np.asarray(kp_area, np.float64) / np.pi), np.full(K, -1), np.zeros((K, FOOTPRINT_SAMPLES)))
+
+
 class ContactEngine:
     """Buffers for ``batch_frames`` frames of K keypoints against ``meshes``, and the launch.
 
@@ -81,9 +101,8 @@ class ContactEngine:
     kept across calls); benchmarks time :meth:`launch` alone.
     ``per_frame``: the kernel's thread layout (see :func:`~fbi_data.contact.kernels.contact_kernel`);
     default one thread per frame on the CPU, one per (frame, keypoint) on CUDA.
-    ``kp_footprint``: (K,) m radius of each taxel's footprint (``ContactConfig.taxel_footprint``); default
-    ``sqrt(kp_area / pi)``, the disc of the taxel's area (replay gives the flat part of it on the link,
-    ``fbi_data.layouts.footprint``).
+    ``kp_footprint``: each taxel's footprint (``ContactConfig.taxel_footprint``, :class:`Footprint`); default
+    the flat disc of the taxel's area (replay lays it on the link's surface, ``fbi_data.layouts.footprint``).
     """
 
     def __init__(
@@ -97,7 +116,7 @@ class ContactEngine:
         batch_frames: int,
         device: str,
         per_frame: bool | None = None,
-        kp_footprint: np.ndarray | None = None,
+        kp_footprint: Footprint | None = None,
     ):
         self.device = wp.get_device(device)
         if str(self.device) != meshes.device:
@@ -107,10 +126,12 @@ class ContactEngine:
         self.num_keypoints, self.num_links = num_keypoints, num_links
         self.kp_link = wp.array(kp_link.astype(np.int32), dtype=wp.int32, device=self.device)
         self.kp_area = wp.array(kp_area.astype(np.float64), dtype=wp.float64, device=self.device)
-        footprint = np.sqrt(kp_area / np.pi) if kp_footprint is None else np.asarray(kp_footprint, dtype=np.float64)
-        if footprint.shape != (num_keypoints,) or not np.all(footprint >= 0):
-            raise ValueError(f"compute: kp_footprint must be ({num_keypoints},) radii >= 0 m, got shape {footprint.shape}")
-        self.kp_footprint = wp.array(footprint, dtype=wp.float64, device=self.device)
+        fp = kp_footprint if kp_footprint is not None else Footprint.flat(kp_area)
+        if fp.radius.shape != (num_keypoints,) or fp.drop.shape != (num_keypoints, FOOTPRINT_SAMPLES):
+            raise ValueError(f"compute: kp_footprint must cover the {num_keypoints} keypoints, got {fp.radius.shape}")
+        self.kp_footprint = wp.array(fp.radius.astype(np.float64), dtype=wp.float64, device=self.device)
+        self.kp_neighbour = wp.array(fp.neighbour.astype(np.int32), dtype=wp.int32, device=self.device)
+        self.kp_drop = wp.array(fp.drop.astype(np.float64), dtype=wp.float64, device=self.device)
         self.per_frame = self.device.is_cpu if per_frame is None else per_frame
         self.kernel = contact_kernel(cfg.angular_weighting, cfg.sign_method == "winding", self.per_frame, cfg.taxel_footprint)
         self.batch_frames = 0
@@ -203,7 +224,7 @@ class ContactEngine:
             dim=(n,) if self.per_frame else (n, self.num_keypoints),
             inputs=[
                 m.mesh_ids, m.verts64, m.tris, m.pseudonormals, m.face_offset, self.kp_link, self.kp_area,
-                self.kp_footprint, cfg.query_distance, cfg.winding_accuracy, cfg.d_hat, cfg.d_ext, cfg.kappa,
+                self.kp_footprint, self.kp_neighbour, self.kp_drop, cfg.query_distance, cfg.winding_accuracy, cfg.d_hat, cfg.d_ext, cfg.kappa,
                 math.cos(cfg.max_angle), 1.0 / dt, cfg.binary_threshold, frame_offset, self.contact_capacity,
                 row0, prev_rows, kp, kpn, rot, pos,
             ],

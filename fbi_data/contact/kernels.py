@@ -58,6 +58,8 @@ def closest_point_triangle_wp(p: wp.vec3d, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d
 
 #: points on each of the two rings (half and full radius) of a taxel's footprint (``ContactConfig.taxel_footprint``)
 FOOTPRINT_RING = 6
+#: m, a footprint sample's drop above this marks a sample off the link (not read)
+NO_SAMPLE = wp.constant(1.0)
 
 
 @functools.cache
@@ -66,9 +68,14 @@ def contact_kernel(angular_weighting: bool, winding_sign: bool, per_frame: bool,
     taxel footprint.
 
     ``footprint``: a keypoint reads the object's nearest approach over its taxel, a disc of radius
-    ``kp_footprint`` in its tangent plane, sampled at its centre and on two rings of ``FOOTPRINT_RING``
-    points (half and full radius); the rings are queried only where the centre finds the object within
-    the query distance plus that radius. Otherwise the keypoint reads at its centre.
+    ``kp_footprint`` around it, sampled at its centre and on two rings of ``FOOTPRINT_RING`` points (half
+    and full radius) in its tangent plane, each lowered by ``kp_drop[k, s - 1]`` along the normal onto the
+    link's surface (a drop above ``NO_SAMPLE``: the sample lies off the link and is not read), read only
+    where the object is within ``d_ext`` of the link there or inside it (a contact between keypoints; the
+    barrier's reach of a near object stays the centre's); the tangent
+    axis points towards keypoint ``kp_neighbour[k]`` (a world axis where it is -1). The rings are queried
+    only where the centre finds the object within the query distance plus the radius. Otherwise the
+    keypoint reads at its centre.
 
     ``per_frame``: one thread per frame looping over its keypoints (launch dim ``(n,)``; on the CPU,
     where a launch runs its threads in sequence, this is 1.5x faster); otherwise one thread per
@@ -90,6 +97,8 @@ def contact_kernel(angular_weighting: bool, winding_sign: bool, per_frame: bool,
         kp_link: wp.array(dtype=wp.int32),
         kp_area: wp.array(dtype=wp.float64),
         kp_footprint: wp.array(dtype=wp.float64),
+        kp_neighbour: wp.array(dtype=wp.int32),
+        kp_drop: wp.array2d(dtype=wp.float64),
         query_distance: wp.float32,
         winding_accuracy: wp.float32,
         d_hat: wp.float64,
@@ -139,11 +148,17 @@ def contact_kernel(angular_weighting: bool, winding_sign: bool, per_frame: bool,
             e2 = wp.vec3d()
             if wp.static(footprint):
                 radius = kp_footprint[k]
-                a = wp.vec3d(wp.float64(1.0), wp.float64(0.0), wp.float64(0.0))
-                if wp.abs(kn[0]) > wp.float64(0.9):
-                    a = wp.vec3d(wp.float64(0.0), wp.float64(1.0), wp.float64(0.0))
-                e1 = wp.normalize(wp.cross(kn, a))
-                e2 = wp.cross(kn, e1)
+                nb = kp_neighbour[k]
+                if nb >= 0:  # the tangent axis rides with the link: towards a neighbouring keypoint
+                    toward = kp_in[row, nb] - p
+                    e2 = wp.normalize(toward - kn * wp.dot(toward, kn))
+                    e1 = wp.cross(e2, kn)
+                else:
+                    a = wp.vec3d(wp.float64(1.0), wp.float64(0.0), wp.float64(0.0))
+                    if wp.abs(kn[0]) > wp.float64(0.9):
+                        a = wp.vec3d(wp.float64(0.0), wp.float64(1.0), wp.float64(0.0))
+                    e1 = wp.normalize(wp.cross(kn, a))
+                    e2 = wp.cross(kn, e1)
 
             # nearest object surface within the query distance (culled by each BVH), refined in float64,
             # at the keypoint and (footprint) over its taxel's disc
@@ -156,14 +171,17 @@ def contact_kernel(angular_weighting: bool, winding_sign: bool, per_frame: bool,
             for s in range(wp.static(1 + 2 * FOOTPRINT_RING if footprint else 1)):
                 ps = p
                 reach = query_distance
+                on_link = bool(True)
                 if s == 0:
                     reach = query_distance + wp.float32(radius)
                 else:
                     ring = (s - 1) // FOOTPRINT_RING
                     angle = wp.float64(6.283185307179586) * (wp.float64((s - 1) % FOOTPRINT_RING) + wp.float64(0.5) * wp.float64(ring)) / wp.float64(FOOTPRINT_RING)
                     r = radius * (wp.float64(0.5) + wp.float64(0.5) * wp.float64(ring))
-                    ps = p + (e1 * wp.cos(angle) + e2 * wp.sin(angle)) * r
-                if s == 0 or near:
+                    drop = kp_drop[k, s - 1]
+                    on_link = drop <= wp.float64(NO_SAMPLE)
+                    ps = p + (e1 * wp.cos(angle) + e2 * wp.sin(angle)) * r - kn * drop
+                if s == 0 or (near and on_link):
                     for m in range(mesh_ids.shape[0]):
                         pl = wp.transpose(rot_in[row, m]) @ (ps - pos_in[row, m])
                         if wp.static(winding_sign):
@@ -185,7 +203,10 @@ def contact_kernel(angular_weighting: bool, winding_sign: bool, per_frame: bool,
                             else:
                                 if wp.dot(pl - cp, pseudonormals[face, feature]) < wp.float64(0.0):
                                     d = -d
-                            if within and d < best_d:
+                            # a ring sample counts where the object touches the link (inside it, or within the
+                            # barrier's linear part, d_ext), not where it only comes near: the barrier's reach
+                            # of a near object stays the centre's
+                            if within and d < best_d and (s == 0 or d <= d_ext):
                                 best_d = d
                                 best_m = m
                                 best_face = q.face

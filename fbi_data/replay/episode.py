@@ -20,7 +20,7 @@ import trimesh
 from fbi_data.contact import ContactConfig, ContactEngine, ContactMeshes, box_mesh
 from fbi_data.contact.link_contact import LinkContactEngine, ObjectEdges, link_spheres
 from fbi_data.contact.sensor_model import SensorModelConfig, apply_sensor_model
-from fbi_data.layouts.footprint import footprint_radii
+from fbi_data.layouts.footprint import footprints
 from fbi_data.layouts.format import Layout
 from fbi_data.mjmodel.files import compile_model_xml
 from fbi_data.objects import get_object
@@ -67,7 +67,7 @@ class EpisodeReplayer:
         self._sparse_cols = np.array([p.link_names.index(n) for n in p.sparse.link_names])
         self._objects: dict[tuple[str, float], object] = {}
         self._structures: dict[tuple[str, float], _SceneStructures] = {}
-        self._footprint: dict[str, np.ndarray] = {}  # layout hash -> (K,) m
+        self._footprint: dict[str, object] = {}  # layout hash -> its contact.engine.Footprint
         self._table = box_mesh([2.0, 2.0, TABLE_HALF_THICKNESS])  # stands in for the table plane
         # the point-cloud stage's largest buffers (the rays of a cast, FPS scratch), shared by the objects' renderers
         self._sampler = FarthestPointSampler(p.cfg.device)
@@ -144,13 +144,13 @@ class EpisodeReplayer:
                 renderer=PointCloudRenderer(scene, p.aimed_cameras, self._sampler, self._ray_outputs))
         return self._structures[key]
 
-    def _footprints(self, layout: Layout) -> np.ndarray | None:
-        """(K,) m each keypoint's footprint on its link (``fbi_data.layouts.footprint``), once per layout;
-        None when the footprint is off."""
+    def _footprints(self, layout: Layout):
+        """Each keypoint's footprint on its link (``fbi_data.layouts.footprint``), once per layout; None when
+        the footprint is off."""
         if not self.p.cfg.contact.taxel_footprint:
             return None
         if layout.hash not in self._footprint:
-            self._footprint[layout.hash] = footprint_radii(layout, self.p.hand)
+            self._footprint[layout.hash] = footprints(layout, self.p.hand)
         return self._footprint[layout.hash]
 
     def _keypoints(self, link_world, layout: Layout, hand_qpos, hand_root) -> tuple[np.ndarray, np.ndarray]:

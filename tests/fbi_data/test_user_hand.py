@@ -25,9 +25,8 @@ from fbi_data.sim.rollout import rollout
 from fbi_data.trajectory import TrajectoryReader
 
 HANDS = ["user", "allegro_like", "gripper"]
-#: keypoint link contact against MuJoCo, least precision and recall per hand (measured figures in docs/hands.md;
-#: the capsule hand's 9 mm fingers curve away from a flat face faster than a 4 mm grid samples them)
-KEYPOINT_AGREEMENT = {"user": (0.95, 0.6), "allegro_like": (0.8, 0.8), "gripper": (0.8, 0.8)}
+#: keypoint link contact against MuJoCo: least precision and recall (the issue's; measured in docs/hands.md)
+KEYPOINT_AGREEMENT = 0.8
 
 
 @pytest.mark.parametrize("hand", ["shadow", "allegro", "user"])
@@ -130,7 +129,7 @@ def test_link_contact_is_what_mujoco_says(three_commands, hand):
     ours = np.stack([tactile[:, layout.kp_link == i].any(axis=1) for i in range(len(layout.link_names))], axis=1)
     p, r, tp = _precision_recall(ours, theirs)
     print(f"{hand}: keypoint link contact vs MuJoCo precision {p:.3f}, recall {r:.3f}")
-    assert p >= KEYPOINT_AGREEMENT[hand][0] and r >= KEYPOINT_AGREEMENT[hand][1]
+    assert p >= KEYPOINT_AGREEMENT and r >= KEYPOINT_AGREEMENT
     # layout auto covers every collision surface: MuJoCo's contacts lie within a pitch of a keypoint
     near = [np.linalg.norm(layout.kp_pos_link[layout.kp_link == i] - q, axis=1).min() <= 0.004 for i, q in points]
     assert np.mean(near) >= 0.95
