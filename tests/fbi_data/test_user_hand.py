@@ -221,3 +221,16 @@ def test_a_trajectory_written_elsewhere_finds_its_hand(test_hands, tmp_path):
         assert main(["validate", "rl.h5"]) == 0
         assert main(["replay", "--traj", "rl.h5", "--layout", "../my_layout.json", "--out", "data.zarr", "--points",
                      "64", "--quiet"]) == 0
+
+
+def test_a_camera_that_misses_the_object_is_reported_with_the_fix(three_commands, tmp_path, capsys):
+    folder = three_commands["allegro_like"]
+    capsys.readouterr()
+    away = '{"position": [1.0, 0.55, 0.8], "look_at": [1.0, 0.9, 0.2]}'  # the Shadow scene's spot
+    assert main(["replay", "--traj", str(folder / "rl.h5"), "--layout", str(folder / "my_layout.json"),
+                 "--out", str(tmp_path / "blind.zarr"), "--camera", away, "--points", "64", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "point clouds see the object in 0.0 % of frames" in out
+    assert "WARNING: the camera sees the object in only 0.0 %" in out and "--camera" in out
+    report = verify_store(tmp_path / "blind.zarr")
+    assert not report.ok and any("are empty" in p for p in report.problems)

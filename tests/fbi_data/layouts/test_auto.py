@@ -91,3 +91,12 @@ def test_by_default_every_side_of_every_link_gets_keypoints():
         facing = L.kp_normal_link[L.kp_link == i] @ sides[n]
         assert facing.max() > 0.7 and facing.min() < -0.7, n  # the pad and the back
     assert coverage(L, side, 0.004) >= 0.99  # and it covers the palm-side layout's points
+
+
+@pytest.mark.parametrize("pitch", [0.002, 0.004])
+def test_the_editor_sizes_its_discs_by_the_layouts_spacing(user_hand_file, pitch):
+    # a small hand's fine grid gets small discs: the editor's disc and click sizes are in units of this
+    from fbi_data.layouts.editor import keypoint_spacing
+
+    L = auto_layout(str(user_hand_file), pitch, links=["index_distal", "mount"], sides="contact")
+    assert keypoint_spacing(L) == pytest.approx(pitch, rel=0.1)

@@ -40,3 +40,14 @@ def test_force_colours_separate_no_contact_light_contact_and_the_object():
     for contact in rgb[1:]:
         assert np.linalg.norm(contact - NO_CONTACT) > 0.5 and np.linalg.norm(contact - OBJECT) > 0.5
     assert np.linalg.norm(rgb[1] - rgb[2]) > 0.5  # light and strong contact differ
+
+
+def test_finger_columns_are_named_as_the_replay_summary_names_them():
+    # the hand's own groups (Shadow: index, not ff), the names the replay's contact table prints
+    from fbi_data.hands import get_hand
+
+    hand = get_hand("shadow")
+    tmap = tactile_map(load_layout("shadow_456"), hand)
+    names = {label for label, _, _ in tmap.columns}
+    assert names == {hand.link_groups[n] for n in load_layout("shadow_456").link_names} - {"palm"}
+    assert {"index", "middle", "ring", "little", "thumb"} <= names
