@@ -183,6 +183,8 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2,
                         help="CPU only: also time the engine in this many processes, each on its share of the frames")
     parser.add_argument("--quick", action="store_true", help="small run (200 frames) for a smoke test")
+    parser.add_argument("--no-footprint", action="store_true",
+                        help="keypoints read at their centres (ContactConfig.taxel_footprint off; default: on)")
     args = parser.parse_args()
     if args.frames < 2:
         parser.error("--frames must be >= 2")
@@ -200,7 +202,8 @@ def main() -> None:
         num_links = NUM_FINGER_LINKS + 1
     T, K = kp_world.shape[:2]
     Q = T * K
-    cfg = ContactConfig(batch_frames=min(frames, 65536 if args.device.startswith("cuda") else 4096))
+    cfg = ContactConfig(batch_frames=min(frames, 65536 if args.device.startswith("cuda") else 4096),
+                        taxel_footprint=not args.no_footprint)
     meshes = ContactMeshes.build([(vertices, faces)], device=args.device)
     kwargs = {"kp_link": kp_link, "num_links": num_links, "dt": 1.0 / 25.0, "cfg": cfg}
 
