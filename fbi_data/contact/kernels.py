@@ -73,9 +73,9 @@ def contact_kernel(angular_weighting: bool, winding_sign: bool, per_frame: bool,
     link's surface (a drop above ``NO_SAMPLE``: the sample lies off the link and is not read), read only
     where the object is within ``d_ext`` of the link there or inside it (a contact between keypoints; the
     barrier's reach of a near object stays the centre's); the tangent
-    axis points towards keypoint ``kp_neighbour[k]`` (a world axis where it is -1). The rings are queried
-    only where the centre finds the object within the query distance plus the radius. Otherwise the
-    keypoint reads at its centre.
+    axis points towards keypoint ``kp_neighbour[k]`` (a world axis where it is -1). The centre looks for the
+    object out to the radius plus ``d_ext`` (or the query distance, if further); the rings are queried only
+    where it finds it, each out to ``d_hat``. Otherwise the keypoint reads at its centre.
 
     ``per_frame``: one thread per frame looping over its keypoints (launch dim ``(n,)``; on the CPU,
     where a launch runs its threads in sequence, this is 1.5x faster); otherwise one thread per
@@ -172,9 +172,10 @@ def contact_kernel(angular_weighting: bool, winding_sign: bool, per_frame: bool,
                 ps = p
                 reach = query_distance
                 on_link = bool(True)
-                if s == 0:
-                    reach = query_distance + wp.float32(radius)
-                else:
+                if s == 0:  # far enough to find an object a ring sample could touch
+                    reach = wp.max(query_distance, wp.float32(radius + d_ext))
+                else:  # a ring sample counts only touching (within d_ext, or inside up to d_hat)
+                    reach = wp.float32(d_hat)
                     ring = (s - 1) // FOOTPRINT_RING
                     angle = wp.float64(6.283185307179586) * (wp.float64((s - 1) % FOOTPRINT_RING) + wp.float64(0.5) * wp.float64(ring)) / wp.float64(FOOTPRINT_RING)
                     r = radius * (wp.float64(0.5) + wp.float64(0.5) * wp.float64(ring))
@@ -196,7 +197,7 @@ def contact_kernel(angular_weighting: bool, winding_sign: bool, per_frame: bool,
                             tri = tris[face]
                             cp, feature = closest_point_triangle_wp(pl, verts[tri[0]], verts[tri[1]], verts[tri[2]])
                             d = wp.length(pl - cp)
-                            within = d <= wp.float64(query_distance)  # the centre looked further (the disc)
+                            within = d <= wp.float64(query_distance)  # the centre may look further (the disc)
                             if wp.static(winding_sign):
                                 if q.sign < 0.0:
                                     d = -d
