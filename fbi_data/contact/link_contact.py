@@ -7,7 +7,7 @@ it. Every collision geom of a link is represented by spheres in the link frame:
 * capsule: spheres of its radius along its axis, ``sphere_spacing`` apart;
 * sphere: itself; cylinder: like a capsule (its flat ends are rounded);
 * box: points (spheres of radius 0) on a grid over its six faces, edges included;
-* mesh: its vertices as spheres of radius 0.
+* mesh: its vertices as spheres of radius 0 (and, for the edge test, the planes of its convex hull).
 
 A link's distance to the objects is the smaller of two one-sided measures:
 
@@ -16,10 +16,12 @@ A link's distance to the objects is the smaller of two one-sided measures:
   ``radius + max(tolerance, max_depth)`` (a centre inside the object lies up to ``max_depth``
   from its surface) after a cull by the object's box, so far spheres cost little; exact for a
   face or edge of the object touching the link, up to the sampling of the link;
-* over the object's vertices and points along its edges (``edge_spacing`` apart), the analytic
-  signed distance to each primitive geom of the link (sphere, capsule, cylinder, box): exact for
-  a corner of the object pressing into a link face between the sampled points (a cube's corner
-  in the palm), and, up to the edge sampling, for an edge of the object across a link face.
+* over the object's mesh edges, the least analytic signed distance of each primitive geom of the
+  link (sphere, capsule, cylinder, box, a mesh's convex hull) along the edge (a golden-section search: a convex shape's
+  signed distance is convex along a line): exact for a corner of the object pressing into a link
+  face between the sampled points (a cube's corner in the palm), an edge of the object across a
+  link face, and an edge of the object across an edge of a box link (which no sampling catches at
+  the 10 um penetrations of MuJoCo's soft contacts).
 
 The link touches when that distance is at most ``tolerance``.
 """
@@ -43,12 +45,13 @@ wp.set_module_options({"enable_backward": False})  # no gradient flows through t
 FAR_GAP = 1.0e30
 
 
-#: analytic primitives of the vertex test (``_primitive_sdf``'s ``kind``)
+#: analytic primitives of the edge test (``_primitive_sdf``'s ``kind``)
 PRIMITIVE_KIND = {
     int(mujoco.mjtGeom.mjGEOM_SPHERE): 0,
     int(mujoco.mjtGeom.mjGEOM_CAPSULE): 1,
     int(mujoco.mjtGeom.mjGEOM_CYLINDER): 2,
     int(mujoco.mjtGeom.mjGEOM_BOX): 3,
+    int(mujoco.mjtGeom.mjGEOM_MESH): 4,  # its convex hull, which MuJoCo collides: the planes of its faces
 }
 
 
@@ -60,6 +63,9 @@ class LinkSpheres:
     (non-decreasing: the spheres of each link are contiguous).
     prim_kind: (G,) int (``PRIMITIVE_KIND``); prim_size: (G, 3) m as MuJoCo's ``geom_size``;
     prim_pose: (G, 7) geom pose in its link frame (position m, quaternion w-x-y-z); prim_link: (G,) int.
+    prim_planes: (G, 2) int, first and number of rows of ``planes`` of a mesh geom (0, 0 for the others);
+    planes: (P, 4) outward unit normal and offset of each hull face, geom frame (``n . p + offset <= 0`` inside).
+    A mesh geom's ``prim_size`` is the half extent of its vertices about the geom origin, m.
     """
 
     link_names: list[str]
@@ -70,6 +76,16 @@ class LinkSpheres:
     prim_size: np.ndarray
     prim_pose: np.ndarray
     prim_link: np.ndarray
+    prim_planes: np.ndarray
+    planes: np.ndarray
+
+
+def hull_planes(vertices: np.ndarray) -> np.ndarray:
+    """(P, 4) the face planes of the convex hull of ``vertices (V, 3)``: outward unit normal, offset (m)."""
+    from scipy.spatial import ConvexHull
+
+    eq = ConvexHull(vertices).equations
+    return np.unique(eq.round(9), axis=0)
 
 
 def _axis_samples(half_length: float, spacing: float) -> np.ndarray:
@@ -95,7 +111,7 @@ def link_spheres(model: mujoco.MjModel, link_names: list[str], cfg: LinkContactC
     cfg = cfg or LinkContactConfig()
     spacing = cfg.sphere_spacing
 
-    centres, radii, links, prims = [], [], [], []
+    centres, radii, links, prims, planes = [], [], [], [], []
     for li, name in enumerate(link_names):
         b = model.body(name).id
         for g in range(model.body_geomadr[b], model.body_geomadr[b] + model.body_geomnum[b]):
@@ -115,19 +131,26 @@ def link_spheres(model: mujoco.MjModel, link_names: list[str], cfg: LinkContactC
                 mid = model.geom_dataid[g]
                 local = model.mesh_vert[model.mesh_vertadr[mid] : model.mesh_vertadr[mid] + model.mesh_vertnum[mid]]
                 r = np.zeros(len(local))
+                size = np.abs(local).max(axis=0)  # the hull's box about the geom origin (the edge test's cull)
             else:
                 continue
             if t in PRIMITIVE_KIND:
-                prims.append((PRIMITIVE_KIND[t], size[:3], np.r_[model.geom_pos[g], model.geom_quat[g]], li))
+                start = sum(len(x) for x in planes)
+                if t == int(mujoco.mjtGeom.mjGEOM_MESH):
+                    planes.append(hull_planes(local))
+                span = (start, sum(len(x) for x in planes) - start)
+                prims.append((PRIMITIVE_KIND[t], size[:3], np.r_[model.geom_pos[g], model.geom_quat[g]], li, span))
             rot = quat_to_matrix(model.geom_quat[g])
             centres.append(local @ rot.T + model.geom_pos[g])
             radii.append(r)
             links.append(np.full(len(local), li))
     if not centres:
         raise ValueError("link_spheres: the links have no collision geoms")
-    kind, size, pose, plink = zip(*prims) if prims else ((), np.zeros((0, 3)), np.zeros((0, 7)), ())
+    kind, size, pose, plink, span = zip(*prims) if prims else ((), np.zeros((0, 3)), np.zeros((0, 7)), (), np.zeros((0, 2)))
     return LinkSpheres(list(link_names), np.concatenate(centres), np.concatenate(radii), np.concatenate(links),
-                       np.array(kind, np.int32), np.reshape(size, (-1, 3)), np.reshape(pose, (-1, 7)), np.array(plink, np.int32))
+                       np.array(kind, np.int32), np.reshape(size, (-1, 3)), np.reshape(pose, (-1, 7)), np.array(plink, np.int32),
+                       np.reshape(np.array(span, np.int32), (-1, 2)),
+                       np.concatenate(planes) if planes else np.zeros((1, 4)))
 
 
 @wp.kernel
@@ -170,8 +193,16 @@ def _sphere_distance_kernel(
 
 
 @wp.func
-def _primitive_sdf(kind: int, size: wp.vec3, p: wp.vec3) -> float:
-    """Signed distance (m) from ``p`` (geom frame) to a sphere, z-capsule, z-cylinder or box."""
+def _primitive_sdf(kind: int, size: wp.vec3, planes: wp.array(dtype=wp.vec4), span: wp.vec2i, p: wp.vec3) -> float:
+    """Signed distance (m) from ``p`` (geom frame) to a sphere, z-capsule, z-cylinder, box or convex hull
+    (``planes[span[0] : span[0] + span[1]]``: the largest plane distance, exact inside and on the faces,
+    at most the true distance beyond an edge or corner)."""
+    if kind == 4:
+        d = float(-1.0e30)
+        for i in range(span[1]):
+            h = planes[span[0] + i]
+            d = wp.max(d, h[0] * p[0] + h[1] * p[1] + h[2] * p[2] + h[3])
+        return d
     if kind == 0:
         return wp.length(p) - size[0]
     if kind == 1:
@@ -185,18 +216,54 @@ def _primitive_sdf(kind: int, size: wp.vec3, p: wp.vec3) -> float:
     return wp.length(outside) + wp.min(wp.max(q[0], wp.max(q[1], q[2])), 0.0)
 
 
+#: golden-section steps of the edge test: the bracket shrinks to 0.618^40 = 4e-9 of an edge's length
+EDGE_STEPS = 40
+
+
+@wp.func
+def _edge_min_sdf(kind: int, size: wp.vec3, planes: wp.array(dtype=wp.vec4), span: wp.vec2i, a: wp.vec3,
+                  b: wp.vec3) -> float:
+    """The least signed distance (m) of a primitive over the segment ``a``-``b`` (geom frame): a convex
+    shape's signed distance is convex along a line, so a golden-section search finds its minimum."""
+    lo = float(0.0)
+    hi = float(1.0)
+    g = float(0.6180339887)
+    x1 = hi - g * (hi - lo)
+    x2 = lo + g * (hi - lo)
+    f1 = _primitive_sdf(kind, size, planes, span, a + (b - a) * x1)
+    f2 = _primitive_sdf(kind, size, planes, span, a + (b - a) * x2)
+    for _ in range(EDGE_STEPS):
+        if f1 < f2:
+            hi = x2
+            x2 = x1
+            f2 = f1
+            x1 = hi - g * (hi - lo)
+            f1 = _primitive_sdf(kind, size, planes, span, a + (b - a) * x1)
+        else:
+            lo = x1
+            x1 = x2
+            f1 = f2
+            x2 = lo + g * (hi - lo)
+            f2 = _primitive_sdf(kind, size, planes, span, a + (b - a) * x2)
+    ends = wp.min(_primitive_sdf(kind, size, planes, span, a), _primitive_sdf(kind, size, planes, span, b))
+    return wp.min(wp.min(f1, f2), ends)
+
+
 @wp.kernel
-def _vertex_distance_kernel(
+def _edge_distance_kernel(
     obj_pose: wp.array2d(dtype=wp.transform),
     link_pose: wp.array2d(dtype=wp.transform),
-    sample_bvh: wp.array(dtype=wp.uint64),
-    sample: wp.array(dtype=wp.vec3),
-    sample_offset: wp.array(dtype=wp.int32),
+    edge_bvh: wp.array(dtype=wp.uint64),
+    edge_a: wp.array(dtype=wp.vec3),
+    edge_b: wp.array(dtype=wp.vec3),
+    edge_offset: wp.array(dtype=wp.int32),
     prim_pose: wp.array(dtype=wp.transform),
     prim_kind: wp.array(dtype=wp.int32),
     prim_size: wp.array(dtype=wp.vec3),
     prim_extent: wp.array(dtype=wp.vec3),
     prim_link: wp.array(dtype=wp.int32),
+    prim_planes: wp.array(dtype=wp.vec2i),
+    planes: wp.array(dtype=wp.vec4),
     pair_frame: wp.array(dtype=wp.int32),
     pair_prim: wp.array(dtype=wp.int32),
     tolerance: float,
@@ -207,57 +274,56 @@ def _vertex_distance_kernel(
     g = pair_prim[i]
     l = prim_link[g]
     geom = link_pose[t, l] * prim_pose[g]
-    for m in range(sample_bvh.shape[0]):
+    for m in range(edge_bvh.shape[0]):
         obj_from_geom = wp.transform_inverse(obj_pose[t, m]) * geom
         c = wp.transform_get_translation(obj_from_geom)
-        # the geom's box in the object frame: only the object's samples inside it can touch the geom
+        # the geom's box in the object frame: only the object's edges whose boxes meet it can touch the geom
         r = wp.quat_to_matrix(wp.transform_get_rotation(obj_from_geom))
         e = prim_extent[g]
         reach = wp.vec3(tolerance)
-        for a in range(3):
-            reach[a] += wp.abs(r[a, 0]) * e[0] + wp.abs(r[a, 1]) * e[1] + wp.abs(r[a, 2]) * e[2]
+        for k in range(3):
+            reach[k] += wp.abs(r[k, 0]) * e[0] + wp.abs(r[k, 1]) * e[1] + wp.abs(r[k, 2]) * e[2]
         geom_from_obj = wp.transform_inverse(obj_from_geom)
-        query = wp.bvh_query_aabb(sample_bvh[m], c - reach, c + reach)
+        query = wp.bvh_query_aabb(edge_bvh[m], c - reach, c + reach)
         j = int(0)  # noqa: UP018, RUF046 (a dynamic Warp variable, written by the query)
         while wp.bvh_query_next(query, j):
-            d = _primitive_sdf(prim_kind[g], prim_size[g], wp.transform_point(geom_from_obj, sample[sample_offset[m] + j]))
+            a = wp.transform_point(geom_from_obj, edge_a[edge_offset[m] + j])
+            b = wp.transform_point(geom_from_obj, edge_b[edge_offset[m] + j])
+            d = _edge_min_sdf(prim_kind[g], prim_size[g], planes, prim_planes[g], a, b)
             if d <= tolerance:
                 wp.atomic_min(link_distance_out, t, l, d)
 
 
-def surface_samples(vertices: np.ndarray, faces: np.ndarray, spacing: float) -> np.ndarray:
-    """The vertices ``(V, 3)`` of a mesh and points along each of its edges at most ``spacing`` apart."""
-    edges = np.unique(np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
-    a, b = vertices[edges[:, 0]], vertices[edges[:, 1]]
-    n = np.ceil(np.linalg.norm(b - a, axis=1) / spacing).astype(int)  # segments per edge
-    e = np.repeat(np.arange(len(edges)), np.maximum(n - 1, 0))
-    if not len(e):
-        return vertices
-    k = np.arange(len(e)) - np.repeat(np.cumsum(n - 1) - (n - 1), np.maximum(n - 1, 0)) + 1  # 1 .. n-1 per edge
-    w = (k / n[e])[:, None]
-    return np.concatenate([vertices, a[e] * (1 - w) + b[e] * w])
+def mesh_edges(faces: np.ndarray) -> np.ndarray:
+    """(E, 2) vertex indices of the unique edges of a triangle mesh."""
+    return np.unique(np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
 
 
 @dataclass
-class ObjectSamples:
-    """The vertex test's points of M objects (:func:`surface_samples`, object frames) and a BVH per object.
+class ObjectEdges:
+    """The edge test's segments of M objects (their mesh edges, object frames) and a BVH of their boxes per object.
 
-    points: (N,) vec3 m, object m's from ``offset[m]``; bvh_ids: (M,) uint64 ids of ``bvhs``."""
+    a, b: (E,) vec3 m, the ends of each edge, object m's from ``offset[m]``; bvh_ids: (M,) uint64 ids of ``bvhs``."""
 
-    points: wp.array
+    a: wp.array
+    b: wp.array
     offset: wp.array
     bvhs: list
     bvh_ids: wp.array
 
     @classmethod
-    def build(cls, meshes: ContactMeshes, spacing: float) -> ObjectSamples:
+    def build(cls, meshes: ContactMeshes) -> ObjectEdges:
         device = meshes.device
-        per_object = [surface_samples(v, f, spacing).astype(np.float32) for v, f in zip(meshes.vertices, meshes.faces)]
-        arrays = [wp.array(x, dtype=wp.vec3, device=device) for x in per_object]
-        bvhs = [wp.Bvh(a, a) for a in arrays]  # zero-size boxes: one per sample point
+        ends = []
+        for v, f in zip(meshes.vertices, meshes.faces):
+            e = mesh_edges(np.asarray(f))
+            ends.append((np.asarray(v, np.float32)[e[:, 0]], np.asarray(v, np.float32)[e[:, 1]]))
+        bvhs = [wp.Bvh(wp.array(np.minimum(a, b), dtype=wp.vec3, device=device),
+                       wp.array(np.maximum(a, b), dtype=wp.vec3, device=device)) for a, b in ends]
         return cls(
-            points=wp.array(np.concatenate(per_object), dtype=wp.vec3, device=device),
-            offset=wp.array(np.cumsum([0] + [len(x) for x in per_object[:-1]]).astype(np.int32), dtype=wp.int32, device=device),
+            a=wp.array(np.concatenate([a for a, _ in ends]), dtype=wp.vec3, device=device),
+            b=wp.array(np.concatenate([b for _, b in ends]), dtype=wp.vec3, device=device),
+            offset=wp.array(np.cumsum([0] + [len(a) for a, _ in ends[:-1]]).astype(np.int32), dtype=wp.int32, device=device),
             bvhs=bvhs,
             bvh_ids=wp.array(np.array([b.id for b in bvhs], dtype=np.uint64), dtype=wp.uint64, device=device),
         )
@@ -330,14 +396,14 @@ class LinkContactEngine:
     """Link contact of ``spheres`` against ``meshes``, built once and called per batch of frames.
 
     Holds on the device what does not change between calls (the spheres, their chunks, the links'
-    primitives, the objects' boxes and their :class:`ObjectSamples`, built at the first call that
+    primitives, the objects' boxes and their :class:`ObjectEdges`, built at the first call that
     needs them unless given) and reuses its per-call buffers (poses, active pairs, distances),
     grown only when a call has more frames or pairs than any before it. On CUDA the inputs go up
     from pinned host mirrors and the distances come back into one, asynchronously."""
 
     def __init__(self, spheres: LinkSpheres, meshes: ContactMeshes, cfg: LinkContactConfig | None = None,
-                 samples: ObjectSamples | None = None):
-        self.spheres, self.meshes, self.cfg, self.samples = spheres, meshes, cfg or LinkContactConfig(), samples
+                 edges: ObjectEdges | None = None):
+        self.spheres, self.meshes, self.cfg, self.edges = spheres, meshes, cfg or LinkContactConfig(), edges
         device = self.device = wp.get_device(meshes.device)
         L = self.num_links = len(spheres.link_names)
         self.bound_centre, self.bound_radius = _bounding_spheres(spheres.centre, spheres.radius, spheres.link, L)
@@ -360,6 +426,8 @@ class LinkContactEngine:
         self.prim_extent = put(primitive_extent(spheres.prim_kind, spheres.prim_size).astype(np.float32), wp.vec3)
         self.prim_link = put(spheres.prim_link, wp.int32)
         self._cull: dict | None = None  # the near-pair cull's constants and buffers, made at its first call
+        self.prim_planes = put(spheres.prim_planes, wp.vec2i)
+        self.planes = put(spheres.planes.astype(np.float32), wp.vec4)
         self.buffers = {name: Buffer(dtype, device, mirror=True) for name, dtype in (
             ("obj_pose", wp.transform), ("link_pose", wp.transform), ("distance", float),
             ("pair_frame", wp.int32), ("pair_chunk", wp.int32), ("prim_frame", wp.int32), ("prim_index", wp.int32))}
@@ -420,15 +488,15 @@ class LinkContactEngine:
                 device=device,
             )
         if len(prim_frame):
-            if self.samples is None:
-                self.samples = ObjectSamples.build(self.meshes, cfg.edge_spacing)
-            s = self.samples
+            if self.edges is None:
+                self.edges = ObjectEdges.build(self.meshes)
+            s = self.edges
             wp.launch(
-                _vertex_distance_kernel,
+                _edge_distance_kernel,
                 dim=len(prim_frame),
                 inputs=[
-                    obj_pose, link_pose, s.bvh_ids, s.points, s.offset, self.prim_pose, self.prim_kind,
-                    self.prim_size, self.prim_extent, self.prim_link,
+                    obj_pose, link_pose, s.bvh_ids, s.a, s.b, s.offset, self.prim_pose, self.prim_kind,
+                    self.prim_size, self.prim_extent, self.prim_link, self.prim_planes, self.planes,
                     b["prim_frame"].put(prim_frame.astype(np.int32)), b["prim_index"].put(prim_index.astype(np.int32)),
                     float(cfg.tolerance),
                 ],
@@ -448,14 +516,14 @@ def link_contact(
     obj_poses: np.ndarray,
     meshes: ContactMeshes,
     cfg: LinkContactConfig | None = None,
-    samples: ObjectSamples | None = None,
+    edges: ObjectEdges | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-link distance to the objects and binary contact (a :class:`LinkContactEngine` made for this
     call; keep one engine to call it again with the same links and objects).
 
     link_world: (T, L, 4, 4) world transforms of ``spheres.link_names``; obj_poses: (T, M, 7).
-    samples: the objects' :class:`ObjectSamples` (built from ``meshes`` when not given; pass them
+    edges: the objects' :class:`ObjectEdges` (built from ``meshes`` when not given; pass them
     to reuse them across calls with the same objects).
     Returns ``distance (T, L) m`` (+inf beyond ``tolerance``) and ``touch (T, L) uint8``.
     """
-    return LinkContactEngine(spheres, meshes, cfg, samples).compute(link_world, obj_poses)
+    return LinkContactEngine(spheres, meshes, cfg, edges).compute(link_world, obj_poses)

@@ -8,6 +8,7 @@ from the tree, MuJoCo poses and pytorch-kinematics FK.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -17,6 +18,7 @@ import numpy as np
 import trimesh
 
 from fbi_data.hands.base import PALM_GROUP, READABLE_CURL, LinkGeometry, group_by_prefix
+from fbi_data.mjmodel.geoms import geom_trimesh
 from fbi_data.transforms import pose_to_matrix
 
 
@@ -41,8 +43,18 @@ class MjcfHand:
     default_sensor_layout: str | None = None
     #: finger-group labels by name prefix (Shadow: ``th`` -> ``thumb``); see ``base.group_by_prefix``
     group_labels: dict[str, str] = field(default_factory=dict)
+    #: sha256 (hex) of the model file the hand was read from; None for a built-in hand
+    file_sha256: str | None = None
+    #: (camera position, look-at point) m world of the hand's own scene, which replay's cameras keep when
+    #: given no pose (the Shadow's gymnasium-robotics view); None: replay aims them (``fbi_data.replay.aim``)
+    camera_view: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
 
     skinned = False
+
+    @property
+    def identity(self) -> str:
+        """``sha256:<hex>`` of the model file, or the registry name (see ``Hand``)."""
+        return f"sha256:{self.file_sha256}" if self.file_sha256 else self.name
 
     def spec(self) -> mujoco.MjSpec:
         """A fresh MjSpec of the hand (callers may edit it)."""
@@ -92,9 +104,18 @@ class MjcfHand:
 
     @cached_property
     def contact_links(self) -> list[str]:
-        """Links moved by a joint that carry geometry (the sparse link-wise reading's columns)."""
+        """Links moved by a joint that carry geometry (the sparse link-wise reading's columns): a body
+        with a joint of its own or below one (a fingertip body welded to its distal link)."""
         m = self.model
-        return [n for n in self.link_names if m.body_jntnum[m.body(n).id] > 0]
+
+        def moved(b: int) -> bool:
+            while b > 0:
+                if m.body_jntnum[b] > 0:
+                    return True
+                b = int(m.body_parentid[b])
+            return False
+
+        return [n for n in self.link_names if moved(m.body(n).id)]
 
     @cached_property
     def link_parents(self) -> dict[str, str | None]:
@@ -150,7 +171,7 @@ class MjcfHand:
         from fbi_data.kinematics.fk import HandKinematics
 
         if model_xml is not None:
-            from fbi_data.sim.scene import resolve_model_xml
+            from fbi_data.mjmodel.files import resolve_model_xml
 
             xml, assets = resolve_model_xml(model_xml)
         else:
@@ -164,45 +185,6 @@ def _is_descendant(m: mujoco.MjModel, body: int, ancestor: int) -> bool:
             return True
         body = m.body_parentid[body]
     return ancestor == 0
-
-
-#: geom types :func:`geom_trimesh` meshes (the others, planes and height fields, have no closed surface)
-MESHABLE_GEOM_TYPES = frozenset(int(t) for t in (mujoco.mjtGeom.mjGEOM_MESH, mujoco.mjtGeom.mjGEOM_CAPSULE,
-                                                  mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_SPHERE,
-                                                  mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_ELLIPSOID))
-
-
-def geom_trimesh(m: mujoco.MjModel, g: int, sphere_subdivisions: int = 3, sections: int = 24,
-                 capsule_count: tuple[int, int] = (48, 24)) -> trimesh.Trimesh | None:
-    """Mesh of geom ``g`` in its body's frame, or None for planes (and other open geoms).
-
-    Primitives are tessellated: spheres and ellipsoids as icospheres of ``sphere_subdivisions``,
-    cylinders with ``sections`` segments around, capsules with trimesh's ``count=capsule_count``
-    (the default's inner error is below 0.03 mm; trimesh's capsule is not closed for every count,
-    e.g. (128, 64)).
-    """
-    gtype = m.geom_type[g]
-    if int(gtype) not in MESHABLE_GEOM_TYPES:
-        return None
-    size = m.geom_size[g]
-    if gtype == mujoco.mjtGeom.mjGEOM_MESH:
-        mid = m.geom_dataid[g]
-        va, vn = m.mesh_vertadr[mid], m.mesh_vertnum[mid]
-        fa, fn = m.mesh_faceadr[mid], m.mesh_facenum[mid]
-        mesh = trimesh.Trimesh(m.mesh_vert[va : va + vn].copy(), m.mesh_face[fa : fa + fn].copy(), process=False)
-    elif gtype == mujoco.mjtGeom.mjGEOM_CAPSULE:
-        mesh = trimesh.creation.capsule(height=2 * size[1], radius=size[0], count=list(capsule_count))
-    elif gtype == mujoco.mjtGeom.mjGEOM_BOX:
-        mesh = trimesh.creation.box(extents=2 * size[:3])
-    elif gtype == mujoco.mjtGeom.mjGEOM_SPHERE:
-        mesh = trimesh.creation.icosphere(subdivisions=sphere_subdivisions, radius=size[0])
-    elif gtype == mujoco.mjtGeom.mjGEOM_CYLINDER:
-        mesh = trimesh.creation.cylinder(radius=size[0], height=2 * size[1], sections=sections)
-    else:  # ellipsoid
-        mesh = trimesh.creation.icosphere(subdivisions=sphere_subdivisions, radius=1.0)
-        mesh.apply_scale(size[:3])
-    mesh.apply_transform(pose_to_matrix(np.concatenate([m.geom_pos[g], m.geom_quat[g]])))
-    return mesh
 
 
 def _is_collision_geom(m: mujoco.MjModel, g: int) -> bool:
@@ -222,7 +204,10 @@ def _link_geometry(m: mujoco.MjModel, body_name: str) -> LinkGeometry:
 
 
 def hand_from_file(path: Path, root_body: str | None = None) -> MjcfHand:
-    """A hand from a user MJCF (or URDF, which MuJoCo also reads); meshes resolve relative to the file."""
+    """A hand from a user MJCF (or URDF, which MuJoCo also reads); meshes and textures resolve as MuJoCo
+    resolves them (relative to the file, its ``meshdir`` and ``texturedir``). The root is the first body
+    under the worldbody whose subtree has a hinge or slide joint (a scene's floor, free objects and mocap
+    targets are skipped), unless ``root_body`` names it."""
     path = Path(path).resolve()
     if not path.exists():
         raise FileNotFoundError(f"{path}: hand model file not found")
@@ -232,10 +217,27 @@ def hand_from_file(path: Path, root_body: str | None = None) -> MjcfHand:
     except Exception as exc:  # mujoco raises ValueError with the parser message
         raise ValueError(f"{path}: MuJoCo cannot load this hand model: {exc}") from None
     if root_body is None:
-        roots = [model.body(b).name for b in range(1, model.nbody) if model.body_parentid[b] == 0]
-        if not roots:
-            raise ValueError(f"{path}: the model has no body under the worldbody")
-        root_body = roots[0]
-    # Re-serialise with absolute mesh paths so the text compiles from anywhere.
+        root_body = _root_body(model, path)
+    elif mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, root_body) < 0:
+        raise ValueError(f"{path}: no body {root_body!r}")
+    # Re-serialise with absolute asset folders so the text compiles from anywhere (MuJoCo resolves a
+    # file against meshdir / texturedir, which are relative to the model file).
     spec.meshdir = str(Path(path.parent, spec.meshdir or "").resolve())
-    return MjcfHand(name=str(path), mjcf=spec.to_xml(), root_body=root_body, description=f"user model {path}")
+    spec.texturedir = str(Path(path.parent, spec.texturedir or "").resolve())
+    return MjcfHand(name=str(path), mjcf=spec.to_xml(), root_body=root_body, description=f"user model {path}",
+                    file_sha256=hashlib.sha256(path.read_bytes()).hexdigest())
+
+
+def _root_body(model: mujoco.MjModel, path: Path) -> str:
+    """The first worldbody child with a hinge or slide joint below it (see :func:`hand_from_file`)."""
+    moving = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
+    roots = [b for b in range(1, model.nbody) if model.body_parentid[b] == 0]
+    if not roots:
+        raise ValueError(f"{path}: the model has no body under the worldbody")
+    for r in roots:
+        if any(int(model.jnt_type[j]) in moving and _is_descendant(model, int(model.jnt_bodyid[j]), r)
+               for j in range(model.njnt)):
+            return model.body(r).name
+    names = ", ".join(model.body(r).name or f"body {r}" for r in roots)
+    raise ValueError(f"{path}: no body under the worldbody has a hinge or slide joint (a hand moves its fingers); "
+                     f"bodies: {names}")

@@ -8,9 +8,10 @@ from pathlib import Path
 
 import numpy as np
 
+from fbi_data.cli import direction
 from fbi_data.config import add_config_arguments, config_from_arguments
 from fbi_data.layouts.config import AutoLayoutConfig
-from fbi_data.viewer.config import ServeConfig
+from fbi_data.serve_config import ServeConfig
 
 
 def register(subparsers) -> None:
@@ -42,15 +43,17 @@ def register(subparsers) -> None:
     s.add_argument("--overwrite", action="store_true", help="replace existing layout files")
     s.set_defaults(func=cmd_generate)
 
-    s = sub.add_parser("auto", help="dense layout for any MJCF/URDF hand: a grid on each link's contact-facing side",
-                       description="A dense layout for any MJCF / URDF hand: one region per link on its contact-facing "
-                       "side (palm normal for the palm, towards a point above the palm for the others), a grid of about "
-                       "--pitch spacing projected onto the link's collision surface, validated like the shipped layouts.")
+    s = sub.add_parser("auto", help="dense layout for any MJCF/URDF hand: grids over each link's collision surface",
+                       description="A dense layout for any MJCF / URDF hand: grids of about --pitch spacing cast onto "
+                       "each link's collision surface from its six sides (the contact-facing side first: palm normal for "
+                       "the palm, towards a point above the palm for the others; --sides contact: that side only), "
+                       "validated like the shipped layouts.")
     s.add_argument("--hand", required=True, help="hand registry name or MJCF / URDF file")
-    add_config_arguments(s, AutoLayoutConfig, ["pitch"])
+    add_config_arguments(s, AutoLayoutConfig, ["pitch", "sides"])
     s.add_argument("--out", required=True, help="output layout file (.json)")
     s.add_argument("--links", help="comma-separated links to cover (default: the palm and every link below it)")
-    s.add_argument("--palm-normal", help="x,y,z world direction out of the palm at the open pose (default: from the geometry)")
+    s.add_argument("--palm-normal", type=direction, help="x,y,z world direction out of the palm at the open pose, "
+                   "e.g. 0,0,1 (default: from the geometry: the side the fingers flex towards, or where they stand)")
     s.add_argument("--name", help="layout name (default auto_<pitch>mm)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     s.set_defaults(func=cmd_auto)
@@ -151,22 +154,19 @@ def cmd_auto(args) -> int:
     if out.suffix != ".json":
         raise UserError(f"--out {out}: a layout file ends in .json")
     check_output_file(out, args.overwrite)  # before the layout is built
-    pitch = config_from_arguments(AutoLayoutConfig, args, ["pitch"]).pitch
+    auto = config_from_arguments(AutoLayoutConfig, args, ["pitch", "sides"])
+    pitch = auto.pitch
     if not pitch > 0:
         raise UserError(f"--pitch {pitch}: must be a positive length in m")
-    normal = None
-    if args.palm_normal:
-        try:
-            normal = [float(x) for x in args.palm_normal.split(",")]
-        except ValueError:
-            normal = []
-        if len(normal) != 3 or not any(normal):
-            raise UserError(f"--palm-normal {args.palm_normal!r}: give three numbers x,y,z, not all zero")
+    normal = args.palm_normal
     from fbi_data.layouts.auto import auto_layout
     from fbi_data.layouts.validate import validate_layout
 
     links = [n.strip() for n in args.links.split(",") if n.strip()] if args.links else None
-    layout = auto_layout(args.hand, pitch, links, normal, args.name)
+    try:
+        layout = auto_layout(args.hand, pitch, links, normal, args.name, sides=auto.sides)
+    except (FileNotFoundError, ValueError) as exc:
+        raise UserError(str(exc)) from None
     rep = validate_layout(layout)
     if not rep.ok:
         raise UserError(f"the automatic layout on {args.hand} does not validate: {rep.errors[0]}")

@@ -18,12 +18,13 @@ import numpy as np
 import trimesh
 
 from fbi_data.contact import ContactConfig, ContactEngine, ContactMeshes, box_mesh
-from fbi_data.contact.link_contact import LinkContactEngine, ObjectSamples, link_spheres
+from fbi_data.contact.link_contact import LinkContactEngine, ObjectEdges, link_spheres
 from fbi_data.contact.sensor_model import SensorModelConfig, apply_sensor_model
+from fbi_data.layouts.footprint import footprints
 from fbi_data.layouts.format import Layout
+from fbi_data.mjmodel.files import compile_model_xml
 from fbi_data.objects import get_object
 from fbi_data.replay.plan import ReplayPlan
-from fbi_data.sim.scene import compile_model_xml
 from fbi_data.trajectory import Episode, TrajectoryReader
 from fbi_data.transforms import matrix_to_pose
 from fbi_data.vision import FarthestPointSampler, PointCloudRenderer, RayCaster, SceneMeshes, VisionConfig
@@ -36,13 +37,13 @@ TABLE_HALF_THICKNESS = 0.05
 @dataclass
 class _SceneStructures:
     """Per-object Warp structures of a replayer, built once and reused by every batch of the object:
-    contact meshes (object, table), the link-contact vertex test's samples of them, the camera scene
+    contact meshes (object, table), the link-contact edge test's edges of the object, the camera scene
     (object, hand links, table), the contact parameters for this object (the winding-number sign when
     its mesh is not closed), and the stage engines that own the device buffers of a batch (see
     docs/replay.md, "Stage engines")."""
 
     contact_meshes: ContactMeshes
-    samples: ObjectSamples | None  # None when the hand has no collision geometry (MANO)
+    edges: ObjectEdges | None  # None when the hand has no collision geometry (MANO)
     scene: SceneMeshes
     contact: ContactConfig
     object_surfaces: int  # contact meshes of the object (its convex parts, or 1), before the table
@@ -66,6 +67,7 @@ class EpisodeReplayer:
         self._sparse_cols = np.array([p.link_names.index(n) for n in p.sparse.link_names])
         self._objects: dict[tuple[str, float], object] = {}
         self._structures: dict[tuple[str, float], _SceneStructures] = {}
+        self._footprint: dict[str, object] = {}  # layout hash -> its contact.engine.Footprint
         self._table = box_mesh([2.0, 2.0, TABLE_HALF_THICKNESS])  # stands in for the table plane
         # the point-cloud stage's largest buffers (the rays of a cast, FPS scratch), shared by the objects' renderers
         self._sampler = FarthestPointSampler(p.cfg.device)
@@ -119,7 +121,10 @@ class EpisodeReplayer:
                 bodies.append(self._table)
                 segments.append(SEGMENT_STATIC)
             meshes = ContactMeshes.build(contact_objects, device=device)
-            samples = None if self.spheres is None else ObjectSamples.build(meshes, p.cfg.link_contact.edge_spacing)
+            # a link touches the object, not the table (a hand mounted low rests on it in every frame)
+            object_meshes = meshes if p.table_height is None else ContactMeshes.build(contact_objects[:num_surfaces],
+                                                                                        device=device)
+            edges = None if self.spheres is None else ObjectEdges.build(object_meshes)
             # the pseudonormal inside test needs a closed surface (convex parts are); the winding number
             # tolerates the small holes of a nearly closed visual mesh
             closed = p.cfg.contact_geometry == "collision" or vis_closed
@@ -129,14 +134,24 @@ class EpisodeReplayer:
 
             def engine(layout: Layout) -> ContactEngine:
                 return ContactEngine(meshes, contact, layout.num_keypoints, layout.kp_link, len(layout.link_names),
-                                     layout.kp_area, capacity, device)
+                                     layout.kp_area, capacity, device, kp_footprint=self._footprints(layout))
 
             self._structures[key] = _SceneStructures(
-                meshes, samples, scene, contact, num_surfaces, dense=engine(p.layout),
+                meshes, edges, scene, contact, num_surfaces, dense=engine(p.layout),
                 sensor=None if p.sensor_layout is None else engine(p.sensor_layout),
-                links=None if self.spheres is None else LinkContactEngine(self.spheres, meshes, p.cfg.link_contact, samples),
-                renderer=PointCloudRenderer(scene, p.cfg.cameras, self._sampler, self._ray_outputs))
+                links=None if self.spheres is None else LinkContactEngine(self.spheres, object_meshes, p.cfg.link_contact,
+                                                                          edges),
+                renderer=PointCloudRenderer(scene, p.aimed_cameras, self._sampler, self._ray_outputs))
         return self._structures[key]
+
+    def _footprints(self, layout: Layout):
+        """Each keypoint's footprint on its link (``fbi_data.layouts.footprint``), once per layout; None when
+        the footprint is off."""
+        if not self.p.cfg.contact.taxel_footprint:
+            return None
+        if layout.hash not in self._footprint:
+            self._footprint[layout.hash] = footprints(layout, self.p.hand)
+        return self._footprint[layout.hash]
 
     def _keypoints(self, link_world, layout: Layout, hand_qpos, hand_root) -> tuple[np.ndarray, np.ndarray]:
         """kp_world (T, K, 3) m and outward normals of a layout, world frame."""
@@ -200,7 +215,8 @@ class EpisodeReplayer:
             "tactile_link": (
                 p.sparse.reduce(res.binary).astype(np.uint8)
                 if structures.links is None
-                else structures.links.compute(link_world_host[:, self._sparse_cols], obj_poses)[1]
+                else structures.links.compute(link_world_host[:, self._sparse_cols],
+                                              obj_poses[:, : structures.object_surfaces])[1]
             ),
             "keypoints": kp_world.astype(np.float32),
         }

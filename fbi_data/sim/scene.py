@@ -7,22 +7,22 @@ of the ``fbi-rl`` format.
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import mujoco
 import numpy as np
 
 from fbi_data.hands import Hand
+from fbi_data.mjmodel.bodies import OBJECT_BODY, TABLE_GEOM
 from fbi_data.objects.registry import ObjectAsset
 
-OBJECT_BODY = "object"
-TABLE_GEOM = "table"
 #: rad, a palm normal further than this from +z is turned up (``SceneConfig.palm_up``)
 PALM_UP_TOL = np.deg2rad(30.0)
 #: m, gap between the palm surface and the object's bounding sphere at the start
 OBJECT_CLEARANCE = 0.005
+#: m, the table sits at least this far below every moving part of the hand (a hand whose file places it
+#: at the world origin would otherwise stand in the table, and its links would touch it in every frame)
+TABLE_CLEARANCE = 0.02
 
 
 @dataclass
@@ -32,7 +32,8 @@ class SceneConfig:
     object_pos: tuple[float, float, float] | None = None
     """Initial object position (m, world); None: the hand's ``object_rest`` where it defines one (the
     Shadow's gymnasium-robotics scene), else above its palm as the hand's geometry finds it
-    (``hands.geometry.palm_frame``), clear of the palm by the object's size."""
+    (``hands.geometry.palm_frame``), clear of the palm by the object's size; for a gripper, whose fingers
+    stand on the palm's face, on that face between them."""
     object_quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
     """Initial object orientation (w, x, y, z), world."""
     object_density: float = 463.0
@@ -42,9 +43,13 @@ class SceneConfig:
     table: bool = True
     """Add a ground plane at ``table_height``."""
     table_height: float = 0.0
-    """Height (m, world z) of the ground plane."""
+    """Height (m, world z) of the ground plane; lowered to ``TABLE_CLEARANCE`` below the hand's palm and
+    fingers (open and flexed) where the hand reaches lower."""
     timestep: float = 0.002
     """Physics step (s)."""
+    palm_normal: tuple[float, float, float] | None = None
+    """World direction out of the palm at the hand's open pose, for a hand whose geometry does not give it
+    (``hands.geometry.palm_frame``); None: found from the geometry."""
     palm_up: bool = True
     """Turn a hand whose palm (at the open pose) faces more than ``PALM_UP_TOL`` away from +z about its palm
     centre, so that it faces up and holds the object against gravity."""
@@ -95,7 +100,7 @@ def build_scene(hand: Hand, obj: ObjectAsset | None, config: SceneConfig | None 
     if (config.object_pos is None and hand.object_rest is None and obj is not None) or config.palm_up:
         from fbi_data.hands.geometry import palm_frame
 
-        palm = palm_frame(hand)
+        palm = palm_frame(hand, normal=config.palm_normal)
         if config.palm_up and np.arccos(np.clip(palm.normal[2], -1, 1)) > PALM_UP_TOL:
             palm = _turn_palm_up(spec, hand, palm)
     if config.table:
@@ -103,7 +108,7 @@ def build_scene(hand: Hand, obj: ObjectAsset | None, config: SceneConfig | None 
             name=TABLE_GEOM,
             type=mujoco.mjtGeom.mjGEOM_PLANE,
             size=[2.0, 2.0, 0.05],
-            pos=[0.0, 0.0, config.table_height],
+            pos=[0.0, 0.0, min(config.table_height, _lowest_moving_point(spec, hand) - TABLE_CLEARANCE)],
             rgba=[0.8, 0.8, 0.8, 1.0],
         )
     if obj is not None:
@@ -136,6 +141,28 @@ def build_scene(hand: Hand, obj: ObjectAsset | None, config: SceneConfig | None 
     return _index(Scene(spec=spec, model=model, hand=hand, obj=obj, config=config))
 
 
+def _lowest_moving_point(spec: mujoco.MjSpec, hand: Hand) -> float:
+    """m, the lowest world z of the palm's and fingers' geoms (their boxes), open and flexed: the links
+    that can touch a table (a forearm welded to the world cannot)."""
+    from fbi_data.hands.geometry import FLEX_CURL, links_above, palm_link
+
+    m = spec.compile()
+    d = mujoco.MjData(m)
+    above = links_above(hand, palm_link(hand))
+    bodies = [m.body(n).id for n in hand.link_names if n not in above]
+    geoms = np.concatenate([np.arange(m.body_geomadr[b], m.body_geomadr[b] + m.body_geomnum[b]) for b in bodies])
+    low = np.inf
+    for curl in (0.0, FLEX_CURL):
+        for name, q in zip(hand.joint_names, hand.readable_pose(curl)):
+            d.qpos[m.jnt_qposadr[m.joint(name).id]] = q
+        mujoco.mj_kinematics(m, d)
+        aabb = m.geom_aabb[geoms].reshape(-1, 2, 3)  # centre and half sizes, geom frame
+        rz = d.geom_xmat[geoms].reshape(-1, 3, 3)[:, 2]  # world z row of each geom's rotation
+        z = d.geom_xpos[geoms, 2] + np.sum(rz * aabb[:, 0], axis=1) - np.sum(np.abs(rz) * aabb[:, 1], axis=1)
+        low = min(low, float(z.min()))
+    return low
+
+
 def _object_start(config: SceneConfig, hand: Hand, obj: ObjectAsset, palm) -> np.ndarray:
     """(3,) m world start of the object: given, the hand's own, or over the palm towards the fingers."""
     if config.object_pos is not None:
@@ -143,6 +170,8 @@ def _object_start(config: SceneConfig, hand: Hand, obj: ObjectAsset, palm) -> np
     if hand.object_rest is not None:
         return np.asarray(hand.object_rest, dtype=np.float64)
     radius = float(np.max(np.linalg.norm(obj.mesh.vertices, axis=1)))
+    if palm.fingers_stand:  # a gripper: on the palm's face, between the fingers that rise from it
+        return palm.centre + (radius + OBJECT_CLEARANCE) * palm.normal
     # over the palm between its centre and the finger bases, where the fingers close on it
     return palm.centre + 0.25 * palm.length * palm.finger_axis + (radius + OBJECT_CLEARANCE) * palm.normal
 
@@ -180,44 +209,3 @@ def _index(scene: Scene) -> Scene:
         scene.object_qpos_adr = int(m.jnt_qposadr[j])
         scene.object_dof_adr = int(m.jnt_dofadr[j])
     return scene
-
-
-def _asset_dirs() -> list[Path]:
-    from fbi_data.hands.shadow import gymnasium_robotics_assets
-
-    dirs = []
-    try:
-        root = gymnasium_robotics_assets()
-        dirs += [root / "stls" / "hand", root / "textures"]
-    except ModuleNotFoundError:
-        pass
-    dirs.append(Path(__file__).resolve().parent.parent / "hands" / "assets")
-    return dirs
-
-
-def resolve_model_xml(xml: str) -> tuple[str, dict[str, bytes]]:
-    """A stored ``model_xml`` made compilable here: mesh and texture files missing at their
-    recorded absolute path (a file written on another machine) are looked up by name in the
-    installed hand assets and passed as MuJoCo assets. Returns ``(xml, assets)``."""
-    paths = set(re.findall(r'file="([^"]+)"', xml))
-    dirs = re.findall(r'(?:meshdir|texturedir)="([^"]*)"', xml)
-    if all(Path(p).is_file() or any((Path(d) / p).is_file() for d in dirs) for p in paths):
-        return xml, {}
-    fixed = re.sub(r'(meshdir|texturedir)="[^"]*"', "", xml)
-    assets = {}
-    for name in paths:
-        base = Path(name).name
-        for d in _asset_dirs():
-            if (d / base).exists():
-                assets[name] = (d / base).read_bytes()
-                break
-    return fixed, assets
-
-
-def compile_model_xml(xml: str, where: str = "model_xml") -> mujoco.MjModel:
-    """Compile a stored ``model_xml`` (see :func:`resolve_model_xml`); errors name ``where``."""
-    fixed, assets = resolve_model_xml(xml)
-    try:
-        return mujoco.MjModel.from_xml_string(fixed, assets=assets or None)
-    except ValueError as exc:
-        raise ValueError(f"{where}: MuJoCo cannot compile the stored model: {exc}") from None
