@@ -29,6 +29,7 @@ from fbi_data.layouts.spec import GridSpec, spec_from_json
 from fbi_data.layouts.validate import validate_layout
 from fbi_data.transforms import matrix_to_quat
 from fbi_data.viewer.config import ServeConfig
+from fbi_data.viewer.server import start_server
 
 _CLICK_RADIUS = 0.006  # m, a remove-click picks the nearest keypoint within this distance of the ray
 
@@ -38,8 +39,6 @@ class LayoutEditor:
 
     def __init__(self, layout: Layout, host: str = ServeConfig.host, port: int = ServeConfig.port,
                  save_path: Path | None = None, hand=None):
-        import viser
-
         if not layout.spec:
             raise ValueError(f"layout {layout.name!r} has no embedded spec; regenerate it with `fbi-data layout generate`")
         self.hand = hand if hand is not None else get_hand(layout.hand)
@@ -50,7 +49,7 @@ class LayoutEditor:
         self._lock = threading.RLock()
         self.names, self.limits = joint_table(self.hand)
         self.q = self.hand.readable_pose()
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.server = start_server(host, port)  # refuses pages of other origins
         self.port = self.server.get_port()
         self.status = ""
         self._build_gui()

@@ -1,8 +1,8 @@
 """``fbi-data inspect --video``: an episode rendered frame by frame into an mp4 (imageio + its ffmpeg plugin).
 
-Each frame is the picture of ``fbi_data.pictures.frame`` at 1280 x 720; the file is written under a
-temporary name beside the target and renamed when complete, so a killed render leaves no mp4 that
-looks whole.
+Each frame shows the panels of the frame picture at 1280 x 720 (``fbi_data.pictures.video_frame``: the
+static parts drawn once, what moves drawn with numpy); the file is written under a temporary name beside
+the target and renamed when complete, so a killed render leaves no mp4 that looks whole.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from fbi_data.pictures.frame import FramePicture
+from fbi_data.pictures.video_frame import VideoFrame
 
 
 def render_video(store: str | Path, episode: int, out: str | Path, fps: float | None = None,
@@ -35,14 +35,10 @@ def render_video(store: str | Path, episode: int, out: str | Path, fps: float | 
     check_output_file(out, overwrite)
     scene = load_episode_scene(ds, episode)
     fps = float(fps or ds.attrs.get("control_hz") or 25.0)
-    picture = FramePicture(scene, dpi=80)
-    try:
-        with atomic_output(out, overwrite) as tmp, \
-                imageio.get_writer(tmp, fps=fps, codec="libx264", quality=7, macro_block_size=8) as writer:
-            for t in tqdm(range(scene.num_frames), desc=f"video of episode {episode}", unit="frame",
-                          disable=not progress):
-                picture.draw(t)
-                writer.append_data(picture.rgb())
-    finally:
-        picture.close()
+    picture = VideoFrame(scene)
+    with atomic_output(out, overwrite) as tmp, \
+            imageio.get_writer(tmp, fps=fps, codec="libx264", quality=7, macro_block_size=8) as writer:
+        for t in tqdm(range(scene.num_frames), desc=f"video of episode {episode}", unit="frame",
+                      disable=not progress):
+            writer.append_data(picture.pixels(t))
     return out, scene.num_frames

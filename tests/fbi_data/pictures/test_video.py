@@ -6,7 +6,7 @@ import pytest
 
 from fbi_data.cli import main as cli_main
 from fbi_data.dataset import open_dataset
-from fbi_data.pictures import frame as frame_module
+from fbi_data.pictures import video_frame
 from fbi_data.pictures.video import render_video
 
 
@@ -24,14 +24,14 @@ def test_video_has_every_frame_and_they_change(small_store, tmp_path, capsys):
 
 
 def test_a_failed_render_leaves_no_video(small_store, tmp_path, monkeypatch):
-    draw = frame_module.FramePicture.draw
+    pixels = video_frame.VideoFrame.pixels
 
     def fail_at_third(self, t):
         if t == 3:
             raise RuntimeError("render stopped")
-        return draw(self, t)
+        return pixels(self, t)
 
-    monkeypatch.setattr(frame_module.FramePicture, "draw", fail_at_third)
+    monkeypatch.setattr(video_frame.VideoFrame, "pixels", fail_at_third)
     with pytest.raises(RuntimeError):
         render_video(small_store, 0, tmp_path / "ep0.mp4", progress=False)
     assert list(tmp_path.iterdir()) == []
