@@ -48,55 +48,50 @@ class Axes2Pixels:
 def draw_triangles(image: np.ndarray, box: tuple[int, int, int, int], tri: np.ndarray, colors: np.ndarray) -> None:
     """Fill triangles into ``image`` (H, W, 3) uint8 within ``box`` (c0, r0, c1, r1), nearest on top.
 
-    tri: (F, 3, 3) corners as (column px, row px, depth; larger is nearer). colors: (F, 3) in 0..1."""
+    tri: (F, 3, 3) corners as (column px, row px, depth; larger is nearer). colors: (F, 3) in 0..1. Each
+    triangle is filled row by row between its edges (a pixel whose centre lies within ``_COVER`` px of it
+    counts), at its mean depth; a depth buffer keeps the nearest triangle per pixel."""
     c0, r0, c1, r1 = box
     if len(tri) == 0:
         return
-    lo = np.floor(tri[:, :, :2].min(1) - _COVER).astype(int)
-    hi = np.ceil(tri[:, :, :2].max(1) + _COVER).astype(int)
-    keep = (hi[:, 0] > c0) & (lo[:, 0] < c1) & (hi[:, 1] > r0) & (lo[:, 1] < r1)
-    tri, colors, lo, hi = tri[keep], colors[keep], lo[keep], hi[keep]
-    tri = tri.astype(np.float32)
-    box_size = np.minimum(2 ** np.ceil(np.log2(np.maximum((hi - lo).max(1), 1))).astype(int), 256)  # px, power of 2
-    pix_all, depth_all, face_all = [], [], []
-    for s in np.unique(box_size):
-        faces = np.flatnonzero(box_size == s)
-        for chunk in np.array_split(faces, max(1, len(faces) * s * s // 2_000_000 + 1)):
-            pix, depth, face = _cover(tri[chunk], lo[chunk], int(s))
-            pix_all.append(pix)
-            depth_all.append(depth)
-            face_all.append(chunk[face])
-    pix, depth, face = np.concatenate(pix_all), np.concatenate(depth_all), np.concatenate(face_all)
-    inside = (pix[:, 0] >= c0) & (pix[:, 0] < c1) & (pix[:, 1] >= r0) & (pix[:, 1] < r1)
-    pix, depth, face = pix[inside], depth[inside], face[inside]
-    flat = pix[:, 1] * image.shape[1] + pix[:, 0]
-    order = np.lexsort((depth, flat))  # per pixel, nearest last
-    flat, face = flat[order], face[order]
-    last = np.r_[flat[1:] != flat[:-1], True]
-    image.reshape(-1, 3)[flat[last]] = np.round(255 * np.clip(colors[face[last]], 0, 1)).astype(np.uint8)
+    order = np.argsort(tri[:, :, 2].mean(1))  # far to near: a pixel shows the last triangle covering it
+    tri, colors = tri[order], colors[order]
+    y_lo, y_hi = tri[:, :, 1].min(1), tri[:, :, 1].max(1)
+    first = np.maximum(np.ceil(y_lo - _COVER - 0.5), r0).astype(int)
+    last = np.minimum(np.floor(y_hi + _COVER - 0.5), r1 - 1).astype(int)
+    face, row = _expand(first, last)
+    y = np.clip(row + 0.5, y_lo[face], y_hi[face])  # rows just outside a corner take the corner's span
+    x_lo, x_hi = np.full(len(face), np.inf), np.full(len(face), -np.inf)
+    for i, j in ((0, 1), (1, 2), (2, 0)):
+        p, q = tri[face, i, :2], tri[face, j, :2]
+        dy = q[:, 1] - p[:, 1]
+        flat = np.abs(dy) < 1e-12
+        u = np.where(flat, 0.0, (y - p[:, 1]) / np.where(flat, 1.0, dy))
+        hit = (u >= 0) & (u <= 1) & (~flat | (np.abs(y - p[:, 1]) < 1e-9))
+        for x in (p[:, 0] + u * (q[:, 0] - p[:, 0]), np.where(flat, q[:, 0], np.nan)):
+            ok = hit & np.isfinite(x)
+            x_lo = np.where(ok, np.minimum(x_lo, x), x_lo)
+            x_hi = np.where(ok, np.maximum(x_hi, x), x_hi)
+    start = np.maximum(np.ceil(x_lo - _COVER - 0.5), c0)
+    stop = np.minimum(np.floor(x_hi + _COVER - 0.5), c1 - 1)
+    good = np.isfinite(start) & np.isfinite(stop)
+    span, col = _expand(start[good].astype(int), stop[good].astype(int))
+    owner = face[good][span]
+    width = c1 - c0
+    top = np.full((r1 - r0) * width, -1)  # the depth buffer of the box: index of the nearest triangle
+    np.maximum.at(top, (row[good][span] - r0) * width + col - c0, owner)
+    shown = np.flatnonzero(top >= 0)
+    rgb = np.round(255 * np.clip(colors[top[shown]], 0, 1)).astype(np.uint8)
+    image[r0 + shown // width, c0 + shown % width] = rgb
 
 
-def _cover(tri: np.ndarray, lo: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Pixels within ``_COVER`` of each triangle in its s x s box from ``lo``: (pixel (n, 2), depth (n,),
-    triangle index (n,))."""
-    g = np.arange(s)
-    offs = np.stack(np.meshgrid(g, g, indexing="xy"), -1).reshape(-1, 2)  # (s*s, 2) column, row
-    pix = lo[:, None, :] + offs[None]  # (F, s*s, 2)
-    p = (pix + 0.5).astype(np.float32)
-    a, b, c = tri[:, 0, :2], tri[:, 1, :2], tri[:, 2, :2]
-
-    def edge(u, v):  # signed distance (px) of the pixel centres to edge u -> v, positive on the inner side
-        d = v - u
-        n = np.linalg.norm(d, axis=1, keepdims=True)
-        cross = d[:, None, 0] * (p[..., 1] - u[:, None, 1]) - d[:, None, 1] * (p[..., 0] - u[:, None, 0])
-        return cross / np.maximum(n, 1e-9)
-
-    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
-    sign = np.where(area >= 0, 1.0, -1.0)[:, None]
-    e0, e1, e2 = sign * edge(b, c), sign * edge(c, a), sign * edge(a, b)
-    inside = (e0 > -_COVER) & (e1 > -_COVER) & (e2 > -_COVER)
-    face, k = np.nonzero(inside)
-    return pix[face, k], tri[face, :, 2].mean(1), face
+def _expand(first: np.ndarray, last: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For ranges ``first[i]..last[i]`` (inclusive; empty where last < first): (range index, value) of every
+    member."""
+    n = np.maximum(last - first + 1, 0)
+    owner = np.repeat(np.arange(len(n)), n)
+    offset = np.arange(len(owner)) - np.repeat(np.cumsum(n) - n, n)
+    return owner, first[owner] + offset
 
 
 def disc_offsets(radius: float) -> np.ndarray:
@@ -136,3 +131,23 @@ def figure_pixels(fig) -> np.ndarray:
     """(H, W, 3) uint8 of a matplotlib figure (drawn now)."""
     fig.canvas.draw()
     return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+
+
+class ClusteredMesh:
+    """A mesh drawn at a pixel size: vertices closer than ``cell`` (m, in the pose given) merged into their mean
+    (vertex clustering), faces that collapse dropped. ``vertices(v)`` moves the merged vertices with a new pose
+    ``v`` (n, 3) of the original ones; ``faces`` (m, 3) index them."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, cell: float):
+        keys = np.floor(np.asarray(vertices, float) / cell).astype(np.int64)
+        _, self.labels = np.unique(keys, axis=0, return_inverse=True)
+        self.labels = self.labels.ravel()
+        self.count = np.bincount(self.labels).astype(float)
+        f = self.labels[np.asarray(faces)]
+        f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+        self.faces = np.unique(np.sort(f, axis=1), axis=0, return_index=True)[1]
+        self.faces = f[np.sort(self.faces)]  # one of each, with its original winding (front faces stay front)
+
+    def vertices(self, v: np.ndarray) -> np.ndarray:
+        n = len(self.count)
+        return np.stack([np.bincount(self.labels, v[:, i], n) for i in range(3)], 1) / self.count[:, None]

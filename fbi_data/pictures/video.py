@@ -37,7 +37,8 @@ def render_video(store: str | Path, episode: int, out: str | Path, fps: float | 
     fps = float(fps or ds.attrs.get("control_hz") or 25.0)
     picture = VideoFrame(scene)
     with atomic_output(out, overwrite) as tmp, \
-            imageio.get_writer(tmp, fps=fps, codec="libx264", quality=7, macro_block_size=8) as writer:
+            imageio.get_writer(tmp, fps=fps, codec="libx264", quality=7, macro_block_size=8,
+                               ffmpeg_params=["-preset", "veryfast"]) as writer:  # the encoder keeps up
         for t in tqdm(range(scene.num_frames), desc=f"video of episode {episode}", unit="frame",
                       disable=not progress):
             writer.append_data(picture.pixels(t))

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fbi_data.pictures.raster import Axes2Pixels, disc_pixels, draw_discs, draw_triangles, figure_pixels
+from fbi_data.pictures.raster import Axes2Pixels, ClusteredMesh, disc_pixels, draw_discs, draw_triangles, figure_pixels
 from fbi_data.pictures.tactile_map import (
     CONTACT_CMAP,
     FLOW,
@@ -100,7 +100,7 @@ class VideoFrame:
         plt.close(fig)
         self._font = _font(TITLE_PX)
         self._small = _font(LABEL_PX)
-        self._hand_parts = [i for i, (name, _, _) in enumerate(s.hand_meshes(0)) if "forearm" not in name]
+        self._parts = self._clustered_parts(1.0 / self.panels[0][1].scale)  # cells of one pixel (m)
 
     def pixels(self, t: int) -> np.ndarray:
         """(720, 1280, 3) uint8: frame ``t``."""
@@ -133,13 +133,38 @@ class VideoFrame:
                   f"max {float(force.max()):.2f} N", font=self._small, fill=(0, 0, 0), anchor="mb")
         return np.asarray(picture)
 
-    def _mesh_parts(self, t: int) -> list[tuple[np.ndarray, np.ndarray, tuple]]:
-        meshes = self.scene.hand_meshes(t)
-        parts = [(meshes[i][1], meshes[i][2], HAND) for i in self._hand_parts]
-        obj = self.scene.object_world(t)
-        if obj is not None:
-            parts.append((*obj, OBJECT))
+    def _clustered_parts(self, cell: float) -> list[tuple]:
+        """The hand (without its forearm) and the object, clustered to ``cell`` (m): rigid parts in their own
+        frame as ("link", link index, vertices, faces, colour) or ("object", None, ...), a skinned hand as
+        ("skin", None, its ClusteredMesh, None, colour)."""
+        s = self.scene
+        parts = []
+        if s.link_world is not None:
+            for i, (name, mesh) in enumerate(s.link_meshes.items()):
+                if "forearm" not in name:
+                    c = ClusteredMesh(mesh.vertices, mesh.faces, cell)
+                    parts.append(("link", i, c.vertices(np.asarray(mesh.vertices)), c.faces, HAND))
+        elif s.skinned is not None:
+            parts.append(("skin", None, ClusteredMesh(s.skinned[0][0], s.skinned[1], cell), None, HAND))
+        if s.object_mesh is not None:
+            c = ClusteredMesh(s.object_mesh.vertices, s.object_mesh.faces, cell)
+            parts.append(("object", None, c.vertices(np.asarray(s.object_mesh.vertices)), c.faces, OBJECT))
         return parts
+
+    def _mesh_parts(self, t: int) -> list[tuple[np.ndarray, np.ndarray, tuple]]:
+        """[(vertices_world (n, 3) m, faces, colour)] of the clustered parts at frame ``t``."""
+        from fbi_data.transforms import transform_points
+
+        s, out = self.scene, []
+        for kind, index, v, f, color in self._parts:
+            if kind == "link":
+                T = s.link_world[t, index]
+                out.append((v @ T[:3, :3].T + T[:3, 3], f, color))
+            elif kind == "skin":
+                out.append((v.vertices(s.skinned[0][t]), v.faces, color))
+            else:
+                out.append((transform_points(s.arrays["object_pose"][t], v), f, color))
+        return out
 
     def _draw_meshes(self, img, view, px: Axes2Pixels, parts, t: int) -> None:
         if not parts:  # nothing to pose: the keypoints stand for the hand
