@@ -134,6 +134,31 @@ def free_port():
     return pick
 
 
+@pytest.fixture
+def handshake():
+    """A function making a real websocket handshake to a viser server on 127.0.0.1:``port`` as a browser page of
+    ``origin`` would (``host``: the name in the URL, so in the ``Host`` header): returns (messages received in
+    3 s, the close code the server sent, or None while it stays open)."""
+    import viser
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    def shake(port: int, origin: str | None, host: str = "127.0.0.1") -> tuple[int, int | None]:
+        received = 0
+        sock = socket.create_connection(("127.0.0.1", port))  # whatever name the URL gives, reach this server
+        with connect(f"ws://{host}:{port}", sock=sock, origin=origin, subprotocols=[f"viser-v{viser.__version__}"],
+                     open_timeout=20, close_timeout=5) as ws:
+            try:
+                while True:
+                    ws.recv(timeout=3)
+                    received += 1
+            except TimeoutError:
+                return received, None
+            except ConnectionClosed as exc:
+                return received, exc.rcvd.code if exc.rcvd else None
+    return shake
+
+
 @pytest.fixture(scope="session")
 def artifacts() -> Path:
     """tests/artifacts/: screenshots kept after the run (git-ignored)."""

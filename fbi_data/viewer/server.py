@@ -94,8 +94,8 @@ def _origin_guard(websock_server, serve_host: str):
         live = websock_server._live_connections.get(connection.client_id)
         if live is None:
             return
-        headers = live.request.headers
-        if not origin_allowed(headers.get("Origin"), headers.get("Host"), serve_host):
+        origin, host = (live.request.headers.get_all(name) for name in ("Origin", "Host"))
+        if len(origin) > 1 or len(host) != 1 or not origin_allowed(origin[0] if origin else None, host[0], serve_host):
             await live.close(REFUSED, "origin not allowed")
     return guard
 

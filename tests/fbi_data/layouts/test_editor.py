@@ -34,6 +34,13 @@ def test_grid_edit_and_save(editor):
     assert next(g for g in saved.spec["grids"] if g["region"] == "ff_distal")["rows"] == 2
 
 
+def test_a_page_of_another_site_cannot_reach_save(editor, handshake):
+    from fbi_data.viewer.server import REFUSED
+
+    assert handshake(editor.port, "http://evil.example.com") == (0, REFUSED)  # closed before any message
+    assert handshake(editor.port, f"http://127.0.0.1:{editor.port}")[0] > 0
+
+
 def test_click_adds_and_removes_points(editor):
     editor.g_region.value = "palm"
     editor._on_region()
