@@ -34,8 +34,9 @@ LAYERS = ("hand mesh", "object mesh", "point cloud", "flow", "goal cloud", "cont
 KEYPOINT_LIFT = 1.5e-3  # m along the surface normal: keypoints lie on the collision surface, inside the visual mesh
 MESH_SHADE = 0.75  # the hand mesh a little darker than in the pictures: the browser's lights brighten it
 OBJECT_OPACITY = 0.45  # the keypoints touching the object show through it
-CONTACT_POINT_SIZE = 0.006  # m: keypoints in contact stand out among the others (1.5 mm)
+CONTACT_POINT_SIZE = 0.008  # m: keypoints in contact stand out among the others
 OTHER_POINT_SIZE = 0.0015
+PANEL_WIDTH = 480  # px of the panels beside the 3D view
 CACHED_EPISODES = 4  # episodes kept in memory (scene and panels), shared by every tab
 
 
@@ -123,14 +124,13 @@ class StoreViewer:
         return self.ds.num_episodes
 
     def _frame_camera(self, first: EpisodeView) -> None:
-        """The first view: from the replay's first camera, nearer (where the points were seen from), else onto
-        the hand."""
-        centre = first.scene.arrays["keypoints"].reshape(-1, 3).mean(0)
+        """The first view: onto the hand from where the replay's first camera saw it (nearer), else from the side."""
+        look_at = first.scene.arrays["keypoints"].reshape(-1, 3).mean(0)  # the hand, not the forearm
         if first.camera_pose is not None:
-            position, look_at, _ = first.camera_pose
-            position = look_at + 0.25 * (position - look_at) / np.linalg.norm(position - look_at)
+            direction = first.camera_pose[0] - look_at
         else:
-            position, look_at = centre + np.array([0.25, -0.25, 0.25]), centre
+            direction = np.array([1.0, -1.0, 1.0])
+        position = look_at + 0.3 * direction / np.linalg.norm(direction)
         self.camera_position, self.camera_look_at = position, look_at
         self.server.scene.set_up_direction("+z")
         self.server.initial_camera.position = tuple(position)
@@ -217,6 +217,7 @@ class ClientView:
             gui.add_markdown("the stored cloud seen from the replay's first camera; near points red, far blue")
         gui.main_panel.dock_left()
         side.dock_right()
+        side.set_width(PANEL_WIDTH)
         maps.dock_below(side)
 
     def _build_layers(self) -> None:

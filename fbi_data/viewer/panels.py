@@ -41,7 +41,7 @@ def link_groups(scene) -> list[tuple[str, np.ndarray]]:
 class TimeSeries:
     """The episode's time series as one picture; ``pixels(t)`` adds the cursor at frame ``t``."""
 
-    def __init__(self, scene, width_px: int = 560, height_px: int = 760):
+    def __init__(self, scene, width_px: int = 560, height_px: int = 620):
         import matplotlib.pyplot as plt
 
         a = scene.arrays
@@ -92,7 +92,7 @@ class TimeSeries:
 class MapPanel:
     """The per-link tactile map; ``pixels(colors)`` paints the keypoints' discs ``colors`` (K, 3) in 0..1."""
 
-    def __init__(self, scene, width_px: int = 560, height_px: int = 620):
+    def __init__(self, scene, width_px: int = 560, height_px: int = 560):
         import matplotlib.pyplot as plt
 
         K = scene.arrays["tactile"].shape[1]
@@ -114,7 +114,7 @@ class MapPanel:
 class CameraPanel:
     """The stored cloud from the replay's first camera: ``pixels(t)`` (H, W, 3), near points bright."""
 
-    def __init__(self, scene, camera: dict, width_px: int = 480):
+    def __init__(self, scene, camera: dict, width_px: int = 360):
         from fbi_data.transforms import pose_to_matrix
         from fbi_data.vision.config import CameraConfig
 

@@ -35,3 +35,36 @@ def test_a_failed_render_leaves_no_video(small_store, tmp_path, monkeypatch):
     with pytest.raises(RuntimeError):
         render_video(small_store, 0, tmp_path / "ep0.mp4", progress=False)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_video_frames_show_contact_where_it_is_and_text_readable_at_720p(small_store):
+    import matplotlib
+
+    from fbi_data.pictures.tactile_map import CONTACT_CMAP, OBJECT
+    from fbi_data.pictures.video_frame import VideoFrame
+    from fbi_data.viewer.scene import load_episode_scene
+
+    ds = open_dataset(small_store)
+    episode = max(range(ds.num_episodes), key=lambda e: int(ds.get("tactile", e).sum()))
+    scene = load_episode_scene(ds, episode)
+    touching = scene.arrays["tactile"].sum(1)
+    picture = VideoFrame(scene)
+    ref = matplotlib.colormaps[CONTACT_CMAP](np.linspace(0, 1, 32))[:, :3]
+    c0, r0, c1, r1 = picture._map_box
+
+    def contact_pixels(t):
+        img = picture.pixels(t)[r0:r1, c0:c1] / 255
+        return int((np.min(np.linalg.norm(img[:, :, None] - ref[None, None], axis=-1), axis=-1) < 0.08).sum())
+
+    touch = int(np.argmax(touching))
+    assert contact_pixels(touch) > 30
+    if (touching == 0).any():
+        assert contact_pixels(int(np.flatnonzero(touching == 0)[0])) == 0
+    img = picture.pixels(touch)
+    assert img.shape == (720, 1280, 3)
+    c0, r0, c1, r1 = picture.panels[0][1].box  # the top view of the scene: the object is drawn
+    scene_px = img[r0:r1, c0:c1].astype(int)
+    assert (np.abs(scene_px - np.round(255 * np.asarray(OBJECT))).sum(-1) < 120).sum() > 200
+    title = (img[:40] < 100).all(-1)  # the dark ink of the title line
+    rows = np.flatnonzero(title.any(1))
+    assert rows.max() - rows.min() >= 14, "title text smaller than 14 px at 720p"
