@@ -13,7 +13,6 @@ saved file can always be regenerated and reviewed.
 from __future__ import annotations
 
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +28,7 @@ from fbi_data.layouts.spec import GridSpec, spec_from_json
 from fbi_data.layouts.validate import validate_layout
 from fbi_data.transforms import matrix_to_quat
 from fbi_data.viewer.config import ServeConfig
-from fbi_data.viewer.server import start_server
+from fbi_data.viewer.server import serve_until_interrupted, start_server
 
 _CLICK_RADIUS = 0.006  # m, a remove-click picks the nearest keypoint within this distance of the ray
 
@@ -303,11 +302,7 @@ class LayoutEditor:
             return self.save_path
 
     def serve_forever(self) -> None:
-        try:
-            while True:
-                time.sleep(1.0)
-        finally:
-            self.stop()
+        serve_until_interrupted(self.stop)
 
     def stop(self) -> None:
         self.server.stop()

@@ -94,6 +94,19 @@ def _expand(first: np.ndarray, last: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return owner, first[owner] + offset
 
 
+def shaded_front_faces(vertices: np.ndarray, faces: np.ndarray, view: np.ndarray,
+                       base) -> tuple[np.ndarray, np.ndarray]:
+    """The faces of a closed mesh facing a view (its back faces lie behind them), in view coordinates (F, 3, 3)
+    (screen x, screen y, towards the viewer; ``view``: (3, 3) rows), and their colours (F, 3): ``base``
+    shaded by how squarely they face the viewer."""
+    tri = (np.asarray(vertices) @ view.T)[np.asarray(faces)]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    front = normal[:, 2] > 0
+    tri, normal = tri[front], normal[front]
+    shade = 0.55 + 0.45 * normal[:, 2] / np.maximum(np.linalg.norm(normal, axis=1), 1e-12)
+    return tri, shade[:, None] * np.asarray(base, float)[None]
+
+
 def disc_offsets(radius: float) -> np.ndarray:
     """(n, 2) integer (column, row) offsets of the pixels of a disc of ``radius`` px."""
     r = max(int(np.ceil(radius)), 0)

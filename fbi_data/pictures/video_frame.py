@@ -13,7 +13,16 @@ from pathlib import Path
 
 import numpy as np
 
-from fbi_data.pictures.raster import Axes2Pixels, ClusteredMesh, disc_pixels, draw_discs, draw_triangles, figure_pixels
+from fbi_data.pictures.frame import VIEWS  # the views of ``inspect --png``
+from fbi_data.pictures.raster import (
+    Axes2Pixels,
+    ClusteredMesh,
+    disc_pixels,
+    draw_discs,
+    draw_triangles,
+    figure_pixels,
+    shaded_front_faces,
+)
 from fbi_data.pictures.tactile_map import (
     CONTACT_CMAP,
     FLOW,
@@ -27,11 +36,6 @@ from fbi_data.pictures.tactile_map import (
     store_map,
 )
 
-#: view rows: screen right, screen up, towards the viewer (world frame); as in ``inspect --png``
-VIEWS = {
-    "top (looking down -z)": np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]),
-    "side (looking along +y)": np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]]),
-}
 SIZE = (1280, 720)  # px
 TITLE_PX = 20  # font sizes in px at 720p
 LABEL_PX = 15
@@ -171,15 +175,7 @@ class VideoFrame:
             kp = self.scene.arrays["keypoints"][t] @ view.T
             draw_discs(img, px.box, px(kp[:, :2]), 1.0, HAND_POINTS)
             return
-        tris, colors = [], []
-        for v, f, base in parts:
-            tri = (v @ view.T)[f]  # (F, 3, 3) screen x, y, depth
-            normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-            front = normal[:, 2] > 0  # back faces of a closed mesh lie behind its front faces
-            tri, normal = tri[front], normal[front]
-            shade = 0.55 + 0.45 * normal[:, 2] / np.maximum(np.linalg.norm(normal, axis=1), 1e-12)
-            tris.append(tri)
-            colors.append(shade[:, None] * np.asarray(base)[None])
+        tris, colors = zip(*(shaded_front_faces(v, f, view, base) for v, f, base in parts))
         tri = np.concatenate(tris)
         tri_px = np.concatenate([px(tri[..., :2].reshape(-1, 2)).reshape(-1, 3, 2), tri[..., 2:]], axis=-1)
         draw_triangles(img, px.box, tri_px, np.concatenate(colors))

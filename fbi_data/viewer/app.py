@@ -27,7 +27,7 @@ from fbi_data.transforms import matrix_to_quat
 from fbi_data.viewer.config import ServeConfig
 from fbi_data.viewer.panels import CameraPanel, MapPanel, TimeSeries
 from fbi_data.viewer.scene import EpisodeScene, load_episode_scene
-from fbi_data.viewer.server import NEXT_FRAME, PREVIOUS_FRAME, start_server
+from fbi_data.viewer.server import NEXT_FRAME, PREVIOUS_FRAME, serve_until_interrupted, start_server
 
 LAYERS = ("hand mesh", "object mesh", "point cloud", "flow", "goal cloud", "contact keypoints", "other keypoints")
 
@@ -145,11 +145,7 @@ class StoreViewer:
             time.sleep(0.01)
 
     def serve_forever(self) -> None:
-        try:
-            while True:
-                time.sleep(1.0)
-        finally:
-            self.stop()
+        serve_until_interrupted(self.stop)
 
     def stop(self) -> None:
         self._stop.set()

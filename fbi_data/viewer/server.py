@@ -15,6 +15,7 @@ import ipaddress
 import socket
 import tempfile
 import threading
+import time
 from pathlib import Path
 from urllib.parse import urlsplit
 
@@ -87,6 +88,15 @@ def start_server(host: str = ServeConfig.host, port: int = ServeConfig.port, fra
             return viser.ViserServer(host=host, port=port, verbose=False)
         finally:
             viser.infra.WebsockServer = original
+
+
+def serve_until_interrupted(stop) -> None:
+    """Block until Ctrl-C, then call ``stop()`` (the commands' main loop)."""
+    try:
+        while True:
+            time.sleep(1.0)
+    finally:
+        stop()
 
 
 def _origin_guard(websock_server, serve_host: str):
