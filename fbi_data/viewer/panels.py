@@ -28,14 +28,18 @@ def _figure(width_px: int, height_px: int):
 
 
 def link_groups(scene) -> list[tuple[str, np.ndarray]]:
-    """[(link name, keypoint indices)] of the store's layout, links in layout order; one group of every keypoint
-    when the layout is not available here."""
+    """[(link name, keypoint indices)] in link order: from the store's own record of each keypoint's link
+    (attributes ``keypoint_link``, ``link_names``), else from its layout; one group of every keypoint when
+    neither is there."""
     K = scene.arrays["tactile"].shape[1]
-    layout = scene.layout
-    if layout is None or layout.num_keypoints != K:
+    names, kp_link = scene.attrs.get("link_names"), scene.attrs.get("keypoint_link")
+    if (names is None or kp_link is None or len(kp_link) != K) and scene.layout is not None \
+            and scene.layout.num_keypoints == K:
+        names, kp_link = scene.layout.link_names, scene.layout.kp_link
+    if names is None or kp_link is None or len(kp_link) != K:
         return [("all keypoints", np.arange(K))]
-    return [(short_link_name(layout.link_names[k]), np.flatnonzero(layout.kp_link == k))
-            for k in np.unique(layout.kp_link)]
+    kp_link = np.asarray(kp_link)
+    return [(short_link_name(str(names[k])), np.flatnonzero(kp_link == k)) for k in np.unique(kp_link)]
 
 
 class TimeSeries:

@@ -83,6 +83,30 @@ def test_panels_follow_the_frame(viewer):
     assert len(names) > 10 and "palm" in " ".join(names)  # per link, from the store's layout
 
 
+def test_a_users_hand_and_a_store_whose_layout_is_elsewhere(user_hand_file, tmp_path, free_port):
+    from fbi_data.cli import main as cli_main
+    from fbi_data.pictures.video_frame import VideoFrame
+
+    traj, layout, store = tmp_path / "rl.h5", tmp_path / "my_layout.json", tmp_path / "data.zarr"
+    assert cli_main(["rollout", "--hand", str(user_hand_file), "--object", "cube", "--episodes", "1", "--steps", "12",
+                     "--out", str(traj), "--quiet"]) == 0
+    assert cli_main(["layout", "auto", "--hand", str(user_hand_file), "--pitch", "0.006", "--out", str(layout)]) == 0
+    assert cli_main(["replay", "--traj", str(traj), "--layout", str(layout), "--out", str(store), "--camera",
+                     '{"width": 160, "height": 144, "fx": 126.0, "fy": 126.0, "cx": 80.0, "cy": 72.0}',
+                     "--points", "256", "--quiet"]) == 0
+    v = StoreViewer(store, port=free_port())
+    try:
+        view = v.open_view(v.server)
+        view.set_frame(view.data.scene.num_frames - 1)
+        groups = dict(link_groups(view.data.scene))
+        assert {"index_distal", "thumb_distal"} <= set(groups)  # per link of the user's hand, from the store
+        assert sum(len(i) for i in groups.values()) == view.data.scene.arrays["tactile"].shape[1]
+        assert view.g_series.image.shape[0] > 100 and view.g_map.image.shape[0] > 100
+        assert VideoFrame(view.data.scene).pixels(3).shape == (720, 1280, 3)
+    finally:
+        v.stop()
+
+
 def test_a_store_being_written_shows_its_committed_episodes(small_store, tmp_path, free_port):
     store = tmp_path / "writing.zarr"
     shutil.copytree(small_store, store)
