@@ -13,8 +13,10 @@ def register(sub) -> None:
         help="browser viewer (viser): play stored episodes back with hand, object, points, flow and tactile",
         description="Serve a page on localhost that plays a replay dataset back: the posed hand and object meshes, "
         "the camera's point cloud with its ground-truth flow, the goal cloud and the keypoints coloured by contact "
-        "force, with a frame slider, play/pause, an episode picker and a toggle per layer. The store is opened "
-        "read-only; one still being written shows its committed episodes ('reload store' picks up new ones).",
+        "force; beside them, tied to the frame, per-link contact count and force, joint positions and actions over "
+        "the episode, the per-link tactile map and the cloud seen from the replay camera. Each browser tab has its "
+        "own frame and camera; arrow keys step frames. The store is opened read-only; one still being written "
+        "shows its committed episodes ('reload store' picks up new ones). Only pages of this server may connect.",
     )
     p.add_argument("dataset", help="Zarr store written by fbi-data replay")
     p.add_argument("--episode", type=int, default=0, help="episode shown first (default 0)")
