@@ -8,7 +8,9 @@ Kinect camera), or ``--store``. Episode 0 (100 frames). Measured, each ``--repea
 * peer: the previous renderer, ``FramePicture`` (matplotlib redraws the whole figure each frame, painter's
   algorithm over the hand's triangles) at dpi 80 (1280 x 720), into the same writer with the same settings.
 
-Run: ``python benchmarks/video_render.py [--store S] [--repeats 2]``.
+Reported per run: frames/s of wall time (what a user waits, on a shared machine), and frames per CPU
+second of the drawing process and of the encoder (ffmpeg, a child process), which the machine's other
+load does not change. Run: ``python benchmarks/video_render.py [--store S] [--repeats 2]``.
 """
 
 from __future__ import annotations
@@ -63,20 +65,28 @@ def main() -> None:
         store = work / "cube.zarr"
         subprocess.run([sys.executable, "-m", "fbi_data.cli", "replay", "--traj", str(ROOT / "examples/shadow_cube.h5"),
                         "--out", str(store), "--quiet"], check=True)
-    rows: dict[str, list[float]] = {"ours (VideoFrame)": [], "previous renderer (FramePicture)": []}
+    names = ("ours (VideoFrame)", "previous renderer (FramePicture)")
+    rows: dict[str, list[tuple[float, float, float]]] = {name: [] for name in names}
     frames = 0
     for _ in range(args.repeats):
-        for name, fn in (("ours (VideoFrame)", ours), ("previous renderer (FramePicture)", old_renderer)):
+        for name, fn in zip(names, (ours, old_renderer)):
             out = work / f"{'ours' if 'ours' in name else 'old'}.mp4"
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), os.times()
             frames = fn(store, args.episode, out)
-            rows[name].append(frames / (time.perf_counter() - t0))
+            wall, c1 = time.perf_counter() - t0, os.times()
+            # CPU seconds of this process (scene, drawing) and of its finished children (the ffmpeg encoder):
+            # what the work costs on this CPU whatever else runs on the machine
+            rows[name].append((frames / wall, frames / (c1.user + c1.system - c0.user - c0.system),
+                               frames / max(c1.children_user + c1.children_system - c0.children_user
+                                            - c0.children_system, 1e-9)))
     load = os.getloadavg()[0]
     print(f"\n{frames} frames at 1280 x 720, {os.cpu_count()} CPU cores, load average {load:.1f}")
-    print("| renderer | frames/s (each run) | best | vs previous |\n| --- | --- | ---: | ---: |")
-    base = max(rows["previous renderer (FramePicture)"])
-    for name, fps in rows.items():
-        print(f"| {name} | {', '.join(f'{f:.1f}' for f in fps)} | {max(fps):.1f} | {max(fps) / base:.1f}x |")
+    print("| renderer | frames/s wall (each run) | frames per CPU second: drawing process (each run) | "
+          "frames per CPU second: encoder | wall vs previous (best) |\n| --- | --- | --- | --- | ---: |")
+    base = max(r[0] for r in rows[names[1]])
+    for name, runs in rows.items():
+        cols = [", ".join(f"{r[i]:.1f}" for r in runs) for i in range(3)]
+        print(f"| {name} | {cols[0]} | {cols[1]} | {cols[2]} | {max(r[0] for r in runs) / base:.1f}x |")
 
 
 if __name__ == "__main__":
