@@ -323,10 +323,12 @@ class ClientView:
         self._meshes = {}
         s, scene = self.data.scene, self.scene_api
         for i, (name, mesh) in enumerate(s.link_meshes.items()):
+            if "forearm" in name:  # as in the pictures and the editor: it hides the hand and costs the most pixels
+                continue
             self._meshes[name] = scene.add_mesh_simple(
                 f"/hand/link{i}", np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.int32),
-                color=_rgb255(np.multiply(HAND, MESH_SHADE)), side="double", cast_shadow=False,
-                receive_shadow=False)  # shadows: slow software WebGL
+                color=_rgb255(np.multiply(HAND, MESH_SHADE)), side="front", cast_shadow=False,
+                receive_shadow=False)  # back faces and shadows: slow in software WebGL
         if s.object_mesh is not None:
             self._meshes["__object__"] = scene.add_mesh_simple(
                 "/object", np.asarray(s.object_mesh.vertices, np.float32), np.asarray(s.object_mesh.faces, np.int32),
@@ -336,6 +338,8 @@ class ClientView:
         s = self.data.scene
         if s.link_world is not None:
             for (name, T) in zip(s.link_meshes, s.link_world[t]):
+                if name not in self._meshes:
+                    continue
                 h = self._meshes[name]
                 h.position, h.wxyz, h.visible = T[:3, 3], matrix_to_quat(T[:3, :3]), on["hand mesh"]
         elif s.skinned is not None:  # MANO: the skinned mesh of this frame
