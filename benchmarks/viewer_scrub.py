@@ -7,7 +7,8 @@ A step's time runs in the page, from the key's ``keydown`` to the moment the pag
 frame number (a MutationObserver), so it holds the round trip to Python, the frame's update and the
 page's rendering of it. Also reported: whether the camera moved over the steps.
 
-* ours: ``fbi_data.viewer.app.StoreViewer`` (this tree);
+* ours: ``fbi_data.viewer.app.StoreViewer`` (this tree), and the same with every layer of the 3D view
+  hidden (the rest is the browser drawing the 3D view in software);
 * peer: the viewer of commit 79db959 (``fbi_data/viewer/app.py`` read from git), the one issue 36 timed.
 
 Run: ``python benchmarks/viewer_scrub.py [--store S] [--steps 15]``.
@@ -51,14 +52,21 @@ def peer_viewer_class():
     return module.StoreViewer
 
 
-def scrub(page, viewer, steps: int) -> tuple[list[float], bool]:
-    """Step times (s) of ``steps`` ArrowRight presses on the frame slider, and whether the camera moved."""
+def scrub(page, viewer, steps: int, scene_off: bool = False) -> tuple[list[float], bool]:
+    """Step times (s) of ``steps`` ArrowRight presses on the frame slider, and whether the camera moved;
+    ``scene_off``: every layer of the 3D view hidden first (what a step costs the page without drawing it)."""
     page.goto(f"http://127.0.0.1:{viewer.port}")
     page.get_by_role("button", name="reload store").wait_for()
     page.wait_for_timeout(4000)
     notice = page.locator(".mantine-Notification-closeButton")  # "software WebGL rendering detected"
     if notice.count():
         notice.first.click()
+    if scene_off:
+        view = next(iter(viewer.views.values()))
+        for box in view.g_layers.values():
+            box.value = False
+        view.set_frame(view.frame)
+        page.wait_for_timeout(2000)
     page.evaluate(WATCH)
     page.wait_for_function("window.__shown === 0", polling=50)
     clients = viewer.server.get_clients()
@@ -94,13 +102,15 @@ def main() -> None:
     rows = {}
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
-        for name, cls in (("ours", StoreViewer), (f"previous viewer ({PEER_COMMIT})", peer_viewer_class())):
+        runs = (("ours", StoreViewer, False), ("ours, 3D layers hidden", StoreViewer, True),
+                (f"previous viewer ({PEER_COMMIT})", peer_viewer_class(), False))
+        for name, cls, scene_off in runs:
             viewer = cls(store, port=0)
             page = browser.new_page(viewport={"width": 1400, "height": 850})
             page.set_default_timeout(120_000)
             try:
                 t0 = time.perf_counter()
-                rows[name] = (*scrub(page, viewer, args.steps), time.perf_counter() - t0)
+                rows[name] = (*scrub(page, viewer, args.steps, scene_off), time.perf_counter() - t0)
             finally:
                 page.close()
                 viewer.stop()
