@@ -26,8 +26,10 @@ def test_frames_episodes_and_layers(viewer):
     assert view.episode == 0 and view.frame == 0 and view.g_frame.max == view.data.scene.num_frames - 1
     view.set_frame(7)
     assert view.frame == 7 and view.g_frame.value == 7 and "frame 7** /" in view.g_info.content
-    hand = next(iter(view._meshes.values()))
-    assert np.allclose(hand.position, view.data.scene.link_world[7, 0, :3, 3])
+    name, hand = next(iter(view._meshes.items()))
+    link = list(view.data.scene.link_meshes).index(name)
+    assert np.allclose(hand.position, view.data.scene.link_world[7, link, :3, 3])
+    assert not any("forearm" in n for n in view._meshes)  # left out, as in the pictures
     view.step(1)
     assert view.frame == 8
     view.step(-100)  # clamped to the episode
