@@ -13,7 +13,6 @@ saved file can always be regenerated and reviewed.
 from __future__ import annotations
 
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +28,7 @@ from fbi_data.layouts.spec import GridSpec, spec_from_json
 from fbi_data.layouts.validate import validate_layout
 from fbi_data.serve_config import ServeConfig
 from fbi_data.transforms import matrix_to_quat
+from fbi_data.viewer.server import serve_until_interrupted, start_server
 
 #: discs and clicks in units of the layout's keypoint spacing (a small hand's 2 mm grid gets small discs)
 DISC, SELECTED_DISC, LIFT, CLICK = 0.6, 1.0, 0.4, 1.5
@@ -51,8 +51,6 @@ class LayoutEditor:
 
     def __init__(self, layout: Layout, host: str = ServeConfig.host, port: int = ServeConfig.port,
                  save_path: Path | None = None, hand=None):
-        import viser
-
         if not layout.spec:
             raise ValueError(f"layout {layout.name!r} has no embedded spec; regenerate it with `fbi-data layout generate`")
         self.hand = hand if hand is not None else get_hand(layout.hand)
@@ -64,7 +62,7 @@ class LayoutEditor:
         self.spacing = keypoint_spacing(layout)
         self.names, self.limits = joint_table(self.hand)
         self.q = self.hand.readable_pose()
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.server = start_server(host, port)  # refuses pages of other origins
         self.port = self.server.get_port()
         self.status = ""
         self._build_gui()
@@ -318,11 +316,7 @@ class LayoutEditor:
             return self.save_path
 
     def serve_forever(self) -> None:
-        try:
-            while True:
-                time.sleep(1.0)
-        finally:
-            self.stop()
+        serve_until_interrupted(self.stop)
 
     def stop(self) -> None:
         self.server.stop()
