@@ -57,7 +57,11 @@ def test_a_store_whose_hand_is_a_pickle_that_would_run_code_draws_no_hand(small_
     shutil.copytree(small_store, store)
     marker = tmp_path / "ran"
     (tmp_path / "hand.pkl").write_bytes(pickle.dumps(runs_code(marker), protocol=2))
-    zarr.open_group(str(store), mode="r+").attrs["hand"] = str(tmp_path / "hand.pkl")
+    attrs = zarr.open_group(str(store), mode="r+").attrs
+    attrs["hand"] = str(tmp_path / "hand.pkl")
+    scene = load_episode_scene(store, 0)
+    assert not marker.exists() and scene.hand_meshes(0)  # refused; the store's own hand model is drawn
+    del attrs["hand_model"]  # a store without one (written before 2026-12-24)
     scene = load_episode_scene(store, 0)
     assert not marker.exists()
     assert any("hand" in note and "not available" in note for note in scene.notes), scene.notes
