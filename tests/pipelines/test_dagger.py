@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 
 from fbi_data.envs.seeds import dagger_seed
-from fbi_data.sim.scene import compile_model_xml
+from fbi_data.mjmodel.files import compile_model_xml
 from fbi_data.trajectory import read_trajectory, validate_file
 from fbi_learn.state_bc import StateBCConfig, fit_state_bc
 from pipelines.collect import collect
