@@ -526,7 +526,7 @@ def draw_table(doc: dict, path: Path) -> None:
     width = 0.8 / len(rows)
     for i, (m, by_task) in enumerate(rows.items()):
         x = np.arange(len(tasks)) + (i - (len(rows) - 1) / 2) * width
-        colour = "0.55" if m in REFERENCE_ROWS else f"C{i}"
+        colour = {EXPERT_ROW: "0.3", STATE_BC_ROW: "0.55", RANDOM_ROW: "0.75"}.get(m, f"C{i}")
         b = ax.bar(x, [100 * by_task[t]["success_mean"] for t in tasks], width,
                    yerr=[100 * by_task[t]["success_std"] for t in tasks], capsize=2, label=m, color=colour,
                    alpha=0.45 if m in REFERENCE_ROWS else 0.6, hatch="//" if m == RANDOM_ROW else None)
