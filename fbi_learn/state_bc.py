@@ -38,8 +38,11 @@ class StateBCConfig:
     steps: int = 3000
     """Adam steps."""
     batch_size: int = 256
+    """Frames per Adam step."""
     lr: float = 1e-3
+    """Adam's learning rate (cosine-annealed to 0 over ``steps``)."""
     seed: int = 0
+    """Seed of the initialisation and the batches."""
 
     def __post_init__(self) -> None:
         for name in ("n_action_steps", "steps", "batch_size"):

@@ -153,7 +153,9 @@ def test_killed_replay_resumes_without_loss(reference_store, small_traj, tmp_pat
     # every episode written as it finishes (the default groups them by 1000 frames: this file's three
     # would be one write); the resumed run below groups them again, and the data must not change
     cmd = [sys.executable, "-m", "fbi_data.cli", *replay_args(small_traj, out, "--write-frames", "1")]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    # at the lowest priority, so that on a loaded machine this test's polling is not the one kept waiting
+    # while the replay finishes every episode (seen in a fresh-clone run with other jobs on both cores)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=lambda: os.nice(19))
     deadline = time.time() + 300
     while time.time() < deadline and proc.poll() is None:
         try:  # the first end written commits episode 0 (ends sized but not yet written read as 0)
