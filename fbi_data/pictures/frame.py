@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fbi_data.pictures.raster import shaded_front_faces
 from fbi_data.pictures.tactile_map import (
     CONTACT_CMAP,
     FLOW,
@@ -133,13 +134,9 @@ class FramePicture:
             ax.scatter(kp[:, 0], kp[:, 1], s=3, c=[HAND_POINTS], alpha=0.5)
             return
         for v, f, base in parts:
-            tri = (v @ view.T)[f]  # (F, 3, 3) screen x, y, depth
-            normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-            front = normal[:, 2] > 0  # a closed mesh's back faces are hidden behind its front faces
-            tri, normal = tri[front], normal[front]
-            shade = 0.55 + 0.45 * normal[:, 2] / np.maximum(np.linalg.norm(normal, axis=1), 1e-12)
+            tri, col = shaded_front_faces(v, f, view, base)  # (F, 3, 3) screen x, y, depth
             tris.append(tri)
-            colors.append(shade[:, None] * np.asarray(base)[None])
+            colors.append(col)
         tri, col = np.concatenate(tris), np.concatenate(colors)
         order = np.argsort(tri[:, :, 2].mean(1))  # far to near
         ax.add_collection(PolyCollection(tri[order, :, :2], closed=False, facecolors=col[order], edgecolors="none",
