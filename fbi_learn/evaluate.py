@@ -149,9 +149,7 @@ def _eval_policy(model, cfg, meta, data, dev, batch_size, seed) -> dict[str, Any
         gt = norm.normalize("action", batch["action"].to(dev))
         b = len(gt)
         other = torch.roll(torch.arange(b), b // 2)  # another window's inputs for every window (b >= 2)
-        for g, keys_g in groups.items():
-            if b < 2:
-                continue
+        for g, keys_g in groups.items() if b >= 2 else ():
             mixed = {k: v[other] if k in keys_g else v for k, v in batch.items()}
             pred = model.predict_action(mixed, gen)["action_pred"]
             shuffled[g].append((norm.normalize("action", pred) - gt).pow(2).mean(-1).cpu())

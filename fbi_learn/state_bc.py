@@ -26,6 +26,17 @@ from fbi_data.transforms import quat_conj, quat_mul
 from .checkpoint import load_state, load_weights
 from .layers import mlp
 
+#: ``kind`` in a state-BC run's config.json: what tells it from an ``fbi-learn fit`` run
+RUN_KIND = "fbi-state-bc"
+
+
+def is_state_bc_run(run: str | Path) -> bool:
+    """Whether the folder ``run`` holds a state-BC run (:func:`fit_state_bc`'s config.json)."""
+    try:
+        return json.loads((Path(run) / "config.json").read_text()).get("kind") == RUN_KIND
+    except (OSError, ValueError, AttributeError):
+        return False
+
 
 @dataclass
 class StateBCConfig:
@@ -99,12 +110,11 @@ class StateMLP(nn.Module):
 
 def fit_state_bc(rl_paths: str | Path | list, out: str | Path, cfg: StateBCConfig, episodes: list[str] | None = None
                  ) -> Path:
-    """Train the baseline on the episodes of one ``fbi-rl`` file or a list of them (the named ``episodes``
-    of a single file), write ``out/`` (``model.pt`` state_dict, ``config.json``) and return ``out``."""
+    """Train the baseline on the episodes of one ``fbi-rl`` file or a list of them, write ``out/``
+    (``model.pt`` state_dict, ``config.json``) and return ``out``. ``episodes``: the names to use of the
+    first file (the demos' training split a policy shares), every episode of the others (corrective rounds)."""
     files = [rl_paths] if isinstance(rl_paths, str | Path) else list(rl_paths)
-    if episodes is not None and len(files) != 1:
-        raise ValueError("fit_state_bc: episodes names the episodes of a single file")
-    parts = [demo_windows(f, cfg.n_action_steps, episodes) for f in files]
+    parts = [demo_windows(f, cfg.n_action_steps, episodes if i == 0 else None) for i, f in enumerate(files)]
     x, y = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
     gen = torch.Generator().manual_seed(cfg.seed)
     torch.manual_seed(cfg.seed)
@@ -123,7 +133,7 @@ def fit_state_bc(rl_paths: str | Path | list, out: str | Path, cfg: StateBCConfi
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.save(model.state_dict(), out / "model.pt")
-    meta = {"kind": "fbi-state-bc", "config": asdict(cfg), "n_features": int(x.shape[1]), "action_dim": int(y.shape[2]),
+    meta = {"kind": RUN_KIND, "config": asdict(cfg), "episodes": episodes, "n_features": int(x.shape[1]), "action_dim": int(y.shape[2]),
             "data": [str(f) for f in files], "frames": int(len(x)), "final_loss": float(loss.detach())}
     (out / "config.json").write_text(json.dumps(meta, indent=1) + "\n")
     return out
@@ -143,8 +153,8 @@ class StateBCPolicy:
     def __init__(self, run_dir: str | Path):
         run_dir = Path(run_dir)
         meta = json.loads((run_dir / "config.json").read_text())
-        if meta.get("kind") != "fbi-state-bc":
-            raise ValueError(f"{run_dir}: not a state-BC run (its config.json has no kind 'fbi-state-bc')")
+        if meta.get("kind") != RUN_KIND:
+            raise ValueError(f"{run_dir}: not a state-BC run (its config.json has no kind {RUN_KIND!r})")
         cfg = StateBCConfig(**meta["config"])
         self.model = StateMLP(meta["n_features"], meta["action_dim"], cfg, np.zeros(meta["n_features"]),
                               np.ones(meta["n_features"]))

@@ -132,20 +132,20 @@ def refit(store: Path, first_run: Path, run: Path) -> dict:
 
 
 def refit_state_bc(files: list[str], first_run: Path, run: Path) -> dict:
-    """The state-BC baseline of ``first_run`` trained again on the demos and every round's file."""
+    """The state-BC baseline of ``first_run`` trained again on the demos it was trained on (its episodes of
+    the first file) and every round's file."""
     from fbi_learn.state_bc import StateBCConfig, fit_state_bc
 
     meta = json.loads((first_run / "config.json").read_text())
-    fit_state_bc(files, run, StateBCConfig(**meta["config"]))
+    fit_state_bc(files, run, StateBCConfig(**meta["config"]), meta.get("episodes"))
     return {"run": str(run)}
 
 
 def learner_of(run: Path, store: Path | None):
     """(chunk policy, obs_fn) of a policy run or a state-BC run."""
-    meta = json.loads((run / "config.json").read_text())
-    if meta.get("kind") == "fbi-state-bc":
-        from fbi_learn.state_bc import StateBCPolicy, StateObserver
+    from fbi_learn.state_bc import StateBCPolicy, StateObserver, is_state_bc_run
 
+    if is_state_bc_run(run):
         return StateBCPolicy(run), StateObserver()
     from fbi_data.dataset import open_dataset
     from fbi_learn.closed_loop import FBIPolicy, ReplayObserver
@@ -159,13 +159,14 @@ def run_dagger(expert_dir: Path, first_run: Path, work: Path, cfg: DaggerConfig,
     learner needs ``store`` (copied to ``work/dataset.zarr`` once, then grown); a state-BC learner
     needs ``demos`` (the ``fbi-rl`` file it was trained on). ``stages``: a :class:`Stages` to record the
     rounds in (default: ``work/stages``), their names told apart by ``tag`` (default: the folder's name)."""
+    from fbi_learn.state_bc import is_state_bc_run
     from pipelines.ppo_train import load_agent
 
     work.mkdir(parents=True, exist_ok=True)
     st = stages or Stages(work)
     agent, acfg = load_agent(expert_dir)
     task, options = acfg["args"]["env"], acfg["args"]["env_options"]
-    state_bc = json.loads((first_run / "config.json").read_text()).get("kind") == "fbi-state-bc"
+    state_bc = is_state_bc_run(first_run)
     if state_bc and demos is None or not state_bc and store is None:
         raise ValueError("run_dagger: a policy learner needs its store, a state-BC learner its demos file")
     grown = work / "dataset.zarr"

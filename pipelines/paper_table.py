@@ -305,16 +305,14 @@ def state_bc_closed_loop(run: Path, task: str, cfg: TableConfig) -> dict:
 
 def dagger_runs(task: str, tdir: Path, first: Path, cfg: TableConfig, st: Stages, name: str) -> dict:
     """Corrective rounds of ``pipelines/dagger.py`` for one learner, each round's learner in closed loop."""
+    from fbi_learn.state_bc import is_state_bc_run
     from pipelines.dagger import DaggerConfig, run_dagger
 
-    state_bc = name == "state-bc"
-    work = tdir / f"dagger_{name}"
-    res = run_dagger(TASKS[task], first, work, DaggerConfig(cfg.dagger_rounds, cfg.dagger_episodes),
-                     store=None if state_bc else tdir / "dataset.zarr", demos=tdir / "rl.h5" if state_bc else None,
-                     stages=st, tag=f"{name} {task}")
+    res = run_dagger(TASKS[task], first, tdir / f"dagger_{name}", DaggerConfig(cfg.dagger_rounds, cfg.dagger_episodes),
+                     store=tdir / "dataset.zarr", demos=tdir / "rl.h5", stages=st, tag=f"{name} {task}")
+    fn = state_bc_closed_loop if is_state_bc_run(first) else (lambda *a: closed_loop_run(*a)["visuotactile"])
     rows = {}
     for r, run in enumerate(res["runs"][1:], start=1):
-        fn = state_bc_closed_loop if state_bc else (lambda *a: closed_loop_run(*a)["visuotactile"])
         rows[str(r)] = st.run(f"closed loop dagger {name} {task} round {r}", fn, Path(run), task, cfg)
     return {"rounds": res["rounds"], "rows": rows, "episodes_per_round": cfg.dagger_episodes}
 

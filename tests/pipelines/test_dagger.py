@@ -19,7 +19,8 @@ def test_state_bc_rounds_record_learner_states_with_expert_labels(tiny_run, tmp_
     agent, acfg = load_agent(run_dir)
     demos = tmp_path / "demos.h5"
     collect(lambda o: agent.act(o[None])[0], "inhand-reorient", demos, 2, acfg["args"]["env_options"], progress=False)
-    first = fit_state_bc(demos, tmp_path / "bc", StateBCConfig(n_action_steps=2, steps=20, batch_size=8))
+    _, (demo0, _) = read_trajectory(demos)  # the first run trains on the demos' first episode only (its split)
+    first = fit_state_bc(demos, tmp_path / "bc", StateBCConfig(n_action_steps=2, steps=20, batch_size=8), [demo0.name])
     work = tmp_path / "dagger"
     res = run_dagger(run_dir, first, work, DaggerConfig(rounds=2, episodes=2), demos=demos)
     assert len(res["runs"]) == 3 and all((work / f"run_round{r}" / "model.pt").exists() for r in (1, 2))
@@ -40,6 +41,10 @@ def test_state_bc_rounds_record_learner_states_with_expert_labels(tiny_run, tmp_
         assert np.abs(ep.actions).max() <= 1 and not np.allclose(ep.actions[:-1], ep.actions[0])
     meta = json.loads((work / "run_round2" / "config.json").read_text())
     assert meta["data"] == [str(demos), str(work / "round1.h5"), str(work / "round2.h5")]
+    # the rounds keep the first run's demos (its split), not every demo of the file
+    rounds = [ep for r in (1, 2) for ep in read_trajectory(work / f"round{r}.h5")[1]]
+    assert meta["episodes"] == [demo0.name]
+    assert meta["frames"] == demo0.num_frames + sum(ep.num_frames for ep in rounds)
     # a rerun skips every finished stage
     capsys.readouterr()
     assert main(["--expert", str(run_dir), "--run", str(first), "--demos", str(demos), "--work", str(work),
