@@ -148,28 +148,34 @@ def _assert_same_store(path, reference):
         np.testing.assert_array_equal(got[key], want[key], err_msg=key)
 
 
+#: the replay CLI in a child that SIGKILLs itself at its second commit point: episode 1's frames are
+#: written, its end is not (a kill timed by polling raced the child on a fast machine: CI saw all three
+#: episodes committed before the signal landed)
+_KILLED_AT_SECOND_COMMIT = """
+import os, signal, sys
+from fbi_data.cli import main
+from fbi_data.dataset.writer import DatasetWriter
+commit = DatasetWriter._commit_ends
+calls = []
+def killed_at_second(self, ends):
+    calls.append(1)
+    if len(calls) == 2:
+        os.kill(os.getpid(), signal.SIGKILL)
+    commit(self, ends)
+DatasetWriter._commit_ends = killed_at_second
+sys.exit(main(sys.argv[1:]))
+"""
+
+
 def test_killed_replay_resumes_without_loss(reference_store, small_traj, tmp_path):
     out = tmp_path / "killed.zarr"
     # every episode written as it finishes (the default groups them by 1000 frames: this file's three
     # would be one write); the resumed run below groups them again, and the data must not change
-    cmd = [sys.executable, "-m", "fbi_data.cli", *replay_args(small_traj, out, "--write-frames", "1")]
-    # at the lowest priority, so that on a loaded machine this test's polling is not the one kept waiting
-    # while the replay finishes every episode (seen in a fresh-clone run with other jobs on both cores)
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=lambda: os.nice(19))
-    deadline = time.time() + 300
-    while time.time() < deadline and proc.poll() is None:
-        try:  # the first end written commits episode 0 (ends sized but not yet written read as 0)
-            committed = bool(zarr.open_group(str(out), mode="r")["meta/episode_ends"][0] > 0)
-        except Exception:  # store or ends not created yet
-            committed = False
-        if committed:
-            break
-        time.sleep(0.02)  # an episode of this file replays in a few tenths of a second: kill soon after
-    assert proc.poll() is None, "replay finished before it could be killed"
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    args = replay_args(small_traj, out, "--write-frames", "1")
+    proc = subprocess.run([sys.executable, "-c", _KILLED_AT_SECOND_COMMIT, *args], capture_output=True)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()[-2000:]
     ds = open_dataset(out)
-    assert not ds.complete and 1 <= ds.num_episodes < 3
+    assert not ds.complete and ds.num_episodes == 1
     # a reader that knows nothing of the toolkit (diffusion_policy's ReplayBuffer) sees the committed
     # episodes only: ends strictly increasing, every array at least as long as the last end
     root = zarr.open_group(str(out), mode="r")
@@ -177,7 +183,9 @@ def test_killed_replay_resumes_without_loss(reference_store, small_traj, tmp_pat
     np.testing.assert_array_equal(ends, ds.episode_ends)
     assert (np.diff(ends, prepend=0) > 0).all()
     assert all(arr.shape[0] >= ends[-1] for _, arr in root["data"].arrays())
+    assert all(arr.shape[0] == 32 for _, arr in root["data"].arrays())  # episode 1's frames, uncommitted
     # a rerun without --resume refuses and changes nothing
+    cmd = [sys.executable, "-m", "fbi_data.cli", *args]
     assert subprocess.run(cmd, capture_output=True).returncode == 1
     assert cli_main(replay_args(small_traj, out, "--resume")) == 0
     _assert_same_store(out, reference_store)
