@@ -17,7 +17,7 @@ from typing import Any
 from fbi_data.config import apply_overrides, load_config
 
 MODELS = ("policy", "flow2tactile")
-OBJECTIVES = ("shortcut", "ddim")
+OBJECTIVES = ("shortcut", "ddim", "regression")
 DDIM_PREDICTIONS = ("epsilon", "sample")
 FUSIONS = ("transformer", "mlp", "add", "none")
 TACTILE_INPUTS = ("tactile", "tactile_force", "tactile_link", "none")
@@ -66,7 +66,9 @@ class GenerativeConfig:
     """How the velocity / noise network is trained and sampled (shared by both models)."""
 
     objective: str = "shortcut"
-    """``shortcut`` (Frans et al. 2024) or ``ddim`` (DP3-like epsilon diffusion baseline)."""
+    """``shortcut`` (Frans et al. 2024), ``ddim`` (DP3-like diffusion baseline) or ``regression``: the same
+    network fed x = 0, t = 0, d = 1 and trained to output the clean sample (MSE), a deterministic head that
+    departs from the paper's generative policy (docs/results.md measures both)."""
     bootstrap_every: int = 8
     """1 / (fraction of each batch given self-consistency targets)."""
     log2_sections: int = 7

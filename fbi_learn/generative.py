@@ -12,7 +12,9 @@ x_t = (1 - (1 - 1e-5) t) x0 + t x1. The first B // bootstrap_every rows of a bat
 self-consistency targets (two half steps d/2 of the target model, d = 2^-k, k < log2_sections);
 the others flow-matching targets x1 - (1 - 1e-5) x0 at the smallest step 2^-log2_sections.
 DDIM (DP3 baseline): epsilon prediction (or, ``ddim_prediction="sample"``, the clean action as DP3's
-release predicts it) on a squared-cosine schedule, deterministic sampling.
+release predicts it) on a squared-cosine schedule, deterministic sampling. ``regression``: no noise; the
+network sees x = 0 at t = 0 with d = 1 (what one shortcut step from the noise's mean sees) and regresses
+the clean sample, so that ``x_t + (1 - t) v`` is its estimate as for the shortcut rows.
 """
 
 from __future__ import annotations
@@ -71,6 +73,10 @@ def make_targets(model: Any, nb: dict[str, torch.Tensor], cfg: GenerativeConfig,
     b = x1.shape[0] if rows is None else int(batch_size)
     sel = slice(None) if rows is None else torch.as_tensor(rows, device=dev)
     x0 = torch.randn((b, *x1.shape[1:]), generator=generator, device=dev)[sel]
+    if cfg.objective == "regression":
+        n = x1.shape[0]
+        zeros = torch.zeros(n, device=dev)
+        return Targets(torch.zeros_like(x1), zeros, torch.ones(n, device=dev), x1, 0, torch.zeros_like(x1), x1)
     if cfg.objective == "ddim":
         k = torch.randint(0, cfg.ddim_train_steps, (b,), generator=generator, device=dev)[sel]
         ab = _bcast(alphas_cumprod(cfg.ddim_train_steps, dev)[k], x1)
@@ -130,8 +136,11 @@ def ddim_timesteps(cfg: GenerativeConfig) -> list[int]:
 def sample(model: Any, cond: Any, shape: tuple[int, ...], cfg: GenerativeConfig,
            generator: torch.Generator | None = None, device: torch.device | str = "cpu",
            steps: int | None = None, x0: torch.Tensor | None = None) -> torch.Tensor:
-    """Draw x1 given ``cond``: shortcut with ``steps`` (default cfg.sample_steps; 1 = one step, d = 1)
-    or deterministic DDIM with cfg.ddim_inference_steps."""
+    """Draw x1 given ``cond``: shortcut with ``steps`` (default cfg.sample_steps; 1 = one step, d = 1),
+    deterministic DDIM with cfg.ddim_inference_steps, or the regression head's output."""
+    if cfg.objective == "regression":
+        zeros = torch.zeros(shape[0], device=device)
+        return model.velocity(torch.zeros(shape, device=device), zeros, torch.ones_like(zeros), cond)
     x = x0 if x0 is not None else torch.randn(shape, generator=generator, device=device)
     b = x.shape[0]
     if cfg.objective == "ddim":

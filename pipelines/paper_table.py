@@ -60,10 +60,13 @@ METHODS: dict[str, dict[str, Any]] = {
     "dp3": {"policy.tactile": "none", "policy.fusion": "none", "gen.objective": "ddim", "gen.ddim_inference_steps": 10,
             "gen.ddim_prediction": "sample"},
     "fbi-no-tactile": {"policy.tactile": "none", "policy.fusion": "none"},
+    # departs from the paper: FBI's network as a deterministic regression head (docs/results.md)
+    "fbi-regression": {"policy.tactile": "tactile", "policy.fusion": "transformer", "gen.objective": "regression"},
 }
 #: table label -> (run name, closed-loop mode of ``fbi_learn.closed_loop``)
 METHOD_ROWS = {"FBI visuotactile": ("fbi", "visuotactile"), "FBI vision-only": ("fbi", "vision-only"),
                "FBI visuotactile, object-goal inputs": ("fbi-goal", "visuotactile"),
+               "FBI visuotactile, regression head": ("fbi-regression", "visuotactile"),
                "DP3-like": ("dp3", "visuotactile"), "FBI w/o tactile": ("fbi-no-tactile", "visuotactile")}
 #: the reference rows, under the same protocol and execution as the policies
 EXPERT_ROW = "expert (PPO, its own plan in chunks)"
@@ -96,6 +99,8 @@ class TableConfig:
     policy_preset: str | None = None
     """the policies' preset where it differs from ``preset`` (Flow2Tactile keeps ``preset``)"""
     learner: dict[str, Any] = field(default_factory=dict)
+    policy_learner: dict[str, Any] = field(default_factory=dict)
+    """overrides of the policies' fits only, over ``learner`` (Flow2Tactile keeps ``learner``)"""
     f2t_steps: int = 1000
     policy_steps: int = 1000
     eval_episodes: int = 20
@@ -160,13 +165,18 @@ CONFIGS = {
 CONFIGS["medium-cpu"] = replace(CONFIGS["medium"], policy_preset="cpu")
 CONFIGS["medium-cpu"] = replace(CONFIGS["medium-cpu"], dagger_rounds=3,
                                 dagger_rows=("FBI visuotactile", "FBI visuotactile, object-goal inputs", STATE_BC_ROW))
-# push only, the rows a first look needs, <= 25 min on this 2-core CPU (docs/results.md)
-CONFIGS["quick"] = replace(CONFIGS["medium-cpu"], tasks=("inhand-push",), demos=80,
-                           methods=("FBI visuotactile", "FBI visuotactile, object-goal inputs", "DP3-like"),
+# push only, the rows a first look needs, <= 25 min on this 2-core CPU (docs/results.md). The policies train on
+# 6,000 x 64 windows (cosine rate): at 2,000 x 16 FBI's held-out action error was 4x higher and still falling,
+# and it reached 16.7 % in closed loop against 25.0 % (docs/results.md, "The training budget")
+QUICK_POLICY_LEARNER = {"train.batch_size": 64, "train.lr_schedule": "cosine", "train.val_every": 1000,
+                        "train.ckpt_every": 500}
+CONFIGS["quick"] = replace(CONFIGS["medium-cpu"], tasks=("inhand-push",), demos=80, policy_steps=6000,
+                           policy_learner=QUICK_POLICY_LEARNER,
+                           methods=("FBI visuotactile", "FBI visuotactile, regression head", "DP3-like"),
                            ablation=False, data_scale_rows=False, dagger_rounds=0)
 # quick with DP3's execution (horizon 4, 3 actions run per prediction) instead of diffusion_policy's 16 / 8
-CONFIGS["quick-h4"] = replace(CONFIGS["quick"], learner={**CONFIGS["quick"].learner, "data.horizon": 4,
-                                                         "data.n_action_steps": 3})
+CONFIGS["quick-h4"] = replace(CONFIGS["quick"], policy_learner={**QUICK_POLICY_LEARNER, "data.horizon": 4,
+                                                                "data.n_action_steps": 3})
 # the paper's scale on one GPU (docs/results.md: the command, the steps and the time at the measured steps/s):
 # 1,000 demos per task, 1,024 points, the `paper` preset's DP3-sized networks, 50k steps of batch 128 per fit
 CONFIGS["paper-gpu"] = TableConfig(demos=1000, points=1024, preset="paper", f2t_steps=50_000, policy_steps=50_000,
@@ -217,16 +227,23 @@ def preset_of(cfg: TableConfig, model: str) -> str:
     return cfg.policy_preset or cfg.preset if model == "policy" else cfg.preset
 
 
+def fit_sets(cfg: TableConfig, model: str, overrides: dict[str, Any]) -> dict[str, Any]:
+    """The ``--set`` fields of a table's fit of ``model``: the table's learner settings, the policies' own
+    (for a policy), the row's ``overrides`` and the step count."""
+    policy = cfg.policy_learner if model != "flow2tactile" else {}
+    steps = cfg.f2t_steps if model == "flow2tactile" else cfg.policy_steps
+    return {**cfg.learner, **policy, **overrides, "train.steps": steps}
+
+
 def fit_run(store: Path, run: Path, model: str, cfg: TableConfig, overrides: dict[str, Any]) -> dict:
     """``fbi-learn fit`` of one model, continuing from its last checkpoint when one is there."""
     from fbi_learn.config import make_config
     from fbi_learn.train import fit
 
-    steps = cfg.f2t_steps if model == "flow2tactile" else cfg.policy_steps
-    sets = {**cfg.learner, **overrides, "train.steps": steps}
+    sets = fit_sets(cfg, model, overrides)
     rc = make_config(preset_of(cfg, model), [f"{k}={json.dumps(v)}" for k, v in sets.items()], model=model)
     fit(store, run, rc, resume=(run / "checkpoint.pt").exists(), device=cfg.device, progress=True)
-    return {"run": str(run), "steps": steps, "overrides": sets}
+    return {"run": str(run), "steps": sets["train.steps"], "overrides": sets}
 
 
 def flow2tactile_report(run: Path) -> dict:
@@ -323,7 +340,8 @@ def dagger_runs(task: str, tdir: Path, first: Path, cfg: TableConfig, st: Stages
 def _learner_config(cfg: TableConfig):
     from fbi_learn.config import make_config
 
-    return make_config(cfg.preset, [f"{k}={json.dumps(v)}" for k, v in cfg.learner.items()])
+    sets = {**cfg.learner, **cfg.policy_learner}
+    return make_config(cfg.policy_preset or cfg.preset, [f"{k}={json.dumps(v)}" for k, v in sets.items()])
 
 
 def demo_horizon(cfg: TableConfig) -> int:

@@ -302,6 +302,45 @@ def test_ddim_targets_and_schedule(tiny_batch, tiny_overrides):
     assert torch.equal(tg.v_target, tg.x1)  # DP3's release: the clean action is the target
 
 
+@pytest.mark.parametrize("model_name", ["policy", "flow2tactile"])
+def test_regression_targets_are_the_clean_sample_from_zero_input(tiny_batch, tiny_overrides, model_name):
+    model, cfg = _model(tiny_batch, tiny_overrides + ["gen.objective=regression"], model_name)
+    nb = model.preprocess(tiny_batch[3])
+    tg = make_targets(model, nb, cfg.gen, torch.Generator().manual_seed(0))
+    assert tg.n_bootstrap == 0 and torch.equal(tg.v_target, tg.x1) and not tg.x_t.any()
+    assert torch.all(tg.t == 0) and torch.all(tg.d == 1)
+    loss = model.compute_loss(nb, tg)["loss"]
+    assert torch.isfinite(loss) and loss > 0
+
+
+def test_regression_sampling_is_the_network_output_without_noise():
+    """The regression head is called once on x = 0, t = 0, d = 1 and its output is the sample, whatever
+    the generator: a deterministic policy."""
+    x1 = torch.randn(3, 4, 2)
+    m = _Counting(x1)
+    cfg = GenerativeConfig(objective="regression")
+    a = sample(m, None, x1.shape, cfg, torch.Generator().manual_seed(0))
+    b = sample(m, None, x1.shape, cfg, torch.Generator().manual_seed(1))
+    assert m.calls == 2
+    torch.testing.assert_close(a, x1)
+    assert torch.equal(a, b)
+
+
+def test_a_regression_policy_fits_its_batch(tiny_batch, tiny_overrides):
+    """A few Adam steps on one batch bring the regression head's sampled actions nearer the batch's own."""
+    model, cfg = _model(tiny_batch, tiny_overrides + ["gen.objective=regression"])
+    batch = tiny_batch[3]
+    before = model.validate(batch, torch.Generator().manual_seed(0))["action_mse"]
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    nb = model.preprocess(batch)
+    for _ in range(60):
+        loss = model.compute_loss(nb, make_targets(model, nb, cfg.gen, torch.Generator().manual_seed(0)))["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert model.validate(batch, torch.Generator().manual_seed(0))["action_mse"] < 0.5 * before
+
+
 @pytest.mark.parametrize("prediction", ["epsilon", "sample"])
 def test_ddim_sampling_with_an_exact_network_returns_the_clean_sample(prediction):
     """A network that knows the clean sample x1* (in [-1, 1]) predicts it, or the noise that goes with it,

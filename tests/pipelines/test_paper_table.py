@@ -17,13 +17,16 @@ from pipelines.paper_table import (
     EXPERT_ROW,
     F2T_SCALE_ROWS,
     METHOD_ROWS,
+    METHODS,
     RANDOM_ROW,
     REFERENCE_ROWS,
     STATE_BC_ROW,
     StageError,
     Stages,
     TableConfig,
+    fit_sets,
     main,
+    policy_chunk,
 )
 
 SMOKE = CONFIGS["smoke"]
@@ -171,5 +174,11 @@ def test_configs_name_only_known_rows_and_quick_is_push_with_its_rows():
     quick = CONFIGS["quick"]
     assert quick.tasks == ("inhand-push",) and "FBI visuotactile" in quick.methods and "DP3-like" in quick.methods
     assert not quick.needs_flow2tactile  # no vision-only row, no F1 by demos: no Flow2Tactile fit
+    # the policies' own training budget reaches their fits and the execution the rows run; Flow2Tactile keeps
+    # the table's learner settings
+    sets = fit_sets(quick, "policy", METHODS["fbi"])
+    assert sets["train.batch_size"] == 64 and sets["train.steps"] == 6000 and sets["train.lr_schedule"] == "cosine"
+    assert fit_sets(quick, "flow2tactile", {})["train.batch_size"] == quick.learner["train.batch_size"]
+    assert policy_chunk(quick) == 8 and policy_chunk(CONFIGS["quick-h4"]) == 3
     with pytest.raises(ValueError, match="unknown rows"):
         TableConfig(methods=("FBI telepathic",))
