@@ -165,17 +165,18 @@ CONFIGS = {
 CONFIGS["medium-cpu"] = replace(CONFIGS["medium"], policy_preset="cpu")
 CONFIGS["medium-cpu"] = replace(CONFIGS["medium-cpu"], dagger_rounds=3,
                                 dagger_rows=("FBI visuotactile", "FBI visuotactile, object-goal inputs", STATE_BC_ROW))
-# push only, the rows a first look needs, <= 25 min on this 2-core CPU (docs/results.md). The policies train on
-# 6,000 x 64 windows (cosine rate): at 2,000 x 16 FBI's held-out action error was 4x higher and still falling,
-# and it reached 16.7 % in closed loop against 25.0 % (docs/results.md, "The training budget")
-QUICK_POLICY_LEARNER = {"train.batch_size": 64, "train.lr_schedule": "cosine", "train.val_every": 1000,
-                        "train.ckpt_every": 500}
-CONFIGS["quick"] = replace(CONFIGS["medium-cpu"], tasks=("inhand-push",), demos=80, policy_steps=6000,
-                           policy_learner=QUICK_POLICY_LEARNER,
+# The policies of medium-cpu and quick train on 6,000 x 64 windows (cosine rate): at 2,000 x 16 FBI's held-out
+# action error was 4x higher and still falling, and it reached 16.7 % in closed loop against 25.0 % (docs/results.md,
+# "The training budget and the objective"). About 10 min a policy fit on this CPU: medium-cpu takes hours now
+CPU_POLICY_LEARNER = {"train.batch_size": 64, "train.lr_schedule": "cosine", "train.val_every": 1000,
+                      "train.ckpt_every": 500}
+CONFIGS["medium-cpu"] = replace(CONFIGS["medium-cpu"], policy_steps=6000, policy_learner=CPU_POLICY_LEARNER)
+# push only, the rows a first look needs, <= 25 min on this 2-core CPU (docs/results.md)
+CONFIGS["quick"] = replace(CONFIGS["medium-cpu"], tasks=("inhand-push",), demos=80,
                            methods=("FBI visuotactile", "FBI visuotactile, regression head", "DP3-like"),
                            ablation=False, data_scale_rows=False, dagger_rounds=0)
 # quick with DP3's execution (horizon 4, 3 actions run per prediction) instead of diffusion_policy's 16 / 8
-CONFIGS["quick-h4"] = replace(CONFIGS["quick"], policy_learner={**QUICK_POLICY_LEARNER, "data.horizon": 4,
+CONFIGS["quick-h4"] = replace(CONFIGS["quick"], policy_learner={**CPU_POLICY_LEARNER, "data.horizon": 4,
                                                                 "data.n_action_steps": 3})
 # the paper's scale on one GPU (docs/results.md: the command, the steps and the time at the measured steps/s):
 # 1,000 demos per task, 1,024 points, the `paper` preset's DP3-sized networks, 50k steps of batch 128 per fit
