@@ -70,13 +70,12 @@ def make_targets(model: Any, nb: dict[str, torch.Tensor], cfg: GenerativeConfig,
     """
     x1 = model.target(nb)
     dev = x1.device
+    if cfg.objective == "regression":  # no draw: the head sees x = 0 at t = 0, d = 1
+        zeros = torch.zeros(x1.shape[0], device=dev)
+        return Targets(torch.zeros_like(x1), zeros, torch.ones_like(zeros), x1, 0, torch.zeros_like(x1), x1)
     b = x1.shape[0] if rows is None else int(batch_size)
     sel = slice(None) if rows is None else torch.as_tensor(rows, device=dev)
     x0 = torch.randn((b, *x1.shape[1:]), generator=generator, device=dev)[sel]
-    if cfg.objective == "regression":
-        n = x1.shape[0]
-        zeros = torch.zeros(n, device=dev)
-        return Targets(torch.zeros_like(x1), zeros, torch.ones(n, device=dev), x1, 0, torch.zeros_like(x1), x1)
     if cfg.objective == "ddim":
         k = torch.randint(0, cfg.ddim_train_steps, (b,), generator=generator, device=dev)[sel]
         ab = _bcast(alphas_cumprod(cfg.ddim_train_steps, dev)[k], x1)

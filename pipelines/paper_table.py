@@ -341,8 +341,8 @@ def dagger_runs(task: str, tdir: Path, first: Path, cfg: TableConfig, st: Stages
 def _learner_config(cfg: TableConfig):
     from fbi_learn.config import make_config
 
-    sets = {**cfg.learner, **cfg.policy_learner}
-    return make_config(cfg.policy_preset or cfg.preset, [f"{k}={json.dumps(v)}" for k, v in sets.items()])
+    sets = fit_sets(cfg, "policy", {})
+    return make_config(preset_of(cfg, "policy"), [f"{k}={json.dumps(v)}" for k, v in sets.items()])
 
 
 def demo_horizon(cfg: TableConfig) -> int:

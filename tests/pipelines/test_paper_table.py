@@ -179,7 +179,7 @@ def test_configs_name_only_known_rows_and_quick_is_push_with_its_rows():
     sets = fit_sets(quick, "policy", METHODS["fbi"])
     assert sets["train.batch_size"] == 64 and sets["train.steps"] == 6000 and sets["train.lr_schedule"] == "cosine"
     assert fit_sets(quick, "flow2tactile", {})["train.batch_size"] == quick.learner["train.batch_size"]
-    assert fit_sets(CONFIGS["medium-cpu"], "policy", {})["train.steps"] == 6000  # the table the quick one samples
+    assert fit_sets(CONFIGS["medium-cpu"], "policy", {})["train.steps"] == 6000  # the same budget as quick
     assert policy_chunk(quick) == 8 and policy_chunk(CONFIGS["quick-h4"]) == 3
     with pytest.raises(ValueError, match="unknown rows"):
         TableConfig(methods=("FBI telepathic",))
