@@ -6,13 +6,14 @@ cloud policy that trails it on the same demos under the same execution is losing
 encoders, not in the data (docs/results.md). Trained in seconds on a CPU.
 
     run = fit_state_bc("rl.h5", "runs/state_bc", StateBCConfig())
-    policy, observer = StateBCPolicy(run), StateObserver()   # a ChunkPolicy and its obs_fn
+    policy = StateBCPolicy(run)                      # a ChunkPolicy
+    observer = StateObserver(policy.config)          # and its obs_fn
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -54,11 +55,20 @@ class StateBCConfig:
     """Adam's learning rate (cosine-annealed to 0 over ``steps``)."""
     seed: int = 0
     """Seed of the initialisation and the batches."""
+    object_features: bool = True
+    """See the object and the goal (False: only the joints, zeroed features in their place): the level of a
+    policy that ignores where the object is."""
+    position_noise: float = 0.0
+    """Standard deviation (m) of Gaussian noise on the goal-minus-object position, drawn anew for every training
+    sample and, through :class:`StateObserver`, every closed-loop observation: the precision of the object
+    estimate a cloud policy could have (``table_diagnostics.py precision``; 0: exact)."""
 
     def __post_init__(self) -> None:
         for name in ("n_action_steps", "steps", "batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"StateBCConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.position_noise < 0:
+            raise ValueError(f"StateBCConfig.position_noise must be >= 0 (m), got {self.position_noise}")
         self.hidden = tuple(self.hidden)
 
 
@@ -74,6 +84,27 @@ def state_features(qpos_prev: np.ndarray, qpos: np.ndarray, object_pose: np.ndar
     parts = [qpos, qpos - qpos_prev, 100.0 * (goal_pose[..., :3] - object_pose[..., :3]),
              _canonical(object_pose[..., 3:7]), rel]
     return np.concatenate(parts, axis=-1).astype(np.float32)
+
+
+def position_columns(n_features: int) -> slice:
+    """The goal-minus-object position (cm) in :func:`state_features`' ``n_features`` = 2J + 11 columns."""
+    j2 = n_features - 11
+    return slice(j2, j2 + 3)
+
+
+def degrade(x: np.ndarray, cfg: StateBCConfig, rng: np.random.Generator) -> np.ndarray:
+    """Features ``x (..., F)`` as ``cfg`` lets the baseline see them: object and goal zeroed without
+    ``object_features``, the position noisy with ``position_noise``."""
+    if cfg.object_features and cfg.position_noise == 0:
+        return x
+    x = x.copy()
+    j2 = x.shape[-1] - 11
+    if not cfg.object_features:
+        x[..., j2:] = 0.0
+    elif cfg.position_noise:
+        cols = position_columns(x.shape[-1])
+        x[..., cols] += rng.normal(0.0, 100.0 * cfg.position_noise, x[..., cols].shape).astype(x.dtype)
+    return x
 
 
 def demo_windows(rl_path: str | Path, n_action_steps: int, episodes: list[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -118,14 +149,20 @@ def fit_state_bc(rl_paths: str | Path | list, out: str | Path, cfg: StateBCConfi
     x, y = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
     gen = torch.Generator().manual_seed(cfg.seed)
     torch.manual_seed(cfg.seed)
+    x = degrade(x, replace(cfg, position_noise=0.0), np.random.default_rng(cfg.seed))
     mean, std = x.mean(0), x.std(0) + 1e-3
     model = StateMLP(x.shape[1], y.shape[2], cfg, mean, std)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
     xt, yt = torch.from_numpy(x), torch.from_numpy(y)
+    cols, noise_cm = position_columns(x.shape[1]), 100.0 * cfg.position_noise
     for _ in range(cfg.steps):
         idx = torch.randint(len(xt), (cfg.batch_size,), generator=gen)
-        loss = (model(xt[idx]) - yt[idx]).pow(2).mean()
+        xb = xt[idx]
+        if noise_cm:
+            xb = xb.clone()
+            xb[:, cols] += noise_cm * torch.randn(len(idx), 3, generator=gen)
+        loss = (model(xb) - yt[idx]).pow(2).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -140,11 +177,16 @@ def fit_state_bc(rl_paths: str | Path | list, out: str | Path, cfg: StateBCConfi
 
 
 class StateObserver(TwoFrameHistory):
-    """``obs_fn`` of :class:`StateBCPolicy`: the state features of the env's last two frames."""
+    """``obs_fn`` of :class:`StateBCPolicy`: the state features of the env's last two frames, as ``cfg``
+    (the run's :class:`StateBCConfig`, :meth:`StateBCPolicy.config`) lets the baseline see them."""
+
+    def __init__(self, cfg: StateBCConfig | None = None, seed: int = 0):
+        super().__init__()
+        self.cfg, self.rng = cfg or StateBCConfig(), np.random.default_rng(seed)
 
     def __call__(self, env) -> dict[str, np.ndarray]:
         (q0, _), (q1, pose) = self.frames(env)
-        return {"features": state_features(q0, q1, pose, env.goal_pose)}
+        return {"features": degrade(state_features(q0, q1, pose, env.goal_pose), self.cfg, self.rng)}
 
 
 class StateBCPolicy:
@@ -155,7 +197,7 @@ class StateBCPolicy:
         meta = json.loads((run_dir / "config.json").read_text())
         if meta.get("kind") != RUN_KIND:
             raise ValueError(f"{run_dir}: not a state-BC run (its config.json has no kind {RUN_KIND!r})")
-        cfg = StateBCConfig(**meta["config"])
+        self.config = cfg = StateBCConfig(**meta["config"])
         self.model = StateMLP(meta["n_features"], meta["action_dim"], cfg, np.zeros(meta["n_features"]),
                               np.ones(meta["n_features"]))
         load_state(self.model, load_weights(run_dir / "model.pt"), run_dir / "model.pt")

@@ -146,7 +146,8 @@ def learner_of(run: Path, store: Path | None):
     from fbi_learn.state_bc import StateBCPolicy, StateObserver, is_state_bc_run
 
     if is_state_bc_run(run):
-        return StateBCPolicy(run), StateObserver()
+        policy = StateBCPolicy(run)
+        return policy, StateObserver(policy.config)
     from fbi_data.dataset import open_dataset
     from fbi_learn.closed_loop import FBIPolicy, ReplayObserver
 

@@ -318,7 +318,8 @@ def fit_state_bc_run(rl: Path, run: Path, policy_run: Path, cfg: TableConfig) ->
 def state_bc_closed_loop(run: Path, task: str, cfg: TableConfig) -> dict:
     from fbi_learn.state_bc import StateBCPolicy, StateObserver
 
-    return _evaluate(StateBCPolicy(run), task, cfg, StateObserver())
+    policy = StateBCPolicy(run)
+    return _evaluate(policy, task, cfg, StateObserver(policy.config))
 
 
 def dagger_runs(task: str, tdir: Path, first: Path, cfg: TableConfig, st: Stages, name: str) -> dict:

@@ -5,6 +5,7 @@
     python pipelines/table_diagnostics.py execution                      # the demonstrator under the closed loop's execution
     python pipelines/table_diagnostics.py replan     --work runs/table --ema 1.0 --execute-steps 4
     python pipelines/table_diagnostics.py smooth-demos --work runs/smooth   # demos at EMA 0.5, 3 methods (~16 min)
+    python pipelines/table_diagnostics.py precision  --work runs/quick --noise-mm 0.5 1 2
 
 ``demos``: per task, the held-out demos' action variance (normalised to [-1, 1] as the policy sees
 them), the error of always predicting the training mean, of predicting the previous action, and the
@@ -16,6 +17,10 @@ executed open loop (planned on a twin of the env), with and without EMA 0.5.
 ``replan``: the table's policies in closed loop with another execution (EMA, steps per chunk).
 ``smooth-demos``: medium's sizes with demos collected through a moving average of the agent's
 actions (``demo_action_ema=0.5``), for the methods that need no Flow2Tactile run (resumable stages).
+``precision``: how precisely a policy must know where the object is: the state baseline refitted with
+the object's position seen through noise of each ``--noise-mm`` (in training and closed loop, and in
+closed loop only) and without the object, and how much the clouds' object centroid jitters from frame
+to frame (``centroid_jitter``).
 Every row uses the table's protocol otherwise: seeds 0, 1, 2 x 20 episodes, 0.1 rad / 1 mm.
 """
 
@@ -24,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -138,8 +144,6 @@ def replan(work: Path, ema: float, execute_steps: int) -> dict:
 
 
 def smooth_demos(work: Path) -> dict:
-    from dataclasses import replace
-
     from fbi_learn.config import make_config
     from pipelines.paper_table import CONFIGS, METHODS, Stages, closed_loop_run, collect_demos, fit_run, replay_demos
 
@@ -161,12 +165,70 @@ def smooth_demos(work: Path) -> dict:
     return out
 
 
+def centroid_jitter(store: Path) -> dict:
+    """How steadily a store's clouds locate the object: the visible object points per frame and the
+    frame-to-frame change (mm, rms per palm-plane axis x / y) of their centroid minus the object's true
+    position. The object moves in the difference's both terms, so what is left is the clouds' own noise
+    (sampling and occlusion), the floor of any object estimate made from one frame."""
+    import zarr
+
+    root = zarr.open_group(str(store), mode="r")
+    obj = list(root.attrs["segment_names"]).index("object")
+    pts, seg, pose = (root["data"][k][:] for k in ("point_cloud", "point_segment", "object_pose"))
+    ends = root["meta"]["episode_ends"][:]
+    mask = seg == obj
+    n = mask.sum(1)
+    off = 1000.0 * ((pts * mask[..., None]).sum(1) / np.maximum(n, 1)[:, None] - pose[:, :3])
+    steps = np.concatenate([np.diff(off[s:e, :2], axis=0) for s, e in zip(np.r_[0, ends[:-1]], ends) if e - s > 1])
+    return {"object_points": float(n.mean()), "jitter_rms_mm": [float(v) for v in np.sqrt((steps ** 2).mean(0))]}
+
+
+def precision(work: Path, noise_mm: list[float], episodes: int = 20) -> dict:
+    """The state-MLP baseline of each task in ``work`` refitted on its training demos with the object's
+    position seen through Gaussian noise of each ``noise_mm``, in training and closed loop alike (as a cloud
+    policy sees it) and in closed loop only (the exact fit, observed noisily); and without the object and goal
+    at all. The table's closed-loop protocol. Beside it, the clouds' :func:`centroid_jitter`."""
+    from fbi_data.envs.closed_loop import evaluate
+    from fbi_learn.state_bc import StateBCConfig, StateBCPolicy, StateObserver, fit_state_bc
+
+    out = {}
+    for task in TASKS:
+        tdir = work / SHORT[task]
+        if not (tdir / "run_state_bc").is_dir():
+            continue
+        meta = json.loads((tdir / "run_state_bc" / "config.json").read_text())
+        base = StateBCConfig(**meta["config"])
+        jit = centroid_jitter(tdir / "dataset.zarr")
+        out[f"{task} | clouds"] = jit
+        print(task, f"clouds: {jit['object_points']:.1f} object points a frame, centroid jitter x / y "
+              f"{jit['jitter_rms_mm'][0]:.2f} / {jit['jitter_rms_mm'][1]:.2f} mm rms", flush=True)
+        fits = {"exact": base, "joints only (no object, no goal)": replace(base, object_features=False)}
+        fits |= {f"position noise {mm:g} mm": replace(base, position_noise=mm / 1000.0) for mm in noise_mm if mm > 0}
+        policies = {}
+        for name, cfg in fits.items():
+            folder = tdir / "diagnostics" / f"state_bc_{name.split(' (')[0].replace(' ', '_')}"
+            policies[name] = StateBCPolicy(fit_state_bc(tdir / "rl.h5", folder, cfg, meta["episodes"]))
+        rows = {name: (policy, policy.config) for name, policy in policies.items()}
+        rows |= {f"position noise {mm:g} mm, closed loop only": (policies["exact"], replace(base, position_noise=mm / 1000.0))
+                 for mm in noise_mm if mm > 0}
+        for name, (policy, seen) in rows.items():
+            r = evaluate(policy, task, episodes, (0, 1, 2), obs_fn=StateObserver(seen, seed=1),
+                         env_options=_checkpoint_options(task))
+            out[f"{task} | {name}"] = {k: r[k] for k in ("success_mean", "success_std", "success_held_mean", "success_held_std")}
+            print(task, name, f"first touch {100 * r['success_mean']:.1f} ± {100 * r['success_std']:.1f}, held "
+                  f"{100 * r['success_held_mean']:.1f} ± {100 * r['success_held_std']:.1f}", flush=True)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("what", choices=("demos", "samples", "execution", "replan", "smooth-demos"))
+    p.add_argument("what", choices=("demos", "samples", "execution", "replan", "smooth-demos", "precision"))
     p.add_argument("--work", type=Path, default=ROOT / "runs" / "table", help="the table's work folder")
     p.add_argument("--ema", type=float, default=1.0, help="replan: weight of the newest action (1: off)")
     p.add_argument("--execute-steps", type=int, default=4, help="replan: actions run from each chunk")
+    p.add_argument("--noise-mm", type=float, nargs="+", default=[0.5, 1.0, 2.0],
+                   help="precision: noise levels (mm) of the object's position")
+    p.add_argument("--episodes", type=int, default=20, help="precision: closed-loop episodes per seed")
     p.add_argument("--json", type=Path, help="write the figures here too")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     a = p.parse_args(argv)
@@ -176,7 +238,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.what not in ("execution", "smooth-demos") and not (a.work / "stages").is_dir():
         p.exit(1, f"table_diagnostics: error: {a.work}: not a paper_table work folder (no stages/)\n")
     res = {"demos": lambda: demos(a.work), "samples": lambda: samples(a.work), "execution": execution,
-           "replan": lambda: replan(a.work, a.ema, a.execute_steps), "smooth-demos": lambda: smooth_demos(a.work)}[a.what]()
+           "replan": lambda: replan(a.work, a.ema, a.execute_steps), "smooth-demos": lambda: smooth_demos(a.work),
+           "precision": lambda: precision(a.work, a.noise_mm, a.episodes)}[a.what]()
     if a.json:
         a.json.write_text(json.dumps(res, indent=1) + "\n")
     return 0

@@ -5,9 +5,19 @@ import json
 import numpy as np
 import pytest
 
+from fbi_data.envs import make_env
 from fbi_data.envs.closed_loop import evaluate
 from fbi_data.trajectory import read_trajectory
-from fbi_learn.state_bc import StateBCConfig, StateBCPolicy, StateObserver, demo_windows, fit_state_bc, state_features
+from fbi_learn.state_bc import (
+    StateBCConfig,
+    StateBCPolicy,
+    StateObserver,
+    degrade,
+    demo_windows,
+    fit_state_bc,
+    position_columns,
+    state_features,
+)
 from pipelines.collect import collect
 
 
@@ -53,3 +63,34 @@ def test_fit_learns_the_demos_and_runs_in_closed_loop(demos, tmp_path):
         (tmp_path / "other").mkdir()
         (tmp_path / "other" / "config.json").write_text("{}")
         StateBCPolicy(tmp_path / "other")
+
+
+def test_degraded_features_hide_the_object_or_blur_only_its_position():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(20000, 2 * 5 + 11)).astype(np.float32)
+    cols = position_columns(x.shape[1])
+    assert (cols.start, cols.stop) == (10, 13)
+    assert degrade(x, StateBCConfig(), rng) is x
+    hidden = degrade(x, StateBCConfig(object_features=False), rng)
+    np.testing.assert_array_equal(hidden[:, :10], x[:, :10])
+    assert not hidden[:, 10:].any()
+    noisy = degrade(x, StateBCConfig(position_noise=0.002), rng)  # 2 mm = 0.2 in the features' cm
+    np.testing.assert_array_equal(np.delete(noisy, np.s_[10:13], 1), np.delete(x, np.s_[10:13], 1))
+    np.testing.assert_allclose((noisy - x)[:, cols].std(0), 0.2, rtol=0.05)
+    with pytest.raises(ValueError, match="position_noise"):
+        StateBCConfig(position_noise=-1.0)
+
+
+def test_a_noisy_baseline_trains_on_noisy_positions_and_observes_them(demos, tmp_path):
+    cfg = StateBCConfig(n_action_steps=2, steps=50, batch_size=16, position_noise=0.004)
+    policy = StateBCPolicy(fit_state_bc(demos, tmp_path / "noisy", cfg))
+    assert policy.config == cfg
+    env = make_env("inhand-push", max_steps=4)
+    env.reset(seed=0)
+    exact, seen = StateObserver()(env)["features"], StateObserver(policy.config, seed=3)(env)["features"]
+    cols = position_columns(len(exact))
+    np.testing.assert_array_equal(np.delete(seen, np.s_[cols], 0), np.delete(exact, np.s_[cols], 0))
+    assert np.abs(seen[cols] - exact[cols]).max() > 0
+    blind = StateBCPolicy(fit_state_bc(demos, tmp_path / "blind", StateBCConfig(n_action_steps=2, steps=50,
+                                                                                 object_features=False)))
+    assert not StateObserver(blind.config)(env)["features"][cols.start:].any()

@@ -158,6 +158,25 @@ def test_diagnostics_measure_the_demos_and_the_policies_of_a_table(smoke_table, 
         diagnose(["demos", "--work", str(tmp_path)])
 
 
+def test_precision_diagnostic_degrades_the_state_baseline_and_measures_the_clouds(smoke_table, tmp_path):
+    from pipelines.table_diagnostics import centroid_jitter
+    from pipelines.table_diagnostics import main as diagnose
+
+    work, _ = smoke_table
+    assert diagnose(["precision", "--work", str(work), "--noise-mm", "3", "--episodes", "1",
+                     "--json", str(tmp_path / "p.json")]) == 0
+    rows = json.loads((tmp_path / "p.json").read_text())
+    assert set(rows) == {f"{task} | {r}" for task in ("inhand-push", "inhand-reorient")
+                         for r in ("clouds", "exact", "position noise 3 mm", "position noise 3 mm, closed loop only",
+                                   "joints only (no object, no goal)")}
+    for name in ("position noise 3 mm", "joints only"):
+        cfg = json.loads((work / "push" / "diagnostics" / f"state_bc_{name.replace(' ', '_')}" / "config.json").read_text())
+        assert cfg["config"]["position_noise"] == (0.003 if "noise" in name else 0.0)
+        assert cfg["config"]["object_features"] is ("noise" in name)
+    jit = centroid_jitter(work / "push" / "dataset.zarr")
+    assert rows["inhand-push | clouds"] == jit and jit["object_points"] > 0 and all(v >= 0 for v in jit["jitter_rms_mm"])
+
+
 def test_the_policies_can_take_another_preset_than_flow2tactile():
     from fbi_learn.config import make_config
     from pipelines.paper_table import preset_of
