@@ -19,8 +19,11 @@ from fbi_data.dataset import open_dataset
 from fbi_data.envs.closed_loop import RandomPolicy, SmoothingConfig, TwoFrameHistory
 from fbi_data.replay import EpisodeReplayer, ReplayConfig, make_plan
 from fbi_data.trajectory import Episode
+from fbi_data.transforms import matrix_to_quat
 from fbi_learn.config import EvalConfig
 from fbi_learn.dataset import _WINDOW_KEY, PAIR_KEYS
+from fbi_learn.object_goal import object_to_goal
+from fbi_learn.state_bc import StateBCConfig, StateObserver, position_columns, relative_rotation_columns
 from fbi_learn.train import load_run
 
 
@@ -67,6 +70,50 @@ class ReplayObserver(TwoFrameHistory):
                 continue
             obs[_WINDOW_KEY[k]] = v if k in PAIR_KEYS else v[0] if k == "point_flow" else v[-1]
         return obs
+
+
+class CloudStateObserver(StateObserver):
+    """``obs_fn`` of a state-BC run (``object_features="relative"``) whose object and goal come from the
+    clouds: P(t) rendered as replay renders it (:class:`ReplayObserver`, the store's attributes), the
+    object's visible points fitted onto the goal cloud (:func:`fbi_learn.object_goal.object_to_goal`,
+    ICP), and from that fit ``(R, t)`` the goal-minus-object position ``p_goal - R^T (p_goal - t)`` (the
+    goal pose is the task's command) and the relative rotation ``R``. The joints are as measured. A control
+    trained on exact features and run on this estimate: docs/results.md ("How precisely push needs the
+    object"). ``position_errors_mm`` collects each observation's palm-plane error of the estimate."""
+
+    def __init__(self, cfg: StateBCConfig, store_attrs: dict, device: str = "cpu", seed: int = 0):
+        if cfg.object_features != "relative":
+            raise ValueError("CloudStateObserver: the run must see object_features 'relative' (the clouds give "
+                             f"no quaternion of the object's own), it has {cfg.object_features!r}")
+        super().__init__(cfg, seed)
+        self.cloud = ReplayObserver(store_attrs, device)
+        self.position_errors_mm: list[float] = []
+
+    def reset(self) -> None:
+        super().reset()
+        self.cloud.reset()
+
+    def observe_step(self, env) -> None:
+        super().observe_step(env)
+        self.cloud.observe_step(env)
+
+    def __call__(self, env) -> dict[str, np.ndarray]:
+        exact = super().__call__(env)["features"]
+        obs = self.cloud(env)
+        cloud = torch.as_tensor(obs["point_cloud"][1:], dtype=torch.float32)
+        segment = torch.as_tensor(obs["segment"][1:])
+        fit = object_to_goal(cloud, segment, torch.as_tensor(obs["goal"][None], dtype=torch.float32))[0].double().numpy()
+        c0 = cloud[0][segment[0] == 0].double().mean(0).numpy() if (segment[0] == 0).any() else np.zeros(3)
+        rot = np.stack([fit[3:6], fit[6:9], np.cross(fit[3:6], fit[6:9])], axis=1)
+        t = fit[:3] / 100.0 + c0 - rot @ c0  # the fit maps x -> R x + t; fit[:3] is R c0 + t - c0 (cm)
+        p_goal = np.asarray(env.goal_pose[:3], np.float64)
+        seen = exact.copy()
+        pos, rel = position_columns(len(seen)), relative_rotation_columns(len(seen))
+        seen[pos] = 100.0 * (p_goal - rot.T @ (p_goal - t))
+        q = matrix_to_quat(rot)
+        seen[rel] = np.where(q[0] < 0, -q, q)
+        self.position_errors_mm.append(float(10.0 * np.linalg.norm((seen[pos] - exact[pos])[:2])))
+        return {"features": seen}
 
 
 class FBIPolicy:

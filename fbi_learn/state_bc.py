@@ -29,6 +29,8 @@ from .layers import mlp
 
 #: ``kind`` in a state-BC run's config.json: what tells it from an ``fbi-learn fit`` run
 RUN_KIND = "fbi-state-bc"
+#: values of ``StateBCConfig.object_features``
+OBJECT_FEATURES = ("pose", "relative", "none")
 
 
 def is_state_bc_run(run: str | Path) -> bool:
@@ -55,9 +57,12 @@ class StateBCConfig:
     """Adam's learning rate (cosine-annealed to 0 over ``steps``)."""
     seed: int = 0
     """Seed of the initialisation and the batches."""
-    object_features: bool = True
-    """See the object and the goal (False: only the joints, zeroed features in their place): the level of a
-    policy that ignores where the object is."""
+    object_features: str = "pose"
+    """What the baseline sees of the object and the goal: ``pose`` (the goal-minus-object position, the
+    object's quaternion and the goal's rotation relative to it), ``relative`` (the position and the relative
+    rotation only: what a rigid fit of the object's visible points onto the goal cloud estimates,
+    :class:`fbi_learn.closed_loop.CloudStateObserver`) or ``none`` (zeroed: only the joints, the level of a
+    policy that ignores where the object is)."""
     position_noise: float = 0.0
     """Standard deviation (m) of Gaussian noise on the goal-minus-object position, drawn anew for every training
     sample and, through :class:`StateObserver`, every closed-loop observation: the precision of the object
@@ -67,6 +72,8 @@ class StateBCConfig:
         for name in ("n_action_steps", "steps", "batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"StateBCConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.object_features not in OBJECT_FEATURES:
+            raise ValueError(f"StateBCConfig.object_features must be one of {OBJECT_FEATURES}, got {self.object_features!r}")
         if self.position_noise < 0:
             raise ValueError(f"StateBCConfig.position_noise must be >= 0 (m), got {self.position_noise}")
         self.hidden = tuple(self.hidden)
@@ -92,17 +99,23 @@ def position_columns(n_features: int) -> slice:
     return slice(j2, j2 + 3)
 
 
+def relative_rotation_columns(n_features: int) -> slice:
+    """The goal's rotation relative to the object (wxyz) in :func:`state_features`' columns."""
+    return slice(n_features - 4, n_features)
+
+
 def degrade(x: np.ndarray, cfg: StateBCConfig, rng: np.random.Generator) -> np.ndarray:
-    """Features ``x (..., F)`` as ``cfg`` lets the baseline see them: object and goal zeroed without
-    ``object_features``, the position noisy with ``position_noise``."""
-    if cfg.object_features and cfg.position_noise == 0:
+    """Features ``x (..., F)`` as ``cfg`` lets the baseline see them: ``object_features`` zeroes what it
+    hides, ``position_noise`` blurs the position."""
+    if cfg.object_features == "pose" and cfg.position_noise == 0:
         return x
     x = x.copy()
-    j2 = x.shape[-1] - 11
-    if not cfg.object_features:
-        x[..., j2:] = 0.0
-    elif cfg.position_noise:
-        cols = position_columns(x.shape[-1])
+    cols = position_columns(x.shape[-1])
+    if cfg.object_features == "none":
+        x[..., cols.start:] = 0.0
+    elif cfg.object_features == "relative":
+        x[..., cols.stop:cols.stop + 4] = 0.0  # the object's own quaternion
+    if cfg.position_noise and cfg.object_features != "none":
         x[..., cols] += rng.normal(0.0, 100.0 * cfg.position_noise, x[..., cols].shape).astype(x.dtype)
     return x
 
@@ -155,7 +168,8 @@ def fit_state_bc(rl_paths: str | Path | list, out: str | Path, cfg: StateBCConfi
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
     xt, yt = torch.from_numpy(x), torch.from_numpy(y)
-    cols, noise_cm = position_columns(x.shape[1]), 100.0 * cfg.position_noise
+    cols = position_columns(x.shape[1])
+    noise_cm = 100.0 * cfg.position_noise if cfg.object_features != "none" else 0.0
     for _ in range(cfg.steps):
         idx = torch.randint(len(xt), (cfg.batch_size,), generator=gen)
         xb = xt[idx]

@@ -19,8 +19,8 @@ executed open loop (planned on a twin of the env), with and without EMA 0.5.
 actions (``demo_action_ema=0.5``), for the methods that need no Flow2Tactile run (resumable stages).
 ``precision``: how precisely a policy must know where the object is: the state baseline refitted with
 the object's position seen through noise of each ``--noise-mm`` (in training and closed loop, and in
-closed loop only) and without the object, and how much the clouds' object centroid jitters from frame
-to frame (``centroid_jitter``).
+closed loop only), without the object, and on the relative pose run on the clouds' rigid-fit estimate;
+and how much the clouds' object centroid jitters from frame to frame (``centroid_jitter``).
 Every row uses the table's protocol otherwise: seeds 0, 1, 2 x 20 episodes, 0.1 rad / 1 mm.
 """
 
@@ -186,9 +186,13 @@ def centroid_jitter(store: Path) -> dict:
 def precision(work: Path, noise_mm: list[float], episodes: int = 20) -> dict:
     """The state-MLP baseline of each task in ``work`` refitted on its training demos with the object's
     position seen through Gaussian noise of each ``noise_mm``, in training and closed loop alike (as a cloud
-    policy sees it) and in closed loop only (the exact fit, observed noisily); and without the object and goal
-    at all. The table's closed-loop protocol. Beside it, the clouds' :func:`centroid_jitter`."""
+    policy sees it) and in closed loop only (the exact fit, observed noisily); without the object and goal
+    at all; and fitted on the relative pose only, run on the clouds' rigid-fit estimate of it
+    (:class:`fbi_learn.closed_loop.CloudStateObserver`). The table's closed-loop protocol. Beside it, the
+    clouds' :func:`centroid_jitter` and the estimate's error."""
+    from fbi_data.dataset import open_dataset
     from fbi_data.envs.closed_loop import evaluate
+    from fbi_learn.closed_loop import CloudStateObserver
     from fbi_learn.state_bc import StateBCConfig, StateBCPolicy, StateObserver, fit_state_bc
 
     out = {}
@@ -202,21 +206,28 @@ def precision(work: Path, noise_mm: list[float], episodes: int = 20) -> dict:
         out[f"{task} | clouds"] = jit
         print(task, f"clouds: {jit['object_points']:.1f} object points a frame, centroid jitter x / y "
               f"{jit['jitter_rms_mm'][0]:.2f} / {jit['jitter_rms_mm'][1]:.2f} mm rms", flush=True)
-        fits = {"exact": base, "joints only (no object, no goal)": replace(base, object_features=False)}
+        fits = {"exact": base, "joints only (no object, no goal)": replace(base, object_features="none"),
+                "relative pose only": replace(base, object_features="relative")}
         fits |= {f"position noise {mm:g} mm": replace(base, position_noise=mm / 1000.0) for mm in noise_mm if mm > 0}
         policies = {}
         for name, cfg in fits.items():
             folder = tdir / "diagnostics" / f"state_bc_{name.split(' (')[0].replace(' ', '_')}"
             policies[name] = StateBCPolicy(fit_state_bc(tdir / "rl.h5", folder, cfg, meta["episodes"]))
-        rows = {name: (policy, policy.config) for name, policy in policies.items()}
-        rows |= {f"position noise {mm:g} mm, closed loop only": (policies["exact"], replace(base, position_noise=mm / 1000.0))
-                 for mm in noise_mm if mm > 0}
-        for name, (policy, seen) in rows.items():
-            r = evaluate(policy, task, episodes, (0, 1, 2), obs_fn=StateObserver(seen, seed=1),
-                         env_options=_checkpoint_options(task))
+        rows = {name: (policy, StateObserver(policy.config, seed=1)) for name, policy in policies.items()}
+        rows |= {f"position noise {mm:g} mm, closed loop only":
+                 (policies["exact"], StateObserver(replace(base, position_noise=mm / 1000.0), seed=1)) for mm in noise_mm if mm > 0}
+        relative = policies["relative pose only"]
+        cloud = CloudStateObserver(relative.config, dict(open_dataset(tdir / "dataset.zarr").attrs))
+        rows["relative pose only, closed loop on the clouds' rigid-fit estimate"] = (relative, cloud)
+        for name, (policy, obs_fn) in rows.items():
+            r = evaluate(policy, task, episodes, (0, 1, 2), obs_fn=obs_fn, env_options=_checkpoint_options(task))
             out[f"{task} | {name}"] = {k: r[k] for k in ("success_mean", "success_std", "success_held_mean", "success_held_std")}
             print(task, name, f"first touch {100 * r['success_mean']:.1f} ± {100 * r['success_std']:.1f}, held "
                   f"{100 * r['success_held_mean']:.1f} ± {100 * r['success_held_std']:.1f}", flush=True)
+        err = np.asarray(cloud.position_errors_mm)
+        jit["estimate_error_mm"] = {"median": float(np.median(err)), "p90": float(np.percentile(err, 90))}
+        print(task, f"the rigid-fit estimate's palm-plane error: median {jit['estimate_error_mm']['median']:.2f} mm, "
+              f"90th percentile {jit['estimate_error_mm']['p90']:.2f} mm", flush=True)
     return out
 
 

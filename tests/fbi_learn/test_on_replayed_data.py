@@ -102,3 +102,33 @@ def test_eval_env_from_the_command_line_prints_each_seed_and_a_random_reference(
     assert "random actions: success over 2 seeds" in out
     saved = json.loads((run / "closed_loop_inhand-push.json").read_text())
     assert set(saved) == {"visuotactile", "random actions"} and saved["visuotactile"]["seeds"] == [3, 4]
+
+
+def test_cloud_state_observer_estimates_the_goal_from_the_rendered_clouds(replayed_store):
+    """The rigid fit of the rendered object points onto the goal cloud gives the state baseline its
+    goal-minus-object position and relative rotation: within a few mm and degrees of the true ones."""
+    from fbi_data.dataset import open_dataset
+    from fbi_data.envs.inhand import InHandEnv
+    from fbi_learn.closed_loop import CloudStateObserver
+    from fbi_learn.state_bc import StateBCConfig, StateObserver, position_columns, relative_rotation_columns
+
+    attrs = dict(open_dataset(replayed_store).attrs)
+    with pytest.raises(ValueError, match="object_features 'relative'"):
+        CloudStateObserver(StateBCConfig(), attrs)
+    # the tables' camera resolution and points (the fixture's small camera and 96 points see the cube coarsely)
+    attrs["cameras"] = [{**attrs["cameras"][0], "width": 320, "height": 288, "fx": 252.0, "fy": 252.0, "cx": 160.0, "cy": 144.0}]
+    attrs["vision"], attrs["num_points"] = {**attrs["vision"], "num_points": 256, "goal_points": 256}, 256
+    cfg = StateBCConfig(object_features="relative")
+    env = InHandEnv(task="push", max_steps=3)
+    for seed in (3, 4, 5):
+        env.reset(seed=seed)
+        cloud, exact = CloudStateObserver(cfg, attrs), StateObserver(cfg)
+        for obs_fn in (cloud, exact):
+            obs_fn.reset()
+            obs_fn.observe_step(env)
+        seen, truth = cloud(env)["features"], exact(env)["features"]
+        pos, rel = position_columns(len(seen)), relative_rotation_columns(len(seen))
+        assert 1.0 < np.linalg.norm(truth[pos][:2]) and np.linalg.norm((seen - truth)[pos][:2]) < 0.4  # cm: the goal is 12-25 mm away
+        assert abs(float(seen[rel] @ truth[rel])) > np.cos(np.radians(8) / 2)  # relative rotations within 8 degrees
+        np.testing.assert_array_equal(np.delete(seen, np.r_[pos, rel]), np.delete(truth, np.r_[pos, rel]))
+        assert cloud.position_errors_mm[-1] == pytest.approx(10 * np.linalg.norm((seen - truth)[pos][:2]))

@@ -71,14 +71,19 @@ def test_degraded_features_hide_the_object_or_blur_only_its_position():
     cols = position_columns(x.shape[1])
     assert (cols.start, cols.stop) == (10, 13)
     assert degrade(x, StateBCConfig(), rng) is x
-    hidden = degrade(x, StateBCConfig(object_features=False), rng)
+    hidden = degrade(x, StateBCConfig(object_features="none"), rng)
     np.testing.assert_array_equal(hidden[:, :10], x[:, :10])
     assert not hidden[:, 10:].any()
+    relative = degrade(x, StateBCConfig(object_features="relative"), rng)  # no quaternion of the object's own
+    assert not relative[:, 13:17].any()
+    np.testing.assert_array_equal(np.delete(relative, np.s_[13:17], 1), np.delete(x, np.s_[13:17], 1))
     noisy = degrade(x, StateBCConfig(position_noise=0.002), rng)  # 2 mm = 0.2 in the features' cm
     np.testing.assert_array_equal(np.delete(noisy, np.s_[10:13], 1), np.delete(x, np.s_[10:13], 1))
     np.testing.assert_allclose((noisy - x)[:, cols].std(0), 0.2, rtol=0.05)
     with pytest.raises(ValueError, match="position_noise"):
         StateBCConfig(position_noise=-1.0)
+    with pytest.raises(ValueError, match="object_features"):
+        StateBCConfig(object_features="all")
 
 
 def test_a_noisy_baseline_trains_on_noisy_positions_and_observes_them(demos, tmp_path):
@@ -92,5 +97,5 @@ def test_a_noisy_baseline_trains_on_noisy_positions_and_observes_them(demos, tmp
     np.testing.assert_array_equal(np.delete(seen, np.s_[cols], 0), np.delete(exact, np.s_[cols], 0))
     assert np.abs(seen[cols] - exact[cols]).max() > 0
     blind = StateBCPolicy(fit_state_bc(demos, tmp_path / "blind", StateBCConfig(n_action_steps=2, steps=50,
-                                                                                 object_features=False)))
+                                                                                 object_features="none")))
     assert not StateObserver(blind.config)(env)["features"][cols.start:].any()

@@ -168,13 +168,16 @@ def test_precision_diagnostic_degrades_the_state_baseline_and_measures_the_cloud
     rows = json.loads((tmp_path / "p.json").read_text())
     assert set(rows) == {f"{task} | {r}" for task in ("inhand-push", "inhand-reorient")
                          for r in ("clouds", "exact", "position noise 3 mm", "position noise 3 mm, closed loop only",
-                                   "joints only (no object, no goal)")}
-    for name in ("position noise 3 mm", "joints only"):
+                                   "joints only (no object, no goal)", "relative pose only",
+                                   "relative pose only, closed loop on the clouds' rigid-fit estimate")}
+    for name, features in (("position noise 3 mm", "pose"), ("joints only", "none"), ("relative pose only", "relative")):
         cfg = json.loads((work / "push" / "diagnostics" / f"state_bc_{name.replace(' ', '_')}" / "config.json").read_text())
         assert cfg["config"]["position_noise"] == (0.003 if "noise" in name else 0.0)
-        assert cfg["config"]["object_features"] is ("noise" in name)
+        assert cfg["config"]["object_features"] == features
     jit = centroid_jitter(work / "push" / "dataset.zarr")
-    assert rows["inhand-push | clouds"] == jit and jit["object_points"] > 0 and all(v >= 0 for v in jit["jitter_rms_mm"])
+    clouds = rows["inhand-push | clouds"]
+    assert {k: clouds[k] for k in jit} == jit and jit["object_points"] > 0 and all(v >= 0 for v in jit["jitter_rms_mm"])
+    assert 0 <= clouds["estimate_error_mm"]["median"] <= clouds["estimate_error_mm"]["p90"]
 
 
 def test_the_policies_can_take_another_preset_than_flow2tactile():
