@@ -21,7 +21,7 @@ from fbi_data.replay import EpisodeReplayer, ReplayConfig, make_plan
 from fbi_data.trajectory import Episode
 from fbi_data.transforms import matrix_to_quat
 from fbi_learn.config import EvalConfig
-from fbi_learn.dataset import _WINDOW_KEY, PAIR_KEYS
+from fbi_learn.dataset import _WINDOW_KEY, PAIR_KEYS, PRIVILEGED_KEYS
 from fbi_learn.object_goal import object_to_goal
 from fbi_learn.state_bc import StateBCConfig, StateObserver, position_columns, relative_rotation_columns
 from fbi_learn.train import load_run
@@ -66,7 +66,7 @@ class ReplayObserver(TwoFrameHistory):
         # the window of frame t = 1 of this two-frame episode, as fbi_learn.dataset builds it
         obs = {}
         for k, v in arrays.items():
-            if k not in _WINDOW_KEY or k == "action":  # actions (and the object pose) are not observations
+            if k not in _WINDOW_KEY or k in PRIVILEGED_KEYS:  # actions and true poses are not observations
                 continue
             obs[_WINDOW_KEY[k]] = v if k in PAIR_KEYS else v[0] if k == "point_flow" else v[-1]
         return obs

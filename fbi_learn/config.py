@@ -145,6 +145,9 @@ class PolicyConfig:
     object_goal: bool = False
     """Also condition on the rigid motion from the object's visible points to the goal cloud
     (:mod:`fbi_learn.object_goal`, ICP), through an MLP of its own. Off: the paper's inputs."""
+    object_goal_truth: bool = False
+    """With ``object_goal``: train that input on the true motion (the store's ``object_pose`` and
+    ``goal_pose``), run it on the ICP fit (evaluation and closed loop). Off: ICP in training too."""
 
     @property
     def uses_segment(self) -> bool:
@@ -152,6 +155,8 @@ class PolicyConfig:
         return self.object_tag or self.object_goal
 
     def __post_init__(self) -> None:
+        if self.object_goal_truth and not self.object_goal:
+            raise ValueError("config field 'policy.object_goal_truth' needs 'policy.object_goal' true")
         _choice("policy.tactile", self.tactile, TACTILE_INPUTS)
         _choice("policy.fusion", self.fusion, FUSIONS)
         if (self.tactile == "none") != (self.fusion == "none"):

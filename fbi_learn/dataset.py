@@ -15,6 +15,8 @@ tactile_force  (2, K) N         optional, continuous contact force
 tactile_link   (2, L)           optional, link-wise binary contact
 segment        (2, Np)          optional, body of each point of P(t-1), P(t) (0 = object; ``point_segment``)
 goal           (Ng, 3) m        goal cloud at frame t
+object_pose    (7,) m, wxyz     optional (``policy.object_goal_truth``), the object's true pose at t
+goal_pose      (7,) m, wxyz     optional, likewise its goal pose
 action         (H, A)           a(t-1) ... a(t+H-2), the last action repeated past the end
 frame          ()               global index of t
 ============== ================ ==========================================
@@ -50,21 +52,28 @@ _WINDOW_KEY = {
     "point_segment": "segment",
     "goal_point_cloud": "goal",
     "action": "action",
+    "object_pose": "object_pose",
+    "goal_pose": "goal_pose",
 }
+#: window keys that are not observations: the closed loop never gives them to a policy
+PRIVILEGED_KEYS = ("action", "object_pose", "goal_pose")
 
 
 #: keys a window holds at both observation frames (t-1, t)
 PAIR_KEYS = ("state", "point_cloud", "point_segment", "keypoints", "tactile", "tactile_force", "tactile_link")
 
 
-def required_keys(model: str, tactile: str = "tactile", object_segment: bool = False) -> tuple[str, ...]:
+def required_keys(model: str, tactile: str = "tactile", object_segment: bool = False, poses: bool = False
+                  ) -> tuple[str, ...]:
     """Store keys under ``data/`` that ``model`` needs (policy: plus its tactile input; both: plus
     ``point_segment`` with ``object_segment``: Flow2Tactile's ``rigid_object_flow``, the policy's
-    ``uses_segment``)."""
+    ``uses_segment``; the policy: plus ``object_pose`` and ``goal_pose`` with ``poses``, its
+    ``object_goal_truth``)."""
     if model == "flow2tactile":
         return ("point_cloud", "point_flow", "keypoints", "tactile") + (("point_segment",) if object_segment else ())
     keys = ("state", "action", "point_cloud", "goal_point_cloud")
-    return keys + ((tactile,) if tactile != "none" else ()) + (("point_segment",) if object_segment else ())
+    return keys + ((tactile,) if tactile != "none" else ()) + (("point_segment",) if object_segment else ()) \
+        + (("object_pose", "goal_pose") if poses else ())
 
 
 @dataclass

@@ -7,6 +7,11 @@ centroids' offset. A partial view fitted onto the whole goal surface lands where
 will be at the goal, so the motion carries no bias from what the camera sees. For a symmetric object
 the fit finds the nearest symmetric pose: the task's goals must stay within half the symmetry
 (``InHandConfig.goal_angle``, 0.75 rad for the cube).
+
+``policy.object_goal_truth`` trains on the same features made from the true poses
+(:func:`true_object_to_goal`) and runs on the fit: a policy trained on noisy object estimates learns a
+blurred response that exact inputs do not repair, while one trained on exact ones tolerates a few mm
+of estimate error in closed loop (docs/results.md, "How precisely push needs the object").
 """
 
 from __future__ import annotations
@@ -21,19 +26,49 @@ N_FEATURES = 9
 ICP_ITERS, ICP_TRIM = 12, 0.015
 
 
+def _features(c0: torch.Tensor, rot: torch.Tensor, t: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
+    """(B, 9) of the motion ``x -> rot x + t`` applied to the visible centroid ``c0 (B, 3)`` m; zeros and I
+    where ``seen (B, 1)`` is 0."""
+    moved = ((c0[:, None, :] * rot).sum(-1) + t - c0) * seen
+    rot = seen[..., None] * rot + (1 - seen[..., None]) * torch.eye(3, device=rot.device)
+    return torch.cat([100.0 * moved, rot[:, :, 0], rot[:, :, 1]], dim=-1)
+
+
+def _visible_centroid(cloud: torch.Tensor, segment: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    w0 = (segment == 0).float()
+    n0 = w0.sum(1, keepdim=True)
+    return (cloud * w0[..., None]).sum(1) / n0.clamp(min=1.0), w0, (n0 > 0).float()
+
+
+def _quat_matrix(q: torch.Tensor) -> torch.Tensor:
+    """(B, 4) w-x-y-z -> (B, 3, 3)."""
+    w, x, y, z = (q / q.norm(dim=-1, keepdim=True)).unbind(-1)
+    return torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).view(-1, 3, 3)
+
+
+@torch.no_grad()
+def true_object_to_goal(cloud: torch.Tensor, segment: torch.Tensor, object_pose: torch.Tensor,
+                        goal_pose: torch.Tensor) -> torch.Tensor:
+    """:func:`object_to_goal`'s features from the true poses instead of a fit: ``object_pose``,
+    ``goal_pose (B, 7)`` m + w-x-y-z give the motion ``T_goal T_object^-1`` that takes the object to its
+    goal, applied to the same visible centroid of ``cloud (B, N, 3)`` m (``policy.object_goal_truth``)."""
+    cloud, object_pose, goal_pose = cloud.float(), object_pose.float(), goal_pose.float()
+    c0, _, seen = _visible_centroid(cloud, segment)
+    rot = _quat_matrix(goal_pose[:, 3:]) @ _quat_matrix(object_pose[:, 3:]).transpose(1, 2)
+    t = goal_pose[:, :3] - (rot @ object_pose[:, :3, None])[..., 0]
+    return _features(c0, rot, t, seen)
+
+
 @torch.no_grad()
 def object_to_goal(cloud: torch.Tensor, segment: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
     """``cloud (B, N, 3)`` m of P(t), its ``segment (B, N)`` and the ``goal (B, M, 3)`` m cloud ->
     ``(B, 9)``: how far the object's visible centroid moves to its goal (cm, world frame) and the first
     two columns of the rotation that takes it there. A frame with no object point gives zeros and I."""
     cloud, goal = cloud.float(), goal.float()
-    w0 = (segment == 0).float()
-    n0 = w0.sum(1, keepdim=True)
-    c0 = (cloud * w0[..., None]).sum(1) / n0.clamp(min=1.0)
+    c0, w0, seen = _visible_centroid(cloud, segment)
     start = (goal.mean(1) - c0)[:, None].expand_as(cloud).contiguous()
     rot, t = rigid_icp(cloud.contiguous(), goal.contiguous(), w0, torch.ones(goal.shape[:2], device=goal.device),
                        start, ICP_ITERS, ICP_TRIM)
-    seen = (n0 > 0).float()
-    moved = ((c0[:, None, :] * rot).sum(-1) + t - c0) * seen
-    rot = seen[..., None] * rot + (1 - seen[..., None]) * torch.eye(3, device=rot.device)
-    return torch.cat([100.0 * moved, rot[:, :, 0], rot[:, :, 1]], dim=-1)
+    return _features(c0, rot, t, seen)

@@ -14,7 +14,7 @@ from .fusion import make_fusion
 from .generative import Targets, sample
 from .layers import mlp
 from .normalize import MinMaxNormalizer
-from .object_goal import N_FEATURES, object_to_goal
+from .object_goal import N_FEATURES, object_to_goal, true_object_to_goal
 from .unet import ConditionalUnet1D
 
 
@@ -63,7 +63,10 @@ class VisuotactilePolicy(nn.Module):
             nb["goal"] = nb["goal"] - centre[:, None]
         if self.cfg.object_tag:
             nb["is_object"] = (batch["segment"].to(dev) == 0).to(nb["point_cloud"].dtype)
-        if self.cfg.object_goal:
+        if self.cfg.object_goal and self.cfg.object_goal_truth and self.training:
+            nb["object_goal"] = true_object_to_goal(batch["point_cloud"][:, 1].to(dev), batch["segment"][:, 1].to(dev),
+                                                    batch["object_pose"].to(dev), batch["goal_pose"].to(dev))
+        elif self.cfg.object_goal:
             nb["object_goal"] = object_to_goal(batch["point_cloud"][:, 1].to(dev), batch["segment"][:, 1].to(dev),
                                                batch["goal"].to(dev))
         if "action" in batch:

@@ -292,7 +292,8 @@ def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distrib
                              f"change when resuming (only train.{', train.'.join(RESUMABLE_TRAIN_FIELDS)} may)")
     elif (run / "checkpoint.pt").exists():
         raise ValueError(f"{run} already holds a run; pass --resume or choose another --out")
-    store = open_store(data, required_keys(cfg.model, cfg.policy.tactile, cfg.segment_needed))
+    poses = cfg.model == "policy" and cfg.policy.object_goal_truth
+    store = open_store(data, required_keys(cfg.model, cfg.policy.tactile, cfg.segment_needed, poses))
     train_eps, val_eps = split_episodes(store.n_episodes, cfg.data.val_fraction, cfg.seed)
     if cfg.data.episodes is not None:
         if cfg.data.episodes > len(train_eps):

@@ -43,12 +43,13 @@ ARRAY_SPEC = {
     "action": ("float32", ("A",)),
     "goal_point_cloud": ("float32", ("Ng", 3)),
     "object_pose": ("float32", (7,)),
+    "goal_pose": ("float32", (7,)),
 }
 BINARY = ("tactile", "tactile_link")
 #: the largest magnitude an array may hold and still be a hand on a table (m, or rad for ``state``); a
 #: trajectory of 1e30 m is refused by validate, and a store holding one is damaged or hostile
 PLAUSIBLE_MAGNITUDE = {key: 100.0 for key in
-                       ("point_cloud", "point_flow", "keypoints", "goal_point_cloud", "object_pose", "state")}
+                       ("point_cloud", "point_flow", "keypoints", "goal_point_cloud", "object_pose", "goal_pose", "state")}
 
 
 @dataclass

@@ -1,6 +1,7 @@
 """The object's motion to its goal from a partial cloud (policy.object_goal) and the policy's goal inputs."""
 
 import numpy as np
+import pytest
 import torch
 
 from fbi_data.transforms import quat_from_axis_angle, quat_to_matrix
@@ -62,3 +63,50 @@ def test_the_policy_trains_and_predicts_with_every_goal_input(tiny_store, tmp_pa
     report = evaluate(run, tiny_store)
     reliance = report["summary"]["visuotactile"]["input_reliance"]
     assert set(reliance) == {"clouds and goal", "state", "tactile"} and all(np.isfinite(list(reliance.values())))
+
+
+def test_true_features_are_the_true_motion_and_the_fit_comes_within_a_mm_of_them():
+    from fbi_learn.object_goal import true_object_to_goal
+
+    rng = np.random.default_rng(0)
+    yaw_now, yaw_goal = 0.1, 0.3
+    now_pos, goal_pos = np.array([0.005, 0.003, 0.05]), np.array([0.02, -0.01, 0.05])
+    full = _cube_surface(rng, 4000)
+    goal = full[rng.choice(4000, 256, replace=False)] @ quat_to_matrix(quat_from_axis_angle([0, 0, 1], yaw_goal)).T + goal_pos
+    now = full @ quat_to_matrix(quat_from_axis_angle([0, 0, 1], yaw_now)).T + now_pos
+    seen = now[(now[:, 2] > now_pos[2] + 0.012) | (now[:, 0] > now_pos[0] + 0.012)][:120]
+    cloud = torch.tensor(np.concatenate([seen, rng.uniform(-0.05, 0.05, (136, 3))])[None], dtype=torch.float32)
+    segment = torch.tensor(np.r_[np.zeros(len(seen)), np.ones(136)][None])
+    pose = lambda p, yaw: torch.tensor(np.r_[p, quat_from_axis_angle([0, 0, 1], yaw)][None], dtype=torch.float32)  # noqa: E731
+    f = true_object_to_goal(cloud, segment, pose(now_pos, yaw_now), pose(goal_pos, yaw_goal))[0].numpy()
+    c = seen.mean(0)
+    r = quat_to_matrix(quat_from_axis_angle([0, 0, 1], yaw_goal - yaw_now))
+    np.testing.assert_allclose(f[:3] / 100.0, r @ (c - now_pos) + goal_pos - c, atol=1e-6)
+    np.testing.assert_allclose(np.c_[f[3:6], f[6:9]], r[:, :2], atol=1e-6)
+    fit = object_to_goal(cloud, segment, torch.tensor(goal[None], dtype=torch.float32))[0].numpy()
+    assert np.linalg.norm((fit[:3] - f[:3]) / 100.0) < 0.001
+    empty = true_object_to_goal(cloud, torch.ones_like(segment), pose(now_pos, yaw_now), pose(goal_pos, yaw_goal))
+    np.testing.assert_array_equal(empty[0].numpy(), [0, 0, 0, 1, 0, 0, 0, 1, 0])
+
+
+def test_the_policy_trains_its_goal_input_on_the_true_poses_and_runs_it_on_the_fit(replayed_store, tiny_store,
+                                                                                    tmp_path, fit_tiny):
+    from fbi_learn.config import make_config
+    from fbi_learn.dataset import WindowDataset, open_store, required_keys
+    from fbi_learn.object_goal import true_object_to_goal
+    from fbi_learn.train import load_run
+
+    with pytest.raises(ValueError, match="object_goal_truth' needs 'policy.object_goal"):
+        make_config("tiny", ["policy.object_goal_truth=true"], model="policy")
+    sets = ["policy.object_goal=true", "policy.object_goal_truth=true"]
+    run = fit_tiny(replayed_store, tmp_path / "truth", "policy", 4, sets)
+    model, cfg, _ = load_run(run)
+    store = open_store(replayed_store, required_keys("policy", cfg.policy.tactile, True, poses=True))
+    batch = WindowDataset(store, np.arange(store.n_episodes), cfg.data.horizon).batch(np.arange(8))
+    true = true_object_to_goal(batch["point_cloud"][:, 1], batch["segment"][:, 1], batch["object_pose"], batch["goal_pose"])
+    fit = object_to_goal(batch["point_cloud"][:, 1], batch["segment"][:, 1], batch["goal"])
+    torch.testing.assert_close(model.train().preprocess(batch)["object_goal"], true)
+    torch.testing.assert_close(model.eval().preprocess(batch)["object_goal"], fit)
+    assert not torch.equal(true, fit)
+    with pytest.raises(ValueError, match="lacks required key 'data/goal_pose'"):
+        fit_tiny(tiny_store, tmp_path / "old", "policy", 2, sets)

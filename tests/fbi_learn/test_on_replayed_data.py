@@ -132,3 +132,22 @@ def test_cloud_state_observer_estimates_the_goal_from_the_rendered_clouds(replay
         assert abs(float(seen[rel] @ truth[rel])) > np.cos(np.radians(8) / 2)  # relative rotations within 8 degrees
         np.testing.assert_array_equal(np.delete(seen, np.r_[pos, rel]), np.delete(truth, np.r_[pos, rel]))
         assert cloud.position_errors_mm[-1] == pytest.approx(10 * np.linalg.norm((seen - truth)[pos][:2]))
+
+
+def test_replay_writes_the_goal_pose_and_the_closed_loop_never_observes_it(replayed_store):
+    import zarr
+
+    from fbi_data.dataset import open_dataset
+    from fbi_data.envs.inhand import InHandEnv
+    from fbi_data.trajectory import read_trajectory
+    from fbi_learn.closed_loop import ReplayObserver
+
+    _, eps = read_trajectory(replayed_store.parent / "rl.h5")
+    root = zarr.open_group(str(replayed_store), mode="r")
+    np.testing.assert_allclose(root["data/goal_pose"][:], np.concatenate([e.goal_pose_per_frame() for e in eps]), atol=1e-6)
+    env = InHandEnv(task="push", max_steps=2)
+    env.reset(seed=0)
+    obs_fn = ReplayObserver(dict(open_dataset(replayed_store).attrs))
+    obs_fn.observe_step(env)
+    obs = obs_fn(env)
+    assert {"goal", "point_cloud", "state"} <= set(obs) and not {"object_pose", "goal_pose", "action"} & set(obs)
