@@ -71,8 +71,11 @@ METHOD_ROWS = {"FBI visuotactile": ("fbi", "visuotactile"), "FBI vision-only": (
 #: the reference rows, under the same protocol and execution as the policies
 EXPERT_ROW = "expert (PPO, its own plan in chunks)"
 STATE_BC_ROW = "state-MLP BC (privileged state)"
+#: the same MLP trained on the exact relative pose and run on the clouds' ICP estimate of it: what the clouds
+#: allow a learner that does not learn from their noise (docs/results.md, "How precisely push needs the object")
+CLOUD_BC_ROW = "state-MLP BC on the clouds' rigid-fit estimate"
 RANDOM_ROW = "random actions (reference)"
-REFERENCE_ROWS = (EXPERT_ROW, STATE_BC_ROW, RANDOM_ROW)
+REFERENCE_ROWS = (EXPERT_ROW, STATE_BC_ROW, CLOUD_BC_ROW, RANDOM_ROW)
 #: tactile-input ablation (reorientation): label -> (run name, overrides); dense binary and none reuse
 #: the main table's runs
 ABLATION: dict[str, tuple[str, dict[str, Any]]] = {
@@ -304,14 +307,16 @@ def expert_run(task: str, cfg: TableConfig) -> dict:
     return _evaluate(ExpertPlanner(agent, task, policy_chunk(cfg), _eval_options(task, cfg)), task, cfg, simulator_state)
 
 
-def fit_state_bc_run(rl: Path, run: Path, policy_run: Path, cfg: TableConfig) -> dict:
-    """The state-MLP baseline on the training demos of ``policy_run`` (the same split), the same chunk."""
+def fit_state_bc_run(rl: Path, run: Path, policy_run: Path, cfg: TableConfig, object_features: str = "pose") -> dict:
+    """The state-MLP baseline on the training demos of ``policy_run`` (the same split), the same chunk;
+    ``object_features``: :class:`fbi_learn.state_bc.StateBCConfig`'s (``relative`` for :data:`CLOUD_BC_ROW`)."""
     from fbi_data.trajectory import TrajectoryReader
     from fbi_learn.state_bc import StateBCConfig, fit_state_bc
 
     with TrajectoryReader(rl) as r:
         names = [r.episode_names[i] for i in json.loads((policy_run / "meta.json").read_text())["train_episodes"]]
-    fit_state_bc(rl, run, StateBCConfig(n_action_steps=policy_chunk(cfg), steps=cfg.state_bc_steps), names)
+    fit_state_bc(rl, run, StateBCConfig(n_action_steps=policy_chunk(cfg), steps=cfg.state_bc_steps,
+                                        object_features=object_features), names)
     return {"run": str(run), "episodes": len(names)}
 
 
@@ -320,6 +325,21 @@ def state_bc_closed_loop(run: Path, task: str, cfg: TableConfig) -> dict:
 
     policy = StateBCPolicy(run)
     return _evaluate(policy, task, cfg, StateObserver(policy.config))
+
+
+def cloud_bc_closed_loop(run: Path, task: str, cfg: TableConfig, store: Path) -> dict:
+    """:data:`CLOUD_BC_ROW`: a ``relative`` state baseline observing the clouds rendered as ``store``'s, with
+    the median palm-plane error (mm) of its estimate."""
+    from statistics import median
+
+    from fbi_data.dataset import open_dataset
+    from fbi_learn.closed_loop import CloudStateObserver
+    from fbi_learn.state_bc import StateBCPolicy
+
+    policy = StateBCPolicy(run)
+    obs_fn = CloudStateObserver(policy.config, dict(open_dataset(store).attrs))
+    res = _evaluate(policy, task, cfg, obs_fn)
+    return res | {"estimate_error_mm": float(median(obs_fn.position_errors_mm))}
 
 
 def dagger_runs(task: str, tdir: Path, first: Path, cfg: TableConfig, st: Stages, name: str) -> dict:
@@ -384,11 +404,13 @@ def run_table(cfg: TableConfig, work: Path) -> dict:
             st.run(f"fit {name} {task}", fit_run, store, runs[name], "policy", cfg, overrides | link)
         results = {name: st.run(f"closed loop {name} {task}", closed_loop_run, runs[name], task, cfg) for name in names}
         doc["main"][task] = {label: results[METHOD_ROWS[label][0]][METHOD_ROWS[label][1]] for label in cfg.methods}
-        bc = tdir / "run_state_bc"
+        bc, cloud_bc = tdir / "run_state_bc", tdir / "run_state_bc_cloud"
         st.run(f"fit state-bc {task}", fit_state_bc_run, rl, bc, next(iter(runs.values())), cfg)
+        st.run(f"fit state-bc-cloud {task}", fit_state_bc_run, rl, cloud_bc, next(iter(runs.values())), cfg, "relative")
         doc["references"][task] = {
             EXPERT_ROW: st.run(f"closed loop expert {task}", expert_run, task, cfg),
             STATE_BC_ROW: st.run(f"closed loop state-bc {task}", state_bc_closed_loop, bc, task, cfg),
+            CLOUD_BC_ROW: st.run(f"closed loop state-bc-cloud {task}", cloud_bc_closed_loop, cloud_bc, task, cfg, store),
             RANDOM_ROW: st.run(f"closed loop random {task}", random_run, task, cfg)}
         if cfg.ablation and task == ABLATION_TASK:
             doc["ablation"] = {label: results[run]["visuotactile"] for label, (run, _) in ABLATION.items()}
@@ -544,7 +566,7 @@ def draw_table(doc: dict, path: Path) -> None:
     width = 0.8 / len(rows)
     for i, (m, by_task) in enumerate(rows.items()):
         x = np.arange(len(tasks)) + (i - (len(rows) - 1) / 2) * width
-        colour = {EXPERT_ROW: "0.3", STATE_BC_ROW: "0.55", RANDOM_ROW: "0.75"}.get(m, f"C{i}")
+        colour = {EXPERT_ROW: "0.3", STATE_BC_ROW: "0.55", CLOUD_BC_ROW: "C9", RANDOM_ROW: "0.75"}.get(m, f"C{i}")
         b = ax.bar(x, [100 * by_task[t]["success_mean"] for t in tasks], width,
                    yerr=[100 * by_task[t]["success_std"] for t in tasks], capsize=2, label=m, color=colour,
                    alpha=0.45 if m in REFERENCE_ROWS else 0.6, hatch="//" if m == RANDOM_ROW else None)

@@ -13,6 +13,7 @@ from fbi_data.dataset import open_dataset
 from fbi_data.trajectory import read_trajectory
 from pipelines.paper_table import (
     ABLATION,
+    CLOUD_BC_ROW,
     CONFIGS,
     EXPERT_ROW,
     F2T_SCALE_ROWS,
@@ -57,9 +58,10 @@ def test_table_has_every_row_with_rates_over_three_seeds(smoke_table):
             _check_rate(r)
     assert set(doc["references"]) == set(doc["main"])  # expert, state BC and random: the same protocol
     for rows in doc["references"].values():
-        assert tuple(rows) == REFERENCE_ROWS == (EXPERT_ROW, STATE_BC_ROW, RANDOM_ROW)
+        assert tuple(rows) == REFERENCE_ROWS == (EXPERT_ROW, STATE_BC_ROW, CLOUD_BC_ROW, RANDOM_ROW)
         for r in rows.values():
             _check_rate(r)
+        assert rows[CLOUD_BC_ROW]["estimate_error_mm"] >= 0
     for learners in doc["dagger"].values():  # one corrective round of each learner, in closed loop
         assert list(learners) == list(SMOKE.dagger_rows)
         for d in learners.values():
