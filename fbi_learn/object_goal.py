@@ -16,6 +16,8 @@ of estimate error in closed loop (docs/results.md, "How precisely push needs the
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from .rigid import rigid_icp
@@ -24,6 +26,10 @@ from .rigid import rigid_icp
 N_FEATURES = 9
 #: ICP steps and the largest pair distance (m) of the fit
 ICP_ITERS, ICP_TRIM = 12, 0.015
+#: initial turns (rad) about the world z axis (the palm normal) the fit starts from, one ICP each
+START_YAWS = tuple(math.radians(a) for a in (-40.0, -20.0, 0.0, 20.0, 40.0))
+#: fits whose mean residual is within this factor (plus TIE_ABS m) of the best count as ties; the smallest turn wins
+TIE_FACTOR, TIE_ABS = 1.15, 2e-4
 
 
 def _features(c0: torch.Tensor, rot: torch.Tensor, t: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
@@ -61,14 +67,36 @@ def true_object_to_goal(cloud: torch.Tensor, segment: torch.Tensor, object_pose:
     return _features(c0, rot, t, seen)
 
 
+def _yaw(a: float) -> torch.Tensor:
+    c, s = math.cos(a), math.sin(a)
+    return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 @torch.no_grad()
 def object_to_goal(cloud: torch.Tensor, segment: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
     """``cloud (B, N, 3)`` m of P(t), its ``segment (B, N)`` and the ``goal (B, M, 3)`` m cloud ->
     ``(B, 9)``: how far the object's visible centroid moves to its goal (cm, world frame) and the first
-    two columns of the rotation that takes it there. A frame with no object point gives zeros and I."""
+    two columns of the rotation that takes it there. A frame with no object point gives zeros and I.
+
+    One ICP per start of :data:`START_YAWS` (the visible points turned about their centroid and moved onto
+    the goal's centroid), all in one batch; the fit with the lowest mean residual wins, and among near-ties
+    the smallest rotation. A single start from the centroids' offset stopped in the nearest local minimum:
+    on 20 reorientation goals (17 to 43 degrees) its rotation was 17.9 degrees off at the median and 42 at the
+    90th percentile; the five starts give 7.7 and 13.4 (a cube's symmetric poses fit alike, and the task's
+    goal is the smallest turn), and the position 1.3 against 2.0 mm (docs/learning.md)."""
     cloud, goal = cloud.float(), goal.float()
     c0, w0, seen = _visible_centroid(cloud, segment)
-    start = (goal.mean(1) - c0)[:, None].expand_as(cloud).contiguous()
-    rot, t = rigid_icp(cloud.contiguous(), goal.contiguous(), w0, torch.ones(goal.shape[:2], device=goal.device),
-                       start, ICP_ITERS, ICP_TRIM)
-    return _features(c0, rot, t, seen)
+    b, n, k = cloud.shape[0], cloud.shape[1], len(START_YAWS)
+    turns = torch.stack([_yaw(a) for a in START_YAWS]).to(cloud.device)  # (k, 3, 3)
+    start = torch.einsum("kij,bnj->kbni", turns, cloud - c0[:, None]) + goal.mean(1)[None, :, None] - cloud[None]
+    rep = lambda x: x[None].expand(k, *x.shape).reshape(k * b, *x.shape[1:]).contiguous()  # noqa: E731
+    p0, p1, w = rep(cloud), rep(goal), rep(w0)
+    rot, t = rigid_icp(p0, p1, w, torch.ones(p1.shape[:2], device=goal.device), start.reshape(k * b, n, 3).contiguous(),
+                       ICP_ITERS, ICP_TRIM)
+    dist = torch.cdist(torch.einsum("bij,bnj->bni", rot, p0) + t[:, None], p1).min(-1).values
+    residual = ((dist * w).sum(1) / w.sum(1).clamp(min=1.0)).view(k, b)
+    angle = torch.arccos(((rot.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1.0, 1.0)).view(k, b)
+    tie = residual <= TIE_FACTOR * residual.min(0).values[None] + TIE_ABS
+    best = torch.where(tie, angle, torch.full_like(angle, 10.0)).argmin(0)
+    pick = torch.arange(b, device=cloud.device)
+    return _features(c0, rot.view(k, b, 3, 3)[best, pick], t.view(k, b, 3)[best, pick], seen)
