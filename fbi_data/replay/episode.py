@@ -250,7 +250,7 @@ class EpisodeReplayer:
             arrays["state"] = ep.hand_qpos.astype(np.float32)
             arrays["action"] = _actions(ep).astype(np.float32)
             arrays["object_pose"] = ep.object_pose.astype(np.float32)
-            if ep.goal_pose is not None:
+            if p.goal_pose:
                 arrays["goal_pose"] = ep.goal_pose_per_frame().astype(np.float32)
             results.append(arrays)
         return results

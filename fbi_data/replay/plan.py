@@ -46,6 +46,8 @@ class ReplayPlan:
     model_object_visual: list[tuple[np.ndarray, np.ndarray]] | None = None  # drawn geoms
     episode_frames: list[int] | None = None  # frames of each episode (None without a file: closed loop)
     cameras: list[CameraConfig] | None = None  # cfg.cameras, aimed (replay.aim); None: cfg.cameras as given
+    # write data/goal_pose: every episode of the file has a goal (a store resumed without one stays without)
+    goal_pose: bool = False
 
     @property
     def aimed_cameras(self) -> list[CameraConfig]:
@@ -124,6 +126,7 @@ def plan(cfg: ReplayConfig) -> ReplayPlan:
         names = list(r.episode_names)
         objects = {(*r.episode_object(n), n) for n in names}
         frames = [r.episode_num_frames(n) for n in names]
+        goals = bool(names) and all("goal_pose" in r.raw_group(n) for n in names)
     hand_name = cfg.hand or header.hand
     known = _registry_names()
     hand_file = None if hand_name in known else _hand_file(cfg.traj, hand_name, given=cfg.hand is not None)
@@ -145,7 +148,7 @@ def plan(cfg: ReplayConfig) -> ReplayPlan:
         p = make_plan(cfg, hand, hand_name, list(header.joint_names), header.control_hz, header.model_xml, names)
     except ReplayError as exc:
         raise ReplayError(f"{cfg.traj}: {exc}") from None
-    p.episode_frames = frames
+    p.episode_frames, p.goal_pose = frames, goals
     if p.needs_registry_object:
         for obj, scale, ep in sorted(objects):
             try:

@@ -142,6 +142,8 @@ def replay(cfg: ReplayConfig) -> ReplaySummary:
             raise ReplayError(str(exc)) from None
     writer = open_store(cfg, p)
     done = writer.num_episodes
+    if done and "goal_pose" not in writer.arrays:  # a store begun before goals were written keeps its keys
+        p.goal_pose = False
     todo = episodes_to_do(cfg, p, writer)
     batches = p.batches(todo)  # consecutive episodes, up to cfg.frames_per_batch frames each
     progress = ReplayProgress(p, len(todo), t0, enabled=cfg.progress)

@@ -103,6 +103,7 @@ def test_any_batch_size_writes_the_one_episode_store(mixed_traj, one_at_a_time, 
     assert summary.frames == sum(n for n, _ in EPISODES)
     got = _arrays(out)
     _assert_same(got, one_at_a_time)
+    assert "data/goal_pose" not in got  # a third of the file's episodes have a goal: none is written
     # the batches crossed episodes of both objects, and flow stops at every episode's last frame
     ends = got["meta/episode_ends"]
     assert np.all(got["data/point_flow"][ends - 1] == 0) and np.any(got["data/point_flow"] != 0)
