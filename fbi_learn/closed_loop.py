@@ -19,11 +19,11 @@ from fbi_data.dataset import open_dataset
 from fbi_data.envs.closed_loop import RandomPolicy, SmoothingConfig, TwoFrameHistory
 from fbi_data.replay import EpisodeReplayer, ReplayConfig, make_plan
 from fbi_data.trajectory import Episode
-from fbi_data.transforms import matrix_to_quat
+from fbi_data.transforms import matrix_to_quat, quat_to_matrix
 from fbi_learn.config import EvalConfig
 from fbi_learn.dataset import _WINDOW_KEY, PAIR_KEYS, PRIVILEGED_KEYS
-from fbi_learn.object_goal import object_to_goal
-from fbi_learn.state_bc import StateBCConfig, StateObserver, position_columns, relative_rotation_columns
+from fbi_learn.object_goal import rigid_fit_to_goal
+from fbi_learn.state_bc import StateBCConfig, StateObserver, degrade, position_columns, state_features
 from fbi_learn.train import load_run
 
 
@@ -73,13 +73,13 @@ class ReplayObserver(TwoFrameHistory):
 
 
 class CloudStateObserver(StateObserver):
-    """``obs_fn`` of a state-BC run (``object_features="relative"``) whose object and goal come from the
-    clouds: P(t) rendered as replay renders it (:class:`ReplayObserver`, the store's attributes), the
-    object's visible points fitted onto the goal cloud (:func:`fbi_learn.object_goal.object_to_goal`,
-    ICP), and from that fit ``(R, t)`` the goal-minus-object position ``p_goal - R^T (p_goal - t)`` (the
-    goal pose is the task's command) and the relative rotation ``R``. The joints are as measured. A control
-    trained on exact features and run on this estimate: docs/results.md ("How precisely push needs the
-    object"). ``position_errors_mm`` collects each observation's palm-plane error of the estimate."""
+    """``obs_fn`` of a state-BC run (``object_features="relative"``) whose object comes from the clouds:
+    P(t) rendered as replay renders it (:class:`ReplayObserver`, the store's attributes), the object's
+    visible points fitted onto the goal cloud (:func:`fbi_learn.object_goal.rigid_fit_to_goal`, ICP), and
+    the object's pose estimated from that fit ``(R, t)`` and the goal pose (the task's command):
+    ``p = R^T (p_goal - t)``, ``R_object = R^T R_goal``. The joints are as measured. A control trained on
+    exact features and run on this estimate: docs/results.md ("How precisely push needs the object").
+    ``position_errors_mm`` collects each observation's palm-plane error of the estimate."""
 
     def __init__(self, cfg: StateBCConfig, store_attrs: dict, device: str = "cpu", seed: int = 0):
         if cfg.object_features != "relative":
@@ -98,22 +98,18 @@ class CloudStateObserver(StateObserver):
         self.cloud.observe_step(env)
 
     def __call__(self, env) -> dict[str, np.ndarray]:
-        exact = super().__call__(env)["features"]
+        (q0, _), (q1, pose) = self.frames(env)
         obs = self.cloud(env)
-        cloud = torch.as_tensor(obs["point_cloud"][1:], dtype=torch.float32)
-        segment = torch.as_tensor(obs["segment"][1:])
-        fit = object_to_goal(cloud, segment, torch.as_tensor(obs["goal"][None], dtype=torch.float32))[0].double().numpy()
-        c0 = cloud[0][segment[0] == 0].double().mean(0).numpy() if (segment[0] == 0).any() else np.zeros(3)
-        rot = np.stack([fit[3:6], fit[6:9], np.cross(fit[3:6], fit[6:9])], axis=1)
-        t = fit[:3] / 100.0 + c0 - rot @ c0  # the fit maps x -> R x + t; fit[:3] is R c0 + t - c0 (cm)
-        p_goal = np.asarray(env.goal_pose[:3], np.float64)
-        seen = exact.copy()
-        pos, rel = position_columns(len(seen)), relative_rotation_columns(len(seen))
-        seen[pos] = 100.0 * (p_goal - rot.T @ (p_goal - t))
-        q = matrix_to_quat(rot)
-        seen[rel] = np.where(q[0] < 0, -q, q)
-        self.position_errors_mm.append(float(10.0 * np.linalg.norm((seen[pos] - exact[pos])[:2])))
-        return {"features": seen}
+        _, rot, t, seen = rigid_fit_to_goal(torch.as_tensor(obs["point_cloud"][1:], dtype=torch.float32),
+                                            torch.as_tensor(obs["segment"][1:]),
+                                            torch.as_tensor(obs["goal"][None], dtype=torch.float32))
+        goal = np.asarray(env.goal_pose, np.float64)
+        rot, t = (rot[0].double().numpy(), t[0].double().numpy()) if seen[0, 0] else (np.eye(3), np.zeros(3))
+        estimate = np.r_[rot.T @ (goal[:3] - t), matrix_to_quat(rot.T @ quat_to_matrix(goal[3:]))]
+        features, exact = state_features(q0, q1, estimate, goal), state_features(q0, q1, pose, goal)
+        pos = position_columns(len(features))
+        self.position_errors_mm.append(float(10.0 * np.linalg.norm((features[pos] - exact[pos])[:2])))
+        return {"features": degrade(features, self.cfg, self.rng)}
 
 
 class FBIPolicy:

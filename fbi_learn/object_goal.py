@@ -20,6 +20,8 @@ import math
 
 import torch
 
+from fbi_data.rotation import quat_to_matrix, rodrigues
+
 from .rigid import rigid_icp
 
 #: features of :func:`object_to_goal`: the visible centroid's displacement (cm) and two columns of R
@@ -46,14 +48,6 @@ def _visible_centroid(cloud: torch.Tensor, segment: torch.Tensor) -> tuple[torch
     return (cloud * w0[..., None]).sum(1) / n0.clamp(min=1.0), w0, (n0 > 0).float()
 
 
-def _quat_matrix(q: torch.Tensor) -> torch.Tensor:
-    """(B, 4) w-x-y-z -> (B, 3, 3)."""
-    w, x, y, z = (q / q.norm(dim=-1, keepdim=True)).unbind(-1)
-    return torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).view(-1, 3, 3)
-
-
 @torch.no_grad()
 def true_object_to_goal(cloud: torch.Tensor, segment: torch.Tensor, object_pose: torch.Tensor,
                         goal_pose: torch.Tensor) -> torch.Tensor:
@@ -62,21 +56,18 @@ def true_object_to_goal(cloud: torch.Tensor, segment: torch.Tensor, object_pose:
     goal, applied to the same visible centroid of ``cloud (B, N, 3)`` m (``policy.object_goal_truth``)."""
     cloud, object_pose, goal_pose = cloud.float(), object_pose.float(), goal_pose.float()
     c0, _, seen = _visible_centroid(cloud, segment)
-    rot = _quat_matrix(goal_pose[:, 3:]) @ _quat_matrix(object_pose[:, 3:]).transpose(1, 2)
+    rot = quat_to_matrix(goal_pose[:, 3:]) @ quat_to_matrix(object_pose[:, 3:]).transpose(1, 2)
     t = goal_pose[:, :3] - (rot @ object_pose[:, :3, None])[..., 0]
     return _features(c0, rot, t, seen)
 
 
-def _yaw(a: float) -> torch.Tensor:
-    c, s = math.cos(a), math.sin(a)
-    return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 @torch.no_grad()
-def object_to_goal(cloud: torch.Tensor, segment: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-    """``cloud (B, N, 3)`` m of P(t), its ``segment (B, N)`` and the ``goal (B, M, 3)`` m cloud ->
-    ``(B, 9)``: how far the object's visible centroid moves to its goal (cm, world frame) and the first
-    two columns of the rotation that takes it there. A frame with no object point gives zeros and I.
+def rigid_fit_to_goal(cloud: torch.Tensor, segment: torch.Tensor, goal: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The rigid motion ``x -> rot x + t`` that fits the object's visible points of ``cloud (B, N, 3)`` m
+    (``segment (B, N)`` 0) onto the ``goal (B, M, 3)`` m cloud: ``(c0 (B, 3) m, rot (B, 3, 3), t (B, 3) m,
+    seen (B, 1))``, with ``c0`` the visible centroid and ``seen`` 0 for a frame without object points (its
+    motion is then meaningless).
 
     One ICP per start of :data:`START_YAWS` (the visible points turned about their centroid and moved onto
     the goal's centroid), all in one batch; the fit with the lowest mean residual wins, and among near-ties
@@ -87,7 +78,7 @@ def object_to_goal(cloud: torch.Tensor, segment: torch.Tensor, goal: torch.Tenso
     cloud, goal = cloud.float(), goal.float()
     c0, w0, seen = _visible_centroid(cloud, segment)
     b, n, k = cloud.shape[0], cloud.shape[1], len(START_YAWS)
-    turns = torch.stack([_yaw(a) for a in START_YAWS]).to(cloud.device)  # (k, 3, 3)
+    turns = rodrigues(torch.tensor([[0.0, 0.0, a] for a in START_YAWS], device=cloud.device))  # (k, 3, 3)
     start = torch.einsum("kij,bnj->kbni", turns, cloud - c0[:, None]) + goal.mean(1)[None, :, None] - cloud[None]
     rep = lambda x: x[None].expand(k, *x.shape).reshape(k * b, *x.shape[1:]).contiguous()  # noqa: E731
     p0, p1, w = rep(cloud), rep(goal), rep(w0)
@@ -99,4 +90,13 @@ def object_to_goal(cloud: torch.Tensor, segment: torch.Tensor, goal: torch.Tenso
     tie = residual <= TIE_FACTOR * residual.min(0).values[None] + TIE_ABS
     best = torch.where(tie, angle, torch.full_like(angle, 10.0)).argmin(0)
     pick = torch.arange(b, device=cloud.device)
-    return _features(c0, rot.view(k, b, 3, 3)[best, pick], t.view(k, b, 3)[best, pick], seen)
+    return c0, rot.view(k, b, 3, 3)[best, pick], t.view(k, b, 3)[best, pick], seen
+
+
+@torch.no_grad()
+def object_to_goal(cloud: torch.Tensor, segment: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """``cloud (B, N, 3)`` m of P(t), its ``segment (B, N)`` and the ``goal (B, M, 3)`` m cloud ->
+    ``(B, 9)``: how far the object's visible centroid moves to its goal (cm, world frame) and the first
+    two columns of the rotation that takes it there (:func:`rigid_fit_to_goal`). A frame with no object
+    point gives zeros and I."""
+    return _features(*rigid_fit_to_goal(cloud, segment, goal))

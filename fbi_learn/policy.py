@@ -63,7 +63,7 @@ class VisuotactilePolicy(nn.Module):
             nb["goal"] = nb["goal"] - centre[:, None]
         if self.cfg.object_tag:
             nb["is_object"] = (batch["segment"].to(dev) == 0).to(nb["point_cloud"].dtype)
-        if self.cfg.object_goal and self.cfg.object_goal_truth and self.training:
+        if self.cfg.object_goal_truth and self.training:  # the config asks object_goal with it
             nb["object_goal"] = true_object_to_goal(batch["point_cloud"][:, 1].to(dev), batch["segment"][:, 1].to(dev),
                                                     batch["object_pose"].to(dev), batch["goal_pose"].to(dev))
         elif self.cfg.object_goal:

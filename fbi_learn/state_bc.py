@@ -99,11 +99,6 @@ def position_columns(n_features: int) -> slice:
     return slice(j2, j2 + 3)
 
 
-def relative_rotation_columns(n_features: int) -> slice:
-    """The goal's rotation relative to the object (wxyz) in :func:`state_features`' columns."""
-    return slice(n_features - 4, n_features)
-
-
 def degrade(x: np.ndarray, cfg: StateBCConfig, rng: np.random.Generator) -> np.ndarray:
     """Features ``x (..., F)`` as ``cfg`` lets the baseline see them: ``object_features`` zeroes what it
     hides, ``position_noise`` blurs the position."""

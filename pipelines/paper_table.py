@@ -404,9 +404,9 @@ def run_table(cfg: TableConfig, work: Path) -> dict:
             st.run(f"fit {name} {task}", fit_run, store, runs[name], "policy", cfg, overrides | link)
         results = {name: st.run(f"closed loop {name} {task}", closed_loop_run, runs[name], task, cfg) for name in names}
         doc["main"][task] = {label: results[METHOD_ROWS[label][0]][METHOD_ROWS[label][1]] for label in cfg.methods}
-        bc, cloud_bc = tdir / "run_state_bc", tdir / "run_state_bc_cloud"
-        st.run(f"fit state-bc {task}", fit_state_bc_run, rl, bc, next(iter(runs.values())), cfg)
-        st.run(f"fit state-bc-cloud {task}", fit_state_bc_run, rl, cloud_bc, next(iter(runs.values())), cfg, "relative")
+        bc, cloud_bc, split = tdir / "run_state_bc", tdir / "run_state_bc_cloud", next(iter(runs.values()))
+        st.run(f"fit state-bc {task}", fit_state_bc_run, rl, bc, split, cfg)
+        st.run(f"fit state-bc-cloud {task}", fit_state_bc_run, rl, cloud_bc, split, cfg, "relative")
         doc["references"][task] = {
             EXPERT_ROW: st.run(f"closed loop expert {task}", expert_run, task, cfg),
             STATE_BC_ROW: st.run(f"closed loop state-bc {task}", state_bc_closed_loop, bc, task, cfg),

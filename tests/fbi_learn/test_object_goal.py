@@ -110,3 +110,10 @@ def test_the_policy_trains_its_goal_input_on_the_true_poses_and_runs_it_on_the_f
     assert not torch.equal(true, fit)
     with pytest.raises(ValueError, match="lacks required key 'data/goal_pose'"):
         fit_tiny(tiny_store, tmp_path / "old", "policy", 2, sets)
+
+
+def test_torch_quat_to_matrix_is_the_numpy_one_batched():
+    from fbi_data.rotation import quat_to_matrix as quat_to_matrix_torch
+
+    q = np.random.default_rng(1).normal(size=(2, 5, 4))  # not unit: both normalise first
+    np.testing.assert_allclose(quat_to_matrix_torch(torch.tensor(q)).numpy(), quat_to_matrix(q), atol=1e-12)

@@ -110,7 +110,7 @@ def test_cloud_state_observer_estimates_the_goal_from_the_rendered_clouds(replay
     from fbi_data.dataset import open_dataset
     from fbi_data.envs.inhand import InHandEnv
     from fbi_learn.closed_loop import CloudStateObserver
-    from fbi_learn.state_bc import StateBCConfig, StateObserver, position_columns, relative_rotation_columns
+    from fbi_learn.state_bc import StateBCConfig, StateObserver, position_columns
 
     attrs = dict(open_dataset(replayed_store).attrs)
     with pytest.raises(ValueError, match="object_features 'relative'"):
@@ -127,7 +127,7 @@ def test_cloud_state_observer_estimates_the_goal_from_the_rendered_clouds(replay
             obs_fn.reset()
             obs_fn.observe_step(env)
         seen, truth = cloud(env)["features"], exact(env)["features"]
-        pos, rel = position_columns(len(seen)), relative_rotation_columns(len(seen))
+        pos, rel = position_columns(len(seen)), slice(len(seen) - 4, len(seen))  # the relative rotation, last
         assert 1.0 < np.linalg.norm(truth[pos][:2]) and np.linalg.norm((seen - truth)[pos][:2]) < 0.4  # cm: the goal is 12-25 mm away
         assert abs(float(seen[rel] @ truth[rel])) > np.cos(np.radians(8) / 2)  # relative rotations within 8 degrees
         np.testing.assert_array_equal(np.delete(seen, np.r_[pos, rel]), np.delete(truth, np.r_[pos, rel]))
