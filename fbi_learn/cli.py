@@ -35,9 +35,9 @@ def _positive_int(s: str) -> int:
     return v
 
 
-POSITIVE = {"batch_size": _positive_int, "episodes": _positive_int, "warmup": _positive_int, "iters": _positive_int}
+POSITIVE = {"batch_size": _positive_int, "episodes": _positive_int, "action_steps": _positive_int, "warmup": _positive_int, "iters": _positive_int}
 #: the EvalConfig / BenchConfig fields the command line sets (their defaults live in the dataclasses)
-EVAL_OPTIONS = ["batch_size", "episodes", "seeds"]
+EVAL_OPTIONS = ["batch_size", "episodes", "seeds", "action_steps"]
 BENCH_OPTIONS = {"warmup": "--warmup", "iters": "--iters", "preset": "--config"}
 
 
@@ -89,6 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "observations made as replay makes them, 3 seeds x --episodes")
     add_config_arguments(e, EvalConfig, ["episodes"], types_=POSITIVE)
     add_config_arguments(e, EvalConfig, ["seeds"])
+    add_config_arguments(e, EvalConfig, ["action_steps"], types_=POSITIVE)
     e.add_argument("--zero-shot", action="store_true", help="closed loop on the unseen objects (scaled and chamfered cubes)")
 
     b = sub.add_parser("bench", help="batch-1 latency per component and end to end")
@@ -151,7 +152,8 @@ def main(argv: list[str] | None = None) -> int:
 
                 try:
                     results = closed_loop(args.run_dir, args.env, episodes=ev.episodes, seeds=ev.seeds,
-                                          device=args.device, zero_shot=args.zero_shot, reference=True)
+                                          device=args.device, zero_shot=args.zero_shot, reference=True,
+                                          action_steps=ev.action_steps)
                 except KeyError as exc:
                     raise ValueError(exc.args[0]) from None
                 for mode, res in results.items():

@@ -113,10 +113,16 @@ class CloudStateObserver(StateObserver):
 
 
 class FBIPolicy:
-    """A trained policy run as ``policy(obs) -> (n_action_steps, A)`` env actions."""
+    """A trained policy run as ``policy(obs) -> (action_steps, A)`` env actions: the first ``action_steps``
+    (default: the run's ``data.n_action_steps``) of each predicted chunk after t-1."""
 
-    def __init__(self, run_dir: str | Path, mode: str, device: str = "cpu", seed: int = 0):
+    def __init__(self, run_dir: str | Path, mode: str, device: str = "cpu", seed: int = 0,
+                 action_steps: int | None = None):
         self.model, self.cfg, self.meta = load_run(run_dir, device)
+        self.action_steps = action_steps or self.cfg.data.n_action_steps
+        if not 1 <= self.action_steps <= self.cfg.data.horizon - 1:
+            raise ValueError(f"{run_dir}: action_steps must be in [1, data.horizon - 1 = {self.cfg.data.horizon - 1}], "
+                             f"got {self.action_steps}")
         self.model.eval()
         self.device = torch.device(device)
         self.f2t = None
@@ -137,15 +143,17 @@ class FBIPolicy:
         tactile = None
         if self.f2t is not None:
             tactile = (self.f2t.predict_tactile(batch, self.gen) > self.f2t.thresholds["flow"]).float()
-        return self.model.predict_action(batch, self.gen, tactile=tactile)["action"][0].cpu().numpy()
+        chunk = self.model.predict_action(batch, self.gen, tactile=tactile)["action_pred"][0]
+        return chunk[1:1 + self.action_steps].cpu().numpy()
 
 
 def closed_loop(run_dir: str | Path, env_name: str, episodes: int = EvalConfig.episodes, seeds=(0, 1, 2), device: str = "cpu",
                 zero_shot: bool = False, env_options: dict | None = None, smoothing: SmoothingConfig | None = None,
-                reference: bool = False) -> dict:
+                reference: bool = False, action_steps: int | None = None) -> dict:
     """Success rates of a policy run in ``env_name`` in both modes (vision-only when it has a
     linked Flow2Tactile run, visuotactile otherwise too), mean and std over ``seeds``. Each
-    prediction's ``data.n_action_steps`` actions run before the next; ``smoothing``: none by default.
+    prediction's first ``action_steps`` actions (default ``data.n_action_steps``) run before the next;
+    ``smoothing``: none by default.
     ``reference``: also uniform random actions in chunks of the same length (``random actions``)."""
     from fbi_data.envs.closed_loop import evaluate, zero_shot_objects
 
@@ -157,7 +165,7 @@ def closed_loop(run_dir: str | Path, env_name: str, episodes: int = EvalConfig.e
     results = {}
     for mode in modes:
         results[mode] = evaluate(
-            FBIPolicy(run_dir, mode, device),
+            FBIPolicy(run_dir, mode, device, action_steps=action_steps),
             env_name,
             episodes=episodes,
             seeds=tuple(seeds),
@@ -171,6 +179,6 @@ def closed_loop(run_dir: str | Path, env_name: str, episodes: int = EvalConfig.e
 
         act_dim = make_env(env_name, **(env_options or {})).action_space.shape[0]
         results["random actions"] = evaluate(
-            RandomPolicy(act_dim, cfg.data.n_action_steps), env_name, episodes=episodes, seeds=tuple(seeds),
+            RandomPolicy(act_dim, action_steps or cfg.data.n_action_steps), env_name, episodes=episodes, seeds=tuple(seeds),
             objects=zero_shot_objects() if zero_shot else None, smoothing=smoothing, env_options=env_options)
     return results

@@ -131,12 +131,21 @@ class TableConfig:
     """learner episodes per corrective round"""
     dagger_rows: tuple[str, ...] = ("FBI visuotactile", STATE_BC_ROW)
     """learners given corrective rounds: rows of the table"""
+    action_steps: int | None = None
+    """actions every row runs per prediction in closed loop (the policies: the first of each predicted chunk;
+    the expert: its own plan of that length; the state baseline: trained to predict that many); None: the
+    learner's ``data.n_action_steps``. The policies' fits do not depend on it, so tables that differ only here
+    share them (their closed-loop stages are named apart)"""
 
     def __post_init__(self) -> None:
         unknown = [m for m in (*self.methods, *self.dagger_rows) if m not in METHOD_ROWS and m != STATE_BC_ROW]
         if unknown:
             raise ValueError(f"TableConfig: unknown rows {unknown}; rows: {[*METHOD_ROWS, STATE_BC_ROW]}")
         self.methods, self.dagger_rows, self.tasks = tuple(self.methods), tuple(self.dagger_rows), tuple(self.tasks)
+        if self.action_steps is not None and self.action_steps < 1:
+            raise ValueError(f"TableConfig.action_steps must be >= 1, got {self.action_steps}")
+        if self.action_steps is not None and self.dagger_rounds:  # pipelines/dagger.py rolls out the learner's own chunk
+            raise ValueError("TableConfig.action_steps cannot be combined with dagger_rounds > 0")
 
     @property
     def needs_flow2tactile(self) -> bool:
@@ -181,6 +190,10 @@ CONFIGS["quick"] = replace(CONFIGS["medium-cpu"], tasks=("inhand-push",), demos=
 # quick with DP3's execution (horizon 4, 3 actions run per prediction) instead of diffusion_policy's 16 / 8
 CONFIGS["quick-h4"] = replace(CONFIGS["quick"], policy_learner={**CPU_POLICY_LEARNER, "data.horizon": 4,
                                                                 "data.n_action_steps": 3})
+# quick with every row re-planning at every control step (1 action per prediction); the same policy fits as quick
+# (one work folder serves both), plus the object-goal row: the policies that read the goal gain from the feedback
+CONFIGS["quick-1step"] = replace(CONFIGS["quick"], action_steps=1,
+                                 methods=("FBI visuotactile", "FBI visuotactile, object-goal inputs", "DP3-like"))
 # the paper's scale on one GPU (docs/results.md: the command, the steps and the time at the measured steps/s):
 # 1,000 demos per task, 1,024 points, the `paper` preset's DP3-sized networks, 50k steps of batch 128 per fit
 CONFIGS["paper-gpu"] = TableConfig(demos=1000, points=1024, preset="paper", f2t_steps=50_000, policy_steps=50_000,
@@ -263,7 +276,8 @@ def closed_loop_run(run: Path, task: str, cfg: TableConfig) -> dict:
     """``fbi-learn eval RUN --env TASK``: every mode of the run, the paper's protocol."""
     from fbi_learn.closed_loop import closed_loop
 
-    res = closed_loop(run, task, episodes=cfg.eval_episodes, seeds=cfg.seeds, env_options=_eval_options(task, cfg))
+    res = closed_loop(run, task, episodes=cfg.eval_episodes, seeds=cfg.seeds, env_options=_eval_options(task, cfg),
+                      action_steps=cfg.action_steps)
     return {mode: _rate(r) for mode, r in res.items()}
 
 
@@ -372,8 +386,13 @@ def demo_horizon(cfg: TableConfig) -> int:
 
 
 def policy_chunk(cfg: TableConfig) -> int:
-    """Actions each prediction runs (``data.n_action_steps``): the execution of every row."""
-    return _learner_config(cfg).data.n_action_steps
+    """Actions each prediction runs (``action_steps``, else ``data.n_action_steps``): the execution of every row."""
+    return cfg.action_steps or _learner_config(cfg).data.n_action_steps
+
+
+def _execution(cfg: TableConfig) -> str:
+    """The suffix of the stage names that depend on ``action_steps`` (none for the learner's own execution)."""
+    return "" if cfg.action_steps is None else f" x{cfg.action_steps}"
 
 
 def run_table(cfg: TableConfig, work: Path) -> dict:
@@ -402,16 +421,20 @@ def run_table(cfg: TableConfig, work: Path) -> dict:
             link = ({"policy.flow2tactile_run": str(f2t)}
                     if overrides["policy.tactile"] == "tactile" and "FBI vision-only" in cfg.methods else {})
             st.run(f"fit {name} {task}", fit_run, store, runs[name], "policy", cfg, overrides | link)
-        results = {name: st.run(f"closed loop {name} {task}", closed_loop_run, runs[name], task, cfg) for name in names}
+        x = _execution(cfg)
+        results = {name: st.run(f"closed loop {name} {task}{x}", closed_loop_run, runs[name], task, cfg) for name in names}
         doc["main"][task] = {label: results[METHOD_ROWS[label][0]][METHOD_ROWS[label][1]] for label in cfg.methods}
-        bc, cloud_bc, split = tdir / "run_state_bc", tdir / "run_state_bc_cloud", next(iter(runs.values()))
-        st.run(f"fit state-bc {task}", fit_state_bc_run, rl, bc, split, cfg)
-        st.run(f"fit state-bc-cloud {task}", fit_state_bc_run, rl, cloud_bc, split, cfg, "relative")
+        suffix = x.replace(" ", "_")
+        bc, cloud_bc = tdir / f"run_state_bc{suffix}", tdir / f"run_state_bc_cloud{suffix}"
+        split = next(iter(runs.values()))
+        st.run(f"fit state-bc {task}{x}", fit_state_bc_run, rl, bc, split, cfg)
+        st.run(f"fit state-bc-cloud {task}{x}", fit_state_bc_run, rl, cloud_bc, split, cfg, "relative")
         doc["references"][task] = {
-            EXPERT_ROW: st.run(f"closed loop expert {task}", expert_run, task, cfg),
-            STATE_BC_ROW: st.run(f"closed loop state-bc {task}", state_bc_closed_loop, bc, task, cfg),
-            CLOUD_BC_ROW: st.run(f"closed loop state-bc-cloud {task}", cloud_bc_closed_loop, cloud_bc, task, cfg, store),
-            RANDOM_ROW: st.run(f"closed loop random {task}", random_run, task, cfg)}
+            EXPERT_ROW: st.run(f"closed loop expert {task}{x}", expert_run, task, cfg),
+            STATE_BC_ROW: st.run(f"closed loop state-bc {task}{x}", state_bc_closed_loop, bc, task, cfg),
+            CLOUD_BC_ROW: st.run(f"closed loop state-bc-cloud {task}{x}", cloud_bc_closed_loop, cloud_bc, task, cfg,
+                                 store),
+            RANDOM_ROW: st.run(f"closed loop random {task}{x}", random_run, task, cfg)}
         if cfg.ablation and task == ABLATION_TASK:
             doc["ablation"] = {label: results[run]["visuotactile"] for label, (run, _) in ABLATION.items()}
         if cfg.dagger_rounds:
@@ -477,7 +500,8 @@ def _data_scale(cfg: TableConfig, work: Path, st: Stages, doc: dict) -> dict:
             overrides["policy.flow2tactile_run"] = str(f2t)  # fitted by _flow2tactile_scale
         run = tdir / f"run_{run_name}_{n}ep"
         st.run(f"fit {run_name} {task} {n}ep", fit_run, store, run, "policy", cfg, overrides)
-        rows[str(n)] = st.run(f"closed loop {run_name} {task} {n}ep", closed_loop_run, run, task, cfg)[mode]
+        rows[str(n)] = st.run(f"closed loop {run_name} {task} {n}ep{_execution(cfg)}", closed_loop_run, run, task,
+                              cfg)[mode]
     rows[str(n_train)] = doc["main"][task][best]
     return {"method": best, "task": task, "rows": rows}
 
