@@ -195,15 +195,15 @@ class WindowDataset(torch.utils.data.Dataset):
         self.ends = np.concatenate(ends) if ends else np.zeros(0, np.int64)
         if len(self.frames) == 0:
             raise ValueError(f"dataset {store.path}: the selected episodes hold no two-frame window")
-        #: per-window integer arrays (len(self), ...) that ``cache_with``'s function computes, by key
+        #: per-window arrays (len(self), ...) that ``cache_with``'s function computes, by key
         self.cached: dict[str, np.ndarray] = {}
         self._cache_fn: Callable[[dict[str, torch.Tensor]], dict[str, np.ndarray]] | None = None
         self._is_cached = np.zeros(len(self.frames), bool)
 
     def cache_with(self, fn: Callable[[dict[str, torch.Tensor]], dict[str, np.ndarray]]) -> None:
-        """Keep what ``fn(raw batch) -> {key: (B, ...) integer array}`` computes from the windows' data
-        alone (e.g. nearest-neighbour indices): computed for a window in the first batch that holds it,
-        then served by ``batch`` under its key in the dtype ``fn`` gave (int16 indices are a quarter of the
+        """Keep what ``fn(raw batch) -> {key: (B, ...) array}`` computes from the windows' data alone
+        (nearest-neighbour indices, the object's rigid fit to the goal): computed for a window in the first
+        batch that holds it, then served by ``batch`` under its key in the dtype ``fn`` gave (int16 indices are a quarter of the
         bytes of int64 to copy to a GPU), so a run never computes it twice and never before it needs it."""
         self._cache_fn = fn
         self.cached.clear()

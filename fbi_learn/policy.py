@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -66,6 +67,8 @@ class VisuotactilePolicy(nn.Module):
         if self.cfg.object_goal_truth and self.training:  # the config asks object_goal with it
             nb["object_goal"] = true_object_to_goal(batch["point_cloud"][:, 1].to(dev), batch["segment"][:, 1].to(dev),
                                                     batch["object_pose"].to(dev), batch["goal_pose"].to(dev))
+        elif self.cfg.object_goal and "object_goal" in batch:  # the window's fit, kept by the dataset
+            nb["object_goal"] = batch["object_goal"].to(dev)
         elif self.cfg.object_goal:
             nb["object_goal"] = object_to_goal(batch["point_cloud"][:, 1].to(dev), batch["segment"][:, 1].to(dev),
                                                batch["goal"].to(dev))
@@ -130,6 +133,18 @@ class VisuotactilePolicy(nn.Module):
         n = self.normalizer
         err = F.mse_loss(n.normalize("action", pred), n.normalize("action", batch["action"].to(pred.device)))
         return {"action_mse": float(err)}
+
+
+def cache_object_goal(ds: Any) -> None:
+    """Let ``ds`` (a WindowDataset) keep each window's :func:`object_to_goal` features (``policy.object_goal``)
+    from the first batch that holds it: the five-start ICP depends on the window's P(t) and goal cloud alone, and
+    fitting it anew for every batch made it most of a CPU training step."""
+
+    def object_goal(batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+        feats = object_to_goal(batch["point_cloud"][:, 1], batch["segment"][:, 1], batch["goal"])
+        return {"object_goal": feats.cpu().numpy().astype(np.float32)}
+
+    ds.cache_with(object_goal)
 
 
 def policy_dims(store_arrays: dict[str, Any], cfg: PolicyConfig, horizon: int, n_action_steps: int) -> dict[str, int]:

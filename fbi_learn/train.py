@@ -39,7 +39,7 @@ from .dataset import WindowDataset, fit_normalizer, open_store, required_keys, s
 from .flow2tactile import Flow2Tactile, cache_neighbours, calibrate_thresholds, flow2tactile_dims
 from .generative import make_targets
 from .normalize import MinMaxNormalizer
-from .policy import VisuotactilePolicy, policy_dims
+from .policy import VisuotactilePolicy, cache_object_goal, policy_dims
 from .step import GRAPH_WARMUP, SEED_STRIDE, TrainStep, graphs, make_optimizer, set_graph_mode
 
 #: written into every run directory: only a folder holding it is taken for a run (resumed, written into)
@@ -314,6 +314,9 @@ def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distrib
     if cfg.model == "flow2tactile" and cfg.flow2tactile.cache_neighbours:  # same indices, searched once per window
         for ds in (train_ds, val_ds):
             cache_neighbours(model, ds)
+    if cfg.model == "policy" and cfg.policy.object_goal:  # the same ICP fit of a window, made once
+        for ds in (train_ds, val_ds):
+            cache_object_goal(ds)
     tc = cfg.train
     rows = ctx.rows(tc.batch_size)
     if ctx.is_main:

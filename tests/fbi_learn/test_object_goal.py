@@ -112,6 +112,28 @@ def test_the_policy_trains_its_goal_input_on_the_true_poses_and_runs_it_on_the_f
         fit_tiny(tiny_store, tmp_path / "old", "policy", 2, sets)
 
 
+def test_a_window_s_fit_is_made_once_and_served_to_the_policy_as_made(tiny_store, tmp_path, fit_tiny, monkeypatch):
+    from fbi_learn import policy as policy_module
+    from fbi_learn.dataset import WindowDataset, open_store, required_keys
+    from fbi_learn.policy import cache_object_goal
+    from fbi_learn.train import load_run
+
+    run = fit_tiny(tiny_store, tmp_path / "goal", "policy", 2, ["policy.object_goal=true"])
+    model, cfg, _ = load_run(run)
+    store = open_store(tiny_store, required_keys("policy", cfg.policy.tactile, True))
+    ds = WindowDataset(store, np.arange(store.n_episodes), cfg.data.horizon)
+    cache_object_goal(ds)
+    first = ds.batch(np.arange(6))
+    fit = object_to_goal(first["point_cloud"][:, 1], first["segment"][:, 1], first["goal"])
+    torch.testing.assert_close(first["object_goal"], fit)
+    calls = []  # the policy's ICP, counted
+    monkeypatch.setattr(policy_module, "object_to_goal", lambda *a: calls.append(1) or object_to_goal(*a))
+    again = ds.batch(np.array([5, 2, 0]))
+    assert model.eval().preprocess(again)["object_goal"].equal(fit[[5, 2, 0]]) and not calls
+    uncached = WindowDataset(store, np.arange(store.n_episodes), cfg.data.horizon).batch(np.array([5, 2, 0]))
+    assert model.eval().preprocess(uncached)["object_goal"].equal(fit[[5, 2, 0]]) and calls == [1]
+
+
 def test_torch_quat_to_matrix_is_the_numpy_one_batched():
     from fbi_data.rotation import quat_to_matrix as quat_to_matrix_torch
 
