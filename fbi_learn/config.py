@@ -193,12 +193,12 @@ class Flow2TactileConfig:
     keypoint encoders (each 3 to 7 inputs -> ``input_hidden`` -> ``flow_width``) and the object
     segmentation's. They run over every point (and every point's neighbours): at ``tiny`` size they are
     most of a step's arithmetic."""
-    input_norm: bool = True
+    input_norm: bool = False
     """LayerNorm between the layers of the per-point and per-neighbour networks: the flow model's four
     input networks, the segmentation's neighbourhood network and the search modules' token (and scene)
-    networks. Off, they are Linear + ReLU, as PointNet's: at ``tiny`` size on a CPU the LayerNorms
-    over 16 channels are a fifth of a step (docs/benchmarks.md). The heads and the search's
-    transformer keep theirs."""
+    networks. Off (every preset), they are Linear + ReLU, as PointNet's: without them every contact source
+    learned better at ``tiny`` and ``cpu`` sizes (docs/learning.md), and at ``paper`` size on a GPU they were
+    45 % of a step's kernel time (docs/benchmarks.md). The heads and the search's transformer keep theirs."""
     embed_dim: int = 64
     """Width of the sinusoidal embeddings of t and d in the flow model."""
     search_knn: int = 16
@@ -459,12 +459,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     # What ``fbi-learn fit`` runs without --config where no GPU is present (``CPU_PRESET``): networks between
     # tiny and default, a small batch and few steps, so that the README's fit takes minutes on a 2-core CPU.
-    # Its Flow2Tactile input networks have no LayerNorm: on the medium table's demos every contact source
-    # then learned better, to F1 0.516 on push (docs/results.md).
     "cpu": {
         "policy": {"point_hidden": [32, 64, 128], "visual_out": 64, "state_hidden": [64, 64], "state_out": 64,
                    "tactile_hidden": [64, 64, 64], "tactile_out": 64, "unet_dims": [64, 128, 256], "embed_dim": 64},
-        "flow2tactile": {"flow_width": 32, "embed_dim": 32, "search_dim": 32, "search_heads": 4, "input_norm": False,
+        "flow2tactile": {"flow_width": 32, "embed_dim": 32, "search_dim": 32, "search_heads": 4,
                          "flow_knn": 8, "search_knn": 8, "calibration_windows": 300},
         "train": {"batch_size": 8, "lr": 1e-3, "warmup_steps": 20, "steps": 300, "log_every": 10,
                   "val_every": 100, "ckpt_every": 100, "val_batches": 2},
@@ -478,7 +476,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "policy": {"point_hidden": [16, 16, 32], "visual_out": 16, "state_hidden": [16, 16], "state_out": 16,
                    "tactile_hidden": [16, 16, 16], "tactile_out": 16, "fusion_tokens": 2, "fusion_heads": 2,
                    "unet_dims": [16, 32], "embed_dim": 16, "n_groups": 4},
-        "flow2tactile": {"flow_width": 16, "input_hidden": 16, "input_norm": False, "embed_dim": 16, "search_dim": 16,
+        "flow2tactile": {"flow_width": 16, "input_hidden": 16, "embed_dim": 16, "search_dim": 16,
                          "search_heads": 1, "flow_knn": 4, "search_knn": 8, "search_mix_stride": 4},
         "train": {"batch_size": 8, "lr": 1e-3, "warmup_steps": 5, "steps": 100, "log_every": 5,
                   "val_every": 50, "ckpt_every": 50},

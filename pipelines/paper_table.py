@@ -669,15 +669,16 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     doc["name"] = a.config
     text = format_table(doc)
-    _write_json(work / "table.json", doc)
-    (work / "table.md").write_text(text + "\n")
-    draw_table(doc, work / "table.png")
+    name = "table" + _execution(CONFIGS[a.config]).replace(" ", "_")  # tables of one work folder's fits, apart
+    _write_json(work / f"{name}.json", doc)
+    (work / f"{name}.md").write_text(text + "\n")
+    draw_table(doc, work / f"{name}.png")
     print("\n" + text)
     print("\n| stage | wall time (s) |\n|---|---|")
     for k, v in doc["times_s"].items():
         print(f"| {k} | {v:.1f} |")
     print(f"| total (this run, finished stages skipped) | {time.time() - t0:.1f} |")
-    print(f"\nwritten: {work}/table.md, table.json, table.png")
+    print(f"\nwritten: {work}/{name}.md, {name}.json, {name}.png")
     return 0
 
 

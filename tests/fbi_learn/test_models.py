@@ -82,8 +82,8 @@ def test_input_norm_off_takes_the_layernorms_out_of_the_per_point_networks_only(
         return sum(isinstance(m, torch.nn.LayerNorm) for m in net)
 
     over = tiny_overrides + ["flow2tactile.search_global=true"]
-    plain, _ = _model(tiny_batch, over + ["flow2tactile.input_norm=false"], "flow2tactile")
-    normed, _ = _model(tiny_batch, over, "flow2tactile")
+    plain, _ = _model(tiny_batch, over, "flow2tactile")  # the default
+    normed, _ = _model(tiny_batch, over + ["flow2tactile.input_norm=true"], "flow2tactile")
     inputs = ("flow.local", "flow.point", "flow.glob", "flow.kin", "segment.local", "search.token", "search.scene",
               "pc_search.token")
     for name in inputs:

@@ -53,6 +53,11 @@ def test_closed_loop_observes_like_replay_and_reports_success(replayed_store, tm
     run = fit_tiny(replayed_store, tmp_path / "policy", "policy", 10)
     chunk = FBIPolicy(run, "visuotactile")(obs)
     assert chunk.shape == (8, 20) and np.all(np.isfinite(chunk))
+    # action_steps: the first k of the same prediction (the same sampling noise), up to the horizon after t-1
+    np.testing.assert_array_equal(FBIPolicy(run, "visuotactile", action_steps=3)(obs), chunk[:3])
+    assert FBIPolicy(run, "visuotactile", action_steps=15)(obs).shape == (15, 20)
+    with pytest.raises(ValueError, match=r"action_steps must be in \[1, data.horizon - 1 = 15\]"):
+        FBIPolicy(run, "visuotactile", action_steps=16)
     res = closed_loop(run, "inhand-push", episodes=1, seeds=(0,))
     r = res["visuotactile"]
     assert 0.0 <= r["success_mean"] <= 1.0 and r["seeds"] == [0]
@@ -102,6 +107,9 @@ def test_eval_env_from_the_command_line_prints_each_seed_and_a_random_reference(
     assert "random actions: success over 2 seeds" in out
     saved = json.loads((run / "closed_loop_inhand-push.json").read_text())
     assert set(saved) == {"visuotactile", "random actions"} and saved["visuotactile"]["seeds"] == [3, 4]
+    with pytest.raises(SystemExit):
+        main(["eval", str(run), "--env", "inhand-push", "--action-steps", "0"])
+    assert "--action-steps" in capsys.readouterr().err
 
 
 def test_cloud_state_observer_estimates_the_goal_from_the_rendered_clouds(replayed_store):

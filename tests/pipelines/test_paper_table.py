@@ -26,6 +26,7 @@ from pipelines.paper_table import (
     Stages,
     TableConfig,
     fit_sets,
+    format_table,
     main,
     policy_chunk,
 )
@@ -127,6 +128,29 @@ def test_rerun_skips_finished_stages_and_redoes_a_missing_one(smoke_table, capsy
     assert "[closed loop dp3 inhand-push] done before" not in out and "[closed loop dp3 inhand-push]" in out
     again = json.loads((work / "table.json").read_text())
     assert again["main"]["inhand-push"]["DP3-like"] == doc["main"]["inhand-push"]["DP3-like"]  # seeded: same rates
+
+
+def test_a_table_of_another_execution_shares_the_fits_and_names_its_closed_loops_apart(smoke_table):
+    from dataclasses import replace
+
+    from pipelines.paper_table import run_table
+
+    work, doc = smoke_table
+    with pytest.raises(ValueError, match="action_steps cannot be combined with dagger_rounds"):
+        replace(SMOKE, action_steps=2)
+    cfg = replace(SMOKE, action_steps=2, dagger_rounds=0, ablation=False, data_scale_rows=False,
+                  methods=("FBI visuotactile", "DP3-like"))
+    again = run_table(cfg, work)
+    new = set(again["times_s"]) - set(doc["times_s"])  # the stages this table ran: none of the policies' fits
+    assert new and all(k.endswith(" x2") for k in new) and not any(k.startswith("fit fbi") or k.startswith("fit dp3")
+                                                                    for k in new)
+    assert {"closed loop fbi inhand-push x2", "fit state-bc inhand-push x2", "closed loop expert inhand-push x2"} <= new
+    assert again["chunk"] == 2 and policy_chunk(cfg) == 2 and doc["chunk"] == policy_chunk(SMOKE)
+    for rows in (*again["main"].values(), *again["references"].values()):
+        for r in rows.values():
+            _check_rate(r)
+    assert json.loads((work / "push" / "run_state_bc_x2" / "config.json").read_text())["config"]["n_action_steps"] == 2
+    assert "runs 2 actions per prediction" in format_table(again)
 
 
 def test_failed_stage_is_named_and_leaves_no_record(tmp_path):
