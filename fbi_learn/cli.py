@@ -35,7 +35,8 @@ def _positive_int(s: str) -> int:
     return v
 
 
-POSITIVE = {"batch_size": _positive_int, "episodes": _positive_int, "action_steps": _positive_int, "warmup": _positive_int, "iters": _positive_int}
+POSITIVE = {"batch_size": _positive_int, "episodes": _positive_int, "action_steps": _positive_int,
+            "warmup": _positive_int, "iters": _positive_int}
 #: the EvalConfig / BenchConfig fields the command line sets (their defaults live in the dataclasses)
 EVAL_OPTIONS = ["batch_size", "episodes", "seeds", "action_steps"]
 BENCH_OPTIONS = {"warmup": "--warmup", "iters": "--iters", "preset": "--config"}

@@ -203,8 +203,9 @@ class WindowDataset(torch.utils.data.Dataset):
     def cache_with(self, fn: Callable[[dict[str, torch.Tensor]], dict[str, np.ndarray]]) -> None:
         """Keep what ``fn(raw batch) -> {key: (B, ...) array}`` computes from the windows' data alone
         (nearest-neighbour indices, the object's rigid fit to the goal): computed for a window in the first
-        batch that holds it, then served by ``batch`` under its key in the dtype ``fn`` gave (int16 indices are a quarter of the
-        bytes of int64 to copy to a GPU), so a run never computes it twice and never before it needs it."""
+        batch that holds it, then served by ``batch`` under its key in the dtype ``fn`` gave (int16 indices
+        are a quarter of the bytes of int64 to copy to a GPU), so a run never computes it twice and never
+        before it needs it."""
         self._cache_fn = fn
         self.cached.clear()
         self._is_cached[:] = False

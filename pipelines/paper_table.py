@@ -199,7 +199,7 @@ CONFIGS["quick-1step"] = replace(CONFIGS["quick"], action_steps=1,
 CONFIGS["paper-gpu"] = TableConfig(demos=1000, points=1024, preset="paper", f2t_steps=50_000, policy_steps=50_000,
                                    eval_episodes=20, data_scale=(100, 300), device="cuda", dagger_rounds=3,
                                    dagger_episodes=200, state_bc_steps=10_000,
-                                   learner={"train.val_every": 5000, "train.ckpt_every": 2000})
+                                   learner={"train.val_every": 5000, "train.ckpt_every": 2000, "train.cuda_graph": True})
 # medium's sizes on 5 demos, 20 steps and one episode per seed: the unit costs of docs/results.md's estimate
 CONFIGS["probe"] = replace(CONFIGS["medium"], demos=5, f2t_steps=20, policy_steps=20, eval_episodes=1, data_scale=(2,))
 
