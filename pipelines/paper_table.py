@@ -506,6 +506,10 @@ def _data_scale(cfg: TableConfig, work: Path, st: Stages, doc: dict) -> dict:
     return {"method": best, "task": task, "rows": rows}
 
 
+def _actions(doc: dict) -> str:
+    return f"{doc['chunk']} action" + ("s" if doc["chunk"] != 1 else "")
+
+
 def _pct(r: dict) -> str:
     return f"{100 * r['success_mean']:.1f} ± {100 * r['success_std']:.1f}"
 
@@ -527,7 +531,7 @@ def format_table(doc: dict) -> str:
     tasks = list(doc["main"])
     seeds, eps = doc["config"]["seeds"], doc["config"]["eval_episodes"]
     title = (f"Closed-loop success (%), mean ± std over {len(seeds)} seeds x {eps} episodes (0.1 rad / 1 mm): first touch / "
-             f"held (within the threshold for 5 control steps); every row runs {doc['chunk']} actions per prediction, "
+             f"held (within the threshold for 5 control steps); every row runs {_actions(doc)} per prediction, "
              "no smoothing")
     out = [title, "", "| method | " + " | ".join(SHORT[t] for t in tasks) + " | average (first touch) |",
            "|---" * (len(tasks) + 2) + "|"]
@@ -643,7 +647,7 @@ def draw_table(doc: dict, path: Path) -> None:
         ax.set_title("Flow2Tactile data scale", fontsize=9)
         ax.legend(fontsize=6)
     fig.suptitle(f"mean ± std over {len(seeds)} seeds x {eps} episodes (0.1 rad / 1 mm), "
-                 f"{doc['chunk']} actions per prediction, no smoothing", fontsize=10)
+                 f"{_actions(doc)} per prediction, no smoothing", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
