@@ -426,7 +426,7 @@ class EvalConfig:
     """Closed-loop evaluation seeds (with --env): each its own range of env seeds, disjoint from the demos'."""
     action_steps: int | None = None
     """Actions run per prediction in closed loop (with --env), the first of each predicted chunk: 1 re-plans at
-    every control step. None: the run's ``data.n_action_steps``. Training does not depend on it."""
+    every control step. Unset: the run's ``data.n_action_steps``. Training does not depend on it."""
 
     def __post_init__(self) -> None:
         if self.action_steps is not None and self.action_steps < 1:
