@@ -314,7 +314,9 @@ def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distrib
     if cfg.model == "flow2tactile" and cfg.flow2tactile.cache_neighbours:  # same indices, searched once per window
         for ds in (train_ds, val_ds):
             cache_neighbours(model, ds)
-    if cfg.model == "policy" and cfg.policy.object_goal:  # the same ICP fit of a window, made once
+    # the same ICP fit of a window, made once; a fit on the true motion never reads it (its training and
+    # validation preprocess in training mode)
+    if cfg.model == "policy" and cfg.policy.object_goal and not cfg.policy.object_goal_truth:
         for ds in (train_ds, val_ds):
             cache_object_goal(ds)
     tc = cfg.train

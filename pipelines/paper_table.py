@@ -390,9 +390,10 @@ def policy_chunk(cfg: TableConfig) -> int:
     return cfg.action_steps or _learner_config(cfg).data.n_action_steps
 
 
-def _execution(cfg: TableConfig) -> str:
-    """The suffix of the stage names that depend on ``action_steps`` (none for the learner's own execution)."""
-    return "" if cfg.action_steps is None else f" x{cfg.action_steps}"
+def _execution(cfg: TableConfig, sep: str = " ") -> str:
+    """The suffix of the stage names (``sep`` " ") and of the run folders and table files (``sep`` "_") that
+    depend on ``action_steps``; none for the learner's own execution."""
+    return "" if cfg.action_steps is None else f"{sep}x{cfg.action_steps}"
 
 
 def run_table(cfg: TableConfig, work: Path) -> dict:
@@ -424,7 +425,7 @@ def run_table(cfg: TableConfig, work: Path) -> dict:
         x = _execution(cfg)
         results = {name: st.run(f"closed loop {name} {task}{x}", closed_loop_run, runs[name], task, cfg) for name in names}
         doc["main"][task] = {label: results[METHOD_ROWS[label][0]][METHOD_ROWS[label][1]] for label in cfg.methods}
-        suffix = x.replace(" ", "_")
+        suffix = _execution(cfg, "_")
         bc, cloud_bc = tdir / f"run_state_bc{suffix}", tdir / f"run_state_bc_cloud{suffix}"
         split = next(iter(runs.values()))
         st.run(f"fit state-bc {task}{x}", fit_state_bc_run, rl, bc, split, cfg)
@@ -673,7 +674,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     doc["name"] = a.config
     text = format_table(doc)
-    name = "table" + _execution(CONFIGS[a.config]).replace(" ", "_")  # tables of one work folder's fits, apart
+    name = "table" + _execution(CONFIGS[a.config], "_")  # tables of one work folder's fits, apart
     _write_json(work / f"{name}.json", doc)
     (work / f"{name}.md").write_text(text + "\n")
     draw_table(doc, work / f"{name}.png")
