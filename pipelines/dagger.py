@@ -52,10 +52,17 @@ class DaggerConfig:
     """Corrective rounds after the first learner."""
     episodes: int = 40
     """Learner episodes per round."""
+    action_steps: int | None = None
+    """Actions the learner runs per prediction in its rounds (the first of each predicted chunk; 1 re-plans at
+    every control step), as its closed loop runs it. None: the run's own chunk."""
+    device: str = "cpu"
+    """Where the refits train."""
 
     def __post_init__(self) -> None:
         if self.rounds < 1 or self.episodes < 1:
             raise ValueError(f"DaggerConfig: rounds and episodes must be >= 1, got {self.rounds} / {self.episodes}")
+        if self.action_steps is not None and self.action_steps < 1:
+            raise ValueError(f"DaggerConfig: action_steps must be >= 1, got {self.action_steps}")
 
 
 class _Recorder:
@@ -121,13 +128,13 @@ def append_to_store(rl: Path, store: Path) -> dict:
     return {"store": str(store), "episodes": open_dataset(store).num_episodes, "frames_added": summary.frames}
 
 
-def refit(store: Path, first_run: Path, run: Path) -> dict:
+def refit(store: Path, first_run: Path, run: Path, device: str = "cpu") -> dict:
     """The learner of ``first_run`` trained again from scratch on ``store`` (resuming a cut-off fit)."""
     from fbi_learn.config import RunConfig
     from fbi_learn.train import fit
 
     cfg = RunConfig.load(first_run / "config.json")
-    fit(store, run, cfg, resume=(run / "checkpoint.pt").exists(), device="cpu", progress=True)
+    fit(store, run, cfg, resume=(run / "checkpoint.pt").exists(), device=device, progress=True)
     return {"run": str(run)}
 
 
@@ -141,17 +148,31 @@ def refit_state_bc(files: list[str], first_run: Path, run: Path) -> dict:
     return {"run": str(run)}
 
 
-def learner_of(run: Path, store: Path | None):
-    """(chunk policy, obs_fn) of a policy run or a state-BC run."""
+class _FirstActions:
+    """The first ``k`` actions of each chunk of a state-BC policy (it predicts its own chunk length)."""
+
+    def __init__(self, policy, k: int):
+        self.policy, self.k = policy, k
+
+    def __call__(self, obs):
+        return self.policy(obs)[: self.k]
+
+
+def learner_of(run: Path, store: Path | None, action_steps: int | None = None):
+    """(chunk policy, obs_fn) of a policy run or a state-BC run, running ``action_steps`` actions per
+    prediction (None: the run's own chunk)."""
     from fbi_learn.state_bc import StateBCPolicy, StateObserver, is_state_bc_run
 
     if is_state_bc_run(run):
         policy = StateBCPolicy(run)
-        return policy, StateObserver(policy.config)
+        chunk = policy.config.n_action_steps
+        if action_steps is not None and action_steps > chunk:
+            raise ValueError(f"{run}: the state-BC run predicts {chunk} actions, fewer than action_steps {action_steps}")
+        return (policy if action_steps in (None, chunk) else _FirstActions(policy, action_steps)), StateObserver(policy.config)
     from fbi_data.dataset import open_dataset
     from fbi_learn.closed_loop import FBIPolicy, ReplayObserver
 
-    return FBIPolicy(run, "visuotactile"), ReplayObserver(dict(open_dataset(store).attrs))
+    return FBIPolicy(run, "visuotactile", action_steps=action_steps), ReplayObserver(dict(open_dataset(store).attrs))
 
 
 def run_dagger(expert_dir: Path, first_run: Path, work: Path, cfg: DaggerConfig, store: Path | None = None,
@@ -179,7 +200,7 @@ def run_dagger(expert_dir: Path, first_run: Path, work: Path, cfg: DaggerConfig,
     tag = tag or work.name
     runs, rounds, files = [first_run], [], [str(demos)] if state_bc else []
     for r in range(1, cfg.rounds + 1):
-        learner, obs_fn = learner_of(runs[-1], grown)
+        learner, obs_fn = learner_of(runs[-1], grown, cfg.action_steps)
         rl = work / f"round{r}.h5"
         rounds.append(st.run(f"dagger {tag} collect {r}", collect_corrections, learner, obs_fn,
                              lambda o: agent.act(o[None])[0], task, options, rl, r, cfg.episodes))
@@ -189,7 +210,7 @@ def run_dagger(expert_dir: Path, first_run: Path, work: Path, cfg: DaggerConfig,
             st.run(f"dagger {tag} fit {r}", refit_state_bc, list(files), first_run, run)
         else:
             st.run(f"dagger {tag} append {r}", append_to_store, rl, grown)
-            st.run(f"dagger {tag} fit {r}", refit, grown, first_run, run)
+            st.run(f"dagger {tag} fit {r}", refit, grown, first_run, run, cfg.device)
         runs.append(run)
     return {"task": task, "runs": [str(r) for r in runs], "rounds": rounds}
 
@@ -203,9 +224,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--work", required=True, help="working directory of every round (a rerun resumes it)")
     p.add_argument("--rounds", type=int, default=DaggerConfig.rounds)
     p.add_argument("--episodes", type=int, default=DaggerConfig.episodes)
+    p.add_argument("--action-steps", type=int, default=None,
+                   help="actions the learner runs per prediction in its rounds (default: the run's own chunk)")
+    p.add_argument("--device", default=DaggerConfig.device, help="where the refits train (cpu, cuda)")
     a = p.parse_args(argv)
     try:
-        res = run_dagger(Path(a.expert), Path(a.run), Path(a.work), DaggerConfig(a.rounds, a.episodes),
+        res = run_dagger(Path(a.expert), Path(a.run), Path(a.work),
+                         DaggerConfig(a.rounds, a.episodes, a.action_steps, a.device),
                          Path(a.store) if a.store else None, Path(a.demos) if a.demos else None)
     except (ValueError, RuntimeError, FileNotFoundError) as exc:
         print(f"dagger: error: {exc}", file=sys.stderr)

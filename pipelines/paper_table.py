@@ -144,8 +144,6 @@ class TableConfig:
         self.methods, self.dagger_rows, self.tasks = tuple(self.methods), tuple(self.dagger_rows), tuple(self.tasks)
         if self.action_steps is not None and self.action_steps < 1:
             raise ValueError(f"TableConfig.action_steps must be >= 1, got {self.action_steps}")
-        if self.action_steps is not None and self.dagger_rounds:  # pipelines/dagger.py rolls out the learner's own chunk
-            raise ValueError("TableConfig.action_steps cannot be combined with dagger_rounds > 0")
 
     @property
     def needs_flow2tactile(self) -> bool:
@@ -194,6 +192,10 @@ CONFIGS["quick-h4"] = replace(CONFIGS["quick"], policy_learner={**CPU_POLICY_LEA
 # (one work folder serves both), plus the object-goal row: the policies that read the goal gain from the feedback
 CONFIGS["quick-1step"] = replace(CONFIGS["quick"], action_steps=1,
                                  methods=("FBI visuotactile", "FBI visuotactile, object-goal inputs", "DP3-like"))
+# quick-1step with 3 corrective rounds (40 episodes each) of the object-goal row and of the state baseline, both
+# rolled out at one action per prediction (the same work folder: the first fits are quick-1step's); hours on this CPU
+CONFIGS["quick-1step-dagger"] = replace(CONFIGS["quick-1step"], dagger_rounds=3,
+                                        dagger_rows=("FBI visuotactile, object-goal inputs", STATE_BC_ROW))
 # the paper's scale on one GPU (docs/results.md: the command, the steps and the time at the measured steps/s):
 # 1,000 demos per task, 1,024 points, the `paper` preset's DP3-sized networks, 50k steps of batch 128 per fit
 CONFIGS["paper-gpu"] = TableConfig(demos=1000, points=1024, preset="paper", f2t_steps=50_000, policy_steps=50_000,
@@ -361,12 +363,14 @@ def dagger_runs(task: str, tdir: Path, first: Path, cfg: TableConfig, st: Stages
     from fbi_learn.state_bc import is_state_bc_run
     from pipelines.dagger import DaggerConfig, run_dagger
 
-    res = run_dagger(TASKS[task], first, tdir / f"dagger_{name}", DaggerConfig(cfg.dagger_rounds, cfg.dagger_episodes),
-                     store=tdir / "dataset.zarr", demos=tdir / "rl.h5", stages=st, tag=f"{name} {task}")
+    x = _execution(cfg)
+    dcfg = DaggerConfig(cfg.dagger_rounds, cfg.dagger_episodes, cfg.action_steps, cfg.device)
+    res = run_dagger(TASKS[task], first, tdir / f"dagger_{name}{_execution(cfg, '_')}", dcfg,
+                     store=tdir / "dataset.zarr", demos=tdir / "rl.h5", stages=st, tag=f"{name} {task}{x}")
     fn = state_bc_closed_loop if is_state_bc_run(first) else (lambda *a: closed_loop_run(*a)["visuotactile"])
     rows = {}
     for r, run in enumerate(res["runs"][1:], start=1):
-        rows[str(r)] = st.run(f"closed loop dagger {name} {task} round {r}", fn, Path(run), task, cfg)
+        rows[str(r)] = st.run(f"closed loop dagger {name} {task}{x} round {r}", fn, Path(run), task, cfg)
     return {"rounds": res["rounds"], "rows": rows, "episodes_per_round": cfg.dagger_episodes}
 
 

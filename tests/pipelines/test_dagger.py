@@ -4,13 +4,14 @@ import json
 
 import mujoco
 import numpy as np
+import pytest
 
 from fbi_data.envs.seeds import dagger_seed
 from fbi_data.mjmodel.files import compile_model_xml
 from fbi_data.trajectory import read_trajectory, validate_file
 from fbi_learn.state_bc import StateBCConfig, fit_state_bc
 from pipelines.collect import collect
-from pipelines.dagger import DaggerConfig, main, run_dagger
+from pipelines.dagger import DaggerConfig, learner_of, main, run_dagger
 from pipelines.ppo_train import load_agent
 
 
@@ -50,3 +51,17 @@ def test_state_bc_rounds_record_learner_states_with_expert_labels(tiny_run, tmp_
     assert main(["--expert", str(run_dir), "--run", str(first), "--demos", str(demos), "--work", str(work),
                  "--rounds", "2", "--episodes", "2"]) == 0
     assert capsys.readouterr().out.count("done before") == 4
+
+
+
+def test_a_state_bc_learner_runs_the_first_actions_of_its_chunk(tmp_path):
+    demos = tmp_path / "demos.h5"
+    collect(lambda o: np.zeros(20), "inhand-push", demos, 1, {"max_steps": 20}, progress=False)
+    run = fit_state_bc(demos, tmp_path / "bc", StateBCConfig(n_action_steps=3, steps=2, batch_size=4))
+    obs = {"features": np.zeros(json.loads((run / "config.json").read_text())["n_features"], np.float32)}
+    full, _ = learner_of(run, None)
+    first, _ = learner_of(run, None, 1)
+    assert full(obs).shape == (3, 20) and first(obs).shape == (1, 20)
+    np.testing.assert_array_equal(first(obs), full(obs)[:1])
+    with pytest.raises(ValueError, match="predicts 3 actions, fewer than action_steps 4"):
+        learner_of(run, None, 4)

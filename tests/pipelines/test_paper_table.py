@@ -136,15 +136,20 @@ def test_a_table_of_another_execution_shares_the_fits_and_names_its_closed_loops
     from pipelines.paper_table import run_table
 
     work, doc = smoke_table
-    with pytest.raises(ValueError, match="action_steps cannot be combined with dagger_rounds"):
-        replace(SMOKE, action_steps=2)
-    cfg = replace(SMOKE, action_steps=2, dagger_rounds=0, ablation=False, data_scale_rows=False,
-                  methods=("FBI visuotactile", "DP3-like"))
+    cfg = replace(SMOKE, action_steps=2, ablation=False, data_scale_rows=False,
+                  methods=("FBI visuotactile", "FBI visuotactile, object-goal inputs", "DP3-like"),
+                  dagger_rows=("FBI visuotactile, object-goal inputs",), tasks=("inhand-push",))
     again = run_table(cfg, work)
-    new = set(again["times_s"]) - set(doc["times_s"])  # the stages this table ran: none of the policies' fits
-    assert new and all(k.endswith(" x2") for k in new) and not any(k.startswith("fit fbi") or k.startswith("fit dp3")
-                                                                    for k in new)
-    assert {"closed loop fbi inhand-push x2", "fit state-bc inhand-push x2", "closed loop expert inhand-push x2"} <= new
+    new = set(again["times_s"]) - set(doc["times_s"])  # the stages this table ran: none of the first policies' fits
+    assert new and all(k.endswith(" x2") or " x2 " in k for k in new)
+    assert not any(k.startswith("fit fbi") or k.startswith("fit dp3") for k in new)
+    assert {"closed loop fbi inhand-push x2", "fit state-bc inhand-push x2", "closed loop expert inhand-push x2",
+            "dagger fbi-goal inhand-push x2 fit 1", "closed loop dagger fbi-goal inhand-push x2 round 1"} <= new
+    # the corrective round of this execution has its own store and learner beside the first execution's
+    grown = open_dataset(work / "push" / "dagger_fbi-goal_x2" / "dataset.zarr")
+    assert list(grown.episode_names)[-1] == "dagger_r01_0000"
+    assert (work / "push" / "dagger_fbi-goal" / "run_round1" / "model.pt").exists()
+    _check_rate(again["dagger"]["inhand-push"]["FBI visuotactile, object-goal inputs"]["rows"]["1"])
     assert again["chunk"] == 2 and policy_chunk(cfg) == 2 and doc["chunk"] == policy_chunk(SMOKE)
     for rows in (*again["main"].values(), *again["references"].values()):
         for r in rows.values():
