@@ -364,13 +364,13 @@ def dagger_runs(task: str, tdir: Path, first: Path, cfg: TableConfig, st: Stages
     from pipelines.dagger import DaggerConfig, run_dagger
 
     x = _execution(cfg)
-    dcfg = DaggerConfig(cfg.dagger_rounds, cfg.dagger_episodes, cfg.action_steps, cfg.device)
-    res = run_dagger(TASKS[task], first, tdir / f"dagger_{name}{_execution(cfg, '_')}", dcfg,
-                     store=tdir / "dataset.zarr", demos=tdir / "rl.h5", stages=st, tag=f"{name} {task}{x}")
     fn = state_bc_closed_loop if is_state_bc_run(first) else (lambda *a: closed_loop_run(*a)["visuotactile"])
     rows = {}
-    for r, run in enumerate(res["runs"][1:], start=1):
-        rows[str(r)] = st.run(f"closed loop dagger {name} {task}{x} round {r}", fn, Path(run), task, cfg)
+    for r in range(1, cfg.dagger_rounds + 1):  # each round's learner in closed loop before the next round is collected
+        dcfg = DaggerConfig(r, cfg.dagger_episodes, cfg.action_steps, cfg.device)
+        res = run_dagger(TASKS[task], first, tdir / f"dagger_{name}{_execution(cfg, '_')}", dcfg,
+                         store=tdir / "dataset.zarr", demos=tdir / "rl.h5", stages=st, tag=f"{name} {task}{x}")
+        rows[str(r)] = st.run(f"closed loop dagger {name} {task}{x} round {r}", fn, Path(res["runs"][-1]), task, cfg)
     return {"rounds": res["rounds"], "rows": rows, "episodes_per_round": cfg.dagger_episodes}
 
 
