@@ -192,9 +192,9 @@ CONFIGS["quick-h4"] = replace(CONFIGS["quick"], policy_learner={**CPU_POLICY_LEA
 # (one work folder serves both), plus the object-goal row: the policies that read the goal gain from the feedback
 CONFIGS["quick-1step"] = replace(CONFIGS["quick"], action_steps=1,
                                  methods=("FBI visuotactile", "FBI visuotactile, object-goal inputs", "DP3-like"))
-# quick-1step with 3 corrective rounds (40 episodes each) of the object-goal row and of the state baseline, both
-# rolled out at one action per prediction (the same work folder: the first fits are quick-1step's); hours on this CPU
-CONFIGS["quick-1step-dagger"] = replace(CONFIGS["quick-1step"], dagger_rounds=3,
+# quick-1step with 2 corrective rounds (40 episodes each) of the object-goal row and of the state baseline, both
+# rolled out at one action per prediction (the same work folder: the first fits are quick-1step's); about 1.5 h here
+CONFIGS["quick-1step-dagger"] = replace(CONFIGS["quick-1step"], dagger_rounds=2,
                                         dagger_rows=("FBI visuotactile, object-goal inputs", STATE_BC_ROW))
 # the paper's scale on one GPU (docs/results.md: the command, the steps and the time at the measured steps/s):
 # 1,000 demos per task, 1,024 points, the `paper` preset's DP3-sized networks, 50k steps of batch 128 per fit
@@ -590,16 +590,20 @@ def draw_table(doc: dict, path: Path) -> None:
     tasks = list(doc["main"])
     rows = table_rows(doc)
     scale = doc.get("flow2tactile_scale")
-    panels = ["main"] + [k for k in ("ablation", "data_scale") if k in doc] + (["f2t"] if scale else [])
+    dagger = {(task, label): d for task, learners in doc.get("dagger", {}).items() for label, d in learners.items()}
+    panels = (["main"] + [k for k in ("ablation", "data_scale") if k in doc] + (["dagger"] if dagger else [])
+              + (["f2t"] if scale else []))
     ratios = [1.2 + 0.25 * len(rows) * len(tasks) / 2] + [1.0] * (len(panels) - 1)
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * sum(ratios) / 1.3 + 1.5, 4.6),
                              gridspec_kw={"width_ratios": ratios}, squeeze=False)
     axes = list(axes[0])
     ax = axes[0]
     width = 0.8 / len(rows)
+    colours = {m: {EXPERT_ROW: "0.3", STATE_BC_ROW: "0.55", CLOUD_BC_ROW: "C9", RANDOM_ROW: "0.75"}.get(m, f"C{i}")
+               for i, m in enumerate(rows)}
     for i, (m, by_task) in enumerate(rows.items()):
         x = np.arange(len(tasks)) + (i - (len(rows) - 1) / 2) * width
-        colour = {EXPERT_ROW: "0.3", STATE_BC_ROW: "0.55", CLOUD_BC_ROW: "C9", RANDOM_ROW: "0.75"}.get(m, f"C{i}")
+        colour = colours[m]
         b = ax.bar(x, [100 * by_task[t]["success_mean"] for t in tasks], width,
                    yerr=[100 * by_task[t]["success_std"] for t in tasks], capsize=2, label=m, color=colour,
                    alpha=0.45 if m in REFERENCE_ROWS else 0.6, hatch="//" if m == RANDOM_ROW else None)
@@ -629,6 +633,20 @@ def draw_table(doc: dict, path: Path) -> None:
         dg = doc.get("dagger", {}).get(ds["task"], {}).get(ds["method"])
         series |= {f"+DAgger {r}": x for r, x in (dg["rows"].items() if dg else [])}
         bars(axes[k], series, f"data scale ({SHORT[ds['task']]}, {ds['method']})", "training demos")
+        k += 1
+    if dagger:  # success by corrective round, round 0 being the learner of the main table
+        ax = axes[k]
+        for (task, label), d in dagger.items():
+            series = [rows[label][task]] + list(d["rows"].values())
+            r = np.arange(len(series))
+            marker = "o" if tasks.index(task) == 0 else "s"
+            ax.errorbar(r, [100 * x["success_mean"] for x in series], [100 * x["success_std"] for x in series],
+                        fmt=f"-{marker}", color=colours[label], capsize=3, label=f"{SHORT[task]}: {label}")
+            ax.plot(r, [100 * x["success_held_mean"] for x in series], "--", color=colours[label])
+        ax.set_xticks(r, [str(x) for x in r])
+        ax.set_xlabel(f"corrective rounds ({doc['config']['dagger_episodes']} learner episodes each)")
+        ax.set_title("DAgger: first touch (solid), held (dashed)", fontsize=9)
+        ax.legend(fontsize=6)
         k += 1
     seeds, eps = doc["config"]["seeds"], doc["config"]["eval_episodes"]
     for a in axes[:k]:

@@ -133,7 +133,7 @@ def test_rerun_skips_finished_stages_and_redoes_a_missing_one(smoke_table, capsy
 def test_a_table_of_another_execution_shares_the_fits_and_names_its_closed_loops_apart(smoke_table):
     from dataclasses import replace
 
-    from pipelines.paper_table import run_table
+    from pipelines.paper_table import draw_table, run_table
 
     work, doc = smoke_table
     cfg = replace(SMOKE, action_steps=2, ablation=False, data_scale_rows=False,
@@ -150,6 +150,10 @@ def test_a_table_of_another_execution_shares_the_fits_and_names_its_closed_loops
     assert list(grown.episode_names)[-1] == "dagger_r01_0000"
     assert (work / "push" / "dagger_fbi-goal" / "run_round1" / "model.pt").exists()
     _check_rate(again["dagger"]["inhand-push"]["FBI visuotactile, object-goal inputs"]["rows"]["1"])
+    draw_table(again, work / "with_rounds.png")  # the rounds get a panel of their own
+    draw_table({**again, "dagger": {}}, work / "without_rounds.png")
+    with Image.open(work / "with_rounds.png") as a, Image.open(work / "without_rounds.png") as b:
+        assert a.size[0] > b.size[0] + 200
     assert again["chunk"] == 2 and policy_chunk(cfg) == 2 and doc["chunk"] == policy_chunk(SMOKE)
     for rows in (*again["main"].values(), *again["references"].values()):
         for r in rows.values():
