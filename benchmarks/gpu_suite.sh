@@ -17,7 +17,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | 
 if [[ $part == tests || $part == all ]]; then
   python3 -m pytest -q -p no:cacheprovider -k cuda -rs \
     tests/fbi_data/contact tests/fbi_data/vision tests/fbi_data/hands/test_mano.py tests/fbi_data/test_replay_batch.py \
-    tests/fbi_learn/test_rigid.py tests/fbi_learn/test_pipeline.py tests/fbi_learn/test_models.py tests/fbi_learn/test_train.py \
+    tests/fbi_learn/test_rigid.py tests/fbi_learn/test_object_goal.py tests/fbi_learn/test_pipeline.py tests/fbi_learn/test_models.py tests/fbi_learn/test_train.py \
     tests/fbi_learn/test_step.py 2>&1 | tee "$OUT/cuda_tests.txt" | tail -15
 fi
 

@@ -210,6 +210,12 @@ class WindowDataset(torch.utils.data.Dataset):
         self.cached.clear()
         self._is_cached[:] = False
 
+    def fill_cache(self, chunk: int = 2048) -> None:
+        """Compute ``cache_with``'s arrays for every window now, ``chunk`` windows a call: where the function
+        runs faster on large batches (a GPU) than on a training batch's few new windows."""
+        for start in range(0, len(self), chunk):
+            self.batch(np.arange(start, min(start + chunk, len(self))))
+
     def _fill_cache(self, idx: np.ndarray, raw: dict[str, torch.Tensor]) -> None:
         windows, first = np.unique(idx, return_index=True)
         todo = ~self._is_cached[windows]

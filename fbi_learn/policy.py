@@ -135,16 +135,22 @@ class VisuotactilePolicy(nn.Module):
         return {"action_mse": float(err)}
 
 
-def cache_object_goal(ds: Any) -> None:
+def cache_object_goal(ds: Any, device: torch.device | str = "cpu") -> None:
     """Let ``ds`` (a WindowDataset) keep each window's :func:`object_to_goal` features (``policy.object_goal``)
     from the first batch that holds it: the five-start ICP depends on the window's P(t) and goal cloud alone, and
-    fitting it anew for every batch made it most of a CPU training step."""
+    fitting it anew for every batch made it most of a CPU training step. On a CUDA ``device`` the ICP runs there,
+    for every window at once before training: a CPU fits 20 to 27 ms a window at any batch size
+    (docs/benchmarks.md), so there it stays lazy."""
+    device = torch.device(device)
 
     def object_goal(batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
-        feats = object_to_goal(batch["point_cloud"][:, 1], batch["segment"][:, 1], batch["goal"])
+        feats = object_to_goal(batch["point_cloud"][:, 1].to(device), batch["segment"][:, 1].to(device),
+                               batch["goal"].to(device))
         return {"object_goal": feats.cpu().numpy().astype(np.float32)}
 
     ds.cache_with(object_goal)
+    if device.type == "cuda":
+        ds.fill_cache()
 
 
 def policy_dims(store_arrays: dict[str, Any], cfg: PolicyConfig, horizon: int, n_action_steps: int) -> dict[str, int]:

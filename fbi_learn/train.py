@@ -318,7 +318,7 @@ def _fit(data: str | Path, run: Path, cfg: RunConfig, resume: bool, ctx: distrib
     # validation preprocess in training mode)
     if cfg.model == "policy" and cfg.policy.object_goal and not cfg.policy.object_goal_truth:
         for ds in (train_ds, val_ds):
-            cache_object_goal(ds)
+            cache_object_goal(ds, dev)
     tc = cfg.train
     rows = ctx.rows(tc.batch_size)
     if ctx.is_main:

@@ -42,6 +42,17 @@ def test_a_partial_view_fitted_onto_the_goal_gives_the_motion_of_its_centroid():
     assert 0.05 < np.arctan2(f[4], f[3]) <= 0.2
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_the_fit_on_cuda_is_the_cpu_fit():  # a CUDA fit's cache runs the ICP there (cache_object_goal)
+    rng = np.random.default_rng(3)
+    goal = torch.tensor(_cube_surface(rng, 256)[None].repeat(8, 0) + [0.01, 0.0, 0.05], dtype=torch.float32)
+    cloud = torch.tensor(_cube_surface(rng, 200)[None].repeat(8, 0) + rng.uniform(-0.01, 0.01, (8, 1, 3)),
+                         dtype=torch.float32)
+    segment = torch.tensor(rng.integers(0, 2, (8, 200)))
+    cpu = object_to_goal(cloud, segment, goal)
+    torch.testing.assert_close(object_to_goal(cloud.cuda(), segment.cuda(), goal.cuda()).cpu(), cpu, atol=1e-3, rtol=0)
+
+
 def test_a_frame_without_object_points_gives_no_motion():
     cloud, goal = torch.rand(2, 64, 3) * 0.05, torch.rand(2, 32, 3) * 0.05
     segment = torch.ones(2, 64, dtype=torch.int64)
@@ -132,6 +143,13 @@ def test_a_window_s_fit_is_made_once_and_served_to_the_policy_as_made(tiny_store
     assert model.eval().preprocess(again)["object_goal"].equal(fit[[5, 2, 0]]) and not calls
     uncached = WindowDataset(store, np.arange(store.n_episodes), cfg.data.horizon).batch(np.array([5, 2, 0]))
     assert model.eval().preprocess(uncached)["object_goal"].equal(fit[[5, 2, 0]]) and calls == [1]
+    # filled for every window at once (as a CUDA fit does before training), in chunks: the same features
+    whole = WindowDataset(store, np.arange(store.n_episodes), cfg.data.horizon)
+    cache_object_goal(whole)
+    assert not whole._is_cached.any()  # lazy on the CPU
+    whole.fill_cache(chunk=4)
+    assert whole._is_cached.all() and len(calls) == 1 + -(-len(whole) // 4)
+    torch.testing.assert_close(torch.from_numpy(whole.cached["object_goal"][:6]), fit)
 
 
 def test_torch_quat_to_matrix_is_the_numpy_one_batched():
