@@ -9,7 +9,8 @@ their own (:func:`fbi_data.envs.seeds.dagger_seed`), records every state it visi
 action there as the label (the expert's mean action on the env's observation), writes those
 episodes as an ``fbi-rl`` file, adds them to a copy of the store with ``fbi-data replay --append``
 (the same layout, cameras and contact as the demos) and refits the learner from scratch on the
-grown store with the first run's settings. Every stage is recorded in ``WORK/stages/`` (the
+grown store with the first run's settings. The learner runs as its closed loop will run it
+(``--action-steps``: the first K actions of each prediction; 1 re-plans at every control step). Every stage is recorded in ``WORK/stages/`` (the
 table's :class:`~pipelines.paper_table.Stages`): a rerun skips finished ones and resumes the cut-off
 one (the round's file is written whole, the append continues, the fit resumes).
 
