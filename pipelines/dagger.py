@@ -10,9 +10,10 @@ action there as the label (the expert's mean action on the env's observation), w
 episodes as an ``fbi-rl`` file, adds them to a copy of the store with ``fbi-data replay --append``
 (the same layout, cameras and contact as the demos) and refits the learner from scratch on the
 grown store with the first run's settings. The learner runs as its closed loop will run it
-(``--action-steps``: the first K actions of each prediction; 1 re-plans at every control step). Every stage is recorded in ``WORK/stages/`` (the
-table's :class:`~pipelines.paper_table.Stages`): a rerun skips finished ones and resumes the cut-off
-one (the round's file is written whole, the append continues, the fit resumes).
+(``--action-steps``: the first K actions of each prediction; 1 re-plans at every control step).
+Every stage is recorded in ``WORK/stages/`` (the table's :class:`~pipelines.paper_table.Stages`):
+a rerun skips finished ones and resumes the cut-off one (the round's file is written whole, the
+append continues, the fit resumes).
 
 Learners: an ``fbi-learn`` policy run (observed as replay observes, :mod:`fbi_learn.closed_loop`)
 or, with ``--state-bc``, the state-MLP baseline of :mod:`fbi_learn.state_bc` (retrained on the
