@@ -16,7 +16,7 @@ a rerun skips finished ones and resumes the cut-off one (the round's file is wri
 append continues, the fit resumes).
 
 Learners: an ``fbi-learn`` policy run (observed as replay observes, :mod:`fbi_learn.closed_loop`)
-or, with ``--state-bc``, the state-MLP baseline of :mod:`fbi_learn.state_bc` (retrained on the
+or a state-MLP baseline run of :mod:`fbi_learn.state_bc`, with ``--demos`` (retrained on the
 demos' file and every round's file).
 """
 
