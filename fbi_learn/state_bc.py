@@ -199,14 +199,19 @@ class StateObserver(TwoFrameHistory):
 
 
 class StateBCPolicy:
-    """A trained baseline as a chunk policy: ``policy(obs) -> (n_action_steps, A)``."""
+    """A trained baseline as a chunk policy: ``policy(obs) -> (action_steps, A)``, the first ``action_steps``
+    (default: all ``n_action_steps``) of the chunk it predicts."""
 
-    def __init__(self, run_dir: str | Path):
+    def __init__(self, run_dir: str | Path, action_steps: int | None = None):
         run_dir = Path(run_dir)
         meta = json.loads((run_dir / "config.json").read_text())
         if meta.get("kind") != RUN_KIND:
             raise ValueError(f"{run_dir}: not a state-BC run (its config.json has no kind {RUN_KIND!r})")
         self.config = cfg = StateBCConfig(**meta["config"])
+        self.action_steps = action_steps or cfg.n_action_steps
+        if not 1 <= self.action_steps <= cfg.n_action_steps:
+            raise ValueError(f"{run_dir}: the state-BC run predicts {cfg.n_action_steps} actions, fewer than "
+                             f"action_steps {self.action_steps}")
         self.model = StateMLP(meta["n_features"], meta["action_dim"], cfg, np.zeros(meta["n_features"]),
                               np.ones(meta["n_features"]))
         load_state(self.model, load_weights(run_dir / "model.pt"), run_dir / "model.pt")
@@ -214,4 +219,4 @@ class StateBCPolicy:
 
     @torch.no_grad()
     def __call__(self, obs: dict) -> np.ndarray:
-        return self.model(torch.from_numpy(obs["features"])[None])[0].numpy()
+        return self.model(torch.from_numpy(obs["features"])[None])[0, : self.action_steps].numpy()

@@ -30,6 +30,7 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -150,27 +151,14 @@ def refit_state_bc(files: list[str], first_run: Path, run: Path) -> dict:
     return {"run": str(run)}
 
 
-class _FirstActions:
-    """The first ``k`` actions of each chunk of a state-BC policy (it predicts its own chunk length)."""
-
-    def __init__(self, policy, k: int):
-        self.policy, self.k = policy, k
-
-    def __call__(self, obs):
-        return self.policy(obs)[: self.k]
-
-
 def learner_of(run: Path, store: Path | None, action_steps: int | None = None):
     """(chunk policy, obs_fn) of a policy run or a state-BC run, running ``action_steps`` actions per
     prediction (None: the run's own chunk)."""
     from fbi_learn.state_bc import StateBCPolicy, StateObserver, is_state_bc_run
 
     if is_state_bc_run(run):
-        policy = StateBCPolicy(run)
-        chunk = policy.config.n_action_steps
-        if action_steps is not None and action_steps > chunk:
-            raise ValueError(f"{run}: the state-BC run predicts {chunk} actions, fewer than action_steps {action_steps}")
-        return (policy if action_steps in (None, chunk) else _FirstActions(policy, action_steps)), StateObserver(policy.config)
+        policy = StateBCPolicy(run, action_steps)
+        return policy, StateObserver(policy.config)
     from fbi_data.dataset import open_dataset
     from fbi_learn.closed_loop import FBIPolicy, ReplayObserver
 
@@ -178,11 +166,14 @@ def learner_of(run: Path, store: Path | None, action_steps: int | None = None):
 
 
 def run_dagger(expert_dir: Path, first_run: Path, work: Path, cfg: DaggerConfig, store: Path | None = None,
-               demos: Path | None = None, stages=None, tag: str | None = None) -> dict:
+               demos: Path | None = None, stages=None, tag: str | None = None,
+               after_round: Callable[[int, Path], Any] | None = None) -> dict:
     """Every round into ``work``; returns ``{"runs": [first, round 1, ...], "rounds": [...]}``. A policy
     learner needs ``store`` (copied to ``work/dataset.zarr`` once, then grown); a state-BC learner
     needs ``demos`` (the ``fbi-rl`` file it was trained on). ``stages``: a :class:`Stages` to record the
-    rounds in (default: ``work/stages``), their names told apart by ``tag`` (default: the folder's name)."""
+    rounds in (default: ``work/stages``), their names told apart by ``tag`` (default: the folder's name).
+    ``after_round(r, run)`` runs after each round's refit, before the next round is collected (the table's
+    closed loop of each round); the results are under ``"after_round"``."""
     from fbi_learn.state_bc import is_state_bc_run
     from pipelines.ppo_train import load_agent
 
@@ -200,7 +191,7 @@ def run_dagger(expert_dir: Path, first_run: Path, work: Path, cfg: DaggerConfig,
         shutil.copytree(store, tmp)
         os.replace(tmp, grown)
     tag = tag or work.name
-    runs, rounds, files = [first_run], [], [str(demos)] if state_bc else []
+    runs, rounds, files, after = [first_run], [], [str(demos)] if state_bc else [], []
     for r in range(1, cfg.rounds + 1):
         learner, obs_fn = learner_of(runs[-1], grown, cfg.action_steps)
         rl = work / f"round{r}.h5"
@@ -214,7 +205,9 @@ def run_dagger(expert_dir: Path, first_run: Path, work: Path, cfg: DaggerConfig,
             st.run(f"dagger {tag} append {r}", append_to_store, rl, grown)
             st.run(f"dagger {tag} fit {r}", refit, grown, first_run, run, cfg.device)
         runs.append(run)
-    return {"task": task, "runs": [str(r) for r in runs], "rounds": rounds}
+        if after_round is not None:
+            after.append(after_round(r, run))
+    return {"task": task, "runs": [str(r) for r in runs], "rounds": rounds, "after_round": after}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -365,12 +365,15 @@ def dagger_runs(task: str, tdir: Path, first: Path, cfg: TableConfig, st: Stages
 
     x = _execution(cfg)
     fn = state_bc_closed_loop if is_state_bc_run(first) else (lambda *a: closed_loop_run(*a)["visuotactile"])
-    rows = {}
-    for r in range(1, cfg.dagger_rounds + 1):  # each round's learner in closed loop before the next round is collected
-        dcfg = DaggerConfig(r, cfg.dagger_episodes, cfg.action_steps, cfg.device)
-        res = run_dagger(TASKS[task], first, tdir / f"dagger_{name}{_execution(cfg, '_')}", dcfg,
-                         store=tdir / "dataset.zarr", demos=tdir / "rl.h5", stages=st, tag=f"{name} {task}{x}")
-        rows[str(r)] = st.run(f"closed loop dagger {name} {task}{x} round {r}", fn, Path(res["runs"][-1]), task, cfg)
+
+    def closed_loop_of(r: int, run: Path) -> dict:  # each round's learner before the next round is collected
+        return st.run(f"closed loop dagger {name} {task}{x} round {r}", fn, run, task, cfg)
+
+    res = run_dagger(TASKS[task], first, tdir / f"dagger_{name}{_execution(cfg, '_')}",
+                     DaggerConfig(cfg.dagger_rounds, cfg.dagger_episodes, cfg.action_steps, cfg.device),
+                     store=tdir / "dataset.zarr", demos=tdir / "rl.h5", stages=st, tag=f"{name} {task}{x}",
+                     after_round=closed_loop_of)
+    rows = {str(r): row for r, row in enumerate(res["after_round"], start=1)}
     return {"rounds": res["rounds"], "rows": rows, "episodes_per_round": cfg.dagger_episodes}
 
 

@@ -53,7 +53,6 @@ def test_state_bc_rounds_record_learner_states_with_expert_labels(tiny_run, tmp_
     assert capsys.readouterr().out.count("done before") == 4
 
 
-
 def test_a_state_bc_learner_runs_the_first_actions_of_its_chunk(tmp_path):
     demos = tmp_path / "demos.h5"
     collect(lambda o: np.zeros(20), "inhand-push", demos, 1, {"max_steps": 20}, progress=False)
