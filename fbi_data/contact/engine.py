@@ -10,6 +10,7 @@ when a larger batch comes.
 from __future__ import annotations
 
 import math
+from collections.abc import Collection
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,36 +24,43 @@ from fbi_data.transforms import quat_to_matrix
 #: samples on a footprint's two rings
 FOOTPRINT_SAMPLES = 2 * FOOTPRINT_RING
 
+_RESULT_DTYPES = {"distance": np.float32, "closest_point": np.float32, "contact_normal": np.float32,
+                  "object_id": np.int32, "face": np.int32, "force": np.float32, "slip_speed": np.float32,
+                  "binary": np.uint8, "link_binary": np.uint8, "link_force": np.float32}
+#: the arrays of a :class:`ContactResult` that :meth:`ContactEngine.compute` can be asked for
+RESULT_FIELDS = (*_RESULT_DTYPES, "contacts")
+
 
 @dataclass
 class ContactResult:
     """Per-frame, per-keypoint contact readings (T frames, K keypoints, L links).
 
     Keypoints with no object surface within ``cfg.query_distance`` have ``object_id == -1``,
-    ``distance == +inf``, zero closest point, normal, force and slip.
+    ``distance == +inf``, zero closest point, normal, force and slip. An array that
+    :meth:`ContactEngine.compute` was not asked for (its ``fields``) is None.
     """
 
-    distance: np.ndarray
+    distance: np.ndarray | None
     """(T, K) float32 m: signed distance to the nearest object surface, negative inside."""
-    closest_point: np.ndarray
+    closest_point: np.ndarray | None
     """(T, K, 3) float32 m: closest object surface point, world frame."""
-    contact_normal: np.ndarray
+    contact_normal: np.ndarray | None
     """(T, K, 3) float32: unit outward object normal at the closest point (from object towards an outside keypoint), world."""
-    object_id: np.ndarray
+    object_id: np.ndarray | None
     """(T, K) int32: index of the nearest object in ``meshes`` (-1: none within the query distance)."""
-    face: np.ndarray
+    face: np.ndarray | None
     """(T, K) int32: triangle of that object holding the closest point (-1: none)."""
-    force: np.ndarray
+    force: np.ndarray | None
     """(T, K) float32 N: barrier force of the keypoint's taxel, angle-gated."""
-    slip_speed: np.ndarray
+    slip_speed: np.ndarray | None
     """(T, K) float32 m/s: tangential speed of the keypoint relative to the object's surface point."""
-    binary: np.ndarray
+    binary: np.ndarray | None
     """(T, K) uint8: force > ``cfg.binary_threshold``."""
-    link_binary: np.ndarray
+    link_binary: np.ndarray | None
     """(T, L) uint8: any keypoint of the link is in binary contact."""
-    link_force: np.ndarray
+    link_force: np.ndarray | None
     """(T, L) float32 N: sum of the link's keypoint forces."""
-    contacts: np.ndarray
+    contacts: np.ndarray | None
     """(N, 2) int64: (frame, keypoint) of every binary contact, sorted; complete unless ``overflow``."""
     overflow: bool
     """True when some batch had more binary contacts than its capacity (``cfg.contact_capacity``; ``contacts`` is then incomplete)."""
@@ -72,9 +80,13 @@ class _Staged:
         if self.host is not self.dev:
             wp.copy(self.dev, self.host)
 
-    def download(self) -> None:
+    def download(self, rows: int | None = None) -> None:
+        """Copy the device array to the host mirror: all of it, or its first ``rows`` rows."""
         if self.host is not self.dev:
-            wp.copy(self.host, self.dev)
+            if rows is None:
+                wp.copy(self.host, self.dev)
+            elif rows:
+                wp.copy(self.host, self.dev, count=rows * (self.dev.size // self.dev.shape[0]))
 
 
 @dataclass
@@ -236,31 +248,43 @@ class ContactEngine:
             device=self.device,
         )
 
-    def fetch(self, n: int, result: dict[str, np.ndarray] | None, start: int) -> tuple[np.ndarray, int]:
-        """Copy the first ``n`` frames of the outputs into ``result[name][start:start+n]`` (``None``: the
-        launch wrote them there itself); returns (contacts, dropped)."""
-        for staged in (*(self.outputs.values() if result is not None else ()), self.count):
-            staged.download()
+    def fetch(self, n: int, result: dict[str, np.ndarray] | None, start: int,
+              contacts: bool = True) -> tuple[np.ndarray, int]:
+        """Copy the first ``n`` frames of the outputs named in ``result`` into ``result[name][start:start+n]``
+        (``None``: the launch wrote them there itself); returns (contacts, dropped), the contact list
+        copied only when ``contacts``."""
+        wanted = [] if result is None else [(self.outputs[name], out) for name, out in result.items()]
+        for staged, _ in wanted:
+            staged.download(n)
+        self.count.download()
         wp.synchronize_device(self.device)  # device-to-host copies are asynchronous on CUDA
-        for name, staged in (self.outputs.items() if result is not None else ()):
-            result[name][start : start + n] = staged.np[:n]
+        for staged, out in wanted:
+            out[start : start + n] = staged.np[:n]
         count = int(self.count.np[0])
         kept = min(count, self.contact_capacity)
-        if kept:
-            self.contacts.download()
+        if kept and contacts:
+            self.contacts.download(kept)
             wp.synchronize_device(self.device)
-        return self.contacts.np[:kept].astype(np.int64), count - kept
+        return self.contacts.np[:kept if contacts else 0].astype(np.int64), count - kept
 
     def compute(self, kp_world: np.ndarray, kp_normal_world: np.ndarray, obj_poses: np.ndarray, dt: float,
-                episode_lengths: list[int] | None = None) -> ContactResult:
+                episode_lengths: list[int] | None = None, fields: Collection[str] | None = None) -> ContactResult:
         """:func:`compute` with this engine's meshes, layout and buffers (grown to ``min(cfg.batch_frames, T)``
-        frames when smaller): a replayer keeps one engine per object and calls this for every batch."""
+        frames when smaller): a replayer keeps one engine per object and calls this for every batch.
+
+        ``fields``: the :class:`ContactResult` arrays to return (names from :data:`RESULT_FIELDS`; default
+        all); the others are None and, on CUDA, never leave the device. ``overflow`` and
+        ``contacts_dropped`` are always set."""
         return self._compute(*_validate_frames(kp_world, kp_normal_world, obj_poses, self.meshes, dt), dt,
-                             episode_lengths)
+                             episode_lengths, fields)
 
     def _compute(self, kp_world: np.ndarray, kp_normal_world: np.ndarray, obj_poses: np.ndarray, dt: float,
-                 episode_lengths: list[int] | None) -> ContactResult:
+                 episode_lengths: list[int] | None, fields: Collection[str] | None = None) -> ContactResult:
         """:meth:`compute` on frames :func:`_validate_frames` passed."""
+        fields = RESULT_FIELDS if fields is None else tuple(fields)
+        unknown = sorted(set(fields) - set(RESULT_FIELDS))
+        if unknown:
+            raise ValueError(f"compute: unknown fields {unknown}; known: {', '.join(RESULT_FIELDS)}")
         T, K, _ = kp_world.shape
         if K != self.num_keypoints:
             raise ValueError(f"compute: kp_world has {K} keypoints, the engine's layout {self.num_keypoints}")
@@ -274,31 +298,31 @@ class ContactEngine:
         B = self.batch_frames
         L = self.num_links
         # fresh host arrays per call: the caller keeps them (a replay's writer thread reads them later)
-        result = {
-            "distance": np.empty((T, K), np.float32),
-            "closest_point": np.empty((T, K, 3), np.float32),
-            "contact_normal": np.empty((T, K, 3), np.float32),
-            "object_id": np.empty((T, K), np.int32),
-            "face": np.empty((T, K), np.int32),
-            "force": np.empty((T, K), np.float32),
-            "slip_speed": np.empty((T, K), np.float32),
-            "binary": np.empty((T, K), np.uint8),
-            "link_binary": np.empty((T, L), np.uint8),
-            "link_force": np.empty((T, L), np.float32),
-        }
+        shapes = {"closest_point": (T, K, 3), "contact_normal": (T, K, 3), "link_binary": (T, L), "link_force": (T, L)}
+        result = {name: np.empty(shapes.get(name, (T, K)), _RESULT_DTYPES[name])
+                  for name in RESULT_FIELDS if name in fields and name != "contacts"}
+        # on the CPU the kernel writes straight into host arrays (no device copy to make): the ones asked
+        # for, and scratch for the rest
+        direct = self.device.is_cpu
+        scratch = {} if not direct else {name: np.empty((B,) + shapes.get(name, (T, K))[1:], _RESULT_DTYPES[name])
+                                         for name in self.outputs if name not in result}
+        want_contacts = "contacts" in fields
         contacts, dropped = [], 0
         for start in range(0, T, B):
             stop = min(start + B, T)
             n = self.stage(kp_world, kp_normal_world, rot_all, pos_all, prev, start, stop)
-            # on the CPU the kernel writes straight into the result (no device copy to make)
-            direct = self.device.is_cpu
-            self.launch(n, dt, start, into={k: v[start:stop] for k, v in result.items()} if direct else None)
-            batch_contacts, batch_dropped = self.fetch(n, None if direct else result, start)
+            into = None if not direct else {**{k: v[start:stop] for k, v in result.items()},
+                                            **{k: v[:n] for k, v in scratch.items()}}
+            self.launch(n, dt, start, into=into)
+            batch_contacts, batch_dropped = self.fetch(n, None if direct else result, start, want_contacts)
             contacts.append(batch_contacts)
             dropped += batch_dropped
-        contacts_all = np.concatenate(contacts) if contacts else np.zeros((0, 2), np.int64)
-        contacts_all = contacts_all[np.lexsort((contacts_all[:, 1], contacts_all[:, 0]))]
-        return ContactResult(**result, contacts=contacts_all, overflow=dropped > 0, contacts_dropped=dropped)
+        contacts_all = None
+        if want_contacts:
+            contacts_all = np.concatenate(contacts) if contacts else np.zeros((0, 2), np.int64)
+            contacts_all = contacts_all[np.lexsort((contacts_all[:, 1], contacts_all[:, 0]))]
+        return ContactResult(**{name: result.get(name) for name in RESULT_FIELDS if name != "contacts"},
+                             contacts=contacts_all, overflow=dropped > 0, contacts_dropped=dropped)
 
 
 def previous_frames(episode_lengths: list[int] | np.ndarray) -> np.ndarray:

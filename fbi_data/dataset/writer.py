@@ -52,6 +52,9 @@ STORE_ENTRIES = frozenset({".zgroup", ".zattrs", ".zmetadata", "zarr.json", DATA
 _BARE_GROUP = frozenset({".zgroup", ".zattrs", "zarr.json", LOCK_NAME})
 #: every chunk is stored, also one that holds only the fill value, so that a missing chunk is damage
 ARRAY_CONFIG = {"write_empty_chunks": True}
+#: the writer's threads at most: more than a few take the GIL from the replay that feeds them (on a 16-core
+#: H200 host a replay wrote 2,900 frames/s with 16 threads, 3,330 with 4; docs/benchmarks.md)
+WRITER_THREADS = 4
 
 
 def is_zarr_store(path: Path) -> bool:
@@ -97,7 +100,8 @@ class DatasetWriter:
     provenance must match ``attrs``); a missing store is created.
     overwrite: delete an existing store of this toolkit and start again (anything else is refused).
     Without either, an existing store is refused. ``zarr_format``: 2 (default,
-    readable by zarr 2.x) or 3. ``threads``: that encode and write the chunks (default: one per core).
+    readable by zarr 2.x) or 3. ``threads``: that encode and write the chunks (default: one per core, at
+    most :data:`WRITER_THREADS`).
     The writer holds the store's lock until ``close()`` (``finalize()``
     closes; or use ``with``: a clean exit finalises, an exception leaves ``complete = False``).
     """
@@ -108,7 +112,7 @@ class DatasetWriter:
         self.path = Path(path)
         self.zarr_format = int(zarr_format)
         self.chunk_frames = int(chunk_frames)
-        self.threads = threads or os.cpu_count() or 1
+        self.threads = threads or min(os.cpu_count() or 1, WRITER_THREADS)
         self._pool: ThreadPoolExecutor | None = None  # encodes and writes the chunks in parallel (write_episodes)
         self._tails: dict[str, tuple[int, np.ndarray] | None] = {}  # key: (first frame, frames) of a partial last chunk
         self._lock = StoreLock(self.path)

@@ -205,7 +205,7 @@ class EpisodeReplayer:
             poses.append(np.broadcast_to(table_pose, (T, 1, 7)))
         obj_poses = np.concatenate(poses, axis=1)
         dt = 1.0 / p.control_hz
-        res = structures.dense.compute(kp_world, kp_normal, obj_poses, dt, lengths)
+        res = structures.dense.compute(kp_world, kp_normal, obj_poses, dt, lengths, fields=("binary", "force"))
         if res.overflow:
             names = ", ".join(f"'{ep.name}'" for ep in eps)
             raise RuntimeError(f"episode {names}: contact buffer overflow ({res.contacts_dropped} contacts dropped)")
@@ -223,7 +223,7 @@ class EpisodeReplayer:
         sensor_force = None
         if p.sensor_layout is not None:
             s_world, s_normal = self._keypoints(link_world, p.sensor_layout, hand_qpos, hand_root)
-            sensor_force = structures.sensor.compute(s_world, s_normal, obj_poses, dt, lengths).force
+            sensor_force = structures.sensor.compute(s_world, s_normal, obj_poses, dt, lengths, fields=("force",)).force
 
         # 4-6. point clouds, flow and goal cloud from Warp ray casts
         body_poses = [object_pose[:, None], link_pose]

@@ -95,28 +95,32 @@ class TrajectoryReader:
     def load_episode(self, name: str) -> Episode:
         """Read one episode fully into memory (arrays as float64 / bool)."""
         where = f"{self.path}: episode '{name}'"
-        if name not in self._h5["data"]:
-            raise TrajectoryFormatError(f"{where}: no such episode")
-        g = self._h5["data"][name]
-        if "object" not in g.attrs:
+        try:
+            g = self._h5["data"][name]
+        except KeyError:
+            raise TrajectoryFormatError(f"{where}: no such episode") from None
+        # members and attributes listed once (each h5py lookup costs about as much as a small read)
+        present = set(g)
+        attrs = {k: g.attrs[k] for k in g.attrs}
+        if "object" not in attrs:
             raise TrajectoryFormatError(f"{where}: attribute 'object' is missing")
         arrays = {}
         for req in ("hand_qpos", "object_pose"):
-            if req not in g:
+            if req not in present:
                 raise TrajectoryFormatError(f"{where}: field '{req}' is missing")
             arrays[req] = np.asarray(g[req][()], dtype=np.float64)
         for attr, dset in ARRAY_FIELDS.items():
-            if dset in g:
+            if dset in present:
                 data = g[dset][()]
                 arrays[attr] = np.asarray(data, dtype=bool if attr == "step_success" else np.float64)
-        success = bool(g.attrs["success"]) if "success" in g.attrs else None
+        success = bool(attrs["success"]) if "success" in attrs else None
         known = {"object", "object_scale", "success"}
         return Episode(
             name=name,
-            object=_attr_str(g.attrs["object"]),
-            object_scale=float(g.attrs.get("object_scale", 1.0)),
+            object=_attr_str(attrs["object"]),
+            object_scale=float(attrs.get("object_scale", 1.0)),
             success=success,
-            extra_attrs={k: g.attrs[k] for k in g.attrs if k not in known},
+            extra_attrs={k: v for k, v in attrs.items() if k not in known},
             **arrays,
         )
 

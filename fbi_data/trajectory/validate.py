@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -186,26 +187,33 @@ def _hand_joints(hand: str, path: Path, report: ValidationReport) -> set[str] | 
 def _validate_episode(g, name, J, model_dims, path, report, optional_counts, objects, model_object) -> int | None:
     from fbi_data.objects.registry import object_known
 
-    if "object" not in g.attrs:
+    # the group's members and attributes listed once: each h5py lookup costs about as much as a small read
+    members = {}
+    for key in set(g) & {*REQUIRED_FIELDS, *OPTIONAL_FIELDS, "qpos", "qvel", "ctrl"}:
+        with contextlib.suppress(KeyError):  # a dangling link reads as missing, as ``key in g`` says
+            members[key] = g[key]
+    attrs = {key: g.attrs[key] for key in g.attrs}
+    if "object" not in attrs:
         report.add("missing-attribute", "object", "episode attribute is missing", name)
     else:
-        obj = str(_attr(g.attrs, "object"))
+        obj = str(_attr(attrs, "object"))
         objects[obj] = objects.get(obj, 0) + 1
         if not model_object and not object_known(obj, base_dir=path.parent):
             report.add("unknown-object", "object", f"{obj!r} is neither a registry object nor a mesh file", name)
-    if "object_scale" in g.attrs:
-        s = float(g.attrs["object_scale"])
+    if "object_scale" in attrs:
+        s = float(attrs["object_scale"])
         if not (np.isfinite(s) and s > 0):
             report.add("bad-value", "object_scale", f"must be positive, got {s}", name)
 
     T = None
     for fld in REQUIRED_FIELDS:
-        if fld not in g:
+        if fld not in members:
             report.add("missing-field", fld, "required dataset is missing", name)
-    if "hand_qpos" in g:
-        T = g["hand_qpos"].shape[0] if g["hand_qpos"].ndim >= 1 else None
-    elif "object_pose" in g:
-        T = g["object_pose"].shape[0] if g["object_pose"].ndim >= 1 else None
+    for fld in ("hand_qpos", "object_pose"):
+        if fld in members:
+            shape = getattr(members[fld], "shape", None)  # None: a group, reported below
+            T = shape[0] if shape else None
+            break
     if T == 0:
         report.add("empty-episode", "hand_qpos", "episode has zero frames", name)
     if T is not None and T > MAX_EPISODE_FRAMES:
@@ -215,11 +223,11 @@ def _validate_episode(g, name, J, model_dims, path, report, optional_counts, obj
     widths = {"J": J, "nq": model_dims[0] if model_dims else None, "nv": model_dims[1] if model_dims else None,
               "nu": model_dims[2] if model_dims else None}
     for fld, shape in {**REQUIRED_FIELDS, **OPTIONAL_FIELDS}.items():
-        if fld not in g:
+        if fld not in members:
             continue
         if fld in OPTIONAL_FIELDS:
             optional_counts[fld] = optional_counts.get(fld, 0) + 1
-        ds = g[fld]
+        ds = members[fld]
         if not isinstance(ds, h5py.Dataset):
             report.add("misshapen", fld, "is not a dataset", name)
             continue
@@ -249,7 +257,7 @@ def _validate_episode(g, name, J, model_dims, path, report, optional_counts, obj
                     name,
                 )
     for fld in ("qpos", "qvel", "ctrl"):
-        if fld in g and model_dims is None:
+        if fld in members and model_dims is None:
             report.add("state-without-model", fld, "full MuJoCo state needs the root attribute 'model_xml'", name)
     return T
 

@@ -55,10 +55,9 @@ def goal_point_clouds(vertices: np.ndarray, faces: np.ndarray, goal_poses: list,
     if not poses:
         return out
     local = _surface_samples(_mesh(vertices, faces), num_points, with_goal)
-    frames = np.concatenate([np.broadcast_to(x, (n,) + x.shape) for x, (_, n) in zip(local, spans)])
-    placed = transform_points(np.concatenate(poses), frames).astype(np.float32)
-    at = 0
-    for start, n in spans:
-        out[start:start + n] = placed[at:at + n]
-        at += n
+    for x, pose, (start, n) in zip(local, poses, spans, strict=True):
+        if np.all(pose == pose[0]):  # the usual fixed goal: its cloud placed once, not once per frame
+            out[start:start + n] = transform_points(pose[:1], x[None]).astype(np.float32)
+        else:
+            out[start:start + n] = transform_points(pose, np.broadcast_to(x, (n,) + x.shape)).astype(np.float32)
     return out

@@ -196,6 +196,37 @@ def test_batches_give_identical_results(device):
     assert one.binary.sum() > 0
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_fields_return_only_what_was_asked_for(device):
+    """``ContactEngine.compute(fields=...)`` (what replay asks for): the arrays named are those of a full call,
+    in batches that cross the frames; the rest are None; overflow is still flagged without the contact list
+    (which contacts a full list keeps on CUDA is a race, so the lists are compared without overflow)."""
+    rng = np.random.default_rng(5)
+    meshes = ContactMeshes.build([box_mesh([0.03, 0.02, 0.01])], device=device)
+    T, K = 7, 48
+    poses = np.stack([random_pose(rng) for _ in range(T)])[:, None]
+    local = rng.uniform(-0.033, 0.033, size=(T, K, 3)) * [1.0, 0.7, 0.35]
+    kp = np.stack([transform_points(poses[t, 0], local[t]) for t in range(T)])
+    normals = rng.normal(size=(T, K, 3))
+    normals /= np.linalg.norm(normals, axis=2, keepdims=True)
+    engine = ContactEngine(meshes, ContactConfig(batch_frames=3), K, None, None, None, 3, device)
+    full = engine.compute(kp, normals, poses, 0.04)
+    some = engine.compute(kp, normals, poses, 0.04, fields=("binary", "force"))
+    assert full.binary.sum() > 5 and not full.overflow
+    np.testing.assert_array_equal(some.binary, full.binary)
+    np.testing.assert_array_equal(some.force, full.force)
+    assert some.distance is None and some.closest_point is None and some.contacts is None and some.link_force is None
+    listed = engine.compute(kp, normals, poses, 0.04, fields=("contacts", "distance"))
+    np.testing.assert_array_equal(listed.contacts, full.contacts)
+    np.testing.assert_array_equal(listed.distance, full.distance)
+    small = ContactEngine(meshes, ContactConfig(batch_frames=3, contact_capacity=5), K, None, None, None, 3, device)
+    dropped = small.compute(kp, normals, poses, 0.04).contacts_dropped
+    unlisted = small.compute(kp, normals, poses, 0.04, fields=("binary",))
+    assert dropped > 0 and unlisted.overflow and unlisted.contacts_dropped == dropped
+    with pytest.raises(ValueError, match="unknown fields \\['tactile'\\]"):
+        engine.compute(kp, normals, poses, 0.04, fields=("tactile",))
+
+
 def test_errors_name_the_field():
     meshes = ContactMeshes.build([box_mesh([0.01, 0.01, 0.01])])
     kp = np.zeros((2, 3, 3))
