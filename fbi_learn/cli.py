@@ -87,7 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     add_config_arguments(e, EvalConfig, ["batch_size"], types_=POSITIVE)
     e.add_argument("--env", help="closed-loop success rate in an environment (inhand-reorient, inhand-push, ...): "
-                   "observations made as replay makes them, 3 seeds x --episodes")
+                   "observations made as replay makes them (a state-BC run: the simulator's state), "
+                   "3 seeds x --episodes")
     add_config_arguments(e, EvalConfig, ["episodes"], types_=POSITIVE)
     add_config_arguments(e, EvalConfig, ["seeds"])
     add_config_arguments(e, EvalConfig, ["action_steps"], types_=POSITIVE)

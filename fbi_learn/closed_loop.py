@@ -23,7 +23,15 @@ from fbi_data.transforms import matrix_to_quat, quat_to_matrix
 from fbi_learn.config import EvalConfig
 from fbi_learn.dataset import _WINDOW_KEY, PAIR_KEYS, PRIVILEGED_KEYS
 from fbi_learn.object_goal import rigid_fit_to_goal
-from fbi_learn.state_bc import StateBCConfig, StateObserver, degrade, position_columns, state_features
+from fbi_learn.state_bc import (
+    StateBCConfig,
+    StateBCPolicy,
+    StateObserver,
+    degrade,
+    is_state_bc_run,
+    position_columns,
+    state_features,
+)
 from fbi_learn.train import load_run
 
 
@@ -151,11 +159,37 @@ def closed_loop(run_dir: str | Path, env_name: str, episodes: int = EvalConfig.e
                 zero_shot: bool = False, env_options: dict | None = None, smoothing: SmoothingConfig | None = None,
                 reference: bool = False, action_steps: int | None = None) -> dict:
     """Success rates of a policy run in ``env_name`` in both modes (vision-only when it has a
-    linked Flow2Tactile run, visuotactile otherwise too), mean and std over ``seeds``. Each
+    linked Flow2Tactile run, visuotactile otherwise too), mean and std over ``seeds``; of a state-BC run
+    (:func:`fbi_learn.state_bc.fit_state_bc`) in one mode, ``state-bc``, observing the simulator's state. Each
     prediction's first ``action_steps`` actions (default ``data.n_action_steps``) run before the next;
     ``smoothing``: none by default.
     ``reference``: also uniform random actions in chunks of the same length (``random actions``)."""
     from fbi_data.envs.closed_loop import evaluate, zero_shot_objects
+
+    objects = zero_shot_objects() if zero_shot else None
+    if is_state_bc_run(run_dir):  # the baseline, on the simulator's own state
+        policy = StateBCPolicy(run_dir, action_steps=action_steps)
+        results = {"state-bc": evaluate(policy, env_name, episodes=episodes, seeds=tuple(seeds), objects=objects,
+                                        obs_fn=StateObserver(policy.config), smoothing=smoothing,
+                                        env_options=env_options)}
+        chunk = policy.action_steps
+    else:
+        results, chunk = _policy_closed_loop(run_dir, env_name, episodes, seeds, device, objects, env_options,
+                                             smoothing, action_steps)
+    if reference:
+        from fbi_data.envs import make_env
+
+        act_dim = make_env(env_name, **(env_options or {})).action_space.shape[0]
+        results["random actions"] = evaluate(
+            RandomPolicy(act_dim, chunk), env_name, episodes=episodes, seeds=tuple(seeds),
+            objects=objects, smoothing=smoothing, env_options=env_options)
+    return results
+
+
+def _policy_closed_loop(run_dir, env_name: str, episodes: int, seeds, device: str, objects, env_options,
+                        smoothing, action_steps: int | None) -> tuple[dict, int]:
+    """:func:`closed_loop`'s modes of an ``fbi-learn fit`` policy run, and the actions it runs per prediction."""
+    from fbi_data.envs.closed_loop import evaluate
 
     _, cfg, meta = load_run(run_dir, device)
     if cfg.policy is None or "dims" not in meta:
@@ -169,16 +203,9 @@ def closed_loop(run_dir: str | Path, env_name: str, episodes: int = EvalConfig.e
             env_name,
             episodes=episodes,
             seeds=tuple(seeds),
-            objects=zero_shot_objects() if zero_shot else None,
+            objects=objects,
             obs_fn=ReplayObserver(attrs, device),
             smoothing=smoothing,
             env_options=env_options,
         )
-    if reference:
-        from fbi_data.envs import make_env
-
-        act_dim = make_env(env_name, **(env_options or {})).action_space.shape[0]
-        results["random actions"] = evaluate(
-            RandomPolicy(act_dim, action_steps or cfg.data.n_action_steps), env_name, episodes=episodes, seeds=tuple(seeds),
-            objects=zero_shot_objects() if zero_shot else None, smoothing=smoothing, env_options=env_options)
-    return results
+    return results, action_steps or cfg.data.n_action_steps

@@ -65,6 +65,21 @@ def test_fit_learns_the_demos_and_runs_in_closed_loop(demos, tmp_path):
         StateBCPolicy(tmp_path / "other")
 
 
+def test_fbi_learn_eval_runs_a_state_bc_run_in_closed_loop(demos, tmp_path, capsys):
+    """``fbi-learn eval RUN --env`` takes a state-BC run too: its closed loop on the simulator's state, the
+    same episodes as :func:`evaluate` gives it, beside the random-action row."""
+    from fbi_learn.cli import main
+
+    run = fit_state_bc(demos, tmp_path / "bc", StateBCConfig(n_action_steps=2, steps=50, batch_size=16))
+    assert main(["eval", str(run), "--env", "inhand-push", "--episodes", "2", "--seeds", "3", "--action-steps", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "state-bc: success over 1 seeds x 2 episodes in inhand-push" in out and "random actions:" in out
+    saved = json.loads((run / "closed_loop_inhand-push.json").read_text())
+    direct = evaluate(StateBCPolicy(run, action_steps=1), "inhand-push", episodes=2, seeds=(3,), obs_fn=StateObserver())
+    assert saved["state-bc"]["objects"] == json.loads(json.dumps(direct["objects"]))  # rates at every tolerance
+    assert saved["state-bc"]["seeds"] == [3] and saved["random actions"]["episodes"] == 2
+
+
 def test_degraded_features_hide_the_object_or_blur_only_its_position():
     rng = np.random.default_rng(0)
     x = rng.normal(size=(20000, 2 * 5 + 11)).astype(np.float32)
