@@ -169,6 +169,11 @@ def main(argv: list[str] | None = None) -> int:
                     print(format_table(res))
                 (Path(args.run_dir) / f"closed_loop_{args.env}.json").write_text(json.dumps(results, indent=1) + "\n")
                 return 0
+            from .state_bc import is_state_bc_run
+
+            if is_state_bc_run(args.run_dir):
+                raise ValueError(f"{args.run_dir}: a state-BC run has no held-out windows to evaluate; "
+                                 "run it in closed loop with --env TASK")
             res = evaluate(args.run_dir, args.data, device=args.device, batch_size=ev.batch_size)
             print(f"{res['model']} on {res['n_windows']} held-out windows of {res['data']}")
             if "flow_epe_mm" in res:

@@ -78,6 +78,8 @@ def test_fbi_learn_eval_runs_a_state_bc_run_in_closed_loop(demos, tmp_path, caps
     direct = evaluate(StateBCPolicy(run, action_steps=1), "inhand-push", episodes=2, seeds=(3,), obs_fn=StateObserver())
     assert saved["state-bc"]["objects"] == json.loads(json.dumps(direct["objects"]))  # rates at every tolerance
     assert saved["state-bc"]["seeds"] == [3] and saved["random actions"]["episodes"] == 2
+    assert main(["eval", str(run)]) == 1  # held-out windows are a policy run's: one line says what to run instead
+    assert "a state-BC run has no held-out windows to evaluate; run it in closed loop with --env" in capsys.readouterr().err
 
 
 def test_degraded_features_hide_the_object_or_blur_only_its_position():
