@@ -167,7 +167,8 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"  mean ± std: {100 * res['success_mean']:.1f} ± {100 * res['success_std']:.1f} / "
                           f"{100 * res['success_held_mean']:.1f} ± {100 * res['success_held_std']:.1f} %")
                     print(format_table(res))
-                (Path(args.run_dir) / f"closed_loop_{args.env}.json").write_text(json.dumps(results, indent=1) + "\n")
+                name = f"closed_loop_{args.env}{'_zero_shot' if args.zero_shot else ''}.json"  # one file per object set
+                (Path(args.run_dir) / name).write_text(json.dumps(results, indent=1) + "\n")
                 return 0
             from .state_bc import is_state_bc_run
 

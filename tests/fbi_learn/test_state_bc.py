@@ -78,6 +78,11 @@ def test_fbi_learn_eval_runs_a_state_bc_run_in_closed_loop(demos, tmp_path, caps
     direct = evaluate(StateBCPolicy(run, action_steps=1), "inhand-push", episodes=2, seeds=(3,), obs_fn=StateObserver())
     assert saved["state-bc"]["objects"] == json.loads(json.dumps(direct["objects"]))  # rates at every tolerance
     assert saved["state-bc"]["seeds"] == [3] and saved["random actions"]["episodes"] == 2
+    assert main(["eval", str(run), "--env", "inhand-push", "--episodes", "1", "--seeds", "3", "--zero-shot"]) == 0
+    unseen = json.loads((run / "closed_loop_inhand-push_zero_shot.json").read_text())
+    assert len(unseen["state-bc"]["objects"]) == 7  # the scaled and chamfered cubes, in a file of their own
+    assert json.loads((run / "closed_loop_inhand-push.json").read_text()) == saved
+    capsys.readouterr()
     assert main(["eval", str(run)]) == 1  # held-out windows are a policy run's: one line says what to run instead
     assert "a state-BC run has no held-out windows to evaluate; run it in closed loop with --env" in capsys.readouterr().err
 
