@@ -24,11 +24,10 @@ from fbi_data.transforms import quat_to_matrix
 #: samples on a footprint's two rings
 FOOTPRINT_SAMPLES = 2 * FOOTPRINT_RING
 
-_RESULT_DTYPES = {"distance": np.float32, "closest_point": np.float32, "contact_normal": np.float32,
-                  "object_id": np.int32, "face": np.int32, "force": np.float32, "slip_speed": np.float32,
-                  "binary": np.uint8, "link_binary": np.uint8, "link_force": np.float32}
-#: the arrays of a :class:`ContactResult` that :meth:`ContactEngine.compute` can be asked for
-RESULT_FIELDS = (*_RESULT_DTYPES, "contacts")
+#: the arrays of a :class:`ContactResult` that :meth:`ContactEngine.compute` can be asked for: the kernel's
+#: outputs (:meth:`ContactEngine.reserve`), then the contact list
+RESULT_FIELDS = ("distance", "closest_point", "contact_normal", "object_id", "face", "force", "slip_speed",
+                 "binary", "link_binary", "link_force", "contacts")
 
 
 @dataclass
@@ -296,16 +295,14 @@ class ContactEngine:
         pos_all = np.ascontiguousarray(obj_poses[..., :3])  # contiguous once: the CPU stage reads it in place
         self.reserve(min(self.cfg.batch_frames, T))
         B = self.batch_frames
-        L = self.num_links
-        # fresh host arrays per call: the caller keeps them (a replay's writer thread reads them later)
-        shapes = {"closest_point": (T, K, 3), "contact_normal": (T, K, 3), "link_binary": (T, L), "link_force": (T, L)}
-        result = {name: np.empty(shapes.get(name, (T, K)), _RESULT_DTYPES[name])
-                  for name in RESULT_FIELDS if name in fields and name != "contacts"}
-        # on the CPU the kernel writes straight into host arrays (no device copy to make): the ones asked
-        # for, and scratch for the rest
+        # fresh host arrays per call, shaped and typed as the engine's outputs: the caller keeps them (a
+        # replay's writer thread reads them later)
+        result = {name: np.empty((T,) + staged.np.shape[1:], staged.np.dtype)
+                  for name, staged in self.outputs.items() if name in fields}
+        # on the CPU the kernel writes straight into host arrays (no device copy to make): those asked for,
+        # and the engine's own output buffers (host memory there) for the rest
         direct = self.device.is_cpu
-        scratch = {} if not direct else {name: np.empty((B,) + shapes.get(name, (T, K))[1:], _RESULT_DTYPES[name])
-                                         for name in self.outputs if name not in result}
+        scratch = {} if not direct else {name: staged.np for name, staged in self.outputs.items() if name not in result}
         want_contacts = "contacts" in fields
         contacts, dropped = [], 0
         for start in range(0, T, B):
@@ -321,7 +318,7 @@ class ContactEngine:
         if want_contacts:
             contacts_all = np.concatenate(contacts) if contacts else np.zeros((0, 2), np.int64)
             contacts_all = contacts_all[np.lexsort((contacts_all[:, 1], contacts_all[:, 0]))]
-        return ContactResult(**{name: result.get(name) for name in RESULT_FIELDS if name != "contacts"},
+        return ContactResult(**{name: result.get(name) for name in self.outputs},
                              contacts=contacts_all, overflow=dropped > 0, contacts_dropped=dropped)
 
 

@@ -170,16 +170,23 @@ def test_slip_speed_is_relative_tangential_velocity(device):
     np.testing.assert_allclose(res_rot.slip_speed[:, 0], chord, rtol=1e-5)
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_batches_give_identical_results(device):
-    rng = np.random.default_rng(4)
-    meshes = ContactMeshes.build([box_mesh([0.03, 0.02, 0.01])], device=device)
-    T, K = 11, 64
+def _frames_around_a_box(rng: np.random.Generator, T: int, K: int):
+    """T random poses (T, 1, 7) of the 60 x 40 x 20 mm box below, K keypoints per frame in and around it
+    (T, K, 3) world, and random unit normals (T, K, 3)."""
     poses = np.stack([random_pose(rng) for _ in range(T)])[:, None]
     local = rng.uniform(-0.033, 0.033, size=(T, K, 3)) * [1.0, 0.7, 0.35]
     kp = np.stack([transform_points(poses[t, 0], local[t]) for t in range(T)])
     normals = rng.normal(size=(T, K, 3))
     normals /= np.linalg.norm(normals, axis=2, keepdims=True)
+    return poses, kp, normals
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_batches_give_identical_results(device):
+    rng = np.random.default_rng(4)
+    meshes = ContactMeshes.build([box_mesh([0.03, 0.02, 0.01])], device=device)
+    T, K = 11, 64
+    poses, kp, normals = _frames_around_a_box(rng, T, K)
     link = rng.integers(0, 5, K)
     one = compute(kp, normals, poses, meshes, kp_link=link, num_links=5, device=device)
     many = compute(kp, normals, poses, meshes, cfg=ContactConfig(batch_frames=3), kp_link=link, num_links=5, device=device)
@@ -201,14 +208,9 @@ def test_fields_return_only_what_was_asked_for(device):
     """``ContactEngine.compute(fields=...)`` (what replay asks for): the arrays named are those of a full call,
     in batches that cross the frames; the rest are None; overflow is still flagged without the contact list
     (which contacts a full list keeps on CUDA is a race, so the lists are compared without overflow)."""
-    rng = np.random.default_rng(5)
     meshes = ContactMeshes.build([box_mesh([0.03, 0.02, 0.01])], device=device)
     T, K = 7, 48
-    poses = np.stack([random_pose(rng) for _ in range(T)])[:, None]
-    local = rng.uniform(-0.033, 0.033, size=(T, K, 3)) * [1.0, 0.7, 0.35]
-    kp = np.stack([transform_points(poses[t, 0], local[t]) for t in range(T)])
-    normals = rng.normal(size=(T, K, 3))
-    normals /= np.linalg.norm(normals, axis=2, keepdims=True)
+    poses, kp, normals = _frames_around_a_box(np.random.default_rng(5), T, K)
     engine = ContactEngine(meshes, ContactConfig(batch_frames=3), K, None, None, None, 3, device)
     full = engine.compute(kp, normals, poses, 0.04)
     some = engine.compute(kp, normals, poses, 0.04, fields=("binary", "force"))
