@@ -26,7 +26,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.replay_throughput import machine  # noqa: E402
+from benchmarks.replay_throughput import bench_rollouts, machine, run_replay  # noqa: E402
 
 # (module, owner, function, label, device stage): the stages of fbi_data.replay.episode and its writer
 STAGES = [
@@ -101,32 +101,19 @@ def main() -> None:
     args = ap.parse_args()
 
     from fbi_data.dataset.writer import DatasetWriter
-    from fbi_data.replay import ReplayConfig, replay
     from fbi_data.replay import run as replay_run
-    from fbi_data.sim.rollout import RolloutConfig, rollout
 
     tmp = Path(tempfile.mkdtemp(prefix="replay_stages_"))
-    traj = args.traj
-    if traj is None:
-        traj = tmp / "rollout.h5"
-        rollout(RolloutConfig(object="cube", episodes=args.episodes, steps=args.steps, seed=0), traj, progress=False)
-    warm = tmp / "warm.h5"
-    rollout(RolloutConfig(object="cube", episodes=2, steps=args.steps, seed=1), warm, progress=False)
-
-    def run(src: Path, out: Path):
-        t = time.perf_counter()
-        s = replay(ReplayConfig(traj=src, out=out, device=args.device, overwrite=True, progress=False,
-                                batch_frames=args.batch_frames))
-        return s.frames, time.perf_counter() - t
-
-    run(warm, tmp / "warm.zarr")  # kernels compiled, caches warm
+    traj, warm = bench_rollouts(tmp, args.episodes, args.steps, args.traj, warm_episodes=2)
+    run_replay(warm, tmp / "warm.zarr", args.device, 1, batch_frames=args.batch_frames)  # kernels compiled, caches warm
     if args.writer_threads:
         init = DatasetWriter.__init__
         DatasetWriter.__init__ = lambda self, *a, **k: init(self, *a, **{**k, "threads": args.writer_threads})
     if args.no_write:
         replay_run.BackgroundWrites.add = lambda self, name, arrays: None
     seconds, calls = instrument(args.device, args.sync)
-    frames, wall = run(traj, tmp / "stages.zarr")
+    timed = run_replay(traj, tmp / "stages.zarr", args.device, 1, batch_frames=args.batch_frames)
+    frames, wall = timed["frames"], timed["seconds"]
 
     print(f"replay stages: {frames} frames in {wall:.2f} s = {frames / wall:,.0f} frames/s; device {args.device}, "
           f"batch {args.batch_frames or 'default'}, sync {args.sync}, writer threads {args.writer_threads or 'default'}"

@@ -62,6 +62,20 @@ def run_replay(traj: Path, out: Path, device: str, workers: int, fps_method: str
     return {"frames": s.frames, "seconds": time.perf_counter() - t0, "peak_mb": s.peak_rss_mb}
 
 
+def bench_rollouts(tmp: Path, episodes: int, steps: int, traj: Path | None = None,
+                   warm_episodes: int = 1) -> tuple[Path, Path]:
+    """(the file to time, a short warm-up file) in ``tmp``: scripted cube rollouts of ``steps`` frames; ``traj``,
+    when given, is timed instead of a fresh rollout."""
+    from fbi_data.sim.rollout import RolloutConfig, rollout
+
+    if traj is None:
+        traj = tmp / "bench.h5"
+        rollout(RolloutConfig(object="cube", episodes=episodes, steps=steps, seed=0), traj, progress=False)
+    warm = tmp / "warm.h5"
+    rollout(RolloutConfig(object="cube", episodes=warm_episodes, steps=steps, seed=1), warm, progress=False)
+    return traj, warm
+
+
 def naive_peer(traj: Path, frames: int) -> float:
     """Seconds per frame of a trimesh pipeline: signed distance at 456 keypoints + a depth image by ray casts."""
     import trimesh
@@ -117,16 +131,9 @@ def main() -> None:
     args = ap.parse_args()
     if args.quick:
         args.episodes, args.steps = 2, 30
-    from fbi_data.sim.rollout import RolloutConfig, rollout
-
     tmp = Path(tempfile.mkdtemp(prefix="fbi-bench-"))
-    traj = args.traj
-    if traj is None:
-        traj = tmp / "bench.h5"
-        rollout(RolloutConfig(object="cube", episodes=args.episodes, steps=args.steps, seed=0), traj, progress=False)
+    traj, warm = bench_rollouts(tmp, args.episodes, args.steps, args.traj)
     # warm-up on a short rollout: compile / load kernels once so the table measures steady state
-    warm = tmp / "warm.h5"
-    rollout(RolloutConfig(object="cube", episodes=1, steps=args.steps, seed=1), warm, progress=False)
     run_replay(warm, tmp / "warm.zarr", args.device, 1, args.fps_method)
     rows = []  # (name, frames/s, peak MB, frames, frames/s of the one-episode path with these workers)
     for workers in sorted({1, *args.workers}):
