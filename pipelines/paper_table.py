@@ -337,10 +337,9 @@ def fit_state_bc_run(rl: Path, run: Path, policy_run: Path, cfg: TableConfig, ob
 
 
 def state_bc_closed_loop(run: Path, task: str, cfg: TableConfig) -> dict:
-    from fbi_learn.state_bc import StateBCPolicy, StateObserver
-
-    policy = StateBCPolicy(run)
-    return _evaluate(policy, task, cfg, StateObserver(policy.config))
+    """A state-BC run (fitted with :func:`policy_chunk` actions a prediction) as ``fbi-learn eval RUN --env``
+    runs it, on the simulator's state."""
+    return closed_loop_run(run, task, cfg)["state-bc"]
 
 
 def cloud_bc_closed_loop(run: Path, task: str, cfg: TableConfig, store: Path) -> dict:
