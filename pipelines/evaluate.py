@@ -58,8 +58,11 @@ class ExpertPlanner:
         self.twin = make_env(env_name, **(env_options or {}))
 
     def __call__(self, obs: dict) -> np.ndarray:
+        live = obs["env"]
+        if self.twin.config != live.config:  # a zero-shot object (or another option): a twin of that env
+            self.twin = type(live)(live.config)
         twin = self.twin
-        twin.copy_state(obs["env"])
+        twin.copy_state(live)
         actions = []
         for _ in range(self.chunk):
             actions.append(self.agent.act(twin.observation()[None])[0])

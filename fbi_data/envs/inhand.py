@@ -143,6 +143,12 @@ class InHandConfig:
         return int(round(1.0 / (self.control_hz * self.timestep)))
 
 
+def _config_diff(a: InHandConfig, b: InHandConfig) -> str:
+    """The fields in which two configs differ, ``name: a != b``."""
+    da, db = asdict(a), asdict(b)
+    return ", ".join(f"{k}: {da[k]!r} != {db[k]!r}" for k in da if da[k] != db[k])
+
+
 def task_error(task: str, obj_pose: np.ndarray, goal_pose: np.ndarray) -> float:
     """Goal error of an object pose: rotation angle (rad) for ``reorient``, palm-plane
     (world xy) distance (m) for ``push``."""
@@ -346,6 +352,8 @@ class InHandEnv(gym.Env):
     def copy_state(self, src: InHandEnv) -> None:
         """Make this env a twin of ``src`` (same config): its physics state, its episode's
         randomised object and its goal and counters, so that a planner can step it ahead."""
+        if self.config != src.config:  # another object or scale is another model: its state does not fit
+            raise ValueError(f"copy_state: the source env's config differs ({_config_diff(self.config, src.config)})")
         m, sm = self.model, src.model
         m.body_mass[:], m.body_inertia[:], m.geom_friction[:] = sm.body_mass, sm.body_inertia, sm.geom_friction
         mujoco.mj_copyData(self.data, m, src.data)

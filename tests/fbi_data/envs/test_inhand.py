@@ -159,3 +159,13 @@ def test_arbitrary_goals_and_relative_actions():
     up = env.action_to_ctrl(np.ones(env.model.nu))
     step = env.config.relative_step * (env.ctrl_hi - env.ctrl_lo)
     np.testing.assert_allclose(up, np.minimum(before + step, env.ctrl_hi))
+
+
+def test_copy_state_refuses_another_object():
+    from fbi_data.envs.closed_loop import zero_shot_objects
+
+    variant = zero_shot_objects()[-1]
+    src = make_env("inhand-reorient", object=variant.object, max_steps=5)
+    src.reset(seed=0)
+    with pytest.raises(ValueError, match="config differs.*object"):
+        make_env("inhand-reorient", max_steps=5).copy_state(src)
