@@ -1,7 +1,7 @@
 """Where a replay's time goes: wall seconds per stage of one in-process ``fbi-data replay``.
 
     python benchmarks/replay_stages.py [--device cuda] [--episodes 200] [--batch-frames 1024] [--sync]
-                                       [--writer-threads N] [--no-write] [--traj FILE]
+                                       [--writer-threads N] [--no-write] [--readers N] [--traj FILE]
 
 Each stage function is wrapped by a timer for this run only (the replay itself is the shipped code);
 ``--sync`` brackets every device stage by a device synchronisation, so that a stage's kernels are
@@ -97,6 +97,7 @@ def main() -> None:
     ap.add_argument("--sync", action="store_true", help="a device synchronisation around each device stage")
     ap.add_argument("--writer-threads", type=int, default=None)
     ap.add_argument("--no-write", action="store_true", help="drop the store writes")
+    ap.add_argument("--readers", type=int, default=None, help="ReplayConfig.readers (default: its own)")
     ap.add_argument("--traj", type=Path, help="replay this file instead of a fresh cube rollout")
     args = ap.parse_args()
 
@@ -112,12 +113,12 @@ def main() -> None:
     if args.no_write:
         replay_run.BackgroundWrites.add = lambda self, name, arrays: None
     seconds, calls = instrument(args.device, args.sync)
-    timed = run_replay(traj, tmp / "stages.zarr", args.device, 1, batch_frames=args.batch_frames)
+    timed = run_replay(traj, tmp / "stages.zarr", args.device, 1, batch_frames=args.batch_frames, readers=args.readers)
     frames, wall = timed["frames"], timed["seconds"]
 
     print(f"replay stages: {frames} frames in {wall:.2f} s = {frames / wall:,.0f} frames/s; device {args.device}, "
           f"batch {args.batch_frames or 'default'}, sync {args.sync}, writer threads {args.writer_threads or 'default'}"
-          f"{', no writes' if args.no_write else ''}")
+          f"{', no writes' if args.no_write else ''}, readers {'default' if args.readers is None else args.readers}")
     print(f"machine: {machine()}\n")
     print(f"| {'stage':52s} | {'s':>7s} | {'calls':>6s} | {'ms/call':>8s} | {'share of wall':>13s} |")
     print(f"|{'-' * 54}|{'-' * 9}:|{'-' * 8}:|{'-' * 10}:|{'-' * 15}:|")

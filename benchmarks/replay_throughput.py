@@ -52,13 +52,13 @@ def machine() -> str:
 
 
 def run_replay(traj: Path, out: Path, device: str, workers: int, fps_method: str = "auto",
-               batch_frames: int | None = None) -> dict:
+               batch_frames: int | None = None, readers: int | None = None) -> dict:
     from fbi_data.replay import ReplayConfig, replay
     from fbi_data.vision import VisionConfig
 
     t0 = time.perf_counter()
     s = replay(ReplayConfig(traj=traj, out=out, device=device, workers=workers, overwrite=True, progress=False,
-                            vision=VisionConfig(fps_method=fps_method), batch_frames=batch_frames))
+                            vision=VisionConfig(fps_method=fps_method), batch_frames=batch_frames, readers=readers))
     return {"frames": s.frames, "seconds": time.perf_counter() - t0, "peak_mb": s.peak_rss_mb}
 
 
@@ -123,6 +123,8 @@ def main() -> None:
     ap.add_argument("--workers", type=int, nargs="+", default=[2])
     ap.add_argument("--batch-frames", type=int, nargs="+", default=[1, 500],
                     help="ReplayConfig.batch_frames values (1, the one-episode path, always measured)")
+    ap.add_argument("--readers", nargs="+", default=["auto"],
+                    help="ReplayConfig.readers values of the one-worker rows (auto: its default; 0: read inline)")
     ap.add_argument("--fps-method", default="auto", help="VisionConfig.fps_method (same picks, other speed)")
     ap.add_argument("--traj", type=Path, help="replay this file instead of a fresh cube rollout")
     ap.add_argument("--peer-frames", type=int, default=3)
@@ -136,25 +138,29 @@ def main() -> None:
     # warm-up on a short rollout: compile / load kernels once so the table measures steady state
     run_replay(warm, tmp / "warm.zarr", args.device, 1, args.fps_method)
     rows = []  # (name, frames/s, peak MB, frames, frames/s of the one-episode path with these workers)
+    readers = [None if r == "auto" else int(r) for r in args.readers]
     for workers in sorted({1, *args.workers}):
         one_episode = None
         for batch in sorted({1, *args.batch_frames}):
-            r = run_replay(traj, tmp / f"w{workers}b{batch}.zarr", args.device, workers, args.fps_method, batch)
-            fps = r["frames"] / r["seconds"]
-            one_episode = fps if batch == 1 else one_episode
-            fps_note = "" if args.fps_method == "auto" else f", FPS {args.fps_method}"
-            name = f"fbi-data replay ({args.device}, {workers} worker{'s' if workers > 1 else ''}, batch {batch}{fps_note})"
-            rows.append((name, fps, r["peak_mb"], r["frames"], one_episode))
+            for n in readers if workers == 1 else [None]:
+                r = run_replay(traj, tmp / f"w{workers}b{batch}r{n}.zarr", args.device, workers, args.fps_method, batch, n)
+                fps = r["frames"] / r["seconds"]
+                one_episode = fps if batch == 1 and one_episode is None else one_episode
+                fps_note = "" if args.fps_method == "auto" else f", FPS {args.fps_method}"
+                read_note = "" if len(readers) == 1 else f", readers {'auto' if n is None else n}"
+                name = (f"fbi-data replay ({args.device}, {workers} worker{'s' if workers > 1 else ''}, batch {batch}"
+                        f"{read_note}{fps_note})")
+                rows.append((name, fps, r["peak_mb"], r["frames"], one_episode))
     peer = naive_peer(traj, args.peer_frames)
     rows.append(("naive trimesh pipeline (cpu, 1 process)", 1.0 / peer, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                  args.peer_frames, None))
     source = str(args.traj) if args.traj else f"{args.episodes} x {args.steps}-frame cube rollout"
     print(f"\nreplay throughput, Shadow 456 keypoints + 148 taxels, 1024 points, {rows[0][3]} frames ({source})")
     print(f"machine: {machine()}\n")
-    print(f"{'pipeline':<58} {'frames/s':>10} {'vs 1 ep':>8} {'vs trimesh':>11} {'peak MB':>9}")
+    print(f"{'pipeline':<70} {'frames/s':>10} {'vs 1 ep':>8} {'vs trimesh':>11} {'peak MB':>9}")
     for name, fps, mb, _, one_episode in rows:
         vs_one = f"{fps / one_episode:>7.2f}x" if one_episode else f"{'':>8}"
-        print(f"{name:<58} {fps:>10.1f} {vs_one} {fps * peer:>10.1f}x {mb:>9.0f}")
+        print(f"{name:<70} {fps:>10.1f} {vs_one} {fps * peer:>10.1f}x {mb:>9.0f}")
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": machine(), "rows": rows}, indent=2))
 

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from fbi_data.cli import UserError, device_name, positive_int
+from fbi_data.cli import UserError, device_name, nonnegative_int, positive_int
 from fbi_data.config import add_config_arguments, config_from_arguments, field_docs, load_config
 from fbi_data.replay.config import ReplayConfig
 from fbi_data.vision.config import CameraConfig
@@ -40,6 +40,7 @@ SETTINGS = {
     "vision.num_points": "--points",
     "device": "--device",
     "workers": "--workers",
+    "readers": "--readers",
     "executor": "--executor",
     "ray_address": "--ray-address",
 }
@@ -53,7 +54,7 @@ STORE = {
 }
 OPTIONS = {**PATHS, **HAND, **SETTINGS, **MODE, **STORE}
 #: checking types of options, so that a bad value is an argument error (exit 2) before any heavy import
-TYPES = {"vision.num_points": positive_int, "device": device_name, "workers": positive_int,
+TYPES = {"vision.num_points": positive_int, "device": device_name, "workers": positive_int, "readers": nonnegative_int,
          "write_frames": positive_int, "batch_frames": positive_int, "sensor_layout": _sensor_layout}
 
 

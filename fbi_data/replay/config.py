@@ -60,6 +60,10 @@ class ReplayConfig:
     """Warp / torch device of kinematics, contact and ray casts: cpu, cuda or cuda:N."""
     workers: int = 1
     """Episodes replayed in parallel processes of this host (executor process; the store is the same as with one)."""
+    readers: int | None = None
+    """Processes that validate the file and read the next batches' episodes ahead of a replay in this process
+    (0: read inline; None: fbi_data.replay.reading.DEFAULT_READERS for a file of 32 episodes or more, 0
+    with workers, which read their own). The store is the same whatever the value."""
     executor: Executor = "process"
     """Where episodes run: 'process' (this host: this process, or ``workers`` processes) or 'ray' (Ray tasks,
     one CPU each, one GPU each on cuda; pip install 'fbi-toolkit[ray]').
@@ -106,6 +110,8 @@ class ReplayConfig:
             raise ValueError(f"ReplayConfig.contact_geometry must be 'collision' or 'visual', got {self.contact_geometry!r}")
         if self.workers < 1:
             raise ValueError(f"ReplayConfig.workers must be >= 1, got {self.workers}")
+        if self.readers is not None and self.readers < 0:
+            raise ValueError(f"ReplayConfig.readers must be >= 0, got {self.readers}")
         if self.executor not in EXECUTORS:
             raise ValueError(f"ReplayConfig.executor must be one of {list(EXECUTORS)}, got {self.executor!r}")
         if self.executor == "ray" and self.workers != 1:

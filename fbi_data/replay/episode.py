@@ -275,9 +275,13 @@ def _actions(ep: Episode) -> np.ndarray:
 # --- the task each worker runs (fbi_data.replay.executors) ---------------------------
 
 
-def replay_items(replayer: EpisodeReplayer, items: list[tuple[int, str]]) -> list[tuple[int, str, dict]]:
-    """Replay the episodes ``items = [(index, name)]`` of the plan's file as one batch: [(index, name, arrays)]."""
-    with TrajectoryReader(replayer.p.cfg.traj) as r:
-        episodes = [(index, r.load_episode(name)) for index, name in items]
+def replay_items(replayer: EpisodeReplayer, items: list[tuple[int, str]] | list[tuple[int, Episode]]
+                 ) -> list[tuple[int, str, dict]]:
+    """Replay the episodes ``items`` of the plan's file as one batch: [(index, name, arrays)]. ``items``:
+    ``[(index, name)]``, read here, or ``[(index, episode)]`` read ahead (``fbi_data.replay.reading``)."""
+    episodes = items
+    if items and isinstance(items[0][1], str):
+        with TrajectoryReader(replayer.p.cfg.traj) as r:
+            episodes = [(index, r.load_episode(name)) for index, name in items]
     arrays = replayer.replay_batch(episodes)
-    return [(index, name, a) for (index, name), a in zip(items, arrays, strict=True)]
+    return [(index, ep.name, a) for (index, ep), a in zip(episodes, arrays, strict=True)]

@@ -4,6 +4,7 @@ scene's model and objects), and where each surface replay uses comes from (:attr
 
 from __future__ import annotations
 
+from concurrent.futures import Executor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -114,19 +115,21 @@ class ReplayPlan:
         }
 
 
-def plan(cfg: ReplayConfig) -> ReplayPlan:
-    """Validate the whole input before any work; raises :class:`ReplayError` naming file, episode and field."""
+def plan(cfg: ReplayConfig, pool: Executor | None = None) -> ReplayPlan:
+    """Validate the whole input before any work (its episodes checked by ``pool``'s processes when given);
+    raises :class:`ReplayError` naming file, episode and field."""
     if cfg.executor != "ray":  # Ray's workers hold the GPUs: the executor checks the cluster when it joins
         check_device(cfg.device)
-    report = validate_file(cfg.traj)
+    report = validate_file(cfg.traj, pool=pool)
     if not report.ok:
         raise ReplayError(report.format())
     with TrajectoryReader(cfg.traj) as r:
         header = r.header
-        names = list(r.episode_names)
-        objects = {(*r.episode_object(n), n) for n in names}
-        frames = [r.episode_num_frames(n) for n in names]
-        goals = bool(names) and all("goal_pose" in r.raw_group(n) for n in names)
+    episodes = report.episodes  # what the validation read of each episode, in the reader's (sorted) order
+    names = list(episodes)
+    objects = {(e.object, e.object_scale, n) for n, e in episodes.items()}
+    frames = [e.frames for e in episodes.values()]
+    goals = bool(names) and all(e.goal_pose for e in episodes.values())
     hand_name = cfg.hand or header.hand
     known = _registry_names()
     hand_file = None if hand_name in known else _hand_file(cfg.traj, hand_name, given=cfg.hand is not None)

@@ -7,6 +7,7 @@ import contextlib
 import queue
 import threading
 import time
+from concurrent.futures.process import BrokenProcessPool
 
 from fbi_data.dataset import DatasetWriter
 from fbi_data.dataset.format import DatasetError
@@ -19,6 +20,7 @@ from fbi_data.replay.executors import (
     make_executor,
 )
 from fbi_data.replay.plan import ReplayPlan, plan
+from fbi_data.replay.reading import EpisodeReaders, ReaderLost, reader_count
 from fbi_data.replay.summary import ReplayProgress, ReplaySummary
 
 #: groups of finished episodes waiting for the writer thread: the replay runs at most this many
@@ -134,7 +136,19 @@ def episodes_to_do(cfg: ReplayConfig, p: ReplayPlan, writer: DatasetWriter) -> l
 def replay(cfg: ReplayConfig) -> ReplaySummary:
     """Replay ``cfg.traj`` into ``cfg.out``; see :mod:`fbi_data.replay` for the stages."""
     t0 = time.perf_counter()
-    p = plan(cfg)  # 1. the whole input validated
+    readers = reader_count(cfg)
+    reading = EpisodeReaders(cfg.traj, readers) if readers else None  # validation and reads off this process
+    try:
+        return _replay(cfg, t0, reading)
+    except BrokenProcessPool:  # a reader died while it validated the file
+        raise ReplayError(f"{cfg.traj}: a reader process died (killed or out of memory); rerun, or --readers 0") from None
+    finally:
+        if reading is not None:
+            reading.close()
+
+
+def _replay(cfg: ReplayConfig, t0: float, reading: EpisodeReaders | None) -> ReplaySummary:
+    p = plan(cfg, None if reading is None else reading.pool)  # 1. the whole input validated
     if cfg.executor == "ray":  # before the store is made
         try:
             import_ray()
@@ -155,11 +169,14 @@ def replay(cfg: ReplayConfig) -> ReplaySummary:
         except ExecutorUnavailable as exc:  # Ray not reached, or without the resources a task asks for
             raise ReplayError(f"{cfg.out}: {exc}") from None
         try:
-            for batch in executor.map(batches):  # 2-7. each batch's stages (fbi_data.replay.episode)
+            # episodes read ahead for a replay in this process (workers read their own)
+            ahead = reading is not None and cfg.executor == "process" and cfg.workers == 1
+            items = reading.read_ahead(batches) if ahead else batches
+            for batch in executor.map(items):  # 2-7. each batch's stages (fbi_data.replay.episode)
                 for _, name, arrays in batch:
                     progress.add(arrays)
                     writes.add(name, arrays)
-        except WorkerLost as exc:
+        except (WorkerLost, ReaderLost) as exc:
             raise ReplayError(
                 f"{cfg.out}: {exc} after {progress.frames} frames; the complete episodes are kept: rerun with --resume"
                 + (" (or fewer --workers)" if cfg.executor == "process" else "")) from None

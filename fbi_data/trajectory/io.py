@@ -130,6 +130,25 @@ class TrajectoryReader:
             yield self.load_episode(name)
 
 
+#: this process's open files for :func:`load_episodes`, by (path, size, mtime): a reader process keeps its file
+#: open from one task to the next
+_OPEN_READERS: dict[tuple[str, int, int], TrajectoryReader] = {}
+
+
+def load_episodes(path: str, items: list[tuple[int, str]]) -> list[tuple[int, Episode]]:
+    """``[(index, episode)]`` of ``items = [(index, name)]`` in the file at ``path``: a reader process's task
+    (``fbi_data.replay.reading``); the file stays open in this process for the next."""
+    st = Path(path).stat()
+    key = (path, st.st_size, st.st_mtime_ns)
+    if key not in _OPEN_READERS:
+        for old in _OPEN_READERS.values():  # a file rewritten since is another file
+            old.close()
+        _OPEN_READERS.clear()
+        _OPEN_READERS[key] = TrajectoryReader(path)
+    reader = _OPEN_READERS[key]
+    return [(index, reader.load_episode(name)) for index, name in items]
+
+
 class TrajectoryWriter:
     """Streaming writer: header at open, then one ``write_episode`` per episode."""
 

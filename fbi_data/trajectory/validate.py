@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import contextlib
+import functools
+from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,6 +42,7 @@ class ValidationReport:
     path: Path
     problems: list[Problem] = field(default_factory=list)
     summary: dict = field(default_factory=dict)
+    episodes: dict[str, EpisodeInfo] = field(default_factory=dict)  # name -> what replay's plan needs of it
 
     @property
     def ok(self) -> bool:
@@ -72,8 +75,9 @@ def _attr(attrs, key):
     return v.decode() if isinstance(v, bytes) else v
 
 
-def validate_file(path: str | Path, check_model: bool = True) -> ValidationReport:
-    """Check a trajectory file against the format, the hand model and the object registry."""
+def validate_file(path: str | Path, check_model: bool = True, pool: Executor | None = None) -> ValidationReport:
+    """Check a trajectory file against the format, the hand model and the object registry; ``pool``: processes
+    that check the episodes (:data:`EPISODES_PER_TASK` a task), the same report as without."""
     path = Path(path)
     report = ValidationReport(path)
     if not path.exists():
@@ -88,11 +92,14 @@ def validate_file(path: str | Path, check_model: bool = True) -> ValidationRepor
         report.add("not-hdf5", "-", f"cannot open as HDF5: {' '.join(str(exc).split())[:200]}")
         return report
     with h5:
-        _validate_open(h5, path, report, check_model)
+        _validate_open(h5, path, report, check_model, pool)
     return report
 
 
-def _validate_open(h5: h5py.File, path: Path, report: ValidationReport, check_model: bool) -> None:
+def _validate_open(h5: h5py.File, path: Path, report: ValidationReport, check_model: bool,
+                   pool: Executor | None) -> None:
+    from fbi_data.objects.registry import object_known
+
     a = h5.attrs
     for key in ("format", "format_version", "hand", "control_hz", "joint_names"):
         if key not in a:
@@ -145,16 +152,21 @@ def _validate_open(h5: h5py.File, path: Path, report: ValidationReport, check_mo
     frames = []
     successes = []
     J = len(joint_names) if joint_names is not None else None
-    for name in names:
-        g = h5["data"][name]
-        if not isinstance(g, h5py.Group):
-            report.add("not-a-group", "-", "entry under /data is not a group", name)
-            continue
-        T = _validate_episode(g, name, J, model_nq, path, report, optional_counts, objects, model_object)
-        if T is not None:
-            frames.append(T)
-        if "success" in g.attrs:
-            successes.append(bool(g.attrs["success"]))
+    known = functools.cache(lambda obj: object_known(obj, base_dir=path.parent))
+    for check in _check_all(h5, path, names, J, model_nq, pool):
+        if check.object is not None:
+            objects[check.object] = objects.get(check.object, 0) + 1
+            if not model_object and not known(check.object):
+                report.add("unknown-object", "object", f"{check.object!r} is neither a registry object nor a mesh file",
+                           check.name)
+        report.problems.extend(check.problems)
+        for fld in check.optional:
+            optional_counts[fld] = optional_counts.get(fld, 0) + 1
+        if check.frames is not None:
+            frames.append(check.frames)
+        if check.success is not None:
+            successes.append(check.success)
+        report.episodes[check.name] = check.info
     report.summary = {
         "hand": str(_attr(a, "hand")) if "hand" in a else None,
         "num_joints": J,
@@ -184,28 +196,83 @@ def _hand_joints(hand: str, path: Path, report: ValidationReport) -> set[str] | 
         return None
 
 
-def _validate_episode(g, name, J, model_dims, path, report, optional_counts, objects, model_object) -> int | None:
-    from fbi_data.objects.registry import object_known
+@dataclass
+class EpisodeInfo:
+    """What replay's plan needs of a valid episode, read by the validation's own pass: ``object`` and
+    ``object_scale`` (attributes), ``frames`` (the length of ``hand_qpos``) and whether it has ``goal_pose``."""
 
+    object: str | None
+    object_scale: float
+    frames: int | None
+    goal_pose: bool
+
+
+@dataclass
+class _EpisodeCheck:
+    """One episode's problems (in the order a reader meets them) and counts, from :func:`check_episodes`;
+    ``object`` is checked against the registry by the caller, once per name."""
+
+    name: str
+    problems: list[Problem]
+    object: str | None
+    frames: int | None
+    success: bool | None
+    optional: list[str]
+    info: EpisodeInfo
+
+
+#: episodes a reader process checks per task (:func:`_check_all` with a pool)
+EPISODES_PER_TASK = 16
+
+
+def _check_all(h5: h5py.File, path: Path, names: list[str], J, model_dims, pool: Executor | None) -> list[_EpisodeCheck]:
+    """Every episode's check, in ``names``' order: here, or split across ``pool`` (processes that open the
+    file themselves: h5py holds the GIL, so threads would not overlap)."""
+    if pool is None or len(names) <= EPISODES_PER_TASK:
+        return [_check_episode(h5["data"], name, J, model_dims) for name in names]
+    chunks = [names[i:i + EPISODES_PER_TASK] for i in range(0, len(names), EPISODES_PER_TASK)]
+    futures = [pool.submit(check_episodes, str(path), chunk, J, model_dims) for chunk in chunks]
+    return [check for f in futures for check in f.result()]
+
+
+def check_episodes(path: str, names: list[str], J, model_dims) -> list[_EpisodeCheck]:
+    """:func:`_check_episode` of each of ``names`` in the file at ``path`` (a reader process's task)."""
+    with h5py.File(path, "r") as h5:
+        return [_check_episode(h5["data"], name, J, model_dims) for name in names]
+
+
+def _check_episode(data: h5py.Group, name: str, J, model_dims) -> _EpisodeCheck:
+    report = ValidationReport(Path())  # collects this episode's problems
+    g = data.get(name)
+    if not isinstance(g, h5py.Group):
+        report.add("not-a-group", "-", "entry under /data is not a group", name)
+        return _EpisodeCheck(name, report.problems, None, None, None, [], EpisodeInfo(None, 1.0, None, False))
     # the group's members and attributes listed once: each h5py lookup costs about as much as a small read
     members = {}
     for key in set(g) & {*REQUIRED_FIELDS, *OPTIONAL_FIELDS, "qpos", "qvel", "ctrl"}:
         with contextlib.suppress(KeyError):  # a dangling link reads as missing, as ``key in g`` says
             members[key] = g[key]
     attrs = {key: g.attrs[key] for key in g.attrs}
+    obj = None
     if "object" not in attrs:
         report.add("missing-attribute", "object", "episode attribute is missing", name)
     else:
         obj = str(_attr(attrs, "object"))
-        objects[obj] = objects.get(obj, 0) + 1
-        if not model_object and not object_known(obj, base_dir=path.parent):
-            report.add("unknown-object", "object", f"{obj!r} is neither a registry object nor a mesh file", name)
+    scale = 1.0
     if "object_scale" in attrs:
-        s = float(attrs["object_scale"])
-        if not (np.isfinite(s) and s > 0):
-            report.add("bad-value", "object_scale", f"must be positive, got {s}", name)
+        scale = float(attrs["object_scale"])
+        if not (np.isfinite(scale) and scale > 0):
+            report.add("bad-value", "object_scale", f"must be positive, got {scale}", name)
+    T, optional = _check_fields(members, name, J, model_dims, report)
+    return _EpisodeCheck(name, report.problems, obj, T, bool(attrs["success"]) if "success" in attrs else None,
+                         optional, EpisodeInfo(obj, scale, T, "goal_pose" in members))
 
+
+def _check_fields(members: dict, name: str, J, model_dims, report: ValidationReport) -> tuple[int | None, list[str]]:
+    """The episode's datasets checked (shapes, dtypes, finite, plausible, unit quaternions): its frame count
+    and the optional fields it has."""
     T = None
+    optional: list[str] = []
     for fld in REQUIRED_FIELDS:
         if fld not in members:
             report.add("missing-field", fld, "required dataset is missing", name)
@@ -219,14 +286,14 @@ def _validate_episode(g, name, J, model_dims, path, report, optional_counts, obj
     if T is not None and T > MAX_EPISODE_FRAMES:
         report.add("too-long", "hand_qpos", f"declares {T:,} frames, more than the {MAX_EPISODE_FRAMES:,} an episode "
                    "may have (split it into episodes)", name)
-        return T
+        return T, optional
     widths = {"J": J, "nq": model_dims[0] if model_dims else None, "nv": model_dims[1] if model_dims else None,
               "nu": model_dims[2] if model_dims else None}
     for fld, shape in {**REQUIRED_FIELDS, **OPTIONAL_FIELDS}.items():
         if fld not in members:
             continue
         if fld in OPTIONAL_FIELDS:
-            optional_counts[fld] = optional_counts.get(fld, 0) + 1
+            optional.append(fld)
         ds = members[fld]
         if not isinstance(ds, h5py.Dataset):
             report.add("misshapen", fld, "is not a dataset", name)
@@ -259,7 +326,7 @@ def _validate_episode(g, name, J, model_dims, path, report, optional_counts, obj
     for fld in ("qpos", "qvel", "ctrl"):
         if fld in members and model_dims is None:
             report.add("state-without-model", fld, "full MuJoCo state needs the root attribute 'model_xml'", name)
-    return T
+    return T, optional
 
 
 def _implausible(data: np.ndarray, fld: str, episode: str, report: ValidationReport) -> bool:

@@ -122,6 +122,60 @@ def test_a_batched_run_interrupted_and_resumed_with_another_batch_size(mixed_tra
     _assert_same(_arrays(out), one_at_a_time)
 
 
+def test_episodes_read_ahead_by_reader_processes_write_the_one_episode_store(mixed_traj, one_at_a_time, tmp_path,
+                                                                               monkeypatch):
+    """Two reader processes validate the file and read each batch's episodes ahead of the replay: this
+    process reads only the first episode (the cameras are aimed at it), and the store is the one-episode path's."""
+    from fbi_data.trajectory import TrajectoryReader
+
+    real, read_here = TrajectoryReader.load_episode, []
+
+    def counted(self, name):
+        read_here.append(name)
+        return real(self, name)
+
+    monkeypatch.setattr(TrajectoryReader, "load_episode", counted)  # the readers are spawned: not counted
+    out = tmp_path / "read_ahead.zarr"
+    replay(_config(mixed_traj, out, batch_frames=6, readers=2))
+    assert read_here == ["ep00"]
+    _assert_same(_arrays(out), one_at_a_time)
+
+
+def test_a_reader_that_dies_is_one_error(mixed_traj):
+    import multiprocessing as mp
+
+    from fbi_data.replay.reading import EpisodeReaders, ReaderLost
+
+    others = set(mp.active_children())
+    readers = EpisodeReaders(mixed_traj, 1)
+    try:
+        batches = readers.read_ahead([[(0, "ep00")], [(1, "ep01")], [(2, "ep02")], [(3, "ep03")], [(4, "ep04")]])
+        (index, episode), = next(batches)
+        assert index == 0 and episode.name == "ep00" and episode.num_frames == EPISODES[0][0]
+        for child in set(mp.active_children()) - others:  # the reader, killed between two batches
+            child.kill()
+        with pytest.raises(ReaderLost, match="reader process died"):
+            list(batches)
+    finally:
+        readers.close()
+
+
+def test_the_default_reads_ahead_only_a_long_file_replayed_in_this_process(mixed_traj, tmp_path, monkeypatch):
+    from fbi_data.replay import reading
+
+    cfg = _config(mixed_traj, tmp_path / "x.zarr")
+    assert reading.reader_count(cfg) == 0  # 7 episodes: the readers' start would cost more than they save
+    monkeypatch.setattr(reading, "READ_AHEAD_MIN_EPISODES", 7)
+    monkeypatch.setattr(reading.os, "cpu_count", lambda: 16)
+    assert reading.reader_count(cfg) == reading.DEFAULT_READERS
+    assert reading.reader_count(_config(mixed_traj, tmp_path / "x.zarr", workers=2)) == 0  # workers read their own
+    assert reading.reader_count(_config(mixed_traj, tmp_path / "x.zarr", readers=3)) == 3
+    monkeypatch.setattr(reading.os, "cpu_count", lambda: 1)
+    assert reading.reader_count(cfg) == 0  # no core to spare
+    with pytest.raises(ValueError, match="readers"):
+        _config(mixed_traj, tmp_path / "x.zarr", readers=-1)
+
+
 @pytest.mark.skipif(not __import__("warp").is_cuda_available(), reason="needs a CUDA device")
 def test_on_cuda_any_batch_size_writes_the_one_episode_store(mixed_traj, tmp_path):
     """The same identity on the GPU: the batched kernels against CUDA's one-episode path."""

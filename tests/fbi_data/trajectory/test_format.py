@@ -173,3 +173,34 @@ def test_a_file_declaring_300_million_frames_is_one_line_in_validate_and_replay(
         assert r.returncode == 1 and "Traceback" not in r.stderr and "MemoryError" not in r.stderr, r.stderr[-2000:]
         assert "episode 'ep0', field 'hand_qpos': declares 300,000,000 frames" in r.stderr
     assert not (tmp_path / "s.zarr").exists()
+
+
+def test_reader_processes_give_the_report_made_without_them(tmp_path, shadow_joints):
+    """The episodes checked by a pool of spawned processes, several tasks of them: the same problems in the
+    same order, the same summary and per-episode facts as the check in this process."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from fbi_data.trajectory.validate import EPISODES_PER_TASK
+
+    n = 2 * EPISODES_PER_TASK + 5
+    eps = [_episode(f"ep{i:02d}", T=3 + i % 4, seed=i, obj="sphere" if i % 5 == 0 else "cube") for i in range(n)]
+    path = _write(tmp_path / "many.h5", shadow_joints, eps)
+
+    def spoil(f):
+        f["data/ep03/hand_qpos"][1, 2] = np.nan
+        del f["data/ep17/object_pose"]
+        f["data/ep20/object_pose"][0, 3] = 2.0
+        f["data/ep29"].attrs["object"] = "no_such_object"
+        del f["data/ep36"].attrs["object"]
+        f["data"].create_dataset("ep40", data=np.zeros(3))  # not a group
+
+    _mutate(path, spoil)
+    here = validate_file(path)
+    with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as pool:
+        pooled = validate_file(path, pool=pool)
+    assert [str(p) for p in pooled.problems] == [str(p) for p in here.problems]
+    assert _kinds(here) == {"non-finite", "missing-field", "quaternion-norm", "unknown-object", "missing-attribute",
+                            "not-a-group"}
+    assert pooled.summary == here.summary and pooled.episodes == here.episodes
+    assert here.episodes["ep05"].object == "sphere" and here.episodes["ep06"].frames == 5
