@@ -460,9 +460,11 @@ class LinkContactEngine:
         wp.synchronize_device(self.device)
         return c["near"].host((T, L)).astype(bool)
 
-    def compute(self, link_world: np.ndarray, obj_poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def compute(self, link_world: np.ndarray, obj_poses: np.ndarray,
+                link_pose: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """:func:`link_contact` of these frames: ``distance (T, L) m`` (+inf beyond the tolerance) and
-        ``touch (T, L) uint8`` (fresh host arrays)."""
+        ``touch (T, L) uint8`` (fresh host arrays). ``link_pose (T, L, 7)``: the poses of ``link_world`` when
+        the caller has them (replay does), else made here."""
         cfg, b, device = self.cfg, self.buffers, self.device
         link_world = np.asarray(link_world, dtype=np.float64)
         poses = np.asarray(obj_poses, dtype=np.float64)
@@ -473,7 +475,7 @@ class LinkContactEngine:
         out = b["distance"].view((T, L))
         out.fill_(FAR_GAP)
         obj_pose = b["obj_pose"].put(pose_to_xyzw(poses))
-        link_pose = b["link_pose"].put(pose_to_xyzw(matrix_to_pose(link_world)))
+        link_pose = b["link_pose"].put(pose_to_xyzw(matrix_to_pose(link_world) if link_pose is None else link_pose))
         if len(pair_frame):
             wp.launch(
                 _sphere_distance_kernel,

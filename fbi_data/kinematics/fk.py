@@ -107,3 +107,29 @@ def keypoints_world(
     kp = torch.einsum("tkij,kj->tki", T[..., :3, :3], p) + T[..., :3, 3]
     nrm = torch.einsum("tkij,kj->tki", T[..., :3, :3], n)
     return kp, nrm
+
+
+def matrix_to_pose_torch(m: torch.Tensor) -> torch.Tensor:
+    """Poses ``(..., 7)`` ``[x, y, z, qw, qx, qy, qz]`` (w >= 0) from transforms ``(..., 4, 4)`` on their own
+    device: :func:`fbi_data.transforms.matrix_to_pose`'s formulas (Shepperd's method) in torch, so that a
+    CUDA replay's link poses are made where FK made the matrices (on the host they took 10 to 19 ms of a
+    1,024-frame batch). Equal to the host function to the last bit or two (the norm's summation order)."""
+    r = m[..., :3, :3].reshape(-1, 3, 3)
+    r00, r01, r02 = r[:, 0, 0], r[:, 0, 1], r[:, 0, 2]
+    r10, r11, r12 = r[:, 1, 0], r[:, 1, 1], r[:, 1, 2]
+    r20, r21, r22 = r[:, 2, 0], r[:, 2, 1], r[:, 2, 2]
+    trace = r00 + r11 + r22
+    use_w = trace > 0
+    use_x = ~use_w & (r00 > r11) & (r00 > r22)
+    use_y = ~use_w & ~use_x & (r11 > r22)
+    # each frame's formula divides by its largest term; the others may be NaN and are not chosen
+    sw, sx = torch.sqrt(trace + 1.0) * 2, torch.sqrt(1.0 + r00 - r11 - r22) * 2
+    sy, sz = torch.sqrt(1.0 + r11 - r00 - r22) * 2, torch.sqrt(1.0 + r22 - r00 - r11) * 2
+    qw = torch.stack([0.25 * sw, (r21 - r12) / sw, (r02 - r20) / sw, (r10 - r01) / sw], -1)
+    qx = torch.stack([(r21 - r12) / sx, 0.25 * sx, (r01 + r10) / sx, (r02 + r20) / sx], -1)
+    qy = torch.stack([(r02 - r20) / sy, (r01 + r10) / sy, 0.25 * sy, (r12 + r21) / sy], -1)
+    qz = torch.stack([(r10 - r01) / sz, (r02 + r20) / sz, (r12 + r21) / sz, 0.25 * sz], -1)
+    q = torch.where(use_w[:, None], qw, torch.where(use_x[:, None], qx, torch.where(use_y[:, None], qy, qz)))
+    q = q * torch.where(q[:, :1] < 0, -1.0, 1.0)
+    q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)
+    return torch.cat([m[..., :3, 3], q.reshape(m.shape[:-2] + (4,))], dim=-1)

@@ -20,6 +20,7 @@ import trimesh
 from fbi_data.contact import ContactConfig, ContactEngine, ContactMeshes, box_mesh
 from fbi_data.contact.link_contact import LinkContactEngine, ObjectEdges, link_spheres
 from fbi_data.contact.sensor_model import SensorModelConfig, apply_sensor_model
+from fbi_data.kinematics import matrix_to_pose_torch
 from fbi_data.layouts.footprint import footprints
 from fbi_data.layouts.format import Layout
 from fbi_data.mjmodel.files import compile_model_xml
@@ -194,8 +195,10 @@ class EpisodeReplayer:
         # 2. kinematics
         link_world = self.kin.link_poses(hand_qpos, hand_root)  # (T, L, 4, 4)
         kp_world, kp_normal = self._keypoints(link_world, p.layout, hand_qpos, hand_root)
-        link_world_host = link_world.cpu().numpy()  # one device-to-host copy, for poses and link contact
-        link_pose = matrix_to_pose(link_world_host)  # (T, L, 7)
+        link_world_host = link_world.cpu().numpy()  # one device-to-host copy, for link contact's culls
+        # (T, L, 7); on CUDA made on the device, where the host formula was a tenth of a batch's main thread
+        link_pose = (matrix_to_pose(link_world_host) if link_world.device.type == "cpu"
+                     else matrix_to_pose_torch(link_world).cpu().numpy())
 
         # 3. contact on the object (and the table when the scene has one)
         structures = self._scene_structures(eps[0])
@@ -216,7 +219,8 @@ class EpisodeReplayer:
                 p.sparse.reduce(res.binary).astype(np.uint8)
                 if structures.links is None
                 else structures.links.compute(link_world_host[:, self._sparse_cols],
-                                              obj_poses[:, : structures.object_surfaces])[1]
+                                              obj_poses[:, : structures.object_surfaces],
+                                              link_pose=link_pose[:, self._sparse_cols])[1]
             ),
             "keypoints": kp_world.astype(np.float32),
         }

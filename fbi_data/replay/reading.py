@@ -65,6 +65,8 @@ class EpisodeReaders:
             raise ValueError(f"EpisodeReaders: readers must be >= 1, got {readers}")
         self.traj, self.readers = str(traj), readers
         self.pool = ProcessPoolExecutor(readers, mp_context=mp.get_context("spawn"))
+        for _ in range(readers):  # each start now (a pool starts one process per task it cannot place), so
+            self.pool.submit(os.getpid)  # the readers start while this process checks the device and the hand
 
     def read_ahead(self, batches: Sequence[list[tuple[int, str]]]) -> Iterator[list[tuple[int, Episode]]]:
         """Each batch ``[(index, name)]`` as ``[(index, episode)]``, in order, up to

@@ -65,3 +65,27 @@ def test_unknown_joint_names_are_rejected():
     names[3] = "robot0:NOPE"
     with pytest.raises(ValueError, match="NOPE|lacks joints"):
         HandKinematics(hand.mjcf, hand.root_body, hand.link_names, names)
+
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_device_link_poses_are_the_host_formula(device):
+    """``matrix_to_pose_torch`` (a CUDA replay's link poses) against ``transforms.matrix_to_pose``: random
+    rotations and the half turns, where each of Shepperd's four formulas is the one chosen."""
+    from fbi_data.kinematics import matrix_to_pose_torch
+    from fbi_data.transforms import matrix_to_pose, quat_to_matrix
+
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(500, 4))
+    half_turns = quat_from_axis_angle(np.eye(3), np.full(3, np.pi))  # trace -1: the x, y and z formulas
+    q = np.concatenate([q / np.linalg.norm(q, axis=1, keepdims=True), half_turns, [[1.0, 0, 0, 0]]])
+    m = np.zeros((len(q), 4, 4))
+    m[:, :3, :3], m[:, :3, 3], m[:, 3, 3] = quat_to_matrix(q), rng.normal(size=(len(q), 3)), 1.0
+    m = m.reshape(-1, 2, 4, 4) if len(m) % 2 == 0 else m[:-1].reshape(-1, 2, 4, 4)  # a (T, L) batch
+    want = matrix_to_pose(m)
+    got = matrix_to_pose_torch(torch.tensor(m, device=device)).cpu().numpy()
+    assert got.shape == want.shape == m.shape[:2] + (7,)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-15)
+    assert np.all(got[..., 3] >= 0)
