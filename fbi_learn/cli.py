@@ -38,7 +38,7 @@ def _positive_int(s: str) -> int:
 POSITIVE = {"batch_size": _positive_int, "episodes": _positive_int, "action_steps": _positive_int,
             "warmup": _positive_int, "iters": _positive_int}
 #: the EvalConfig / BenchConfig fields the command line sets (their defaults live in the dataclasses)
-EVAL_OPTIONS = ["batch_size", "episodes", "seeds", "action_steps"]
+EVAL_OPTIONS = ["batch_size", "episodes", "seeds", "action_steps", "workers"]
 BENCH_OPTIONS = {"warmup": "--warmup", "iters": "--iters", "preset": "--config"}
 
 
@@ -155,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
                 try:
                     results = closed_loop(args.run_dir, args.env, episodes=ev.episodes, seeds=ev.seeds,
                                           device=args.device, zero_shot=args.zero_shot, reference=True,
-                                          action_steps=ev.action_steps)
+                                          action_steps=ev.action_steps, workers=ev.workers)
                 except KeyError as exc:
                     raise ValueError(exc.args[0]) from None
                 for mode, res in results.items():

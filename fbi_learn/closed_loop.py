@@ -10,13 +10,14 @@ the contact engine's readings (the simulated sensor).
 
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from fbi_data.dataset import open_dataset
-from fbi_data.envs.closed_loop import RandomPolicy, SmoothingConfig, TwoFrameHistory
+from fbi_data.envs.closed_loop import SmoothingConfig, TwoFrameHistory, observation_seed, random_actions
 from fbi_data.replay import EpisodeReplayer, ReplayConfig, make_plan
 from fbi_data.trajectory import Episode
 from fbi_data.transforms import matrix_to_quat, quat_to_matrix
@@ -47,7 +48,11 @@ class ReplayObserver(TwoFrameHistory):
         self.attrs = store_attrs
         self.device = device
         self._replayer: EpisodeReplayer | None = None
-        self._count = 0
+        self._episode_seed, self._count = 0, 0  # the episode's env seed, and the observations made in it
+
+    def reset(self, seed: int = 0) -> None:
+        super().reset(seed)
+        self._episode_seed, self._count = seed, 0
 
     def _build(self, env) -> EpisodeReplayer:
         a = self.attrs
@@ -69,7 +74,8 @@ class ReplayObserver(TwoFrameHistory):
             object_pose=np.stack([prev[1], cur[1]]),
             goal_pose=env.goal_pose.copy(),
         )
-        arrays = self._replayer.replay(ep, index=self._count)
+        # replay's index seeds the depth noise and point sampling: from this episode's seed and step alone
+        arrays = self._replayer.replay(ep, index=observation_seed(self._episode_seed, self._count))
         self._count += 1
         # the window of frame t = 1 of this two-frame episode, as fbi_learn.dataset builds it
         obs = {}
@@ -97,9 +103,9 @@ class CloudStateObserver(StateObserver):
         self.cloud = ReplayObserver(store_attrs, device)
         self.position_errors_mm: list[float] = []
 
-    def reset(self) -> None:
-        super().reset()
-        self.cloud.reset()
+    def reset(self, seed: int = 0) -> None:
+        super().reset(seed)
+        self.cloud.reset(seed)
 
     def observe_step(self, env) -> None:
         super().observe_step(env)
@@ -157,55 +163,60 @@ class FBIPolicy:
 
 def closed_loop(run_dir: str | Path, env_name: str, episodes: int = EvalConfig.episodes, seeds=(0, 1, 2), device: str = "cpu",
                 zero_shot: bool = False, env_options: dict | None = None, smoothing: SmoothingConfig | None = None,
-                reference: bool = False, action_steps: int | None = None) -> dict:
+                reference: bool = False, action_steps: int | None = None, workers: int = EvalConfig.workers) -> dict:
     """Success rates of a policy run in ``env_name`` in both modes (vision-only when it has a
     linked Flow2Tactile run, visuotactile otherwise too), mean and std over ``seeds``; of a state-BC run
     (:func:`fbi_learn.state_bc.fit_state_bc`) in one mode, ``state-bc``, observing the simulator's state. Each
     prediction's first ``action_steps`` actions (default ``data.n_action_steps``) run before the next;
     ``smoothing``: none by default.
-    ``reference``: also uniform random actions in chunks of the same length (``random actions``)."""
-    from fbi_data.envs.closed_loop import evaluate, zero_shot_objects
+    ``reference``: also uniform random actions in chunks of the same length (``random actions``).
+    ``workers`` > 1: each mode's (object, seed) blocks run in that many spawned processes
+    (:func:`fbi_data.envs.closed_loop.evaluate_in_processes`): the same episodes, observations and numbers."""
+    from fbi_data.envs.closed_loop import zero_shot_objects
 
-    objects = zero_shot_objects() if zero_shot else None
+    protocol = {"episodes": episodes, "seeds": tuple(seeds), "objects": zero_shot_objects() if zero_shot else None,
+                "smoothing": smoothing, "env_options": env_options}
     if is_state_bc_run(run_dir):  # the baseline, on the simulator's own state
-        policy = StateBCPolicy(run_dir, action_steps=action_steps)
-        results = {"state-bc": evaluate(policy, env_name, episodes=episodes, seeds=tuple(seeds), objects=objects,
-                                        obs_fn=StateObserver(policy.config), smoothing=smoothing,
-                                        env_options=env_options)}
-        chunk = policy.action_steps
+        modes = {"state-bc": partial(_state_bc_pair, run_dir, action_steps)}
+        chunk = StateBCPolicy(run_dir, action_steps=action_steps).action_steps
     else:
-        results, chunk = _policy_closed_loop(run_dir, env_name, episodes, seeds, device, objects, env_options,
-                                             smoothing, action_steps)
+        modes, chunk = _policy_modes(run_dir, device, action_steps)
     if reference:
         from fbi_data.envs import make_env
 
         act_dim = make_env(env_name, **(env_options or {})).action_space.shape[0]
-        results["random actions"] = evaluate(
-            RandomPolicy(act_dim, chunk), env_name, episodes=episodes, seeds=tuple(seeds),
-            objects=objects, smoothing=smoothing, env_options=env_options)
-    return results
+        modes["random actions"] = partial(random_actions, act_dim, chunk)
+    return {mode: _evaluate(make, env_name, workers, protocol) for mode, make in modes.items()}
 
 
-def _policy_closed_loop(run_dir, env_name: str, episodes: int, seeds, device: str, objects, env_options,
-                        smoothing, action_steps: int | None) -> tuple[dict, int]:
-    """:func:`closed_loop`'s modes of an ``fbi-learn fit`` policy run, and the actions it runs per prediction."""
-    from fbi_data.envs.closed_loop import evaluate
+def _evaluate(make, env_name: str, workers: int, protocol: dict) -> dict:
+    """One mode's closed loop: ``make()``'s policy and observer, here or in ``workers`` processes."""
+    from fbi_data.envs.closed_loop import evaluate, evaluate_in_processes
 
+    if workers > 1:
+        return evaluate_in_processes(make, env_name, workers, **protocol)
+    policy, obs_fn = make()
+    return evaluate(policy, env_name, obs_fn=obs_fn, **protocol)
+
+
+def _policy_modes(run_dir, device: str, action_steps: int | None) -> tuple[dict, int]:
+    """:func:`closed_loop`'s modes of an ``fbi-learn fit`` policy run (name -> the maker of its policy and
+    observer), and the actions it runs per prediction."""
     _, cfg, meta = load_run(run_dir, device)
     if cfg.policy is None or "dims" not in meta:
         raise ValueError(f"{run_dir}: closed-loop evaluation needs a policy run")
     attrs = dict(open_dataset(meta["data"]).attrs)
-    modes = ["visuotactile"] + (["vision-only"] if cfg.policy.flow2tactile_run else [])
-    results = {}
-    for mode in modes:
-        results[mode] = evaluate(
-            FBIPolicy(run_dir, mode, device, action_steps=action_steps),
-            env_name,
-            episodes=episodes,
-            seeds=tuple(seeds),
-            objects=objects,
-            obs_fn=ReplayObserver(attrs, device),
-            smoothing=smoothing,
-            env_options=env_options,
-        )
-    return results, action_steps or cfg.data.n_action_steps
+    names = ["visuotactile"] + (["vision-only"] if cfg.policy.flow2tactile_run else [])
+    modes = {mode: partial(_fbi_pair, str(run_dir), mode, device, action_steps, attrs) for mode in names}
+    return modes, action_steps or cfg.data.n_action_steps
+
+
+# the makers of each mode's policy and observer: top-level functions, so that a partial of one pickles
+def _fbi_pair(run_dir: str, mode: str, device: str, action_steps: int | None, attrs: dict):
+    return FBIPolicy(run_dir, mode, device, action_steps=action_steps), ReplayObserver(attrs, device)
+
+
+def _state_bc_pair(run_dir, action_steps: int | None):
+    policy = StateBCPolicy(run_dir, action_steps=action_steps)
+    return policy, StateObserver(policy.config)
+

@@ -427,10 +427,15 @@ class EvalConfig:
     action_steps: int | None = None
     """Actions run per prediction in closed loop (with --env), the first of each predicted chunk: 1 re-plans at
     every control step. Unset: the run's ``data.n_action_steps``. Training does not depend on it."""
+    workers: int = 1
+    """Closed-loop processes (with --env), each running (object, seed) blocks of episodes with one torch
+    thread: the same episodes and observations as one process."""
 
     def __post_init__(self) -> None:
         if self.action_steps is not None and self.action_steps < 1:
             raise ValueError(f"EvalConfig.action_steps must be >= 1, got {self.action_steps}")
+        if self.workers < 1:
+            raise ValueError(f"EvalConfig.workers must be >= 1, got {self.workers}")
 
 
 @dataclass(frozen=True)

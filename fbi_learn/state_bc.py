@@ -191,7 +191,11 @@ class StateObserver(TwoFrameHistory):
 
     def __init__(self, cfg: StateBCConfig | None = None, seed: int = 0):
         super().__init__()
-        self.cfg, self.rng = cfg or StateBCConfig(), np.random.default_rng(seed)
+        self.cfg, self.seed, self.rng = cfg or StateBCConfig(), seed, np.random.default_rng(seed)
+
+    def reset(self, seed: int = 0) -> None:
+        super().reset(seed)
+        self.rng = np.random.default_rng([self.seed, seed])  # each episode's noise from its own seed
 
     def __call__(self, env) -> dict[str, np.ndarray]:
         (q0, _), (q1, pose) = self.frames(env)

@@ -96,6 +96,12 @@ class RandomPolicy:
         return self.rng.uniform(-1, 1, size=(self.chunk, self.act_dim))
 
 
+def random_actions(act_dim: int, chunk: int = 1) -> tuple[RandomPolicy, ObsFn]:
+    """The random reference row's policy and observer: ``partial(random_actions, A, chunk)`` is a maker for
+    :func:`evaluate_in_processes`."""
+    return RandomPolicy(act_dim, chunk), privileged_observation
+
+
 def privileged_observation(env) -> dict:
     """Default ``obs_fn``: the env's state vector and the robot state.
 
@@ -114,7 +120,9 @@ class TwoFrameHistory:
     def __init__(self):
         self._history: list = []
 
-    def reset(self) -> None:
+    def reset(self, seed: int = 0) -> None:
+        """A new episode, ``seed`` its env seed: an observer that draws noise draws it from this seed (see
+        :func:`observation_seed`), so an episode's observations do not depend on the episodes before it."""
         self._history = []
 
     def frame(self, env) -> tuple[np.ndarray, np.ndarray]:
@@ -130,6 +138,12 @@ class TwoFrameHistory:
             cur = self.frame(env)
             return cur, cur
         return self._history[0], self._history[-1]
+
+
+def observation_seed(episode_seed: int, step: int) -> int:
+    """A 31-bit seed for the noise of observation ``step`` of the episode of env seed ``episode_seed``
+    (replay's ``index``, a noise generator's seed): each episode's stream its own, whatever ran before."""
+    return int(np.random.SeedSequence([int(episode_seed), int(step)]).generate_state(1)[0] >> 1)
 
 
 class ActionSmoother:
@@ -172,7 +186,7 @@ def run_episode(env, policy: ChunkPolicy, seed: int, obs_fn: ObsFn = privileged_
     observe_step = getattr(obs_fn, "observe_step", None)
     env.reset(seed=seed)
     if hasattr(obs_fn, "reset"):  # a new episode: no frame of the last one may stay its t-1
-        obs_fn.reset()
+        obs_fn.reset(seed)
     if observe_step:
         observe_step(env)
     if hasattr(policy, "reset"):
@@ -201,30 +215,92 @@ def evaluate(policy_fn: ChunkPolicy, env_name: str, episodes: int = 20, seeds=(0
     where each object entry has ``per_seed`` rates, ``success_mean``/``success_std`` and the
     same for every report threshold (``success@0.2_mean``...); the top level averages the objects.
     """
+    _check_protocol(episodes, seeds)
+    rows: dict[str, list[list[dict]]] = {}  # object label -> per seed -> per episode: the env's final info
+    for var in objects if objects is not None else [None]:
+        env = _variant_env(env_name, env_options, var)
+        rows[_label(env, env_name, var)] = [_seed_episodes(env, policy_fn, obs_fn, s, episodes, smoothing)
+                                            for s in seeds]
+    return summarise(env_name, episodes, seeds, rows)
+
+
+def evaluate_in_processes(make: Callable[[], tuple[ChunkPolicy, ObsFn]], env_name: str, workers: int,
+                          episodes: int = 20, seeds=(0, 1, 2), objects: list[ObjectVariant] | None = None,
+                          smoothing: SmoothingConfig | None = None, env_options: dict | None = None) -> dict:
+    """:func:`evaluate`'s result, its (object, seed) blocks run by ``workers`` spawned processes: the same
+    episodes and, with observers seeded per episode, the same numbers. ``make()`` builds the policy and its
+    ``obs_fn`` once per process; it must pickle (a top-level function, or a ``functools.partial`` of one)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    _check_protocol(episodes, seeds)
+    variants = objects if objects is not None else [None]
+    blocks = [(var, s) for var in variants for s in seeds]
+    with ProcessPoolExecutor(min(workers, len(blocks)), mp_context=mp.get_context("spawn"),
+                             initializer=_start_evaluator, initargs=(make,)) as pool:
+        futures = [pool.submit(_evaluate_block, env_name, env_options, var, s, episodes, smoothing) for var, s in blocks]
+        done = [f.result() for f in futures]
+    rows: dict[str, list[list[dict]]] = {}
+    for label, infos in done:  # in the blocks' order: objects, then seeds
+        rows.setdefault(label, []).append(infos)
+    return summarise(env_name, episodes, seeds, rows)
+
+
+_EVALUATOR: tuple[ChunkPolicy, ObsFn] | None = None  # this evaluation process's policy and observer
+
+
+def _start_evaluator(make: Callable[[], tuple[ChunkPolicy, ObsFn]]) -> None:
+    global _EVALUATOR
+    import torch
+
+    torch.set_num_threads(1)  # a process per core
+    _EVALUATOR = make()
+
+
+def _evaluate_block(env_name: str, env_options: dict | None, var: ObjectVariant | None, seed: int, episodes: int,
+                    smoothing: SmoothingConfig | None) -> tuple[str, list[dict]]:
+    policy_fn, obs_fn = _EVALUATOR
+    env = _variant_env(env_name, env_options, var)
+    return _label(env, env_name, var), _seed_episodes(env, policy_fn, obs_fn, seed, episodes, smoothing)
+
+
+def _check_protocol(episodes: int, seeds) -> None:
     if episodes < 1 or not seeds:
         raise ValueError("evaluate: episodes must be >= 1 and seeds non-empty")
-    options = dict(env_options or {})
-    variants = objects if objects is not None else [None]
+
+
+def _variant_env(env_name: str, env_options: dict | None, var: ObjectVariant | None):
+    opts = dict(env_options or {})
+    if var is not None:
+        opts.update(object=var.object, object_scale=var.scale)
+    return make_env(env_name, **opts)
+
+
+def _label(env, env_name: str, var: ObjectVariant | None) -> str:
+    return var.label if var is not None else getattr(getattr(env, "config", None), "object", env_name)
+
+
+def _seed_episodes(env, policy_fn: ChunkPolicy, obs_fn: ObsFn, seed: int, episodes: int,
+                   smoothing: SmoothingConfig | None) -> list[dict]:
+    """The final infos of evaluation seed ``seed``'s episodes."""
+    return [run_episode(env, policy_fn, eval_seed(seed, i), obs_fn, smoothing) for i in range(episodes)]
+
+
+def summarise(env_name: str, episodes: int, seeds, rows: dict[str, list[list[dict]]]) -> dict:
+    """:func:`evaluate`'s result from ``rows``: object label -> per seed -> per episode, the env's final info."""
     per_object = {}
-    for var in variants:
-        opts = dict(options)
-        if var is not None:
-            opts.update(object=var.object, object_scale=var.scale)
-        env = make_env(env_name, **opts)
-        label = var.label if var is not None else getattr(getattr(env, "config", None), "object", env_name)
-        rows = []  # (seed, episode) -> info
-        for s in seeds:
-            rows.append([run_episode(env, policy_fn, eval_seed(s, i), obs_fn, smoothing) for i in range(episodes)])
-        keys = ["is_success"] + [k for k in ("is_success_held",) if k in rows[0][0]]
-        keys += sorted(k for k in rows[0][0] if k.startswith("success@"))
+    for label, per_seed in rows.items():
+        first = per_seed[0][0]
+        keys = ["is_success"] + [k for k in ("is_success_held",) if k in first]
+        keys += sorted(k for k in first if k.startswith("success@"))
         entry = {}
         for k in keys:
-            rates = np.array([np.mean([info[k] for info in seed_rows]) for seed_rows in rows])
+            rates = np.array([np.mean([info[k] for info in seed_rows]) for seed_rows in per_seed])
             name = k.removeprefix("is_")
             entry[f"{name}_mean"], entry[f"{name}_std"] = float(rates.mean()), float(rates.std())
             if k in ("is_success", "is_success_held"):
                 entry["per_seed" + k.removeprefix("is_success")] = rates.tolist()
-        entry["dropped"] = float(np.mean([info.get("dropped", False) for r in rows for info in r]))
+        entry["dropped"] = float(np.mean([info.get("dropped", False) for r in per_seed for info in r]))
         per_object[label] = entry
     first = next(iter(per_object.values()))
     out = {"env": env_name, "episodes": episodes, "seeds": list(seeds), "objects": per_object}

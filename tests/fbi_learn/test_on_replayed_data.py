@@ -95,6 +95,55 @@ def test_closed_loop_starts_every_episode_with_its_own_first_frame(replayed_stor
     np.testing.assert_allclose(firsts[1][1], env.hand_qpos, atol=1e-6)
 
 
+def test_an_episodes_observations_depend_on_its_seed_alone(replayed_store):
+    """The observer's noise (depth noise, point sampling) is drawn from the episode's seed and step, so an
+    episode observes the same clouds whether other episodes ran before it or not (what lets the closed loop
+    run its blocks in several processes)."""
+    from fbi_data.dataset import open_dataset
+    from fbi_data.envs.closed_loop import SmoothingConfig, run_episode
+    from fbi_data.envs.inhand import InHandEnv
+    from fbi_learn.closed_loop import ReplayObserver
+
+    clouds: list = []
+
+    class Clouds:
+        def __call__(self, obs):
+            clouds.append(obs["point_cloud"].copy())
+            return np.zeros((1, 20))
+
+    env, attrs = InHandEnv(task="push", max_steps=3), dict(open_dataset(replayed_store).attrs)
+    run_episode(env, Clouds(), 11, ReplayObserver(attrs), SmoothingConfig())
+    alone = list(clouds)
+    clouds.clear()
+    after_another = ReplayObserver(attrs)
+    run_episode(env, Clouds(), 10, after_another, SmoothingConfig())
+    before = len(clouds)
+    run_episode(env, Clouds(), 11, after_another, SmoothingConfig())
+    assert len(alone) == len(clouds) - before == 3
+    for a, b in zip(alone, clouds[before:], strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(clouds[0], alone[0])  # another seed: other noise
+
+
+def test_closed_loop_in_worker_processes_gives_the_one_process_result(replayed_store, tmp_path, fit_tiny):
+    """``closed_loop(workers=2)``: the (object, seed) blocks in two spawned processes, the result equal to the
+    one-process run's in every field (both with one torch thread)."""
+    from fbi_learn.closed_loop import closed_loop
+
+    run = fit_tiny(replayed_store, tmp_path / "policy", "policy", 10)
+    protocol = dict(episodes=2, seeds=(0, 1), env_options={"max_steps": 4}, reference=True, action_steps=2)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        one = closed_loop(run, "inhand-push", **protocol)
+    finally:
+        torch.set_num_threads(threads)
+    two = closed_loop(run, "inhand-push", workers=2, **protocol)
+    assert list(two) == list(one) == ["visuotactile", "random actions"]
+    assert two == one
+    assert one["visuotactile"]["seeds"] == [0, 1] and len(one["visuotactile"]["objects"]["cube"]["per_seed"]) == 2
+
+
 def test_eval_env_from_the_command_line_prints_each_seed_and_a_random_reference(replayed_store, tmp_path, fit_tiny,
                                                                                   capsys):
     from fbi_learn.cli import main
