@@ -36,7 +36,7 @@ def _positive_int(s: str) -> int:
 
 
 POSITIVE = {"batch_size": _positive_int, "episodes": _positive_int, "action_steps": _positive_int,
-            "warmup": _positive_int, "iters": _positive_int}
+            "workers": _positive_int, "warmup": _positive_int, "iters": _positive_int}
 #: the EvalConfig / BenchConfig fields the command line sets (their defaults live in the dataclasses)
 EVAL_OPTIONS = ["batch_size", "episodes", "seeds", "action_steps", "workers"]
 BENCH_OPTIONS = {"warmup": "--warmup", "iters": "--iters", "preset": "--config"}
@@ -92,6 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_config_arguments(e, EvalConfig, ["episodes"], types_=POSITIVE)
     add_config_arguments(e, EvalConfig, ["seeds"])
     add_config_arguments(e, EvalConfig, ["action_steps"], types_=POSITIVE)
+    add_config_arguments(e, EvalConfig, ["workers"], types_=POSITIVE)
     e.add_argument("--zero-shot", action="store_true", help="closed loop on the unseen objects (scaled and chamfered cubes)")
 
     b = sub.add_parser("bench", help="batch-1 latency per component and end to end")

@@ -131,6 +131,9 @@ class TableConfig:
     """learner episodes per corrective round"""
     dagger_rows: tuple[str, ...] = ("FBI visuotactile", STATE_BC_ROW)
     """learners given corrective rounds: rows of the table"""
+    eval_workers: int = 1
+    """processes of each learned row's closed loop (``fbi-learn eval --workers``): the same numbers with one
+    torch thread (``--threads 1``), in a fraction of the time on a host with cores to spare"""
     action_steps: int | None = None
     """actions every row runs per prediction in closed loop (the policies: the first of each predicted chunk;
     the expert: its own plan of that length; the state baseline: trained to predict that many); None: the
@@ -279,7 +282,7 @@ def closed_loop_run(run: Path, task: str, cfg: TableConfig) -> dict:
     from fbi_learn.closed_loop import closed_loop
 
     res = closed_loop(run, task, episodes=cfg.eval_episodes, seeds=cfg.seeds, env_options=_eval_options(task, cfg),
-                      action_steps=cfg.action_steps)
+                      action_steps=cfg.action_steps, workers=cfg.eval_workers)
     return {mode: _rate(r) for mode, r in res.items()}
 
 
@@ -684,7 +687,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--config", choices=sorted(CONFIGS), default="smoke")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads of the fits and policies (default: torch's; 1 where other jobs keep the cores busy)")
+    p.add_argument("--eval-workers", type=int, default=1,
+                   help="processes of each learned row's closed loop (TableConfig.eval_workers; the numbers do not depend on it)")
     a = p.parse_args(argv)
+    if a.eval_workers < 1:
+        p.error(f"--eval-workers must be >= 1, got {a.eval_workers}")
     if a.threads:
         import torch
 
@@ -692,7 +699,7 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(a.work)
     t0 = time.time()
     try:
-        doc = run_table(CONFIGS[a.config], work)
+        doc = run_table(replace(CONFIGS[a.config], eval_workers=a.eval_workers), work)
     except StageError as exc:
         print(f"paper_table: error: {exc}", file=sys.stderr)
         return 1

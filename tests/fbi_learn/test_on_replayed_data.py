@@ -159,6 +159,9 @@ def test_eval_env_from_the_command_line_prints_each_seed_and_a_random_reference(
     with pytest.raises(SystemExit):
         main(["eval", str(run), "--env", "inhand-push", "--action-steps", "0"])
     assert "--action-steps" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["eval", str(run), "--env", "inhand-push", "--workers", "0"])
+    assert "--workers" in capsys.readouterr().err
 
 
 def test_cloud_state_observer_estimates_the_goal_from_the_rendered_clouds(replayed_store):

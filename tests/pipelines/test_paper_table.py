@@ -122,12 +122,13 @@ def test_rerun_skips_finished_stages_and_redoes_a_missing_one(smoke_table, capsy
     work, doc = smoke_table
     (work / "stages" / "closed_loop_dp3_inhand-push.json").unlink()
     capsys.readouterr()
-    assert main(["--config", "smoke", "--work", str(work)]) == 0
+    assert main(["--config", "smoke", "--work", str(work), "--eval-workers", "2"]) == 0  # its blocks in 2 processes
     out = capsys.readouterr().out
     assert out.count("] done before (") == len(doc["times_s"]) - 1
     assert "[closed loop dp3 inhand-push] done before" not in out and "[closed loop dp3 inhand-push]" in out
     again = json.loads((work / "table.json").read_text())
     assert again["main"]["inhand-push"]["DP3-like"] == doc["main"]["inhand-push"]["DP3-like"]  # seeded: same rates
+    assert again["config"]["eval_workers"] == 2
 
 
 def test_a_table_of_another_execution_shares_the_fits_and_names_its_closed_loops_apart(smoke_table):
