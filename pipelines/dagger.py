@@ -23,12 +23,16 @@ demos' file and every round's file).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import multiprocessing as mp
 import os
 import shutil
 import sys
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -60,10 +64,15 @@ class DaggerConfig:
     every control step), as its closed loop runs it. None: the run's own chunk."""
     device: str = "cpu"
     """Where the refits train."""
+    workers: int = 1
+    """Spawned processes collecting a round's learner episodes (one torch thread each); each episode depends
+    on its seed alone, so the round's file is the one-process one's."""
 
     def __post_init__(self) -> None:
         if self.rounds < 1 or self.episodes < 1:
             raise ValueError(f"DaggerConfig: rounds and episodes must be >= 1, got {self.rounds} / {self.episodes}")
+        if self.workers < 1:
+            raise ValueError(f"DaggerConfig: workers must be >= 1, got {self.workers}")
         if self.action_steps is not None and self.action_steps < 1:
             raise ValueError(f"DaggerConfig: action_steps must be >= 1, got {self.action_steps}")
 
@@ -94,27 +103,71 @@ class _Recorder:
         return ep
 
 
-def collect_corrections(learner, obs_fn, expert: Expert, task: str, env_options: dict, out: Path, round_: int,
-                        episodes: int, smoothing: SmoothingConfig | None = None) -> dict:
-    """``episodes`` learner episodes labelled by ``expert``, written whole to ``out`` (names
-    ``dagger_rRR_EEEE``); returns the learner's success rates on them."""
+class _Collector:
+    """One process's learner, its observer, the expert and the env of a round's episodes."""
+
+    def __init__(self, make_learner: Callable[[], tuple], expert_dir: Path, task: str, env_options: dict):
+        from pipelines.ppo_train import load_agent
+
+        self.learner, self.obs_fn = make_learner()
+        agent = load_agent(expert_dir)[0]
+        self.expert: Expert = lambda o: agent.act(o[None])[0]
+        self.env, self.task = make_env(task, **env_options), task
+
+    def episode(self, round_: int, i: int, smoothing: SmoothingConfig | None):
+        """Episode ``i`` of round ``round_`` (its seed: :func:`dagger_seed`) and the learner's final info."""
+        seed = dagger_seed(round_, i)
+        rec = _Recorder(self.expert)
+        info = run_episode(self.env, self.learner, seed, self.obs_fn, smoothing, on_step=rec)
+        ep = rec.episode(self.env, f"dagger_r{round_:02d}_{i:04d}", info, seed)
+        ep.extra_attrs.update(env=self.task, env_options=json.dumps(self.env.options()), dagger_round=round_)
+        return ep, info
+
+
+_COLLECTOR: _Collector | None = None  # this collection process's
+
+
+def _start_collector(*args) -> None:
+    global _COLLECTOR
+    import torch
+
+    torch.set_num_threads(1)  # a process per core
+    _COLLECTOR = _Collector(*args)
+
+
+def _collect_episode(round_: int, i: int, smoothing: SmoothingConfig | None):
+    return _COLLECTOR.episode(round_, i, smoothing)
+
+
+def collect_corrections(make_learner: Callable[[], tuple], expert_dir: Path, task: str, env_options: dict, out: Path,
+                        round_: int, episodes: int, smoothing: SmoothingConfig | None = None, workers: int = 1) -> dict:
+    """``episodes`` learner episodes labelled by the PPO expert of ``expert_dir``, written whole to ``out``
+    (names ``dagger_rRR_EEEE``), here or by ``workers`` spawned processes (the same file); returns the
+    learner's success rates on them. ``make_learner()``: (chunk policy, obs_fn), a picklable maker (a
+    ``functools.partial`` of :func:`learner_of`)."""
     from tqdm import tqdm
 
     env = make_env(task, **env_options)
     header = TrajectoryHeader(hand=env.config.hand, control_hz=env.config.control_hz,
                               joint_names=list(env.scene.hand.joint_names), model_xml=env.scene.xml)
-    partial = out.with_name(out.stem + ".partial.h5")
+    partial_file = out.with_name(out.stem + ".partial.h5")
+    args = (make_learner, expert_dir, task, env_options)
+    bar = tqdm(total=episodes, desc=f"dagger round {round_}", unit="ep")
     infos = []
-    with TrajectoryWriter(partial, header) as w:
-        for i in tqdm(range(episodes), desc=f"dagger round {round_}", unit="ep"):
-            seed = dagger_seed(round_, i)
-            rec = _Recorder(expert)
-            info = run_episode(env, learner, seed, obs_fn, smoothing, on_step=rec)
-            infos.append(info)
-            ep = rec.episode(env, f"dagger_r{round_:02d}_{i:04d}", info, seed)
-            ep.extra_attrs.update(env=task, env_options=json.dumps(env.options()), dagger_round=round_)
+    with TrajectoryWriter(partial_file, header) as w, contextlib.ExitStack() as stack:
+        if workers > 1:
+            pool = stack.enter_context(ProcessPoolExecutor(min(workers, episodes), mp_context=mp.get_context("spawn"),
+                                                           initializer=_start_collector, initargs=args))
+            done = (f.result() for f in [pool.submit(_collect_episode, round_, i, smoothing) for i in range(episodes)])
+        else:
+            collector = _Collector(*args)
+            done = (collector.episode(round_, i, smoothing) for i in range(episodes))
+        for ep, info in done:  # in the episodes' order
             w.write_episode(ep)
-    os.replace(partial, out)
+            infos.append(info)
+            bar.update()
+    bar.close()
+    os.replace(partial_file, out)
     return {"file": str(out), "episodes": episodes,
             "learner_success": float(np.mean([i["is_success"] for i in infos])),
             "learner_success_held": float(np.mean([i["is_success_held"] for i in infos]))}
@@ -179,7 +232,7 @@ def run_dagger(expert_dir: Path, first_run: Path, work: Path, cfg: DaggerConfig,
 
     work.mkdir(parents=True, exist_ok=True)
     st = stages or Stages(work)
-    agent, acfg = load_agent(expert_dir)
+    acfg = load_agent(expert_dir)[1]
     task, options = acfg["args"]["env"], acfg["args"]["env_options"]
     state_bc = is_state_bc_run(first_run)
     if state_bc and demos is None or not state_bc and store is None:
@@ -193,10 +246,10 @@ def run_dagger(expert_dir: Path, first_run: Path, work: Path, cfg: DaggerConfig,
     tag = tag or work.name
     runs, rounds, files, after = [first_run], [], [str(demos)] if state_bc else [], []
     for r in range(1, cfg.rounds + 1):
-        learner, obs_fn = learner_of(runs[-1], grown, cfg.action_steps)
+        learner = partial(learner_of, runs[-1], grown if not state_bc else None, cfg.action_steps)
         rl = work / f"round{r}.h5"
-        rounds.append(st.run(f"dagger {tag} collect {r}", collect_corrections, learner, obs_fn,
-                             lambda o: agent.act(o[None])[0], task, options, rl, r, cfg.episodes))
+        rounds.append(st.run(f"dagger {tag} collect {r}", collect_corrections, learner, expert_dir, task, options, rl,
+                             r, cfg.episodes, None, cfg.workers))
         run = work / f"run_round{r}"
         files.append(str(rl))
         if state_bc:
@@ -222,10 +275,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--action-steps", type=int, default=None,
                    help="actions the learner runs per prediction in its rounds (default: the run's own chunk)")
     p.add_argument("--device", default=DaggerConfig.device, help="where the refits train (cpu, cuda)")
+    p.add_argument("--workers", type=int, default=DaggerConfig.workers,
+                   help="processes collecting a round's learner episodes (the same file as one)")
     a = p.parse_args(argv)
     try:
         res = run_dagger(Path(a.expert), Path(a.run), Path(a.work),
-                         DaggerConfig(a.rounds, a.episodes, a.action_steps, a.device),
+                         DaggerConfig(a.rounds, a.episodes, a.action_steps, a.device, a.workers),
                          Path(a.store) if a.store else None, Path(a.demos) if a.demos else None)
     except (ValueError, RuntimeError, FileNotFoundError) as exc:
         print(f"dagger: error: {exc}", file=sys.stderr)

@@ -132,8 +132,9 @@ class TableConfig:
     dagger_rows: tuple[str, ...] = ("FBI visuotactile", STATE_BC_ROW)
     """learners given corrective rounds: rows of the table"""
     eval_workers: int = 1
-    """processes of each learned row's closed loop (``fbi-learn eval --workers``): the same numbers with one
-    torch thread (``--threads 1``), in a fraction of the time on a host with cores to spare"""
+    """processes of each learned row's closed loop (``fbi-learn eval --workers``) and of each corrective round's
+    collection (``DaggerConfig.workers``): the same numbers with one torch thread (``--threads 1``), in a
+    fraction of the time on a host with cores to spare"""
     action_steps: int | None = None
     """actions every row runs per prediction in closed loop (the policies: the first of each predicted chunk;
     the expert: its own plan of that length; the state baseline: trained to predict that many); None: the
@@ -372,7 +373,7 @@ def dagger_runs(task: str, tdir: Path, first: Path, cfg: TableConfig, st: Stages
         return st.run(f"closed loop dagger {name} {task}{x} round {r}", fn, run, task, cfg)
 
     res = run_dagger(TASKS[task], first, tdir / f"dagger_{name}{_execution(cfg, '_')}",
-                     DaggerConfig(cfg.dagger_rounds, cfg.dagger_episodes, cfg.action_steps, cfg.device),
+                     DaggerConfig(cfg.dagger_rounds, cfg.dagger_episodes, cfg.action_steps, cfg.device, cfg.eval_workers),
                      store=tdir / "dataset.zarr", demos=tdir / "rl.h5", stages=st, tag=f"{name} {task}{x}",
                      after_round=closed_loop_of)
     rows = {str(r): row for r, row in enumerate(res["after_round"], start=1)}

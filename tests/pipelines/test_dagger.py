@@ -1,6 +1,7 @@
 """pipelines/dagger.py: the learner drives, the expert labels, rounds resume."""
 
 import json
+from functools import partial
 
 import mujoco
 import numpy as np
@@ -46,6 +47,16 @@ def test_state_bc_rounds_record_learner_states_with_expert_labels(tiny_run, tmp_
     rounds = [ep for r in (1, 2) for ep in read_trajectory(work / f"round{r}.h5")[1]]
     assert meta["episodes"] == [demo0.name]
     assert meta["frames"] == demo0.num_frames + sum(ep.num_frames for ep in rounds)
+    # the same round collected by two processes is the same file
+    from pipelines.dagger import collect_corrections
+
+    again = collect_corrections(partial(learner_of, work / "run_round1", None), run_dir, acfg["args"]["env"],
+                                acfg["args"]["env_options"], tmp_path / "round2_by_2.h5", 2, 2, workers=2)
+    by_two = read_trajectory(again["file"])[1]
+    for a, b in zip(read_trajectory(work / "round2.h5")[1], by_two, strict=True):
+        assert a.name == b.name and a.extra_attrs["seed"] == b.extra_attrs["seed"]
+        for field in ("qpos", "qvel", "ctrl", "actions", "hand_qpos", "object_pose"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
     # a rerun skips every finished stage
     capsys.readouterr()
     assert main(["--expert", str(run_dir), "--run", str(first), "--demos", str(demos), "--work", str(work),
