@@ -19,26 +19,25 @@ class UserError(Exception):
     """An error caused by the user's input; printed as one line."""
 
 
-def positive_int(text: str) -> int:
-    """argparse type: an integer >= 1 (the message names the option, before any heavy import)."""
+def _int_at_least(text: str, low: int) -> int:
+    """``text`` as an integer >= ``low``, else an argparse error naming the value."""
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"invalid int value: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    if value < low:
+        raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
     return value
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1 (the message names the option, before any heavy import)."""
+    return _int_at_least(text, 1)
 
 
 def nonnegative_int(text: str) -> int:
     """argparse type: an integer >= 0."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"invalid int value: {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
+    return _int_at_least(text, 0)
 
 
 def direction(text: str) -> tuple[float, float, float]:

@@ -36,13 +36,18 @@ class ReaderLost(RuntimeError):
     """A reader process died (killed, out of memory)."""
 
 
+def replays_in_this_process(cfg: ReplayConfig) -> bool:
+    """Whether the batches run in this process, which then reads their episodes (workers read their own)."""
+    return cfg.executor == "process" and cfg.workers == 1
+
+
 def reader_count(cfg: ReplayConfig) -> int:
     """The reader processes of this replay: ``cfg.readers``, else :data:`DEFAULT_READERS` (at most the cores
     but one) for a replay in this process of a file of at least :data:`READ_AHEAD_MIN_EPISODES` episodes,
     else 0 (a replay in worker processes has each worker read its own episodes)."""
     if cfg.readers is not None:
         return cfg.readers
-    if cfg.executor != "process" or cfg.workers > 1 or _episode_count(cfg.traj) < READ_AHEAD_MIN_EPISODES:
+    if not replays_in_this_process(cfg) or _episode_count(cfg.traj) < READ_AHEAD_MIN_EPISODES:
         return 0
     return min(DEFAULT_READERS, max(0, (os.cpu_count() or 1) - 1))
 

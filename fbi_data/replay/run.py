@@ -20,7 +20,7 @@ from fbi_data.replay.executors import (
     make_executor,
 )
 from fbi_data.replay.plan import ReplayPlan, plan
-from fbi_data.replay.reading import EpisodeReaders, ReaderLost, reader_count
+from fbi_data.replay.reading import EpisodeReaders, ReaderLost, reader_count, replays_in_this_process
 from fbi_data.replay.summary import ReplayProgress, ReplaySummary
 
 #: groups of finished episodes waiting for the writer thread: the replay runs at most this many
@@ -169,8 +169,7 @@ def _replay(cfg: ReplayConfig, t0: float, reading: EpisodeReaders | None) -> Rep
         except ExecutorUnavailable as exc:  # Ray not reached, or without the resources a task asks for
             raise ReplayError(f"{cfg.out}: {exc}") from None
         try:
-            # episodes read ahead for a replay in this process (workers read their own)
-            ahead = reading is not None and cfg.executor == "process" and cfg.workers == 1
+            ahead = reading is not None and replays_in_this_process(cfg)  # workers read their own episodes
             items = reading.read_ahead(batches) if ahead else batches
             for batch in executor.map(items):  # 2-7. each batch's stages (fbi_data.replay.episode)
                 for _, name, arrays in batch:

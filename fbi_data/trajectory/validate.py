@@ -154,16 +154,16 @@ def _validate_open(h5: h5py.File, path: Path, report: ValidationReport, check_mo
     J = len(joint_names) if joint_names is not None else None
     known = functools.cache(lambda obj: object_known(obj, base_dir=path.parent))
     for check in _check_all(h5, path, names, J, model_nq, pool):
-        if check.object is not None:
-            objects[check.object] = objects.get(check.object, 0) + 1
-            if not model_object and not known(check.object):
-                report.add("unknown-object", "object", f"{check.object!r} is neither a registry object nor a mesh file",
-                           check.name)
+        obj = check.info.object
+        if obj is not None:
+            objects[obj] = objects.get(obj, 0) + 1
+            if not model_object and not known(obj):
+                report.add("unknown-object", "object", f"{obj!r} is neither a registry object nor a mesh file", check.name)
         report.problems.extend(check.problems)
         for fld in check.optional:
             optional_counts[fld] = optional_counts.get(fld, 0) + 1
-        if check.frames is not None:
-            frames.append(check.frames)
+        if check.info.frames is not None:
+            frames.append(check.info.frames)
         if check.success is not None:
             successes.append(check.success)
         report.episodes[check.name] = check.info
@@ -210,12 +210,10 @@ class EpisodeInfo:
 @dataclass
 class _EpisodeCheck:
     """One episode's problems (in the order a reader meets them) and counts, from :func:`check_episodes`;
-    ``object`` is checked against the registry by the caller, once per name."""
+    ``info.object`` is checked against the registry by the caller, once per name."""
 
     name: str
     problems: list[Problem]
-    object: str | None
-    frames: int | None
     success: bool | None
     optional: list[str]
     info: EpisodeInfo
@@ -246,7 +244,7 @@ def _check_episode(data: h5py.Group, name: str, J, model_dims) -> _EpisodeCheck:
     g = data.get(name)
     if not isinstance(g, h5py.Group):
         report.add("not-a-group", "-", "entry under /data is not a group", name)
-        return _EpisodeCheck(name, report.problems, None, None, None, [], EpisodeInfo(None, 1.0, None, False))
+        return _EpisodeCheck(name, report.problems, None, [], EpisodeInfo(None, 1.0, None, False))
     # the group's members and attributes listed once: each h5py lookup costs about as much as a small read
     members = {}
     for key in set(g) & {*REQUIRED_FIELDS, *OPTIONAL_FIELDS, "qpos", "qvel", "ctrl"}:
@@ -264,8 +262,8 @@ def _check_episode(data: h5py.Group, name: str, J, model_dims) -> _EpisodeCheck:
         if not (np.isfinite(scale) and scale > 0):
             report.add("bad-value", "object_scale", f"must be positive, got {scale}", name)
     T, optional = _check_fields(members, name, J, model_dims, report)
-    return _EpisodeCheck(name, report.problems, obj, T, bool(attrs["success"]) if "success" in attrs else None,
-                         optional, EpisodeInfo(obj, scale, T, "goal_pose" in members))
+    return _EpisodeCheck(name, report.problems, bool(attrs["success"]) if "success" in attrs else None, optional,
+                         EpisodeInfo(obj, scale, T, "goal_pose" in members))
 
 
 def _check_fields(members: dict, name: str, J, model_dims, report: ValidationReport) -> tuple[int | None, list[str]]:
