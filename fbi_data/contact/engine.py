@@ -187,9 +187,12 @@ class ContactEngine:
         ``rot (T, M, 3, 3)``, ``pos (T, M, 3)``, float64, and ``prev (T,) int32``, the frame each frame's
         slip is taken against (within one frame of it: see :func:`previous_frames`); returns the number of frames.
 
-        On CUDA the frames are copied to the device; on the CPU the kernel reads the arrays in place
+        On CUDA the frames are copied to the device (the keypoints on the device itself when they are CUDA
+        tensors); on the CPU the kernel reads the arrays in place
         (C-contiguous float64 ones without a copy), so they must stay alive until :meth:`launch`."""
         n = stop - start
+        if _is_device_tensor(kp):
+            return self._stage_from_device(kp, kpn, rot, pos, prev, start, stop)
         if self._staged_inputs is None:
             arrays = tuple(
                 wp.array(np.ascontiguousarray(a, dtype=np.float64), dtype=dtype, device=self.device, copy=False)
@@ -209,6 +212,31 @@ class ContactEngine:
         # staged row of frame i is i - start + 1 (the frame after the batch: row n + 1)
         self._staged_prev.np[:n] = prev[start:stop] - start + 1
         self._staged_prev.upload()
+        self._inputs = (*(staged.dev for staged in self._staged_inputs), 1, self._staged_prev.dev)
+        return n
+
+    def _stage_from_device(self, kp, kpn, rot: np.ndarray, pos: np.ndarray, prev: np.ndarray, start: int,
+                           stop: int) -> int:
+        """:meth:`stage` with ``kp``, ``kpn`` torch tensors on this CUDA device: their rows are copied into the
+        staged device arrays on the device; the object poses and slip rows as from the host."""
+        import torch
+
+        n, T = stop - start, len(kp)
+        before, after = max(start - 1, 0), min(stop, T - 1)
+        for staged, arr in zip(self._staged_inputs[:2], (kp, kpn), strict=True):
+            rows = wp.to_torch(staged.dev)  # (B + 2, K, 3) float64, the staged array itself
+            rows[0] = arr[before]
+            rows[1 : n + 1] = arr[start:stop]
+            rows[n + 1] = arr[after]
+        for staged, arr in zip(self._staged_inputs[2:], (rot, pos), strict=True):
+            staged.np[0] = arr[before]
+            staged.np[1 : n + 1] = arr[start:stop]
+            staged.np[n + 1] = arr[after]
+            staged.upload()
+        self._staged_prev.np[:n] = prev[start:stop] - start + 1
+        self._staged_prev.upload()
+        # the copies ran on torch's stream, the kernel runs on Warp's: they are done before it starts
+        torch.cuda.current_stream(kp.device).synchronize()
         self._inputs = (*(staged.dev for staged in self._staged_inputs), 1, self._staged_prev.dev)
         return n
 
@@ -270,6 +298,9 @@ class ContactEngine:
                 episode_lengths: list[int] | None = None, fields: Collection[str] | None = None) -> ContactResult:
         """:func:`compute` with this engine's meshes, layout and buffers (grown to ``min(cfg.batch_frames, T)``
         frames when smaller): a replayer keeps one engine per object and calls this for every batch.
+
+        ``kp_world`` and ``kp_normal_world`` may also be torch tensors on this engine's CUDA device (a CUDA
+        replay's forward kinematics): they are then checked and staged there, never copied to the host.
 
         ``fields``: the :class:`ContactResult` arrays to return (names from :data:`RESULT_FIELDS`; default
         all); the others are None and, on CUDA, never leave the device. ``overflow`` and
@@ -333,23 +364,51 @@ def previous_frames(episode_lengths: list[int] | np.ndarray) -> np.ndarray:
     return prev.astype(np.int32)
 
 
+def _is_device_tensor(x) -> bool:
+    """Whether ``x`` is a torch tensor on a CUDA device (without importing torch for numpy inputs)."""
+    return type(x).__module__.startswith("torch") and x.is_cuda
+
+
+def _keypoint_frames(x, device: wp.Device):
+    """float64 keypoint frames: a torch tensor on ``device`` when it is a CUDA one and ``x`` a CUDA tensor
+    (it stays there), else a numpy array (a tensor elsewhere is copied to the host)."""
+    if type(x).__module__.startswith("torch"):
+        if device.is_cuda and x.is_cuda:
+            import torch
+
+            return x.detach().to(wp.device_to_torch(device), torch.float64)
+        x = x.detach().cpu().numpy()
+    return np.asarray(x, dtype=np.float64)
+
+
+def _all_finite(x) -> bool:
+    if _is_device_tensor(x):
+        import torch
+
+        return bool(torch.isfinite(x).all())
+    return bool(np.all(np.isfinite(x)))
+
+
 def _validate_frames(kp_world, kp_normal_world, obj_poses, meshes, dt):
-    """The frames of a :func:`compute` as float64 arrays, obj_poses (T, M, 7), or a ValueError."""
-    kp_world = np.asarray(kp_world, dtype=np.float64)
-    kp_normal_world = np.asarray(kp_normal_world, dtype=np.float64)
+    """The frames of a :func:`compute` as float64 arrays (the keypoints as CUDA tensors where they came
+    as such, on the meshes' CUDA device), obj_poses (T, M, 7), or a ValueError."""
+    device = wp.get_device(meshes.device)
+    kp_world = _keypoint_frames(kp_world, device)
+    kp_normal_world = _keypoint_frames(kp_normal_world, device)
     obj_poses = np.asarray(obj_poses, dtype=np.float64)
     if kp_world.ndim != 3 or kp_world.shape[2] != 3 or kp_world.shape[0] < 1 or kp_world.shape[1] < 1:
-        raise ValueError(f"compute: kp_world must be (T, K, 3) with T, K >= 1, got {kp_world.shape}")
+        raise ValueError(f"compute: kp_world must be (T, K, 3) with T, K >= 1, got {tuple(kp_world.shape)}")
     T, K, _ = kp_world.shape
-    if kp_normal_world.shape != kp_world.shape:
-        raise ValueError(f"compute: kp_normal_world must be {kp_world.shape} like kp_world, got {kp_normal_world.shape}")
+    if tuple(kp_normal_world.shape) != tuple(kp_world.shape):
+        raise ValueError(f"compute: kp_normal_world must be {tuple(kp_world.shape)} like kp_world, "
+                         f"got {tuple(kp_normal_world.shape)}")
     M = meshes.num_objects
     if obj_poses.ndim == 2 and M == 1:
         obj_poses = obj_poses[:, None, :]
     if obj_poses.shape != (T, M, 7):
         raise ValueError(f"compute: obj_poses must be (T, M, 7) = ({T}, {M}, 7), got {obj_poses.shape}")
     for name, arr in (("kp_world", kp_world), ("kp_normal_world", kp_normal_world), ("obj_poses", obj_poses)):
-        if not np.all(np.isfinite(arr)):
+        if not _all_finite(arr):
             raise ValueError(f"compute: {name} contains non-finite values")
     if not (dt > 0 and math.isfinite(dt)):
         raise ValueError(f"compute: dt must be a positive time step in s, got {dt!r}")

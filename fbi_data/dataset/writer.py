@@ -183,7 +183,7 @@ class DatasetWriter:
         # mode "a" creates the group beside the lock file; "w" would delete the lock file. The attributes
         # come first, so that a store cut off during its creation is still recognisably this toolkit's
         self.root = zarr.open_group(str(self.path), mode="a", zarr_format=self.zarr_format)
-        self.root.attrs.update({**attrs, "episode_names": [], "complete": False})
+        self._set_root_attributes({**attrs, "episode_names": [], "complete": False})
         self.data = self.root.create_group(DATA_GROUP)
         meta = self.root.create_group("meta")
         self.ends = meta.create_array(
@@ -245,7 +245,15 @@ class DatasetWriter:
                 arr.resize((self.num_frames,) + arr.shape[1:])
         if self.ends.shape[0] != count:
             self.ends.resize((count,))
-        self.root.attrs.update({**attrs, "episode_names": self.episode_names, "complete": False})
+        self._set_root_attributes({**attrs, "episode_names": self.episode_names, "complete": False})
+
+    def _set_root_attributes(self, values: dict) -> None:
+        """Set the root attributes ``values`` in one metadata write, as compact JSON. The root's JSON holds
+        the replay's provenance (the layout: about 180 kB indented) and is written again at every commit:
+        ``attrs.update`` would write it once per key, and zarr's indented JSON goes through Python's
+        pure-Python encoder, which holds the GIL the replay's main thread needs (docs/benchmarks.md)."""
+        with zarr.config.set({"json_indent": None}):
+            self.root.update_attributes(values)
 
     # -- writing -----------------------------------------------------------------------
 
@@ -302,7 +310,7 @@ class DatasetWriter:
         sync(_gathered([arr.async_array.resize((stop,) + arr.shape[1:])  # one round trip to zarr's event loop
                         for arr in self.arrays.values() if arr.shape[0] < stop]))
         self._write_frames([arrays for _, arrays in checked], start, stop)
-        self.root.attrs["episode_names"] = self.episode_names + names
+        self._set_root_attributes({"episode_names": self.episode_names + names})
         self._commit_ends(ends)
         self.episode_names.extend(names)
         self.num_frames = stop
@@ -397,7 +405,7 @@ class DatasetWriter:
 
     def finalize(self) -> None:
         """Mark the store complete and release it (every committed group is already on disk)."""
-        self.root.attrs["complete"] = True
+        self._set_root_attributes({"complete": True})
         self.close()
 
     def close(self) -> None:

@@ -61,6 +61,14 @@ class HandKinematics:
         self._qpos_cols = torch.tensor([joint_names.index(j) for j in chain_joints], device=self.device)
         self.root_body = root_body
         self.link_names = list(link_names)
+        # the chain starts at the root, whose frame has no joint: its pose in the chain's base is constant,
+        # inverted once rather than solved against every frame's links. An exact inverse, not the transpose:
+        # a quaternion written with few digits in the MJCF makes that rotation orthonormal to 1e-7 only
+        if self.chain.find_frame(root_body).joint.joint_type != "fixed":
+            raise ValueError(f"hand root {root_body!r} has a joint inside the chain; make its parent the root")
+        zeros = torch.zeros(1, len(chain_joints), dtype=dtype, device=self.device)
+        base_root = self.chain.forward_kinematics(zeros)[root_body].get_matrix()[0]  # (4, 4) root in chain base
+        self._root_from_base = torch.linalg.inv(base_root)
         data = mujoco.MjData(model)
         mujoco.mj_kinematics(model, data)
         rid = model.body(root_body).id
@@ -75,12 +83,10 @@ class HandKinematics:
         q = torch.as_tensor(np.asarray(hand_qpos), dtype=self.dtype, device=self.device)
         q = q[:, self._qpos_cols]
         fk = self.chain.forward_kinematics(q)
-        root_rel = fk[self.root_body].get_matrix()  # (T, 4, 4): root in chain base frame
-        links = torch.stack([fk[n].get_matrix() for n in self.link_names], dim=1)  # (T, L, 4, 4)
-        rel = torch.linalg.solve(root_rel[:, None], links)  # link in root frame
+        links = torch.stack([fk[n].get_matrix() for n in self.link_names], dim=1)  # (T, L, 4, 4) in chain base
         root = hand_root if hand_root is not None else np.broadcast_to(self.default_root_pose, (q.shape[0], 7))
         root_w = torch.as_tensor(pose_to_matrix(np.asarray(root)), dtype=self.dtype, device=self.device)
-        return root_w[:, None] @ rel
+        return (root_w @ self._root_from_base)[:, None] @ links
 
 
     def keypoints(self, layout, hand_qpos, hand_root: np.ndarray | None = None,

@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
+import torch
 import trimesh
 
 from fbi_data.contact import ContactConfig, ContactEngine, ContactMeshes, box_mesh
@@ -154,10 +155,11 @@ class EpisodeReplayer:
             self._footprint[layout.hash] = footprints(layout, self.p.hand)
         return self._footprint[layout.hash]
 
-    def _keypoints(self, link_world, layout: Layout, hand_qpos, hand_root) -> tuple[np.ndarray, np.ndarray]:
-        """kp_world (T, K, 3) m and outward normals of a layout, world frame."""
+    def _keypoints(self, link_world, layout: Layout, hand_qpos, hand_root) -> tuple:
+        """kp_world (T, K, 3) m and outward normals of a layout, world frame, float64: numpy arrays on the
+        CPU, torch tensors on a CUDA device (contact and the crop boxes read them there)."""
         out = self.kin.keypoints(layout, hand_qpos, hand_root, link_world)
-        return tuple(x.cpu().numpy() for x in out)
+        return out if link_world.is_cuda else tuple(x.cpu().numpy() for x in out)
 
     def replay(self, ep: Episode, index: int) -> dict[str, np.ndarray]:
         """All dataset arrays of one episode (see docs/dataset-format.md); ``index``: its place in the
@@ -222,7 +224,7 @@ class EpisodeReplayer:
                                               obj_poses[:, : structures.object_surfaces],
                                               link_pose=link_pose[:, self._sparse_cols])[1]
             ),
-            "keypoints": kp_world.astype(np.float32),
+            "keypoints": _float32_host(kp_world),
         }
         sensor_force = None
         if p.sensor_layout is not None:
@@ -258,6 +260,13 @@ class EpisodeReplayer:
                 arrays["goal_pose"] = ep.goal_pose_per_frame().astype(np.float32)
             results.append(arrays)
         return results
+
+
+def _float32_host(x) -> np.ndarray:
+    """``x`` as a float32 host array; a device tensor is rounded there (half the copy, the same values)."""
+    if isinstance(x, np.ndarray):
+        return x.astype(np.float32)
+    return x.to(torch.float32).cpu().numpy()
 
 
 def _sensor_per_frame(force: np.ndarray, control_hz: float, cfg: SensorModelConfig) -> np.ndarray:

@@ -47,13 +47,20 @@ def crop_boxes(num_frames: int, cfg: VisionConfig, crop_points: np.ndarray | Non
     """World AABB crop boxes ``(lo, hi)``, each ``(T, 3) m``.
 
     Around ``crop_points (T, K, 3)`` plus ``cfg.crop_margin`` when given, else the
-    fixed ``cfg.crop_box_*``, else unbounded (no crop).
+    fixed ``cfg.crop_box_*``, else unbounded (no crop). ``crop_points`` may be a torch tensor on any
+    device: the boxes are reduced there and only they come to the host.
     """
     if crop_points is not None:
-        crop_points = np.asarray(crop_points, dtype=np.float64)
+        if not isinstance(crop_points, torch.Tensor):
+            crop_points = np.asarray(crop_points, dtype=np.float64)
         if crop_points.ndim != 3 or crop_points.shape[0] != num_frames or crop_points.shape[2] != 3:
-            raise ValueError(f"crop_points: shape {crop_points.shape}, expected ({num_frames}, K, 3)")
-        return crop_points.min(1) - cfg.crop_margin, crop_points.max(1) + cfg.crop_margin
+            raise ValueError(f"crop_points: shape {tuple(crop_points.shape)}, expected ({num_frames}, K, 3)")
+        if isinstance(crop_points, torch.Tensor):
+            points = crop_points.detach().to(torch.float64)
+            lo, hi = torch.stack([points.amin(1), points.amax(1)]).cpu().numpy()
+        else:
+            lo, hi = crop_points.min(1), crop_points.max(1)
+        return lo - cfg.crop_margin, hi + cfg.crop_margin
     if cfg.crop_box_center is not None:
         half = 0.5 * np.asarray(cfg.crop_box_size, dtype=np.float64)
         center = np.asarray(cfg.crop_box_center, dtype=np.float64)
@@ -93,7 +100,7 @@ class PointCloudRenderer:
         """:func:`render_point_clouds` with this renderer's scene, cameras and buffers."""
         cfg = cfg or VisionConfig()
         scene, tdev = self.scene, self.tdev
-        body_poses, crop_points = (_host(x) for x in (body_poses, crop_points))
+        body_poses = _host(body_poses)
         if body_poses.ndim != 3 or body_poses.shape[1:] != (scene.num_bodies, 7):
             raise ValueError(f"body_poses: shape {body_poses.shape}, expected (T, {scene.num_bodies}, 7)")
         num_frames = body_poses.shape[0]

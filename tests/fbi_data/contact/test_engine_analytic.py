@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import trimesh
+import warp as wp
 
 from fbi_data.contact import ContactConfig, ContactEngine, ContactMeshes, box_mesh, compute
 from fbi_data.contact.barrier import barrier_force
@@ -227,6 +228,33 @@ def test_fields_return_only_what_was_asked_for(device):
     assert dropped > 0 and unlisted.overflow and unlisted.contacts_dropped == dropped
     with pytest.raises(ValueError, match="unknown fields \\['tactile'\\]"):
         engine.compute(kp, normals, poses, 0.04, fields=("tactile",))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_keypoints_as_torch_tensors_give_the_numpy_result(device):
+    """A CUDA replay hands its forward kinematics to contact as tensors on the device, where they are checked
+    and staged without a host copy: every array equals the numpy call's, in batches that cross the frames
+    (the slip rows of a batch's edges too); a CPU tensor takes the host path; non-finite values are refused."""
+    import torch
+
+    meshes = ContactMeshes.build([box_mesh([0.03, 0.02, 0.01])], device=device)
+    T, K = 8, 48
+    poses, kp, normals = _frames_around_a_box(np.random.default_rng(6), T, K)
+    engine = ContactEngine(meshes, ContactConfig(batch_frames=3), K, None, None, None, 3, device)
+    want = engine.compute(kp, normals, poses, 0.04, episode_lengths=[5, 3])
+    assert want.binary.sum() > 5 and want.slip_speed.max() > 0
+    tdev = wp.device_to_torch(wp.get_device(device))
+    for where in {"cpu", str(tdev)}:
+        got = engine.compute(torch.as_tensor(kp, device=where), torch.as_tensor(normals, device=where), poses, 0.04,
+                             episode_lengths=[5, 3])
+        for name in ("distance", "closest_point", "contact_normal", "object_id", "face", "force", "slip_speed",
+                     "binary", "link_binary", "contacts"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=f"{name}, tensor on {where}")
+        np.testing.assert_allclose(got.link_force, want.link_force, rtol=1e-6)  # CUDA's atomic sums: any order
+        bad = torch.as_tensor(kp, device=where).clone()
+        bad[2, 7, 1] = float("nan")
+        with pytest.raises(ValueError, match="kp_world contains non-finite values"):
+            engine.compute(bad, torch.as_tensor(normals, device=where), poses, 0.04)
 
 
 def test_errors_name_the_field():

@@ -123,6 +123,36 @@ def test_incomplete_until_finalize(tmp_path):
     assert open_dataset(path).complete
 
 
+@pytest.mark.parametrize("zarr_format", [2, 3])
+def test_the_root_metadata_is_written_once_per_commit(tmp_path, zarr_format, monkeypatch):
+    """The root's JSON (the replay's provenance, the layout among it) is written once at the store's creation
+    and once per commit, not once per attribute; what it holds reads back the same."""
+    from zarr.storage import LocalStore
+
+    root_files = {2: ".zattrs", 3: "zarr.json"}[zarr_format]
+    writes = []
+    real_set = LocalStore.set
+
+    async def counting_set(self, key, value):
+        if key == root_files:
+            writes.append(key)
+        return await real_set(self, key, value)
+
+    monkeypatch.setattr(LocalStore, "set", counting_set)
+    path = tmp_path / "ds.zarr"
+    writer = DatasetWriter(path, ATTRS, zarr_format=zarr_format)
+    created = len(writes)
+    assert created <= 2  # zarr's empty group, then all provenance, episode_names and complete in one write
+    writer.write_episodes([("ep0", make_episode(0, 30)), ("ep1", make_episode(1, 5))])
+    writer.write_episode("ep2", make_episode(2, 7))
+    assert len(writes) == created + 2
+    writer.finalize()
+    assert len(writes) == created + 3
+    reader = open_dataset(path)
+    assert reader.complete and reader.episode_names == ["ep0", "ep1", "ep2"]
+    assert all(reader.attrs[key] == value for key, value in ATTRS.items())
+
+
 def test_exception_in_with_leaves_incomplete(tmp_path):
     path = tmp_path / "ds.zarr"
     with pytest.raises(RuntimeError):

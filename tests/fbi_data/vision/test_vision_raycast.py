@@ -7,9 +7,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import trimesh
+import warp as wp
 
 from fbi_data.transforms import quat_from_axis_angle, quat_to_matrix, transform_points
 from fbi_data.vision import CameraConfig, RayCaster, SceneMeshes, VisionConfig, render_point_clouds
+from fbi_data.vision.render import crop_boxes
 
 
 def raw_hits(scene, cams, poses, box_lo=None, box_hi=None, seed=0):
@@ -235,9 +237,17 @@ def test_torch_inputs_give_the_same_cloud(device, vis):
     poses = vis.static_poses([[0, 0, 0]], 2)
     hand = np.array([[[0.0, 0.0, 0.1], [0.05, 0.05, 0.1]]] * 2)
     a = render_point_clouds(poses, scene, [vis.down_camera()], VisionConfig(num_points=64), crop_points=hand)
-    b = render_point_clouds(torch.as_tensor(poses), scene, [vis.down_camera()], VisionConfig(num_points=64),
-                            crop_points=torch.as_tensor(hand))
-    np.testing.assert_array_equal(a.points, b.points)
+    for where in {"cpu", str(wp.device_to_torch(scene.device))}:  # a CUDA replay's keypoints stay on its device
+        b = render_point_clouds(torch.as_tensor(poses, device=where), scene, [vis.down_camera()],
+                                VisionConfig(num_points=64), crop_points=torch.as_tensor(hand, device=where))
+        np.testing.assert_array_equal(a.points, b.points)
+    # the boxes reduced from a tensor are the numpy ones, bit for bit
+    points = np.random.default_rng(3).normal(size=(5, 40, 3))
+    cfg = VisionConfig(crop_margin=0.013)
+    for got, want in zip(crop_boxes(5, cfg, torch.as_tensor(points, device=where)), crop_boxes(5, cfg, points),
+                         strict=True):
+        assert got.dtype == want.dtype == np.float64
+        np.testing.assert_array_equal(got, want)
 
 
 def test_tile_masks_never_drop_a_body_a_ray_can_hit():
