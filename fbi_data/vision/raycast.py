@@ -13,7 +13,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from fbi_data.transforms import pose_to_matrix, pose_to_xyzw, transform_points
+from fbi_data.transforms import pose_to_matrix
 from fbi_data.vision.config import CameraConfig
 from fbi_data.vision.scene import SceneMeshes
 from fbi_data.warp_buffers import Buffer
@@ -228,6 +228,36 @@ def _tile_mask_kernel(tile_range_in: wp.array2d(dtype=wp.vec4i), mask_out: wp.ar
     mask_out[f, tv, tu] = mask
 
 
+@wp.kernel
+def _body_frames_kernel(
+    pose_in: wp.array3d(dtype=wp.float64),
+    bound_center: wp.array(dtype=wp.vec3d),
+    bound_radius: wp.array(dtype=wp.float64),
+    pose_out: wp.array2d(dtype=wp.transform),
+    sphere_out: wp.array2d(dtype=wp.vec4),
+    center_out: wp.array2d(dtype=wp.vec3d),
+    radius_out: wp.array2d(dtype=wp.float64),
+):
+    """Per (frame, body) of ``pose_in (T, B, 7)`` world ``[x, y, z, qw, qx, qy, qz]``: the cast's transform
+    (float32, quaternion normalised in float64) and the body's bounding sphere in the world, float64 for
+    the tile masks and float32 ``(centre, radius)`` for the rays' sphere test."""
+    f, b = wp.tid()
+    qw = pose_in[f, b, 3]
+    qx = pose_in[f, b, 4]
+    qy = pose_in[f, b, 5]
+    qz = pose_in[f, b, 6]
+    n = wp.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    q = wp.quatd(qx / n, qy / n, qz / n, qw / n)
+    p = wp.vec3d(pose_in[f, b, 0], pose_in[f, b, 1], pose_in[f, b, 2])
+    pose_out[f, b] = wp.transform(wp.vec3(wp.float32(p[0]), wp.float32(p[1]), wp.float32(p[2])),
+                                  wp.quat(wp.float32(q[0]), wp.float32(q[1]), wp.float32(q[2]), wp.float32(q[3])))
+    c = wp.quat_rotate(q, bound_center[b]) + p
+    r = bound_radius[b]
+    center_out[f, b] = c
+    radius_out[f, b] = r
+    sphere_out[f, b] = wp.vec4(wp.float32(c[0]), wp.float32(c[1]), wp.float32(c[2]), wp.float32(r))
+
+
 def tile_grid(cam: CameraConfig) -> tuple[int, int]:
     """Tiles ``(tiles_v, tiles_u)`` of ``TILE_PX`` pixels covering the image of ``cam``."""
     return -(-cam.height // TILE_PX), -(-cam.width // TILE_PX)
@@ -310,8 +340,13 @@ class RayCaster:
             return {name: Buffer(dtype, self.device, mirror=True) for name, dtype in specs}
 
         self.inputs = buffers(("frame_seed", wp.int32), ("episode_frame", wp.int32), ("next_frame", wp.int32),
-                              ("body_pose", wp.transform), ("body_sphere", wp.vec4), ("crop_lo", wp.vec3),
-                              ("crop_hi", wp.vec3), ("sphere_center", wp.vec3d), ("sphere_radius", wp.float64))
+                              ("pose", wp.float64), ("crop_lo", wp.vec3), ("crop_hi", wp.vec3))
+        # made on the device from the poses by _body_frames_kernel
+        self.body_frames = {name: Buffer(dtype, self.device) for name, dtype in (
+            ("body_pose", wp.transform), ("body_sphere", wp.vec4), ("sphere_center", wp.vec3d),
+            ("sphere_radius", wp.float64))}
+        self.bound_center = wp.array(scene.bound_center, dtype=wp.vec3d, device=self.device)
+        self.bound_radius = wp.array(scene.bound_radius, dtype=wp.float64, device=self.device)
         self.tile_ranges = Buffer(wp.vec4i, self.device)
         self.per_camera = [{"tile_mask": Buffer(wp.int64, self.device), "rect": Buffer(wp.int32, self.device, mirror=True)}
                            for _ in self.cams]
@@ -328,7 +363,8 @@ class RayCaster:
     @property
     def allocations(self) -> int:
         """Device allocations of the buffers so far (a reused caster makes none)."""
-        every = [*self.inputs.values(), *self.outputs.values(), *(b for c in self.per_camera for b in c.values())]
+        every = [*self.inputs.values(), *self.body_frames.values(), *self.outputs.values(),
+                 *(b for c in self.per_camera for b in c.values())]
         return sum(b.allocations for b in every)
 
     def set_frames(self, body_poses: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, seed: int | list[int],
@@ -336,7 +372,7 @@ class RayCaster:
         """The frames the next casts read: ``body_poses (T, B, 7)`` world, crop boxes ``box_lo, box_hi
         (T, 3) m``. ``episode_lengths``: the frames are these episodes laid end to end (default one),
         ``seed`` one per episode: each episode's depth noise and flow are as if it were cast alone."""
-        scene, b = self.scene, self.inputs
+        b = self.inputs
         self.num_frames = body_poses.shape[0]
         lengths = np.asarray([self.num_frames] if episode_lengths is None else episode_lengths, dtype=np.int64)
         seeds = np.atleast_1d(np.asarray(seed, dtype=np.int64))
@@ -350,13 +386,14 @@ class RayCaster:
         self.frame_seed = b["frame_seed"].put(np.repeat(seeds, lengths).astype(np.int32))
         self.episode_frame = b["episode_frame"].put(episode_frame.astype(np.int32))
         self.next_frame = b["next_frame"].put(next_frame.astype(np.int32))
-        self.body_pose = b["body_pose"].put(pose_to_xyzw(body_poses))
         frames_bodies = body_poses.shape[:2]
-        centers = transform_points(body_poses, np.broadcast_to(scene.bound_center, frames_bodies + (3,))[:, :, None])
-        radii = np.broadcast_to(scene.bound_radius, frames_bodies)[..., None]
-        spheres = np.concatenate([centers[:, :, 0, :], radii], axis=-1)  # (T, B, 4) world centre + radius, m
-        self.body_sphere = b["body_sphere"].put(spheres.astype(np.float32))
-        center, radius = b["sphere_center"].put(centers[:, :, 0, :]), b["sphere_radius"].put(radii[..., 0])
+        frames = {name: buf.view(frames_bodies) for name, buf in self.body_frames.items()}
+        wp.launch(_body_frames_kernel, dim=frames_bodies, device=self.device,
+                  inputs=[b["pose"].put(np.ascontiguousarray(body_poses, dtype=np.float64)), self.bound_center,
+                          self.bound_radius],
+                  outputs=[frames["body_pose"], frames["body_sphere"], frames["sphere_center"], frames["sphere_radius"]])
+        self.body_pose, self.body_sphere = frames["body_pose"], frames["body_sphere"]
+        center, radius = frames["sphere_center"], frames["sphere_radius"]
         ranges = self.tile_ranges.view(frames_bodies)
         self.tile_masks, self.rects, self.frame_rays = [], [], []
         for cam, buf in zip(self.cams, self.per_camera, strict=True):

@@ -250,6 +250,26 @@ def test_torch_inputs_give_the_same_cloud(device, vis):
         np.testing.assert_array_equal(got, want)
 
 
+def test_the_casts_body_frames_are_the_host_formulas(device, vis):
+    """The set-up's per-(frame, body) transforms and bounding spheres, made on the device from the poses: the
+    host formulas (quaternion normalised in float64, then float32; the sphere centre moved by the pose), for
+    quaternions off unit length and frames of several episodes."""
+    from fbi_data.transforms import pose_to_xyzw, transform_points
+
+    scene = SceneMeshes.build([vis.box_mesh((0.1, 0.05, 0.02)), vis.sphere_mesh(0.03)], [0, 1], device=device)
+    rng = np.random.default_rng(8)
+    T = 9
+    poses = np.concatenate([rng.normal(scale=0.1, size=(T, 2, 3)), rng.normal(size=(T, 2, 4))], axis=-1)
+    caster = RayCaster(scene, [vis.down_camera()])
+    caster.set_frames(poses, np.full((T, 3), -1.0), np.full((T, 3), 1.0), [3, 4], [5, 4])
+    np.testing.assert_allclose(caster.body_pose.numpy(), pose_to_xyzw(poses), rtol=0, atol=1e-7)
+    centres = transform_points(poses, np.broadcast_to(scene.bound_center, (T, 2, 3))[:, :, None])[:, :, 0]
+    np.testing.assert_allclose(caster.body_sphere.numpy()[..., :3], centres, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(caster.body_sphere.numpy()[..., 3], np.broadcast_to(scene.bound_radius, (T, 2)),
+                               rtol=1e-7)
+    assert caster.allocations > 0 and caster.body_pose.shape == (T, 2)
+
+
 def test_tile_masks_never_drop_a_body_a_ray_can_hit():
     """Every pixel whose ray enters a body's bounding sphere lies in a tile listing that body,
     including spheres partly outside the image and one reaching behind the camera."""
