@@ -30,8 +30,8 @@ def old_renderer(store: Path, episode: int, out: Path) -> int:
     import imageio.v2 as imageio
 
     from fbi_data.dataset import open_dataset
+    from fbi_data.episode_scene import load_episode_scene
     from fbi_data.pictures.frame import FramePicture
-    from fbi_data.viewer.scene import load_episode_scene
 
     ds = open_dataset(store)
     scene = load_episode_scene(ds, episode)

@@ -26,9 +26,9 @@ from fbi_data.layouts.posing import joint_table, keypoints_world
 from fbi_data.layouts.render import region_colors
 from fbi_data.layouts.spec import GridSpec, spec_from_json
 from fbi_data.layouts.validate import validate_layout
+from fbi_data.page_server import serve_until_interrupted, start_server
 from fbi_data.serve_config import ServeConfig
 from fbi_data.transforms import matrix_to_quat
-from fbi_data.viewer.server import serve_until_interrupted, start_server
 
 #: discs and clicks in units of the layout's keypoint spacing (a small hand's 2 mm grid gets small discs)
 DISC, SELECTED_DISC, LIFT, CLICK = 0.6, 1.0, 0.4, 1.5

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fbi_data.episode_scene import EpisodeScene
 from fbi_data.pictures.raster import shaded_front_faces
 from fbi_data.pictures.tactile_map import (
     CONTACT_CMAP,
@@ -28,7 +29,6 @@ from fbi_data.pictures.tactile_map import (
     force_colors,
     store_map,
 )
-from fbi_data.viewer.scene import EpisodeScene
 
 #: view rows: screen right, screen up, towards the viewer (world frame)
 VIEWS = {
@@ -168,8 +168,8 @@ def draw_frame(store: str | Path, episode: int, frame: int | None, png: str | Pa
     file appears only once written. Returns the PNG path and the frame drawn."""
     from fbi_data.dataset import open_dataset
     from fbi_data.dataset.format import DatasetError
+    from fbi_data.episode_scene import load_episode_scene
     from fbi_data.output import atomic_output
-    from fbi_data.viewer.scene import load_episode_scene
 
     png = Path(png)
     if not png.suffix:

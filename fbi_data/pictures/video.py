@@ -23,8 +23,8 @@ def render_video(store: str | Path, episode: int, out: str | Path, fps: float | 
 
     from fbi_data.dataset import open_dataset
     from fbi_data.dataset.format import DatasetError
+    from fbi_data.episode_scene import load_episode_scene
     from fbi_data.output import atomic_output, check_output_file
-    from fbi_data.viewer.scene import load_episode_scene
 
     ds = open_dataset(store)
     if not 0 <= episode < ds.num_episodes:

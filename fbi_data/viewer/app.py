@@ -22,12 +22,12 @@ from pathlib import Path
 import numpy as np
 
 from fbi_data.dataset import open_dataset
+from fbi_data.episode_scene import EpisodeScene, load_episode_scene
+from fbi_data.page_server import NEXT_FRAME, PREVIOUS_FRAME, serve_until_interrupted, start_server
 from fbi_data.pictures.tactile_map import FLOW, GOAL, HAND, HAND_POINTS, NO_CONTACT, OBJECT, force_colors
 from fbi_data.serve_config import ServeConfig
 from fbi_data.transforms import matrix_to_quat
 from fbi_data.viewer.panels import CameraPanel, MapPanel, TimeSeries
-from fbi_data.viewer.scene import EpisodeScene, load_episode_scene
-from fbi_data.viewer.server import NEXT_FRAME, PREVIOUS_FRAME, serve_until_interrupted, start_server
 
 LAYERS = ("hand mesh", "object mesh", "point cloud", "flow", "goal cloud", "contact keypoints", "other keypoints")
 

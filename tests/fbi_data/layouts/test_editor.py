@@ -35,7 +35,7 @@ def test_grid_edit_and_save(editor):
 
 
 def test_a_page_of_another_site_cannot_reach_save(editor, handshake):
-    from fbi_data.viewer.server import REFUSED
+    from fbi_data.page_server import REFUSED
 
     assert handshake(editor.port, "http://evil.example.com") == (0, REFUSED)  # closed before any message
     assert handshake(editor.port, f"http://127.0.0.1:{editor.port}")[0] > 0

@@ -3,9 +3,9 @@
 import numpy as np
 
 from fbi_data.cli import main as cli_main
+from fbi_data.episode_scene import load_episode_scene
 from fbi_data.pictures.frame import FramePicture
 from fbi_data.pictures.tactile_map import CONTACT_CMAP
-from fbi_data.viewer.scene import load_episode_scene
 
 
 def test_png_has_contact_colours_exactly_when_the_frame_touches(small_store, tmp_path, capsys):

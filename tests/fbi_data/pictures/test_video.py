@@ -40,9 +40,9 @@ def test_a_failed_render_leaves_no_video(small_store, tmp_path, monkeypatch):
 def test_video_frames_show_contact_where_it_is_and_text_readable_at_720p(small_store):
     import matplotlib
 
+    from fbi_data.episode_scene import load_episode_scene
     from fbi_data.pictures.tactile_map import CONTACT_CMAP, OBJECT
     from fbi_data.pictures.video_frame import VideoFrame
-    from fbi_data.viewer.scene import load_episode_scene
 
     ds = open_dataset(small_store)
     episode = max(range(ds.num_episodes), key=lambda e: int(ds.get("tactile", e).sum()))

@@ -5,7 +5,7 @@ import shutil
 import numpy as np
 import trimesh
 
-from fbi_data.viewer.scene import load_episode_scene, rigid_fit
+from fbi_data.episode_scene import load_episode_scene, rigid_fit
 
 
 def test_rigid_fit_recovers_a_known_motion():
@@ -51,7 +51,7 @@ def test_a_store_whose_hand_is_a_pickle_that_would_run_code_draws_no_hand(small_
 
     import zarr
 
-    from fbi_data.viewer.scene import load_episode_scene
+    from fbi_data.episode_scene import load_episode_scene
 
     store = tmp_path / "shared.zarr"
     shutil.copytree(small_store, store)

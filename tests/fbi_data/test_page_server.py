@@ -4,8 +4,8 @@ before anything is sent, the page's own origin is served; a port outside 0..6553
 import pytest
 
 from fbi_data.cli import main as cli_main
+from fbi_data.page_server import REFUSED, origin_allowed
 from fbi_data.viewer.app import StoreViewer
-from fbi_data.viewer.server import REFUSED, origin_allowed
 
 
 @pytest.fixture
