@@ -61,11 +61,10 @@ class HandKinematics:
         self._qpos_cols = torch.tensor([joint_names.index(j) for j in chain_joints], device=self.device)
         self.root_body = root_body
         self.link_names = list(link_names)
-        # the chain starts at the root, whose frame has no joint: its pose in the chain's base is constant,
-        # inverted once rather than solved against every frame's links. An exact inverse, not the transpose:
-        # a quaternion written with few digits in the MJCF makes that rotation orthonormal to 1e-7 only
-        if self.chain.find_frame(root_body).joint.joint_type != "fixed":
-            raise ValueError(f"hand root {root_body!r} has a joint inside the chain; make its parent the root")
+        # the chain starts at the root, whose frame pytorch-kinematics makes fixed (a joint of the root body
+        # itself is not in the chain): its pose in the chain's base is constant, inverted once rather than
+        # solved against every frame's links. An exact inverse, not the transpose: a quaternion written with
+        # few digits in the MJCF makes that rotation orthonormal to 1e-7 only
         zeros = torch.zeros(1, len(chain_joints), dtype=dtype, device=self.device)
         base_root = self.chain.forward_kinematics(zeros)[root_body].get_matrix()[0]  # (4, 4) root in chain base
         self._root_from_base = torch.linalg.inv(base_root)
