@@ -268,6 +268,10 @@ def test_the_casts_body_frames_are_the_host_formulas(device, vis):
     np.testing.assert_allclose(caster.body_sphere.numpy()[..., 3], np.broadcast_to(scene.bound_radius, (T, 2)),
                                rtol=1e-7)
     assert caster.allocations > 0 and caster.body_pose.shape == (T, 2)
+    for bad in (0.0, np.nan):
+        poses[4, 1, 3:7] = bad
+        with pytest.raises(ValueError, match=r"body_poses: frame 4, body 1: quaternion .* cannot be normalised"):
+            caster.set_frames(poses, np.full((T, 3), -1.0), np.full((T, 3), 1.0), [3, 4], [5, 4])
 
 
 def test_tile_masks_never_drop_a_body_a_ray_can_hit():
