@@ -191,8 +191,6 @@ class ContactEngine:
         tensors); on the CPU the kernel reads the arrays in place
         (C-contiguous float64 ones without a copy), so they must stay alive until :meth:`launch`."""
         n = stop - start
-        if _is_device_tensor(kp):
-            return self._stage_from_device(kp, kpn, rot, pos, prev, start, stop)
         if self._staged_inputs is None:
             arrays = tuple(
                 wp.array(np.ascontiguousarray(a, dtype=np.float64), dtype=dtype, device=self.device, copy=False)
@@ -204,39 +202,24 @@ class ContactEngine:
             return n
         T = len(kp)
         before, after = max(start - 1, 0), min(stop, T - 1)
+        on_device = False
         for staged, arr in zip(self._staged_inputs, (kp, kpn, rot, pos), strict=True):
-            staged.np[0] = arr[before]
-            staged.np[1 : n + 1] = arr[start:stop]
-            staged.np[n + 1] = arr[after]
-            staged.upload()
-        # staged row of frame i is i - start + 1 (the frame after the batch: row n + 1)
-        self._staged_prev.np[:n] = prev[start:stop] - start + 1
-        self._staged_prev.upload()
-        self._inputs = (*(staged.dev for staged in self._staged_inputs), 1, self._staged_prev.dev)
-        return n
-
-    def _stage_from_device(self, kp, kpn, rot: np.ndarray, pos: np.ndarray, prev: np.ndarray, start: int,
-                           stop: int) -> int:
-        """:meth:`stage` with ``kp``, ``kpn`` torch tensors on this CUDA device: their rows are copied into the
-        staged device arrays on the device; the object poses and slip rows as from the host."""
-        import torch
-
-        n, T = stop - start, len(kp)
-        before, after = max(start - 1, 0), min(stop, T - 1)
-        for staged, arr in zip(self._staged_inputs[:2], (kp, kpn), strict=True):
-            rows = wp.to_torch(staged.dev)  # (B + 2, K, 3) float64, the staged array itself
+            device = _is_device_tensor(arr)  # then copied on the device into the staged array itself
+            rows = wp.to_torch(staged.dev) if device else staged.np
             rows[0] = arr[before]
             rows[1 : n + 1] = arr[start:stop]
             rows[n + 1] = arr[after]
-        for staged, arr in zip(self._staged_inputs[2:], (rot, pos), strict=True):
-            staged.np[0] = arr[before]
-            staged.np[1 : n + 1] = arr[start:stop]
-            staged.np[n + 1] = arr[after]
-            staged.upload()
+            if device:
+                on_device = True
+            else:
+                staged.upload()
+        # staged row of frame i is i - start + 1 (the frame after the batch: row n + 1)
         self._staged_prev.np[:n] = prev[start:stop] - start + 1
         self._staged_prev.upload()
-        # the copies ran on torch's stream, the kernel runs on Warp's: they are done before it starts
-        torch.cuda.current_stream(kp.device).synchronize()
+        if on_device:  # the device copies ran on torch's stream, the kernel runs on Warp's: done before it starts
+            import torch
+
+            torch.cuda.current_stream(kp.device).synchronize()
         self._inputs = (*(staged.dev for staged in self._staged_inputs), 1, self._staged_prev.dev)
         return n
 

@@ -389,9 +389,9 @@ class RayCaster:
         frames_bodies = body_poses.shape[:2]
         norm2 = np.einsum("...i,...i->...", body_poses[..., 3:7], body_poses[..., 3:7])
         if not np.all(norm2 > 0):  # the kernel normalises each quaternion: none may be zero or non-finite
-            f, b = np.argwhere(~(norm2 > 0))[0]
-            raise ValueError(f"body_poses: frame {f}, body {b}: quaternion {body_poses[f, b, 3:7].tolist()} cannot be "
-                             "normalised")
+            frame, body = np.argwhere(~(norm2 > 0))[0]
+            raise ValueError(f"body_poses: frame {frame}, body {body}: quaternion {body_poses[frame, body, 3:7].tolist()} "
+                             "cannot be normalised")
         frames = {name: buf.view(frames_bodies) for name, buf in self.body_frames.items()}
         wp.launch(_body_frames_kernel, dim=frames_bodies, device=self.device,
                   inputs=[b["pose"].put(np.ascontiguousarray(body_poses, dtype=np.float64)), self.bound_center,
