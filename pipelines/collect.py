@@ -29,10 +29,12 @@ from fbi_data.trajectory import Episode, TrajectoryHeader, TrajectoryWriter  # n
 
 #: policy(obs (O,) float32) -> action (A,) in [-1, 1]
 Policy = Callable[[np.ndarray], np.ndarray]
+#: second word of the execution noise's seed ([episode seed, this]): its own stream, apart from the env's
+NOISE_STREAM = 0x0DA27
 
 
 def record_episode(env: InHandEnv, policy: Policy, seed: int, name: str, min_frames: int = 0,
-                   action_ema: float = 1.0) -> tuple[Episode, dict]:
+                   action_ema: float = 1.0, execution_noise: float = 0.0) -> tuple[Episode, dict]:
     """Run one episode of ``policy`` in ``env`` and record it with its full state.
 
     An episode that ends early on success (not on a drop) is followed by a hold phase: the last
@@ -43,7 +45,13 @@ def record_episode(env: InHandEnv, policy: Policy, seed: int, name: str, min_fra
     ``action_ema`` < 1: the env runs (and the file records) an exponential moving average of the
     policy's actions, ``a_t = ema * policy(obs_t) + (1 - ema) * a_{t-1}``, from the first action of
     the episode: smoother demonstrations than a bang-bang agent's (docs/results.md says why).
+
+    ``execution_noise`` > 0: the env runs the action plus Gaussian noise of that std (action units,
+    clipped to [-1, 1], drawn from the episode's seed) while the file records the noise-free action
+    as the label: the demos visit states off the expert's own path, each labelled with the expert's
+    correction (DART, Laskey et al. 2017). The hold phase runs the label itself.
     """
+    noise = np.random.default_rng([seed, NOISE_STREAM]) if execution_noise > 0 else None
     obs, info = env.reset(seed=seed)
     d = env.data
     rec = {k: [] for k in ("qpos", "qvel", "ctrl", "actions", "rewards", "success")}
@@ -53,12 +61,15 @@ def record_episode(env: InHandEnv, policy: Policy, seed: int, name: str, min_fra
         if not holding:
             new = np.asarray(policy(obs), dtype=np.float64)
             action = new if not rec["actions"] else action_ema * new + (1 - action_ema) * action
-        ctrl = env.action_to_ctrl(action)
+        executed = action
+        if noise is not None and not holding:
+            executed = np.clip(action + execution_noise * noise.standard_normal(action.shape), -1.0, 1.0)
+        ctrl = env.action_to_ctrl(executed)
         rec["qpos"].append(d.qpos.copy())
         rec["qvel"].append(d.qvel.copy())
         rec["ctrl"].append(ctrl)
         rec["actions"].append(action)
-        obs, reward, term, trunc, step_info = env.step(action)
+        obs, reward, term, trunc, step_info = env.step(executed)
         info = info if holding else step_info
         hold_steps += holding
         rec["rewards"].append(reward)
@@ -118,17 +129,21 @@ def episode_from_frames(env: InHandEnv, name: str, qpos, qvel, ctrl, actions, su
 
 def collect(policy: Policy, env_name: str, out: str | Path, episodes: int, env_options: dict | None = None,
             only_success: bool = False, seed: int = 0, max_attempts: int | None = None, progress: bool = True,
-            generator: str = "pipelines/collect.py", min_frames: int = 0, action_ema: float = 1.0) -> dict:
+            generator: str = "pipelines/collect.py", min_frames: int = 0, action_ema: float = 1.0,
+            execution_noise: float = 0.0) -> dict:
     """Write ``episodes`` episodes (successful ones only with ``only_success``) to ``out``.
 
     Seeds run ``seed, seed+1, ...`` up to ``max_attempts`` (default 10 x episodes) tries.
     ``min_frames``: episodes that end early on success hold their last target until they have this
     many frames (:func:`record_episode`). ``action_ema``: the recorded actions are a moving average
-    of the policy's (:func:`record_episode`).
+    of the policy's; ``execution_noise``: the env runs the actions with Gaussian noise of this std and
+    the file records them without it (:func:`record_episode`).
     Returns a summary: attempts, kept, success rates over all attempts.
     """
     if not 0 < action_ema <= 1:
         raise ValueError(f"collect: action_ema must be in (0, 1], got {action_ema}")
+    if not 0 <= execution_noise < float("inf"):
+        raise ValueError(f"collect: execution_noise must be a finite std >= 0, got {execution_noise}")
     max_attempts = max_attempts or 10 * episodes
     check_training_seeds(seed, max_attempts, "collect")
     env = make_env(env_name, **(env_options or {}))
@@ -140,13 +155,14 @@ def collect(policy: Policy, env_name: str, out: str | Path, episodes: int, env_o
     bar = tqdm(total=episodes, desc="collect", unit="ep", disable=not progress)
     with TrajectoryWriter(out, header) as w:
         while kept < episodes and attempts < max_attempts:
-            ep, st = record_episode(env, policy, seed + attempts, f"episode_{kept:05d}", min_frames, action_ema)
+            ep, st = record_episode(env, policy, seed + attempts, f"episode_{kept:05d}", min_frames, action_ema,
+                                    execution_noise)
             attempts += 1
             all_stats.append(st)
             if only_success and not ep.success:
                 continue
             ep.extra_attrs.update(generator=generator, env=env_name, env_options=json.dumps(env.options()),
-                                  action_ema=float(action_ema))
+                                  action_ema=float(action_ema), execution_noise=float(execution_noise))
             w.write_episode(ep)
             kept += 1
             bar.update(1)
@@ -176,6 +192,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--action-ema", type=float, default=1.0,
                    help="run and record a moving average of the agent's actions, weight of the newest (1: off)")
     p.add_argument("--stochastic", action="store_true", help="sample the policy's Gaussian (default: its mean)")
+    p.add_argument("--execution-noise", type=float, default=0.0,
+                   help="run each action with Gaussian noise of this std and record it without (DART labels: the "
+                        "expert's correction in states off its path); the shipped agents' own std is about 0.27")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     if a.episodes < 1:
@@ -191,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     rng = np.random.default_rng(a.seed) if a.stochastic else None
     summary = collect(lambda o: agent.act(o[None], rng)[0], env_name, a.out, a.episodes, options, a.only_success,
                       a.seed, a.max_attempts, progress=not a.no_progress, min_frames=a.min_frames,
-                      action_ema=a.action_ema)
+                      action_ema=a.action_ema, execution_noise=a.execution_noise)
     print(json.dumps(summary))
     return 0
 

@@ -115,6 +115,9 @@ class TableConfig:
     max_attempts: int | None = None
     demo_action_ema: float = 1.0
     """demonstrations run and record a moving average of the agent's actions (``collect(action_ema=)``; 1: off)"""
+    demo_execution_noise: float = 0.0
+    """std (action units) of the Gaussian noise the demonstrations run their actions with, recorded without it:
+    the expert's corrections in states off its own path (``collect(execution_noise=)``, DART); 0: off"""
     device: str = "cpu"
     """torch device of the fits (closed loops and reports run on the CPU)"""
     methods: tuple[str, ...] = tuple(METHOD_ROWS)
@@ -200,6 +203,9 @@ CONFIGS["quick-1step"] = replace(CONFIGS["quick"], action_steps=1,
 # rolled out at one action per prediction (the same work folder: the first fits are quick-1step's); about 1.5 h here
 CONFIGS["quick-1step-dagger"] = replace(CONFIGS["quick-1step"], dagger_rounds=2,
                                         dagger_rows=("FBI visuotactile, object-goal inputs", STATE_BC_ROW))
+# quick's rows on demos collected with execution noise of the shipped agent's own std (0.27, DART): every row
+# trains on the expert's corrections in states off its path, at collection cost only (its own work folder)
+CONFIGS["quick-dart"] = replace(CONFIGS["quick"], demo_execution_noise=0.27)
 # the paper's scale on one GPU (docs/results.md: the command, the steps and the time at the measured steps/s):
 # 1,000 demos per task, 1,024 points, the `paper` preset's DP3-sized networks, 50k steps of batch 128 per fit
 CONFIGS["paper-gpu"] = TableConfig(demos=1000, points=1024, preset="paper", f2t_steps=50_000, policy_steps=50_000,
@@ -227,7 +233,8 @@ def collect_demos(task: str, out: Path, cfg: TableConfig, horizon: int) -> dict:
     partial = out.with_name(out.stem + ".partial.h5")
     summary = collect(lambda o: agent.act(o[None])[0], task, partial, cfg.demos, acfg["args"]["env_options"],
                       only_success=True, seed=DEMO_SEED, max_attempts=cfg.max_attempts, progress=True,
-                      generator="pipelines/paper_table.py", min_frames=horizon, action_ema=cfg.demo_action_ema)
+                      generator="pipelines/paper_table.py", min_frames=horizon, action_ema=cfg.demo_action_ema,
+                      execution_noise=cfg.demo_execution_noise)
     if summary["episodes"] < cfg.demos:
         raise RuntimeError(f"{task}: only {summary['episodes']}/{cfg.demos} successful demos in "
                            f"{summary['attempts']} attempts")

@@ -89,3 +89,27 @@ def test_action_ema_runs_and_records_a_moving_average_of_the_policy(tmp_path):
     with pytest.raises(ValueError, match="action_ema"):
         collect(ZERO, "inhand-push", tmp_path / "x.h5", 1, progress=False, action_ema=0.0)
     assert not (tmp_path / "x.h5").exists()
+
+
+def test_execution_noise_runs_noisy_actions_and_records_the_labels(tmp_path):
+    from fbi_data.envs import make_env
+
+    half = lambda obs: np.full(20, 0.5)  # noqa: E731
+    opts = {"max_steps": 6}
+    for name, noise in (("a", 0.3), ("b", 0.3), ("c", 0.0)):
+        collect(half, "inhand-push", tmp_path / f"{name}.h5", 2, opts, progress=False, execution_noise=noise)
+    (_, eps_a), (_, eps_b), (_, eps_c) = (read_trajectory(tmp_path / f"{n}.h5") for n in "abc")
+    env = make_env("inhand-push", **opts)
+    label_ctrl = env.action_to_ctrl(np.full(20, 0.5))
+    for ep_a, ep_b, ep_c in zip(eps_a, eps_b, eps_c):
+        np.testing.assert_array_equal(ep_a.actions, 0.5)  # the file holds the labels, not what ran
+        ran = ep_a.ctrl[:-1]  # the env ran label + noise: every step's ctrl differs from the label's
+        assert np.all(np.abs(ran - label_ctrl).max(1) > 0)
+        np.testing.assert_array_equal(ep_a.ctrl, ep_b.ctrl)  # the noise is drawn from the episode's seed
+        assert not np.allclose(ep_a.qpos, ep_c.qpos)  # and it moved the hand off the noise-free path
+        np.testing.assert_allclose(ep_c.ctrl[:-1], np.broadcast_to(label_ctrl, ep_c.ctrl[:-1].shape))
+        assert ep_a.extra_attrs["execution_noise"] == 0.3
+    assert not np.array_equal(eps_a[0].ctrl, eps_a[1].ctrl)  # each episode its own noise
+    with pytest.raises(ValueError, match="execution_noise"):
+        collect(ZERO, "inhand-push", tmp_path / "x.h5", 1, progress=False, execution_noise=-0.1)
+    assert not (tmp_path / "x.h5").exists()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -239,5 +240,8 @@ def test_configs_name_only_known_rows_and_quick_is_push_with_its_rows():
     assert fit_sets(quick, "flow2tactile", {})["train.batch_size"] == quick.learner["train.batch_size"]
     assert fit_sets(CONFIGS["medium-cpu"], "policy", {})["train.steps"] == 6000  # the same budget as quick
     assert policy_chunk(quick) == 8 and policy_chunk(CONFIGS["quick-h4"]) == 3
+    # quick-dart is quick on demos run with the agent's own noise: nothing else differs
+    assert quick.demo_execution_noise == 0 and CONFIGS["quick-dart"].demo_execution_noise > 0
+    assert replace(CONFIGS["quick-dart"], demo_execution_noise=0.0) == quick
     with pytest.raises(ValueError, match="unknown rows"):
         TableConfig(methods=("FBI telepathic",))
