@@ -206,6 +206,8 @@ CONFIGS["quick-1step-dagger"] = replace(CONFIGS["quick-1step"], dagger_rounds=2,
 # quick's rows on demos collected with execution noise of the shipped agent's own std (0.27, DART): every row
 # trains on the expert's corrections in states off its path, at collection cost only (its own work folder)
 CONFIGS["quick-dart"] = replace(CONFIGS["quick"], demo_execution_noise=0.27)
+# quick-1step's rows on quick-dart's demos (one work folder serves both: the fits they share are quick-dart's)
+CONFIGS["quick-dart-1step"] = replace(CONFIGS["quick-1step"], demo_execution_noise=0.27)
 # the paper's scale on one GPU (docs/results.md: the command, the steps and the time at the measured steps/s):
 # 1,000 demos per task, 1,024 points, the `paper` preset's DP3-sized networks, 50k steps of batch 128 per fit
 CONFIGS["paper-gpu"] = TableConfig(demos=1000, points=1024, preset="paper", f2t_steps=50_000, policy_steps=50_000,
@@ -240,6 +242,23 @@ def collect_demos(task: str, out: Path, cfg: TableConfig, horizon: int) -> dict:
                            f"{summary['attempts']} attempts")
     os.replace(partial, out)
     return summary | {"file": str(out)}
+
+
+def check_demos(rl: Path, cfg: TableConfig) -> None:
+    """Refuse demos that another config collected: one work folder holds one set of demos, and a config that
+    collects them otherwise (count, moving average, execution noise) would silently reuse them."""
+    from fbi_data.trajectory import TrajectoryReader
+
+    want = {"action_ema": (cfg.demo_action_ema, 1.0), "execution_noise": (cfg.demo_execution_noise, 0.0)}
+    with TrajectoryReader(rl) as r:
+        if len(r) != cfg.demos:
+            raise StageError(f"{rl}: {len(r)} demos where this config collects {cfg.demos}: give it another --work")
+        for name in r.episode_names:
+            attrs = r.raw_group(name).attrs
+            for key, (value, default) in want.items():
+                if float(attrs.get(key, default)) != value:
+                    raise StageError(f"{rl}: episode '{name}': {key} is {float(attrs.get(key, default))} where this "
+                                     f"config collects with {value}: give it another --work")
 
 
 def replay_demos(rl: Path, store: Path, points: int) -> dict:
@@ -425,6 +444,7 @@ def run_table(cfg: TableConfig, work: Path) -> dict:
         tdir.mkdir(exist_ok=True)
         rl, store = tdir / "rl.h5", tdir / "dataset.zarr"
         doc.setdefault("collect", {})[task] = st.run(f"collect {task}", collect_demos, task, rl, cfg, horizon)
+        check_demos(rl, cfg)
         st.run(f"replay {task}", replay_demos, rl, store, cfg.points)
         f2t = tdir / "run_flow2tactile"
         if cfg.needs_flow2tactile:

@@ -30,6 +30,7 @@ from pipelines.paper_table import (
     format_table,
     main,
     policy_chunk,
+    run_table,
 )
 
 SMOKE = CONFIGS["smoke"]
@@ -132,10 +133,20 @@ def test_rerun_skips_finished_stages_and_redoes_a_missing_one(smoke_table, capsy
     assert again["config"]["eval_workers"] == 2
 
 
+def test_a_work_folder_refuses_a_config_that_collects_its_demos_otherwise(smoke_table):
+    work, _ = smoke_table
+    records = {p.name: p.read_bytes() for p in (work / "stages").iterdir()}
+    for changed, field in ((replace(SMOKE, demo_execution_noise=0.27), "execution_noise"),
+                           (replace(SMOKE, demo_action_ema=0.5), "action_ema"), (replace(SMOKE, demos=5), "5")):
+        with pytest.raises(StageError, match=f"rl.h5: .*{field}.*another --work"):
+            run_table(changed, work)
+    assert {p.name: p.read_bytes() for p in (work / "stages").iterdir()} == records  # nothing run or rewritten
+
+
 def test_a_table_of_another_execution_shares_the_fits_and_names_its_closed_loops_apart(smoke_table):
     from dataclasses import replace
 
-    from pipelines.paper_table import draw_table, run_table
+    from pipelines.paper_table import draw_table
 
     work, doc = smoke_table
     cfg = replace(SMOKE, action_steps=2, ablation=False, data_scale_rows=False,
