@@ -206,8 +206,10 @@ CONFIGS["quick-1step-dagger"] = replace(CONFIGS["quick-1step"], dagger_rounds=2,
 # quick's rows on demos collected with execution noise of the shipped agent's own std (0.27, DART): every row
 # trains on the expert's corrections in states off its path, at collection cost only (its own work folder)
 CONFIGS["quick-dart"] = replace(CONFIGS["quick"], demo_execution_noise=0.27)
-# quick-1step's rows on quick-dart's demos (one work folder serves both: the fits they share are quick-dart's)
-CONFIGS["quick-dart-1step"] = replace(CONFIGS["quick-1step"], demo_execution_noise=0.27)
+# quick-1step's FBI rows on quick-dart's demos (one work folder serves both: FBI's fit is quick-dart's). No DP3-like
+# row: at one step it ran 13 min of closed loop for 8.3 % on quick's demos (it has its 8-step row in quick-dart)
+CONFIGS["quick-dart-1step"] = replace(CONFIGS["quick-1step"], demo_execution_noise=0.27,
+                                      methods=("FBI visuotactile", "FBI visuotactile, object-goal inputs"))
 # the paper's scale on one GPU (docs/results.md: the command, the steps and the time at the measured steps/s):
 # 1,000 demos per task, 1,024 points, the `paper` preset's DP3-sized networks, 50k steps of batch 128 per fit
 CONFIGS["paper-gpu"] = TableConfig(demos=1000, points=1024, preset="paper", f2t_steps=50_000, policy_steps=50_000,
