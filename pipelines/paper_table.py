@@ -204,8 +204,9 @@ CONFIGS["quick-1step"] = replace(CONFIGS["quick"], action_steps=1,
 CONFIGS["quick-1step-dagger"] = replace(CONFIGS["quick-1step"], dagger_rounds=2,
                                         dagger_rows=("FBI visuotactile, object-goal inputs", STATE_BC_ROW))
 # quick's rows on demos collected with execution noise of the shipped agent's own std (0.27, DART): every row
-# trains on the expert's corrections in states off its path, at collection cost only (its own work folder)
-CONFIGS["quick-dart"] = replace(CONFIGS["quick"], demo_execution_noise=0.27)
+# trains on the expert's corrections in states off its path, at collection cost only (its own work folder); the
+# rows the quick table asks for (no regression head: its fit would add 25 min here)
+CONFIGS["quick-dart"] = replace(CONFIGS["quick"], demo_execution_noise=0.27, methods=("FBI visuotactile", "DP3-like"))
 # quick-1step's FBI rows on quick-dart's demos (one work folder serves both: FBI's fit is quick-dart's). No DP3-like
 # row: at one step it ran 13 min of closed loop for 8.3 % on quick's demos (it has its 8-step row in quick-dart)
 CONFIGS["quick-dart-1step"] = replace(CONFIGS["quick-1step"], demo_execution_noise=0.27,

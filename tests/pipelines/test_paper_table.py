@@ -253,6 +253,7 @@ def test_configs_name_only_known_rows_and_quick_is_push_with_its_rows():
     assert policy_chunk(quick) == 8 and policy_chunk(CONFIGS["quick-h4"]) == 3
     # quick-dart is quick on demos run with the agent's own noise: nothing else differs
     assert quick.demo_execution_noise == 0 and CONFIGS["quick-dart"].demo_execution_noise > 0
-    assert replace(CONFIGS["quick-dart"], demo_execution_noise=0.0) == quick
+    assert replace(CONFIGS["quick-dart"], demo_execution_noise=0.0, methods=quick.methods) == quick
+    assert {"FBI visuotactile", "DP3-like"} <= set(CONFIGS["quick-dart"].methods)
     with pytest.raises(ValueError, match="unknown rows"):
         TableConfig(methods=("FBI telepathic",))
