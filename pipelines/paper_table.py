@@ -188,28 +188,28 @@ CONFIGS["medium-cpu"] = replace(CONFIGS["medium-cpu"], dagger_rounds=3,
 CPU_POLICY_LEARNER = {"train.batch_size": 64, "train.lr_schedule": "cosine", "train.val_every": 1000,
                       "train.ckpt_every": 500}
 CONFIGS["medium-cpu"] = replace(CONFIGS["medium-cpu"], policy_steps=6000, policy_learner=CPU_POLICY_LEARNER)
-# push only, the rows a first look needs, <= 25 min on this 2-core CPU (docs/results.md)
-CONFIGS["quick"] = replace(CONFIGS["medium-cpu"], tasks=("inhand-push",), demos=80,
-                           methods=("FBI visuotactile", "FBI visuotactile, regression head", "DP3-like"),
-                           ablation=False, data_scale_rows=False, dagger_rounds=0)
-# quick with DP3's execution (horizon 4, 3 actions run per prediction) instead of diffusion_policy's 16 / 8
-CONFIGS["quick-h4"] = replace(CONFIGS["quick"], policy_learner={**CPU_POLICY_LEARNER, "data.horizon": 4,
-                                                                "data.n_action_steps": 3})
-# quick with every row re-planning at every control step (1 action per prediction); the same policy fits as quick
+# push only, on demos of the noise-free expert: the quick table until the twenty-fifth session (docs/results.md)
+CONFIGS["quick-clean"] = replace(CONFIGS["medium-cpu"], tasks=("inhand-push",), demos=80,
+                                 methods=("FBI visuotactile", "FBI visuotactile, regression head", "DP3-like"),
+                                 ablation=False, data_scale_rows=False, dagger_rounds=0)
+# quick-clean with DP3's execution (horizon 4, 3 actions run per prediction) instead of diffusion_policy's 16 / 8
+CONFIGS["quick-h4"] = replace(CONFIGS["quick-clean"], policy_learner={**CPU_POLICY_LEARNER, "data.horizon": 4,
+                                                                      "data.n_action_steps": 3})
+# quick-clean with every row re-planning at every control step (1 action per prediction); the same policy fits
 # (one work folder serves both), plus the object-goal row: the policies that read the goal gain from the feedback
-CONFIGS["quick-1step"] = replace(CONFIGS["quick"], action_steps=1,
+CONFIGS["quick-1step"] = replace(CONFIGS["quick-clean"], action_steps=1,
                                  methods=("FBI visuotactile", "FBI visuotactile, object-goal inputs", "DP3-like"))
 # quick-1step with 2 corrective rounds (40 episodes each) of the object-goal row and of the state baseline, both
 # rolled out at one action per prediction (the same work folder: the first fits are quick-1step's); about 1.5 h here
 CONFIGS["quick-1step-dagger"] = replace(CONFIGS["quick-1step"], dagger_rounds=2,
                                         dagger_rows=("FBI visuotactile, object-goal inputs", STATE_BC_ROW))
-# quick's rows on demos collected with execution noise of the shipped agent's own std (0.27, DART): every row
-# trains on the expert's corrections in states off its path, at collection cost only (its own work folder); the
-# rows the issue's quick table asks for (no regression head: its fit would add 25 min here)
-CONFIGS["quick-dart"] = replace(CONFIGS["quick"], demo_execution_noise=0.27, methods=("FBI visuotactile", "DP3-like"))
-# quick-1step's FBI rows on quick-dart's demos (one work folder serves both: FBI's fit is quick-dart's). No DP3-like
-# row: at one step it ran 13 min of closed loop for 8.3 % on quick's demos (it has its 8-step row in quick-dart)
-CONFIGS["quick-dart-1step"] = replace(CONFIGS["quick-1step"], demo_execution_noise=0.27,
+# The quick table: push, the rows a first look needs, on demos collected with execution noise of the shipped
+# agent's own std (0.27, DART): every row trains on the expert's corrections in states off its path, at
+# collection cost only (docs/results.md: FBI 25 -> 57 %). About 25 min on this 2-core CPU
+CONFIGS["quick"] = replace(CONFIGS["quick-clean"], demo_execution_noise=0.27, methods=("FBI visuotactile", "DP3-like"))
+# quick-1step's FBI rows on quick's demos (one work folder serves both: FBI's fit is quick's). No DP3-like row: at
+# one step it ran 13 min of closed loop for 8.3 % on quick-clean's demos (it has its 8-step row in quick)
+CONFIGS["quick-1step-dart"] = replace(CONFIGS["quick-1step"], demo_execution_noise=0.27,
                                       methods=("FBI visuotactile", "FBI visuotactile, object-goal inputs"))
 # the paper's scale on one GPU (docs/results.md: the command, the steps and the time at the measured steps/s):
 # 1,000 demos per task, 1,024 points, the `paper` preset's DP3-sized networks, 50k steps of batch 128 per fit

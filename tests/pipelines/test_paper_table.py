@@ -251,9 +251,11 @@ def test_configs_name_only_known_rows_and_quick_is_push_with_its_rows():
     assert fit_sets(quick, "flow2tactile", {})["train.batch_size"] == quick.learner["train.batch_size"]
     assert fit_sets(CONFIGS["medium-cpu"], "policy", {})["train.steps"] == 6000  # the same budget as quick
     assert policy_chunk(quick) == 8 and policy_chunk(CONFIGS["quick-h4"]) == 3
-    # quick-dart is quick on demos run with the agent's own noise: nothing else differs
-    assert quick.demo_execution_noise == 0 and CONFIGS["quick-dart"].demo_execution_noise > 0
-    assert replace(CONFIGS["quick-dart"], demo_execution_noise=0.0, methods=quick.methods) == quick
-    assert {"FBI visuotactile", "DP3-like"} <= set(CONFIGS["quick-dart"].methods)
+    # quick is quick-clean's asked rows on demos run with the agent's own noise: nothing else differs, and the
+    # tables measured on quick-clean's folder keep its noise-free demos
+    clean = CONFIGS["quick-clean"]
+    assert quick.demo_execution_noise > 0 and replace(quick, demo_execution_noise=0.0, methods=clean.methods) == clean
+    assert all(CONFIGS[n].demo_execution_noise == 0 for n in ("quick-clean", "quick-h4", "quick-1step", "quick-1step-dagger"))
+    assert CONFIGS["quick-1step-dart"].demo_execution_noise == quick.demo_execution_noise
     with pytest.raises(ValueError, match="unknown rows"):
         TableConfig(methods=("FBI telepathic",))
