@@ -211,6 +211,12 @@ CONFIGS["quick"] = replace(CONFIGS["quick-clean"], demo_execution_noise=0.27, me
 # one step it ran 13 min of closed loop for 8.3 % on quick-clean's demos (it has its 8-step row in quick)
 CONFIGS["quick-1step-dart"] = replace(CONFIGS["quick-1step"], demo_execution_noise=0.27,
                                       methods=("FBI visuotactile", "FBI visuotactile, object-goal inputs"))
+# reorientation's FBI and DP3-like rows of medium-cpu, every row at one step, on demos collected with execution
+# noise of the reorientation agent's own std (0.27): what DART does where the medium goals ask FBI to lead DP3-like
+CONFIGS["reorient-dart-1step"] = replace(CONFIGS["medium-cpu"], tasks=("inhand-reorient",),
+                                         methods=("FBI visuotactile", "DP3-like"), ablation=False,
+                                         data_scale_rows=False, dagger_rounds=0, action_steps=1,
+                                         demo_execution_noise=0.27)
 # the paper's scale on one GPU (docs/results.md: the command, the steps and the time at the measured steps/s):
 # 1,000 demos per task, 1,024 points, the `paper` preset's DP3-sized networks, 50k steps of batch 128 per fit
 CONFIGS["paper-gpu"] = TableConfig(demos=1000, points=1024, preset="paper", f2t_steps=50_000, policy_steps=50_000,
