@@ -26,6 +26,8 @@ from pipelines.paper_table import (
     StageError,
     Stages,
     TableConfig,
+    check_demos,
+    collect_demos,
     fit_sets,
     format_table,
     main,
@@ -141,6 +143,18 @@ def test_a_work_folder_refuses_a_config_that_collects_its_demos_otherwise(smoke_
         with pytest.raises(StageError, match=f"rl.h5: .*{field}.*another --work"):
             run_table(changed, work)
     assert {p.name: p.read_bytes() for p in (work / "stages").iterdir()} == records  # nothing run or rewritten
+
+
+def test_quick_collects_its_demos_with_execution_noise_and_its_folder_knows_it(tmp_path):
+    cfg = replace(CONFIGS["quick"], demos=2, max_attempts=60)
+    rl = tmp_path / "rl.h5"
+    summary = collect_demos("inhand-push", rl, cfg, 16)
+    _, eps = read_trajectory(rl)
+    assert summary["episodes"] == 2 and all(ep.success and ep.num_frames >= 16 for ep in eps)
+    assert all(ep.extra_attrs["execution_noise"] == cfg.demo_execution_noise > 0 for ep in eps)
+    check_demos(rl, cfg)  # the folder's demos are this config's
+    with pytest.raises(StageError, match="execution_noise is 0.27 where this config collects with 0.0"):
+        check_demos(rl, replace(cfg, demo_execution_noise=0.0))
 
 
 def test_a_table_of_another_execution_shares_the_fits_and_names_its_closed_loops_apart(smoke_table):
