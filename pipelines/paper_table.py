@@ -1,7 +1,7 @@
 """The paper's closed-loop table, measured with the toolkit's own data (issue 19, part 2).
 
     python pipelines/paper_table.py --config smoke --work /tmp/table      # CI: the same code path, ~2 min
-    python pipelines/paper_table.py --config quick --work runs/quick      # push only, <= 25 min on a 2-core CPU
+    python pipelines/paper_table.py --config quick --work runs/quick      # push only, 36 min on a quiet 2-core CPU
     python pipelines/paper_table.py --config medium --work runs/table     # both tasks, every row, ~2 h
 
 For each task (in-hand reorientation, in-hand push) with its shipped PPO agent:
@@ -205,7 +205,7 @@ CONFIGS["quick-1step-dagger"] = replace(CONFIGS["quick-1step"], dagger_rounds=2,
                                         dagger_rows=("FBI visuotactile, object-goal inputs", STATE_BC_ROW))
 # The quick table: push, the rows a first look needs, on demos collected with execution noise of the shipped
 # agent's own std (0.27, DART): every row trains on the expert's corrections in states off its path, at
-# collection cost only (docs/results.md: FBI 25 -> 57 %). About 25 min on this 2-core CPU
+# collection cost only (docs/results.md: FBI 25 -> 47 to 57 %). 36 min on this 2-core CPU, quiet
 CONFIGS["quick"] = replace(CONFIGS["quick-clean"], demo_execution_noise=0.27, methods=("FBI visuotactile", "DP3-like"))
 # quick-1step's FBI rows on quick's demos (one work folder serves both: FBI's fit is quick's). No DP3-like row: at
 # one step it ran 13 min of closed loop for 8.3 % on quick-clean's demos (it has its 8-step row in quick)
