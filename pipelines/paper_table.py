@@ -203,20 +203,24 @@ CONFIGS["quick-1step"] = replace(CONFIGS["quick-clean"], action_steps=1,
 # rolled out at one action per prediction (the same work folder: the first fits are quick-1step's); about 1.5 h here
 CONFIGS["quick-1step-dagger"] = replace(CONFIGS["quick-1step"], dagger_rounds=2,
                                         dagger_rows=("FBI visuotactile, object-goal inputs", STATE_BC_ROW))
+#: execution noise of the DART demos: the shipped agents' own PPO std (push and reorientation both 0.27), chosen
+#: before any run and the only value measured
+AGENT_STD = 0.27
 # The quick table: push, the rows a first look needs, on demos collected with execution noise of the shipped
-# agent's own std (0.27, DART): every row trains on the expert's corrections in states off its path, at
+# agent's own std (DART): every row trains on the expert's corrections in states off its path, at
 # collection cost only (docs/results.md: FBI 25 -> 47 to 57 %). 36 min on this 2-core CPU, quiet
-CONFIGS["quick"] = replace(CONFIGS["quick-clean"], demo_execution_noise=0.27, methods=("FBI visuotactile", "DP3-like"))
+CONFIGS["quick"] = replace(CONFIGS["quick-clean"], demo_execution_noise=AGENT_STD,
+                           methods=("FBI visuotactile", "DP3-like"))
 # quick-1step's FBI rows on quick's demos (one work folder serves both: FBI's fit is quick's). No DP3-like row: at
 # one step it ran 13 min of closed loop for 8.3 % on quick-clean's demos (it has its 8-step row in quick)
-CONFIGS["quick-1step-dart"] = replace(CONFIGS["quick-1step"], demo_execution_noise=0.27,
+CONFIGS["quick-1step-dart"] = replace(CONFIGS["quick-1step"], demo_execution_noise=AGENT_STD,
                                       methods=("FBI visuotactile", "FBI visuotactile, object-goal inputs"))
 # reorientation's FBI and DP3-like rows of medium-cpu, every row at one step, on demos collected with execution
-# noise of the reorientation agent's own std (0.27): what DART does where the medium goals ask FBI to lead DP3-like
+# noise of the reorientation agent's own std: what DART does where the medium goals ask FBI to lead DP3-like
 CONFIGS["reorient-dart-1step"] = replace(CONFIGS["medium-cpu"], tasks=("inhand-reorient",),
                                          methods=("FBI visuotactile", "DP3-like"), ablation=False,
                                          data_scale_rows=False, dagger_rounds=0, action_steps=1,
-                                         demo_execution_noise=0.27)
+                                         demo_execution_noise=AGENT_STD)
 # the paper's scale on one GPU (docs/results.md: the command, the steps and the time at the measured steps/s):
 # 1,000 demos per task, 1,024 points, the `paper` preset's DP3-sized networks, 50k steps of batch 128 per fit
 CONFIGS["paper-gpu"] = TableConfig(demos=1000, points=1024, preset="paper", f2t_steps=50_000, policy_steps=50_000,
@@ -265,9 +269,9 @@ def check_demos(rl: Path, cfg: TableConfig) -> None:
         for name in r.episode_names:
             attrs = r.raw_group(name).attrs
             for key, (value, default) in want.items():
-                if float(attrs.get(key, default)) != value:
-                    raise StageError(f"{rl}: episode '{name}': {key} is {float(attrs.get(key, default))} where this "
-                                     f"config collects with {value}: give it another --work")
+                if (have := float(attrs.get(key, default))) != value:
+                    raise StageError(f"{rl}: episode '{name}': {key} is {have} where this config collects with "
+                                     f"{value}: give it another --work")
 
 
 def replay_demos(rl: Path, store: Path, points: int) -> dict:

@@ -158,8 +158,6 @@ def test_quick_collects_its_demos_with_execution_noise_and_its_folder_knows_it(t
 
 
 def test_a_table_of_another_execution_shares_the_fits_and_names_its_closed_loops_apart(smoke_table):
-    from dataclasses import replace
-
     from pipelines.paper_table import draw_table
 
     work, doc = smoke_table
