@@ -206,13 +206,17 @@ CONFIGS["quick-1step-dagger"] = replace(CONFIGS["quick-1step"], dagger_rounds=2,
 #: execution noise of the DART demos: the shipped agents' own PPO std (push and reorientation both 0.27), chosen
 #: before any run and the only value measured
 AGENT_STD = 0.27
-# The quick table: push, the rows a first look needs, on demos collected with execution noise of the shipped
-# agent's own std (DART): every row trains on the expert's corrections in states off its path, at
-# collection cost only (docs/results.md: FBI 25 -> 47 to 57 %). 36 min on this 2-core CPU, quiet
-CONFIGS["quick"] = replace(CONFIGS["quick-clean"], demo_execution_noise=AGENT_STD,
-                           methods=("FBI visuotactile", "DP3-like"))
-# quick-1step's FBI rows on quick's demos (one work folder serves both: FBI's fit is quick's). No DP3-like row: at
-# one step it ran 13 min of closed loop for 8.3 % on quick-clean's demos (it has its 8-step row in quick)
+# push, the rows a first look needs, on demos collected with execution noise of the shipped agent's own std
+# (DART): every row trains on the expert's corrections in states off its path, at collection cost only
+# (docs/results.md: FBI 25 -> 47 to 57 %). 36 min on this 2-core CPU, quiet: the quick table of the 25th session
+CONFIGS["quick-6k"] = replace(CONFIGS["quick-clean"], demo_execution_noise=AGENT_STD,
+                              methods=("FBI visuotactile", "DP3-like"))
+# The quick table: quick-6k within the 25 minutes the quick table is given on this CPU. Its two policy fits were
+# 30.8 of quick-6k's 35.9 min at 0.15 s a step: 3,500 steps (the cosine rate over 3,500), and the learned rows'
+# closed loops in 2 processes. Chosen from the time budget before the run, not from its result
+CONFIGS["quick"] = replace(CONFIGS["quick-6k"], policy_steps=3500, eval_workers=2)
+# quick-1step's FBI rows on quick-6k's demos and fits (one work folder serves both). No DP3-like row: at one step
+# it ran 13 min of closed loop for 8.3 % on quick-clean's demos (it has its 8-step row in quick-6k)
 CONFIGS["quick-1step-dart"] = replace(CONFIGS["quick-1step"], demo_execution_noise=AGENT_STD,
                                       methods=("FBI visuotactile", "FBI visuotactile, object-goal inputs"))
 # reorientation's FBI and DP3-like rows of medium-cpu, every row at one step, on demos collected with execution
@@ -306,6 +310,22 @@ def fit_run(store: Path, run: Path, model: str, cfg: TableConfig, overrides: dic
     rc = make_config(preset_of(cfg, model), [f"{k}={json.dumps(v)}" for k, v in sets.items()], model=model)
     fit(store, run, rc, resume=(run / "checkpoint.pt").exists(), device=cfg.device, progress=True)
     return {"run": str(run), "steps": sets["train.steps"], "overrides": sets}
+
+
+def fit_stage(st: Stages, name: str, store: Path, run: Path, model: str, cfg: TableConfig,
+              overrides: dict[str, Any]) -> dict:
+    """The stage ``name`` of :func:`fit_run`, recorded with its preset and settings: a work folder whose fit
+    was made with other settings refuses instead of serving it. The Flow2Tactile link is not a setting of the
+    fit (it gives the run's evaluations their vision-only mode), so tables with and without that row share fits."""
+    sets = {k: v for k, v in fit_sets(cfg, model, overrides).items() if k != "policy.flow2tactile_run"}
+    inputs = {"preset": preset_of(cfg, model), **sets}
+    return st.run(name, fit_run, store, run, model, cfg, overrides, inputs=inputs)
+
+
+def eval_inputs(cfg: TableConfig) -> dict[str, Any]:
+    """What a closed-loop stage's numbers depend on besides its run: the protocol and the execution."""
+    return {"episodes": cfg.eval_episodes, "seeds": cfg.seeds, "env_options": cfg.eval_env_options,
+            "action_steps": cfg.action_steps}
 
 
 def flow2tactile_report(run: Path) -> dict:
@@ -409,7 +429,7 @@ def dagger_runs(task: str, tdir: Path, first: Path, cfg: TableConfig, st: Stages
     fn = state_bc_closed_loop if is_state_bc_run(first) else (lambda *a: closed_loop_run(*a)["visuotactile"])
 
     def closed_loop_of(r: int, run: Path) -> dict:  # each round's learner before the next round is collected
-        return st.run(f"closed loop dagger {name} {task}{x} round {r}", fn, run, task, cfg)
+        return st.run(f"closed loop dagger {name} {task}{x} round {r}", fn, run, task, cfg, inputs=eval_inputs(cfg))
 
     res = run_dagger(TASKS[task], first, tdir / f"dagger_{name}{_execution(cfg, '_')}",
                      DaggerConfig(cfg.dagger_rounds, cfg.dagger_episodes, cfg.action_steps, cfg.device, cfg.eval_workers),
@@ -458,10 +478,10 @@ def run_table(cfg: TableConfig, work: Path) -> dict:
         rl, store = tdir / "rl.h5", tdir / "dataset.zarr"
         doc.setdefault("collect", {})[task] = st.run(f"collect {task}", collect_demos, task, rl, cfg, horizon)
         check_demos(rl, cfg)
-        st.run(f"replay {task}", replay_demos, rl, store, cfg.points)
+        st.run(f"replay {task}", replay_demos, rl, store, cfg.points, inputs={"points": cfg.points})
         f2t = tdir / "run_flow2tactile"
         if cfg.needs_flow2tactile:
-            st.run(f"fit f2t {task}", fit_run, store, f2t, "flow2tactile", cfg, {})
+            fit_stage(st, f"fit f2t {task}", store, f2t, "flow2tactile", cfg, {})
             doc["flow2tactile"][task] = st.run(f"eval f2t {task}", flow2tactile_report, f2t)
         names = dict.fromkeys(METHOD_ROWS[m][0] for m in cfg.methods)
         names = {n: METHODS[n] for n in names}
@@ -471,21 +491,24 @@ def run_table(cfg: TableConfig, work: Path) -> dict:
         for name, overrides in names.items():
             link = ({"policy.flow2tactile_run": str(f2t)}
                     if overrides["policy.tactile"] == "tactile" and "FBI vision-only" in cfg.methods else {})
-            st.run(f"fit {name} {task}", fit_run, store, runs[name], "policy", cfg, overrides | link)
+            fit_stage(st, f"fit {name} {task}", store, runs[name], "policy", cfg, overrides | link)
         x = _execution(cfg)
-        results = {name: st.run(f"closed loop {name} {task}{x}", closed_loop_run, runs[name], task, cfg) for name in names}
+        ev = eval_inputs(cfg)
+        results = {name: st.run(f"closed loop {name} {task}{x}", closed_loop_run, runs[name], task, cfg, inputs=ev)
+                   for name in names}
         doc["main"][task] = {label: results[METHOD_ROWS[label][0]][METHOD_ROWS[label][1]] for label in cfg.methods}
         suffix = _execution(cfg, "_")
         bc, cloud_bc = tdir / f"run_state_bc{suffix}", tdir / f"run_state_bc_cloud{suffix}"
         split = next(iter(runs.values()))
-        st.run(f"fit state-bc {task}{x}", fit_state_bc_run, rl, bc, split, cfg)
-        st.run(f"fit state-bc-cloud {task}{x}", fit_state_bc_run, rl, cloud_bc, split, cfg, "relative")
+        bc_steps = {"steps": cfg.state_bc_steps, "chunk": policy_chunk(cfg)}
+        st.run(f"fit state-bc {task}{x}", fit_state_bc_run, rl, bc, split, cfg, inputs=bc_steps)
+        st.run(f"fit state-bc-cloud {task}{x}", fit_state_bc_run, rl, cloud_bc, split, cfg, "relative", inputs=bc_steps)
         doc["references"][task] = {
-            EXPERT_ROW: st.run(f"closed loop expert {task}{x}", expert_run, task, cfg),
-            STATE_BC_ROW: st.run(f"closed loop state-bc {task}{x}", state_bc_closed_loop, bc, task, cfg),
+            EXPERT_ROW: st.run(f"closed loop expert {task}{x}", expert_run, task, cfg, inputs=ev),
+            STATE_BC_ROW: st.run(f"closed loop state-bc {task}{x}", state_bc_closed_loop, bc, task, cfg, inputs=ev),
             CLOUD_BC_ROW: st.run(f"closed loop state-bc-cloud {task}{x}", cloud_bc_closed_loop, cloud_bc, task, cfg,
-                                 store),
-            RANDOM_ROW: st.run(f"closed loop random {task}{x}", random_run, task, cfg)}
+                                 store, inputs=ev),
+            RANDOM_ROW: st.run(f"closed loop random {task}{x}", random_run, task, cfg, inputs=ev)}
         if cfg.ablation and task == ABLATION_TASK:
             doc["ablation"] = {label: results[run]["visuotactile"] for label, (run, _) in ABLATION.items()}
         if cfg.dagger_rounds:
@@ -527,8 +550,8 @@ def _flow2tactile_scale(cfg: TableConfig, work: Path, st: Stages, doc: dict) -> 
         reports = {}
         for n in sorted(c for c in cfg.data_scale if c < n_train):
             run = tdir / f"run_flow2tactile_{n}ep"  # the run the vision-only data-scale policies link to
-            st.run(f"fit f2t {task} {n}ep", fit_run, tdir / "dataset.zarr", run, "flow2tactile", cfg,
-                   {"data.episodes": n})
+            fit_stage(st, f"fit f2t {task} {n}ep", tdir / "dataset.zarr", run, "flow2tactile", cfg,
+                      {"data.episodes": n})
             reports[n] = st.run(f"eval f2t {task} {n}ep", flow2tactile_report, run)
         reports[n_train] = doc["flow2tactile"][task]
         out[task] = {str(n): scale_f1(reports[n]) for n in sorted(reports)}
@@ -550,9 +573,9 @@ def _data_scale(cfg: TableConfig, work: Path, st: Stages, doc: dict) -> dict:
             f2t = tdir / (f"run_flow2tactile_{n}ep" if mode == "vision-only" else "run_flow2tactile")
             overrides["policy.flow2tactile_run"] = str(f2t)  # fitted by _flow2tactile_scale
         run = tdir / f"run_{run_name}_{n}ep"
-        st.run(f"fit {run_name} {task} {n}ep", fit_run, store, run, "policy", cfg, overrides)
+        fit_stage(st, f"fit {run_name} {task} {n}ep", store, run, "policy", cfg, overrides)
         rows[str(n)] = st.run(f"closed loop {run_name} {task} {n}ep{_execution(cfg)}", closed_loop_run, run, task,
-                              cfg)[mode]
+                              cfg, inputs=eval_inputs(cfg))[mode]
     rows[str(n_train)] = doc["main"][task][best]
     return {"method": best, "task": task, "rows": rows}
 

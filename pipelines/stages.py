@@ -32,11 +32,18 @@ class Stages:
     def _path(self, name: str) -> Path:
         return self.dir / (name.replace(" ", "_").replace("/", "-") + ".json")
 
-    def run(self, name: str, fn: Callable[..., Any], *args: Any) -> Any:
-        """``fn(*args)`` unless the stage finished before; returns its (recorded) result."""
+    def run(self, name: str, fn: Callable[..., Any], *args: Any, inputs: dict[str, Any] | None = None) -> Any:
+        """``fn(*args)`` unless the stage finished before; returns its (recorded) result.
+
+        ``inputs``: the settings the stage's result depends on (JSON values), kept in its record. A finished
+        stage whose record holds other inputs refuses (:class:`StageError` naming the record and the first
+        differing setting) instead of serving a result made otherwise; a record made without inputs is used
+        unchecked."""
         path = self._path(name)
+        inputs = None if inputs is None else json.loads(json.dumps(inputs))
         if path.exists():
             rec = json.loads(path.read_text())
+            _check_inputs(path, name, rec.get("inputs"), inputs)
             self.times[name] = rec["wall_s"]
             print(f"[{name}] done before ({rec['wall_s']:.1f} s): skipped", flush=True)
             return rec["result"]
@@ -47,7 +54,20 @@ class Stages:
         except Exception as exc:
             raise StageError(f"stage '{name}' failed: {type(exc).__name__}: {exc}") from exc
         wall = time.time() - t0
-        _write_json(path, {"stage": name, "wall_s": wall, "result": result})
+        _write_json(path, {"stage": name, "wall_s": wall, "inputs": inputs, "result": result})
         self.times[name] = wall
         print(f"[{name}] {wall:.1f} s", flush=True)
         return result
+
+
+def _check_inputs(path: Path, name: str, recorded: dict | None, inputs: dict | None) -> None:
+    """Refuse a finished stage whose recorded inputs differ from ``inputs`` (both given)."""
+    if recorded is None or inputs is None:
+        return
+    def show(d: dict, key: str) -> str:
+        return json.dumps(d[key]) if key in d else "(not set)"
+
+    for key in sorted(recorded.keys() | inputs.keys()):
+        if key not in recorded or key not in inputs or recorded[key] != inputs[key]:
+            raise StageError(f"{path}: stage '{name}' was run with {key}={show(recorded, key)}, this run asks "
+                             f"{key}={show(inputs, key)}: use another work folder (nothing was changed)")

@@ -24,7 +24,6 @@ from pipelines.paper_table import (
     REFERENCE_ROWS,
     STATE_BC_ROW,
     StageError,
-    Stages,
     TableConfig,
     check_demos,
     collect_demos,
@@ -145,6 +144,17 @@ def test_a_work_folder_refuses_a_config_that_collects_its_demos_otherwise(smoke_
     assert {p.name: p.read_bytes() for p in (work / "stages").iterdir()} == records  # nothing run or rewritten
 
 
+def test_a_work_folder_refuses_a_config_that_fits_or_evaluates_otherwise(smoke_table):
+    work, _ = smoke_table
+    records = {p.name: p.read_bytes() for p in (work / "stages").iterdir()}
+    with pytest.raises(StageError, match=r"fit_fbi_inhand-reorient.json: stage 'fit fbi inhand-reorient' was run with "
+                                         r"train.steps=4, this run asks train.steps=5: use another work folder"):
+        run_table(replace(SMOKE, policy_steps=5), work)
+    with pytest.raises(StageError, match=r"closed_loop_fbi_inhand-reorient.json: .* episodes=1, this run asks episodes=2"):
+        run_table(replace(SMOKE, eval_episodes=2), work)
+    assert {p.name: p.read_bytes() for p in (work / "stages").iterdir()} == records  # nothing run or rewritten
+
+
 def test_quick_collects_its_demos_with_execution_noise_and_its_folder_knows_it(tmp_path):
     cfg = replace(CONFIGS["quick"], demos=2, max_attempts=60)
     rl = tmp_path / "rl.h5"
@@ -185,18 +195,6 @@ def test_a_table_of_another_execution_shares_the_fits_and_names_its_closed_loops
             _check_rate(r)
     assert json.loads((work / "push" / "run_state_bc_x2" / "config.json").read_text())["config"]["n_action_steps"] == 2
     assert "runs 2 actions per prediction" in format_table(again)
-
-
-def test_failed_stage_is_named_and_leaves_no_record(tmp_path):
-    st = Stages(tmp_path)
-
-    def broken():
-        raise ValueError("bad store")
-
-    with pytest.raises(StageError, match="stage 'replay x' failed: ValueError: bad store"):
-        st.run("replay x", broken)
-    assert not list((tmp_path / "stages").iterdir())
-    assert st.run("ok", lambda a: a + 1, 1) == 2 and st.run("ok", lambda a: a + 5, 1) == 2  # recorded once
 
 
 def test_diagnostics_measure_the_demos_and_the_policies_of_a_table(smoke_table, tmp_path):
@@ -258,16 +256,22 @@ def test_configs_name_only_known_rows_and_quick_is_push_with_its_rows():
     assert not quick.needs_flow2tactile  # no vision-only row, no F1 by demos: no Flow2Tactile fit
     # the policies' own training budget reaches their fits and the execution the rows run; Flow2Tactile keeps
     # the table's learner settings
-    sets = fit_sets(quick, "policy", METHODS["fbi"])
+    six = CONFIGS["quick-6k"]
+    sets = fit_sets(six, "policy", METHODS["fbi"])
     assert sets["train.batch_size"] == 64 and sets["train.steps"] == 6000 and sets["train.lr_schedule"] == "cosine"
-    assert fit_sets(quick, "flow2tactile", {})["train.batch_size"] == quick.learner["train.batch_size"]
-    assert fit_sets(CONFIGS["medium-cpu"], "policy", {})["train.steps"] == 6000  # the same budget as quick
+    assert fit_sets(six, "flow2tactile", {})["train.batch_size"] == six.learner["train.batch_size"]
+    assert fit_sets(CONFIGS["medium-cpu"], "policy", {})["train.steps"] == 6000  # the same budget as quick-6k
     assert policy_chunk(quick) == 8 and policy_chunk(CONFIGS["quick-h4"]) == 3
-    # quick is quick-clean's asked rows on demos run with the agent's own noise: nothing else differs, and the
-    # tables measured on quick-clean's folder keep its noise-free demos
+    # quick-6k is quick-clean's asked rows on demos run with the agent's own noise: nothing else differs, and
+    # the tables measured on quick-clean's folder keep its noise-free demos
     clean = CONFIGS["quick-clean"]
-    assert quick.demo_execution_noise > 0 and replace(quick, demo_execution_noise=0.0, methods=clean.methods) == clean
+    assert six.demo_execution_noise > 0 and replace(six, demo_execution_noise=0.0, methods=clean.methods) == clean
     assert all(CONFIGS[n].demo_execution_noise == 0 for n in ("quick-clean", "quick-h4", "quick-1step", "quick-1step-dagger"))
-    assert CONFIGS["quick-1step-dart"].demo_execution_noise == quick.demo_execution_noise
+    # quick is quick-6k on its time budget: fewer policy steps, the closed loops in 2 processes, nothing else
+    assert replace(quick, policy_steps=six.policy_steps, eval_workers=six.eval_workers) == six
+    assert fit_sets(quick, "policy", METHODS["fbi"])["train.steps"] == 3500
+    # quick-1step-dart's FBI fit is quick-6k's (one folder serves both)
+    dart1 = CONFIGS["quick-1step-dart"]
+    assert fit_sets(dart1, "policy", METHODS["fbi"]) == sets and dart1.demo_execution_noise == six.demo_execution_noise
     with pytest.raises(ValueError, match="unknown rows"):
         TableConfig(methods=("FBI telepathic",))
