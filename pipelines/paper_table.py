@@ -213,7 +213,7 @@ CONFIGS["quick-6k"] = replace(CONFIGS["quick-clean"], demo_execution_noise=AGENT
                               methods=("FBI visuotactile", "DP3-like"))
 # The quick table: quick-6k within the 25 minutes the quick table is given on this CPU. Its two policy fits were
 # 30.8 of quick-6k's 35.9 min at 0.15 s a step: 3,500 steps (the cosine rate over 3,500), and the learned rows'
-# closed loops in 2 processes. Chosen from the time budget before the run, not from its result
+# closed loops in 2 processes, set from the time budget before the run: 24.8 min here, FBI 35.0 % (docs/results.md)
 CONFIGS["quick"] = replace(CONFIGS["quick-6k"], policy_steps=3500, eval_workers=2)
 # quick-1step's FBI rows on quick-6k's demos and fits (one work folder serves both). No DP3-like row: at one step
 # it ran 13 min of closed loop for 8.3 % on quick-clean's demos (it has its 8-step row in quick-6k)
