@@ -6,6 +6,7 @@
     python pipelines/table_diagnostics.py replan     --work runs/table --ema 1.0 --execute-steps 4
     python pipelines/table_diagnostics.py smooth-demos --work runs/smooth   # demos at EMA 0.5, 3 methods (~16 min)
     python pipelines/table_diagnostics.py precision  --work runs/quick --noise-mm 0.5 1 2
+    python pipelines/table_diagnostics.py inputs     --work runs/quick   # what tactile adds to an action predictor
 
 ``demos``: per task, the held-out demos' action variance (normalised to [-1, 1] as the policy sees
 them), the error of always predicting the training mean, of predicting the previous action, and the
@@ -21,6 +22,9 @@ actions (``demo_action_ema=0.5``), for the methods that need no Flow2Tactile run
 the object's position seen through noise of each ``--noise-mm`` (in training and closed loop, and in
 closed loop only), without the object, and on the relative pose run on the clouds' rigid-fit estimate;
 and how much the clouds' object centroid jitters from frame to frame (``centroid_jitter``).
+``inputs``: what each input tells about the demos' actions beyond the joint state and the goal: the held-out
+action error of a per-frame MLP fitted on the table's training demos with each of :data:`INPUT_SETS`
+(tactile: the store's binary contact at every keypoint; tactile_link: per link), mean ± std over fits.
 Every row uses the table's protocol otherwise: seeds 0, 1, 2 x 20 episodes, 0.1 rad / 1 mm.
 """
 
@@ -231,15 +235,77 @@ def precision(work: Path, noise_mm: list[float], episodes: int = 20) -> dict:
     return out
 
 
+#: the per-frame inputs of :func:`inputs`: store arrays under ``data/`` (tactile ones binary, not normalised)
+INPUT_SETS = {"state + goal": ("state", "goal_pose"),
+              "state + goal + tactile": ("state", "goal_pose", "tactile"),
+              "state + goal + tactile_link": ("state", "goal_pose", "tactile_link"),
+              "state + goal + object pose": ("state", "goal_pose", "object_pose"),
+              "state + goal + object pose + tactile": ("state", "goal_pose", "object_pose", "tactile")}
+
+
+def inputs(work: Path, steps: int = 3000, fits: int = 3) -> dict:
+    """Per task: each :data:`INPUT_SETS` row's held-out and training action error (normalised actions, the
+    ``demos`` scale) of an MLP (2 x 256, ReLU, AdamW 1e-3, batch 256, ``steps`` steps, the last weights) on
+    the frames of the table's training / held-out demos (``run_fbi``'s split), over ``fits`` seeds; and the
+    error of the training mean. An input that lowers the training error and not the held-out one carries
+    nothing about the action that these demos generalise."""
+    import torch
+    import zarr
+
+    out = {}
+    for task in TASKS:
+        tdir = work / SHORT[task]
+        if not (tdir / "run_fbi" / "meta.json").exists():
+            continue
+        z, _, _ = _actions(work, task)
+        data = zarr.open_group(str(tdir / "dataset.zarr"), mode="r")["data"]
+        ends = zarr.open_group(str(tdir / "dataset.zarr"), mode="r")["meta"]["episode_ends"][:]
+        episode = np.repeat(np.arange(len(ends)), np.diff(np.r_[0, ends]))
+        meta = json.loads((tdir / "run_fbi" / "meta.json").read_text())
+        train, held = np.isin(episode, meta["train_episodes"]), np.isin(episode, meta["val_episodes"])
+        y = torch.tensor(z, dtype=torch.float32)
+        rows = {"training mean": {"held_out": float(((z[held] - z[train].mean(0)) ** 2).mean())}}
+        print(task, f"training mean: held-out {rows['training mean']['held_out']:.4f}", flush=True)
+        for name, keys in INPUT_SETS.items():
+            x = np.concatenate([np.asarray(data[k][:], np.float64).reshape(len(z), -1) for k in keys], 1)
+            binary = np.concatenate([np.full(data[k].shape[1], k.startswith("tactile")) for k in keys])
+            mu, sd = np.where(binary, 0.0, x[train].mean(0)), np.where(binary, 1.0, np.maximum(x[train].std(0), 1e-3))
+            x = torch.tensor((x - mu) / sd, dtype=torch.float32)
+            errs = []
+            for seed in range(fits):
+                torch.manual_seed(seed)
+                rng = np.random.default_rng(seed)
+                net = torch.nn.Sequential(torch.nn.Linear(x.shape[1], 256), torch.nn.ReLU(), torch.nn.Linear(256, 256),
+                                          torch.nn.ReLU(), torch.nn.Linear(256, y.shape[1]))
+                opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-4)
+                for _ in range(steps):
+                    b = torch.from_numpy(rng.choice(np.flatnonzero(train), 256))
+                    loss = ((net(x[b]) - y[b]) ** 2).mean()
+                    opt.zero_grad()
+                    loss.backward()
+                    opt.step()
+                with torch.no_grad():
+                    errs.append([float(((net(x[m]) - y[m]) ** 2).mean()) for m in (held, train)])
+            e = np.asarray(errs)
+            rows[name] = {"held_out": float(e[:, 0].mean()), "held_out_std": float(e[:, 0].std()),
+                          "train": float(e[:, 1].mean()), "inputs": int(x.shape[1])}
+            print(task, f"{name}: held-out {e[:, 0].mean():.4f} ± {e[:, 0].std():.4f}, training {e[:, 1].mean():.4f}"
+                  f" ({x.shape[1]} inputs)", flush=True)
+        out[task] = rows
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("what", choices=("demos", "samples", "execution", "replan", "smooth-demos", "precision"))
+    p.add_argument("what", choices=("demos", "samples", "execution", "replan", "smooth-demos", "precision", "inputs"))
     p.add_argument("--work", type=Path, default=ROOT / "runs" / "table", help="the table's work folder")
     p.add_argument("--ema", type=float, default=1.0, help="replan: weight of the newest action (1: off)")
     p.add_argument("--execute-steps", type=int, default=4, help="replan: actions run from each chunk")
     p.add_argument("--noise-mm", type=float, nargs="+", default=[0.5, 1.0, 2.0],
                    help="precision: noise levels (mm) of the object's position")
     p.add_argument("--episodes", type=int, default=20, help="precision: closed-loop episodes per seed")
+    p.add_argument("--steps", type=int, default=3000, help="inputs: training steps of each fit")
+    p.add_argument("--fits", type=int, default=3, help="inputs: fits (seeds) per input set")
     p.add_argument("--json", type=Path, help="write the figures here too")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     a = p.parse_args(argv)
@@ -250,7 +316,8 @@ def main(argv: list[str] | None = None) -> int:
         p.exit(1, f"table_diagnostics: error: {a.work}: not a paper_table work folder (no stages/)\n")
     res = {"demos": lambda: demos(a.work), "samples": lambda: samples(a.work), "execution": execution,
            "replan": lambda: replan(a.work, a.ema, a.execute_steps), "smooth-demos": lambda: smooth_demos(a.work),
-           "precision": lambda: precision(a.work, a.noise_mm, a.episodes)}[a.what]()
+           "precision": lambda: precision(a.work, a.noise_mm, a.episodes),
+           "inputs": lambda: inputs(a.work, a.steps, a.fits)}[a.what]()
     if a.json:
         a.json.write_text(json.dumps(res, indent=1) + "\n")
     return 0

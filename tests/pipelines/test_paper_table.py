@@ -238,6 +238,25 @@ def test_precision_diagnostic_degrades_the_state_baseline_and_measures_the_cloud
     assert 0 <= clouds["estimate_error_mm"]["median"] <= clouds["estimate_error_mm"]["p90"]
 
 
+def test_inputs_diagnostic_fits_an_action_predictor_per_input_set(smoke_table, tmp_path):
+    from pipelines.table_diagnostics import INPUT_SETS, _actions
+    from pipelines.table_diagnostics import main as diagnose
+
+    work, _ = smoke_table
+    assert diagnose(["inputs", "--work", str(work), "--steps", "300", "--fits", "2", "--json", str(tmp_path / "i.json")]) == 0
+    rows = json.loads((tmp_path / "i.json").read_text())
+    store = open_dataset(work / "push" / "dataset.zarr")
+    widths = {k: store.array(k).shape[1] for k in ("state", "goal_pose", "object_pose", "tactile", "tactile_link")}
+    for task in ("inhand-push", "inhand-reorient"):
+        assert set(rows[task]) == {"training mean", *INPUT_SETS}
+        _, train, _ = _actions(work, task)
+        variance = float(np.concatenate(train).var(0).mean())
+        for name, keys in INPUT_SETS.items():
+            r = rows[task][name]
+            assert r["inputs"] == sum(widths[k] for k in keys)
+            assert 0 <= r["train"] < variance and math.isfinite(r["held_out"]) and r["held_out_std"] >= 0  # it learns
+
+
 def test_the_policies_can_take_another_preset_than_flow2tactile():
     from fbi_learn.config import make_config
     from pipelines.paper_table import preset_of
