@@ -319,7 +319,12 @@ def fit_stage(st: Stages, name: str, store: Path, run: Path, model: str, cfg: Ta
     fit (it gives the run's evaluations their vision-only mode), so tables with and without that row share fits."""
     sets = {k: v for k, v in fit_sets(cfg, model, overrides).items() if k != "policy.flow2tactile_run"}
     inputs = {"preset": preset_of(cfg, model), **sets}
-    return st.run(name, fit_run, store, run, model, cfg, overrides, inputs=inputs)
+    result = st.run(name, fit_run, store, run, model, cfg, overrides, inputs=inputs)
+    link = overrides.get("policy.flow2tactile_run")
+    if link and json.loads((run / "config.json").read_text())["policy"]["flow2tactile_run"] != link:
+        raise StageError(f"{run}: fitted without policy.flow2tactile_run={link}, which the vision-only row needs: "
+                         "use another work folder")
+    return result
 
 
 def eval_inputs(cfg: TableConfig) -> dict[str, Any]:

@@ -24,6 +24,7 @@ from pipelines.paper_table import (
     REFERENCE_ROWS,
     STATE_BC_ROW,
     StageError,
+    Stages,
     TableConfig,
     check_demos,
     collect_demos,
@@ -153,6 +154,30 @@ def test_a_work_folder_refuses_a_config_that_fits_or_evaluates_otherwise(smoke_t
     with pytest.raises(StageError, match=r"closed_loop_fbi_inhand-reorient.json: .* episodes=1, this run asks episodes=2"):
         run_table(replace(SMOKE, eval_episodes=2), work)
     assert {p.name: p.read_bytes() for p in (work / "stages").iterdir()} == records  # nothing run or rewritten
+
+
+def test_a_fit_without_the_flow2tactile_link_refuses_the_vision_only_row(smoke_table, tmp_path):
+    from pipelines.paper_table import METHODS, fit_stage
+
+    work, _ = smoke_table
+    (tmp_path / "stages").mkdir()
+    record = work / "stages" / "fit_fbi_inhand-push.json"
+    (tmp_path / "stages" / record.name).write_bytes(record.read_bytes())
+    config = json.loads((work / "push" / "run_fbi" / "config.json").read_text())
+    link = config["policy"]["flow2tactile_run"]
+    assert link  # the smoke table has the vision-only row: its FBI fit carries the link
+    run = tmp_path / "run_fbi"
+    run.mkdir()
+    overrides = METHODS["fbi"] | {"policy.flow2tactile_run": link}
+    for have, ok in ((link, True), (None, False)):
+        (run / "config.json").write_text(json.dumps({**config, "policy": {**config["policy"], "flow2tactile_run": have}}))
+        if ok:
+            assert fit_stage(Stages(tmp_path), "fit fbi inhand-push", work / "push" / "dataset.zarr", run, "policy", SMOKE,
+                             overrides) == json.loads(record.read_text())["result"]
+        else:
+            with pytest.raises(StageError, match="fitted without policy.flow2tactile_run=.*vision-only row"):
+                fit_stage(Stages(tmp_path), "fit fbi inhand-push", work / "push" / "dataset.zarr", run, "policy", SMOKE,
+                          overrides)
 
 
 def test_quick_collects_its_demos_with_execution_noise_and_its_folder_knows_it(tmp_path):
