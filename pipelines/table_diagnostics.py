@@ -235,12 +235,26 @@ def precision(work: Path, noise_mm: list[float], episodes: int = 20) -> dict:
     return out
 
 
-#: the per-frame inputs of :func:`inputs`: store arrays under ``data/`` (tactile ones binary, not normalised)
+#: the per-frame inputs of :func:`inputs`: store arrays under ``data/`` (the binary ones, ``tactile*``, not
+#: normalised; ``sensor`` by one scale over its taxels), and ``tactile_change``: tactile(t) - tactile(t-1) in the episode (-1, 0, 1; 0 at its first frame)
 INPUT_SETS = {"state + goal": ("state", "goal_pose"),
               "state + goal + tactile": ("state", "goal_pose", "tactile"),
+              "state + goal + tactile change": ("state", "goal_pose", "tactile_change"),
               "state + goal + tactile_link": ("state", "goal_pose", "tactile_link"),
+              "state + goal + sensor": ("state", "goal_pose", "sensor"),
               "state + goal + object pose": ("state", "goal_pose", "object_pose"),
               "state + goal + object pose + tactile": ("state", "goal_pose", "object_pose", "tactile")}
+
+
+def _frame_input(data, key: str, first: np.ndarray) -> np.ndarray:
+    """(frames, width) float64 of one :data:`INPUT_SETS` key; ``first``: (frames,) bool, an episode's first frame."""
+    if key == "tactile_change":
+        t = np.asarray(data["tactile"][:], np.float64)
+        change = np.diff(t, axis=0, prepend=t[:1])
+        change[first] = 0.0
+        return change
+    a = np.asarray(data[key][:], np.float64)
+    return a.reshape(len(a), -1)
 
 
 def inputs(work: Path, steps: int = 3000, fits: int = 3) -> dict:
@@ -261,15 +275,25 @@ def inputs(work: Path, steps: int = 3000, fits: int = 3) -> dict:
         data = zarr.open_group(str(tdir / "dataset.zarr"), mode="r")["data"]
         ends = zarr.open_group(str(tdir / "dataset.zarr"), mode="r")["meta"]["episode_ends"][:]
         episode = np.repeat(np.arange(len(ends)), np.diff(np.r_[0, ends]))
+        first = np.zeros(len(episode), bool)
+        first[np.r_[0, ends[:-1]]] = True
         meta = json.loads((tdir / "run_fbi" / "meta.json").read_text())
         train, held = np.isin(episode, meta["train_episodes"]), np.isin(episode, meta["val_episodes"])
         y = torch.tensor(z, dtype=torch.float32)
         rows = {"training mean": {"held_out": float(((z[held] - z[train].mean(0)) ** 2).mean())}}
         print(task, f"training mean: held-out {rows['training mean']['held_out']:.4f}", flush=True)
         for name, keys in INPUT_SETS.items():
-            x = np.concatenate([np.asarray(data[k][:], np.float64).reshape(len(z), -1) for k in keys], 1)
-            binary = np.concatenate([np.full(data[k].shape[1], k.startswith("tactile")) for k in keys])
+            if missing := [k for k in keys if k not in data and k != "tactile_change"]:
+                print(task, f"{name}: the store has no {missing}: skipped", flush=True)
+                continue
+            parts = [_frame_input(data, k, first) for k in keys]
+            x = np.concatenate(parts, 1)
+            binary = np.concatenate([np.full(f.shape[1], k.startswith("tactile")) for k, f in zip(keys, parts)])
             mu, sd = np.where(binary, 0.0, x[train].mean(0)), np.where(binary, 1.0, np.maximum(x[train].std(0), 1e-3))
+            at = np.cumsum([0] + [f.shape[1] for f in parts])
+            for k, lo, hi in zip(keys, at[:-1], at[1:]):
+                if k == "sensor":  # one scale over all taxels (N), as the policy's force input: most read 0 in training
+                    mu[lo:hi], sd[lo:hi] = 0.0, max(float(x[train, lo:hi].std()), 1e-6)
             x = torch.tensor((x - mu) / sd, dtype=torch.float32)
             errs = []
             for seed in range(fits):

@@ -264,14 +264,17 @@ def test_precision_diagnostic_degrades_the_state_baseline_and_measures_the_cloud
 
 
 def test_inputs_diagnostic_fits_an_action_predictor_per_input_set(smoke_table, tmp_path):
-    from pipelines.table_diagnostics import INPUT_SETS, _actions
+    import zarr
+
+    from pipelines.table_diagnostics import INPUT_SETS, _actions, _frame_input
     from pipelines.table_diagnostics import main as diagnose
 
     work, _ = smoke_table
     assert diagnose(["inputs", "--work", str(work), "--steps", "300", "--fits", "2", "--json", str(tmp_path / "i.json")]) == 0
     rows = json.loads((tmp_path / "i.json").read_text())
     store = open_dataset(work / "push" / "dataset.zarr")
-    widths = {k: store.array(k).shape[1] for k in ("state", "goal_pose", "object_pose", "tactile", "tactile_link")}
+    widths = {k: store.array(k).shape[1] for k in ("state", "goal_pose", "object_pose", "tactile", "tactile_link", "sensor")}
+    widths["tactile_change"] = widths["tactile"]
     for task in ("inhand-push", "inhand-reorient"):
         assert set(rows[task]) == {"training mean", *INPUT_SETS}
         _, train, _ = _actions(work, task)
@@ -280,6 +283,13 @@ def test_inputs_diagnostic_fits_an_action_predictor_per_input_set(smoke_table, t
             r = rows[task][name]
             assert r["inputs"] == sum(widths[k] for k in keys)
             assert 0 <= r["train"] < variance and math.isfinite(r["held_out"]) and r["held_out_std"] >= 0  # it learns
+    # the contact change is the step of each keypoint's contact within an episode, none at its first frame
+    data = zarr.open_group(str(work / "push" / "dataset.zarr"), mode="r")["data"]
+    first = np.zeros(store.num_frames, bool)
+    first[np.r_[0, np.asarray(store.episode_ends)[:-1]]] = True
+    change, t = _frame_input(data, "tactile_change", first), data["tactile"][:].astype(float)
+    assert (change[first] == 0).all() and np.array_equal(change[1:][~first[1:]], (t[1:] - t[:-1])[~first[1:]])
+    assert np.abs(change).sum() > 0  # the demos' contacts do change
 
 
 def test_the_policies_can_take_another_preset_than_flow2tactile():
