@@ -235,8 +235,8 @@ def precision(work: Path, noise_mm: list[float], episodes: int = 20) -> dict:
     return out
 
 
-#: the per-frame inputs of :func:`inputs`: store arrays under ``data/`` (the binary ones, ``tactile*``, not
-#: normalised; ``sensor`` by one scale over its taxels), and ``tactile_change``: tactile(t) - tactile(t-1) in the episode (-1, 0, 1; 0 at its first frame)
+#: the per-frame inputs of :func:`inputs` (scaled by :func:`_input_scale`): store arrays under ``data/``, and
+#: ``tactile_change``: tactile(t) - tactile(t-1) in the episode (-1, 0, 1; 0 at its first frame)
 INPUT_SETS = {"state + goal": ("state", "goal_pose"),
               "state + goal + tactile": ("state", "goal_pose", "tactile"),
               "state + goal + tactile change": ("state", "goal_pose", "tactile_change"),
@@ -257,6 +257,18 @@ def _frame_input(data, key: str, first: np.ndarray) -> np.ndarray:
     return a.reshape(len(a), -1)
 
 
+def _input_scale(key: str, part: np.ndarray, train: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(offset, scale) per column of one :func:`_frame_input` part, from the training frames: the binary
+    ``tactile*`` as they are; ``sensor`` by one scale over all its taxels (N), as the policy's force input (most
+    taxels read 0 in every training frame); every other column by its own mean and std."""
+    width = part.shape[1]
+    if key.startswith("tactile"):
+        return np.zeros(width), np.ones(width)
+    if key == "sensor":
+        return np.zeros(width), np.full(width, max(float(part[train].std()), 1e-6))
+    return part[train].mean(0), np.maximum(part[train].std(0), 1e-3)
+
+
 def inputs(work: Path, steps: int = 3000, fits: int = 3) -> dict:
     """Per task: each :data:`INPUT_SETS` row's held-out and training action error (normalised actions, the
     ``demos`` scale) of an MLP (2 x 256, ReLU, AdamW 1e-3, batch 256, ``steps`` steps, the last weights) on
@@ -272,13 +284,14 @@ def inputs(work: Path, steps: int = 3000, fits: int = 3) -> dict:
         if not (tdir / "run_fbi" / "meta.json").exists():
             continue
         z, _, _ = _actions(work, task)
-        data = zarr.open_group(str(tdir / "dataset.zarr"), mode="r")["data"]
-        ends = zarr.open_group(str(tdir / "dataset.zarr"), mode="r")["meta"]["episode_ends"][:]
+        root = zarr.open_group(str(tdir / "dataset.zarr"), mode="r")
+        data, ends = root["data"], root["meta"]["episode_ends"][:]
         episode = np.repeat(np.arange(len(ends)), np.diff(np.r_[0, ends]))
         first = np.zeros(len(episode), bool)
         first[np.r_[0, ends[:-1]]] = True
         meta = json.loads((tdir / "run_fbi" / "meta.json").read_text())
         train, held = np.isin(episode, meta["train_episodes"]), np.isin(episode, meta["val_episodes"])
+        train_frames = np.flatnonzero(train)
         y = torch.tensor(z, dtype=torch.float32)
         rows = {"training mean": {"held_out": float(((z[held] - z[train].mean(0)) ** 2).mean())}}
         print(task, f"training mean: held-out {rows['training mean']['held_out']:.4f}", flush=True)
@@ -287,14 +300,8 @@ def inputs(work: Path, steps: int = 3000, fits: int = 3) -> dict:
                 print(task, f"{name}: the store has no {missing}: skipped", flush=True)
                 continue
             parts = [_frame_input(data, k, first) for k in keys]
-            x = np.concatenate(parts, 1)
-            binary = np.concatenate([np.full(f.shape[1], k.startswith("tactile")) for k, f in zip(keys, parts)])
-            mu, sd = np.where(binary, 0.0, x[train].mean(0)), np.where(binary, 1.0, np.maximum(x[train].std(0), 1e-3))
-            at = np.cumsum([0] + [f.shape[1] for f in parts])
-            for k, lo, hi in zip(keys, at[:-1], at[1:]):
-                if k == "sensor":  # one scale over all taxels (N), as the policy's force input: most read 0 in training
-                    mu[lo:hi], sd[lo:hi] = 0.0, max(float(x[train, lo:hi].std()), 1e-6)
-            x = torch.tensor((x - mu) / sd, dtype=torch.float32)
+            scaled = [(f - mu) / sd for k, f in zip(keys, parts) for mu, sd in [_input_scale(k, f, train)]]
+            x = torch.tensor(np.concatenate(scaled, 1), dtype=torch.float32)
             errs = []
             for seed in range(fits):
                 torch.manual_seed(seed)
@@ -303,7 +310,7 @@ def inputs(work: Path, steps: int = 3000, fits: int = 3) -> dict:
                                           torch.nn.ReLU(), torch.nn.Linear(256, y.shape[1]))
                 opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-4)
                 for _ in range(steps):
-                    b = torch.from_numpy(rng.choice(np.flatnonzero(train), 256))
+                    b = torch.from_numpy(rng.choice(train_frames, 256))
                     loss = ((net(x[b]) - y[b]) ** 2).mean()
                     opt.zero_grad()
                     loss.backward()

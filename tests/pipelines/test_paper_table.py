@@ -169,15 +169,15 @@ def test_a_fit_without_the_flow2tactile_link_refuses_the_vision_only_row(smoke_t
     run = tmp_path / "run_fbi"
     run.mkdir()
     overrides = METHODS["fbi"] | {"policy.flow2tactile_run": link}
-    for have, ok in ((link, True), (None, False)):
+
+    def fit_with_link(have):
         (run / "config.json").write_text(json.dumps({**config, "policy": {**config["policy"], "flow2tactile_run": have}}))
-        if ok:
-            assert fit_stage(Stages(tmp_path), "fit fbi inhand-push", work / "push" / "dataset.zarr", run, "policy", SMOKE,
-                             overrides) == json.loads(record.read_text())["result"]
-        else:
-            with pytest.raises(StageError, match="fitted without policy.flow2tactile_run=.*vision-only row"):
-                fit_stage(Stages(tmp_path), "fit fbi inhand-push", work / "push" / "dataset.zarr", run, "policy", SMOKE,
-                          overrides)
+        return fit_stage(Stages(tmp_path), "fit fbi inhand-push", work / "push" / "dataset.zarr", run, "policy", SMOKE,
+                         overrides)
+
+    assert fit_with_link(link) == json.loads(record.read_text())["result"]  # the record serves the row
+    with pytest.raises(StageError, match="fitted without policy.flow2tactile_run=.*vision-only row"):
+        fit_with_link(None)
 
 
 def test_quick_collects_its_demos_with_execution_noise_and_its_folder_knows_it(tmp_path):

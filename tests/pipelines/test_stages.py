@@ -17,7 +17,7 @@ def test_failed_stage_is_named_and_leaves_no_record(tmp_path):
     assert st.run("ok", lambda a: a + 1, 1) == 2 and st.run("ok", lambda a: a + 5, 1) == 2  # recorded once
 
 
-def test_a_stage_keeps_its_inputs_and_refuses_others(tmp_path, capsys):
+def test_a_stage_keeps_its_inputs_and_refuses_others(tmp_path):
     st = Stages(tmp_path)
     calls = []
 
